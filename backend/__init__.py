@@ -1,0 +1,1 @@
+"""ExoClinic's FastAPI service: records, sessions, streaming, exports, CLI."""

@@ -1,0 +1,1 @@
+"""Real exoskeleton drives behind the ExoDevice protocol."""

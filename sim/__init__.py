@@ -1,0 +1,1 @@
+"""MuJoCo simulation of an exoskeleton and the patient inside it (implements ExoDevice)."""

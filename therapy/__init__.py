@@ -1,0 +1,4 @@
+"""ExoClinic's therapy domain: kinematics, dynamics, anthropometrics, devices, control.
+
+numpy and the standard library only: no I/O, no web, no MuJoCo (see ENGINEERING.md).
+"""

@@ -1,0 +1,98 @@
+"""The one interface every exoskeleton implements: the MuJoCo simulation and real drives alike.
+
+Joint names carry the side: ``left_hip_flexion``, ``right_knee_flexion``. Angles are radians,
+clinical sign convention (hip flexion, knee flexion and ankle dorsiflexion positive), zero in
+the anatomical standing pose.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from types import TracebackType
+from typing import Protocol, runtime_checkable
+
+import numpy as np
+from numpy.typing import NDArray
+
+FloatArray = NDArray[np.float64]
+
+#: Order of the plantar taxels in ``DeviceState.plantar_n`` (per foot).
+TAXEL_NAMES: tuple[str, ...] = (
+    "heel",
+    "midfoot_medial",
+    "midfoot_lateral",
+    "met1",
+    "met5",
+    "hallux",
+)
+FOOT_NAMES: tuple[str, str] = ("left", "right")
+
+
+@dataclass(frozen=True)
+class FaultEvent:
+    """A fault seen by a device or the safety supervisor; recorded in the session."""
+
+    code: str  # e.g. "joint_limit", "torque_limit", "heartbeat_lost", "nan_state", "estop"
+    message: str
+    t_s: float
+    joint: str | None = None
+    value: float | None = None
+    limit: float | None = None
+
+
+@dataclass
+class DeviceState:
+    """One sample of everything the device measures. Arrays are float64."""
+
+    t_s: float
+    joint_names: tuple[str, ...]
+    q_rad: FloatArray
+    qd_rad_s: FloatArray
+    tau_nm: FloatArray  # applied device torque per joint in joint_names (0 where unactuated)
+    plantar_n: FloatArray = field(default_factory=lambda: np.zeros((2, len(TAXEL_NAMES))))
+    grf_n: FloatArray = field(default_factory=lambda: np.zeros(2))
+    cop_m: FloatArray = field(default_factory=lambda: np.zeros((2, 2)))  # (foot, [x fwd, y lat])
+    harness_n: float = 0.0
+    tau_patient_nm: FloatArray | None = None  # the (simulated) patient's own torque, if known
+    faults: tuple[FaultEvent, ...] = ()
+
+
+@runtime_checkable
+class ExoDevice(Protocol):
+    """An exoskeleton: simulated (``sim.SimulatedExo``) or real (``hardware.canopen``)."""
+
+    @property
+    def joint_names(self) -> tuple[str, ...]: ...
+
+    @property
+    def actuated_joint_names(self) -> tuple[str, ...]: ...
+
+    @property
+    def dt_s(self) -> float: ...
+
+    def start(self) -> None: ...
+
+    def read(self) -> DeviceState: ...
+
+    def command(self, torque_nm: FloatArray) -> None:
+        """Torque per actuated joint (order of ``actuated_joint_names``), applied next advance."""
+        ...
+
+    def advance(self) -> None:
+        """Simulator: step one control period. Hardware: wait for the next cycle."""
+        ...
+
+    def estop(self) -> None:
+        """Make the actuators safe at once (torque off / quick stop)."""
+        ...
+
+    def close(self) -> None: ...
+
+    def __enter__(self) -> ExoDevice: ...
+
+    def __exit__(
+        self,
+        exc_type: type[BaseException] | None,
+        exc: BaseException | None,
+        tb: TracebackType | None,
+    ) -> None: ...
