@@ -1,0 +1,459 @@
+"""Crash-safe columnar telemetry: every channel at the control rate, as Parquet files.
+
+Layout of one session's directory::
+
+    meta.json                     columns, dt, clocks at start (written once, atomically)
+    seg-000042.parquet            ≤ ``segment_rows`` ticks (0.25 s at 1 kHz), fsync'ed + renamed
+    chunk-000000-000239.parquet   segments 0..239 merged (better compression, fewer files)
+    telemetry.parquet             the whole session, written when the session ends or on recovery
+
+Every file appears under its final name only once it is complete (write ``*.tmp``, fsync,
+rename, fsync the directory), so every visible file is readable and a ``kill -9`` loses at most
+the rows not yet in a segment (≤ ``segment_rows`` ticks) plus the one being written. A crash
+between writing a merged file and deleting its parts leaves duplicates; readers and
+:func:`recover` resolve them by the segment numbers in the names (a merged file wins).
+
+Numbers are stored as float32 with BYTE_STREAM_SPLIT + zstd (``t_s`` float64, ``tick`` int64
+delta-encoded); text columns (``mode``, ``fault`` when they are strings) dictionary-encoded.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import json
+import os
+import queue
+import re
+import threading
+import time
+from collections.abc import Iterable, Mapping, Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pyarrow as pa
+import pyarrow.parquet as pq
+from numpy.typing import NDArray
+
+FINAL_NAME = "telemetry.parquet"
+META_NAME = "meta.json"
+SEGMENT_RE = re.compile(r"^seg-(\d{6,})\.parquet$")
+CHUNK_RE = re.compile(r"^chunk-(\d{6,})-(\d{6,})\.parquet$")
+#: Columns kept at full precision (float64 / int64); everything else numeric is float32.
+FLOAT64_COLUMNS: frozenset[str] = frozenset({"t_s"})
+INT_COLUMNS: frozenset[str] = frozenset({"tick"})
+ZSTD_LEVEL = 6
+
+
+class TelemetryError(RuntimeError):
+    """Telemetry could not be written (disk full, bad directory...); the session must stop."""
+
+
+def _fsync_dir(directory: Path) -> None:
+    fd = os.open(directory, os.O_RDONLY)
+    try:
+        os.fsync(fd)
+    finally:
+        os.close(fd)
+
+
+def _atomic_write(path: Path, write: Any) -> None:
+    """``write(handle)`` into ``path.tmp``, fsync, rename to ``path``, fsync the directory."""
+    tmp = path.with_name(path.name + ".tmp")
+    with open(tmp, "wb") as handle:
+        write(handle)
+        handle.flush()
+        os.fsync(handle.fileno())
+    os.replace(tmp, path)
+    _fsync_dir(path.parent)
+
+
+def _schema(
+    columns: Sequence[str], string_columns: Iterable[str], meta: Mapping[str, str]
+) -> pa.Schema:
+    strings = set(string_columns)
+    fields = []
+    for name in columns:
+        if name in strings:
+            fields.append(pa.field(name, pa.dictionary(pa.int16(), pa.string())))
+        elif name in INT_COLUMNS:
+            fields.append(pa.field(name, pa.int64()))
+        elif name in FLOAT64_COLUMNS:
+            fields.append(pa.field(name, pa.float64()))
+        else:
+            fields.append(pa.field(name, pa.float32()))
+    return pa.schema(fields, metadata={k.encode(): v.encode() for k, v in meta.items()})
+
+
+def _write_options(schema: pa.Schema) -> dict[str, Any]:
+    encodings: dict[str, str] = {}
+    for f in schema:
+        if pa.types.is_floating(f.type):
+            encodings[f.name] = "BYTE_STREAM_SPLIT"
+        elif pa.types.is_integer(f.type):
+            encodings[f.name] = "DELTA_BINARY_PACKED"
+    dictionary = [f.name for f in schema if pa.types.is_dictionary(f.type)]
+    return {
+        "compression": "zstd",
+        "compression_level": ZSTD_LEVEL,
+        "use_dictionary": dictionary,
+        "column_encoding": encodings,
+        "write_statistics": False,
+    }
+
+
+def write_table_atomic(path: Path, table: pa.Table, *, row_group_rows: int = 65_536) -> None:
+    """Write ``table`` as one Parquet file under ``path``, complete or not at all."""
+    options = _write_options(table.schema)
+
+    def write(handle: Any) -> None:
+        with pq.ParquetWriter(handle, table.schema, **options) as writer:
+            writer.write_table(table, row_group_size=row_group_rows)
+
+    _atomic_write(path, write)
+
+
+@dataclass(frozen=True)
+class TelemetryFiles:
+    """The readable files of a session directory, in tick order, duplicates resolved."""
+
+    final: Path | None
+    parts: tuple[Path, ...]  # chunks and segments (when there is no final file)
+    stale: tuple[Path, ...]  # files superseded by a merged one (safe to delete)
+    temporary: tuple[Path, ...]  # unfinished ``*.tmp`` files (never readable by contract)
+
+    @property
+    def readable(self) -> tuple[Path, ...]:
+        return (self.final,) if self.final is not None else self.parts
+
+
+def list_files(directory: Path) -> TelemetryFiles:
+    """Classify a session directory's files (see the module docstring)."""
+    directory = Path(directory)
+    if not directory.is_dir():
+        return TelemetryFiles(None, (), (), ())
+    names = sorted(p.name for p in directory.iterdir())
+    temporary = tuple(directory / n for n in names if n.endswith(".tmp"))
+    chunks: list[tuple[int, int, str]] = []
+    segments: list[tuple[int, str]] = []
+    for name in names:
+        if m := CHUNK_RE.match(name):
+            chunks.append((int(m.group(1)), int(m.group(2)), name))
+        elif m := SEGMENT_RE.match(name):
+            segments.append((int(m.group(1)), name))
+    if FINAL_NAME in names:
+        stale = tuple(directory / n for *_, n in chunks) + tuple(directory / n for _, n in segments)
+        return TelemetryFiles(directory / FINAL_NAME, (), stale, temporary)
+    covered: list[tuple[int, int]] = [(a, b) for a, b, _ in chunks]
+    parts: list[tuple[int, Path]] = [(a, directory / n) for a, _, n in chunks]
+    stale_list: list[Path] = []
+    for seq, name in segments:
+        if any(a <= seq <= b for a, b in covered):
+            stale_list.append(directory / name)
+        else:
+            parts.append((seq, directory / name))
+    parts.sort(key=lambda item: item[0])
+    return TelemetryFiles(None, tuple(p for _, p in parts), tuple(stale_list), temporary)
+
+
+def read_meta(directory: Path) -> dict[str, Any]:
+    """The session's ``meta.json`` (columns, dt_s, clocks at start); {} if absent."""
+    path = Path(directory) / META_NAME
+    if not path.exists():
+        return {}
+    data: dict[str, Any] = json.loads(path.read_text())
+    return data
+
+
+def read_table(directory: Path) -> pa.Table:
+    """All telemetry recorded so far, in tick order (works during and after a session)."""
+    files = list_files(Path(directory))
+    tables = [pq.read_table(p) for p in files.readable]
+    if not tables:
+        meta = read_meta(Path(directory))
+        columns = meta.get("columns", [])
+        return _schema(columns, meta.get("string_columns", []), {}).empty_table()
+    if len(tables) == 1:
+        return tables[0]
+    return pa.concat_tables(tables, promote_options="permissive")
+
+
+def read_columns(directory: Path) -> dict[str, NDArray[Any]]:
+    """Telemetry as ``column name → numpy array`` (numbers as float64, text as str objects)."""
+    table = read_table(directory)
+    out: dict[str, NDArray[Any]] = {}
+    for name in table.column_names:
+        col = table.column(name)
+        if pa.types.is_dictionary(col.type) or pa.types.is_string(col.type):
+            out[name] = np.asarray(col.to_pylist(), dtype=object)
+        else:
+            out[name] = col.to_numpy().astype(np.float64)
+    return out
+
+
+def disk_bytes(directory: Path) -> int:
+    """Bytes of the readable telemetry files (what a session costs on disk)."""
+    return sum(p.stat().st_size for p in list_files(Path(directory)).readable)
+
+
+@dataclass
+class RecoveryResult:
+    """What :func:`recover` found: JSON-able via :meth:`as_dict`."""
+
+    ticks: int
+    duration_s: float
+    telemetry_files: list[str]
+    merged_parts: int
+    removed_temporary: int
+    removed_unreadable: list[str] = field(default_factory=list)
+    last_t_s: float | None = None
+
+    def as_dict(self) -> dict[str, Any]:
+        return {
+            "ticks": self.ticks,
+            "duration_s": self.duration_s,
+            "last_t_s": self.last_t_s,
+            "telemetry_files": self.telemetry_files,
+            "merged_parts": self.merged_parts,
+            "removed_temporary": self.removed_temporary,
+            "removed_unreadable": self.removed_unreadable,
+        }
+
+
+def finalize(directory: Path) -> Path | None:
+    """Merge every part into ``telemetry.parquet`` and delete the parts. Idempotent."""
+    directory = Path(directory)
+    files = list_files(directory)
+    if files.final is None and files.parts:
+        tables = [pq.read_table(p) for p in files.parts]
+        table = tables[0] if len(tables) == 1 else pa.concat_tables(tables)
+        table = table.replace_schema_metadata(tables[0].schema.metadata)
+        write_table_atomic(directory / FINAL_NAME, table)
+        files = list_files(directory)
+    for stale in files.stale:
+        stale.unlink(missing_ok=True)
+    return files.final
+
+
+def recover(directory: Path) -> RecoveryResult:
+    """After a crash: drop unfinished files, quarantine unreadable ones, merge the rest.
+
+    Afterwards the directory holds only readable files (normally one ``telemetry.parquet``).
+    """
+    directory = Path(directory)
+    files = list_files(directory)
+    for tmp in files.temporary:
+        tmp.unlink(missing_ok=True)
+    unreadable: list[str] = []
+    for part in files.readable:
+        try:
+            pq.read_metadata(part)
+        except (OSError, pa.ArrowInvalid):
+            # By construction this cannot happen (atomic renames); keep the bytes for forensics.
+            part.rename(part.with_name(part.name + ".corrupt"))
+            unreadable.append(part.name)
+    merged = len(list_files(directory).parts)
+    final = finalize(directory)
+    ticks, last_t = 0, None
+    if final is not None:
+        table = pq.read_table(final, columns=["t_s"])
+        ticks = table.num_rows
+        if ticks:
+            last_t = float(table.column("t_s")[ticks - 1].as_py())
+    meta = read_meta(directory)
+    dt_s = float(meta.get("dt_s", 0.001))
+    return RecoveryResult(
+        ticks=ticks,
+        duration_s=ticks * dt_s,
+        telemetry_files=[final.name] if final is not None else [],
+        merged_parts=merged,
+        removed_temporary=len(files.temporary),
+        removed_unreadable=unreadable,
+        last_t_s=last_t,
+    )
+
+
+class TelemetryWriter:
+    """Appends one record per control tick; writes segments from a background thread.
+
+    The control loop calls :meth:`append` (a copy into a preallocated buffer, no I/O); full
+    buffers go to a writer thread that encodes (pyarrow releases the GIL), fsyncs and renames.
+    Every ``chunk_segments`` segments are merged into a chunk file. Errors of the writer thread
+    are raised as :class:`TelemetryError` by the next :meth:`append`/:meth:`close`.
+    """
+
+    def __init__(
+        self,
+        directory: Path,
+        columns: Sequence[str],
+        *,
+        string_columns: Iterable[str] = (),
+        dt_s: float = 0.001,
+        segment_rows: int = 250,
+        chunk_segments: int = 240,
+        metadata: Mapping[str, Any] | None = None,
+    ) -> None:
+        if segment_rows < 1:
+            raise ValueError(f"segment_rows must be ≥ 1, got {segment_rows}")
+        if len(set(columns)) != len(columns):
+            raise ValueError("columns: duplicate column names")
+        self.directory = Path(directory)
+        self.directory.mkdir(parents=True, exist_ok=True)
+        self.columns = tuple(columns)
+        strings = set(string_columns)
+        unknown = strings - set(self.columns)
+        if unknown:
+            raise ValueError(f"string_columns not among columns: {sorted(unknown)}")
+        self.string_columns = tuple(c for c in self.columns if c in strings)
+        self.numeric_columns = tuple(c for c in self.columns if c not in strings)
+        self._numeric_index = {c: i for i, c in enumerate(self.numeric_columns)}
+        self.segment_rows = segment_rows
+        self.chunk_segments = chunk_segments
+        self.dt_s = dt_s
+        meta: dict[str, Any] = dict(metadata or {})
+        meta.update(
+            columns=list(self.columns),
+            string_columns=list(self.string_columns),
+            dt_s=dt_s,
+            segment_rows=segment_rows,
+        )
+        meta.setdefault("t0_unix_s", time.time())
+        meta.setdefault("t0_monotonic_s", time.monotonic())
+        self.meta = meta
+        _atomic_write(
+            self.directory / META_NAME, lambda h: h.write(json.dumps(meta, indent=1).encode())
+        )
+        self.schema = _schema(self.columns, self.string_columns, {"exoclinic": json.dumps(meta)})
+        existing = list_files(self.directory)
+        self._next_seq = self._max_seq(existing) + 1
+        self._new_buffer()
+        self.rows_written = 0  # rows handed to the writer thread
+        self._error: BaseException | None = None
+        self._queue: queue.Queue[tuple[int, NDArray[np.float64], list[list[str]]] | None] = (
+            queue.Queue()
+        )
+        self._pending_segments: list[tuple[int, Path]] = []
+        self._closed = False
+        self._thread = threading.Thread(target=self._writer, name="telemetry-writer", daemon=True)
+        self._thread.start()
+
+    @staticmethod
+    def _max_seq(files: TelemetryFiles) -> int:
+        seqs = [-1]
+        for p in files.parts + files.stale:
+            if m := SEGMENT_RE.match(p.name):
+                seqs.append(int(m.group(1)))
+            elif m := CHUNK_RE.match(p.name):
+                seqs.append(int(m.group(2)))
+        return max(seqs)
+
+    def _new_buffer(self) -> None:
+        self._numbers = np.zeros((self.segment_rows, len(self.numeric_columns)), np.float64)
+        self._strings: list[list[str]] = [[] for _ in self.string_columns]
+        self._rows = 0
+
+    # -- the loop side ---------------------------------------------------------------------
+    def append(self, record: Mapping[str, Any]) -> None:
+        """One tick: ``record`` maps every column name to its value."""
+        if self._error is not None:
+            raise TelemetryError(f"telemetry writer failed: {self._error}") from self._error
+        row = self._numbers[self._rows]
+        index = self._numeric_index
+        for name, value in record.items():
+            i = index.get(name)
+            if i is not None:
+                row[i] = value
+        for j, name in enumerate(self.string_columns):
+            self._strings[j].append(str(record.get(name, "")))
+        self._rows += 1
+        if self._rows == self.segment_rows:
+            self._hand_over()
+
+    def append_row(self, numbers: NDArray[np.float64], strings: Sequence[str] = ()) -> None:
+        """Fast path: ``numbers`` in the order of :attr:`numeric_columns`."""
+        if self._error is not None:
+            raise TelemetryError(f"telemetry writer failed: {self._error}") from self._error
+        self._numbers[self._rows] = numbers
+        for j, text in enumerate(strings):
+            self._strings[j].append(text)
+        self._rows += 1
+        if self._rows == self.segment_rows:
+            self._hand_over()
+
+    def _hand_over(self) -> None:
+        if self._rows == 0:
+            return
+        self._queue.put((self._next_seq, self._numbers[: self._rows], self._strings))
+        self._next_seq += 1
+        self.rows_written += self._rows
+        self._new_buffer()
+
+    def flush(self, *, wait: bool = True) -> None:
+        """Write the partial buffer as a segment now (e.g. on pause, parent death)."""
+        self._hand_over()
+        if wait:
+            self._queue.join()
+        if self._error is not None:
+            raise TelemetryError(f"telemetry writer failed: {self._error}") from self._error
+
+    def close(self, *, finalize_file: bool = True) -> Path | None:
+        """Flush, stop the writer thread, merge into ``telemetry.parquet``."""
+        if self._closed:
+            return list_files(self.directory).final
+        self._closed = True
+        self._hand_over()
+        self._queue.put(None)
+        self._thread.join()
+        if self._error is not None:
+            raise TelemetryError(f"telemetry writer failed: {self._error}") from self._error
+        return finalize(self.directory) if finalize_file else None
+
+    # -- the writer thread -----------------------------------------------------------------
+    def _table(self, numbers: NDArray[np.float64], strings: list[list[str]]) -> pa.Table:
+        arrays: list[pa.Array] = []
+        s_index = {c: j for j, c in enumerate(self.string_columns)}
+        for f in self.schema:
+            if f.name in s_index:
+                arrays.append(pa.array(strings[s_index[f.name]], pa.string()).dictionary_encode())
+                continue
+            col = numbers[:, self._numeric_index[f.name]]
+            if pa.types.is_integer(f.type):
+                arrays.append(pa.array(np.rint(col).astype(np.int64)))
+            elif f.type == pa.float64():
+                arrays.append(pa.array(col))
+            else:
+                arrays.append(pa.array(col.astype(np.float32)))
+        return pa.Table.from_arrays(arrays, schema=self.schema)
+
+    def _writer(self) -> None:
+        while True:
+            item = self._queue.get()
+            try:
+                if item is None:
+                    return
+                if self._error is None:
+                    seq, numbers, strings = item
+                    path = self.directory / f"seg-{seq:06d}.parquet"
+                    write_table_atomic(path, self._table(numbers, strings))
+                    self._pending_segments.append((seq, path))
+                    if len(self._pending_segments) >= self.chunk_segments:
+                        self._merge_chunk()
+            except BaseException as exc:  # reported to the loop by the next append
+                self._error = exc
+            finally:
+                self._queue.task_done()
+
+    def _merge_chunk(self) -> None:
+        first, last = self._pending_segments[0][0], self._pending_segments[-1][0]
+        table = pa.concat_tables([pq.read_table(p) for _, p in self._pending_segments])
+        write_table_atomic(self.directory / f"chunk-{first:06d}-{last:06d}.parquet", table)
+        for _, p in self._pending_segments:
+            with contextlib.suppress(FileNotFoundError):
+                p.unlink()
+        self._pending_segments = []
+
+
+def raw_float32_bytes(rows: int, columns: int) -> int:
+    """The yardstick for the storage target: every column as a bare float32."""
+    return rows * columns * 4
