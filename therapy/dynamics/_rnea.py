@@ -1,0 +1,273 @@
+"""Recursive Newton–Euler and the algorithms built on it, vectorised over samples.
+
+Every function takes the static model (a ``DHChain``) first, Pinocchio style. Inside, each
+sample is a column: vectors are (3, T) arrays, so one pass of numpy operations handles a whole
+(T, n) trajectory. Quantities live in the chain's *joint frames* (z along the joint axis,
+origin on it, see ``therapy.kinematics._chain``), where a revolute joint is a plain Rz(q).
+
+The code is analytic in q (no abs, no branches on values), so a complex q flows through it:
+``coriolis_matrix`` uses that for complex-step derivatives of M, exact to rounding.
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import numpy as np
+from numpy.typing import ArrayLike, NDArray
+
+from therapy.kinematics import DHChain
+
+Float = NDArray[np.float64]
+Arr = NDArray[Any]
+
+_COMPLEX_STEP = 1e-30  # complex-step size: no subtractive cancellation, so it can be tiny
+
+
+def _cross_const(c: Float, v: Arr) -> Arr:
+    """c × v for a constant 3-vector c and a (3, T) array v."""
+    return np.array(
+        [c[1] * v[2] - c[2] * v[1], c[2] * v[0] - c[0] * v[2], c[0] * v[1] - c[1] * v[0]]
+    )
+
+
+def _cross(u: Arr, v: Arr) -> Arr:
+    return np.array(
+        [u[1] * v[2] - u[2] * v[1], u[2] * v[0] - u[0] * v[2], u[0] * v[1] - u[1] * v[0]]
+    )
+
+
+def _rotz_t(c: Arr, s: Arr, v: Arr) -> Arr:
+    """Rz(q)ᵀ v."""
+    return np.array([c * v[0] + s * v[1], c * v[1] - s * v[0], v[2]])
+
+
+def _rotz(c: Arr, s: Arr, v: Arr) -> Arr:
+    """Rz(q) v."""
+    return np.array([c * v[0] - s * v[1], s * v[0] + c * v[1], v[2]])
+
+
+def _as_columns(chain: DHChain, **arrays: ArrayLike) -> tuple[bool, int, list[Arr]]:
+    """Check shapes, broadcast to a common T and return (batch, T, [(n, T) arrays])."""
+    checked = {k: chain._check_q(v, k) for k, v in arrays.items()}
+    batch = any(a.ndim == 2 for a in checked.values())
+    t = max((a.shape[0] for a in checked.values() if a.ndim == 2), default=1)
+    cols = []
+    for k, a in checked.items():
+        if a.ndim == 2 and a.shape[0] != t:
+            raise ValueError(f"{k} has {a.shape[0]} samples, expected {t}")
+        a2 = a if a.ndim == 2 else np.broadcast_to(a, (t, chain.n))
+        cols.append(np.ascontiguousarray(a2.T))
+    return batch, t, cols
+
+
+def _rnea_columns(chain: DHChain, q: Arr, qd: Arr, qdd: Arr, gravity: Float) -> Arr:
+    """RNEA on column data: q, qd, qdd of shape (n, T) → torques (n, T)."""
+    f = chain.frames
+    n, t = q.shape
+    dtype = np.result_type(q, qd, qdd, float)
+    w: Arr = np.zeros((3, t), dtype=dtype)
+    dw: Arr = np.zeros((3, t), dtype=dtype)
+    acc: Arr = np.empty((3, t), dtype=dtype)
+    acc[:] = -gravity[:, None]  # base accelerating upwards ≡ gravity on every link
+    cs: list[tuple[Arr, Arr]] = []
+    ps: list[Arr] = []
+    forces: list[Arr] = []
+    moments: list[Arr] = []
+    for i in range(n):
+        cr = f.tree[i, :3, :3]
+        crt = np.ascontiguousarray(cr.T)
+        if f.prismatic[i]:
+            p = f.tree[i, :3, 3:4] + cr[:, 2:3] * q[i]
+        else:
+            p = np.broadcast_to(f.tree[i, :3, 3:4], (3, t))
+        ps.append(p)
+        # acceleration of the new origin, still in the parent's axes
+        wp = np.einsum("it,it->t", w, p)
+        ww = np.einsum("it,it->t", w, w)
+        a_par = acc + _cross(dw, p) + w * wp - p * ww
+        u_w, u_dw, u_a = crt @ w, crt @ dw, crt @ a_par
+        if f.prismatic[i]:
+            cs.append((np.ones(t), np.zeros(t)))
+            w, dw, acc = u_w, u_dw, u_a
+            acc[0] += 2.0 * qd[i] * w[1]
+            acc[1] -= 2.0 * qd[i] * w[0]
+            acc[2] += qdd[i]
+        else:
+            c, s = np.cos(q[i]), np.sin(q[i])
+            cs.append((c, s))
+            w = _rotz_t(c, s, u_w)
+            dw = _rotz_t(c, s, u_dw)
+            acc = _rotz_t(c, s, u_a)
+            dw[0] += qd[i] * w[1]
+            dw[1] -= qd[i] * w[0]
+            dw[2] += qdd[i]
+            w[2] += qd[i]
+        com = f.com_j[i]
+        # a_c = a + dw × c + w × (w × c), with dw × c = −(c × dw), w × (w × c) = w(w·c) − c|w|²
+        ac = acc - _cross_const(com, dw)
+        wc = com[0] * w[0] + com[1] * w[1] + com[2] * w[2]
+        ww = w[0] * w[0] + w[1] * w[1] + w[2] * w[2]
+        ac = ac + w * wc - com[:, None] * ww
+        inertia = f.inertia_j[i]
+        iw = inertia @ w
+        forces.append(f.mass[i] * ac)
+        moments.append(inertia @ dw + _cross(w, iw))
+    tau = np.empty((n, t), dtype=dtype)
+    fc: Arr | None = None
+    nc: Arr | None = None
+    for i in range(n - 1, -1, -1):
+        fi, ni = forces[i], moments[i] + _cross_const(f.com_j[i], forces[i])
+        if fc is not None and nc is not None:
+            # child's force and moment into this joint frame: R_{i+1} = C_{i+1} Rz(q_{i+1})
+            cr = f.tree[i + 1, :3, :3]
+            c, s = cs[i + 1]
+            fr = cr @ _rotz(c, s, fc)
+            nr = cr @ _rotz(c, s, nc)
+            fi = fi + fr
+            ni = ni + nr + _cross(ps[i + 1], fr)
+        tau[i] = fi[2] if f.prismatic[i] else ni[2]
+        fc, nc = fi, ni
+    return tau
+
+
+def rnea(
+    chain: DHChain,
+    q: ArrayLike,
+    qd: ArrayLike,
+    qdd: ArrayLike,
+    *,
+    gravity: ArrayLike | None = None,
+) -> Float:
+    """Inverse dynamics τ = M(q) q̈ + C(q, q̇) q̇ + g(q) by recursive Newton–Euler.
+
+    q, qd, qdd: (n,) or (T, n) (rad, rad/s, rad/s²; m, m/s, m/s² for prismatic joints);
+    returns τ (N·m / N) of the same leading shape. ``gravity`` overrides the chain's.
+    """
+    batch, _, (qc, qdc, qddc) = _as_columns(chain, q=q, qd=qd, qdd=qdd)
+    g = chain.gravity if gravity is None else np.asarray(gravity, dtype=float)
+    tau = _rnea_columns(chain, qc, qdc, qddc, g)
+    out = tau.T
+    return out if batch else out[0]
+
+
+_ZERO_G = np.zeros(3)
+
+
+def _mass_matrix_columns(chain: DHChain, q: Arr) -> Arr:
+    """M for q of shape (n, T): returns (T, n, n), one RNEA column per unit acceleration."""
+    n, t = q.shape
+    qb = np.repeat(q, n, axis=1)  # sample-major: columns t*n + j
+    eye = np.tile(np.eye(n), (1, t))
+    tau = _rnea_columns(chain, qb, np.zeros((n, n * t)), eye, _ZERO_G)
+    return tau.reshape(n, t, n).transpose(1, 0, 2)  # [t, row, col]
+
+
+def mass_matrix(chain: DHChain, q: ArrayLike) -> Float:
+    """Joint-space inertia M(q), (n, n) or (T, n, n); column j is RNEA(q, 0, e_j) without g."""
+    batch, _, (qc,) = _as_columns(chain, q=q)
+    m = _mass_matrix_columns(chain, qc)
+    return m if batch else m[0]
+
+
+def gravity_torque(chain: DHChain, q: ArrayLike) -> Float:
+    """Torque that holds the chain still against gravity: RNEA(q, 0, 0)."""
+    qa = chain._check_q(q)
+    z = np.zeros(qa.shape)
+    return rnea(chain, qa, z, z)
+
+
+def bias_torque(chain: DHChain, q: ArrayLike, qd: ArrayLike) -> Float:
+    """C(q, q̇) q̇ + g(q) = RNEA(q, q̇, 0)."""
+    qa = chain._check_q(q)
+    return rnea(chain, qa, qd, np.zeros(np.broadcast_shapes(qa.shape, np.shape(qd))))
+
+
+def coriolis_matrix(chain: DHChain, q: ArrayLike, qd: ArrayLike) -> Float:
+    """Coriolis/centrifugal matrix from the Christoffel symbols of M.
+
+    C = ½ (Ṁ + D − Dᵀ) with D = ∂(M q̇)/∂q; this is exactly C_kj = Σ_i Γ_ijk q̇_i, so C q̇ is
+    the velocity torque and Ṁ − 2C = Dᵀ − D is skew-symmetric. Ṁ and D come from
+    complex-step derivatives of RNEA (exact to rounding, no step-size tuning).
+    (n, n), or (T, n, n) for (T, n) inputs.
+    """
+    batch, t, (qc, qdc) = _as_columns(chain, q=q, qd=qd)
+    n = chain.n
+    h = _COMPLEX_STEP
+    # D[:, j] = ∂/∂q_j (M q̇) = Im RNEA(q + i h e_j, 0, q̇; g = 0) / h
+    qb = np.repeat(qc, n, axis=1).astype(complex)
+    qb += 1j * h * np.tile(np.eye(n), (1, t))
+    qdb = np.repeat(qdc, n, axis=1)
+    d = _rnea_columns(chain, qb, np.zeros((n, n * t)), qdb, _ZERO_G).imag / h
+    d = d.reshape(n, t, n).transpose(1, 0, 2)
+    # Ṁ = dM/dq · q̇ = Im M(q + i h q̇) / h
+    mdot = _mass_matrix_columns(chain, qc + 1j * h * qdc).imag / h
+    c = 0.5 * (mdot + d - d.transpose(0, 2, 1))
+    return c if batch else c[0]
+
+
+def mass_matrix_derivative(chain: DHChain, q: ArrayLike, qd: ArrayLike) -> Float:
+    """Ṁ(q, q̇) = Σ_i ∂M/∂q_i q̇_i (complex step), (n, n) or (T, n, n)."""
+    batch, _, (qc, qdc) = _as_columns(chain, q=q, qd=qd)
+    mdot = _mass_matrix_columns(chain, qc + 1j * _COMPLEX_STEP * qdc).imag / _COMPLEX_STEP
+    return mdot if batch else mdot[0]
+
+
+def forward_dynamics(chain: DHChain, q: ArrayLike, qd: ArrayLike, tau: ArrayLike) -> Float:
+    """q̈ = M(q)⁻¹ (τ − C q̇ − g); (n,) or (T, n)."""
+    batch, t, (qc, qdc, tc) = _as_columns(chain, q=q, qd=qd, tau=tau)
+    m = _mass_matrix_columns(chain, qc)
+    b = _rnea_columns(chain, qc, qdc, np.zeros_like(qc), chain.gravity)
+    rhs = (tc - b).T[:, :, None]
+    try:
+        qdd = np.linalg.solve(m, rhs)[:, :, 0]
+    except np.linalg.LinAlgError as exc:
+        raise ValueError(
+            "mass matrix is singular: a joint moves no mass (give its link mass or inertia)"
+        ) from exc
+    return qdd if batch else qdd[0]
+
+
+def _link_velocities(chain: DHChain, q: Arr, qd: Arr) -> tuple[list[Arr], list[Arr]]:
+    """Angular velocity and origin velocity of every joint frame, in that frame: (3, T) each."""
+    f = chain.frames
+    n, t = q.shape
+    w: Arr = np.zeros((3, t))
+    v: Arr = np.zeros((3, t))
+    ws, vs = [], []
+    for i in range(n):
+        cr = f.tree[i, :3, :3]
+        crt = cr.T
+        p = f.tree[i, :3, 3:4] + (cr[:, 2:3] * q[i] if f.prismatic[i] else 0.0)
+        v_par = v + _cross(w, np.broadcast_to(p, (3, t)))
+        if f.prismatic[i]:
+            w, v = crt @ w, crt @ v_par
+            v[2] += qd[i]
+        else:
+            c, s = np.cos(q[i]), np.sin(q[i])
+            w, v = _rotz_t(c, s, crt @ w), _rotz_t(c, s, crt @ v_par)
+            w[2] += qd[i]
+        ws.append(w)
+        vs.append(v)
+    return ws, vs
+
+
+def kinetic_energy(chain: DHChain, q: ArrayLike, qd: ArrayLike) -> Float:
+    """Σ ½ m v_c² + ½ ωᵀ I ω (J) from link velocities (not from M: an independent route)."""
+    batch, _, (qc, qdc) = _as_columns(chain, q=q, qd=qd)
+    f = chain.frames
+    ws, vs = _link_velocities(chain, qc, qdc)
+    ke = np.zeros(qc.shape[1])
+    for i, (w, v) in enumerate(zip(ws, vs, strict=True)):
+        vc = v + _cross(w, np.broadcast_to(f.com_j[i][:, None], w.shape))
+        ke += 0.5 * f.mass[i] * np.einsum("it,it->t", vc, vc)
+        ke += 0.5 * np.einsum("it,it->t", w, f.inertia_j[i] @ w)
+    return ke if batch else ke[0]
+
+
+def potential_energy(chain: DHChain, q: ArrayLike) -> Float:
+    """−Σ m_i g·p_c,i (J), zero at the world origin."""
+    qa = chain._check_q(q)
+    pc = chain.com_positions(qa)
+    pe = -np.einsum("...ni,n,i->...", pc, chain.frames.mass, chain.gravity)
+    return np.asarray(pe)
