@@ -1,0 +1,110 @@
+"""The controller interface and the rigid-body model it may use.
+
+A controller maps the measured state and a reference to joint torques for the *actuated*
+joints. ``compute`` returns a view of the controller's own output buffer (no allocation per
+tick); copy it if you keep it past the next call. Output is always saturated at
+``tau_limit_nm`` (the actuator peak torque at the joint).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Protocol, runtime_checkable
+
+import numpy as np
+from numpy.typing import NDArray
+
+FloatArray = NDArray[np.float64]
+
+
+@dataclass
+class ControlState:
+    """Measured state of the actuated joints (rad, rad/s), refreshed in place each tick."""
+
+    q_rad: FloatArray
+    qd_rad_s: FloatArray
+    t_s: float = 0.0
+
+    @classmethod
+    def zeros(cls, n: int) -> ControlState:
+        return cls(np.zeros(n), np.zeros(n))
+
+
+@dataclass
+class Reference:
+    """Reference angle, velocity and acceleration of the actuated joints."""
+
+    q_rad: FloatArray
+    qd_rad_s: FloatArray
+    qdd_rad_s2: FloatArray = field(default_factory=lambda: np.zeros(0))
+
+    @classmethod
+    def zeros(cls, n: int) -> Reference:
+        return cls(np.zeros(n), np.zeros(n), np.zeros(n))
+
+
+@runtime_checkable
+class DynamicsModel(Protocol):
+    """Rigid-body model over the actuated joints (``therapy.control.model.DeviceModel``)."""
+
+    @property
+    def n(self) -> int: ...
+
+    def gravity_torque(self, q_rad: FloatArray) -> FloatArray: ...
+
+    def inverse_dynamics(
+        self, q_rad: FloatArray, qd_rad_s: FloatArray, qdd_rad_s2: FloatArray
+    ) -> FloatArray: ...
+
+    def mass_matrix(self, q_rad: FloatArray) -> FloatArray: ...
+
+    def friction_torque(self, qd_rad_s: FloatArray) -> FloatArray: ...
+
+
+class Controller:
+    """Base: ``reset()``, ``compute(state, reference, dt_s) -> torque``; saturation built in."""
+
+    name: str = "controller"
+
+    def __init__(self, tau_limit_nm: FloatArray) -> None:
+        lim = np.asarray(tau_limit_nm, dtype=np.float64).copy()
+        if lim.ndim != 1 or not np.all(np.isfinite(lim)) or np.any(lim < 0):
+            raise ValueError("tau_limit_nm must be a finite, non-negative vector")
+        self.n = lim.size
+        self.tau_limit_nm = lim
+        self._neg_limit = -lim
+        self._tau = np.zeros(self.n)
+        self._e = np.zeros(self.n)
+        self._ed = np.zeros(self.n)
+        self.saturated = np.zeros(self.n, dtype=bool)
+
+    def reset(self) -> None:
+        """Forget integrators and filters (call when the loop (re)starts or the mode changes)."""
+        self._tau.fill(0.0)
+
+    def compute(self, state: ControlState, ref: Reference, dt_s: float) -> FloatArray:
+        raise NotImplementedError
+
+    def _errors(self, state: ControlState, ref: Reference) -> None:
+        np.subtract(ref.q_rad, state.q_rad, out=self._e)
+        np.subtract(ref.qd_rad_s, state.qd_rad_s, out=self._ed)
+
+    def _saturate(self) -> FloatArray:
+        """Clip the output at the actuator limits; NaN becomes 0 (the supervisor stops)."""
+        tau = self._tau
+        np.greater(np.abs(tau), self.tau_limit_nm, out=self.saturated)
+        np.clip(tau, self._neg_limit, self.tau_limit_nm, out=tau)
+        np.nan_to_num(tau, copy=False, nan=0.0)
+        return tau
+
+
+def as_gain(value: float | FloatArray | list[float], n: int, name: str) -> FloatArray:
+    """A gain given as scalar or per joint → (n,) float array; finite and ≥ 0 or ValueError."""
+    g = np.asarray(value, dtype=np.float64)
+    if g.ndim == 0:
+        g = np.full(n, float(g))
+    if g.shape != (n,):
+        raise ValueError(f"gain {name} must be a scalar or {n} values, got shape {g.shape}")
+    if not np.all(np.isfinite(g)) or np.any(g < 0):
+        raise ValueError(f"gain {name} must be finite and non-negative")
+    return g.copy()

@@ -1,0 +1,465 @@
+"""Therapy modes (thesis 002 §3.8, Table 5; paper 003's mirror therapy).
+
+A mode turns the measured state and the trajectory's reference into the device torque of the
+actuated joints. ``Mode.torque(state, ref, dt_s)`` returns a view of the mode's buffer.
+
+- `PassiveMode`: the controller tracks the trajectory (patient relaxed).
+- `ActiveMode`: transparent — the device cancels its own gravity, friction and (part of) its
+  reflected rotor inertia; the patient leads.
+- `ActiveAssistMode`: assist-as-needed. No correction inside a tolerance band around the
+  reference; outside it the controller pulls back, weighted by the guidance (0–100 %, like
+  Lokomat's guidance force: 100 % = position control, 0 % = transparent). With ``adaptive``,
+  the guidance moves stride by stride: up when the stride's error outside the band was large,
+  down when the patient stayed inside.
+- `ActiveResistMode`: transparent plus viscous (−B·q̇) and/or elastic (−K·(q − q_rest))
+  resistance set by the therapist.
+- `MirrorMode`: the healthy leg's measured angles and speeds, delayed by a phase offset (0 for
+  exercises, half a cycle for walking), are the affected leg's reference.
+
+Every parameter change ramps at a bounded rate and the supervisor bounds the torque rate, so
+changes during a session are smooth; `ModeCrossfade` blends the torques of two modes when the
+mode itself changes.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Callable, Mapping, Sequence
+from typing import Any
+
+import numpy as np
+
+from therapy.control import Controller, ControlState, DynamicsModel, Reference
+from therapy.control._base import FloatArray
+from therapy.trajectories import min_jerk
+
+MODES: tuple[str, ...] = ("passive", "active", "active-assist", "active-resist", "mirror")
+
+
+class _Ramp:
+    """A scalar parameter that follows its target at a bounded rate (units per second)."""
+
+    def __init__(self, value: float, rate_per_s: float, lo: float, hi: float, name: str) -> None:
+        self.name, self.lo, self.hi, self.rate = name, lo, hi, rate_per_s
+        self.value = self.target = self._check(value)
+
+    def _check(self, value: float) -> float:
+        v = float(value)
+        if not math.isfinite(v) or not self.lo <= v <= self.hi:
+            raise ValueError(f"{self.name} must be within {self.lo}..{self.hi}, got {value}")
+        return v
+
+    def set(self, value: float) -> None:
+        self.target = self._check(value)
+
+    def step(self, dt_s: float) -> float:
+        d = self.target - self.value
+        if d:
+            lim = self.rate * dt_s
+            self.value += min(max(d, -lim), lim)
+        return self.value
+
+
+class Transparency:
+    """Cancels the device's own dynamics: gravity of the exo links, joint friction, and a
+    fraction of the reflected rotor inertia (acceleration from a filtered speed derivative)."""
+
+    def __init__(
+        self,
+        n: int,
+        exo_model: DynamicsModel | None = None,
+        *,
+        friction: Sequence[Callable[[float], float] | None] | None = None,
+        armature_kgm2: FloatArray | None = None,
+        inertia_fraction: float = 0.5,
+        accel_cutoff_hz: float = 20.0,
+    ) -> None:
+        self.n = n
+        self.exo_model = exo_model
+        self.friction = [f for f in (friction or [])]
+        self.armature = np.zeros(n) if armature_kgm2 is None else np.asarray(armature_kgm2, float)
+        self.inertia_fraction = inertia_fraction
+        self._alpha_c = 2.0 * math.pi * accel_cutoff_hz
+        self._qd_prev = np.full(n, np.nan)
+        self._acc = np.zeros(n)
+        self._tau = np.zeros(n)
+
+    def reset(self) -> None:
+        self._qd_prev.fill(np.nan)
+        self._acc.fill(0.0)
+
+    def compute(self, state: ControlState, dt_s: float) -> FloatArray:
+        tau = self._tau
+        if self.exo_model is not None:
+            tau[:] = self.exo_model.gravity_torque(state.q_rad)
+        else:
+            tau.fill(0.0)
+        if self.friction:
+            for i, f in enumerate(self.friction):
+                if f is not None:
+                    tau[i] += f(float(state.qd_rad_s[i]))
+        if self.inertia_fraction:
+            if math.isnan(self._qd_prev[0]):
+                self._qd_prev[:] = state.qd_rad_s
+            a = min(self._alpha_c * dt_s, 1.0)
+            raw = (state.qd_rad_s - self._qd_prev) / dt_s
+            self._acc += a * (raw - self._acc)
+            self._qd_prev[:] = state.qd_rad_s
+            tau += self.inertia_fraction * self.armature * self._acc
+        return tau
+
+
+class Mode:
+    """Base of the therapy modes."""
+
+    name = "mode"
+
+    def __init__(self, n: int) -> None:
+        self.n = n
+        self._tau = np.zeros(n)
+        self.guidance_pct = 100.0
+
+    def reset(self) -> None:
+        self._tau.fill(0.0)
+
+    def set_parameter(self, name: str, value: Any) -> None:
+        raise ValueError(f"mode {self.name} has no parameter {name!r}")
+
+    def update_reference(
+        self, t_s: float, q_all: FloatArray, qd_all: FloatArray, ref: Reference, dt_s: float
+    ) -> None:
+        """Modes that make their own reference (mirror) write it here; others leave it."""
+
+    def on_stride(self, stride: int) -> None:
+        """Called by the loop when the trajectory enters a new stride/repetition."""
+
+    def torque(self, state: ControlState, ref: Reference, dt_s: float) -> FloatArray:
+        raise NotImplementedError
+
+
+class PassiveMode(Mode):
+    name = "passive"
+
+    def __init__(self, controller: Controller) -> None:
+        super().__init__(controller.n)
+        self.controller = controller
+
+    def reset(self) -> None:
+        super().reset()
+        self.controller.reset()
+
+    def torque(self, state: ControlState, ref: Reference, dt_s: float) -> FloatArray:
+        return self.controller.compute(state, ref, dt_s)
+
+
+class ActiveMode(Mode):
+    name = "active"
+
+    def __init__(self, transparency: Transparency) -> None:
+        super().__init__(transparency.n)
+        self.transparency = transparency
+        self.guidance_pct = 0.0
+
+    def reset(self) -> None:
+        super().reset()
+        self.transparency.reset()
+
+    def torque(self, state: ControlState, ref: Reference, dt_s: float) -> FloatArray:
+        return self.transparency.compute(state, dt_s)
+
+
+class ActiveAssistMode(Mode):
+    """τ = (1 − g)·τ_transparent + g·τ_controller(reference pulled to the band's edge)."""
+
+    name = "active-assist"
+
+    def __init__(
+        self,
+        controller: Controller,
+        transparency: Transparency,
+        *,
+        guidance_pct: float = 100.0,
+        band_rad: float = math.radians(5.0),
+        adaptive: bool = True,
+        guidance_min_pct: float = 0.0,
+        guidance_max_pct: float = 100.0,
+        step_pct: float = 5.0,
+        target_error_rad: float | None = None,
+        guidance_rate_pct_s: float = 20.0,
+    ) -> None:
+        super().__init__(controller.n)
+        self.controller = controller
+        self.transparency = transparency
+        self._g = _Ramp(guidance_pct, guidance_rate_pct_s, 0.0, 100.0, "guidance_pct")
+        self._band = _Ramp(band_rad, math.radians(10.0), 0.0, math.radians(30.0), "band_rad")
+        self.adaptive = adaptive
+        if not 0.0 <= guidance_min_pct <= guidance_max_pct <= 100.0:
+            raise ValueError("guidance_min_pct ≤ guidance_max_pct within 0..100 required")
+        self.g_min, self.g_max, self.step_pct = guidance_min_pct, guidance_max_pct, step_pct
+        self.target_error_rad = target_error_rad
+        self.guidance_pct = guidance_pct
+        self._ref = Reference.zeros(self.n)
+        self._e = np.zeros(self.n)
+        self._stride_err2 = 0.0
+        self._stride_ticks = 0
+        self.stride_errors_rad: list[float] = []  # RMS error outside the band, per stride
+        self.assist_tau_nm = np.zeros(self.n)
+
+    def reset(self) -> None:
+        super().reset()
+        self.controller.reset()
+        self.transparency.reset()
+
+    def set_parameter(self, name: str, value: Any) -> None:
+        if name == "guidance_pct":
+            self._g.set(value)
+        elif name in ("band_rad", "tolerance_rad"):
+            self._band.set(value)
+        elif name == "band_deg":
+            self._band.set(math.radians(float(value)))
+        elif name == "adaptive":
+            self.adaptive = bool(value)
+        else:
+            super().set_parameter(name, value)
+
+    def on_stride(self, stride: int) -> None:
+        if self._stride_ticks == 0:
+            return
+        rms = math.sqrt(self._stride_err2 / self._stride_ticks)
+        self.stride_errors_rad.append(rms)
+        self._stride_err2, self._stride_ticks = 0.0, 0
+        if not self.adaptive:
+            return
+        target = (
+            self.target_error_rad if self.target_error_rad is not None else 0.3 * self._band.value
+        )
+        g = self._g.target + (self.step_pct if rms > target else -self.step_pct)
+        self._g.set(min(max(g, self.g_min), self.g_max))
+
+    def torque(self, state: ControlState, ref: Reference, dt_s: float) -> FloatArray:
+        g = self._g.step(dt_s) / 100.0
+        band = self._band.step(dt_s)
+        self.guidance_pct = 100.0 * g
+        e = self._e
+        np.subtract(ref.q_rad, state.q_rad, out=e)
+        np.clip(e, -band, band, out=e)
+        # the controller sees only the error beyond the band
+        np.subtract(ref.q_rad, e, out=self._ref.q_rad)
+        self._ref.qd_rad_s[:] = ref.qd_rad_s
+        self._ref.qdd_rad_s2[:] = ref.qdd_rad_s2
+        excess = ref.q_rad - self._ref.q_rad - state.q_rad  # error outside the band
+        self._stride_err2 += float(np.mean(excess * excess))
+        self._stride_ticks += 1
+        tau_c = self.controller.compute(state, self._ref, dt_s)
+        tau_t = self.transparency.compute(state, dt_s)
+        np.subtract(tau_c, tau_t, out=self.assist_tau_nm)
+        self.assist_tau_nm *= g
+        np.add(tau_t, self.assist_tau_nm, out=self._tau)
+        return self._tau
+
+
+class ActiveResistMode(Mode):
+    """τ = τ_transparent − B·q̇ − K·(q − q_rest): the patient works against the device."""
+
+    name = "active-resist"
+
+    def __init__(
+        self,
+        transparency: Transparency,
+        *,
+        viscous_nm_s_per_rad: float = 5.0,
+        stiffness_nm_per_rad: float = 0.0,
+        q_rest_rad: FloatArray | None = None,
+        rate_per_s: float = 20.0,
+    ) -> None:
+        super().__init__(transparency.n)
+        self.transparency = transparency
+        self._b = _Ramp(viscous_nm_s_per_rad, rate_per_s, 0.0, 200.0, "resistance")
+        self._k = _Ramp(stiffness_nm_per_rad, 5.0 * rate_per_s, 0.0, 1000.0, "stiffness_nm_per_rad")
+        self.q_rest = np.zeros(self.n) if q_rest_rad is None else np.asarray(q_rest_rad, float)
+        self.guidance_pct = 0.0
+        self._tmp = np.zeros(self.n)
+
+    def reset(self) -> None:
+        super().reset()
+        self.transparency.reset()
+
+    def set_parameter(self, name: str, value: Any) -> None:
+        if name in ("resistance", "viscous_nm_s_per_rad"):
+            self._b.set(value)
+        elif name in ("stiffness", "stiffness_nm_per_rad"):
+            self._k.set(value)
+        else:
+            super().set_parameter(name, value)
+
+    def torque(self, state: ControlState, ref: Reference, dt_s: float) -> FloatArray:
+        b, k = self._b.step(dt_s), self._k.step(dt_s)
+        tau = self._tau
+        tau[:] = self.transparency.compute(state, dt_s)
+        np.multiply(state.qd_rad_s, b, out=self._tmp)
+        tau -= self._tmp
+        if k:
+            np.subtract(state.q_rad, self.q_rest, out=self._tmp)
+            self._tmp *= k
+            tau -= self._tmp
+        return tau
+
+
+class MirrorMode(Mode):
+    """The affected leg follows the healthy leg's measured motion, delayed by a phase offset.
+
+    ``pairs``: (actuated index of an affected joint, device index of its healthy twin).
+    Actuated joints without a twin (the healthy leg, when it is actuated) are transparent.
+    The mirrored reference blends in from the affected leg's own pose over ``blend_s``.
+    """
+
+    name = "mirror"
+
+    def __init__(
+        self,
+        controller: Controller,
+        transparency: Transparency,
+        pairs: Sequence[tuple[int, int]],
+        *,
+        dt_s: float,
+        period_s: float = 1.14,
+        phase_offset: float = 0.0,
+        blend_s: float = 1.0,
+        max_delay_s: float = 5.0,
+    ) -> None:
+        super().__init__(controller.n)
+        self.controller = controller
+        self.transparency = transparency
+        if not pairs:
+            raise ValueError("mirror mode needs an affected leg with a healthy twin")
+        self.affected = np.array([a for a, _ in pairs], dtype=np.intp)
+        self.healthy = np.array([h for _, h in pairs], dtype=np.intp)
+        self.others = np.setdiff1d(np.arange(self.n), self.affected)
+        self.dt_s = dt_s
+        self._size = int(math.ceil(max_delay_s / dt_s)) + 2
+        self._hist_q = np.zeros((self._size, self.affected.size))
+        self._hist_qd = np.zeros((self._size, self.affected.size))
+        self._count = 0
+        self._period = _Ramp(period_s, 0.5, 0.3, 10.0, "period_s")
+        self._phase = _Ramp(phase_offset, 0.25, 0.0, 1.0, "phase_offset")
+        self.blend_s = blend_s
+        self._t0: float | None = None
+        self._q0 = np.zeros(self.affected.size)
+        self._qd_prev = np.zeros(self.affected.size)
+
+    def reset(self) -> None:
+        super().reset()
+        self.controller.reset()
+        self.transparency.reset()
+        self._count = 0
+        self._t0 = None
+
+    def set_parameter(self, name: str, value: Any) -> None:
+        if name == "phase_offset":
+            self._phase.set(value)
+        elif name == "period_s":
+            self._period.set(value)
+        else:
+            super().set_parameter(name, value)
+
+    @property
+    def delay_s(self) -> float:
+        return self._phase.value * self._period.value
+
+    def update_reference(
+        self, t_s: float, q_all: FloatArray, qd_all: FloatArray, ref: Reference, dt_s: float
+    ) -> None:
+        self._period.step(dt_s)
+        self._phase.step(dt_s)
+        i = self._count % self._size
+        self._hist_q[i] = q_all[self.healthy]
+        self._hist_qd[i] = qd_all[self.healthy]
+        self._count += 1
+        lag = min(int(round(self.delay_s / self.dt_s)), self._size - 2, self._count - 1)
+        j = (self._count - 1 - lag) % self._size
+        mq, mqd = self._hist_q[j], self._hist_qd[j]
+        jp = (j - 1) % self._size
+        mqdd = (mqd - self._hist_qd[jp]) / self.dt_s if self._count > lag + 1 else 0.0 * mqd
+        if self._t0 is None:
+            self._t0 = t_s
+            self._q0[:] = ref.q_rad[self.affected]
+        s, ds, dds = min_jerk((t_s - self._t0) / self.blend_s)
+        ds /= self.blend_s
+        dds /= self.blend_s**2
+        d = mq - self._q0
+        ref.q_rad[self.affected] = self._q0 + s * d
+        ref.qd_rad_s[self.affected] = s * mqd + ds * d
+        ref.qdd_rad_s2[self.affected] = s * mqdd + 2.0 * ds * mqd + dds * d
+
+    def torque(self, state: ControlState, ref: Reference, dt_s: float) -> FloatArray:
+        tau = self._tau
+        tau[:] = self.controller.compute(state, ref, dt_s)
+        if self.others.size:
+            tau[self.others] = self.transparency.compute(state, dt_s)[self.others]
+        return tau
+
+
+class ModeCrossfade:
+    """Blends the torque of the outgoing mode into the incoming one over ``duration_s``."""
+
+    def __init__(self, old: Mode, new: Mode, duration_s: float = 1.0) -> None:
+        self.old, self.new, self.duration_s = old, new, max(duration_s, 1e-3)
+        self.t_s = 0.0
+        self._tau = np.zeros(new.n)
+
+    @property
+    def done(self) -> bool:
+        return self.t_s >= self.duration_s
+
+    def torque(self, state: ControlState, ref: Reference, dt_s: float) -> FloatArray:
+        self.t_s += dt_s
+        w = min_jerk(self.t_s / self.duration_s)[0]
+        tau_old = self.old.torque(state, ref, dt_s)
+        self._tau[:] = tau_old
+        self._tau *= 1.0 - w
+        self._tau += w * self.new.torque(state, ref, dt_s)
+        return self._tau
+
+
+def mirror_pairs(
+    joint_names: Sequence[str], actuated_joint_names: Sequence[str], affected_side: str
+) -> list[tuple[int, int]]:
+    """(actuated index of the affected joint, device index of the healthy twin)."""
+    if affected_side not in ("left", "right"):
+        raise ValueError(f"mirror mode needs affected_side left or right, got {affected_side!r}")
+    healthy = "left" if affected_side == "right" else "right"
+    dev = {n: i for i, n in enumerate(joint_names)}
+    out = []
+    for i, name in enumerate(actuated_joint_names):
+        side, _, joint = name.partition("_")
+        twin = f"{healthy}_{joint}"
+        if side == affected_side and twin in dev:
+            out.append((i, dev[twin]))
+    return out
+
+
+def mode_parameters(mode: str, params: Mapping[str, Any]) -> dict[str, Any]:
+    """Validate and normalise the therapist's parameters of a mode (ValueError naming a field)."""
+    if mode not in MODES:
+        raise ValueError(f"mode must be one of {', '.join(MODES)}, got {mode!r}")
+    out: dict[str, Any] = {}
+    spec: dict[str, tuple[float, float]] = {
+        "guidance_pct": (0.0, 100.0),
+        "band_deg": (0.0, 30.0),
+        "resistance": (0.0, 200.0),
+        "stiffness_nm_per_rad": (0.0, 1000.0),
+        "phase_offset": (0.0, 1.0),
+    }
+    for key, value in params.items():
+        if key in spec:
+            lo, hi = spec[key]
+            try:
+                v = float(value)
+            except (TypeError, ValueError):
+                raise ValueError(f"{key} must be a number, got {value!r}") from None
+            if not math.isfinite(v) or not lo <= v <= hi:
+                raise ValueError(f"{key} must be within {lo}..{hi}, got {value}")
+            out[key] = v
+        else:
+            out[key] = value
+    return out

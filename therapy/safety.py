@@ -1,0 +1,521 @@
+"""The safety supervisor: limits, soft/hard joint limits, e-stop categories 0 and 1, watchdog.
+
+Every tick the loop calls, in order:
+
+1. `SafetySupervisor.check_state` — watchdog (NaN/inf state → category-0 stop; a state whose
+   time stamp stops advancing; late ticks) and hard limits (joint beyond the patient's range by
+   more than ``hard_margin_rad``, joint faster than its limit) → category-1 stop;
+2. `SafetySupervisor.limit_reference` — the reference the controller sees is finite, inside the
+   patient's range of motion (which is never wider than the mechanical limit), moves no faster
+   than the joint speed limit; a non-finite reference is a fault (stop);
+3. `SafetySupervisor.filter_torque` — adds the soft-limit push-back, replaces the torque by the
+   stopping controller's while stopping, zeroes it after a category-0 stop, saturates at the
+   actuator limit and bounds the torque rate (also what makes mode changes smooth).
+
+A stop is latched: nothing but `SafetySupervisor.reset` (explicit, only once the joints are at
+rest) returns to RUNNING. Every fault becomes a `therapy.device.FaultEvent` with joint, value,
+limit and time.
+"""
+
+from __future__ import annotations
+
+import enum
+import math
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+from numpy.typing import NDArray
+
+from therapy.control._base import DynamicsModel
+from therapy.device import FaultEvent
+
+FloatArray = NDArray[np.float64]
+
+
+class SupervisorState(enum.IntEnum):
+    RUNNING = 0
+    STOPPING = 1  # category 1: controlled deceleration
+    HOLDING = 2  # category 1 done: at rest, held against gravity
+    TORQUE_OFF = 3  # category 0
+
+
+#: Numeric codes for the telemetry ``fault`` column (0 = none).
+FAULT_CODES: dict[str, int] = {
+    "estop": 1,
+    "joint_limit": 2,
+    "joint_speed": 3,
+    "torque_limit": 4,
+    "nan_state": 5,
+    "stale_state": 6,
+    "missed_ticks": 7,
+    "bad_reference": 8,
+    "bad_torque": 9,
+    "device_fault": 10,
+    "heartbeat_lost": 11,
+}
+
+
+class SafetyError(ValueError):
+    """A request the supervisor refuses (e.g. reset while moving)."""
+
+
+@dataclass
+class SafetyConfig:
+    """Limits per actuated joint (arrays in ``joint_names`` order)."""
+
+    joint_names: tuple[str, ...]
+    rom_lo_rad: FloatArray
+    rom_hi_rad: FloatArray
+    mech_lo_rad: FloatArray
+    mech_hi_rad: FloatArray
+    max_speed_rad_s: FloatArray
+    tau_limit_nm: FloatArray
+    tau_rate_nm_s: FloatArray
+    soft_margin_rad: float = math.radians(5.0)
+    soft_push_fraction: float = 0.3  # of the torque limit, at the range edge
+    hard_margin_rad: float = math.radians(4.0)
+    speed_fault_factor: float = 1.25  # measured speed above factor × limit → stop
+    stop_time_s: float = 1.0  # category 1: at rest (< 0.01 rad/s) within this
+    stop_bandwidth_rad_s: float = 40.0  # stiffness of the stop/hold controller
+    stale_ticks: int = 20  # same time stamp this many ticks → watchdog
+    max_lateness_s: float = 0.02  # a tick later than this → stop
+    missed_tick_budget: int = 5  # ... or this many ticks later than 2 periods in a row
+
+    def __post_init__(self) -> None:
+        n = len(self.joint_names)
+        for name in (
+            "rom_lo_rad",
+            "rom_hi_rad",
+            "mech_lo_rad",
+            "mech_hi_rad",
+            "max_speed_rad_s",
+            "tau_limit_nm",
+            "tau_rate_nm_s",
+        ):
+            arr = np.asarray(getattr(self, name), dtype=np.float64)
+            if arr.shape != (n,) or not np.all(np.isfinite(arr)):
+                raise ValueError(f"safety config {name} must be {n} finite values")
+            setattr(self, name, arr.copy())
+        if np.any(self.mech_lo_rad >= self.mech_hi_rad):
+            raise ValueError("mechanical limits must have lo < hi")
+        # the patient's range is never wider than the mechanism's
+        self.rom_lo_rad = np.maximum(self.rom_lo_rad, self.mech_lo_rad)
+        self.rom_hi_rad = np.minimum(self.rom_hi_rad, self.mech_hi_rad)
+        bad = np.flatnonzero(self.rom_lo_rad >= self.rom_hi_rad)
+        if bad.size:
+            raise ValueError(f"range of motion of {self.joint_names[bad[0]]} is empty")
+        for name in ("max_speed_rad_s", "tau_limit_nm", "tau_rate_nm_s"):
+            if np.any(getattr(self, name) <= 0):
+                raise ValueError(f"safety config {name} must be positive")
+        if not 0.05 <= self.stop_time_s <= 10.0:
+            raise ValueError(f"stop_time_s must be within 0.05..10 s, got {self.stop_time_s}")
+
+    @property
+    def hard_lo_rad(self) -> FloatArray:
+        return np.maximum(self.rom_lo_rad - self.hard_margin_rad, self.mech_lo_rad)
+
+    @property
+    def hard_hi_rad(self) -> FloatArray:
+        return np.minimum(self.rom_hi_rad + self.hard_margin_rad, self.mech_hi_rad)
+
+    def rom_mapping(self) -> dict[str, tuple[float, float]]:
+        return {
+            n: (float(lo), float(hi))
+            for n, lo, hi in zip(self.joint_names, self.rom_lo_rad, self.rom_hi_rad, strict=True)
+        }
+
+    @classmethod
+    def from_profile(
+        cls,
+        profile: Any,
+        actuated_joint_names: Sequence[str],
+        patient_rom_rad: Mapping[str, Sequence[float]] | None = None,
+        **overrides: Any,
+    ) -> SafetyConfig:
+        """Limits from a `therapy.devices` profile; patient ROM overrides by joint name.
+
+        ``patient_rom_rad`` keys may be device names (``left_knee_flexion``) or leg names
+        (``knee_flexion``, both sides).
+        """
+        spec = {js.name: js for js in profile.joints}
+        rom = dict(patient_rom_rad or {})
+        arrays: dict[str, list[float]] = {k: [] for k in ("rl", "rh", "ml", "mh", "v", "t")}
+        for name in actuated_joint_names:
+            leg_name = name.split("_", 1)[1]
+            js = spec[leg_name]
+            lo, hi = rom.get(name, rom.get(leg_name, js.rom_rad))
+            act = js.actuator
+            arrays["rl"].append(float(lo))
+            arrays["rh"].append(float(hi))
+            arrays["ml"].append(float(js.mech_limit_rad[0]))
+            arrays["mh"].append(float(js.mech_limit_rad[1]))
+            arrays["v"].append(float(act.max_speed_rad_s))
+            arrays["t"].append(float(act.peak_torque_nm))
+        tau = np.array(arrays["t"])
+        return cls(
+            joint_names=tuple(actuated_joint_names),
+            rom_lo_rad=np.array(arrays["rl"]),
+            rom_hi_rad=np.array(arrays["rh"]),
+            mech_lo_rad=np.array(arrays["ml"]),
+            mech_hi_rad=np.array(arrays["mh"]),
+            max_speed_rad_s=np.array(arrays["v"]),
+            tau_limit_nm=tau,
+            tau_rate_nm_s=overrides.pop("tau_rate_nm_s", tau / 0.02),
+            **overrides,
+        )
+
+
+@dataclass
+class _Stop:
+    t0_s: float
+    q0: FloatArray
+    v0: FloatArray
+    decel_s: float
+    m_diag: FloatArray  # joint-space inertia at the stop: gains scale with it
+    wn_rad_s: float
+    q_final: FloatArray = field(default_factory=lambda: np.zeros(0))
+
+
+class SafetySupervisor:
+    """Stateful guard between the mode/controller and the device (see module doc)."""
+
+    def __init__(self, config: SafetyConfig, model: DynamicsModel | None = None) -> None:
+        self.config = config
+        self.model = model
+        n = len(config.joint_names)
+        self.n = n
+        self.state = SupervisorState.RUNNING
+        self.events: list[FaultEvent] = []
+        self.fault_code = 0
+        self._new_events: list[FaultEvent] = []
+        c = config
+        self._lo, self._hi = c.rom_lo_rad, c.rom_hi_rad
+        self._hard_lo, self._hard_hi = c.hard_lo_rad, c.hard_hi_rad
+        self._soft_lo = np.minimum(c.rom_lo_rad + c.soft_margin_rad, 0.5 * (self._lo + self._hi))
+        self._soft_hi = np.maximum(c.rom_hi_rad - c.soft_margin_rad, 0.5 * (self._lo + self._hi))
+        self._k_soft = c.soft_push_fraction * c.tau_limit_nm / c.soft_margin_rad
+        self._vmax = c.max_speed_rad_s
+        self._v_fault = c.max_speed_rad_s * c.speed_fault_factor
+        self._tau_max = c.tau_limit_nm
+        self._tau_min = -c.tau_limit_nm
+        self._ref_prev = np.full(n, np.nan)
+        self._tau_prev = np.zeros(n)
+        self._tau = np.zeros(n)
+        self._dtau = np.zeros(n)
+        self._tmp = np.zeros(n)
+        self._tmp2 = np.zeros(n)
+        self._mask = np.zeros(n, dtype=bool)
+        self._last_t = -math.inf
+        self._stale = 0
+        self._late = 0
+        self._stop: _Stop | None = None
+        self.stop_requested_at_s: float | None = None
+        self.at_rest_at_s: float | None = None
+        self.torque_clipped = False
+
+    # ---------------------------------------------------------------- events and stops
+
+    @property
+    def active(self) -> bool:
+        """True while therapy may run (no stop latched)."""
+        return self.state == SupervisorState.RUNNING
+
+    def pop_events(self) -> list[FaultEvent]:
+        out, self._new_events = self._new_events, []
+        return out
+
+    def _fault(
+        self,
+        code: str,
+        message: str,
+        t_s: float,
+        joint: int | None = None,
+        value: float | None = None,
+        limit: float | None = None,
+    ) -> None:
+        ev = FaultEvent(
+            code=code,
+            message=message,
+            t_s=float(t_s),
+            joint=None if joint is None else self.config.joint_names[joint],
+            value=None if value is None or not math.isfinite(value) else float(value),
+            limit=None if limit is None else float(limit),
+        )
+        self.events.append(ev)
+        self._new_events.append(ev)
+        self.fault_code = FAULT_CODES.get(code, 99)
+
+    def estop(
+        self,
+        t_s: float,
+        q_rad: FloatArray,
+        qd_rad_s: FloatArray,
+        *,
+        category: int = 1,
+        reason: str = "estop",
+        message: str = "emergency stop requested",
+        joint: int | None = None,
+        value: float | None = None,
+        limit: float | None = None,
+    ) -> None:
+        """Category 1: decelerate to rest within the stop time, then hold. Category 0: torque off."""
+        if category not in (0, 1):
+            raise ValueError(f"e-stop category must be 0 or 1, got {category}")
+        if self.state == SupervisorState.TORQUE_OFF:
+            return
+        if category == 1 and self.state in (SupervisorState.STOPPING, SupervisorState.HOLDING):
+            return
+        self._fault(reason, message, t_s, joint, value, limit)
+        if self.stop_requested_at_s is None:
+            self.stop_requested_at_s = float(t_s)
+        if category == 0 or not (np.all(np.isfinite(q_rad)) and np.all(np.isfinite(qd_rad_s))):
+            self.state = SupervisorState.TORQUE_OFF
+            self._stop = None
+            return
+        c = self.config
+        q0 = np.clip(q_rad, self._hard_lo, self._hard_hi)
+        v0 = np.clip(qd_rad_s, -self._vmax, self._vmax)
+        decel = 0.4 * c.stop_time_s
+        # stop where a minimum-jerk velocity ramp-down takes us (half of v0·T), kept in range
+        q_final = np.clip(q0 + 0.5 * v0 * decel, self._hard_lo, self._hard_hi)
+        wn = c.stop_bandwidth_rad_s
+        if self.model is not None:
+            m_diag = np.clip(np.diag(self.model.mass_matrix(q0)).copy(), 1e-4, None)
+        else:
+            m_diag = np.full(self.n, 0.05)
+        self._stop = _Stop(float(t_s), q0, v0, decel, m_diag, wn, q_final)
+        self.state = SupervisorState.STOPPING
+
+    def reset(self, qd_rad_s: FloatArray, *, speed_tol_rad_s: float = 0.05) -> None:
+        """Explicit restart after a stop; refused while any joint still moves."""
+        if self.state == SupervisorState.RUNNING:
+            return
+        if not np.all(np.isfinite(qd_rad_s)) or np.any(np.abs(qd_rad_s) > speed_tol_rad_s):
+            raise SafetyError("reset refused: the joints are not at rest")
+        self.state = SupervisorState.RUNNING
+        self._stop = None
+        self.fault_code = 0
+        self.stop_requested_at_s = None
+        self.at_rest_at_s = None
+        self._ref_prev.fill(np.nan)
+        self._stale = 0
+        self._late = 0
+
+    # ---------------------------------------------------------------- per tick
+
+    def check_state(
+        self, t_s: float, q_rad: FloatArray, qd_rad_s: FloatArray, lateness_s: float = 0.0
+    ) -> None:
+        """Watchdog and hard limits on the measured state of the actuated joints."""
+        if self.state == SupervisorState.TORQUE_OFF:
+            return
+        total = float(q_rad.sum() + qd_rad_s.sum())
+        if not math.isfinite(total) or not math.isfinite(t_s):
+            j = int(np.argmax(~(np.isfinite(q_rad) & np.isfinite(qd_rad_s))))
+            self.estop(
+                t_s if math.isfinite(t_s) else self._last_t,
+                q_rad,
+                qd_rad_s,
+                category=0,
+                reason="nan_state",
+                message="non-finite joint state",
+                joint=j,
+            )
+            return
+        if t_s <= self._last_t:
+            self._stale += 1
+            if self._stale >= self.config.stale_ticks:
+                self.estop(
+                    t_s,
+                    q_rad,
+                    qd_rad_s,
+                    category=0,
+                    reason="stale_state",
+                    message=f"state time stamp frozen for {self._stale} ticks",
+                )
+                return
+        else:
+            self._stale = 0
+        self._last_t = t_s
+        if self.state != SupervisorState.RUNNING:
+            self._track_rest(t_s, qd_rad_s)
+            return
+        if lateness_s > self.config.max_lateness_s:
+            self.estop(
+                t_s,
+                q_rad,
+                qd_rad_s,
+                reason="missed_ticks",
+                message=f"tick {lateness_s * 1e3:.1f} ms late",
+                value=lateness_s,
+                limit=self.config.max_lateness_s,
+            )
+            return
+        m = self._mask
+        np.less(q_rad, self._hard_lo, out=m)
+        if m.any():
+            j = int(np.argmax(m))
+            self._limit_fault("joint_limit", t_s, j, q_rad, qd_rad_s, float(self._hard_lo[j]))
+            return
+        np.greater(q_rad, self._hard_hi, out=m)
+        if m.any():
+            j = int(np.argmax(m))
+            self._limit_fault("joint_limit", t_s, j, q_rad, qd_rad_s, float(self._hard_hi[j]))
+            return
+        np.abs(qd_rad_s, out=self._tmp)
+        np.greater(self._tmp, self._v_fault, out=m)
+        if m.any():
+            j = int(np.argmax(m))
+            self._limit_fault(
+                "joint_speed", t_s, j, qd_rad_s, qd_rad_s, float(self._v_fault[j]), q=q_rad
+            )
+
+    def _limit_fault(
+        self,
+        code: str,
+        t_s: float,
+        j: int,
+        values: FloatArray,
+        qd_rad_s: FloatArray,
+        limit: float,
+        q: FloatArray | None = None,
+    ) -> None:
+        name = self.config.joint_names[j]
+        q_rad = values if q is None else q
+        self.estop(
+            t_s,
+            q_rad,
+            qd_rad_s,
+            reason=code,
+            message=f"{name} {code.replace('_', ' ')}: {values[j]:.3f} beyond {limit:.3f}",
+            joint=j,
+            value=float(values[j]),
+            limit=limit,
+        )
+
+    def _track_rest(self, t_s: float, qd_rad_s: FloatArray) -> None:
+        if self.at_rest_at_s is None and float(np.max(np.abs(qd_rad_s))) < 0.01:
+            self.at_rest_at_s = t_s
+        elif self.at_rest_at_s is not None and float(np.max(np.abs(qd_rad_s))) >= 0.01:
+            self.at_rest_at_s = None
+
+    def limit_reference(
+        self,
+        t_s: float,
+        q_ref: FloatArray,
+        qd_ref: FloatArray,
+        qdd_ref: FloatArray,
+        dt_s: float,
+        q_rad: FloatArray,
+    ) -> None:
+        """In place: a finite, in-range, speed-limited reference (fault on non-finite input)."""
+        prev = self._ref_prev
+        if math.isnan(prev[0]):  # first tick: start from the measured pose
+            np.clip(np.nan_to_num(q_rad), self._lo, self._hi, out=prev)
+        total = float(q_ref.sum() + qd_ref.sum() + qdd_ref.sum())
+        if not math.isfinite(total):
+            bad = ~(np.isfinite(q_ref) & np.isfinite(qd_ref) & np.isfinite(qdd_ref))
+            j = int(np.argmax(bad))
+            if self.state == SupervisorState.RUNNING:
+                self.estop(
+                    t_s,
+                    q_rad,
+                    np.zeros(self.n),
+                    reason="bad_reference",
+                    message=f"non-finite reference for {self.config.joint_names[j]}",
+                    joint=j,
+                )
+            np.copyto(q_ref, prev)
+            qd_ref.fill(0.0)
+            qdd_ref.fill(0.0)
+            return
+        # speed-limited step from the last reference, then clip into the range of motion
+        step, tmp = self._tmp, self._tmp2
+        np.subtract(q_ref, prev, out=step)
+        np.multiply(self._vmax, dt_s, out=tmp)
+        np.clip(step, -tmp, tmp, out=step)
+        np.add(prev, step, out=q_ref)
+        np.clip(q_ref, self._lo, self._hi, out=q_ref)
+        np.clip(qd_ref, -self._vmax, self._vmax, out=qd_ref)
+        np.copyto(prev, q_ref)
+
+    def filter_torque(
+        self, t_s: float, tau_nm: FloatArray, q_rad: FloatArray, qd_rad_s: FloatArray, dt_s: float
+    ) -> FloatArray:
+        """The torque to command (a view of an internal buffer)."""
+        tau = self._tau
+        if self.state == SupervisorState.TORQUE_OFF:
+            tau.fill(0.0)
+            self._tau_prev.fill(0.0)
+            return tau
+        if self.state != SupervisorState.RUNNING:
+            self._stop_torque(t_s, q_rad, qd_rad_s, tau)
+            rate_scale = 4.0  # stopping may change torque faster
+        else:
+            if not math.isfinite(float(tau_nm.sum())):
+                j = int(np.argmax(~np.isfinite(tau_nm)))
+                self.estop(
+                    t_s,
+                    q_rad,
+                    qd_rad_s,
+                    reason="bad_torque",
+                    message=f"non-finite torque for {self.config.joint_names[j]}",
+                )
+                self._stop_torque(t_s, q_rad, qd_rad_s, tau)
+            else:
+                np.copyto(tau, tau_nm)
+                self._soft_limits(q_rad, qd_rad_s, tau)
+            rate_scale = 1.0
+        # saturate, then bound the torque rate
+        np.clip(tau, self._tau_min, self._tau_max, out=tau)
+        d = self._dtau
+        np.subtract(tau, self._tau_prev, out=d)
+        np.multiply(self.config.tau_rate_nm_s, dt_s * rate_scale, out=self._tmp)
+        np.clip(d, -self._tmp, self._tmp, out=d)
+        np.add(self._tau_prev, d, out=tau)
+        np.nan_to_num(tau, copy=False)
+        np.clip(tau, self._tau_min, self._tau_max, out=tau)
+        np.copyto(self._tau_prev, tau)
+        return tau
+
+    def _soft_limits(self, q_rad: FloatArray, qd_rad_s: FloatArray, tau: FloatArray) -> None:
+        # spring pushing back inside the soft zone at each end of the range
+        pen, tmp = self._tmp, self._tmp2
+        np.subtract(self._soft_lo, q_rad, out=pen)
+        np.maximum(pen, 0.0, out=pen)
+        np.subtract(q_rad, self._soft_hi, out=tmp)
+        np.maximum(tmp, 0.0, out=tmp)
+        pen -= tmp
+        if pen.any():
+            tau += self._k_soft * pen
+
+    def _stop_torque(
+        self, t_s: float, q_rad: FloatArray, qd_rad_s: FloatArray, tau: FloatArray
+    ) -> None:
+        st = self._stop
+        if st is None:
+            tau.fill(0.0)
+            return
+        x = (t_s - st.t0_s) / st.decel_s
+        if x >= 1.0:
+            q_ref, qd_ref, qdd_ref = st.q_final, 0.0 * st.v0, 0.0 * st.v0
+            if self.state == SupervisorState.STOPPING:
+                self.state = SupervisorState.HOLDING
+        else:
+            x = max(x, 0.0)
+            x2 = x * x
+            s = x2 * x * (10.0 - 15.0 * x + 6.0 * x2)
+            ds = 30.0 * x2 * (1.0 - 2.0 * x + x2) / st.decel_s
+            integral = x - 2.5 * x2 * x2 + 3.0 * x2 * x2 * x - x2 * x2 * x2
+            q_ref = st.q0 + st.v0 * st.decel_s * integral
+            np.minimum(np.maximum(q_ref, self._hard_lo), self._hard_hi, out=q_ref)
+            qd_ref = st.v0 * (1.0 - s)
+            qdd_ref = -st.v0 * ds
+        # critically damped PD at the stop bandwidth, scaled by inertia, + feed-forward, + G(q)
+        wn = st.wn_rad_s
+        acc = wn * wn * (q_ref - q_rad) + 2.0 * wn * (qd_ref - qd_rad_s) + qdd_ref
+        tau[:] = st.m_diag * acc
+        if self.model is not None:
+            tau += self.model.gravity_torque(q_rad)
