@@ -20,6 +20,7 @@ from therapy.dynamics import (
     rnea,
 )
 from therapy.kinematics import DHChain, DHLink, rot_x, trans
+from therapy.kinematics._chain import JointKind
 
 
 def box_inertia(rng: np.random.Generator, mass_kg: float) -> np.ndarray:
@@ -212,20 +213,37 @@ def full_7dof_chain(thigh_m: float = 0.41, shank_m: float = 0.49, foot_m: float 
     rng = np.random.default_rng(7)
     half = math.pi / 2
 
-    def seg(mass: float, com: tuple[float, float, float]) -> dict[str, object]:
-        return {"mass": mass, "com": com, "inertia": box_inertia(rng, mass)}
+    def link(
+        alpha: float,
+        d: float,
+        name: str,
+        mass: float = 0.0,
+        com: tuple[float, float, float] = (0.0, 0.0, 0.0),
+        offset: float = 0.0,
+        kind: JointKind = "revolute",
+    ) -> DHLink:
+        inertia = box_inertia(rng, mass) if mass else np.zeros((3, 3))
+        return DHLink(
+            0.0,
+            alpha,
+            d,
+            offset,
+            kind,
+            mass,
+            com,
+            inertia,
+            name=name,
+        )
 
     links = [
-        DHLink(0.0, 0.0, 0.0, name="hip_abduction", **seg(0.6, (0.02, 0.0, 0.01))),  # type: ignore[arg-type]
-        DHLink(0.0, half, 0.0, offset=half, name="hip_flexion"),
-        DHLink(0.0, half, thigh_m, name="hip_rotation", **seg(5.65, (0.0, 0.0, -0.24))),  # type: ignore[arg-type]
-        DHLink(0.0, half, 0.0, name="knee_flexion", **seg(0.4, (0.01, 0.0, 0.0))),  # type: ignore[arg-type]
-        DHLink(0.0, 0.0, 0.0, kind="prismatic", name="knee_displacement", **seg(0.3, (0, 0, 0.01))),  # type: ignore[arg-type]
-        DHLink(0.0, half, shank_m, name="shank_rotation", **seg(3.48, (0.0, 0.0, -0.3))),  # type: ignore[arg-type]
-        DHLink(0.0, half, 0.0, name="ankle_dorsiflexion"),
-        DHLink(
-            0.0, half, foot_m, offset=half, name="ankle_pronation", **seg(0.93, (0.0, 0.0, -0.13))
-        ),  # type: ignore[arg-type]
+        link(0.0, 0.0, "hip_abduction", 0.6, (0.02, 0.0, 0.01)),
+        link(half, 0.0, "hip_flexion", offset=half),
+        link(half, thigh_m, "hip_rotation", 5.65, (0.0, 0.0, -0.24)),
+        link(half, 0.0, "knee_flexion", 0.4, (0.01, 0.0, 0.0)),
+        link(0.0, 0.0, "knee_displacement", 0.3, (0.0, 0.0, 0.01), kind="prismatic"),
+        link(half, shank_m, "shank_rotation", 3.48, (0.0, 0.0, -0.3)),
+        link(half, 0.0, "ankle_dorsiflexion"),
+        link(half, foot_m, "ankle_pronation", 0.93, (0.0, 0.0, -0.13), offset=half),
     ]
     return DHChain(links, "modified", base=trans(z_m=0.95) @ rot_x(math.pi), tool=trans(z_m=0.04))
 
