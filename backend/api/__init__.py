@@ -1,0 +1,1 @@
+"""HTTP API under /api/v1: dependencies (deps.py), error handlers (errors.py), routers (routes/)."""

@@ -1,0 +1,207 @@
+"""Dependencies every route uses: the DB session, the current user, role checks, audit.
+
+Other parts' routes (exports, stream, simulations) use these too::
+
+    @router.get("/sessions/{session_id}/export")
+    def export(session_id: SessionIdPath, db: SessionDep, user: CurrentUser, request: Request):
+        row = get_session_for_user(db, user, session_id)       # 404 unless visible
+        audit(db, request, user, "export", "session", session_id, detail={"format": fmt})
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable, Iterator
+from typing import Annotated, Any
+
+from fastapi import Depends, HTTPException, Path, Request, status
+from fastapi.security import OAuth2PasswordBearer
+from sqlalchemy.orm import Session
+
+from backend.config import Settings
+from backend.db import crud
+from backend.db.engine import Database
+from backend.db.models import Patient, TherapyPlan, TherapySession, User
+from backend.schemas.common import INT32_MAX
+from backend.security import TokenError, decode_access_token
+
+API_PREFIX = "/api/v1"
+
+oauth2_scheme = OAuth2PasswordBearer(tokenUrl=f"{API_PREFIX}/auth/token", auto_error=False)
+
+
+def get_settings(request: Request) -> Settings:
+    settings: Settings = request.app.state.settings
+    return settings
+
+
+def get_database(request: Request) -> Database:
+    database: Database = request.app.state.db
+    return database
+
+
+def get_db(request: Request) -> Iterator[Session]:
+    """One transaction per request: committed after the route returns, rolled back on error."""
+    database: Database = request.app.state.db
+    with database.session() as db:
+        yield db
+
+
+SettingsDep = Annotated[Settings, Depends(get_settings)]
+SessionDep = Annotated[Session, Depends(get_db)]
+TokenDep = Annotated[str | None, Depends(oauth2_scheme)]
+
+
+def client_ip(request: Request) -> str:
+    return request.client.host if request.client else ""
+
+
+def _unauthorized(message: str) -> HTTPException:
+    return HTTPException(
+        status_code=status.HTTP_401_UNAUTHORIZED,
+        detail=message,
+        headers={"WWW-Authenticate": "Bearer"},
+    )
+
+
+def authenticate_token(db: Session, token: str | None, settings: Settings) -> User:
+    """The active user a bearer token belongs to; HTTPException 401 otherwise.
+
+    Also for WebSocket routes (token in a query parameter or first message)."""
+    if not token:
+        raise _unauthorized("not authenticated: send Authorization: Bearer <token>")
+    if len(token) > 4096:
+        raise _unauthorized("invalid token")
+    try:
+        user_id = decode_access_token(
+            token, secret=settings.secret, algorithm=settings.jwt_algorithm
+        )
+    except TokenError as exc:
+        raise _unauthorized(str(exc)) from exc
+    user = db.get(User, user_id)
+    if user is None or not user.is_active:
+        raise _unauthorized("user not found or inactive")
+    return user
+
+
+def get_current_user(db: SessionDep, settings: SettingsDep, token: TokenDep) -> User:
+    return authenticate_token(db, token, settings)
+
+
+CurrentUser = Annotated[User, Depends(get_current_user)]
+
+
+def audit(
+    db: Session,
+    request: Request | None,
+    user: User | None,
+    action: str,
+    resource_type: str = "",
+    resource_id: int | str = "",
+    *,
+    outcome: str = "success",
+    detail: dict[str, Any] | None = None,
+    username: str = "",
+) -> None:
+    """Append an audit row to this request's transaction."""
+    crud.add_audit(
+        db,
+        action=action,
+        user=user,
+        username=username,
+        resource_type=resource_type,
+        resource_id=resource_id,
+        outcome=outcome,
+        ip=client_ip(request) if request is not None else "",
+        detail=detail,
+    )
+
+
+def deny(
+    db: Session,
+    request: Request,
+    user: User | None,
+    action: str,
+    resource_type: str,
+    resource_id: int | str,
+    status_code: int,
+    message: str,
+) -> HTTPException:
+    """Record a refused access (committed now, the request then rolls back) and return the
+    HTTPException to raise."""
+    db.rollback()
+    audit(
+        db,
+        request,
+        user,
+        action,
+        resource_type,
+        resource_id,
+        outcome="denied",
+        detail={"status": status_code},
+    )
+    db.commit()
+    return HTTPException(status_code=status_code, detail=message)
+
+
+def require_roles(*roles: str) -> Callable[..., User]:
+    """A dependency that lets only ``roles`` through (403 and an audit row otherwise)."""
+
+    def check(request: Request, db: SessionDep, user: CurrentUser) -> User:
+        if user.role not in roles:
+            route = request.scope.get("route")
+            path = str(getattr(route, "path", request.url.path))
+            raise deny(
+                db,
+                request,
+                user,
+                "forbidden",
+                "endpoint",
+                f"{request.method} {path}",
+                status.HTTP_403_FORBIDDEN,
+                f"role {user.role!r} may not do this (needs {' or '.join(roles)})",
+            )
+        return user
+
+    return check
+
+
+Clinician = Annotated[User, Depends(require_roles("therapist", "admin"))]
+Admin = Annotated[User, Depends(require_roles("admin"))]
+
+PatientIdPath = Annotated[int, Path(ge=1, le=INT32_MAX, description="patient id")]
+PlanIdPath = Annotated[int, Path(ge=1, le=INT32_MAX, description="plan id")]
+SessionIdPath = Annotated[int, Path(ge=1, le=INT32_MAX, description="session id")]
+
+
+def get_patient_for_user(
+    db: Session, user: User, patient_id: int, request: Request | None = None
+) -> Patient:
+    """The patient if ``user`` may see it; 404 (never 403: existence is not revealed)."""
+    try:
+        return crud.get_patient(db, user=user, patient_id=patient_id)
+    except LookupError as exc:
+        if request is None:
+            raise HTTPException(status_code=404, detail=str(exc)) from exc
+        raise deny(db, request, user, "read", "patient", patient_id, 404, str(exc)) from exc
+
+
+def get_plan_for_user(
+    db: Session, user: User, plan_id: int, request: Request | None = None
+) -> TherapyPlan:
+    try:
+        return crud.get_plan(db, user=user, plan_id=plan_id)
+    except LookupError as exc:
+        if request is None:
+            raise HTTPException(status_code=404, detail=str(exc)) from exc
+        raise deny(db, request, user, "read", "plan", plan_id, 404, str(exc)) from exc
+
+
+def get_session_for_user(
+    db: Session, user: User, session_id: int, request: Request | None = None
+) -> TherapySession:
+    try:
+        return crud.get_session(db, user=user, session_id=session_id)
+    except LookupError as exc:
+        if request is None:
+            raise HTTPException(status_code=404, detail=str(exc)) from exc
+        raise deny(db, request, user, "read", "session", session_id, 404, str(exc)) from exc

@@ -1,0 +1,51 @@
+"""Device profiles for the API: names for validation, views for GET /devices."""
+
+from __future__ import annotations
+
+from functools import cache
+
+from backend.schemas.devices import DeviceOut, JointOut
+
+
+@cache
+def device_names() -> tuple[str, ...]:
+    from therapy.devices import list_devices
+
+    return tuple(list_devices())
+
+
+def check_device(name: str) -> None:
+    """ValueError (→ 422) naming the choices when ``name`` is not a device profile."""
+    names = device_names()
+    if name not in names:
+        raise ValueError(f"device: unknown {name!r}; choose one of {', '.join(names)}")
+
+
+@cache
+def device_view(name: str) -> DeviceOut:
+    from therapy.devices import load_device
+
+    profile = load_device(name)
+    joints = [
+        JointOut(
+            name=j.name,
+            kind=j.kind,
+            actuated=j.actuated,
+            mech_limit_rad=[float(x) for x in j.mech_limit_rad],
+            rom_rad=[float(x) for x in j.rom_rad],
+            rated_torque_nm=j.actuator.rated_torque_nm if j.actuator else None,
+            peak_torque_nm=j.actuator.peak_torque_nm if j.actuator else None,
+            max_speed_rad_s=j.actuator.max_speed_rad_s if j.actuator else None,
+        )
+        for j in profile.joints
+    ]
+    return DeviceOut(
+        name=profile.name,
+        title=profile.title,
+        paper=profile.paper,
+        actuated_legs=profile.actuated_legs,
+        joints=joints,
+        segment_length_range_m={
+            k: [float(v[0]), float(v[1])] for k, v in profile.segment_length_range_m.items()
+        },
+    )

@@ -1,0 +1,34 @@
+"""GET /health: liveness and the database behind the service."""
+
+from __future__ import annotations
+
+from fastapi import APIRouter, Request
+from sqlalchemy import text
+
+from backend.api.deps import SessionDep
+from backend.schemas.common import HealthOut
+
+router = APIRouter(tags=["health"])
+
+
+def _version() -> str:
+    from importlib.metadata import PackageNotFoundError, version
+
+    try:
+        return version("exoclinic")
+    except PackageNotFoundError:
+        return "0+unknown"
+
+
+_pkg_version = _version()
+
+
+@router.get("/health", response_model=HealthOut)
+def health(request: Request, db: SessionDep) -> HealthOut:
+    db.execute(text("SELECT 1"))
+    return HealthOut(
+        status="ok",
+        version=_pkg_version,
+        database=db.get_bind().dialect.name,
+        runner=getattr(request.app.state, "runner", None) is not None,
+    )

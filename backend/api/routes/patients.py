@@ -1,0 +1,240 @@
+"""/patients: records, search, progress. Therapists see their care team's patients only."""
+
+from __future__ import annotations
+
+from typing import Annotated, Literal
+
+from fastapi import APIRouter, Header, Query, Request, Response, status
+
+from backend.api.deps import (
+    Clinician,
+    CurrentUser,
+    PatientIdPath,
+    SessionDep,
+    audit,
+    get_patient_for_user,
+)
+from backend.api.errors import error_responses
+from backend.db import crud
+from backend.db.models import Patient, User
+from backend.schemas.common import INT32_MAX, Page, Sex, Side
+from backend.schemas.patients import (
+    PatientCreate,
+    PatientDeidentifiedOut,
+    PatientOut,
+    PatientUpdate,
+    ProgressOut,
+    ProgressPoint,
+)
+
+router = APIRouter(prefix="/patients", tags=["patients"], responses=error_responses(401, 403))
+
+PatientSort = Literal[
+    "id", "-id", "mrn", "-mrn", "last_name", "-last_name", "first_name", "-first_name",
+    "birth_date", "-birth_date", "created_at", "-created_at", "updated_at", "-updated_at",
+]  # fmt: skip
+IfMatch = Annotated[
+    str | None,
+    Header(
+        alias="If-Match",
+        pattern=r'^(W/)?"?[0-9]{1,9}"?$',
+        description="the version you read (ETag); the update is refused with 412 if stale",
+    ),
+]
+
+
+def parse_if_match(value: str | None) -> int | None:
+    if value is None:
+        return None
+    return int(value.removeprefix("W/").strip('"'))
+
+
+def patient_out(p: Patient) -> PatientOut:
+    return PatientOut(
+        id=p.id,
+        mrn=p.mrn,
+        first_name=p.first_name,
+        last_name=p.last_name,
+        birth_date=p.birth_date,
+        sex=p.sex,
+        height_m=p.height_m,
+        mass_kg=p.mass_kg,
+        affected_side=p.affected_side,
+        diagnosis=p.diagnosis,
+        notes=p.notes,
+        rom_limits_rad={k: list(v) for k, v in (p.rom_limits_rad or {}).items()},
+        care_team_ids=sorted(u.id for u in p.care_team),
+        created_at=p.created_at,
+        updated_at=p.updated_at,
+        version=p.version,
+    )
+
+
+def patient_deidentified(p: Patient) -> PatientDeidentifiedOut:
+    return PatientDeidentifiedOut(
+        id=p.id,
+        age_years=crud.age_years(p.birth_date),
+        sex=p.sex,
+        height_m=p.height_m,
+        mass_kg=p.mass_kg,
+        affected_side=p.affected_side,
+        diagnosis=p.diagnosis,
+        rom_limits_rad={k: list(v) for k, v in (p.rom_limits_rad or {}).items()},
+    )
+
+
+def patient_view(p: Patient, user: User) -> PatientOut | PatientDeidentifiedOut:
+    return patient_deidentified(p) if user.role == "researcher" else patient_out(p)
+
+
+@router.get(
+    "",
+    response_model=Page[PatientOut] | Page[PatientDeidentifiedOut],
+    responses=error_responses(401),
+    summary="Search patients (researchers get de-identified rows)",
+)
+def list_patients(
+    request: Request,
+    db: SessionDep,
+    user: CurrentUser,
+    q: Annotated[
+        str | None,
+        Query(max_length=100, pattern=r"^[^\x00]*$", description="name, MRN or diagnosis"),
+    ] = None,
+    sex: Sex | None = None,
+    affected_side: Side | None = None,
+    sort: PatientSort = "last_name",
+    limit: Annotated[int, Query(ge=1, le=200)] = 50,
+    offset: Annotated[int, Query(ge=0, le=INT32_MAX)] = 0,
+) -> Page[PatientOut] | Page[PatientDeidentifiedOut]:
+    if user.role == "researcher" and sort.lstrip("-") not in crud.DEIDENTIFIED_SORT_FIELDS:
+        raise ValueError(f"sort: researchers may sort by {sorted(crud.DEIDENTIFIED_SORT_FIELDS)}")
+    rows, total = crud.search_patients(
+        db,
+        user=user,
+        q=q,
+        sex=sex,
+        affected_side=affected_side,
+        sort=(sort,),
+        limit=limit,
+        offset=offset,
+    )
+    audit(db, request, user, "list", "patient", "", detail={"count": len(rows)})
+    if user.role == "researcher":
+        return Page[PatientDeidentifiedOut](
+            items=[patient_deidentified(p) for p in rows], total=total, limit=limit, offset=offset
+        )
+    return Page[PatientOut](
+        items=[patient_out(p) for p in rows], total=total, limit=limit, offset=offset
+    )
+
+
+@router.post(
+    "",
+    status_code=status.HTTP_201_CREATED,
+    response_model=PatientOut,
+    responses=error_responses(401, 403, 409),
+)
+def create_patient(
+    body: PatientCreate, request: Request, response: Response, db: SessionDep, user: Clinician
+) -> PatientOut:
+    patient = crud.create_patient(db, user=user, data=body.model_dump())
+    audit(db, request, user, "create", "patient", patient.id)
+    response.headers["ETag"] = f'"{patient.version}"'
+    return patient_out(patient)
+
+
+@router.get(
+    "/{patient_id}",
+    response_model=PatientOut | PatientDeidentifiedOut,
+    responses=error_responses(401, 404),
+)
+def read_patient(
+    patient_id: PatientIdPath,
+    request: Request,
+    response: Response,
+    db: SessionDep,
+    user: CurrentUser,
+) -> PatientOut | PatientDeidentifiedOut:
+    patient = get_patient_for_user(db, user, patient_id, request)
+    audit(db, request, user, "read", "patient", patient.id)
+    response.headers["ETag"] = f'"{patient.version}"'
+    return patient_view(patient, user)
+
+
+@router.patch(
+    "/{patient_id}",
+    response_model=PatientOut,
+    responses=error_responses(401, 403, 404, 409, 412),
+)
+def update_patient(
+    patient_id: PatientIdPath,
+    body: PatientUpdate,
+    request: Request,
+    response: Response,
+    db: SessionDep,
+    user: Clinician,
+    if_match: IfMatch = None,
+) -> PatientOut:
+    patient = get_patient_for_user(db, user, patient_id, request)
+    changes = body.model_dump(exclude_unset=True)
+    changes = {k: v for k, v in changes.items() if v is not None or k in ("care_team_ids",)}
+    if changes.get("care_team_ids") is None:
+        changes.pop("care_team_ids", None)
+    patient = crud.update_patient(
+        db, patient=patient, changes=changes, if_match=parse_if_match(if_match)
+    )
+    audit(db, request, user, "update", "patient", patient.id, detail={"fields": sorted(changes)})
+    response.headers["ETag"] = f'"{patient.version}"'
+    return patient_out(patient)
+
+
+@router.delete(
+    "/{patient_id}",
+    status_code=status.HTTP_204_NO_CONTENT,
+    responses=error_responses(401, 403, 404, 409),
+)
+def delete_patient(
+    patient_id: PatientIdPath, request: Request, db: SessionDep, user: Clinician
+) -> Response:
+    patient = get_patient_for_user(db, user, patient_id, request)
+    crud.delete_patient(db, patient=patient)
+    audit(db, request, user, "delete", "patient", patient_id)
+    return Response(status_code=status.HTTP_204_NO_CONTENT)
+
+
+@router.get(
+    "/{patient_id}/progress",
+    response_model=ProgressOut,
+    responses=error_responses(401, 404),
+    summary="Metrics across the patient's finished sessions, with per-session trends",
+)
+def patient_progress(
+    patient_id: PatientIdPath, request: Request, db: SessionDep, user: CurrentUser
+) -> ProgressOut:
+    patient = get_patient_for_user(db, user, patient_id, request)
+    rows = crud.patient_progress(db, patient=patient)
+    points = [
+        ProgressPoint(
+            session_id=s.id,
+            started_at=s.started_at,
+            status=s.status,
+            mode=str(s.plan_snapshot.get("mode", "")),
+            device=s.device,
+            duration_s=_float_or_none(s.summary.get("duration_s")),
+            metrics=m,
+        )
+        for s, m in rows
+    ]
+    audit(db, request, user, "read", "progress", patient.id)
+    return ProgressOut(
+        patient_id=patient.id,
+        sessions=points,
+        trends=crud.trend_per_session([p.metrics for p in points]),
+    )
+
+
+def _float_or_none(value: object) -> float | None:
+    if isinstance(value, int | float) and not isinstance(value, bool):
+        return float(value)
+    return None

@@ -1,0 +1,367 @@
+"""/sessions: create from a plan or ad hoc, control (start/pause/resume/stop/estop, live
+parameters), live status, events, report. The status machine is enforced in the database
+(atomic transitions; an illegal one is 409), the loop itself runs in the session runner."""
+
+from __future__ import annotations
+
+import logging
+from pathlib import Path
+from typing import Annotated, Any, Literal
+
+from fastapi import APIRouter, Query, Request, Response, status
+
+from backend.api.deps import (
+    Clinician,
+    CurrentUser,
+    SessionDep,
+    SessionIdPath,
+    audit,
+    get_patient_for_user,
+    get_session_for_user,
+)
+from backend.api.devices import check_device
+from backend.api.errors import error_responses
+from backend.config import Settings
+from backend.db import crud
+from backend.db.models import Patient, TherapySession, User
+from backend.schemas.common import INT32_MAX, Page
+from backend.schemas.sessions import (
+    ParameterChange,
+    ReportOut,
+    SessionCreate,
+    SessionEventOut,
+    SessionOut,
+    SessionStatus,
+)
+from backend.services import PatientSpec, SessionRunner, SessionSink, SessionSpec
+
+log = logging.getLogger(__name__)
+
+router = APIRouter(prefix="/sessions", tags=["sessions"], responses=error_responses(401, 403))
+
+SessionSort = Literal["id", "-id", "created_at", "-created_at", "started_at", "-started_at"]
+CONTROL_RESPONSES = error_responses(401, 403, 404, 409)
+
+
+def session_out(
+    row: TherapySession,
+    *,
+    live: dict[str, Any] | None = None,
+    events: list[SessionEventOut] | None = None,
+) -> SessionOut:
+    out = SessionOut.model_validate(row)
+    out.live = live
+    out.events = events
+    return out
+
+
+def _runner(request: Request) -> SessionRunner:
+    runner: SessionRunner | None = getattr(request.app.state, "runner", None)
+    if runner is None:
+        raise crud.ConflictError("no session runner in this server (started without one)")
+    return runner
+
+
+def _sink(request: Request) -> SessionSink:
+    sink: SessionSink = request.app.state.session_sink
+    return sink
+
+
+def telemetry_dir(settings: Settings, session_id: int) -> Path:
+    return (settings.data_dir / "sessions" / str(session_id)).resolve()
+
+
+def build_spec(row: TherapySession, patient: Patient, settings: Settings) -> SessionSpec:
+    """The runner's view of a session: the prescription plus the patient's body, no identity."""
+    snap = row.plan_snapshot
+    return SessionSpec(
+        session_id=row.id,
+        device=row.device,
+        mode=str(snap["mode"]),
+        trajectory=str(snap["trajectory"]),
+        parameters=dict(row.parameters or {}),
+        duration_s=snap.get("duration_s"),
+        strides=snap.get("strides"),
+        patient=PatientSpec(
+            height_m=patient.height_m,
+            mass_kg=patient.mass_kg,
+            affected_side=patient.affected_side,
+            rom_rad={
+                k: [float(v[0]), float(v[1])] for k, v in (patient.rom_limits_rad or {}).items()
+            },
+        ),
+        telemetry_dir=str(telemetry_dir(settings, row.id)),
+    )
+
+
+@router.get("", response_model=Page[SessionOut], responses=error_responses(401))
+def list_sessions(
+    request: Request,
+    db: SessionDep,
+    user: CurrentUser,
+    patient_id: Annotated[int | None, Query(ge=1, le=INT32_MAX)] = None,
+    status_: Annotated[SessionStatus | None, Query(alias="status")] = None,
+    device: Annotated[str | None, Query(max_length=64, pattern=r"^[A-Za-z0-9_.-]+$")] = None,
+    sort: SessionSort = "-created_at",
+    limit: Annotated[int, Query(ge=1, le=200)] = 50,
+    offset: Annotated[int, Query(ge=0, le=INT32_MAX)] = 0,
+) -> Page[SessionOut]:
+    rows, total = crud.search_sessions(
+        db, user=user, patient_id=patient_id, status=status_, device=device, sort=(sort,),
+        limit=limit, offset=offset,
+    )  # fmt: skip
+    audit(db, request, user, "list", "session", "", detail={"count": len(rows)})
+    return Page[SessionOut](
+        items=[session_out(r) for r in rows], total=total, limit=limit, offset=offset
+    )
+
+
+@router.post(
+    "",
+    status_code=status.HTTP_201_CREATED,
+    response_model=SessionOut,
+    responses=error_responses(401, 403, 404, 409),
+    summary="Schedule a session from a plan (progression applied) or ad hoc",
+)
+def create_session(
+    body: SessionCreate, request: Request, db: SessionDep, user: Clinician
+) -> SessionOut:
+    data = body.model_dump()
+    if body.plan_id is None:
+        assert body.patient_id is not None
+        get_patient_for_user(db, user, body.patient_id, request)
+    if body.device is not None:
+        check_device(body.device)
+    row = crud.create_session(db, user=user, data=data)
+    crud.add_event(db, session_id=row.id, kind="scheduled", user=user)
+    audit(db, request, user, "create", "session", row.id, detail={"patient_id": row.patient_id})
+    return session_out(row)
+
+
+@router.get("/{session_id}", response_model=SessionOut, responses=error_responses(401, 404))
+def read_session(
+    session_id: SessionIdPath, request: Request, db: SessionDep, user: CurrentUser
+) -> SessionOut:
+    row = get_session_for_user(db, user, session_id, request)
+    runner: SessionRunner | None = getattr(request.app.state, "runner", None)
+    live = runner.live_status(row.id) if runner is not None else None
+    events = [SessionEventOut.model_validate(e) for e in crud.list_events(db, session_id=row.id)]
+    audit(db, request, user, "read", "session", row.id)
+    return session_out(row, live=live, events=events)
+
+
+@router.delete("/{session_id}", status_code=status.HTTP_204_NO_CONTENT, responses=CONTROL_RESPONSES)
+def delete_session(
+    session_id: SessionIdPath, request: Request, db: SessionDep, user: Clinician
+) -> Response:
+    row = get_session_for_user(db, user, session_id, request)
+    crud.delete_session(db, session=row)
+    audit(db, request, user, "delete", "session", session_id)
+    return Response(status_code=status.HTTP_204_NO_CONTENT)
+
+
+def _reload(db: SessionDep, row: TherapySession) -> TherapySession:
+    db.refresh(row)
+    return row
+
+
+def _control(
+    action: str, session_id: int, request: Request, db: SessionDep, user: User
+) -> TherapySession:
+    """pause / resume / stop: DB transition first (atomic, 409 if illegal), then the runner."""
+    row = get_session_for_user(db, user, session_id, request)
+    runner = _runner(request)
+    crud.transition(db, session_id=row.id, action=action)
+    crud.add_event(db, session_id=row.id, kind=action, user=user)
+    audit(db, request, user, action, "session", row.id)
+    db.commit()  # committed before the runner acts: its sink writes from another thread
+    try:
+        getattr(runner, action)(row.id)
+    except KeyError as exc:
+        if action != "stop":
+            crud.transition(db, session_id=row.id, action="interrupt")
+            crud.add_event(
+                db,
+                session_id=row.id,
+                kind="interrupted",
+                data={"reason": "runner does not know the session"},
+            )
+            db.commit()
+            raise crud.ConflictError(
+                "the session is not running in this server; marked interrupted"
+            ) from exc
+    return _reload(db, row)
+
+
+@router.post("/{session_id}/start", response_model=SessionOut, responses=CONTROL_RESPONSES)
+def start_session(
+    session_id: SessionIdPath, request: Request, db: SessionDep, user: Clinician
+) -> SessionOut:
+    row = get_session_for_user(db, user, session_id, request)
+    runner = _runner(request)
+    patient = db.get(Patient, row.patient_id)
+    assert patient is not None
+    settings: Settings = request.app.state.settings
+    spec = build_spec(row, patient, settings)
+    crud.transition(db, session_id=row.id, action="start")
+    row = _reload(db, row)
+    row.telemetry_dir = spec["telemetry_dir"]
+    crud.add_event(db, session_id=row.id, kind="start", user=user)
+    audit(db, request, user, "start", "session", row.id)
+    db.commit()
+    Path(spec["telemetry_dir"]).mkdir(parents=True, exist_ok=True)
+    try:
+        runner.start(spec, _sink(request))
+    except Exception as exc:
+        # Never ran: back to scheduled, with the reason on record.
+        db.rollback()
+        crud.revert_start(db, session_id=row.id)
+        crud.add_event(db, session_id=row.id, kind="start_failed", data={"error": str(exc)[:500]})
+        db.commit()
+        if isinstance(exc, ValueError):
+            raise
+        log.exception("session %s: runner could not start", row.id)
+        raise crud.ConflictError(f"could not start the session: {exc}") from exc
+    return session_out(_reload(db, row), live=runner.live_status(row.id))
+
+
+@router.post("/{session_id}/pause", response_model=SessionOut, responses=CONTROL_RESPONSES)
+def pause_session(
+    session_id: SessionIdPath, request: Request, db: SessionDep, user: Clinician
+) -> SessionOut:
+    return session_out(_control("pause", session_id, request, db, user))
+
+
+@router.post("/{session_id}/resume", response_model=SessionOut, responses=CONTROL_RESPONSES)
+def resume_session(
+    session_id: SessionIdPath, request: Request, db: SessionDep, user: Clinician
+) -> SessionOut:
+    return session_out(_control("resume", session_id, request, db, user))
+
+
+@router.post("/{session_id}/stop", response_model=SessionOut, responses=CONTROL_RESPONSES)
+def stop_session(
+    session_id: SessionIdPath, request: Request, db: SessionDep, user: Clinician
+) -> SessionOut:
+    return session_out(_control("stop", session_id, request, db, user))
+
+
+@router.post(
+    "/{session_id}/estop",
+    response_model=SessionOut,
+    responses=CONTROL_RESPONSES,
+    summary="Emergency stop: reaches the loop first, then the record",
+)
+def estop_session(
+    session_id: SessionIdPath, request: Request, db: SessionDep, user: Clinician
+) -> SessionOut:
+    row = get_session_for_user(db, user, session_id, request)
+    runner: SessionRunner | None = getattr(request.app.state, "runner", None)
+    reached = False
+    if runner is not None:
+        try:
+            runner.estop(row.id)  # safety first: before any database work
+            reached = True
+        except KeyError:
+            pass
+    try:
+        crud.transition(db, session_id=row.id, action="estop")
+    except crud.ConflictError:
+        db.rollback()
+        audit(
+            db,
+            request,
+            user,
+            "estop",
+            "session",
+            row.id,
+            outcome="refused",
+            detail={"status": row.status, "reached_runner": reached},
+        )
+        db.commit()
+        raise
+    crud.add_event(
+        db,
+        session_id=row.id,
+        kind="estop",
+        user=user,
+        data={"source": "api", "reached_runner": reached},
+    )
+    audit(db, request, user, "estop", "session", row.id, detail={"reached_runner": reached})
+    db.commit()
+    return session_out(_reload(db, row))
+
+
+@router.patch(
+    "/{session_id}/parameters",
+    response_model=SessionOut,
+    responses=CONTROL_RESPONSES,
+    summary="Change mode parameters, live while running or paused",
+)
+def change_parameters(
+    session_id: SessionIdPath,
+    body: ParameterChange,
+    request: Request,
+    db: SessionDep,
+    user: Clinician,
+) -> SessionOut:
+    row = get_session_for_user(db, user, session_id, request)
+    if row.status in ("running", "paused"):
+        runner = _runner(request)
+        try:
+            runner.set_parameters(row.id, body.parameters)  # ValueError → 422, nothing changed
+        except KeyError as exc:
+            raise crud.ConflictError("the session is not running in this server") from exc
+    crud.set_session_parameters(db, session=row, parameters=body.parameters)
+    crud.add_event(
+        db,
+        session_id=row.id,
+        kind="parameter_change",
+        user=user,
+        data={"parameters": dict(body.parameters)},
+    )
+    audit(
+        db,
+        request,
+        user,
+        "parameter_change",
+        "session",
+        row.id,
+        detail={"parameters": sorted(body.parameters)},
+    )
+    return session_out(row)
+
+
+@router.get(
+    "/{session_id}/events",
+    response_model=list[SessionEventOut],
+    responses=error_responses(401, 404),
+)
+def list_session_events(
+    session_id: SessionIdPath, request: Request, db: SessionDep, user: CurrentUser
+) -> list[SessionEventOut]:
+    row = get_session_for_user(db, user, session_id, request)
+    audit(db, request, user, "read", "session_events", row.id)
+    return [SessionEventOut.model_validate(e) for e in crud.list_events(db, session_id=row.id)]
+
+
+@router.get(
+    "/{session_id}/report",
+    response_model=ReportOut,
+    responses=error_responses(401, 404, 409),
+    summary="The session report (metrics, per-stride table) once the session has ended",
+)
+def read_report(
+    session_id: SessionIdPath, request: Request, db: SessionDep, user: CurrentUser
+) -> ReportOut:
+    row = get_session_for_user(db, user, session_id, request)
+    report = crud.get_report(db, session_id=row.id)
+    if report is None:
+        raise crud.ConflictError(f"no report yet (the session is {row.status})")
+    audit(db, request, user, "read", "report", row.id)
+    return ReportOut(
+        session_id=row.id,
+        status=row.status,  # type: ignore[arg-type]
+        created_at=report.created_at,
+        report=report.content,
+    )

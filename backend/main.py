@@ -1,0 +1,175 @@
+"""The FastAPI application: ``create_app(settings)`` builds one with every router.
+
+On creation it applies the Alembic migrations; on start-up (lifespan) it builds the session
+runner, marks sessions a previous process left running as ``interrupted`` and stores what the
+runner recovered of them; on shutdown it stops every session safely.
+"""
+
+from __future__ import annotations
+
+import logging
+from collections.abc import AsyncIterator, Awaitable, Callable, MutableMapping
+from contextlib import asynccontextmanager
+from typing import Any
+
+from fastapi import FastAPI
+from fastapi.middleware.cors import CORSMiddleware
+
+from backend.api.deps import API_PREFIX
+from backend.api.errors import install_error_handlers
+from backend.config import Settings, load_settings
+from backend.db import crud
+from backend.db.engine import Database
+from backend.db.migrate import upgrade
+from backend.db.session_sink import DbSessionSink
+from backend.security import RateLimiter
+from backend.services import SessionRunner
+
+log = logging.getLogger("backend")
+
+Scope = MutableMapping[str, Any]
+Message = MutableMapping[str, Any]
+ASGIApp = Callable[[Scope, Callable[[], Awaitable[Message]], Callable[[Message], Awaitable[None]]], Awaitable[None]]  # fmt: skip
+
+
+class BodySizeLimit:
+    """413 for a request whose declared body is larger than ``max_bytes`` (before parsing)."""
+
+    def __init__(self, app: ASGIApp, max_bytes: int) -> None:
+        self.app = app
+        self.max_bytes = max_bytes
+
+    async def __call__(
+        self,
+        scope: Scope,
+        receive: Callable[[], Awaitable[Message]],
+        send: Callable[[Message], Awaitable[None]],
+    ) -> None:
+        if scope["type"] == "http":
+            for name, value in scope.get("headers", ()):
+                if name == b"content-length":
+                    try:
+                        too_big = int(value) > self.max_bytes
+                    except ValueError:
+                        too_big = True
+                    if too_big:
+                        body = b'{"detail":"request body too large"}'
+                        await send(
+                            {
+                                "type": "http.response.start",
+                                "status": 413,
+                                "headers": [
+                                    (b"content-type", b"application/json"),
+                                    (b"content-length", str(len(body)).encode()),
+                                ],
+                            }
+                        )
+                        await send({"type": "http.response.body", "body": body})
+                        return
+        await self.app(scope, receive, send)
+
+
+def default_runner(settings: Settings) -> SessionRunner:
+    """The product's runner (backend/services/runner.py): one worker process per session."""
+    from backend.services.runner import make_runner
+
+    runner: SessionRunner = make_runner(settings)
+    return runner
+
+
+def recover_orphans(database: Database, runner: SessionRunner | None) -> list[int]:
+    """Sessions left running/paused by a previous process → ``interrupted`` + what was saved."""
+    with database.session() as db:
+        rows = crud.interrupt_orphans(db)
+        orphans = [(r.id, r.telemetry_dir) for r in rows]
+    for session_id, directory in orphans:
+        if runner is None or not directory:
+            continue
+        try:
+            recovered = runner.recover(session_id, directory)
+        except Exception as exc:
+            log.exception("session %s: recovery failed", session_id)
+            recovered = {"recovery_error": f"{type(exc).__name__}: {exc}"}
+        from backend.db.session_sink import _jsonable
+
+        clean = _jsonable(recovered)
+        report = clean.pop("report", None)
+        with database.session() as db:
+            crud.finish_session(
+                db,
+                session_id=session_id,
+                status="interrupted",
+                report=report if isinstance(report, dict) else None,
+                summary={"recovered": True, **clean},
+            )
+    return [sid for sid, _ in orphans]
+
+
+def create_app(
+    settings: Settings | None = None,
+    *,
+    runner_factory: Callable[[Settings], SessionRunner] | None = None,
+) -> FastAPI:
+    """The ExoClinic API. ``settings`` default to the environment (``EXO_*``)."""
+    settings = settings or load_settings()
+    database = Database(settings.resolved_database_url)
+    if settings.run_migrations:
+        upgrade(database.engine)
+    factory = runner_factory or default_runner
+
+    @asynccontextmanager
+    async def lifespan(app: FastAPI) -> AsyncIterator[None]:
+        runner = factory(settings) if settings.start_runner else None
+        app.state.runner = runner
+        recover_orphans(database, runner)
+        try:
+            yield
+        finally:
+            if runner is not None:
+                runner.shutdown()
+            app.state.runner = None
+            database.dispose()
+
+    app = FastAPI(
+        title="ExoClinic",
+        summary="Exoskeleton therapy for the legs: records, sessions, telemetry.",
+        version="0.1.0",
+        lifespan=lifespan,
+        openapi_url="/openapi.json",
+    )
+    app.state.settings = settings
+    app.state.db = database
+    app.state.runner = None
+    app.state.session_sink = DbSessionSink(database)
+    app.state.login_limiter = RateLimiter(settings.login_rate_limit_per_minute, 60.0)
+
+    if settings.cors_origins:  # closed unless origins are configured
+        app.add_middleware(
+            CORSMiddleware,
+            allow_origins=list(settings.cors_origins),
+            allow_methods=["GET", "POST", "PATCH", "DELETE"],
+            allow_headers=["Authorization", "Content-Type", "If-Match"],
+            expose_headers=["ETag"],
+        )
+    app.add_middleware(BodySizeLimit, max_bytes=settings.max_body_bytes)
+    install_error_handlers(app)
+    _include_routers(app)
+    return app
+
+
+def _include_routers(app: FastAPI) -> None:
+    """Every router. Other parts add their ``include_router`` line here."""
+    from backend.api.routes import auth, devices, health, patients, plans, sessions, users
+
+    app.include_router(health.router, prefix=API_PREFIX)
+    app.include_router(auth.router, prefix=API_PREFIX)
+    app.include_router(users.router, prefix=API_PREFIX)
+    app.include_router(devices.router, prefix=API_PREFIX)
+    app.include_router(patients.router, prefix=API_PREFIX)
+    app.include_router(plans.router, prefix=API_PREFIX)
+    app.include_router(sessions.router, prefix=API_PREFIX)
+    from backend.api.routes import dashboard, stream, viewer  # issue 6: dashboard, live views
+
+    app.include_router(stream.router, prefix=API_PREFIX)
+    app.include_router(viewer.router, prefix=API_PREFIX)
+    app.include_router(dashboard.router)

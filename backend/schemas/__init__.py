@@ -1,0 +1,1 @@
+"""Pydantic request/response models (separate from the ORM models in backend/db)."""

@@ -1,0 +1,93 @@
+"""Strict field types shared by the request/response models (NUL bytes, huge strings and
+overflowing numbers are refused with 422 before anything reaches the database)."""
+
+from __future__ import annotations
+
+from typing import Annotated, Generic, Literal, TypeVar
+
+from pydantic import AfterValidator, BaseModel, ConfigDict, Field, StringConstraints
+
+INT32_MAX = 2**31 - 1
+
+
+def clean_text(value: str) -> str:
+    """Refuse NUL bytes and unpaired surrogates (neither can be stored as UTF-8 text)."""
+    if "\x00" in value:
+        raise ValueError("must not contain NUL bytes")
+    try:
+        value.encode("utf-8")
+    except UnicodeEncodeError as exc:
+        raise ValueError("must be valid UTF-8 text") from exc
+    return value
+
+
+ShortText = Annotated[
+    str,
+    StringConstraints(strip_whitespace=True, min_length=1, max_length=100),
+    AfterValidator(clean_text),
+]
+NameText = ShortText
+OptionalText500 = Annotated[
+    str, StringConstraints(strip_whitespace=True, max_length=500), AfterValidator(clean_text)
+]
+LongText = Annotated[str, StringConstraints(max_length=10_000), AfterValidator(clean_text)]
+Identifier = Annotated[
+    str,
+    StringConstraints(min_length=1, max_length=64, pattern=r"^[A-Za-z0-9][A-Za-z0-9_.:-]*$"),
+]
+Id = Annotated[int, Field(ge=1, le=INT32_MAX)]
+Role = Literal["therapist", "admin", "researcher"]
+Sex = Literal["female", "male", "other", "unknown"]
+Side = Literal["left", "right", "none"]
+Mode = Literal["passive", "active", "active-assist", "active-resist", "mirror"]
+#: One-leg joint names (docs/CONTRACTS.md).
+LegJoint = Literal[
+    "hip_abduction",
+    "hip_flexion",
+    "hip_rotation",
+    "knee_flexion",
+    "knee_displacement",
+    "shank_rotation",
+    "ankle_dorsiflexion",
+    "ankle_pronation",
+]
+Finite = Annotated[float, Field(allow_inf_nan=False)]
+ParamName = Annotated[
+    str, StringConstraints(min_length=1, max_length=48, pattern=r"^[a-z][a-z0-9_]*$")
+]
+ParamValue = (
+    bool
+    | Annotated[float, Field(allow_inf_nan=False, ge=-1e9, le=1e9)]
+    | Annotated[str, StringConstraints(max_length=64), AfterValidator(clean_text)]
+)
+Parameters = Annotated[dict[ParamName, ParamValue], Field(max_length=64)]
+
+T = TypeVar("T")
+
+
+class Strict(BaseModel):
+    """Request bodies: unknown fields are an error, not silently dropped."""
+
+    model_config = ConfigDict(extra="forbid")
+
+
+class Page(BaseModel, Generic[T]):
+    items: list[T]
+    total: int
+    limit: int
+    offset: int
+
+
+class ErrorOut(BaseModel):
+    """Every 4xx except 422 validation errors: a human-readable message."""
+
+    detail: str
+
+    model_config = ConfigDict(json_schema_extra={"examples": [{"detail": "patient not found"}]})
+
+
+class HealthOut(BaseModel):
+    status: Literal["ok"]
+    version: str
+    database: str
+    runner: bool
