@@ -42,6 +42,32 @@ GRAVITY_M_S2 = 9.81
 FEET: tuple[str, str] = ("left", "right")
 #: Values of the ``mode`` column that mean "stopped by the safety system".
 ESTOP_MODES: frozenset[str] = frozenset({"estop", "e-stop", "estopped", "safe_stop"})
+
+
+def default_code_names() -> tuple[dict[int, str], dict[int, str]]:
+    """Names of the numeric ``mode`` and ``fault`` codes the therapy loop records."""
+    try:
+        from therapy.loop import MODE_NAMES
+        from therapy.safety import FAULT_CODES
+    except ImportError:  # pragma: no cover - the loop is part of the product
+        return {}, {}
+    return dict(MODE_NAMES), {v: k for k, v in FAULT_CODES.items()}
+
+
+def _names(values: NDArray[Any], names: Mapping[int, str]) -> NDArray[Any]:
+    """Numeric codes → their names (``str(code)`` when unknown); text columns unchanged."""
+    if values.dtype.kind not in "fiu":
+        return values
+    codes, inverse = np.unique(values, return_inverse=True)
+    labels = []
+    for c in codes:
+        if np.isfinite(c) and float(c).is_integer():
+            labels.append(names.get(int(c), str(int(c))))
+        else:
+            labels.append(str(c))
+    return np.asarray(labels, dtype=object)[inverse.reshape(values.shape)]
+
+
 MAX_FAULT_EVENTS = 1000
 
 
@@ -297,11 +323,15 @@ def session_report(
     gait_config: GaitDetectionConfig | None = None,
     include_events: bool = True,
     meta: Mapping[str, Any] | None = None,
+    mode_names: Mapping[int, str] | None = None,
+    fault_names: Mapping[int, str] | None = None,
 ) -> dict[str, Any]:
     """The JSON-able report of one session (see the module docstring for the definitions).
 
     ``columns`` needs ``t_s`` (or ``fs_hz``) and ``q_rad.<joint>``; every other column is used
     when present. ``meta`` (JSON-able: plan, patient, device...) is copied into the report.
+    Numeric ``mode`` / ``fault`` codes are named with ``mode_names`` / ``fault_names`` (default:
+    the therapy loop's tables); fault code 0 means no fault.
     Keys: ``schema, duration_s, samples, fs_hz, summary, joints, gait, strides,
     stride_source, modes, faults, timing, guidance_pct, harness_n, estop, estop_stop_time_s``.
     """
@@ -335,8 +365,13 @@ def session_report(
         if unknown:
             raise ValueError(f"target_rom_rad: unknown joints {unknown}")
 
-    modes = np.asarray(columns["mode"]) if "mode" in columns else None
-    fault = _active_flags(np.asarray(columns["fault"])) if "fault" in columns else None
+    if mode_names is None or fault_names is None:
+        default_modes, default_faults = default_code_names()
+        mode_names = default_modes if mode_names is None else mode_names
+        fault_names = default_faults if fault_names is None else fault_names
+    modes = _names(np.asarray(columns["mode"]), mode_names) if "mode" in columns else None
+    fault_raw = np.asarray(columns["fault"]) if "fault" in columns else None
+    fault = _active_flags(fault_raw) if fault_raw is not None else None
     estop = _estop(t, joints, estop_at_s, modes, estop_speed_tol_rad_s)
     tracking = np.ones(n, dtype=bool)
     if fault is not None:
@@ -563,14 +598,17 @@ def session_report(
         mode_time = dict(sorted(mode_time.items()))
     faults: dict[str, Any] | None = None
     if fault is not None:
-        raw_fault = np.asarray(columns["fault"])
+        assert fault_raw is not None
+        raw_fault = fault_raw
         onsets = np.flatnonzero(fault & ~np.concatenate(([False], fault[:-1])))
         # a change of fault code while active is an event too
         if raw_fault.size:
             changed = np.flatnonzero(fault[1:] & fault[:-1] & (raw_fault[1:] != raw_fault[:-1])) + 1
             onsets = np.union1d(onsets, changed)
+        named = _names(raw_fault[onsets[:MAX_FAULT_EVENTS]], fault_names)
         events = [
-            {"t_s": float(t[i]), "code": str(raw_fault[i])} for i in onsets[:MAX_FAULT_EVENTS]
+            {"t_s": float(t[i]), "code": str(c)}
+            for i, c in zip(onsets[:MAX_FAULT_EVENTS], named, strict=True)
         ]
         faults = {
             "events": events,

@@ -262,3 +262,19 @@ def test_empty_and_tiny_sessions_do_not_crash() -> None:
     rep = session_report(cols)
     assert rep["samples"] == 2
     dumps_report(rep)
+
+
+def test_numeric_mode_and_fault_codes_are_named() -> None:
+    cols = synth_session(3.0, walking=False)
+    cols["mode"] = np.where(cols["t_s"] < 1.0, 1.0, 20.0)
+    fault = np.zeros(cols["t_s"].size)
+    fault[1000:] = 4.0
+    cols["fault"] = fault
+    rep = session_report(
+        cols, mode_names={1: "passive", 20: "estop"}, fault_names={4: "torque_limit"}
+    )
+    assert rep["modes"] == {"estop": pytest.approx(2.0), "passive": pytest.approx(1.0)}
+    assert rep["faults"]["events"] == [{"t_s": 1.0, "code": "torque_limit"}]
+    assert rep["estop"]["requested_at_s"] == pytest.approx(1.0)
+    unknown = session_report(cols, mode_names={}, fault_names={})
+    assert set(unknown["modes"]) == {"1", "20"}
