@@ -11,6 +11,8 @@ The code is analytic in q (no abs, no branches on values), so a complex q flows 
 
 from __future__ import annotations
 
+import math
+import weakref
 from typing import Any
 
 import numpy as np
@@ -144,14 +146,132 @@ def rnea(
     q, qd, qdd: (n,) or (T, n) (rad, rad/s, rad/s²; m, m/s, m/s² for prismatic joints);
     returns τ (N·m / N) of the same leading shape. ``gravity`` overrides the chain's.
     """
-    batch, _, (qc, qdc, qddc) = _as_columns(chain, q=q, qd=qd, qdd=qdd)
     g = chain.gravity if gravity is None else np.asarray(gravity, dtype=float)
+    if np.ndim(q) == 1 and np.ndim(qd) == 1 and np.ndim(qdd) == 1:
+        # one sample (a control tick): plain floats beat numpy's per-call overhead ~15×
+        qa, qda, qdda = (chain._check_q(v, k) for k, v in (("q", q), ("qd", qd), ("qdd", qdd)))
+        if not (np.iscomplexobj(qa) or np.iscomplexobj(qda) or np.iscomplexobj(qdda)):
+            return np.array(
+                _rnea_one(_scalar_consts(chain), qa.tolist(), qda.tolist(), qdda.tolist(), g)
+            )
+    batch, _, (qc, qdc, qddc) = _as_columns(chain, q=q, qd=qd, qdd=qdd)
     tau = _rnea_columns(chain, qc, qdc, qddc, g)
     out = tau.T
     return out if batch else out[0]
 
 
 _ZERO_G = np.zeros(3)
+
+_LinkConsts = tuple[Any, ...]
+_CONSTS: weakref.WeakKeyDictionary[DHChain, list[_LinkConsts]] = weakref.WeakKeyDictionary()
+
+
+def _scalar_consts(chain: DHChain) -> list[_LinkConsts]:
+    """Per-link constants as Python floats for the one-sample RNEA (cached per chain)."""
+    consts = _CONSTS.get(chain)
+    if consts is None:
+        f = chain.frames
+        consts = []
+        for i in range(chain.n):
+            inertia = f.inertia_j[i]
+            consts.append(
+                (
+                    bool(f.prismatic[i]),
+                    tuple(f.tree[i, :3, :3].ravel().tolist()),
+                    tuple(f.tree[i, :3, 3].tolist()),
+                    float(f.mass[i]),
+                    tuple(f.com_j[i].tolist()),
+                    tuple(inertia[[0, 1, 2, 0, 0, 1], [0, 1, 2, 1, 2, 2]].tolist()),
+                )
+            )
+        _CONSTS[chain] = consts
+    return consts
+
+
+def _rnea_one(
+    consts: list[_LinkConsts], q: list[float], qd: list[float], qdd: list[float], g: Float
+) -> list[float]:
+    """The same recursion as ``_rnea_columns`` for one sample, in plain floats."""
+    wx = wy = wz = 0.0
+    bx = by = bz = 0.0  # angular acceleration
+    ax, ay, az = (-float(g[0]), -float(g[1]), -float(g[2]))
+    saved = []
+    for i, (pris, r, p0, mass, com, ine) in enumerate(consts):
+        r00, r01, r02, r10, r11, r12, r20, r21, r22 = r
+        px, py, pz = p0
+        qi = q[i]
+        if pris:
+            px, py, pz = px + r02 * qi, py + r12 * qi, pz + r22 * qi
+        wp = wx * px + wy * py + wz * pz
+        ww = wx * wx + wy * wy + wz * wz
+        apx = ax + by * pz - bz * py + wx * wp - px * ww
+        apy = ay + bz * px - bx * pz + wy * wp - py * ww
+        apz = az + bx * py - by * px + wz * wp - pz * ww
+        # Cᵀ · v
+        uwx = r00 * wx + r10 * wy + r20 * wz
+        uwy = r01 * wx + r11 * wy + r21 * wz
+        uwz = r02 * wx + r12 * wy + r22 * wz
+        ubx = r00 * bx + r10 * by + r20 * bz
+        uby = r01 * bx + r11 * by + r21 * bz
+        ubz = r02 * bx + r12 * by + r22 * bz
+        uax = r00 * apx + r10 * apy + r20 * apz
+        uay = r01 * apx + r11 * apy + r21 * apz
+        uaz = r02 * apx + r12 * apy + r22 * apz
+        qdi, qddi = qd[i], qdd[i]
+        if pris:
+            c, s = 1.0, 0.0
+            wx, wy, wz = uwx, uwy, uwz
+            bx, by, bz = ubx, uby, ubz
+            ax = uax + 2.0 * qdi * wy
+            ay = uay - 2.0 * qdi * wx
+            az = uaz + qddi
+        else:
+            c, s = math.cos(qi), math.sin(qi)
+            wx, wy, wz = c * uwx + s * uwy, c * uwy - s * uwx, uwz
+            bx = c * ubx + s * uby + qdi * wy
+            by = c * uby - s * ubx - qdi * wx
+            bz = ubz + qddi
+            ax, ay, az = c * uax + s * uay, c * uay - s * uax, uaz
+            wz += qdi
+        cx, cy, cz = com
+        wc = wx * cx + wy * cy + wz * cz
+        ww = wx * wx + wy * wy + wz * wz
+        acx = ax + by * cz - bz * cy + wx * wc - cx * ww
+        acy = ay + bz * cx - bx * cz + wy * wc - cy * ww
+        acz = az + bx * cy - by * cx + wz * wc - cz * ww
+        ixx, iyy, izz, ixy, ixz, iyz = ine
+        iwx = ixx * wx + ixy * wy + ixz * wz
+        iwy = ixy * wx + iyy * wy + iyz * wz
+        iwz = ixz * wx + iyz * wy + izz * wz
+        fx, fy, fz = mass * acx, mass * acy, mass * acz
+        nx = ixx * bx + ixy * by + ixz * bz + wy * iwz - wz * iwy + cy * fz - cz * fy
+        ny = ixy * bx + iyy * by + iyz * bz + wz * iwx - wx * iwz + cz * fx - cx * fz
+        nz = ixz * bx + iyz * by + izz * bz + wx * iwy - wy * iwx + cx * fy - cy * fx
+        saved.append((c, s, px, py, pz, fx, fy, fz, nx, ny, nz))
+    n = len(consts)
+    tau = [0.0] * n
+    cfx = cfy = cfz = cnx = cny = cnz = 0.0
+    for i in range(n - 1, -1, -1):
+        _, _, _, _, _, fx, fy, fz, nx, ny, nz = saved[i]
+        if i < n - 1:
+            r00, r01, r02, r10, r11, r12, r20, r21, r22 = consts[i + 1][1]
+            c, s, px, py, pz = saved[i + 1][:5]
+            # R_{i+1} v = C · Rz(q) v
+            vx, vy = c * cfx - s * cfy, s * cfx + c * cfy
+            frx = r00 * vx + r01 * vy + r02 * cfz
+            fry = r10 * vx + r11 * vy + r12 * cfz
+            frz = r20 * vx + r21 * vy + r22 * cfz
+            vx, vy = c * cnx - s * cny, s * cnx + c * cny
+            nrx = r00 * vx + r01 * vy + r02 * cnz
+            nry = r10 * vx + r11 * vy + r12 * cnz
+            nrz = r20 * vx + r21 * vy + r22 * cnz
+            fx, fy, fz = fx + frx, fy + fry, fz + frz
+            nx += nrx + py * frz - pz * fry
+            ny += nry + pz * frx - px * frz
+            nz += nrz + px * fry - py * frx
+        tau[i] = fz if consts[i][0] else nz
+        cfx, cfy, cfz, cnx, cny, cnz = fx, fy, fz, nx, ny, nz
+    return tau
 
 
 def _mass_matrix_columns(chain: DHChain, q: Arr) -> Arr:
