@@ -94,7 +94,10 @@ def _stack(params: FrictionParams | Sequence[FrictionParams]) -> tuple[FloatArra
         ),
         strict=True,
     )
-    return tuple(np.asarray(c, dtype=np.float64) for c in cols)
+    arrays = tuple(np.asarray(c, dtype=np.float64) for c in cols)
+    if isinstance(params, FrictionParams):  # one joint: scalar (0-d) parameters and state
+        arrays = tuple(a.reshape(()) for a in arrays)
+    return arrays
 
 
 class StribeckFriction:
@@ -107,7 +110,7 @@ class StribeckFriction:
 
     @property
     def n(self) -> int:
-        return int(self.t_brk.shape[0])
+        return int(self.t_brk.size)
 
     def torque_nm(self, qd_rad_s: ArrayLike) -> FloatArray:
         """Friction torque for joint speeds of shape (n,) or (T, n)."""
@@ -132,7 +135,7 @@ class LuGreFriction:
 
     @property
     def n(self) -> int:
-        return int(self.t_brk.shape[0])
+        return int(self.t_brk.size)
 
     def reset(self) -> None:
         self.z = np.zeros_like(self.t_brk)
