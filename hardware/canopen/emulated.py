@@ -1,0 +1,168 @@
+"""The whole emulated hardware stack: simulated legs, emulated drives, the real driver.
+
+``EmulatedCanopenExo`` is what ``EXO_DEVICE=canopen-emulated`` and
+``exo simulate --backend canopen-emulated`` run: a ``sim.SimulatedExo`` whose actuated joints
+are turned by emulated CiA 402 drives on python-can's virtual bus, driven by ``CanopenExo``
+exactly as real drives would be. Joints without a drive (003's measured healthy leg, passive
+joints) and the foot/harness sensors are read from the simulation directly: on real hardware
+they come from their own sensors, not from the joint drives.
+"""
+
+from __future__ import annotations
+
+import itertools
+import os
+from types import TracebackType
+from typing import Any
+
+import numpy as np
+
+from hardware.canopen.driver import CanopenConfig, CanopenExo
+from hardware.canopen.emulator import DriveEmulator, DriveSpec
+from therapy.device import DeviceState, ExoDevice, FloatArray
+
+_channel_ids = itertools.count()
+
+
+def drive_specs(
+    device: ExoDevice,
+    profile: Any,
+    *,
+    first_node_id: int = 1,
+    encoder_increments_per_rev: int = 4096,
+) -> list[DriveSpec]:
+    """One drive per actuated joint of ``device``, with the units of the device profile."""
+    by_name = {j.name: j for j in profile.joints}
+    specs: list[DriveSpec] = []
+    for k, joint in enumerate(device.actuated_joint_names):
+        leg_joint = joint.split("_", 1)[1] if joint.startswith(("left_", "right_")) else joint
+        spec = by_name.get(leg_joint)
+        if spec is None or spec.actuator is None:
+            raise ValueError(f"{profile.name}: joint {joint} has no actuator in the profile")
+        act = spec.actuator
+        specs.append(
+            DriveSpec(
+                joint=joint,
+                node_id=first_node_id + k,
+                gear_ratio=float(act.gear_ratio),
+                motor_rated_torque_nm=round(float(act.rated_torque_nm) / float(act.gear_ratio), 4),
+                peak_torque_nm=float(act.peak_torque_nm),
+                encoder_increments_per_rev=encoder_increments_per_rev,
+                max_speed_rad_s=float(act.max_speed_rad_s),
+            )
+        )
+    return specs
+
+
+class EmulatedCanopenExo:
+    """``ExoDevice``: the CANopen driver against emulated drives whose motors are a simulation."""
+
+    def __init__(
+        self,
+        device: str = "full-7dof",
+        patient: Any = None,
+        scenario: str = "suspended",
+        *,
+        seed: int = 0,
+        dt_s: float = 0.001,
+        config: CanopenConfig | None = None,
+        emulator_options: dict[str, Any] | None = None,
+        **sim_options: Any,
+    ) -> None:
+        from sim import SimulatedExo
+        from therapy.devices import load_device
+
+        self.sim = SimulatedExo(
+            device=device, patient=patient, scenario=scenario, seed=seed, dt_s=dt_s, **sim_options
+        )
+        self.profile = load_device(device)
+        specs = drive_specs(self.sim, self.profile)
+        channel = f"exo-emulated-{os.getpid()}-{next(_channel_ids)}"
+        base = config or CanopenConfig()
+        self.config = CanopenConfig(**{**base.__dict__, "channel": channel, "interface": "virtual"})
+        self.emulator = DriveEmulator(
+            self.sim, specs, channel=channel, interface="virtual", **(emulator_options or {})
+        )
+        self.driver = CanopenExo(specs, config=self.config, dt_s=dt_s)
+        self._drive_index = np.array(
+            [self.sim.joint_names.index(j) for j in self.driver.joint_names], dtype=np.int64
+        )
+
+    @property
+    def joint_names(self) -> tuple[str, ...]:
+        return tuple(self.sim.joint_names)
+
+    @property
+    def actuated_joint_names(self) -> tuple[str, ...]:
+        return self.driver.actuated_joint_names
+
+    @property
+    def dt_s(self) -> float:
+        return self.driver.dt_s
+
+    def start(self) -> None:
+        self.emulator.start()
+        try:
+            self.driver.start()
+        except BaseException:
+            self.emulator.close()
+            raise
+
+    def read(self) -> DeviceState:
+        over_can = self.driver.read()
+        direct = self.sim.read()
+        q = direct.q_rad.copy()
+        qd = direct.qd_rad_s.copy()
+        tau = np.zeros_like(q)
+        q[self._drive_index] = over_can.q_rad
+        qd[self._drive_index] = over_can.qd_rad_s
+        tau[self._drive_index] = over_can.tau_nm
+        return DeviceState(
+            t_s=direct.t_s,
+            joint_names=direct.joint_names,
+            q_rad=q,
+            qd_rad_s=qd,
+            tau_nm=tau,
+            plantar_n=direct.plantar_n,
+            grf_n=direct.grf_n,
+            cop_m=direct.cop_m,
+            harness_n=direct.harness_n,
+            tau_patient_nm=direct.tau_patient_nm,
+            faults=over_can.faults + tuple(direct.faults),
+        )
+
+    def command(self, torque_nm: FloatArray) -> None:
+        self.driver.command(torque_nm)
+
+    def advance(self) -> None:
+        self.driver.advance()
+
+    def estop(self) -> None:
+        self.driver.estop()
+
+    def reset(self) -> None:
+        self.driver.reset()
+
+    def close(self) -> None:
+        try:
+            self.driver.close()
+        finally:
+            self.emulator.close()
+            self.sim.close()
+
+    def __enter__(self) -> EmulatedCanopenExo:
+        self.start()
+        return self
+
+    def __exit__(
+        self,
+        exc_type: type[BaseException] | None,
+        exc: BaseException | None,
+        tb: TracebackType | None,
+    ) -> None:
+        try:
+            self.driver.estop()
+            for _ in range(3):  # let the quick stop reach the drives
+                self.driver.advance()
+        finally:
+            self.close()
