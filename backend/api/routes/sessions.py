@@ -170,8 +170,8 @@ def _control(
 ) -> TherapySession:
     """pause / resume / stop: DB transition first (atomic, 409 if illegal), then the runner."""
     row = get_session_for_user(db, user, session_id, request)
+    crud.transition(db, session_id=row.id, action=action)  # 409 first if illegal
     runner = _runner(request)
-    crud.transition(db, session_id=row.id, action=action)
     crud.add_event(db, session_id=row.id, kind=action, user=user)
     audit(db, request, user, action, "session", row.id)
     db.commit()  # committed before the runner acts: its sink writes from another thread
@@ -198,12 +198,12 @@ def start_session(
     session_id: SessionIdPath, request: Request, db: SessionDep, user: Clinician
 ) -> SessionOut:
     row = get_session_for_user(db, user, session_id, request)
-    runner = _runner(request)
     patient = db.get(Patient, row.patient_id)
     assert patient is not None
     settings: Settings = request.app.state.settings
     spec = build_spec(row, patient, settings)
-    crud.transition(db, session_id=row.id, action="start")
+    crud.transition(db, session_id=row.id, action="start")  # 409 first if illegal
+    runner = _runner(request)
     row = _reload(db, row)
     row.telemetry_dir = spec["telemetry_dir"]
     crud.add_event(db, session_id=row.id, kind="start", user=user)
