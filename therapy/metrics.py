@@ -335,6 +335,7 @@ def session_report(
     Keys: ``schema, duration_s, samples, fs_hz, summary, joints, gait, strides,
     stride_source, modes, faults, timing, guidance_pct, harness_n, estop, estop_stop_time_s``.
     """
+    fs_hz_arg = fs_hz
     if "t_s" in columns:
         t = np.asarray(columns["t_s"], dtype=np.float64)
         if t.ndim != 1:
@@ -657,9 +658,64 @@ def session_report(
         "estop": estop,
         "estop_stop_time_s": None if estop is None else estop["stop_time_s"],
     }
+    # The arguments, so that a stored report can be recomputed exactly (`recompute_report`).
+    report["args"] = {
+        "fs_hz": fs_hz_arg,
+        "body_weight_n": body_weight_n,
+        "target_rom_rad": None
+        if target_rom_rad is None
+        else {k: [float(v[0]), float(v[1])] for k, v in sorted(target_rom_rad.items())},
+        "estop_at_s": estop_at_s,
+        "estop_speed_tol_rad_s": estop_speed_tol_rad_s,
+        "include_events": include_events,
+    }
     if meta is not None:
         report["meta"] = json.loads(json.dumps(meta, allow_nan=False, sort_keys=True))
     return report
+
+
+def recompute_report(
+    columns: Mapping[str, ArrayLike], stored: Mapping[str, Any], **kwargs: Any
+) -> dict[str, Any]:
+    """The report of ``columns`` computed with the arguments and meta of a stored report."""
+    args = dict(stored.get("args") or {})
+    target = args.get("target_rom_rad")
+    if target is not None:
+        args["target_rom_rad"] = {k: (v[0], v[1]) for k, v in target.items()}
+    args.update(kwargs)
+    return session_report(columns, meta=stored.get("meta"), **args)
+
+
+def report_differences(
+    a: Any, b: Any, path: str = "", limit: int = 20, out: list[str] | None = None
+) -> list[str]:
+    """Paths where two JSON-like values differ (at most ``limit``)."""
+    out = [] if out is None else out
+    if len(out) >= limit:
+        return out
+    if isinstance(a, Mapping) and isinstance(b, Mapping):
+        for key in sorted(set(a) | set(b), key=str):
+            if key not in a or key not in b:
+                out.append(f"{path}/{key}: only in {'second' if key not in a else 'first'}")
+            else:
+                report_differences(a[key], b[key], f"{path}/{key}", limit, out)
+            if len(out) >= limit:
+                break
+    elif isinstance(a, list) and isinstance(b, list):
+        if len(a) != len(b):
+            out.append(f"{path}: {len(a)} != {len(b)} items")
+        else:
+            for i, (x, y) in enumerate(zip(a, b, strict=True)):
+                report_differences(x, y, f"{path}[{i}]", limit, out)
+                if len(out) >= limit:
+                    break
+    elif (
+        a != b
+        or type(a) is not type(b)
+        and not (isinstance(a, int | float) and isinstance(b, int | float) and a == b)
+    ):
+        out.append(f"{path}: {a!r} != {b!r}")
+    return out
 
 
 def dumps_report(report: Mapping[str, Any]) -> str:

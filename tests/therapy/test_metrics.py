@@ -13,7 +13,9 @@ from therapy.device import TAXEL_NAMES
 from therapy.metrics import (
     dumps_report,
     joint_work,
+    recompute_report,
     reference_cycles,
+    report_differences,
     session_report,
     trapezoid_cumulative,
 )
@@ -278,3 +280,25 @@ def test_numeric_mode_and_fault_codes_are_named() -> None:
     assert rep["estop"]["requested_at_s"] == pytest.approx(1.0)
     unknown = session_report(cols, mode_names={}, fault_names={})
     assert set(unknown["modes"]) == {"1", "20"}
+
+
+def test_recompute_from_a_stored_report_uses_its_arguments() -> None:
+    cols = synth_session(4.0, walking=False)
+    stored = json.loads(
+        dumps_report(
+            session_report(
+                cols,
+                body_weight_n=700.0,
+                estop_at_s=2.5,
+                target_rom_rad={"left_knee_flexion": (0.0, 1.0)},
+                meta={"plan": {"seed": 1}},
+            )
+        )
+    )
+    again = json.loads(dumps_report(recompute_report(cols, stored)))
+    assert report_differences(stored, again) == []
+    assert again == stored
+    # a different argument is found and named
+    other = json.loads(dumps_report(recompute_report(cols, stored, estop_at_s=3.0)))
+    diffs = report_differences(stored, other)
+    assert any(d.startswith("/args/estop_at_s") for d in diffs)
