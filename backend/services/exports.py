@@ -147,7 +147,7 @@ def to_parquet(columns: Columns, meta: Mapping[str, Any] | None = None) -> bytes
     arrays: dict[str, pa.Array] = {}
     for name, values in columns.items():
         arr = np.asarray(values)
-        if arr.dtype == object:
+        if arr.dtype == object or arr.dtype.kind in "US":
             arrays[name] = pa.array([str(v) for v in arr], pa.string()).dictionary_encode()
         elif name == "tick":
             arrays[name] = pa.array(arr.astype(np.int64))

@@ -327,6 +327,7 @@ class TelemetryWriter:
         self.schema = _schema(self.columns, self.string_columns, {"exoclinic": json.dumps(meta)})
         existing = list_files(self.directory)
         self._next_seq = self._max_seq(existing) + 1
+        self._first_seq = self._next_seq
         self._new_buffer()
         self.rows_written = 0  # rows handed to the writer thread
         self._error: BaseException | None = None
@@ -337,6 +338,17 @@ class TelemetryWriter:
         self._closed = False
         self._thread = threading.Thread(target=self._writer, name="telemetry-writer", daemon=True)
         self._thread.start()
+
+    def update_meta(self, **values: Any) -> None:
+        """Add to the metadata (e.g. the clock at tick 0) before the first segment is written."""
+        if self._next_seq != self._first_seq or self.rows_written:
+            raise RuntimeError("update_meta after telemetry was written")
+        self.meta.update(values)
+        meta = self.meta
+        _atomic_write(
+            self.directory / META_NAME, lambda h: h.write(json.dumps(meta, indent=1).encode())
+        )
+        self.schema = self.schema.with_metadata({"exoclinic": json.dumps(meta)})
 
     @staticmethod
     def _max_seq(files: TelemetryFiles) -> int:

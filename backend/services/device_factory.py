@@ -1,0 +1,81 @@
+"""THE one place that chooses which ExoDevice runs a session, from ``EXO_DEVICE``.
+
+- ``sim`` (default): ``sim.SimulatedExo`` — MuJoCo patient + exoskeleton on a treadmill.
+- ``canopen-emulated``: the CANopen driver against emulated drives on a virtual CAN bus.
+- ``canopen``: the CANopen driver on a real bus.
+
+The two CANopen branches call ``hardware.canopen.build_exo(...)`` (hardware engineer's
+function; see ``_canopen``). Nothing else in ``backend`` builds a device.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Mapping
+from typing import Any
+
+from therapy.device import ExoDevice
+
+DEVICE_BACKENDS: tuple[str, ...] = ("sim", "canopen-emulated", "canopen")
+CONTROL_DT_S = 0.001
+
+
+def check_backend(backend: str) -> str:
+    """``backend`` if known, else ValueError naming EXO_DEVICE."""
+    if backend not in DEVICE_BACKENDS:
+        raise ValueError(f"EXO_DEVICE must be one of {', '.join(DEVICE_BACKENDS)}; got {backend!r}")
+    return backend
+
+
+def make_device(
+    backend: str,
+    *,
+    profile: str,
+    patient: Mapping[str, Any],
+    dt_s: float = CONTROL_DT_S,
+    seed: int = 0,
+    options: Mapping[str, Any] | None = None,
+) -> ExoDevice:
+    """Build (not start) the device of one session.
+
+    ``profile`` is a device profile name (``therapy.devices.list_devices()``), ``patient`` the
+    session's ``PatientSpec``, ``options`` backend-specific (e.g. ``sim`` scenario options from
+    the plan's parameters: ``body_weight_support_pct``, ``treadmill_speed_m_s``...).
+    """
+    check_backend(backend)
+    opts = dict(options or {})
+    if backend == "sim":
+        from sim import SimulatedExo  # MuJoCo is imported only in the worker process
+
+        scenario = opts.pop("scenario", "treadmill")
+        device: ExoDevice = SimulatedExo(
+            device=profile, patient=dict(patient), scenario=scenario, seed=seed, dt_s=dt_s, **opts
+        )
+        return device
+    return _canopen(
+        profile, patient=patient, dt_s=dt_s, emulated=backend == "canopen-emulated", options=opts
+    )
+
+
+def _canopen(
+    profile: str,
+    *,
+    patient: Mapping[str, Any],
+    dt_s: float,
+    emulated: bool,
+    options: Mapping[str, Any],
+) -> ExoDevice:
+    # Branch point for the hardware engineer: hardware.canopen.build_exo(profile, patient=...,
+    # dt_s=..., emulated=..., **options) -> ExoDevice (drives from the profile's actuators;
+    # emulated=True puts DriveEmulator nodes on a virtual bus in the same process).
+    import hardware.canopen as hw
+
+    build = getattr(hw, "build_exo", None)
+    if build is None:
+        raise ValueError(
+            "EXO_DEVICE=canopen needs hardware.canopen.build_exo(...), which is not available "
+            "in this build; use EXO_DEVICE=sim"
+        )
+    device: ExoDevice = build(
+        profile, patient=dict(patient), dt_s=dt_s, emulated=emulated, **options
+    )
+    return device

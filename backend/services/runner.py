@@ -1,0 +1,898 @@
+"""Session runner: each session's therapy loop runs in its own worker process at 1 kHz.
+
+Why a process: the loop must keep its timing while the web server parses requests, so it may
+share neither the server's event loop nor its GIL. One ``multiprocessing`` (spawn) process per
+session, one duplex pipe:
+
+    server → worker   ("cmd", seq, kind, payload, sent_monotonic_s)
+                      kind: pause | resume | stop | estop | set_parameters | interrupt
+    worker → server   ("ready", info) ("reply", seq, error | None) ("status", live)
+                      ("batch", wall_s (k,), values (k, channels)) ("event", kind, t_s, data)
+                      ("finished", status, report, summary)
+
+The worker drains its pipe at the start of every tick, so a command reaches the loop at the
+next tick (≤ 1 ms); the e-stop is applied before the tick's control step and recorded as an
+``estop_applied`` event with the tick and both clocks. Telemetry is written by the worker
+(``telemetry_store.TelemetryWriter``), so it survives the server. If the server dies (pipe EOF
+or parent pid changes) the worker e-stops the device, flushes its telemetry, writes the event
+to ``events.jsonl`` and exits; the restarted server's ``recover()`` makes the files whole.
+
+Sending never blocks the loop: a sender thread in the worker ships messages; telemetry
+batches go through a bounded drop-oldest queue, events and replies are never dropped.
+"""
+
+from __future__ import annotations
+
+import collections
+import contextlib
+import importlib
+import json
+import logging
+import multiprocessing as mp
+import os
+import sys
+import threading
+import time
+from collections.abc import Callable, Mapping
+from multiprocessing.connection import Connection
+from pathlib import Path
+from typing import Any, Protocol
+
+import numpy as np
+from numpy.typing import NDArray
+
+from backend.services import FinishStatus, SessionSink, SessionSpec
+from backend.services import telemetry_store as store
+from backend.services.device_factory import CONTROL_DT_S, check_backend, make_device
+
+log = logging.getLogger(__name__)
+
+STREAM_DECIMATION = 10  # every 10th tick → 100 Hz to subscribers
+BATCH_PERIOD_TICKS = 20  # one batch per 20 ms
+STATUS_PERIOD_TICKS = 100  # live status at 10 Hz
+PARENT_CHECK_TICKS = 50
+EVENTS_NAME = "events.jsonl"
+PID_NAME = "worker.pid"
+DEFAULT_LOOP_FACTORY = "backend.services.runner:therapy_loop_factory"
+READY_TIMEOUT_S = 30.0
+REPLY_TIMEOUT_S = 2.0
+
+
+class LoopLike(Protocol):
+    """What the worker drives: one control tick per :meth:`step` (the worker paces it).
+
+    ``step`` returns the tick's telemetry record: a float row in ``columns`` order (fast path,
+    when ``string_columns`` is empty) or a mapping column → value.
+    """
+
+    columns: tuple[str, ...]
+    string_columns: tuple[str, ...]
+    finished: bool
+    outcome: str
+
+    def step(self, lateness_s: float) -> NDArray[np.float64] | Mapping[str, Any]: ...
+    def pause(self) -> None: ...
+    def resume(self) -> None: ...
+    def stop(self) -> None: ...
+    def estop(self) -> None: ...
+    def set_parameters(self, parameters: Mapping[str, Any]) -> None: ...
+    def pop_events(self) -> list[tuple[str, float | None, dict[str, Any]]]: ...
+    def label(self, column: str, value: Any) -> str: ...
+
+
+LoopFactory = Callable[[Mapping[str, Any], str], tuple[LoopLike, Any]]
+#: Keys a plan may carry in ``parameters`` that are top-level fields of therapy.loop's spec.
+_SPEC_KEYS_IN_PARAMETERS = ("speed", "controller", "seed", "scenario", "friction", "sim", "dt_s")
+
+
+def loop_spec(spec: Mapping[str, Any]) -> Any:
+    """``therapy.loop.SessionSpec`` of the backend's seam spec (ValueError naming the field)."""
+    from therapy.loop import SessionSpec as LoopSpec
+
+    parameters = dict(spec.get("parameters") or {})
+    plan: dict[str, Any] = {
+        k: spec[k]
+        for k in ("device", "mode", "trajectory", "duration_s")
+        if spec.get(k) is not None
+    }
+    for key in _SPEC_KEYS_IN_PARAMETERS:
+        if key in parameters:
+            plan[key] = parameters.pop(key)
+    patient = dict(spec.get("patient") or {})
+    if not patient.get("rom_rad"):
+        patient.pop("rom_rad", None)
+    plan["patient"] = patient
+    plan["parameters"] = parameters
+    return LoopSpec.from_dict(plan)
+
+
+class TherapyLoop:
+    """``therapy.loop``'s ControlKernel + ``control_tick`` on an ExoDevice, one tick a step."""
+
+    string_columns: tuple[str, ...] = ()
+
+    def __init__(self, spec: Any, device: Any) -> None:
+        from therapy.devices import load_device
+        from therapy.loop import FAULT_NAMES, MODE_NAMES, build_kernel, control_tick
+
+        self._tick = control_tick
+        self._names = {"mode": MODE_NAMES, "fault": FAULT_NAMES}
+        self.spec = spec
+        self.device = device
+        self.kernel = build_kernel(
+            spec,
+            load_device(spec.device),
+            joint_names=device.joint_names,
+            actuated_joint_names=device.actuated_joint_names,
+        )
+        self.columns = tuple(self.kernel.columns)
+        self.row = np.zeros(len(self.columns))
+        self.finished = False
+        self.outcome = "completed"
+        self._t_s = 0.0
+        self._n_sv_events = 0
+        self._n_dev_events = 0
+        self._n_modes = len(self.kernel.mode_changes)
+
+    def step(self, lateness_s: float) -> NDArray[np.float64]:
+        state = self.device.read()
+        self._t_s = state.t_s
+        cmd, info = self._tick(self.kernel, state, lateness_s, self.row)
+        self.device.command(cmd)
+        self.device.advance()
+        if info.finished:
+            self.finished = True
+            self.outcome = info.status
+            if info.status == "estopped":
+                self.device.estop()
+        return self.row
+
+    def _command(self, name: str, **args: Any) -> None:
+        self.kernel.apply_command(name, self._t_s, args)
+
+    def pause(self) -> None:
+        self._command("pause")
+
+    def resume(self) -> None:
+        self._command("resume")
+
+    def stop(self) -> None:
+        self._command("stop")
+
+    def estop(self) -> None:
+        self._command("estop", category=int(self.spec.parameters.get("estop_category", 1)))
+
+    def set_parameters(self, parameters: Mapping[str, Any]) -> None:
+        from therapy.modes import mode_parameters
+
+        mode_parameters(self.kernel.mode_name, dict(parameters))  # all valid, or none applied
+        self._command("set", **dict(parameters))
+
+    def pop_events(self) -> list[tuple[str, float | None, dict[str, Any]]]:
+        out: list[tuple[str, float | None, dict[str, Any]]] = []
+        sv_events = self.kernel.supervisor.events
+        while self._n_sv_events < len(sv_events):
+            ev = sv_events[self._n_sv_events]
+            out.append(("fault", ev.t_s, _fault_dict(ev)))
+            self._n_sv_events += 1
+        dev_events = self.kernel.events
+        while self._n_dev_events < len(dev_events):
+            ev = dev_events[self._n_dev_events]
+            out.append(("device_fault", ev.t_s, _fault_dict(ev)))
+            self._n_dev_events += 1
+        modes = self.kernel.mode_changes
+        while self._n_modes < len(modes):
+            t_s, name = modes[self._n_modes]
+            out.append(("mode_change", t_s, {"mode": name}))
+            self._n_modes += 1
+        return out
+
+    def label(self, column: str, value: Any) -> str:
+        names = self._names.get(column)
+        if names is None:
+            return str(value)
+        try:
+            return str(names.get(int(value), value))
+        except (TypeError, ValueError):
+            return str(value)
+
+
+def _fault_dict(ev: Any) -> dict[str, Any]:
+    return {k: getattr(ev, k, None) for k in ("code", "message", "joint", "value", "limit")}
+
+
+def therapy_loop_factory(spec: Mapping[str, Any], backend: str) -> tuple[LoopLike, Any]:
+    """The product's loop: the configured device (device_factory) driven by ``therapy.loop``."""
+    lspec = loop_spec(spec)
+    options = dict(lspec.sim)
+    options.setdefault("friction", lspec.friction)
+    device = make_device(
+        backend,
+        profile=lspec.device,
+        patient=lspec.patient,
+        dt_s=lspec.dt_s,
+        seed=lspec.seed,
+        options={"scenario": lspec.scenario, **options},
+    )
+    return TherapyLoop(lspec, device), device
+
+
+def _resolve(path: str) -> LoopFactory:
+    module, _, name = path.partition(":")
+    factory: LoopFactory = getattr(importlib.import_module(module), name)
+    return factory
+
+
+# =============================================================================================
+# Worker process
+# =============================================================================================
+class _Sender:
+    """Ships worker → server messages from a thread; the loop only appends to queues."""
+
+    def __init__(self, conn: Connection, max_batches: int = 50) -> None:
+        self.conn = conn
+        self.reliable: collections.deque[tuple[Any, ...]] = collections.deque()
+        self.batches: collections.deque[tuple[Any, ...]] = collections.deque(maxlen=max_batches)
+        self.cond = threading.Condition()
+        self.broken = False
+        self.stopping = False
+        self.thread = threading.Thread(target=self._run, name="runner-sender", daemon=True)
+        self.thread.start()
+
+    def send(self, msg: tuple[Any, ...], *, droppable: bool = False) -> None:
+        with self.cond:
+            (self.batches if droppable else self.reliable).append(msg)
+            self.cond.notify()
+
+    def _run(self) -> None:
+        while True:
+            with self.cond:
+                while not self.reliable and not self.batches and not self.stopping:
+                    self.cond.wait()
+                if self.reliable:
+                    msg = self.reliable.popleft()
+                elif self.batches:
+                    msg = self.batches.popleft()
+                else:
+                    return
+            try:
+                self.conn.send(msg)
+            except (OSError, EOFError, ValueError):
+                self.broken = True
+                return
+
+    def close(self, timeout_s: float = 5.0) -> None:
+        with self.cond:
+            self.stopping = True
+            self.cond.notify()
+        self.thread.join(timeout_s)
+
+
+def _append_event(directory: Path, kind: str, t_s: float | None, data: Mapping[str, Any]) -> None:
+    line = json.dumps({"kind": kind, "t_s": t_s, "wall_s": time.time(), "data": data}, default=str)
+    with open(directory / EVENTS_NAME, "a", encoding="utf-8") as fh:
+        fh.write(line + "\n")
+        fh.flush()
+        os.fsync(fh.fileno())
+
+
+def read_events(directory: Path) -> list[dict[str, Any]]:
+    """Events the worker wrote to ``events.jsonl`` (a torn last line is skipped)."""
+    path = Path(directory) / EVENTS_NAME
+    out: list[dict[str, Any]] = []
+    if path.exists():
+        for line in path.read_text(encoding="utf-8").splitlines():
+            with contextlib.suppress(json.JSONDecodeError):
+                out.append(json.loads(line))
+    return out
+
+
+def compute_report(
+    columns: Mapping[str, NDArray[Any]],
+    spec: Mapping[str, Any],
+    *,
+    estop_at_s: float | None = None,
+) -> Any:
+    """``therapy.metrics.session_report`` of the telemetry (None when there is too little)."""
+    if "t_s" not in columns or len(columns["t_s"]) < 10:
+        return None
+    from therapy.metrics import session_report
+
+    mass_kg = (spec.get("patient") or {}).get("mass_kg")
+    meta = {k: spec.get(k) for k in ("session_id", "device", "mode", "trajectory") if k in spec}
+    return session_report(
+        columns,
+        fs_hz=1.0 / CONTROL_DT_S,
+        body_weight_n=float(mass_kg) * 9.81 if mass_kg else None,
+        estop_at_s=estop_at_s,
+        meta=meta,
+    )
+
+
+def _live(
+    loop: LoopLike,
+    record: Mapping[str, Any],
+    lateness: NDArray[np.float64],
+    status: str,
+) -> dict[str, Any]:
+    """The live figures the API shows for a running session (JSON-able)."""
+    errors = {}
+    for key, value in record.items():
+        if key.startswith("q_ref_rad."):
+            joint = key[len("q_ref_rad.") :]
+            q = record.get(f"q_rad.{joint}")
+            if q is not None and np.isfinite(value) and np.isfinite(q):
+                errors[joint] = float(value) - float(q)
+    worst = max((abs(e) for e in errors.values()), default=0.0)
+    guidance = float(record.get("guidance_pct", 0.0))
+    return {
+        "status": status,
+        "t_s": float(record.get("t_s", 0.0)),
+        "tick": int(record.get("tick", 0)),
+        "mode": loop.label("mode", record.get("mode", "")),
+        "fault": loop.label("fault", record.get("fault", "")),
+        "guidance_pct": guidance if np.isfinite(guidance) else None,
+        "tracking_error_rad": errors,
+        "tracking_error_max_deg": float(np.degrees(worst)),
+        "lateness_p99_ms": float(np.percentile(lateness, 99) * 1e3) if lateness.size else 0.0,
+        "lateness_max_ms": float(lateness.max() * 1e3) if lateness.size else 0.0,
+        "wall_s": time.time(),
+    }
+
+
+def worker_main(
+    spec: Mapping[str, Any],
+    backend: str,
+    conn: Connection,
+    parent_pid: int,
+    loop_factory_path: str,
+) -> None:
+    """Entry point of the worker process (spawned; everything it gets is picklable)."""
+    directory = Path(spec["telemetry_dir"])
+    directory.mkdir(parents=True, exist_ok=True)
+    (directory / PID_NAME).write_text(str(os.getpid()))
+    sender = _Sender(conn)
+
+    def event(kind: str, t_s: float | None, data: Mapping[str, Any]) -> None:
+        with contextlib.suppress(OSError):
+            _append_event(directory, kind, t_s, data)
+        sender.send(("event", kind, t_s, dict(data)))
+
+    try:
+        loop, device = _resolve(loop_factory_path)(spec, backend)
+    except Exception as exc:  # bad spec / device: report, never hang the server
+        message = f"{type(exc).__name__}: {exc}"
+        event("fault", None, {"code": "start_failed", "message": message})
+        failed = {"duration_s": 0.0, "ticks": 0, "telemetry_files": [], "error": message}
+        sender.send(("finished", "stopped", None, failed))
+        sender.close()
+        return
+    with device:  # __exit__ closes the device (safe) whatever happens below
+        result = _run_loop(spec, loop, device, conn, parent_pid, sender, event, directory)
+    # The device is safe and closed before the slow part: merge files, compute the report.
+    summary: dict[str, Any] = dict(result["summary"])
+    try:
+        final = result["writer"].close()
+        summary["telemetry_files"] = [final.name] if final is not None else []
+    except store.TelemetryError as exc:
+        event("fault", None, {"code": "telemetry_failed", "message": str(exc)})
+        summary["telemetry_files"] = []
+    if not result["parent_lost"]:
+        report = None
+        try:
+            columns = store.read_columns(directory)
+            report = compute_report(columns, spec, estop_at_s=result["estop_at_s"])
+        except Exception as exc:
+            event("report_failed", None, {"message": f"{type(exc).__name__}: {exc}"})
+        sender.send(("finished", result["outcome"], report, summary))
+    sender.close()
+    with contextlib.suppress(OSError):
+        (directory / PID_NAME).unlink()
+
+
+#: After the server is lost the loop keeps running its controlled stop for at most this long.
+PARENT_LOST_STOP_S = 5.0
+
+
+def _run_loop(
+    spec: Mapping[str, Any],
+    loop: LoopLike,
+    device: Any,
+    conn: Connection,
+    parent_pid: int,
+    sender: _Sender,
+    event: Callable[[str, float | None, Mapping[str, Any]], None],
+    directory: Path,
+) -> dict[str, Any]:
+    dt_s = CONTROL_DT_S
+    columns = tuple(loop.columns)
+    index = {c: i for i, c in enumerate(columns)}
+    strings = [c for c in getattr(loop, "string_columns", ()) if c in index]
+    channels = tuple(c for c in columns if c not in strings)
+    channel_idx = np.array([index[c] for c in channels], dtype=np.intp)
+    lateness = np.zeros(STATUS_PERIOD_TICKS * 10)
+    batch_wall = np.zeros(BATCH_PERIOD_TICKS // STREAM_DECIMATION)
+    batch_rows = np.zeros((batch_wall.size, len(channels)), np.float32)
+    in_batch = 0
+    forced_outcome: str | None = None
+    parent_lost_at: int | None = None
+    estop_at_s: float | None = None
+    status_name = "running"
+    # The loop thread must get the GIL back within a fraction of a tick when the writer or
+    # sender thread holds it (default switch interval: 5 ms).
+    sys.setswitchinterval(1e-4)
+    device.start()
+    # Tick k is due at t0 + k·dt on CLOCK_MONOTONIC (time.monotonic, the same clock in every
+    # process, so the server's command timestamps compare with the ticks').
+    writer = store.TelemetryWriter(
+        directory,
+        columns,
+        string_columns=strings,
+        dt_s=dt_s,
+        metadata={k: spec.get(k) for k in ("session_id", "device", "mode", "trajectory")},
+    )
+    np.percentile(lateness[:4], 99)  # first-call costs outside the schedule
+    t0 = time.monotonic() + 0.002
+    writer.update_meta(t0_monotonic_s=t0, t0_unix_s=time.time() + (t0 - time.monotonic()))
+    sender.send(
+        (
+            "ready",
+            {
+                "columns": columns,
+                "channels": channels,
+                "dt_s": dt_s,
+                "t0_monotonic_s": t0,
+                "t0_unix_s": writer.meta["t0_unix_s"],
+                "pid": os.getpid(),
+            },
+        )
+    )
+    k = 0
+    while not loop.finished:
+        target = t0 + k * dt_s
+        now = time.monotonic()
+        if target > now:
+            time.sleep(target - now)
+            now = time.monotonic()
+        late_s = max(0.0, now - target)
+        # -- commands: everything that arrived since the last tick, before this tick's step
+        try:
+            while parent_lost_at is None and conn.poll():
+                _, seq, kind, payload, sent_mono = conn.recv()
+                error: str | None = None
+                try:
+                    if kind == "estop":
+                        loop.estop()
+                        applied = time.monotonic()
+                        if estop_at_s is None:
+                            estop_at_s = k * dt_s
+                        event(
+                            "estop_applied",
+                            k * dt_s,
+                            {
+                                "tick": k,
+                                "command_sent_monotonic_s": sent_mono,
+                                "applied_monotonic_s": applied,
+                                "latency_s": applied - sent_mono,
+                            },
+                        )
+                    elif kind == "pause":
+                        loop.pause()
+                        status_name = "paused"
+                    elif kind == "resume":
+                        loop.resume()
+                        status_name = "running"
+                    elif kind == "stop":
+                        loop.stop()
+                    elif kind == "interrupt":
+                        loop.stop()
+                        forced_outcome = "interrupted"
+                    elif kind == "set_parameters":
+                        loop.set_parameters(payload)
+                        event("parameter_change", k * dt_s, {"parameters": payload})
+                    else:
+                        error = f"unknown command {kind!r}"
+                except ValueError as exc:
+                    error = str(exc)
+                sender.send(("reply", seq, error))
+        except (EOFError, OSError):
+            parent_lost_at = k
+        if parent_lost_at is None and (
+            sender.broken or (k % PARENT_CHECK_TICKS == 0 and os.getppid() != parent_pid)
+        ):
+            parent_lost_at = k
+        if parent_lost_at == k:
+            # The server is gone: nobody supervises this session any more. Safe stop now,
+            # keep recording it, then leave.
+            loop.estop()
+            forced_outcome = "interrupted"
+            event("parent_lost", k * dt_s, {"tick": k, "action": "estop"})
+        # -- one control tick; a fault in the loop → device safe, recorded, session stopped
+        try:
+            record = loop.step(late_s)
+        except Exception as exc:
+            with contextlib.suppress(Exception):
+                device.estop()
+            forced_outcome = "stopped"
+            event(
+                "fault",
+                k * dt_s,
+                {"code": "loop_error", "message": f"{type(exc).__name__}: {exc}", "tick": k},
+            )
+            break
+        try:
+            if isinstance(record, np.ndarray):
+                writer.append_row(record)
+            else:
+                if "lateness_s" in index:
+                    record = {**record, "lateness_s": late_s}
+                writer.append(record)
+        except store.TelemetryError as exc:
+            with contextlib.suppress(Exception):
+                loop.estop()
+            forced_outcome = "stopped"
+            event("fault", k * dt_s, {"code": "telemetry_failed", "message": str(exc)})
+        lateness[k % lateness.size] = late_s
+        for kind_ev, t_ev, data in loop.pop_events():
+            event(kind_ev, t_ev, data)
+        if k % STREAM_DECIMATION == 0:
+            batch_wall[in_batch] = time.time()
+            if isinstance(record, np.ndarray):
+                batch_rows[in_batch] = record[channel_idx]
+            else:
+                batch_rows[in_batch] = [float(record.get(c, np.nan)) for c in channels]
+            in_batch += 1
+            if in_batch == batch_wall.size:
+                sender.send(("batch", batch_wall.copy(), batch_rows.copy()), droppable=True)
+                in_batch = 0
+        if k % STATUS_PERIOD_TICKS == 0:
+            mapping = (
+                dict(zip(columns, record.tolist(), strict=True))
+                if isinstance(record, np.ndarray)
+                else record
+            )
+            window = lateness[: min(k + 1, lateness.size)]
+            sender.send(("status", _live(loop, mapping, window, status_name)), droppable=True)
+        k += 1
+        if parent_lost_at is not None and (k - parent_lost_at) * dt_s >= PARENT_LOST_STOP_S:
+            break
+    if parent_lost_at is not None:
+        with contextlib.suppress(Exception):
+            device.estop()
+    outcome = forced_outcome or str(loop.outcome)
+    with contextlib.suppress(store.TelemetryError):
+        writer.flush()
+    used = lateness[: min(k, lateness.size)]
+    return {
+        "writer": writer,
+        "outcome": outcome,
+        "parent_lost": parent_lost_at is not None,
+        "estop_at_s": estop_at_s,
+        "summary": {
+            "duration_s": k * dt_s,
+            "ticks": k,
+            "lateness_p99_ms": float(np.percentile(used, 99) * 1e3) if used.size else 0.0,
+            "lateness_max_ms": float(used.max() * 1e3) if used.size else 0.0,
+        },
+    }
+
+
+# =============================================================================================
+# Server side
+# =============================================================================================
+class TelemetryBatch:
+    """Decimated telemetry: ``wall_s`` (k,) = ``time.time()`` of each tick, ``values`` (k, C)."""
+
+    __slots__ = ("values", "wall_s")
+
+    def __init__(self, wall_s: NDArray[np.float64], values: NDArray[np.float32]) -> None:
+        self.wall_s = wall_s
+        self.values = values
+
+
+class TelemetrySubscription:
+    """Bounded, drop-oldest queue of :class:`TelemetryBatch` for one subscriber."""
+
+    def __init__(
+        self,
+        channels: tuple[str, ...],
+        max_queue: int,
+        on_close: Callable[[TelemetrySubscription], None],
+    ) -> None:
+        self.channels = channels
+        self._queue: collections.deque[TelemetryBatch] = collections.deque(maxlen=max_queue)
+        self._cond = threading.Condition()
+        self._ended = False
+        self._on_close = on_close
+        self.dropped = 0
+
+    def _push(self, batch: TelemetryBatch) -> None:
+        with self._cond:
+            if len(self._queue) == self._queue.maxlen:
+                self.dropped += 1
+            self._queue.append(batch)
+            self._cond.notify_all()
+
+    def _end(self) -> None:
+        with self._cond:
+            self._ended = True
+            self._cond.notify_all()
+
+    def get(self, timeout_s: float | None = None) -> TelemetryBatch | None:
+        """Next batch, or None on timeout / when the session has ended and all is read."""
+        with self._cond:
+            if not self._queue and not self._ended:
+                self._cond.wait(timeout_s)
+            return self._queue.popleft() if self._queue else None
+
+    @property
+    def closed(self) -> bool:
+        with self._cond:
+            return self._ended and not self._queue
+
+    def close(self) -> None:
+        self._end()
+        self._on_close(self)
+
+
+class _Session:
+    def __init__(self, spec: SessionSpec, sink: SessionSink) -> None:
+        self.spec = spec
+        self.sink = sink
+        self.id = int(spec["session_id"])
+        self.process: Any = None
+        self.conn: Connection | None = None
+        self.send_lock = threading.Lock()
+        self.ready = threading.Event()
+        self.done = threading.Event()
+        self.info: dict[str, Any] = {}
+        self.live: dict[str, Any] | None = None
+        self.subscribers: list[TelemetrySubscription] = []
+        self.sub_lock = threading.Lock()
+        self.replies: dict[int, tuple[threading.Event, list[str | None]]] = {}
+        self.seq = 0
+        self.finished = False
+
+
+class ProcessSessionRunner:
+    """:class:`backend.services.SessionRunner` with one worker process per session."""
+
+    def __init__(
+        self, *, device_backend: str = "sim", loop_factory: str = DEFAULT_LOOP_FACTORY
+    ) -> None:
+        self.device_backend = check_backend(device_backend)
+        self.loop_factory = loop_factory
+        self._ctx = mp.get_context("spawn")
+        self._sessions: dict[int, _Session] = {}
+        self._lock = threading.Lock()
+
+    # -- lifecycle -------------------------------------------------------------------------
+    def start(self, spec: SessionSpec, sink: SessionSink) -> None:
+        for key in ("session_id", "device", "mode", "telemetry_dir"):
+            if key not in spec:
+                raise ValueError(f"session spec is missing {key!r}")
+        sid = int(spec["session_id"])
+        with self._lock:
+            old = self._sessions.get(sid)
+            if old is not None and not old.done.is_set():
+                raise ValueError(f"session {sid} is already running")
+            session = _Session(spec, sink)
+            self._sessions[sid] = session
+        parent_conn, child_conn = self._ctx.Pipe(duplex=True)
+        session.conn = parent_conn
+        process = self._ctx.Process(
+            target=worker_main,
+            args=(dict(spec), self.device_backend, child_conn, os.getpid(), self.loop_factory),
+            name=f"exo-session-{sid}",
+            daemon=True,
+        )
+        process.start()
+        child_conn.close()  # so that the worker's death reads as EOF here
+        session.process = process
+        threading.Thread(
+            target=self._reader, args=(session,), name=f"runner-reader-{sid}", daemon=True
+        ).start()
+
+    def _reader(self, s: _Session) -> None:
+        assert s.conn is not None
+        while True:
+            try:
+                msg = s.conn.recv()
+            except (EOFError, OSError):
+                break
+            except Exception:  # a message that does not unpickle: skip it, keep reading
+                log.exception("session %s: bad message from worker", s.id)
+                continue
+            kind = msg[0]
+            try:
+                if kind == "batch":
+                    batch = TelemetryBatch(msg[1], msg[2])
+                    with s.sub_lock:
+                        subs = list(s.subscribers)
+                    for sub in subs:
+                        sub._push(batch)
+                elif kind == "status":
+                    s.live = msg[1]
+                elif kind == "ready":
+                    s.info = msg[1]
+                    s.ready.set()
+                elif kind == "reply":
+                    waiter = s.replies.pop(msg[1], None)
+                    if waiter is not None:
+                        waiter[1].append(msg[2])
+                        waiter[0].set()
+                elif kind == "event":
+                    s.sink.on_event(s.id, msg[1], msg[2], msg[3])
+                elif kind == "finished":
+                    s.finished = True
+                    s.sink.on_finished(s.id, msg[1], msg[2], msg[3])
+            except Exception:  # the sink (DB) failed: log, never stop reading the worker
+                log.exception("session %s: handling %s failed", s.id, kind)
+        if s.process is not None:
+            s.process.join(5.0)
+        if not s.finished:
+            # Worker died without saying goodbye (crash, kill): keep what is on disk.
+            directory = Path(s.spec["telemetry_dir"])
+            try:
+                result = store.recover(directory).as_dict()
+            except Exception as exc:
+                result = {"ticks": 0, "duration_s": 0.0, "telemetry_files": [], "error": str(exc)}
+            code = s.process.exitcode if s.process is not None else None
+            with contextlib.suppress(Exception):
+                s.sink.on_event(s.id, "fault", None, {"code": "worker_died", "exitcode": code})
+            with contextlib.suppress(Exception):
+                s.sink.on_finished(s.id, "stopped", None, result)
+        s.ready.set()
+        s.live = None
+        with s.sub_lock:
+            subs = list(s.subscribers)
+        for sub in subs:
+            sub._end()
+        for waiter in list(s.replies.values()):
+            waiter[1].append("the session has ended")
+            waiter[0].set()
+        s.done.set()
+
+    def _session(self, session_id: int) -> _Session:
+        s = self._sessions.get(int(session_id))
+        if s is None or s.done.is_set():
+            raise KeyError(session_id)
+        return s
+
+    def _send(
+        self, session_id: int, kind: str, payload: Any = None, *, wait: bool = False
+    ) -> str | None:
+        s = self._session(session_id)
+        assert s.conn is not None
+        with s.send_lock:
+            s.seq += 1
+            seq = s.seq
+            waiter: tuple[threading.Event, list[str | None]] = (threading.Event(), [])
+            if wait:
+                s.replies[seq] = waiter
+            try:
+                s.conn.send(("cmd", seq, kind, payload, time.monotonic()))
+            except (OSError, ValueError) as exc:
+                s.replies.pop(seq, None)
+                raise KeyError(session_id) from exc
+        if not wait:
+            return None
+        if not waiter[0].wait(REPLY_TIMEOUT_S):
+            s.replies.pop(seq, None)
+            raise ValueError("the session did not answer in time")
+        return waiter[1][0] if waiter[1] else None
+
+    # -- commands --------------------------------------------------------------------------
+    def estop(self, session_id: int) -> None:
+        self._send(session_id, "estop")
+
+    def pause(self, session_id: int) -> None:
+        self._send(session_id, "pause")
+
+    def resume(self, session_id: int) -> None:
+        self._send(session_id, "resume")
+
+    def stop(self, session_id: int) -> None:
+        self._send(session_id, "stop")
+
+    def set_parameters(self, session_id: int, parameters: Mapping[str, Any]) -> None:
+        error = self._send(session_id, "set_parameters", dict(parameters), wait=True)
+        if error:
+            raise ValueError(error)
+
+    # -- observation -----------------------------------------------------------------------
+    def live_status(self, session_id: int) -> dict[str, Any] | None:
+        s = self._sessions.get(int(session_id))
+        if s is None or s.done.is_set():
+            return None
+        return dict(s.live) if s.live else None
+
+    def subscribe(self, session_id: int, *, max_queue: int = 64) -> TelemetrySubscription:
+        s = self._session(session_id)
+        s.ready.wait(READY_TIMEOUT_S)
+        if s.done.is_set() and not s.info:
+            raise KeyError(session_id)
+
+        def remove(sub: TelemetrySubscription) -> None:
+            with s.sub_lock, contextlib.suppress(ValueError):
+                s.subscribers.remove(sub)
+
+        sub = TelemetrySubscription(tuple(s.info.get("channels", ())), max_queue, remove)
+        with s.sub_lock:
+            s.subscribers.append(sub)
+        if s.done.is_set():
+            sub._end()
+        return sub
+
+    def session_info(self, session_id: int) -> dict[str, Any]:
+        """Worker's start-up info (columns, clocks at tick 0, pid) once ready."""
+        s = self._sessions[int(session_id)]
+        s.ready.wait(READY_TIMEOUT_S)
+        return dict(s.info)
+
+    def wait(self, session_id: int, timeout_s: float | None = None) -> bool:
+        """Block until the session's worker has ended and its sink calls are done."""
+        s = self._sessions.get(int(session_id))
+        return True if s is None else s.done.wait(timeout_s)
+
+    # -- crash recovery / shutdown ---------------------------------------------------------
+    def recover(self, session_id: int, telemetry_dir: str) -> dict[str, Any]:
+        directory = Path(telemetry_dir)
+        _wait_for_orphan(directory)
+        result = store.recover(directory).as_dict()
+        result["events"] = read_events(directory)
+        try:
+            report = compute_report(store.read_columns(directory), {}) if result["ticks"] else None
+        except Exception as exc:
+            report = None
+            result["report_error"] = f"{type(exc).__name__}: {exc}"
+        result["report"] = report
+        return result
+
+    def shutdown(self, timeout_s: float = 10.0) -> None:
+        with self._lock:
+            sessions = [s for s in self._sessions.values() if not s.done.is_set()]
+        for s in sessions:
+            with contextlib.suppress(KeyError):
+                self._send(s.id, "interrupt")
+        deadline = time.monotonic() + timeout_s
+        for s in sessions:
+            if not s.done.wait(max(0.0, deadline - time.monotonic())) and s.process is not None:
+                s.process.kill()
+                s.done.wait(2.0)
+
+
+def _wait_for_orphan(directory: Path, timeout_s: float = 5.0) -> None:
+    """A worker whose server died may still be flushing: give it a moment to exit."""
+    pid_file = directory / PID_NAME
+    deadline = time.monotonic() + timeout_s
+    while pid_file.exists() and time.monotonic() < deadline:
+        try:
+            pid = int(pid_file.read_text() or "0")
+            os.kill(pid, 0)
+        except (ValueError, ProcessLookupError, PermissionError, OSError):
+            break
+        time.sleep(0.05)
+    with contextlib.suppress(OSError):
+        pid_file.unlink()
+
+
+def make_runner(settings: Any) -> ProcessSessionRunner:
+    """The runner ``create_app`` puts on ``app.state.runner`` (device from ``EXO_DEVICE``)."""
+    return ProcessSessionRunner(
+        device_backend=str(getattr(settings, "device", "sim")),
+        # EXO_RUNNER_LOOP swaps the loop (module:function) for tests and benchmarks only.
+        loop_factory=os.environ.get("EXO_RUNNER_LOOP") or DEFAULT_LOOP_FACTORY,
+    )
+
+
+__all__ = [
+    "FinishStatus",
+    "ProcessSessionRunner",
+    "TelemetryBatch",
+    "TelemetrySubscription",
+    "make_runner",
+    "read_events",
+    "therapy_loop_factory",
+    "worker_main",
+]
