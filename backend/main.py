@@ -168,6 +168,9 @@ def _include_routers(app: FastAPI) -> None:
     app.include_router(patients.router, prefix=API_PREFIX)
     app.include_router(plans.router, prefix=API_PREFIX)
     app.include_router(sessions.router, prefix=API_PREFIX)
+    from backend.api.routes import exports  # issue 5 (runner): session exports
+
+    app.include_router(exports.router, prefix=API_PREFIX)
     from backend.api.routes import dashboard, stream, viewer  # issue 6: dashboard, live views
 
     app.include_router(stream.router, prefix=API_PREFIX)
