@@ -1,0 +1,123 @@
+"""WebSocket /sessions/{id}/stream: live decimated telemetry for the dashboard's charts.
+
+Browsers cannot set headers on a WebSocket, so the bearer token comes as ``?token=`` or as the
+first text message ``{"token": "..."}``. The socket is accepted, then closed with 4401 (not
+authenticated), 4403 (role), 4404 (no such session / not yours) or 4410 (not live) before any
+telemetry is sent.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import contextlib
+import json
+from typing import Any
+
+from fastapi import APIRouter, HTTPException, WebSocket, WebSocketDisconnect
+from starlette.concurrency import run_in_threadpool
+
+from backend.api.deps import authenticate_token, get_session_for_user
+from backend.schemas.common import INT32_MAX
+from backend.services.streaming import StreamHub, pump
+
+router = APIRouter(tags=["stream"])
+
+FIRST_MESSAGE_TIMEOUT_S = 5.0
+CLOSE_UNAUTHENTICATED = 4401
+CLOSE_FORBIDDEN = 4403
+CLOSE_NOT_FOUND = 4404
+CLOSE_NOT_LIVE = 4410
+STREAM_ROLES = ("therapist", "admin", "researcher")
+
+
+def get_hub(websocket: WebSocket) -> StreamHub:
+    """The app's stream hub, made on first use (needs the running event loop)."""
+    state = websocket.app.state
+    hub: StreamHub | None = getattr(state, "stream_hub", None)
+    if hub is None:
+        hub = StreamHub(state.runner, asyncio.get_running_loop())
+        state.stream_hub = hub
+    return hub
+
+
+def check_access(app: Any, token: str | None, session_id: int) -> int | None:
+    """None when the token's user may watch the session, else the close code."""
+    with app.state.db.session() as db:
+        try:
+            user = authenticate_token(db, token, app.state.settings)
+        except HTTPException:
+            return CLOSE_UNAUTHENTICATED
+        if user.role not in STREAM_ROLES:
+            return CLOSE_FORBIDDEN
+        try:
+            get_session_for_user(db, user, session_id)
+        except HTTPException:
+            return CLOSE_NOT_FOUND
+    return None
+
+
+async def _first_message_token(websocket: WebSocket) -> str | None:
+    try:
+        text = await asyncio.wait_for(websocket.receive_text(), FIRST_MESSAGE_TIMEOUT_S)
+    except (TimeoutError, WebSocketDisconnect, KeyError, RuntimeError):
+        return None
+    if len(text) > 8192:
+        return None
+    try:
+        msg = json.loads(text)
+    except ValueError:
+        return None
+    token = msg.get("token") if isinstance(msg, dict) else None
+    return token if isinstance(token, str) else None
+
+
+@router.websocket("/sessions/{session_id}/stream")
+async def stream(websocket: WebSocket, session_id: int, token: str | None = None) -> None:
+    await websocket.accept()
+    if not 1 <= session_id <= INT32_MAX:
+        await websocket.close(CLOSE_NOT_FOUND, "no such session")
+        return
+    if token is None:
+        token = await _first_message_token(websocket)
+    code = await run_in_threadpool(check_access, websocket.app, token, session_id)
+    if code is not None:
+        reason = {
+            CLOSE_UNAUTHENTICATED: "not authenticated: pass ?token=<bearer token>",
+            CLOSE_FORBIDDEN: "your role may not watch sessions",
+            CLOSE_NOT_FOUND: "no such session",
+        }[code]
+        await websocket.close(code, reason)
+        return
+    hub = get_hub(websocket)
+    try:
+        client, header = await hub.connect(session_id)
+    except KeyError:
+        await websocket.close(CLOSE_NOT_LIVE, "session is not live")
+        return
+    try:
+        await websocket.send_text(header)
+        # Incoming messages are not used; read them so a close from the browser is noticed.
+        reader = asyncio.create_task(_drain(websocket))
+        sender = asyncio.create_task(pump(client, websocket.send_bytes, websocket.send_text))
+        done, pending = await asyncio.wait({reader, sender}, return_when=asyncio.FIRST_COMPLETED)
+        for task in pending:
+            task.cancel()
+        for task in pending:
+            with contextlib.suppress(asyncio.CancelledError, Exception):
+                await task
+        if sender in done and sender.exception() is None:
+            # The stream ended (session over, or dropped for a test): close cleanly.
+            with contextlib.suppress(Exception):
+                await websocket.close(1000, "stream ended")
+    except (WebSocketDisconnect, RuntimeError):
+        pass
+    finally:
+        hub.disconnect(session_id, client)
+
+
+async def _drain(websocket: WebSocket) -> None:
+    with contextlib.suppress(WebSocketDisconnect, RuntimeError):
+        while True:
+            message = await websocket.receive()
+            if message.get("type") == "websocket.disconnect":
+                return

@@ -1,0 +1,657 @@
+"""Live 3D view of a therapy session (viser), bound to loopback, reached only through the
+backend's authenticated reverse proxy (``backend/api/routes/viewer.py``).
+
+One :class:`SessionViewer` per live session: a viser server on ``127.0.0.1:<free port>`` with
+the patient's legs and the exoskeleton posed from telemetry, a translucent ghost of the
+reference pose, a pressure heat map on each sole from the plantar taxels, ground-reaction
+arrows at the centre of pressure and its trace, the harness force, and camera presets.
+
+Posing uses the contract's clinical joint coordinates (hip flexion, knee flexion, ankle
+dorsiflexion positive, 0 = standing; world x forward, y left, z up), so any device profile
+renders: joints a profile lacks stay at 0. Segment lengths follow Winter's anthropometric ratios
+of the patient's height.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import threading
+import time
+from collections import deque
+from collections.abc import Callable, Mapping, Sequence
+from dataclasses import dataclass
+from typing import Any, Protocol
+
+import numpy as np
+import viser
+import viser.transforms as vtf
+from numpy.typing import NDArray
+
+from therapy.device import FOOT_NAMES, TAXEL_NAMES
+
+FloatArray = NDArray[np.float64]
+SIDES: tuple[str, str] = FOOT_NAMES  # ("left", "right")
+
+#: Render rate of the 3D view; the issue asks for >= 30 Hz.
+DEFAULT_FPS_HZ = 40.0
+GRF_ARROW_M_PER_N = 0.6 / 1000.0  # 1000 N draws a 0.6 m arrow
+HARNESS_ARROW_M_PER_N = 0.5 / 500.0
+COP_TRACE_LEN = 120
+MIN_CONTACT_N = 20.0  # below this the CoP is noise: not traced
+
+
+@dataclass(frozen=True)
+class BodyDims:
+    """Segment sizes of the displayed patient (Winter 2009 ratios of height)."""
+
+    thigh_m: float
+    shank_m: float
+    foot_m: float
+    heel_m: float  # ankle to back of the heel, along the sole
+    ankle_height_m: float
+    hip_width_m: float
+    foot_width_m: float
+
+    @classmethod
+    def from_height(cls, height_m: float) -> BodyDims:
+        if not (0.5 <= height_m <= 2.5):
+            raise ValueError(f"height_m must be within 0.5..2.5 m, got {height_m}")
+        return cls(
+            thigh_m=0.245 * height_m,
+            shank_m=0.246 * height_m,
+            foot_m=0.152 * height_m,
+            heel_m=0.04 * height_m,
+            ankle_height_m=0.039 * height_m,
+            hip_width_m=0.191 * height_m,
+            foot_width_m=0.055 * height_m,
+        )
+
+    @property
+    def hip_height_m(self) -> float:
+        return self.thigh_m + self.shank_m + self.ankle_height_m
+
+
+def _rx(a: float) -> FloatArray:
+    c, s = np.cos(a), np.sin(a)
+    return np.array([[1.0, 0.0, 0.0], [0.0, c, -s], [0.0, s, c]])
+
+
+def _ry(a: float) -> FloatArray:
+    c, s = np.cos(a), np.sin(a)
+    return np.array([[c, 0.0, s], [0.0, 1.0, 0.0], [-s, 0.0, c]])
+
+
+def _rz(a: float) -> FloatArray:
+    c, s = np.cos(a), np.sin(a)
+    return np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
+
+
+@dataclass(frozen=True)
+class LegPose:
+    """World poses of one leg's segment frames. Each frame's -z runs down the segment (thigh,
+    shank); the foot frame sits at the ankle's projection on the sole, x toward the toes."""
+
+    hip_m: FloatArray
+    knee_m: FloatArray
+    ankle_m: FloatArray
+    sole_m: FloatArray
+    thigh_R: FloatArray
+    shank_R: FloatArray
+    foot_R: FloatArray
+
+    def toe_m(self, dims: BodyDims) -> FloatArray:
+        return self.sole_m + self.foot_R @ np.array([dims.foot_m - dims.heel_m, 0.0, 0.0])
+
+
+def leg_pose(q_rad: Mapping[str, float], side: str, dims: BodyDims) -> LegPose:
+    """Forward kinematics of one leg in clinical coordinates (``q_rad`` keyed by the one-leg
+    joint names, missing joints = 0). Left/right mirror: abduction moves the foot away from the
+    midline, internal rotation turns the toes toward it, pronation lifts the lateral edge."""
+    if side not in SIDES:
+        raise ValueError(f"side must be 'left' or 'right', got {side!r}")
+    m = 1.0 if side == "left" else -1.0  # mirror about the sagittal plane
+
+    def g(name: str) -> float:
+        return float(q_rad.get(name, 0.0))
+
+    hip = np.array([0.0, m * dims.hip_width_m / 2.0, dims.hip_height_m])
+    thigh_R = _rx(m * g("hip_abduction")) @ _ry(-g("hip_flexion")) @ _rz(-m * g("hip_rotation"))
+    knee = hip + thigh_R @ np.array([0.0, 0.0, -dims.thigh_m])
+    shank_R = thigh_R @ _ry(g("knee_flexion")) @ _rz(-m * g("shank_rotation"))
+    ankle = knee + shank_R @ np.array([0.0, 0.0, -dims.shank_m - g("knee_displacement")])
+    foot_R = shank_R @ _ry(-g("ankle_dorsiflexion")) @ _rx(m * g("ankle_pronation"))
+    sole = ankle + foot_R @ np.array([0.0, 0.0, -dims.ankle_height_m])
+    return LegPose(hip, knee, ankle, sole, thigh_R, shank_R, foot_R)
+
+
+def taxel_positions_m(side: str, dims: BodyDims) -> FloatArray:
+    """Taxel centres in the foot frame (x toward the toes, y left), order of TAXEL_NAMES."""
+    m = 1.0 if side == "left" else -1.0
+    medial, lateral = -m, m  # the left foot's medial edge is on its right (-y)
+    L, w = dims.foot_m, dims.foot_width_m
+    x0 = -dims.heel_m
+    table = {
+        "heel": (x0 + 0.12 * L, 0.0),
+        "midfoot_medial": (x0 + 0.45 * L, medial * 0.22 * w),
+        "midfoot_lateral": (x0 + 0.45 * L, lateral * 0.30 * w),
+        "met1": (x0 + 0.72 * L, medial * 0.28 * w),
+        "met5": (x0 + 0.68 * L, lateral * 0.36 * w),
+        "hallux": (x0 + 0.92 * L, medial * 0.22 * w),
+    }
+    return np.array([[*table[name], 0.0] for name in TAXEL_NAMES])
+
+
+def sole_grid_m(side: str, dims: BodyDims, nx: int = 22, ny: int = 9) -> FloatArray:
+    """Points of the sole heat map in the foot frame: a foot-shaped grid (tapered heel)."""
+    xs = np.linspace(-dims.heel_m, dims.foot_m - dims.heel_m, nx)
+    pts = []
+    for x in xs:
+        frac = (x + dims.heel_m) / dims.foot_m
+        half_w = dims.foot_width_m / 2.0 * (0.65 + 0.35 * min(1.0, frac / 0.6))
+        for y in np.linspace(-half_w, half_w, ny):
+            pts.append((x, y, 0.004))
+    return np.array(pts)
+
+
+def heat_weights(grid_m: FloatArray, taxels_m: FloatArray, sigma_m: float) -> FloatArray:
+    """Gaussian interpolation weights (grid points × taxels); rows sum to ≤ 1 so a point far
+    from every taxel fades to 0 instead of copying the nearest taxel."""
+    d2 = ((grid_m[:, None, :2] - taxels_m[None, :, :2]) ** 2).sum(axis=2)
+    w = np.exp(-d2 / (2.0 * sigma_m**2))
+    return w / np.maximum(w.sum(axis=1, keepdims=True), 1.0)
+
+
+_CMAP_STOPS = np.array([0.0, 0.25, 0.5, 0.75, 1.0])
+_CMAP_RGB = np.array(
+    [[40, 60, 140], [30, 150, 200], [90, 200, 90], [250, 210, 40], [220, 40, 30]], dtype=float
+)
+
+
+def pressure_colors(values: FloatArray, full_scale: float) -> NDArray[np.uint8]:
+    """Blue → red colour map of ``values / full_scale`` clipped to [0, 1]."""
+    x = np.clip(values / max(full_scale, 1e-9), 0.0, 1.0)
+    rgb = np.stack([np.interp(x, _CMAP_STOPS, _CMAP_RGB[:, k]) for k in range(3)], axis=-1)
+    return rgb.astype(np.uint8)
+
+
+def _wxyz(R: FloatArray) -> NDArray[np.float64]:
+    return np.asarray(vtf.SO3.from_matrix(R).wxyz, dtype=np.float64)
+
+
+class _SegmentSet:
+    """Thigh, shank and foot frames of one leg (actual pose or ghost)."""
+
+    def __init__(
+        self,
+        scene: Any,
+        root: str,
+        dims: BodyDims,
+        *,
+        color: tuple[int, int, int],
+        opacity: float | None,
+        with_exo: bool,
+        actuated: Sequence[str],
+        side: str,
+    ) -> None:
+        self.frames = {
+            seg: scene.add_frame(f"{root}/{seg}", show_axes=False)
+            for seg in ("thigh", "shank", "foot")
+        }
+        r_thigh, r_shank = 0.075 * dims.thigh_m / 0.42, 0.05 * dims.shank_m / 0.42
+        scene.add_cylinder(
+            f"{root}/thigh/limb",
+            radius=r_thigh,
+            height=dims.thigh_m,
+            color=color,
+            opacity=opacity,
+            position=(0.0, 0.0, -dims.thigh_m / 2),
+        )
+        scene.add_cylinder(
+            f"{root}/shank/limb",
+            radius=r_shank,
+            height=dims.shank_m,
+            color=color,
+            opacity=opacity,
+            position=(0.0, 0.0, -dims.shank_m / 2),
+        )
+        scene.add_box(
+            f"{root}/foot/limb",
+            dimensions=(dims.foot_m, dims.foot_width_m, dims.ankle_height_m * 0.8),
+            color=color,
+            opacity=0.2 if opacity is None else opacity * 0.45,
+            position=(dims.foot_m / 2 - dims.heel_m, 0.0, dims.ankle_height_m * 0.45),
+        )
+        self.actuators: dict[str, Any] = {}
+        if not with_exo:
+            return
+        m = 1.0 if side == "left" else -1.0
+        steel = (150, 160, 175)
+        # Exoskeleton: lateral uprights along thigh and shank, a foot plate, and an actuator
+        # disc at each actuated sagittal joint (coloured by its torque load while running).
+        for seg, L, r in (("thigh", dims.thigh_m, r_thigh), ("shank", dims.shank_m, r_shank)):
+            scene.add_box(
+                f"{root}/{seg}/exo_bar",
+                dimensions=(0.025, 0.012, L * 0.9),
+                color=steel,
+                position=(0.0, m * (r + 0.02), -L / 2),
+            )
+        scene.add_box(
+            f"{root}/foot/exo_plate",
+            dimensions=(dims.foot_m * 1.02, dims.foot_width_m * 1.1, 0.006),
+            color=steel,
+            position=(dims.foot_m / 2 - dims.heel_m, 0.0, 0.0),
+        )
+        disc_y = {"hip": m * (r_thigh + 0.03), "knee": m * (r_thigh + 0.03)}
+        disc_y["ankle"] = m * (r_shank + 0.03)
+        spin_y = vtf.SO3.from_x_radians(np.pi / 2).wxyz
+        for joint, seg, z in (
+            ("hip_flexion", "thigh", 0.0),
+            ("knee_flexion", "shank", 0.0),
+            ("ankle_dorsiflexion", "foot", dims.ankle_height_m),
+        ):
+            if joint not in actuated:
+                continue
+            key = joint.split("_")[0]
+            self.actuators[joint] = scene.add_cylinder(
+                f"{root}/{seg}/actuator_{key}",
+                radius=0.045,
+                height=0.03,
+                color=(60, 70, 90),
+                wxyz=spin_y,
+                position=(0.0, disc_y[key], z),
+            )
+
+    def set_pose(self, pose: LegPose) -> None:
+        for seg, p, R in (
+            ("thigh", pose.hip_m, pose.thigh_R),
+            ("shank", pose.knee_m, pose.shank_R),
+            ("foot", pose.sole_m, pose.foot_R),
+        ):
+            self.frames[seg].position = p
+            self.frames[seg].wxyz = _wxyz(R)
+
+
+class _Channels:
+    """Column indices of the telemetry channels the view needs."""
+
+    def __init__(self, channels: Sequence[str]) -> None:
+        index = {c: i for i, c in enumerate(channels)}
+        self.joints: dict[str, list[str]] = {side: [] for side in SIDES}
+        for c in channels:
+            if c.startswith("q_rad."):
+                joint = c[len("q_rad.") :]
+                side, _, leg_joint = joint.partition("_")
+                if side in SIDES:
+                    self.joints[side].append(leg_joint)
+
+        def idx(name: str) -> int:
+            return index.get(name, -1)
+
+        self.q = {s: [idx(f"q_rad.{s}_{j}") for j in self.joints[s]] for s in SIDES}
+        self.q_ref = {s: [idx(f"q_ref_rad.{s}_{j}") for j in self.joints[s]] for s in SIDES}
+        self.tau = {s: {j: idx(f"tau_device_nm.{s}_{j}") for j in self.joints[s]} for s in SIDES}
+        self.taxels = {s: [idx(f"plantar_n.{s}.{t}") for t in TAXEL_NAMES] for s in SIDES}
+        self.grf = {s: idx(f"grf_n.{s}") for s in SIDES}
+        self.cop = {s: (idx(f"cop_m.{s}.x"), idx(f"cop_m.{s}.y")) for s in SIDES}
+        self.harness = idx("harness_n")
+        self.t = idx("t_s")
+
+
+def _pick(row: FloatArray, i: int) -> float:
+    return float(row[i]) if i >= 0 else 0.0
+
+
+class SessionViewer:
+    """A viser scene of one live session. ``update(row)`` stores the newest telemetry row (any
+    thread, cheap); a render thread poses the scene at ``fps_hz`` from the newest row."""
+
+    def __init__(
+        self,
+        *,
+        channels: Sequence[str],
+        height_m: float = 1.70,
+        actuated_joints: Sequence[str] | None = None,
+        rated_torque_nm: Mapping[str, float] | None = None,
+        label: str = "ExoClinic",
+        fps_hz: float = DEFAULT_FPS_HZ,
+        host: str = "127.0.0.1",
+    ) -> None:
+        if host not in ("127.0.0.1", "::1", "localhost"):
+            raise ValueError(f"host must be a loopback address (the viewer is proxied), got {host}")
+        if fps_hz < 30.0:
+            raise ValueError(f"fps_hz must be >= 30, got {fps_hz}")
+        self.dims = BodyDims.from_height(height_m)
+        self.ch = _Channels(channels)
+        if not any(self.ch.joints.values()):
+            raise ValueError("channels has no q_rad.<side>_<joint> column: nothing to pose")
+        self.fps_hz = fps_hz
+        self._rated = dict(rated_torque_nm or {})
+        self._latest: FloatArray | None = None
+        self._latest_seq = 0
+        self._rendered_seq = 0
+        self._lock = threading.Lock()
+        self._stop = threading.Event()
+        self.frames_rendered = 0
+        self.render_times_s: deque[float] = deque(maxlen=256)
+        self.server = viser.ViserServer(host=host, port=0, label=label, verbose=False)
+        self.server.gui.configure_theme(
+            control_layout="floating", show_logo=False, show_share_button=False
+        )
+        self._build_scene(actuated_joints)
+        self._thread = threading.Thread(target=self._render_loop, name="viewer", daemon=True)
+        self._thread.start()
+
+    @property
+    def port(self) -> int:
+        return int(self.server.get_port())
+
+    # -- scene ------------------------------------------------------------------------------
+    def _build_scene(self, actuated_joints: Sequence[str] | None) -> None:
+        scene, d = self.server.scene, self.dims
+        scene.set_up_direction("+z")
+        scene.add_grid("/floor", width=3.0, height=2.0, cell_size=0.25, position=(0.3, 0.0, 0.0))
+        scene.add_box(
+            "/pelvis",
+            dimensions=(0.16, d.hip_width_m + 0.1, 0.12),
+            color=(120, 130, 150),
+            position=(0.0, 0.0, d.hip_height_m + 0.05),
+        )
+        self.legs: dict[str, _SegmentSet] = {}
+        self.ghosts: dict[str, _SegmentSet] = {}
+        self.heat: dict[str, Any] = {}
+        self.heat_w: dict[str, FloatArray] = {}
+        self.grf_arrows: dict[str, Any] = {}
+        self.cop_trace: dict[str, Any] = {}
+        self._trace: dict[str, deque[FloatArray]] = {}
+        for side in SIDES:
+            joints = self.ch.joints[side]
+            act = [j for j in joints if actuated_joints is None or f"{side}_{j}" in actuated_joints]
+            self.legs[side] = _SegmentSet(
+                scene,
+                f"/{side}",
+                d,
+                color=(225, 185, 150),
+                opacity=0.7,  # see-through so the ground-reaction arrows inside stay visible
+                with_exo=True,
+                actuated=act,
+                side=side,
+            )
+            self.ghosts[side] = _SegmentSet(
+                scene,
+                f"/ghost_{side}",
+                d,
+                color=(80, 200, 255),
+                opacity=0.28,
+                with_exo=False,
+                actuated=(),
+                side=side,
+            )
+            grid = sole_grid_m(side, d)
+            self.heat_w[side] = heat_weights(grid, taxel_positions_m(side, d), 0.22 * d.foot_m)
+            self.heat[side] = scene.add_point_cloud(
+                f"/{side}/foot/heatmap",
+                points=grid.astype(np.float32),
+                colors=pressure_colors(np.zeros(len(grid)), 1.0),
+                point_size=0.011,
+                point_shape="square",
+            )
+            self.grf_arrows[side] = scene.add_arrows(
+                f"/grf_{side}",
+                points=np.zeros((1, 2, 3), dtype=np.float32),
+                colors=(240, 90, 40),
+                shaft_radius=0.012,
+                head_radius=0.028,
+                head_length=0.04,
+            )
+            self._trace[side] = deque(maxlen=COP_TRACE_LEN)
+            self.cop_trace[side] = scene.add_point_cloud(
+                f"/cop_trace_{side}",
+                points=np.zeros((1, 3), dtype=np.float32),
+                colors=(250, 230, 60),
+                point_size=0.008,
+                point_shape="circle",
+            )
+        top = np.array([0.0, 0.0, d.hip_height_m + 0.12])
+        self._harness_base = top
+        self.harness_arrow = scene.add_arrows(
+            "/harness",
+            points=np.array([[top, top]], dtype=np.float32),
+            colors=(120, 220, 120),
+            shaft_radius=0.01,
+            head_radius=0.025,
+            head_length=0.05,
+        )
+        self.harness_label = scene.add_label(
+            "/harness_label", text="harness 0 N", position=top + np.array([0.0, 0.0, 0.3])
+        )
+        self.server.initial_camera.position = self.camera_preset("side")[0]
+        self.server.initial_camera.look_at = self.camera_preset("side")[1]
+        with self.server.gui.add_folder("Camera"):
+            for name in ("side", "front", "feet"):
+                button = self.server.gui.add_button(f"{name.capitalize()} view")
+                button.on_click(self._camera_cb(name))
+        self.server.gui.add_markdown(
+            "Solid: measured pose. Blue ghost: reference. Soles: plantar pressure "
+            "(blue low → red high). Orange arrows: ground reaction at the centre of "
+            "pressure (yellow trace). Green: harness force."
+        )
+        # A neutral pose before the first sample arrives.
+        self._pose(np.zeros(max(1, self._ncols())))
+
+    def _ncols(self) -> int:
+        idx = [
+            *(i for s in SIDES for i in self.ch.q[s]),
+            *(i for s in SIDES for i in self.ch.q_ref[s]),
+            *(i for s in SIDES for i in self.ch.taxels[s]),
+            self.ch.harness,
+            self.ch.t,
+        ]
+        return max(idx) + 1
+
+    def camera_preset(self, name: str) -> tuple[FloatArray, FloatArray]:
+        """(camera position, look-at) of a named preset: ``side``, ``front`` or ``feet``."""
+        h = self.dims.hip_height_m
+        centre = np.array([0.1, 0.0, h * 0.55])
+        presets = {
+            "side": (np.array([0.1, 1.45, h * 0.6]), centre),  # from the patient's left
+            "front": (np.array([1.45, 0.0, h * 0.65]), centre),
+            "feet": (np.array([0.75, 0.35, 0.85]), np.array([0.0, 0.0, 0.0])),
+        }
+        if name not in presets:
+            raise ValueError(f"camera preset must be one of {sorted(presets)}, got {name!r}")
+        return presets[name]
+
+    def _camera_cb(self, name: str) -> Callable[[Any], None]:
+        def cb(event: Any) -> None:
+            pos, look = self.camera_preset(name)
+            clients = [event.client] if event.client is not None else []
+            for client in clients or list(self.server.get_clients().values()):
+                with client.atomic():
+                    client.camera.position = pos
+                    client.camera.look_at = look
+
+        return cb
+
+    def set_camera(self, name: str) -> None:
+        """Move every connected client's camera to a preset."""
+        pos, look = self.camera_preset(name)
+        for client in self.server.get_clients().values():
+            with client.atomic():
+                client.camera.position = pos
+                client.camera.look_at = look
+
+    # -- updates ----------------------------------------------------------------------------
+    def update(self, row: FloatArray) -> None:
+        """Store the newest telemetry row (columns in ``channels`` order)."""
+        with self._lock:
+            self._latest = np.asarray(row, dtype=np.float64)
+            self._latest_seq += 1
+
+    def _render_loop(self) -> None:
+        period = 1.0 / self.fps_hz
+        next_t = time.perf_counter()
+        while not self._stop.is_set():
+            with self._lock:
+                row, seq = self._latest, self._latest_seq
+            if row is not None and seq != self._rendered_seq:
+                t0 = time.perf_counter()
+                try:
+                    self._pose(row)
+                except Exception:  # a viewer glitch must never take the server down
+                    if self._stop.is_set():
+                        return
+                    raise
+                self._rendered_seq = seq
+                self.frames_rendered += 1
+                self.render_times_s.append(time.perf_counter() - t0)
+            next_t += period
+            delay = next_t - time.perf_counter()
+            if delay < -period:  # fell behind: resynchronise rather than burst
+                next_t = time.perf_counter()
+                delay = 0.0
+            self._stop.wait(max(0.0, delay))
+
+    def pose_of(self, row: FloatArray, *, reference: bool = False) -> dict[str, LegPose]:
+        """The leg poses a telemetry row gives (measured, or the reference with ``reference``)."""
+        cols = self.ch.q_ref if reference else self.ch.q
+        out = {}
+        for side in SIDES:
+            q = {j: _pick(row, i) for j, i in zip(self.ch.joints[side], cols[side], strict=True)}
+            out[side] = leg_pose(q, side, self.dims)
+        return out
+
+    def _pose(self, row: FloatArray) -> None:
+        if row.shape[0] < self._ncols():
+            raise ValueError(f"telemetry row has {row.shape[0]} columns, need {self._ncols()}")
+        poses = self.pose_of(row)
+        ghosts = self.pose_of(row, reference=True)
+        with self.server.atomic():
+            for side in SIDES:
+                pose = poses[side]
+                self.legs[side].set_pose(pose)
+                self.ghosts[side].set_pose(ghosts[side])
+                taxels = np.array([_pick(row, i) for i in self.ch.taxels[side]])
+                self.heat[side].colors = pressure_colors(self.heat_w[side] @ taxels, 250.0)
+                grf = _pick(row, self.ch.grf[side])
+                cx, cy = (_pick(row, i) for i in self.ch.cop[side])
+                cop_w = pose.sole_m + pose.foot_R @ np.array([cx, cy, 0.0])
+                tip = cop_w + np.array([0.0, 0.0, max(grf, 0.0) * GRF_ARROW_M_PER_N])
+                self.grf_arrows[side].points = np.array([[cop_w, tip]], dtype=np.float32)
+                if grf > MIN_CONTACT_N:
+                    self._trace[side].append(cop_w)
+                if self._trace[side]:
+                    self.cop_trace[side].points = np.array(self._trace[side], dtype=np.float32)
+                for joint, disc in self.legs[side].actuators.items():
+                    tau = abs(_pick(row, self.ch.tau[side].get(joint, -1)))
+                    rated = self._rated.get(f"{side}_{joint}", 60.0)
+                    disc.color = tuple(int(c) for c in pressure_colors(np.array([tau]), rated)[0])
+            harness = _pick(row, self.ch.harness)
+            top = self._harness_base
+            self.harness_arrow.points = np.array(
+                [[top, top + np.array([0.0, 0.0, max(harness, 0.0) * HARNESS_ARROW_M_PER_N])]],
+                dtype=np.float32,
+            )
+            self.harness_label.text = f"harness {harness:.0f} N"
+
+    def close(self) -> None:
+        self._stop.set()
+        self._thread.join(timeout=2.0)
+        with contextlib.suppress(Exception):
+            self.server.stop()
+
+
+class _Subscription(Protocol):
+    channels: tuple[str, ...]
+
+    @property
+    def closed(self) -> bool: ...
+
+    def get(self, timeout_s: float) -> Any: ...
+
+    def close(self) -> None: ...
+
+
+class ViewerManager:
+    """The live sessions' viewers of one server process: created on demand by the viewer route,
+    fed from the runner's ``subscribe()``, closed ``linger_s`` after their session ends."""
+
+    def __init__(self, *, linger_s: float = 120.0, max_viewers: int = 8) -> None:
+        self.linger_s = linger_s
+        self.max_viewers = max_viewers
+        self._viewers: dict[int, SessionViewer] = {}
+        self._ended_at: dict[int, float] = {}
+        self._lock = threading.Lock()
+        self._closed = False
+
+    def get(self, session_id: int) -> SessionViewer | None:
+        with self._lock:
+            return self._viewers.get(session_id)
+
+    def ensure(
+        self,
+        session_id: int,
+        subscribe: Callable[[], _Subscription],
+        *,
+        height_m: float,
+        actuated_joints: Sequence[str] | None = None,
+        rated_torque_nm: Mapping[str, float] | None = None,
+        label: str = "ExoClinic",
+    ) -> SessionViewer:
+        """The session's viewer, started (and subscribed) if it is not running yet. Raises
+        KeyError when the runner does not know the session (it is not live)."""
+        with self._lock:
+            if self._closed:
+                raise RuntimeError("viewer manager is shut down")
+            self._reap_locked()
+            viewer = self._viewers.get(session_id)
+            if viewer is not None:
+                return viewer
+            if len(self._viewers) >= self.max_viewers:
+                raise RuntimeError(f"too many live 3D views (max {self.max_viewers})")
+            sub = subscribe()
+            try:
+                viewer = SessionViewer(
+                    channels=sub.channels,
+                    height_m=height_m,
+                    actuated_joints=actuated_joints,
+                    rated_torque_nm=rated_torque_nm,
+                    label=label,
+                )
+            except Exception:
+                sub.close()
+                raise
+            self._viewers[session_id] = viewer
+        threading.Thread(
+            target=self._feed, args=(session_id, viewer, sub), name="viewer-feed", daemon=True
+        ).start()
+        return viewer
+
+    def _feed(self, session_id: int, viewer: SessionViewer, sub: _Subscription) -> None:
+        try:
+            while not viewer._stop.is_set():
+                batch = sub.get(0.2)
+                if batch is not None and len(batch.values):
+                    viewer.update(np.asarray(batch.values[-1], dtype=np.float64))
+                elif sub.closed:
+                    break
+        finally:
+            sub.close()
+            with self._lock:
+                self._ended_at[session_id] = time.monotonic()
+
+    def _reap_locked(self) -> None:
+        now = time.monotonic()
+        for sid, t_end in list(self._ended_at.items()):
+            if now - t_end >= self.linger_s:
+                viewer = self._viewers.pop(sid, None)
+                self._ended_at.pop(sid, None)
+                if viewer is not None:
+                    viewer.close()
+
+    def close(self) -> None:
+        with self._lock:
+            self._closed = True
+            viewers = list(self._viewers.values())
+            self._viewers.clear()
+        for v in viewers:
+            v.close()

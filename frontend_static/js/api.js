@@ -1,0 +1,102 @@
+// The REST API of the backend (/api/v1), with the bearer token kept for this tab only.
+
+export const API = "/api/v1";
+const TOKEN_KEY = "exoclinic.token";
+
+export class ApiError extends Error {
+  constructor(status, message) {
+    super(message);
+    this.status = status;
+  }
+}
+
+export function token() {
+  return sessionStorage.getItem(TOKEN_KEY);
+}
+
+export function setToken(value) {
+  if (value) sessionStorage.setItem(TOKEN_KEY, value);
+  else sessionStorage.removeItem(TOKEN_KEY);
+}
+
+function detailText(body, status) {
+  if (!body) return `HTTP ${status}`;
+  const d = body.detail ?? body.message ?? body;
+  if (typeof d === "string") return d;
+  if (Array.isArray(d)) {
+    return d
+      .map((e) => `${(e.loc || []).filter((x) => x !== "body").join(".")}: ${e.msg || e}`)
+      .join("; ");
+  }
+  return JSON.stringify(d);
+}
+
+export async function request(method, path, { json, form, query, raw } = {}) {
+  const headers = {};
+  const t = token();
+  if (t) headers.Authorization = `Bearer ${t}`;
+  let body;
+  if (json !== undefined) {
+    headers["Content-Type"] = "application/json";
+    body = JSON.stringify(json);
+  } else if (form !== undefined) {
+    body = new URLSearchParams(form);
+  }
+  let url = path.startsWith("/") ? path : `${API}/${path}`;
+  if (query) {
+    const q = new URLSearchParams();
+    for (const [k, v] of Object.entries(query)) {
+      if (v !== undefined && v !== null && v !== "") q.set(k, v);
+    }
+    if ([...q].length) url += `?${q}`;
+  }
+  const res = await fetch(url, { method, headers, body, credentials: "same-origin" });
+  if (res.status === 401 && !path.includes("auth/token")) {
+    setToken(null);
+    window.dispatchEvent(new CustomEvent("exo:unauthorized"));
+  }
+  if (!res.ok) {
+    let parsed = null;
+    try {
+      parsed = await res.json();
+    } catch {
+      parsed = null;
+    }
+    throw new ApiError(res.status, detailText(parsed, res.status));
+  }
+  if (raw) return res;
+  if (res.status === 204) return null;
+  const type = res.headers.get("Content-Type") || "";
+  return type.includes("json") ? res.json() : res.text();
+}
+
+export const get = (path, query) => request("GET", path, { query });
+export const post = (path, json) => request("POST", path, { json });
+export const patch = (path, json) => request("PATCH", path, { json });
+
+export async function login(username, password) {
+  const tok = await request("POST", "auth/token", {
+    form: { username, password, grant_type: "password" },
+  });
+  setToken(tok.access_token);
+  return tok;
+}
+
+// Download a file the API serves behind the bearer token (exports).
+export async function download(path, query, fallbackName) {
+  const res = await request("GET", path, { query, raw: true });
+  const blob = await res.blob();
+  const cd = res.headers.get("Content-Disposition") || "";
+  const m = /filename\*?=(?:UTF-8'')?"?([^";]+)"?/i.exec(cd);
+  const name = m ? decodeURIComponent(m[1]) : fallbackName;
+  const a = document.createElement("a");
+  a.href = URL.createObjectURL(blob);
+  a.download = name;
+  document.body.appendChild(a);
+  a.click();
+  setTimeout(() => {
+    URL.revokeObjectURL(a.href);
+    a.remove();
+  }, 1000);
+  return name;
+}

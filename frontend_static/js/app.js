@@ -1,0 +1,577 @@
+// ExoClinic dashboard: hash router and the pages (login, patients, patient, report).
+// The live session page is in live.js.
+
+import * as api from "./api.js";
+import { staticChart, paletteColor } from "./charts.js";
+import { clear, deg, field, fmt, h, humanise, setFieldError, toast } from "./dom.js";
+import { renderLive } from "./live.js";
+
+const main = document.getElementById("main");
+let cleanup = null; // the current page's teardown (live page: stream, timers)
+let me = null;
+
+const MODES = [
+  { value: "passive", label: "Passive (device leads)" },
+  { value: "active-assist", label: "Active-assist (assist as needed)" },
+  { value: "active", label: "Active (transparent)" },
+  { value: "active-resist", label: "Active-resist" },
+  { value: "mirror", label: "Mirror (healthy leg leads)" },
+];
+const TRAJECTORIES = [
+  { value: "gait", label: "Gait (treadmill walking)" },
+  { value: "exercise", label: "Joint exercise" },
+  { value: "sit_to_stand", label: "Sit to stand" },
+  { value: "step_up", label: "Step up" },
+  { value: "hold", label: "Hold pose" },
+];
+export const SPEEDS = ["VerySlow", "Slow", "Free", "Fast", "VeryFast"];
+
+function page(title, ...children) {
+  document.title = `${title} · ExoClinic`;
+  clear(main);
+  main.append(...children);
+  main.focus({ preventScroll: true });
+}
+
+function errorBox(err) {
+  return h("p", { class: "error-box", role: "alert" }, err.message || String(err));
+}
+
+// -- login --------------------------------------------------------------------------------
+function renderLogin() {
+  const user = field("Username", { name: "username", autocomplete: "username", required: true });
+  const pass = field("Password", {
+    name: "password",
+    type: "password",
+    autocomplete: "current-password",
+    required: true,
+  });
+  const status = h("p", { class: "form-status", role: "alert" });
+  const form = h(
+    "form",
+    { class: "card narrow", "aria-labelledby": "login-title", novalidate: true },
+    h("h1", { id: "login-title" }, "Log in"),
+    user.wrap,
+    pass.wrap,
+    h("button", { class: "btn btn-primary", type: "submit" }, "Log in"),
+    status,
+  );
+  form.addEventListener("submit", async (ev) => {
+    ev.preventDefault();
+    setFieldError(user, user.control.value.trim() ? "" : "Enter your username.");
+    setFieldError(pass, pass.control.value ? "" : "Enter your password.");
+    if (!user.control.value.trim() || !pass.control.value) return;
+    status.textContent = "";
+    try {
+      await api.login(user.control.value.trim(), pass.control.value);
+      await loadMe();
+      location.hash = "#/patients";
+    } catch (err) {
+      status.textContent = err.status === 401 ? "Wrong username or password." : err.message;
+    }
+  });
+  page("Log in", form);
+  user.control.focus();
+}
+
+async function loadMe() {
+  try {
+    me = await api.get("users/me");
+  } catch {
+    me = null;
+  }
+  document.getElementById("whoami").textContent = me ? `${me.full_name || me.username} (${me.role})` : "";
+  document.getElementById("logout").hidden = !me;
+}
+
+// -- patients -----------------------------------------------------------------------------
+function patientName(p) {
+  return p.last_name ? `${p.last_name}, ${p.first_name}` : `Patient ${p.id}`;
+}
+
+async function renderPatients() {
+  const search = h("input", {
+    id: "patient-search",
+    type: "search",
+    placeholder: "Name, MRN or diagnosis",
+    autocomplete: "off",
+    maxlength: 100,
+  });
+  const tbody = h("tbody");
+  const count = h("p", { class: "muted", "aria-live": "polite" });
+  const table = h(
+    "table",
+    { class: "table", "aria-describedby": "patients-count" },
+    h("caption", { class: "sr-only" }, "Patients"),
+    h(
+      "thead",
+      {},
+      h("tr", {}, ["Name", "MRN", "Born", "Affected side", "Diagnosis"].map((t) => h("th", { scope: "col" }, t))),
+    ),
+    tbody,
+  );
+  count.id = "patients-count";
+  let seq = 0;
+  async function load() {
+    const mine = ++seq;
+    try {
+      const res = await api.get("patients", { q: search.value.trim(), limit: 100 });
+      if (mine !== seq) return;
+      clear(tbody);
+      for (const p of res.items) {
+        tbody.append(
+          h(
+            "tr",
+            {},
+            h("td", {}, h("a", { href: `#/patients/${p.id}` }, patientName(p))),
+            h("td", {}, p.mrn ?? "–"),
+            h("td", {}, p.birth_date ?? (p.age_years !== undefined ? `${p.age_years} y` : "–")),
+            h("td", {}, p.affected_side),
+            h("td", {}, p.diagnosis || "–"),
+          ),
+        );
+      }
+      count.textContent = `${res.total} patient${res.total === 1 ? "" : "s"}`;
+    } catch (err) {
+      count.textContent = err.message;
+    }
+  }
+  let timer = null;
+  search.addEventListener("input", () => {
+    clearTimeout(timer);
+    timer = setTimeout(load, 200);
+  });
+  page(
+    "Patients",
+    h(
+      "section",
+      { class: "card" },
+      h("div", { class: "row-between" }, h("h1", {}, "Patients")),
+      h("div", { class: "field" }, h("label", { for: "patient-search" }, "Search patients"), search),
+      count,
+      table,
+    ),
+    newPatientForm(load),
+  );
+  await load();
+}
+
+function newPatientForm(onCreated) {
+  const f = {
+    mrn: field("MRN", { name: "mrn", required: true, maxlength: 64 }, { hint: "Letters, digits, - and _" }),
+    first_name: field("First name", { name: "first_name", required: true, maxlength: 100 }),
+    last_name: field("Last name", { name: "last_name", required: true, maxlength: 100 }),
+    birth_date: field("Birth date", { name: "birth_date", type: "date", required: true }),
+    sex: field("Sex", { name: "sex" }, { options: ["female", "male", "other", "unknown"] }),
+    height_m: field("Height (m)", { name: "height_m", type: "number", step: "0.01", min: "0.5", max: "2.5", required: true }),
+    mass_kg: field("Mass (kg)", { name: "mass_kg", type: "number", step: "0.1", min: "10", max: "300", required: true }),
+    affected_side: field("Affected side", { name: "affected_side" }, { options: ["left", "right", "none"] }),
+    diagnosis: field("Diagnosis", { name: "diagnosis", maxlength: 500 }),
+  };
+  const status = h("p", { class: "form-status", role: "alert" });
+  const form = h(
+    "form",
+    { id: "new-patient", novalidate: true, "aria-labelledby": "new-patient-title" },
+    h("div", { class: "grid3" }, Object.values(f).map((x) => x.wrap)),
+    h("button", { class: "btn btn-primary", type: "submit" }, "Create patient"),
+    status,
+  );
+  form.addEventListener("submit", async (ev) => {
+    ev.preventDefault();
+    const v = Object.fromEntries(Object.entries(f).map(([k, x]) => [k, x.control.value.trim()]));
+    const errors = {};
+    if (!/^[A-Za-z0-9_-]{1,64}$/.test(v.mrn)) errors.mrn = "MRN: 1–64 letters, digits, - or _.";
+    if (!v.first_name) errors.first_name = "Enter the first name.";
+    if (!v.last_name) errors.last_name = "Enter the last name.";
+    if (!v.birth_date || new Date(v.birth_date) > new Date()) errors.birth_date = "Enter a birth date in the past.";
+    const hm = Number(v.height_m);
+    if (!(hm >= 0.5 && hm <= 2.5)) errors.height_m = "Height must be 0.5–2.5 m.";
+    const mk = Number(v.mass_kg);
+    if (!(mk >= 10 && mk <= 300)) errors.mass_kg = "Mass must be 10–300 kg.";
+    for (const [k, x] of Object.entries(f)) setFieldError(x, errors[k]);
+    if (Object.keys(errors).length) {
+      status.textContent = "Please correct the marked fields.";
+      f[Object.keys(errors)[0]].control.focus();
+      return;
+    }
+    status.textContent = "";
+    try {
+      const p = await api.post("patients", { ...v, height_m: hm, mass_kg: mk });
+      toast(`Patient ${patientName(p)} created.`);
+      form.reset();
+      onCreated?.();
+      location.hash = `#/patients/${p.id}`;
+    } catch (err) {
+      status.textContent = err.message;
+    }
+  });
+  return h(
+    "details",
+    { class: "card" },
+    h("summary", {}, h("h2", { id: "new-patient-title", class: "inline" }, "New patient")),
+    form,
+  );
+}
+
+// -- one patient --------------------------------------------------------------------------
+async function renderPatient(id) {
+  let p;
+  try {
+    p = await api.get(`patients/${id}`);
+  } catch (err) {
+    page("Patient", errorBox(err));
+    return;
+  }
+  const details = h(
+    "dl",
+    { class: "details" },
+    [
+      ["MRN", p.mrn ?? "–"],
+      ["Born", p.birth_date ?? (p.age_years !== undefined ? `${p.age_years} y` : "–")],
+      ["Sex", p.sex],
+      ["Height", `${fmt(p.height_m, 2)} m`],
+      ["Mass", `${fmt(p.mass_kg, 1)} kg`],
+      ["Affected side", p.affected_side],
+      ["Diagnosis", p.diagnosis || "–"],
+    ].map(([k, v]) => [h("dt", {}, k), h("dd", {}, v)]),
+  );
+  const romRows = Object.entries(p.rom_limits_rad || {}).map(([j, [lo, hi]]) =>
+    h("tr", {}, h("th", { scope: "row" }, humanise(j)), h("td", {}, fmt(deg(lo), 0)), h("td", {}, fmt(deg(hi), 0))),
+  );
+  const rom = h(
+    "section",
+    { class: "card", "aria-labelledby": "rom-title" },
+    h("h2", { id: "rom-title" }, "Range of motion limits"),
+    romRows.length
+      ? h(
+          "table",
+          { class: "table compact" },
+          h("thead", {}, h("tr", {}, h("th", { scope: "col" }, "Joint"), h("th", { scope: "col" }, "Min (°)"), h("th", { scope: "col" }, "Max (°)"))),
+          h("tbody", {}, romRows),
+        )
+      : h("p", { class: "muted" }, "Device defaults (no patient-specific limits recorded)."),
+  );
+  const history = h("tbody");
+  const historySection = h(
+    "section",
+    { class: "card", "aria-labelledby": "history-title" },
+    h("h2", { id: "history-title" }, "Session history"),
+    h(
+      "table",
+      { class: "table" },
+      h("thead", {}, h("tr", {}, ["Session", "Created", "Device", "Mode", "Status", ""].map((t) => h("th", { scope: "col" }, t)))),
+      history,
+    ),
+  );
+  const progress = h("div", { class: "charts-grid", id: "progress-charts" });
+  page(
+    patientName(p),
+    h("div", { class: "row-between" }, h("h1", {}, patientName(p)), h("a", { class: "btn", href: "#/patients" }, "All patients")),
+    h("div", { class: "grid2" }, h("section", { class: "card", "aria-labelledby": "details-title" }, h("h2", { id: "details-title" }, "Details"), details), rom),
+    await newSessionForm(p),
+    historySection,
+    h("section", { class: "card", "aria-labelledby": "progress-title" }, h("h2", { id: "progress-title" }, "Progress across sessions"), progress),
+  );
+  try {
+    const sessions = await api.get("sessions", { patient_id: id, limit: 100 });
+    for (const s of sessions.items) {
+      const live = s.status === "running" || s.status === "paused";
+      history.append(
+        h(
+          "tr",
+          {},
+          h("td", {}, `#${s.id}`),
+          h("td", {}, new Date(s.created_at).toLocaleString()),
+          h("td", {}, s.device),
+          h("td", {}, s.plan_snapshot?.mode ?? "–"),
+          h("td", {}, h("span", { class: `badge badge-${s.status}` }, s.status)),
+          h(
+            "td",
+            {},
+            live
+              ? h("a", { href: `#/sessions/${s.id}/live` }, "Open live view")
+              : ["completed", "stopped", "estopped", "interrupted"].includes(s.status)
+                ? h("a", { href: `#/sessions/${s.id}/report` }, "Report")
+                : "",
+          ),
+        ),
+      );
+    }
+    if (!sessions.items.length) history.append(h("tr", {}, h("td", { colspan: 6, class: "muted" }, "No sessions yet.")));
+  } catch (err) {
+    history.append(h("tr", {}, h("td", { colspan: 6 }, err.message)));
+  }
+  try {
+    renderProgress(progress, await api.get(`patients/${id}/progress`));
+  } catch (err) {
+    progress.append(errorBox(err));
+  }
+}
+
+// Pick the progress metrics by name (the report's dotted keys) and chart them per session.
+export function progressSeries(prog) {
+  const sessions = prog.sessions || [];
+  const keys = new Set(sessions.flatMap((s) => Object.keys(s.metrics || {})));
+  const pick = (re) => [...keys].filter((k) => re.test(k)).sort();
+  const val = (k, scale = 1) => sessions.map((s) => (k in (s.metrics || {}) ? s.metrics[k] * scale : null));
+  const charts = [];
+  const rom = pick(/^joints\.[a-z_]+\.rom_deg$/).filter((k) => /hip_flexion|knee_flexion|ankle_dorsiflexion/.test(k));
+  charts.push({ title: "Range of motion achieved", unit: "°", series: rom.map((k) => ({ label: humanise(k.split(".")[1]), values: val(k) })) });
+  const assist = pick(/assistance_fraction$/).slice(0, 1);
+  const guid = pick(/^guidance_pct\.mean$/);
+  charts.push({
+    title: "Assistance",
+    unit: "%",
+    series: [
+      ...assist.map((k) => ({ label: "Device share of work", values: val(k, 100) })),
+      ...guid.map(() => ({ label: "Mean guidance", values: val(guid[0]) })),
+    ],
+  });
+  const cad = pick(/cadence/).slice(0, 1);
+  charts.push({ title: "Cadence", unit: "steps/min", series: cad.map((k) => ({ label: "Cadence", values: val(k) })) });
+  const sym = pick(/symmetry/).slice(0, 2);
+  charts.push({ title: "Symmetry", unit: "index (0 = symmetric)", series: sym.map((k) => ({ label: humanise(k.split(".").pop()), values: val(k) })) });
+  return { xs: sessions.map((_, i) => i + 1), charts };
+}
+
+function renderProgress(el, prog) {
+  const { xs, charts } = progressSeries(prog);
+  if (!xs.length) {
+    el.append(h("p", { class: "muted" }, "No finished sessions yet: progress appears after the first one."));
+    return;
+  }
+  for (const c of charts) {
+    const box = h("div", { class: "chart" });
+    el.append(box);
+    if (!c.series.length) {
+      box.append(h("p", { class: "muted" }, `${c.title}: no data in the reports yet.`));
+      continue;
+    }
+    staticChart(box, { title: c.title, xLabel: "session", unit: c.unit, xs, series: c.series.map((s, i) => ({ ...s, color: paletteColor(i) })) });
+  }
+}
+
+async function newSessionForm(patient) {
+  let devices = [];
+  try {
+    devices = await api.get("devices");
+  } catch {
+    devices = [];
+  }
+  const f = {
+    device: field("Device", { name: "device", required: true }, { options: devices.map((d) => ({ value: d.name, label: `${d.title || d.name}` })) }),
+    mode: field("Mode", { name: "mode" }, { options: MODES }),
+    trajectory: field("Trajectory", { name: "trajectory" }, { options: TRAJECTORIES }),
+    speed: field("Walking speed", { name: "speed" }, { options: SPEEDS.map((s) => ({ value: s, label: s, selected: s === "Free" })) }),
+    guidance_pct: field("Guidance (%)", { name: "guidance_pct", type: "number", min: "0", max: "100", step: "1", value: "100" }, { hint: "0 = transparent, 100 = position control" }),
+    resistance: field("Resistance (N·m·s/rad)", { name: "resistance", type: "number", min: "0", max: "200", step: "1", value: "0" }, { hint: "Active-resist mode: 0–200" }),
+    duration_s: field("Duration (s)", { name: "duration_s", type: "number", min: "5", max: "7200", step: "1", value: "120", required: true }),
+  };
+  const status = h("p", { class: "form-status", role: "alert" });
+  const form = h(
+    "form",
+    { id: "new-session", novalidate: true, "aria-labelledby": "new-session-title" },
+    h("div", { class: "grid4" }, Object.values(f).map((x) => x.wrap)),
+    h("button", { class: "btn btn-primary", type: "submit" }, "Start session"),
+    status,
+  );
+  form.addEventListener("submit", async (ev) => {
+    ev.preventDefault();
+    const v = Object.fromEntries(Object.entries(f).map(([k, x]) => [k, x.control.value]));
+    const errors = {};
+    if (!v.device) errors.device = "Choose a device.";
+    const g = Number(v.guidance_pct);
+    if (v.guidance_pct === "" || !(g >= 0 && g <= 100)) errors.guidance_pct = "Guidance must be 0–100 %.";
+    const r = Number(v.resistance);
+    if (v.resistance === "" || !(r >= 0 && r <= 200)) errors.resistance = "Resistance must be 0–200.";
+    const d = Number(v.duration_s);
+    if (!(Number.isInteger(d) && d >= 5 && d <= 7200)) errors.duration_s = "Duration must be a whole number of seconds, 5–7200.";
+    if (v.mode === "mirror" && patient.affected_side === "none") errors.mode = "Mirror mode needs an affected side.";
+    for (const [k, x] of Object.entries(f)) setFieldError(x, errors[k]);
+    if (Object.keys(errors).length) {
+      status.textContent = "Please correct the marked fields.";
+      f[Object.keys(errors)[0]].control.focus();
+      return;
+    }
+    const parameters = { guidance_pct: g };
+    if (v.trajectory === "gait") parameters.speed = v.speed;
+    if (v.mode === "active-resist") parameters.resistance = r;
+    status.textContent = "Starting…";
+    try {
+      const s = await api.post("sessions", {
+        patient_id: patient.id,
+        device: v.device,
+        mode: v.mode,
+        trajectory: v.trajectory,
+        duration_s: d,
+        parameters,
+      });
+      await api.post(`sessions/${s.id}/start`);
+      location.hash = `#/sessions/${s.id}/live`;
+    } catch (err) {
+      status.textContent = err.message;
+    }
+  });
+  return h("section", { class: "card", "aria-labelledby": "new-session-title" }, h("h2", { id: "new-session-title" }, "New session"), form);
+}
+
+// -- report -------------------------------------------------------------------------------
+const EXPORTS = [
+  ["csv", "CSV"],
+  ["parquet", "Parquet"],
+  ["mot", "OpenSim .mot"],
+  ["sto", "OpenSim .sto"],
+  ["c3d", "C3D"],
+  ["json", "Report JSON"],
+];
+
+async function renderReport(id) {
+  let s, rep;
+  try {
+    s = await api.get(`sessions/${id}`);
+    rep = await api.get(`sessions/${id}/report`);
+  } catch (err) {
+    page(`Session ${id} report`, h("h1", {}, `Session ${id} report`), errorBox(err), h("div", { class: "export-bar" }, exportButtons(id)));
+    return;
+  }
+  const r = rep.report || {};
+  const sm = r.summary || {};
+  const gait = r.gait || {};
+  const kv = [
+    ["Status", s.status],
+    ["Duration", `${fmt(r.duration_s ?? s.summary?.duration_s, 1)} s`],
+    ["Strides", sm.strides ?? "–"],
+    ["Tracking error (RMS)", `${fmt(sm.tracking_rms_deg, 2)}°`],
+    ["Tracking error (max)", `${fmt(sm.tracking_max_deg, 2)}°`],
+    ["Device share of work", sm.assistance_fraction == null ? "–" : `${fmt(sm.assistance_fraction * 100, 0)} %`],
+    ["Cadence", `${fmt(gait.cadence_steps_per_min, 1)} steps/min`],
+    ["Stance symmetry index", fmt(gait.stance_symmetry_index, 3)],
+    ["Mean guidance", `${fmt(r.guidance_pct?.mean, 0)} %`],
+  ];
+  const joints = Object.entries(r.joints || {});
+  const jointTable = h(
+    "table",
+    { class: "table compact" },
+    h("thead", {}, h("tr", {}, ["Joint", "ROM (°)", "Min (°)", "Max (°)", "Tracking RMS (°)", "Tracking max (°)"].map((t) => h("th", { scope: "col" }, t)))),
+    h(
+      "tbody",
+      {},
+      joints.map(([name, j]) =>
+        h("tr", {}, h("th", { scope: "row" }, humanise(name)), [j.rom_deg, j.q_min_deg, j.q_max_deg, j.tracking_rms_deg, j.tracking_max_deg].map((x) => h("td", {}, fmt(x, 1)))),
+      ),
+    ),
+  );
+  const charts = h("div", { class: "charts-grid" });
+  page(
+    `Session ${id} report`,
+    h("div", { class: "row-between" }, h("h1", {}, `Session ${id} report`), h("a", { class: "btn", href: `#/patients/${s.patient_id}` }, "Back to patient")),
+    h("section", { class: "card", "aria-labelledby": "exports-title" }, h("h2", { id: "exports-title" }, "Export"), h("div", { class: "export-bar" }, exportButtons(id))),
+    h("section", { class: "card", "aria-labelledby": "summary-title" }, h("h2", { id: "summary-title" }, "Summary"), h("dl", { class: "details" }, kv.map(([k, v]) => [h("dt", {}, k), h("dd", {}, String(v))]))),
+    h("section", { class: "card", "aria-labelledby": "charts-title" }, h("h2", { id: "charts-title" }, "Per stride"), charts),
+    h("section", { class: "card", "aria-labelledby": "joints-title" }, h("h2", { id: "joints-title" }, "Joints"), jointTable),
+  );
+  renderStrideCharts(charts, r.strides || []);
+}
+
+function renderStrideCharts(el, strides) {
+  if (!strides.length) {
+    el.append(h("p", { class: "muted" }, "No complete strides in this session."));
+    return;
+  }
+  for (const side of ["left", "right"]) {
+    const rows = strides.filter((x) => x.side === side);
+    if (!rows.length) continue;
+    const xs = rows.map((x) => x.index + 1);
+    const romKeys = Object.keys(rows[0]).filter((k) => /(hip_flexion|knee_flexion|ankle_dorsiflexion)\.rom_deg$/.test(k));
+    const box = h("div", { class: "chart" });
+    el.append(box);
+    staticChart(box, {
+      title: `${humanise(side)} leg: range of motion per stride`,
+      xLabel: "stride",
+      unit: "°",
+      xs,
+      series: romKeys.map((k, i) => ({ label: humanise(k.split(".")[0].replace(`${side}_`, "")), values: rows.map((x) => x[k]), color: paletteColor(i) })),
+    });
+    const trKeys = Object.keys(rows[0]).filter((k) => /tracking_rms_deg$/.test(k));
+    if (trKeys.length) {
+      const box2 = h("div", { class: "chart" });
+      el.append(box2);
+      staticChart(box2, {
+        title: `${humanise(side)} leg: tracking error per stride`,
+        xLabel: "stride",
+        unit: "° RMS",
+        xs,
+        series: trKeys.map((k, i) => ({ label: humanise(k.split(".")[0].replace(`${side}_`, "")), values: rows.map((x) => x[k]), color: paletteColor(i) })),
+      });
+    }
+  }
+}
+
+function exportButtons(id) {
+  return EXPORTS.map(([fmtName, label]) =>
+    h(
+      "button",
+      {
+        class: "btn",
+        type: "button",
+        "data-format": fmtName,
+        onclick: async (ev) => {
+          const btn = ev.currentTarget;
+          btn.disabled = true;
+          try {
+            const name = await api.download(`sessions/${id}/export`, { format: fmtName }, `session-${id}.${fmtName}`);
+            toast(`Downloaded ${name}`);
+          } catch (err) {
+            toast(`Export failed: ${err.message}`, "error");
+          } finally {
+            btn.disabled = false;
+          }
+        },
+      },
+      `Download ${label}`,
+    ),
+  );
+}
+
+// -- router -------------------------------------------------------------------------------
+async function route() {
+  if (cleanup) {
+    cleanup();
+    cleanup = null;
+  }
+  const hash = location.hash || "#/patients";
+  if (!api.token()) {
+    if (hash !== "#/login") sessionStorage.setItem("exoclinic.next", hash);
+    renderLogin();
+    return;
+  }
+  if (!me) await loadMe();
+  let m;
+  try {
+    if (hash === "#/login") renderLogin();
+    else if (hash === "#/patients") await renderPatients();
+    else if ((m = /^#\/patients\/(\d+)$/.exec(hash))) await renderPatient(Number(m[1]));
+    else if ((m = /^#\/sessions\/(\d+)\/live$/.exec(hash))) cleanup = await renderLive(main, Number(m[1]), page);
+    else if ((m = /^#\/sessions\/(\d+)\/report$/.exec(hash))) await renderReport(Number(m[1]));
+    else page("Not found", h("h1", {}, "Page not found"), h("a", { href: "#/patients" }, "Go to patients"));
+  } catch (err) {
+    page("Error", errorBox(err));
+  }
+}
+
+window.addEventListener("hashchange", route);
+window.addEventListener("exo:unauthorized", () => {
+  me = null;
+  document.getElementById("whoami").textContent = "";
+  document.getElementById("logout").hidden = true;
+  if (location.hash !== "#/login") location.hash = "#/login";
+  else route();
+});
+document.getElementById("logout").addEventListener("click", () => {
+  api.setToken(null);
+  me = null;
+  document.getElementById("whoami").textContent = "";
+  document.getElementById("logout").hidden = true;
+  location.hash = "#/login";
+});
+route();

@@ -1,0 +1,119 @@
+// Small uPlot helpers: rolling live charts and static charts. uPlot is loaded from npm
+// (/vendor/uplot) as the global `uPlot`.
+
+export const COLORS = {
+  left: "#0b63c4", // blue
+  right: "#c2410c", // vermillion: distinguishable from blue for red-green colour blindness
+  third: "#15803d",
+  fourth: "#7c3aed",
+  muted: "#6b7280",
+};
+
+const PALETTE = ["#0b63c4", "#c2410c", "#15803d", "#7c3aed", "#a16207", "#be185d", "#0e7490", "#4d7c0f"];
+
+export function paletteColor(i) {
+  return PALETTE[i % PALETTE.length];
+}
+
+function chartWidth(el) {
+  return Math.max(240, Math.floor(el.getBoundingClientRect().width || 320));
+}
+
+// A chart of the last `windowS` seconds of some channels; push rows, draw on demand.
+export class LiveChart {
+  constructor(el, { title, unit, series, windowS = 10, height = 170, yRange = null }) {
+    this.el = el;
+    this.series = series; // [{label, color, dash, index, scale}]
+    this.windowS = windowS;
+    this.x = [];
+    this.ys = series.map(() => []);
+    this.dirty = false;
+    const opts = {
+      title,
+      width: chartWidth(el),
+      height,
+      legend: { live: false },
+      cursor: { show: false },
+      scales: { x: { time: false }, y: yRange ? { range: yRange } : { auto: true } },
+      axes: [
+        { label: "time (s)", stroke: "#374151", grid: { stroke: "#e5e7eb" } },
+        { label: unit, stroke: "#374151", grid: { stroke: "#e5e7eb" }, size: 50 },
+      ],
+      series: [
+        {},
+        ...series.map((s) => ({
+          label: s.label,
+          stroke: s.color,
+          width: s.dash ? 1.5 : 2,
+          dash: s.dash || undefined,
+          points: { show: false },
+        })),
+      ],
+    };
+    this.plot = new uPlot(opts, [this.x, ...this.ys], el);
+    el.setAttribute("role", "img");
+    el.setAttribute("aria-label", `${title} (${unit}), live chart`);
+  }
+
+  push(t, row, cols, r) {
+    this.x.push(t);
+    for (let k = 0; k < this.series.length; k++) {
+      const s = this.series[k];
+      const v = s.index >= 0 ? row[r * cols + s.index] * (s.scale ?? 1) : null;
+      this.ys[k].push(Number.isFinite(v) ? v : null);
+    }
+    this.dirty = true;
+  }
+
+  trim() {
+    const tEnd = this.x[this.x.length - 1];
+    let cut = 0;
+    while (cut < this.x.length && this.x[cut] < tEnd - this.windowS) cut++;
+    if (cut > 0) {
+      this.x.splice(0, cut);
+      for (const y of this.ys) y.splice(0, cut);
+    }
+  }
+
+  draw() {
+    if (!this.dirty) return false;
+    this.trim();
+    this.plot.setData([this.x, ...this.ys]);
+    this.dirty = false;
+    return true;
+  }
+
+  resize() {
+    this.plot.setSize({ width: chartWidth(this.el), height: this.plot.height });
+  }
+
+  destroy() {
+    this.plot.destroy();
+  }
+}
+
+// A static line/points chart: xs and several y series.
+export function staticChart(el, { title, xLabel, unit, xs, series, height = 200, points = true }) {
+  const opts = {
+    title,
+    width: chartWidth(el),
+    height,
+    scales: { x: { time: false } },
+    axes: [
+      { label: xLabel, stroke: "#374151", grid: { stroke: "#e5e7eb" } },
+      { label: unit, stroke: "#374151", grid: { stroke: "#e5e7eb" }, size: 55 },
+    ],
+    series: [
+      {},
+      ...series.map((s, i) => ({
+        label: s.label,
+        stroke: s.color || paletteColor(i),
+        width: 2,
+        points: { show: points, size: 6 },
+      })),
+    ],
+  };
+  el.setAttribute("role", "img");
+  el.setAttribute("aria-label", `${title}: chart`);
+  return new uPlot(opts, [xs, ...series.map((s) => s.values)], el);
+}

@@ -1,0 +1,397 @@
+// The live session page: 3D view (viser, through the authenticated proxy), live charts from
+// the telemetry WebSocket, e-stop (button + Esc), pause/resume, live sliders, fault banner.
+
+import * as api from "./api.js";
+import { COLORS, LiveChart, paletteColor } from "./charts.js";
+import { h, humanise, toast } from "./dom.js";
+import { TelemetryStream } from "./stream.js";
+
+const SPEEDS = ["VerySlow", "Slow", "Free", "Fast", "VeryFast"];
+const TERMINAL = new Set(["completed", "stopped", "estopped", "interrupted"]);
+const RAD2DEG = 180 / Math.PI;
+const DRAW_PERIOD_MS = 33; // charts redraw at ≤ 30 Hz: enough for the eye, cheap for the CPU
+const VIEWER_REFRESH_MS = 4 * 60 * 1000; // the viewer cookie lives 10 min
+
+// Numbers the benchmark and the browser tests read.
+export const liveStats = {
+  frames: 0,
+  rows: 0,
+  draws: 0,
+  reconnects: 0,
+  latencyMs: [],
+  lastWallS: 0,
+  sessionId: null,
+  state: "idle",
+};
+window.exoLive = liveStats;
+
+export async function renderLive(main, id, page) {
+  let session = await api.get(`sessions/${id}`);
+  Object.assign(liveStats, { frames: 0, rows: 0, draws: 0, reconnects: 0, latencyMs: [], sessionId: id, state: "idle" });
+  const snap = session.plan_snapshot || {};
+  const mode = snap.mode || "";
+
+  // ---- layout ----
+  const statusBadge = h("span", { class: `badge badge-${session.status}`, id: "session-status", "aria-live": "polite" }, session.status);
+  const connState = h("span", { class: "muted", id: "stream-state", "aria-live": "polite" }, "connecting…");
+  const clock = h("span", { class: "mono", id: "session-clock" }, "t = 0.0 s");
+  const banner = h("div", { class: "fault-banner", id: "fault-banner", role: "alert", hidden: true });
+  const endNote = h("div", { class: "end-note", id: "end-note", hidden: true });
+
+  const estop = h(
+    "button",
+    {
+      class: "estop",
+      id: "estop",
+      type: "button",
+      "aria-keyshortcuts": "Escape",
+      title: "Emergency stop: actuators off at once (key: Esc)",
+    },
+    h("span", { class: "estop-label" }, "E-STOP"),
+    h("span", { class: "estop-key" }, "press Esc"),
+  );
+  const pauseBtn = h("button", { class: "btn", id: "pause", type: "button" }, session.status === "paused" ? "Resume" : "Pause");
+  const stopBtn = h("button", { class: "btn", id: "stop", type: "button" }, "End session");
+
+  const sliders = {};
+  function slider(key, label, { min, max, step, value, format, hint }) {
+    const id = `slider-${key}`;
+    const input = h("input", { type: "range", id, name: key, min, max, step, value, "aria-describedby": `${id}-out ${id}-state` });
+    const out = h("output", { id: `${id}-out`, for: id }, format(Number(value)));
+    const state = h("span", { class: "slider-state", id: `${id}-state`, "aria-live": "polite" }, hint || "");
+    input.setAttribute("aria-valuetext", format(Number(value)));
+    sliders[key] = { input, out, state, format };
+    return h("div", { class: "slider" }, h("label", { for: id }, label), h("div", { class: "slider-row" }, input, out), state);
+  }
+  const params = { ...(snap.parameters || {}), ...(session.parameters || {}) };
+  const speedIdx = Math.max(0, SPEEDS.indexOf(params.speed ?? "Free"));
+  const controls = h(
+    "section",
+    { class: "card controls", "aria-labelledby": "controls-title" },
+    h("h2", { id: "controls-title" }, "Controls"),
+    h("div", { class: "button-row" }, pauseBtn, stopBtn),
+    slider("guidance_pct", "Guidance", { min: 0, max: 100, step: 5, value: params.guidance_pct ?? 100, format: (v) => `${v} %`, hint: "100 % = position control" }),
+    slider("resistance", "Resistance", { min: 0, max: 200, step: 5, value: params.resistance ?? 0, format: (v) => `${v} N·m·s/rad`, hint: mode === "active-resist" ? "" : "used in active-resist mode" }),
+    slider("speed", "Walking speed", { min: 0, max: SPEEDS.length - 1, step: 1, value: speedIdx, format: (v) => SPEEDS[v], hint: snap.trajectory === "gait" ? "" : "used by gait trajectories" }),
+    h(
+      "p",
+      { class: "kbd-help" },
+      "Keyboard: ",
+      h("kbd", {}, "Esc"),
+      " emergency stop · ",
+      h("kbd", {}, "Tab"),
+      " to a slider, then ",
+      h("kbd", {}, "←"),
+      h("kbd", {}, "→"),
+      " to adjust · ",
+      h("kbd", {}, "P"),
+      " pause / resume",
+    ),
+  );
+  const iframe = h("iframe", { id: "viewer-frame", title: "3D view of the patient and exoskeleton", loading: "eager" });
+  const viewerNote = h("p", { class: "muted small", id: "viewer-note" }, "Starting the 3D view…");
+  const viewer = h(
+    "section",
+    { class: "card viewer", "aria-labelledby": "viewer-title" },
+    h("h2", { id: "viewer-title" }, "3D view"),
+    iframe,
+    viewerNote,
+  );
+  const chartsEl = h("div", { class: "charts-grid live-charts", id: "live-charts" });
+  page(
+    `Session ${id} live`,
+    h(
+      "div",
+      { class: "live-head" },
+      h("h1", {}, `Session ${id}`),
+      h("span", {}, `${session.device} · ${mode} · ${snap.trajectory || ""}`),
+      statusBadge,
+      clock,
+      connState,
+      h("a", { href: `#/patients/${session.patient_id}` }, "Patient"),
+    ),
+    banner,
+    endNote,
+    h("div", { class: "live-grid" }, viewer, controls),
+    h("section", { class: "card", "aria-labelledby": "charts-title" }, h("h2", { id: "charts-title" }, "Live charts"), chartsEl),
+    estop,
+  );
+
+  // ---- state ----
+  let ended = false;
+  let charts = [];
+  let tIndex = -1;
+  let raf = 0;
+  let lastDraw = 0;
+  let stream = null;
+  let pollTimer = null;
+  let viewerTimer = null;
+
+  function setStatus(status, live) {
+    statusBadge.textContent = status;
+    statusBadge.className = `badge badge-${status}`;
+    pauseBtn.textContent = status === "paused" ? "Resume" : "Pause";
+    const fault = live?.fault;
+    if (status === "estopped") showBanner("Emergency stop: the actuators are off. The session is over.");
+    else if (fault && fault !== "" && fault !== "none") showBanner(`Fault: ${humanise(fault)} — the device made itself safe.`);
+    if (TERMINAL.has(status) && !ended) finish(status);
+  }
+
+  function showBanner(text) {
+    banner.textContent = text;
+    banner.hidden = false;
+  }
+
+  function finish(status) {
+    ended = true;
+    for (const b of [pauseBtn, stopBtn]) b.disabled = true;
+    for (const s of Object.values(sliders)) s.input.disabled = true;
+    endNote.hidden = false;
+    endNote.replaceChildren(`Session ${status}. `, h("a", { href: `#/sessions/${id}/report`, id: "report-link" }, "Open the report"));
+    stream?.close();
+    liveStats.state = "ended";
+    connState.textContent = "session over";
+  }
+
+  async function doEstop() {
+    if (estop.dataset.sent === "1" && ended) return;
+    estop.dataset.sent = "1";
+    try {
+      session = await api.post(`sessions/${id}/estop`);
+      setStatus(session.status, session.live);
+      toast("Emergency stop sent.", "error");
+    } catch (err) {
+      estop.dataset.sent = "";
+      // A session that is already over cannot be stopped again: say so, do not hide it.
+      toast(`E-stop: ${err.message}`, "error");
+      refresh();
+    }
+  }
+
+  async function togglePause() {
+    if (ended) return;
+    const action = statusBadge.textContent === "paused" ? "resume" : "pause";
+    try {
+      session = await api.post(`sessions/${id}/${action}`);
+      setStatus(session.status, session.live);
+    } catch (err) {
+      toast(`${humanise(action)}: ${err.message}`, "error");
+    }
+  }
+
+  async function stopSession() {
+    try {
+      session = await api.post(`sessions/${id}/stop`);
+      setStatus(session.status, session.live);
+    } catch (err) {
+      toast(`End session: ${err.message}`, "error");
+    }
+  }
+
+  estop.addEventListener("click", doEstop);
+  pauseBtn.addEventListener("click", togglePause);
+  stopBtn.addEventListener("click", stopSession);
+  function onKey(ev) {
+    if (ev.key === "Escape") {
+      ev.preventDefault();
+      doEstop();
+    } else if ((ev.key === "p" || ev.key === "P") && !ev.ctrlKey && !ev.metaKey && !ev.altKey) {
+      const tag = (ev.target && ev.target.tagName) || "";
+      if (tag !== "INPUT" && tag !== "TEXTAREA") togglePause();
+    }
+  }
+  document.addEventListener("keydown", onKey);
+  // The 3D view is same-origin (proxied): Esc must e-stop while it has the focus, too.
+  iframe.addEventListener("load", () => {
+    try {
+      iframe.contentWindow.addEventListener("keydown", onKey);
+    } catch {
+      /* not same-origin: the button stays the way to stop */
+    }
+  });
+
+  // Sliders: send the new value when the therapist stops moving (debounced), show the result.
+  for (const [key, s] of Object.entries(sliders)) {
+    let timer = null;
+    const send = async () => {
+      const raw = Number(s.input.value);
+      const value = key === "speed" ? SPEEDS[raw] : raw;
+      s.state.textContent = "sending…";
+      try {
+        const res = await api.patch(`sessions/${id}/parameters`, { parameters: { [key]: value } });
+        const applied = res.parameters?.[key];
+        s.state.textContent = applied === value ? "applied" : `sent (now ${applied ?? value})`;
+        s.input.dataset.applied = String(value);
+      } catch (err) {
+        s.state.textContent = `not applied: ${err.message}`;
+      }
+    };
+    s.input.addEventListener("input", () => {
+      const v = Number(s.input.value);
+      s.out.textContent = s.format(v);
+      s.input.setAttribute("aria-valuetext", s.format(v));
+      clearTimeout(timer);
+      timer = setTimeout(send, 250);
+    });
+  }
+
+  // ---- charts from the stream header ----
+  function buildCharts(channels) {
+    for (const c of charts) c.destroy();
+    charts = [];
+    chartsEl.replaceChildren();
+    const idx = new Map(channels.map((c, i) => [c, i]));
+    tIndex = idx.get("t_s") ?? -1;
+    const joints = [];
+    for (const c of channels) {
+      const m = /^q_rad\.(left|right)_(.+)$/.exec(c);
+      if (m && !joints.includes(m[2])) joints.push(m[2]);
+    }
+    const add = (opts) => {
+      const box = h("div", { class: "chart" });
+      chartsEl.append(box);
+      const chart = new LiveChart(box, opts);
+      charts.push(chart);
+      return chart;
+    };
+    for (const j of joints) {
+      const series = [];
+      for (const side of ["left", "right"]) {
+        const color = COLORS[side];
+        const q = idx.get(`q_rad.${side}_${j}`);
+        const r = idx.get(`q_ref_rad.${side}_${j}`);
+        if (q !== undefined) series.push({ label: `${side}`, color, index: q, scale: RAD2DEG });
+        if (r !== undefined) series.push({ label: `${side} ref`, color, dash: [6, 4], index: r, scale: RAD2DEG });
+      }
+      add({ title: `${humanise(j)}: angle vs reference`, unit: "°", series });
+    }
+    const tau = channels.filter((c) => c.startsWith("tau_device_nm."));
+    for (const side of ["left", "right"]) {
+      const mine = tau.filter((c) => c.startsWith(`tau_device_nm.${side}_`));
+      if (!mine.length) continue;
+      add({
+        title: `Device torque, ${side} leg`,
+        unit: "N·m",
+        series: mine.map((c, i) => ({ label: humanise(c.split(".")[1].replace(`${side}_`, "")), color: paletteColor(i), index: idx.get(c) })),
+      });
+    }
+    add({
+      title: "Plantar force per foot",
+      unit: "N",
+      series: ["left", "right"].map((side) => ({ label: side, color: COLORS[side], index: idx.get(`grf_n.${side}`) ?? -1 })),
+    });
+    add({
+      title: "Centre of pressure",
+      unit: "cm",
+      series: ["left", "right"].flatMap((side) => [
+        { label: `${side} AP`, color: COLORS[side], index: idx.get(`cop_m.${side}.x`) ?? -1, scale: 100 },
+        { label: `${side} ML`, color: COLORS[side], dash: [3, 3], index: idx.get(`cop_m.${side}.y`) ?? -1, scale: 100 },
+      ]),
+    });
+  }
+
+  let pendingWall = 0;
+  function onFrame({ rows, cols, wall, values }) {
+    liveStats.frames += 1;
+    liveStats.rows += rows;
+    for (let r = 0; r < rows; r++) {
+      const t = tIndex >= 0 ? values[r * cols + tIndex] : wall[r];
+      for (const c of charts) c.push(t, values, cols, r);
+    }
+    if (rows) {
+      pendingWall = wall[rows - 1];
+      if (tIndex >= 0) clock.textContent = `t = ${values[(rows - 1) * cols + tIndex].toFixed(1)} s`;
+    }
+    if (!raf) raf = requestAnimationFrame(draw);
+  }
+
+  function draw(now) {
+    raf = 0;
+    if (now - lastDraw < DRAW_PERIOD_MS) {
+      raf = requestAnimationFrame(draw);
+      return;
+    }
+    lastDraw = now;
+    let drew = false;
+    for (const c of charts) drew = c.draw() || drew;
+    if (drew && pendingWall) {
+      // End-to-end latency: the tick's wall-clock time → its sample on screen.
+      liveStats.latencyMs.push(Date.now() - pendingWall * 1000);
+      if (liveStats.latencyMs.length > 20000) liveStats.latencyMs.splice(0, 10000);
+      liveStats.lastWallS = pendingWall;
+      liveStats.draws += 1;
+    }
+  }
+
+  function onResize() {
+    for (const c of charts) c.resize();
+  }
+  window.addEventListener("resize", onResize);
+
+  // ---- stream ----
+  function startStream() {
+    stream = new TelemetryStream(id, {
+      onHeader: (msg) => buildCharts(msg.channels),
+      onFrame,
+      onStatus: (msg) => {
+        if (msg.status) setStatus(msg.status, msg);
+      },
+      onEnd: () => refresh(),
+      onState: (state, ev) => {
+        liveStats.state = state;
+        liveStats.reconnects = stream.stats.reconnects;
+        const text = {
+          connecting: "connecting…",
+          live: "live",
+          reconnecting: "connection lost, reconnecting…",
+          ended: "stream ended",
+          refused: `stream refused (${ev?.reason || ev?.code})`,
+        }[state];
+        connState.textContent = text || state;
+        if (state === "refused") refresh();
+      },
+    });
+    window.exoStream = stream;
+    stream.connect();
+  }
+
+  async function refresh() {
+    try {
+      session = await api.get(`sessions/${id}`);
+      setStatus(session.status, session.live);
+    } catch {
+      /* keep the last state; the next poll retries */
+    }
+  }
+
+  async function openViewer() {
+    try {
+      const v = await api.post(`sessions/${id}/viewer`);
+      if (!iframe.getAttribute("src")) iframe.src = v.url;
+      viewerNote.textContent = "Drag to orbit, scroll to zoom; camera presets in the panel.";
+    } catch (err) {
+      viewerNote.textContent = `3D view unavailable: ${err.message}`;
+    }
+  }
+
+  if (TERMINAL.has(session.status)) {
+    setStatus(session.status, session.live);
+  } else {
+    startStream();
+    openViewer();
+    viewerTimer = setInterval(openViewer, VIEWER_REFRESH_MS);
+  }
+  pollTimer = setInterval(() => {
+    if (!ended) refresh();
+  }, 1000);
+
+  return () => {
+    stream?.close();
+    clearInterval(pollTimer);
+    clearInterval(viewerTimer);
+    cancelAnimationFrame(raf);
+    document.removeEventListener("keydown", onKey);
+    window.removeEventListener("resize", onResize);
+    for (const c of charts) c.destroy();
+  };
+}
