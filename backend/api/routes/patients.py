@@ -5,6 +5,7 @@ from __future__ import annotations
 from typing import Annotated, Literal
 
 from fastapi import APIRouter, Header, Query, Request, Response, status
+from fastapi.exceptions import RequestValidationError
 
 from backend.api.deps import (
     Clinician,
@@ -103,12 +104,26 @@ def list_patients(
     ] = None,
     sex: Sex | None = None,
     affected_side: Side | None = None,
-    sort: PatientSort = "last_name",
+    sort: Annotated[
+        PatientSort | None,
+        Query(description="default last_name (researchers: id, and only id/created/updated)"),
+    ] = None,
     limit: Annotated[int, Query(ge=1, le=200)] = 50,
     offset: Annotated[int, Query(ge=0, le=INT32_MAX)] = 0,
 ) -> Page[PatientOut] | Page[PatientDeidentifiedOut]:
+    if sort is None:
+        sort = "id" if user.role == "researcher" else "last_name"
     if user.role == "researcher" and sort.lstrip("-") not in crud.DEIDENTIFIED_SORT_FIELDS:
-        raise ValueError(f"sort: researchers may sort by {sorted(crud.DEIDENTIFIED_SORT_FIELDS)}")
+        allowed = sorted(crud.DEIDENTIFIED_SORT_FIELDS)
+        raise RequestValidationError(
+            [
+                {
+                    "loc": ("query", "sort"),
+                    "msg": f"researchers may sort by {allowed}",
+                    "type": "value_error",
+                }
+            ]
+        )
     rows, total = crud.search_patients(
         db,
         user=user,

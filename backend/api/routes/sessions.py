@@ -17,6 +17,7 @@ from backend.api.deps import (
     SessionIdPath,
     audit,
     get_patient_for_user,
+    get_plan_for_user,
     get_session_for_user,
 )
 from backend.api.devices import check_device
@@ -130,6 +131,8 @@ def create_session(
     if body.plan_id is None:
         assert body.patient_id is not None
         get_patient_for_user(db, user, body.patient_id, request)
+    else:
+        get_plan_for_user(db, user, body.plan_id, request)
     if body.device is not None:
         check_device(body.device)
     row = crud.create_session(db, user=user, data=data)
