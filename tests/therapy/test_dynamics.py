@@ -11,6 +11,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from sim.chain_mjcf import chain_to_mjcf
+from therapy.devices import list_devices, load_device
 from therapy.dynamics import (
     bias_torque,
     coriolis_matrix,
@@ -78,10 +79,12 @@ def draw_state(chain: DHChain, seed: int) -> tuple[np.ndarray, np.ndarray, np.nd
 def test_mass_matrix_symmetric_positive_definite(name: str, seed: int) -> None:
     chain = CHAINS[name]
     q, _, _ = draw_state(chain, seed)
-    m = mass_matrix(chain, q)
+    m = mass_matrix(chain, q[None])[0]  # RNEA columns: nothing forces symmetry
     scale = np.abs(m).max()
     np.testing.assert_allclose(m, m.T, rtol=0, atol=1e-12 * scale)
     assert np.linalg.eigvalsh(0.5 * (m + m.T)).min() > 0
+    # the one-sample path is the composite-rigid-body algorithm: a second method
+    np.testing.assert_allclose(mass_matrix(chain, q), m, rtol=0, atol=1e-12 * scale)
 
 
 @settings(max_examples=25, deadline=None)
@@ -300,3 +303,20 @@ def test_singular_mass_matrix_is_reported() -> None:
     chain = DHChain([DHLink(0.5, 0.0, 0.0, mass=1.0), DHLink(0.5, 0.0, 0.0)])
     with pytest.raises(ValueError, match="singular"):
         chain.forward_dynamics([0.0, 0.0], [0.0, 0.0], [0.0, 0.0])
+
+
+@pytest.mark.parametrize("side", ["right", "left"])
+@pytest.mark.parametrize("device", list_devices())
+def test_device_profile_chains_against_mujoco(device: str, side: str) -> None:
+    """Every device's leg (incl. full-7dof's prismatic knee) as built by its profile."""
+    chain = load_device(device).chain({"height_m": 1.72, "mass_kg": 68.0}, side=side)
+    model = mujoco.MjModel.from_xml_string(chain_to_mjcf(chain, device.replace("-", "_")))
+    data = mujoco.MjData(model)
+    rng = np.random.default_rng(10)
+    for _ in range(5):
+        q, qd, qdd = (rng.uniform(-1.5, 1.5, chain.n) for _ in range(3))
+        q[np.array(chain.joint_kinds) == "prismatic"] *= 0.01
+        data.qpos[:], data.qvel[:], data.qacc[:] = q, qd, qdd
+        mujoco.mj_inverse(model, data)
+        tau = chain.inverse_dynamics(q, qd, qdd)
+        np.testing.assert_allclose(tau, data.qfrc_inverse, rtol=0, atol=1e-8 * np.abs(tau).max())

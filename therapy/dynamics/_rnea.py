@@ -11,8 +11,10 @@ The code is analytic in q (no abs, no branches on values), so a complex q flows 
 
 from __future__ import annotations
 
+import cmath
 import math
 import weakref
+from collections.abc import Callable
 from typing import Any
 
 import numpy as np
@@ -189,9 +191,18 @@ def _scalar_consts(chain: DHChain) -> list[_LinkConsts]:
 
 
 def _rnea_one(
-    consts: list[_LinkConsts], q: list[float], qd: list[float], qdd: list[float], g: Float
-) -> list[float]:
-    """The same recursion as ``_rnea_columns`` for one sample, in plain floats."""
+    consts: list[_LinkConsts],
+    q: list[Any],
+    qd: list[float],
+    qdd: list[float],
+    g: Float,
+    trig: tuple[Callable[[Any], Any], Callable[[Any], Any]] = (math.cos, math.sin),
+) -> list[Any]:
+    """The same recursion as ``_rnea_columns`` for one sample, in plain floats.
+
+    ``trig=(cmath.cos, cmath.sin)`` lets complex q through (complex-step derivatives).
+    """
+    cos, sin = trig
     wx = wy = wz = 0.0
     bx = by = bz = 0.0  # angular acceleration
     ax, ay, az = (-float(g[0]), -float(g[1]), -float(g[2]))
@@ -226,7 +237,7 @@ def _rnea_one(
             ay = uay - 2.0 * qdi * wx
             az = uaz + qddi
         else:
-            c, s = math.cos(qi), math.sin(qi)
+            c, s = cos(qi), sin(qi)
             wx, wy, wz = c * uwx + s * uwy, c * uwy - s * uwx, uwz
             bx = c * ubx + s * uby + qdi * wy
             by = c * uby - s * ubx - qdi * wx
@@ -283,8 +294,125 @@ def _mass_matrix_columns(chain: DHChain, q: Arr) -> Arr:
     return tau.reshape(n, t, n).transpose(1, 0, 2)  # [t, row, col]
 
 
+def _crba_one(
+    chain: DHChain,
+    q: list[Any],
+    trig: tuple[Callable[[Any], Any], Callable[[Any], Any]] = (math.cos, math.sin),
+) -> list[list[Any]]:
+    """Composite-rigid-body algorithm for one sample, in plain floats.
+
+    Each composite body is (mass, first moment h = m·c, rotational inertia J about the joint
+    origin) in its joint frame; a unit acceleration of joint i makes the composite i push
+    with (f, n) = (z × h, J z) (revolute) or (m z, h × z) (prismatic), carried to the root.
+    """
+    cos, sin = trig
+    consts = _scalar_consts(chain)
+    n = len(consts)
+    rot: list[tuple[Any, ...]] = []
+    pos: list[tuple[Any, Any, Any]] = []
+    comp: list[list[Any]] = []  # m, hx, hy, hz, Jxx, Jyy, Jzz, Jxy, Jxz, Jyz
+    for i, (pris, r, p0, mass, com, ine) in enumerate(consts):
+        r00, r01, r02, r10, r11, r12, r20, r21, r22 = r
+        qi = q[i]
+        if pris:
+            rot.append(r)
+            pos.append((p0[0] + r02 * qi, p0[1] + r12 * qi, p0[2] + r22 * qi))
+        else:
+            c, s = cos(qi), sin(qi)
+            # C · Rz(q)
+            rot.append(
+                (
+                    r00 * c + r01 * s, r01 * c - r00 * s, r02,
+                    r10 * c + r11 * s, r11 * c - r10 * s, r12,
+                    r20 * c + r21 * s, r21 * c - r20 * s, r22,
+                )
+            )  # fmt: skip
+            pos.append(p0)
+        cx, cy, cz = com
+        cc = cx * cx + cy * cy + cz * cz
+        ixx, iyy, izz, ixy, ixz, iyz = ine
+        comp.append(
+            [
+                mass, mass * cx, mass * cy, mass * cz,
+                ixx + mass * (cc - cx * cx), iyy + mass * (cc - cy * cy),
+                izz + mass * (cc - cz * cz), ixy - mass * cx * cy,
+                ixz - mass * cx * cz, iyz - mass * cy * cz,
+            ]
+        )  # fmt: skip
+    for i in range(n - 1, 0, -1):
+        m, hx, hy, hz, jxx, jyy, jzz, jxy, jxz, jyz = comp[i]
+        r00, r01, r02, r10, r11, r12, r20, r21, r22 = rot[i]
+        px, py, pz = pos[i]
+        # J' = R J Rᵀ + (2 p·h' + m|p|²) I − (p h'ᵀ + h' pᵀ + m p pᵀ), h' = R h
+        a = (
+            (r00 * jxx + r01 * jxy + r02 * jxz, r00 * jxy + r01 * jyy + r02 * jyz,
+             r00 * jxz + r01 * jyz + r02 * jzz),
+            (r10 * jxx + r11 * jxy + r12 * jxz, r10 * jxy + r11 * jyy + r12 * jyz,
+             r10 * jxz + r11 * jyz + r12 * jzz),
+            (r20 * jxx + r21 * jxy + r22 * jxz, r20 * jxy + r21 * jyy + r22 * jyz,
+             r20 * jxz + r21 * jyz + r22 * jzz),
+        )  # fmt: skip
+        rr = ((r00, r01, r02), (r10, r11, r12), (r20, r21, r22))
+        jr = [[sum(a[u][k] * rr[v][k] for k in range(3)) for v in range(3)] for u in range(3)]
+        gx = r00 * hx + r01 * hy + r02 * hz
+        gy = r10 * hx + r11 * hy + r12 * hz
+        gz = r20 * hx + r21 * hy + r22 * hz
+        ph = px * gx + py * gy + pz * gz
+        pp = px * px + py * py + pz * pz
+        diag = 2.0 * ph + m * pp
+        pv, gv = (px, py, pz), (gx, gy, gz)
+
+        def sym(u: int, v: int) -> float:
+            return pv[u] * gv[v] + gv[u] * pv[v] + m * pv[u] * pv[v]  # noqa: B023
+
+        par = comp[i - 1]
+        par[0] += m
+        par[1] += gx + m * px
+        par[2] += gy + m * py
+        par[3] += gz + m * pz
+        par[4] += jr[0][0] + diag - sym(0, 0)
+        par[5] += jr[1][1] + diag - sym(1, 1)
+        par[6] += jr[2][2] + diag - sym(2, 2)
+        par[7] += jr[0][1] - sym(0, 1)
+        par[8] += jr[0][2] - sym(0, 2)
+        par[9] += jr[1][2] - sym(1, 2)
+    out: list[list[Any]] = [[0.0] * n for _ in range(n)]
+    for i in range(n):
+        m, hx, hy, hz, jxx, jyy, jzz, jxy, jxz, jyz = comp[i]
+        if consts[i][0]:
+            fx, fy, fz = 0.0, 0.0, m
+            nx, ny, nz = hy, -hx, 0.0
+        else:
+            fx, fy, fz = -hy, hx, 0.0
+            nx, ny, nz = jxz, jyz, jzz
+        out[i][i] = fz if consts[i][0] else nz
+        for j in range(i - 1, -1, -1):
+            r00, r01, r02, r10, r11, r12, r20, r21, r22 = rot[j + 1]
+            px, py, pz = pos[j + 1]
+            fx, fy, fz = (
+                r00 * fx + r01 * fy + r02 * fz,
+                r10 * fx + r11 * fy + r12 * fz,
+                r20 * fx + r21 * fy + r22 * fz,
+            )
+            nx, ny, nz = (
+                r00 * nx + r01 * ny + r02 * nz + py * fz - pz * fy,
+                r10 * nx + r11 * ny + r12 * nz + pz * fx - px * fz,
+                r20 * nx + r21 * ny + r22 * nz + px * fy - py * fx,
+            )
+            out[j][i] = out[i][j] = fz if consts[j][0] else nz
+    return out
+
+
 def mass_matrix(chain: DHChain, q: ArrayLike) -> Float:
-    """Joint-space inertia M(q), (n, n) or (T, n, n); column j is RNEA(q, 0, e_j) without g."""
+    """Joint-space inertia M(q), (n, n) or (T, n, n).
+
+    One sample: the composite-rigid-body algorithm in floats. Trajectories: column j is
+    RNEA(q, 0, e_j) without gravity, vectorised (the tests check the two agree).
+    """
+    if np.ndim(q) == 1:
+        qa = chain._check_q(q)
+        if not np.iscomplexobj(qa):
+            return np.array(_crba_one(chain, qa.tolist()))
     batch, _, (qc,) = _as_columns(chain, q=q)
     m = _mass_matrix_columns(chain, qc)
     return m if batch else m[0]
@@ -314,6 +442,19 @@ def coriolis_matrix(chain: DHChain, q: ArrayLike, qd: ArrayLike) -> Float:
     batch, t, (qc, qdc) = _as_columns(chain, q=q, qd=qd)
     n = chain.n
     h = _COMPLEX_STEP
+    if not batch and not np.iscomplexobj(qc):
+        # one sample: the float algorithms, run on complex numbers
+        trig = (cmath.cos, cmath.sin)
+        qs, qds = qc[:, 0].tolist(), qdc[:, 0].tolist()
+        consts = _scalar_consts(chain)
+        d1 = np.empty((n, n))
+        for j in range(n):
+            qj: list[Any] = list(qs)
+            qj[j] = complex(qs[j], h)
+            d1[:, j] = np.array(_rnea_one(consts, qj, [0.0] * n, qds, _ZERO_G, trig)).imag / h
+        qm = [complex(a, h * b) for a, b in zip(qs, qds, strict=True)]
+        mdot1 = np.array(_crba_one(chain, qm, trig)).imag / h
+        return np.asarray(0.5 * (mdot1 + d1 - d1.T))
     # D[:, j] = ∂/∂q_j (M q̇) = Im RNEA(q + i h e_j, 0, q̇; g = 0) / h
     qb = np.repeat(qc, n, axis=1).astype(complex)
     qb += 1j * h * np.tile(np.eye(n), (1, t))
@@ -336,9 +477,15 @@ def mass_matrix_derivative(chain: DHChain, q: ArrayLike, qd: ArrayLike) -> Float
 def forward_dynamics(chain: DHChain, q: ArrayLike, qd: ArrayLike, tau: ArrayLike) -> Float:
     """q̈ = M(q)⁻¹ (τ − C q̇ − g); (n,) or (T, n)."""
     batch, t, (qc, qdc, tc) = _as_columns(chain, q=q, qd=qd, tau=tau)
-    m = _mass_matrix_columns(chain, qc)
-    b = _rnea_columns(chain, qc, qdc, np.zeros_like(qc), chain.gravity)
-    rhs = (tc - b).T[:, :, None]
+    if not batch:
+        qs, qds = qc[:, 0].tolist(), qdc[:, 0].tolist()
+        m = np.array(_crba_one(chain, qs))[None]
+        b = np.array(_rnea_one(_scalar_consts(chain), qs, qds, [0.0] * chain.n, chain.gravity))
+        rhs = (tc[:, 0] - b)[None, :, None]
+    else:
+        m = _mass_matrix_columns(chain, qc)
+        b = _rnea_columns(chain, qc, qdc, np.zeros_like(qc), chain.gravity)
+        rhs = (tc - b).T[:, :, None]
     try:
         qdd = np.linalg.solve(m, rhs)[:, :, 0]
     except np.linalg.LinAlgError as exc:
