@@ -101,7 +101,7 @@ class CanopenExo:
         self._dt_s = dt_s
         self.specs = list(specs)
         self.network = canopen.Network(bus)
-        self._own_bus = bus is None
+        self.network.NOTIFIER_CYCLE = 0.05  # short receive timeout: quick, clean shutdown
         self._nodes: list[_Node] = []
         self._cycle = threading.Condition()
         self._pending = 0
@@ -113,7 +113,7 @@ class CanopenExo:
         self._t_s = 0.0
         self._target_permille = np.zeros(len(self.specs), dtype=np.int64)
         self._controlword = cia402.CW_ENABLE_OPERATION
-        self._hb_task: canopen.network.PeriodicMessageTask | None = None
+        self._hb_sent_s = 0.0
         self._max_permille = np.zeros(len(self.specs))
         n = len(self.specs)
         self._q = np.zeros(n)
@@ -140,8 +140,8 @@ class CanopenExo:
 
     def start(self) -> None:
         cfg = self.config
-        if self._own_bus:
-            self.network.connect(interface=cfg.interface, channel=cfg.channel, bitrate=cfg.bitrate)
+        # With a bus given, connect() only starts the notifier on it.
+        self.network.connect(interface=cfg.interface, channel=cfg.channel, bitrate=cfg.bitrate)
         for spec in self.specs:
             od = cfg.eds_path or odx.build_drive_od()
             remote = canopen.RemoteNode(spec.node_id, od)
@@ -154,14 +154,13 @@ class CanopenExo:
         try:
             for node in self._nodes:
                 self._configure(node)
-            self._hb_task = self.network.send_periodic(
-                0x700 + cfg.master_node_id, bytes([0x05]), cfg.master_heartbeat_ms / 1000.0
-            )
+            self._send_heartbeat(force=True)
             for node in self._nodes:
                 self._subscribe_pdos(node)
             self.network.send_message(0, bytes([0x01, 0]))  # NMT start all
             for node in self._nodes:
                 self._enable(node)
+                self._send_heartbeat(force=True)
         except canopen.SdoCommunicationError as exc:
             self.close()
             raise DriveConfigError(f"no SDO answer during start-up: {exc}") from exc
@@ -174,6 +173,14 @@ class CanopenExo:
         for node in self._nodes:
             node.last_heartbeat_s = now
         self.advance()
+
+    def _send_heartbeat(self, *, force: bool = False) -> None:
+        # Produced from the control loop itself, not a timer thread: if the loop stalls, the
+        # heartbeat stops and every drive's consumer timeout stops its motor.
+        now = time.monotonic()
+        if force or now - self._hb_sent_s >= self.config.master_heartbeat_ms / 1000.0:
+            self._hb_sent_s = now
+            self.network.send_message(0x700 + self.config.master_node_id, bytes([0x05]))
 
     def _configure(self, node: _Node) -> None:
         spec, sdo = node.spec, node.sdo
@@ -356,6 +363,7 @@ class CanopenExo:
                 self.network.send_message(0x200 + node.spec.node_id, _RPDO1_STRUCT.pack(cw, target))
             self.sync_sent_s.append(time.monotonic()) if len(self.sync_sent_s) < 100_000 else None
             self.network.send_message(0x80, b"")
+            self._send_heartbeat()
         except can.CanError as exc:
             self._fault("bus_off", f"CAN bus error, frames cannot be sent: {exc}")
             return
@@ -425,6 +433,8 @@ class CanopenExo:
         value: float | None = None,
         limit: float | None = None,
     ) -> None:
+        if any(f.code == code and f.joint == joint for f in self.fault_log[-20:]):
+            return  # a fault that persists while latched is recorded once
         event = FaultEvent(
             code=code,
             message=message,
@@ -475,11 +485,8 @@ class CanopenExo:
         try:
             if self._started:
                 self._quick_stop_all()
-            if self._hb_task is not None:
-                self._hb_task.stop()
-                self._hb_task = None
         finally:
-            if self._own_bus:
+            if self.network.bus is not None:
                 self.network.disconnect()
             self._started = False
 

@@ -18,7 +18,7 @@ from typing import Any
 import numpy as np
 
 from hardware.canopen.driver import CanopenConfig, CanopenExo
-from hardware.canopen.emulator import DriveEmulator, DriveSpec
+from hardware.canopen.emulator import DriveEmulator, DriveSpec, FaultInjectingBus
 from therapy.device import DeviceState, ExoDevice, FloatArray
 
 _channel_ids = itertools.count()
@@ -83,7 +83,8 @@ class EmulatedCanopenExo:
         self.emulator = DriveEmulator(
             self.sim, specs, channel=channel, interface="virtual", **(emulator_options or {})
         )
-        self.driver = CanopenExo(specs, config=self.config, dt_s=dt_s)
+        self.bus = FaultInjectingBus(channel)
+        self.driver = CanopenExo(specs, config=self.config, dt_s=dt_s, bus=self.bus)
         self._drive_index = np.array(
             [self.sim.joint_names.index(j) for j in self.driver.joint_names], dtype=np.int64
         )
@@ -147,6 +148,7 @@ class EmulatedCanopenExo:
         try:
             self.driver.close()
         finally:
+            self.bus.shutdown()
             self.emulator.close()
             self.sim.close()
 

@@ -14,7 +14,9 @@ import struct
 import threading
 import time
 from dataclasses import dataclass, field
+from typing import Any
 
+import can
 import canopen
 import numpy as np
 
@@ -26,6 +28,35 @@ from therapy.device import ExoDevice
 EMCY_OVER_CURRENT = 0x2310
 EMCY_FOLLOWING_ERROR = 0x8611
 EMCY_HEARTBEAT = 0x8130
+
+
+class FaultInjectingBus(can.BusABC):
+    """A CAN controller on a virtual bus that can be sent bus-off (no transmit, no receive)."""
+
+    def __init__(self, channel: str, **kwargs: Any) -> None:
+        self._inner = can.Bus(interface="virtual", channel=channel, **kwargs)
+        self.bus_off = False
+        self.channel_info = f"fault-injecting {self._inner.channel_info}"
+        super().__init__(channel=channel)
+
+    def go_bus_off(self) -> None:
+        self.bus_off = True
+
+    def send(self, msg: can.Message, timeout: float | None = None) -> None:
+        if self.bus_off:
+            raise can.CanOperationError("CAN controller is bus-off")
+        self._inner.send(msg, timeout)
+
+    def _recv_internal(self, timeout: float | None) -> tuple[can.Message | None, bool]:
+        msg = self._inner.recv(timeout)
+        if self.bus_off:
+            return None, False
+        return msg, False
+
+    def shutdown(self) -> None:
+        if not self._is_shutdown:
+            self._inner.shutdown()
+        super().shutdown()
 
 
 @dataclass
@@ -114,6 +145,7 @@ class DriveEmulator:
         self.specs = specs
         self.master_node_id = master_node_id
         self.network = canopen.Network()
+        self.network.NOTIFIER_CYCLE = 0.05  # short receive timeout: quick, clean shutdown
         self.network.connect(interface=interface, channel=channel, receive_own_messages=False)
         self._lock = threading.Lock()
         self._last_master_hb = time.monotonic()
