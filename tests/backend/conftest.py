@@ -147,13 +147,15 @@ def _truncate(url: str) -> None:
 ApiFactory = Callable[..., Api]
 
 
-@pytest.fixture
-def make_api(db_url: str, tmp_path: Path) -> Iterator[ApiFactory]:
-    """Build an app on the test database: ``make_api(start_runner=False, **settings)``."""
-    _truncate(db_url)
-    opened: list[TestClient] = []
+SettingsFactory = Callable[..., Settings]
 
-    def build(**overrides: Any) -> Api:
+
+@pytest.fixture
+def make_settings(db_url: str, tmp_path: Path) -> SettingsFactory:
+    """Settings on the (emptied) test database; keyword arguments override."""
+    _truncate(db_url)
+
+    def build(**overrides: Any) -> Settings:
         values: dict[str, Any] = {
             "database_url": db_url,
             "secret_key": TEST_SECRET,
@@ -161,21 +163,34 @@ def make_api(db_url: str, tmp_path: Path) -> Iterator[ApiFactory]:
             "start_runner": False,
         }
         values.update(overrides)
-        settings = Settings(**values)
-        app = create_app(settings)
+        return Settings(**values)
+
+    return build
+
+
+def user_ids(app: FastAPI) -> dict[str, int]:
+    from sqlalchemy import select
+
+    with app.state.db.session() as db:
+        return {u.username: u.id for u in db.scalars(select(User)).all()}
+
+
+def token_for(user_id: int) -> str:
+    return create_access_token(user_id=user_id, role="", secret=TEST_SECRET, expire_minutes=15)[0]
+
+
+@pytest.fixture
+def make_api(make_settings: SettingsFactory, db_url: str) -> Iterator[ApiFactory]:
+    """Build an app on the test database: ``make_api(start_runner=False, **settings)``."""
+    opened: list[TestClient] = []
+
+    def build(**overrides: Any) -> Api:
+        app = create_app(make_settings(**overrides))
         client = TestClient(app)
         client.__enter__()
         opened.append(client)
-        from sqlalchemy import select
-
-        with app.state.db.session() as db:
-            users = {u.username: u.id for u in db.scalars(select(User)).all()}
-        tokens = {
-            name: create_access_token(user_id=uid, role="", secret=TEST_SECRET, expire_minutes=15)[
-                0
-            ]
-            for name, uid in users.items()
-        }
+        users = user_ids(app)
+        tokens = {name: token_for(uid) for name, uid in users.items()}
         return Api(app=app, client=client, users=users, tokens=tokens, db_url=db_url)
 
     yield build
