@@ -69,14 +69,14 @@ class Transparency:
         n: int,
         exo_model: DynamicsModel | None = None,
         *,
-        friction: Sequence[Callable[[float], float] | None] | None = None,
+        friction: Callable[[FloatArray], FloatArray] | None = None,
         armature_kgm2: FloatArray | None = None,
         inertia_fraction: float = 0.5,
         accel_cutoff_hz: float = 20.0,
     ) -> None:
         self.n = n
         self.exo_model = exo_model
-        self.friction = [f for f in (friction or [])]
+        self.friction = friction
         self.armature = np.zeros(n) if armature_kgm2 is None else np.asarray(armature_kgm2, float)
         self.inertia_fraction = inertia_fraction
         self._alpha_c = 2.0 * math.pi * accel_cutoff_hz
@@ -94,10 +94,8 @@ class Transparency:
             tau[:] = self.exo_model.gravity_torque(state.q_rad)
         else:
             tau.fill(0.0)
-        if self.friction:
-            for i, f in enumerate(self.friction):
-                if f is not None:
-                    tau[i] += f(float(state.qd_rad_s[i]))
+        if self.friction is not None:
+            tau += self.friction(state.qd_rad_s)
         if self.inertia_fraction:
             if math.isnan(self._qd_prev[0]):
                 self._qd_prev[:] = state.qd_rad_s
@@ -132,6 +130,15 @@ class Mode:
 
     def on_stride(self, stride: int) -> None:
         """Called by the loop when the trajectory enters a new stride/repetition."""
+
+    #: True for modes that make their own reference each tick (no block of references).
+    makes_reference = False
+
+    @property
+    def block_controller(self) -> Any:
+        """The controller that takes `prepare_block` feed-forward, if any."""
+        ctrl = getattr(self, "controller", None)
+        return ctrl if getattr(ctrl, "wants_block", False) else None
 
     def torque(self, state: ControlState, ref: Reference, dt_s: float) -> FloatArray:
         raise NotImplementedError
@@ -314,6 +321,7 @@ class MirrorMode(Mode):
     """
 
     name = "mirror"
+    makes_reference = True
 
     def __init__(
         self,

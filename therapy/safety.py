@@ -288,6 +288,15 @@ class SafetySupervisor:
         self._stop = _Stop(float(t_s), q0, v0, decel, m_diag, wn, q_final)
         self.state = SupervisorState.STOPPING
 
+    def controlled_stop(self, t_s: float, q_rad: FloatArray, qd_rad_s: FloatArray) -> None:
+        """An ordinary stop (not a fault): decelerate and hold like category 1, no event."""
+        if self.state != SupervisorState.RUNNING:
+            return
+        self.estop(t_s, q_rad, qd_rad_s, category=1, reason="stop", message="stop requested")
+        self.events.pop()
+        self._new_events.pop()
+        self.fault_code = 0
+
     def reset(self, qd_rad_s: FloatArray, *, speed_tol_rad_s: float = 0.05) -> None:
         """Explicit restart after a stop; refused while any joint still moves."""
         if self.state == SupervisorState.RUNNING:
@@ -400,6 +409,35 @@ class SafetySupervisor:
             self.at_rest_at_s = t_s
         elif self.at_rest_at_s is not None and float(np.max(np.abs(qd_rad_s))) >= 0.01:
             self.at_rest_at_s = None
+
+    def check_block(
+        self,
+        q_ref: FloatArray,
+        qd_ref: FloatArray,
+        qdd_ref: FloatArray,
+        dt_s: float,
+        q_rad: FloatArray,
+    ) -> bool:
+        """True when a (T, n) block of references needs no limiting at all (all finite, in
+        range, within the speed limit, steps within speed × dt). Then the loop may skip
+        `limit_reference` for those rows and call `accept_reference` instead."""
+        prev = self._ref_prev
+        if math.isnan(prev[0]):
+            np.clip(np.nan_to_num(q_rad), self._lo, self._hi, out=prev)
+        if not math.isfinite(float(q_ref.sum() + qd_ref.sum() + qdd_ref.sum())):
+            return False
+        if np.any(q_ref < self._lo) or np.any(q_ref > self._hi):
+            return False
+        if np.any(np.abs(qd_ref) > self._vmax):
+            return False
+        step = self._vmax * dt_s
+        if np.any(np.abs(q_ref[0] - prev) > step):
+            return False
+        return not bool(np.any(np.abs(np.diff(q_ref, axis=0)) > step))
+
+    def accept_reference(self, q_ref: FloatArray) -> None:
+        """Record a reference already known to be within limits (`check_block`)."""
+        np.copyto(self._ref_prev, q_ref)
 
     def limit_reference(
         self,

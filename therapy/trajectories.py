@@ -109,6 +109,16 @@ def min_jerk(x: float) -> tuple[float, float, float]:
     )
 
 
+def _min_jerk_v(x: FloatArray) -> tuple[FloatArray, FloatArray, FloatArray]:
+    """`min_jerk` on an array already clipped to [0, 1]."""
+    x2 = x * x
+    return (
+        x2 * x * (10.0 - 15.0 * x + 6.0 * x2),
+        30.0 * x2 * (1.0 - 2.0 * x + x2),
+        60.0 * x * (1.0 - 3.0 * x + 2.0 * x2),
+    )
+
+
 #: Peak velocity of a minimum-jerk move of amplitude Δ over T is 1.875 Δ / T.
 MIN_JERK_PEAK_SPEED_FACTOR = 1.875
 
@@ -142,6 +152,11 @@ class Trajectory:
         for i, ti in enumerate(t):
             self.sample_into(float(ti), q[i], qd[i], qdd[i])
         return q, qd, qdd
+
+    def sample_block(self, t_s: FloatArray, q: FloatArray, qd: FloatArray, qdd: FloatArray) -> None:
+        """Samples at the times ``t_s`` (T,) into (T, n) arrays (vectorised where it pays)."""
+        for i, ti in enumerate(t_s):
+            self.sample_into(float(ti), q[i], qd[i], qdd[i])
 
     def stride_index(self, t_s: float) -> int:
         """Index of the stride (periodic trajectories) or repetition containing ``t_s``."""
@@ -241,6 +256,16 @@ class PeriodicGait(Trajectory):
         q[:] = self._out[:n]
         qd[:] = self._out[n : 2 * n]
         qdd[:] = self._out[2 * n :]
+
+    def sample_block(self, t_s: FloatArray, q: FloatArray, qd: FloatArray, qdd: FloatArray) -> None:
+        n = q.shape[1]
+        ang = np.multiply.outer(np.asarray(t_s, dtype=np.float64) * self._omega, self._k)
+        basis = np.hstack([np.cos(ang), np.sin(ang)])
+        out = basis @ self._w.T
+        out += self._offset
+        q[:] = out[:, :n]
+        qd[:] = out[:, n : 2 * n]
+        qdd[:] = out[:, 2 * n :]
 
     def stride_index(self, t_s: float) -> int:
         return int(t_s // float(self.period_s or 1.0))
@@ -651,6 +676,45 @@ class Blended(Trajectory):
     def stride_index(self, t_s: float) -> int:
         return self.inner.stride_index(t_s)
 
+    def steady_between(self, t0_s: float, t1_s: float) -> bool:
+        """True when [t0, t1] lies in the inner trajectory's own part (no blending)."""
+        return t0_s >= self.blend_in_s and t1_s <= self.end_s
+
+    def sample_block(self, t_s: FloatArray, q: FloatArray, qd: FloatArray, qdd: FloatArray) -> None:
+        t = np.asarray(t_s, dtype=np.float64)
+        self.inner.sample_block(t, q, qd, qdd)
+        if t.size == 0 or self.steady_between(float(t[0]), float(t[-1])):
+            return
+        done = t >= self.end_s + self.blend_out_s
+        if self.blend_in_s > 0 and t[0] < self.blend_in_s:
+            x = np.clip(t / self.blend_in_s, 0.0, 1.0)[:, None]
+            s, ds, dds = _min_jerk_v(x)
+            ds = ds / self.blend_in_s
+            dds = dds / self.blend_in_s**2
+            tau = self.settle_s
+            e = np.exp(-t / tau)[:, None]
+            p = self.q0 + self.v0 * tau * (1.0 - e)
+            pd = self.v0 * e
+            pdd = -self.v0 * e / tau
+            f, fd, fdd = q.copy(), qd.copy(), qdd.copy()
+            q[:] = (1.0 - s) * p + s * f
+            qd[:] = (1.0 - s) * pd + s * fd + ds * (f - p)
+            qdd[:] = (1.0 - s) * pdd + s * fdd + 2.0 * ds * (fd - pd) + dds * (f - p)
+        if t[-1] > self.end_s:
+            x = np.clip((t - self.end_s) / self.blend_out_s, 0.0, 1.0)[:, None]
+            s, ds, dds = _min_jerk_v(x)
+            ds = ds / self.blend_out_s
+            dds = dds / self.blend_out_s**2
+            f, fd, fdd = q.copy(), qd.copy(), qdd.copy()
+            d = self.q_rest - f
+            q[:] = f + s * d
+            qd[:] = (1.0 - s) * fd + ds * d
+            qdd[:] = (1.0 - s) * fdd - 2.0 * ds * fd + dds * d
+        if done.any():
+            q[done] = self.q_rest
+            qd[done] = 0.0
+            qdd[done] = 0.0
+
     def sample_into(self, t_s: float, q: FloatArray, qd: FloatArray, qdd: FloatArray) -> None:
         if t_s >= self.end_s + self.blend_out_s:
             q[:] = self.q_rest
@@ -723,6 +787,22 @@ class PlaybackClock:
         else:
             self.rate_dot = 0.0
         self.tau_s += self.rate * dt_s
+
+    def preview(self, steps: int, dt_s: float) -> tuple[FloatArray, FloatArray, FloatArray]:
+        """τ, rate and rate derivative of the next ``steps`` advances (the clock is unchanged)."""
+        c = PlaybackClock(
+            self.ramp_s, self.tau_s, self.rate, self.rate_dot, self._from, self._to, self._t_ramp
+        )
+        out = np.empty((3, steps))
+        if self.steady:
+            out[0] = self.tau_s + dt_s * np.arange(1, steps + 1)
+            out[1] = 1.0
+            out[2] = 0.0
+            return out[0], out[1], out[2]
+        for i in range(steps):
+            c.advance(dt_s)
+            out[0, i], out[1, i], out[2, i] = c.tau_s, c.rate, c.rate_dot
+        return out[0], out[1], out[2]
 
     @property
     def steady(self) -> bool:

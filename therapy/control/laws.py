@@ -106,9 +106,15 @@ class PDGravity(Controller):
 class ComputedTorque(Controller):
     """Computed torque (feedback linearisation, thesis 002 eq. 72).
 
-    τ = M(q)(q̈_ref + Kd ė + Kp e) + C(q, q̇)q̇ + G(q), evaluated as one inverse-dynamics call
-    with the commanded acceleration. 002's gains: Kp = 500, Kd = 10 on every joint. Joint
-    friction is not in the model unless ``friction_compensation`` (002 tracks without it).
+    τ = M(q)(q̈_ref + Kd ė + Kp e) + C(q, q̇)q̇ + G(q), one inverse-dynamics call with the
+    commanded acceleration (``model_at="state"``, the textbook law). 002's gains: Kp = 500,
+    Kd = 10 on every joint. Joint friction is not in the model unless
+    ``friction_compensation`` (002 tracks without it).
+
+    Fast path: when the loop knows the coming reference it calls `prepare_block`, and the
+    model is evaluated *at the reference* for the whole block in one vectorised call:
+    τ = τ_ff(q_ref, q̇_ref, q̈_ref) + M(q_ref,0)·(Kd ė + Kp e) — the same law linearised about
+    the reference (identical when tracking is exact), with M held over the block.
     """
 
     name = "computed_torque"
@@ -121,13 +127,55 @@ class ComputedTorque(Controller):
         kp: float | FloatArray = 500.0,
         kd: float | FloatArray = 10.0,
         friction_compensation: bool = False,
+        model_at: str = "reference",
     ) -> None:
         super().__init__(tau_limit_nm)
+        if model_at not in ("reference", "state"):
+            raise ValueError(f"model_at must be 'reference' or 'state', got {model_at!r}")
         self.kp, self.kd = as_gain(kp, self.n, "kp"), as_gain(kd, self.n, "kd")
         self.model = model
         self.friction_compensation = friction_compensation
+        self.model_at = model_at
         self._v = np.zeros(self.n)
         self._tmp = np.zeros(self.n)
+        self._ff: FloatArray | None = None
+        self._m = np.eye(self.n)
+        self._row = 0
+
+    def reset(self) -> None:
+        super().reset()
+        self._ff = None
+
+    @property
+    def wants_block(self) -> bool:
+        return self.model_at == "reference"
+
+    def prepare_block(
+        self,
+        q_ref: FloatArray,
+        qd_ref: FloatArray,
+        qdd_ref: FloatArray,
+        ff_nm: FloatArray | None = None,
+    ) -> None:
+        """Feed-forward for the coming (T, n) references (``ff_nm`` if already known)."""
+        if ff_nm is None:
+            ff_nm = self.model.inverse_dynamics(q_ref, qd_ref, qdd_ref)
+            if self.friction_compensation:
+                ff_nm = ff_nm + self.model.friction_torque(qd_ref)
+        self._ff = ff_nm
+        self._m = self.model.mass_matrix(q_ref[0])
+        self._row = 0
+
+    def feedforward_block(
+        self, q_ref: FloatArray, qd_ref: FloatArray, qdd_ref: FloatArray
+    ) -> FloatArray:
+        ff = self.model.inverse_dynamics(q_ref, qd_ref, qdd_ref)
+        if self.friction_compensation:
+            ff = ff + self.model.friction_torque(qd_ref)
+        return np.asarray(ff)
+
+    def drop_block(self) -> None:
+        self._ff = None
 
     def compute(self, state: ControlState, ref: Reference, dt_s: float) -> FloatArray:
         self._errors(state, ref)
@@ -135,11 +183,18 @@ class ComputedTorque(Controller):
         np.multiply(self.kp, self._e, out=v)
         np.multiply(self.kd, self._ed, out=self._tmp)
         v += self._tmp
-        v += ref.qdd_rad_s2
-        self._tau[:] = self.model.inverse_dynamics(state.q_rad, state.qd_rad_s, v)
-        if self.friction_compensation:
-            self._tau += self.model.friction_torque(ref.qd_rad_s)
-        return self._saturate()
+        ff = self._ff
+        if ff is not None and self._row < ff.shape[0]:
+            np.dot(self._m, v, out=self._tau)
+            self._tau += ff[self._row]
+            self._row += 1
+        else:
+            v += ref.qdd_rad_s2
+            self._tau[:] = self.model.inverse_dynamics(state.q_rad, state.qd_rad_s, v)
+            if self.friction_compensation:
+                self._tau += self.model.friction_torque(ref.qd_rad_s)
+        np.clip(self._tau, self._neg_limit, self.tau_limit_nm, out=self._tau)
+        return self._tau
 
 
 class SuperTwistingSMC(Controller):

@@ -1,19 +1,29 @@
 """The rigid-body model a controller uses: one D-H chain per leg, seen from the actuated joints.
 
-Controllers work on the actuated joints only; a chain also has passive joints (full-7dof's knee
-displacement). The loop calls `DeviceModel.set_state` with the whole measured device state each
-tick, so the passive joints' positions are the measured ones; their accelerations are taken as
-zero. Reflected rotor inertia (``gear² · J_rotor``, MuJoCo's armature) is added on the diagonal.
+Controllers work on the actuated joints only; a chain may also have passive joints:
+
+- *coupled* passive joints (full-7dof's knee displacement, a function of the knee angle, paper
+  002 eq. 1) follow their driver: q_p = f(q_d), q̇_p = f'·q̇_d, q̈_p = f''·q̇_d² + f'·q̈_d, and
+  their generalised force reaches the driver by virtual work (τ_d += f'·τ_p);
+- other passive joints take the measured position (`DeviceModel.set_state`) and zero
+  acceleration.
+
+Reflected rotor inertia (gear² · J_rotor, MuJoCo's armature) is added to the actuated joints,
+and joint springs (τ = −k(q − q_rest), paper 003's knee spring) are part of the model, so that
+``inverse_dynamics`` is the torque the *motor* must give. Every method accepts one sample (n,)
+or a block (T, n) of samples (vectorised over T).
 """
 
 from __future__ import annotations
 
+import dataclasses
 from collections.abc import Callable, Mapping, Sequence
 from typing import Any, Protocol
 
 import numpy as np
 
 from therapy.control._base import FloatArray
+from therapy.friction import StribeckFriction
 
 
 class _Chain(Protocol):
@@ -22,9 +32,30 @@ class _Chain(Protocol):
 
     def inverse_dynamics(self, q: Any, qd: Any, qdd: Any) -> FloatArray: ...
 
-    def mass_matrix(self, q: Any) -> FloatArray: ...
 
-    def gravity_torque(self, q: Any) -> FloatArray: ...
+@dataclasses.dataclass(frozen=True)
+class Coupling:
+    """Passive chain joint ``passive`` = f(chain joint ``driver``)."""
+
+    passive: int
+    driver: int
+    f: Callable[[FloatArray], FloatArray]
+    h: float = 1e-4  # step of the central differences for f', f''
+
+    def derivatives(self, x: FloatArray) -> tuple[FloatArray, FloatArray, FloatArray]:
+        f0 = np.asarray(self.f(x), dtype=np.float64)
+        fp = np.asarray(self.f(x + self.h), dtype=np.float64)
+        fm = np.asarray(self.f(x - self.h), dtype=np.float64)
+        return f0, (fp - fm) / (2.0 * self.h), (fp - 2.0 * f0 + fm) / (self.h * self.h)
+
+
+@dataclasses.dataclass
+class _Leg:
+    chain: _Chain
+    dev: np.ndarray  # chain joint → device joint index
+    act_chain: np.ndarray  # chain indices of actuated joints
+    act_out: np.ndarray  # their positions among the actuated joints
+    couplings: tuple[Coupling, ...]
 
 
 class DeviceModel:
@@ -38,119 +69,110 @@ class DeviceModel:
         chain_joint_names: Mapping[str, Sequence[str]],
         *,
         armature_kgm2: FloatArray | None = None,
-        friction: Sequence[Callable[[float], float] | None] | None = None,
+        spring_k_nm_per_rad: FloatArray | None = None,
+        spring_rest_rad: FloatArray | None = None,
+        friction: Callable[[FloatArray], FloatArray] | None = None,
+        couplings: Mapping[str, Sequence[Coupling]] | None = None,
     ) -> None:
         self.joint_names = tuple(joint_names)
         self.actuated_joint_names = tuple(actuated_joint_names)
         self._n = len(self.actuated_joint_names)
         idx = {name: i for i, name in enumerate(self.joint_names)}
         self.act_idx = np.array([idx[a] for a in self.actuated_joint_names], dtype=np.intp)
-        self._legs: list[tuple[_Chain, np.ndarray, np.ndarray, np.ndarray]] = []
         act_pos = {a: i for i, a in enumerate(self.actuated_joint_names)}
+        self._legs: list[_Leg] = []
         for side, chain in chains.items():
             names = [f"{side}_{j}" for j in chain_joint_names[side]]
-            dev = np.array([idx[nm] for nm in names], dtype=np.intp)  # chain joint → device
-            in_act = np.array([nm in act_pos for nm in names], dtype=bool)
-            out = np.array([act_pos[nm] for nm in names if nm in act_pos], dtype=np.intp)
-            self._legs.append((chain, dev, in_act, out))
+            act_chain = [i for i, nm in enumerate(names) if nm in act_pos]
+            self._legs.append(
+                _Leg(
+                    chain,
+                    np.array([idx[nm] for nm in names], dtype=np.intp),
+                    np.array(act_chain, dtype=np.intp),
+                    np.array([act_pos[names[i]] for i in act_chain], dtype=np.intp),
+                    tuple((couplings or {}).get(side, ())),
+                )
+            )
+        n = self._n
         self.armature_kgm2 = (
-            np.zeros(self._n) if armature_kgm2 is None else np.asarray(armature_kgm2, float)
+            np.zeros(n) if armature_kgm2 is None else np.asarray(armature_kgm2, float)
         )
-        self._friction = list(friction) if friction is not None else []
+        self.spring_k = (
+            np.zeros(n) if spring_k_nm_per_rad is None else np.asarray(spring_k_nm_per_rad, float)
+        )
+        self.spring_rest = (
+            np.zeros(n) if spring_rest_rad is None else np.asarray(spring_rest_rad, float)
+        )
+        self.friction = friction  # vectorised: joint speeds (n,) → friction torque (n,)
         self.q_full = np.zeros(len(self.joint_names))
         self.qd_full = np.zeros(len(self.joint_names))
-        self._tau = np.zeros(self._n)
 
     @property
     def n(self) -> int:
         return self._n
 
     def set_state(self, q_rad: FloatArray, qd_rad_s: FloatArray) -> None:
-        """Whole measured device state (device joint order); gives passive joints' positions."""
+        """Whole measured device state (device joint order): positions of passive joints."""
         self.q_full[:] = q_rad
         self.qd_full[:] = qd_rad_s
 
-    def _full(self, q_act: FloatArray, qd_act: FloatArray | None) -> None:
-        self.q_full[self.act_idx] = q_act
-        if qd_act is not None:
-            self.qd_full[self.act_idx] = qd_act
+    def _leg_arrays(
+        self, leg: _Leg, q: FloatArray, qd: FloatArray, qdd: FloatArray
+    ) -> tuple[FloatArray, FloatArray, FloatArray]:
+        shape = q.shape[:-1] + (leg.dev.size,)
+        lq = np.broadcast_to(self.q_full[leg.dev], shape).copy()
+        lqd = np.broadcast_to(self.qd_full[leg.dev], shape).copy()
+        lqdd = np.zeros(shape)
+        lq[..., leg.act_chain] = q[..., leg.act_out]
+        lqd[..., leg.act_chain] = qd[..., leg.act_out]
+        lqdd[..., leg.act_chain] = qdd[..., leg.act_out]
+        for c in leg.couplings:
+            x, xd, xdd = lq[..., c.driver], lqd[..., c.driver], lqdd[..., c.driver]
+            f0, f1, f2 = c.derivatives(x)
+            lq[..., c.passive] = f0
+            lqd[..., c.passive] = f1 * xd
+            lqdd[..., c.passive] = f2 * xd * xd + f1 * xdd
+        return lq, lqd, lqdd
 
     def inverse_dynamics(
         self, q_rad: FloatArray, qd_rad_s: FloatArray, qdd_rad_s2: FloatArray
     ) -> FloatArray:
-        self._full(q_rad, qd_rad_s)
-        tau = self._tau
-        tau.fill(0.0)
-        for chain, dev, in_act, out in self._legs:
-            qdd = np.zeros(dev.size)
-            qdd[in_act] = qdd_rad_s2[out]
-            t = chain.inverse_dynamics(self.q_full[dev], self.qd_full[dev], qdd)
-            tau[out] = np.asarray(t)[in_act]
-        tau += self.armature_kgm2 * qdd_rad_s2
+        """Motor torque at the actuated joints for q, q̇, q̈ ((n,) or (T, n))."""
+        q = np.asarray(q_rad, dtype=np.float64)
+        qd = np.asarray(qd_rad_s, dtype=np.float64)
+        qdd = np.asarray(qdd_rad_s2, dtype=np.float64)
+        tau = np.zeros(q.shape)
+        for leg in self._legs:
+            lq, lqd, lqdd = self._leg_arrays(leg, q, qd, qdd)
+            t = np.asarray(leg.chain.inverse_dynamics(lq, lqd, lqdd), dtype=np.float64)
+            for c in leg.couplings:  # virtual work of the passive joint's force on its driver
+                t[..., c.driver] += c.derivatives(lq[..., c.driver])[1] * t[..., c.passive]
+            tau[..., leg.act_out] = t[..., leg.act_chain]
+        tau += self.armature_kgm2 * qdd
+        tau += self.spring_k * (q - self.spring_rest)
         return tau
 
     def gravity_torque(self, q_rad: FloatArray) -> FloatArray:
-        self._full(q_rad, None)
-        tau = self._tau
-        tau.fill(0.0)
-        for chain, dev, in_act, out in self._legs:
-            tau[out] = np.asarray(chain.gravity_torque(self.q_full[dev]))[in_act]
-        return tau
+        """Static torque: gravity (and springs) at q, at rest."""
+        z = np.zeros(np.shape(q_rad))
+        return self.inverse_dynamics(q_rad, z, z)
 
     def mass_matrix(self, q_rad: FloatArray) -> FloatArray:
-        self._full(q_rad, None)
-        m = np.diag(self.armature_kgm2.astype(float))
-        for chain, dev, in_act, out in self._legs:
-            mc = np.asarray(chain.mass_matrix(self.q_full[dev]))
-            m[np.ix_(out, out)] += mc[np.ix_(in_act, in_act)]
-        return m
+        """Joint-space inertia of the actuated joints at q (n, n), from n inverse dynamics."""
+        q = np.asarray(q_rad, dtype=np.float64)
+        n = self._n
+        qs = np.broadcast_to(q, (n + 1, n)).copy()
+        acc = np.vstack([np.zeros(n), np.eye(n)])
+        zero = np.zeros((n + 1, n))
+        tau = self.inverse_dynamics(qs, zero, acc)
+        m = tau[1:] - tau[0]  # row j: M[:, j]
+        return np.asarray(0.5 * (m + m.T))
 
     def friction_torque(self, qd_rad_s: FloatArray) -> FloatArray:
-        tau = np.zeros(self._n)
-        for i, f in enumerate(self._friction):
-            if f is not None:
-                tau[i] = f(float(qd_rad_s[i]))
-        return tau
-
-
-def device_model(profile: Any, patient: Any = None, *, with_patient: bool = True) -> DeviceModel:
-    """Build the model of a `therapy.devices` profile (exo + patient limbs, or the exo alone)."""
-    legs = ("left", "right")
-    leg_names = tuple(profile.leg_joint_names)
-    joint_names = [f"{s}_{j}" for s in legs for j in leg_names]
-    actuated_legs = getattr(profile, "actuated_legs", "both")
-    affected = _get(patient, "affected_side", "right") if patient is not None else "right"
-    act_sides = (
-        legs if actuated_legs == "both" else ((affected,) if affected in legs else ("right",))
-    )
-    actuated = [
-        f"{s}_{js.name}" for s in legs if s in act_sides for js in profile.joints if js.actuated
-    ]
-    chains = {}
-    for side in legs:
-        chain = profile.chain(patient if with_patient else None, side=side)
-        chains[side] = chain
-    armature = []
-    friction: list[Callable[[float], float] | None] = []
-    for s in legs:
-        if s not in act_sides:
-            continue
-        for js in profile.joints:
-            if not js.actuated:
-                continue
-            act = js.actuator
-            armature.append(
-                0.0 if act is None else float(act.gear_ratio) ** 2 * float(act.rotor_inertia_kgm2)
-            )
-            friction.append(_friction_fn(getattr(js, "friction", None)))
-    return DeviceModel(
-        joint_names,
-        actuated,
-        chains,
-        {s: leg_names for s in legs},
-        armature_kgm2=np.array(armature),
-        friction=friction,
-    )
+        """Joint friction torque opposing q̇ (what the motor must add to overcome it)."""
+        if self.friction is None:
+            return np.zeros(np.shape(qd_rad_s))
+        return np.asarray(self.friction(qd_rad_s), dtype=np.float64)
 
 
 def _get(obj: Any, key: str, default: Any) -> Any:
@@ -159,9 +181,59 @@ def _get(obj: Any, key: str, default: Any) -> Any:
     return getattr(obj, key, default)
 
 
-def _friction_fn(spec: Any) -> Callable[[float], float] | None:
-    if spec is None:
-        return None
-    if hasattr(spec, "torque_nm"):
-        return lambda w: float(spec.torque_nm(w))
-    return None
+def _exo_only(profile: Any, chain: Any, patient: Any) -> Any:
+    """The chain with only the exoskeleton's link masses (human share removed, same shape)."""
+    bodies = profile.segment_bodies(patient)
+    links = []
+    for link, js in zip(chain.links, profile.joints, strict=True):
+        exo = sum(float(bodies[s]["exo_mass_kg"]) for s in js.segments)
+        tot = exo + sum(float(bodies[s]["human_mass_kg"]) for s in js.segments)
+        frac = exo / tot if tot > 0 else 0.0
+        links.append(
+            dataclasses.replace(
+                link, mass=link.mass * frac, inertia=np.asarray(link.inertia) * frac
+            )
+        )
+    return chain.with_links(links)
+
+
+def device_model(
+    profile: Any, patient: Any = None, *, with_patient: bool = True, friction: bool = True
+) -> DeviceModel:
+    """The model of a `therapy.devices` profile: exo + patient limbs, or the exo alone."""
+    legs = ("left", "right")
+    leg_names = tuple(profile.leg_joint_names)
+    joint_names = [f"{s}_{j}" for s in legs for j in leg_names]
+    affected = _get(patient, "affected_side", "right") if patient is not None else "right"
+    actuated = list(profile.actuated_joint_names(affected if affected in legs else "right"))
+    chains = {}
+    couplings: dict[str, list[Coupling]] = {}
+    for side in legs:
+        chain = profile.chain(patient, side=side)
+        chains[side] = chain if with_patient else _exo_only(profile, chain, patient)
+        cs = []
+        for i, js in enumerate(profile.joints):
+            if getattr(js, "coupling", "") == "knee_eq1":
+                cs.append(Coupling(i, leg_names.index("knee_flexion"), profile.knee_displacement_m))
+        couplings[side] = cs
+    spec = {js.name: js for js in profile.joints}
+    armature, k, rest = [], [], []
+    fric = []
+    for name in actuated:
+        js = spec[name.split("_", 1)[1]]
+        act = js.actuator
+        armature.append(0.0 if act is None else float(act.reflected_inertia_kgm2))
+        k.append(float(getattr(js, "spring_k_nm_per_rad", 0.0) or 0.0))
+        rest.append(float(getattr(js, "spring_rest_rad", 0.0) or 0.0))
+        fric.append(js.friction)
+    return DeviceModel(
+        joint_names,
+        actuated,
+        chains,
+        {s: leg_names for s in legs},
+        armature_kgm2=np.array(armature),
+        spring_k_nm_per_rad=np.array(k),
+        spring_rest_rad=np.array(rest),
+        friction=StribeckFriction(fric).torque_nm if friction and fric else None,
+        couplings=couplings,
+    )

@@ -1,0 +1,362 @@
+"""``exo simulate``: run a therapy plan headless on the simulated exoskeleton.
+
+Writes to ``--out``: ``telemetry.parquet`` (the CONTRACTS columns; float32 except ``t_s``,
+``tick``; ``mode``/``fault`` as names), ``report.json`` (`therapy.metrics.session_report` of the
+columns as stored, plus the run summary), ``plan.json`` (the resolved plan: ``--plan`` of it
+re-runs the same session) and PNG plots. Bad arguments: one line on stderr, exit code 2.
+
+`run_plan` is the one headless entry point (also for ``exo batch`` / ``exo resimulate``).
+"""
+
+from __future__ import annotations
+
+import json
+import math
+from collections.abc import Callable, Mapping
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import typer
+
+from therapy.loop import (
+    FAULT_NAMES,
+    MODE_NAMES,
+    LoopRunner,
+    RunResult,
+    SessionSpec,
+    build_kernel,
+)
+
+FloatArray = np.ndarray
+
+#: Plan fields that are simulator options rather than therapy (`SessionSpec.sim`).
+_FLOAT32_EXEMPT = ("t_s", "tick")
+
+
+def normalise_plan(plan: Mapping[str, Any]) -> SessionSpec:
+    """Validate a plan dict (ValueError naming the field) → the resolved `SessionSpec`."""
+    return SessionSpec.from_dict(plan)
+
+
+def make_device(spec: SessionSpec) -> Any:
+    """The simulated exoskeleton for a spec (patient, scenario, friction, seed, sim options)."""
+    from sim import SimulatedExo
+
+    patient = {
+        k: v
+        for k, v in spec.patient.items()
+        if k in ("height_m", "mass_kg", "affected_side", "rom_rad", "anthropometrics")
+    }
+    options: dict[str, Any] = dict(spec.sim)
+    options.setdefault("friction", spec.friction)
+    if spec.patient.get("strength_pct") is not None:
+        options.setdefault("strength_pct", spec.patient["strength_pct"])
+    elif spec.mode == "passive":
+        options.setdefault("strength_pct", 0.0)  # passive therapy: the patient is relaxed
+    if spec.trajectory == "gait":
+        options.setdefault("gait_speed", spec.speed)
+        options.setdefault("gait_period_s", spec.period_s)
+    return SimulatedExo(
+        spec.device,
+        patient=patient,
+        scenario=spec.scenario,
+        seed=spec.seed,
+        dt_s=spec.dt_s,
+        **options,
+    )
+
+
+def stored_columns(result: RunResult) -> dict[str, np.ndarray]:
+    """The telemetry columns as stored: float32 round trip except t_s / tick."""
+    cols = result.telemetry.as_columns()
+    out: dict[str, np.ndarray] = {}
+    for name, values in cols.items():
+        if name in _FLOAT32_EXEMPT or name in ("mode", "fault"):
+            out[name] = values
+        else:
+            out[name] = values.astype(np.float32).astype(np.float64)
+    return out
+
+
+def run_plan(
+    plan: Mapping[str, Any] | SessionSpec,
+    *,
+    progress: Callable[[float], None] | None = None,
+    device: Any = None,
+) -> tuple[dict[str, np.ndarray], dict[str, Any], RunResult]:
+    """Run a plan headless: (columns as stored, report, run result)."""
+    from therapy.devices import load_device
+    from therapy.metrics import body_weight_from_mass, session_report
+
+    spec = plan if isinstance(plan, SessionSpec) else normalise_plan(plan)
+    profile = load_device(spec.device)
+    exo = device if device is not None else make_device(spec)
+    kernel = build_kernel(
+        spec,
+        profile,
+        joint_names=exo.joint_names,
+        actuated_joint_names=exo.actuated_joint_names,
+    )
+    total = spec.duration_s
+
+    def on_block(_cols: tuple[str, ...], rows: np.ndarray, _wall: np.ndarray) -> None:
+        if progress is not None and rows.size:
+            progress(min(float(rows[-1, 0]) / total, 1.0))
+
+    runner = LoopRunner(
+        kernel,
+        exo,
+        paced=False,
+        on_block=on_block if progress else None,
+        block_rows=500,
+        handle_signals=False,
+    )
+    try:
+        result = runner.run()
+    finally:
+        exo.close()
+    columns = stored_columns(result)
+    estop_at = result.estop_requested_at_s
+    body_weight_n = body_weight_from_mass(float(spec.patient["mass_kg"]))
+    report_args = {"estop_at_s": estop_at, "body_weight_n": body_weight_n}
+    report = session_report(
+        columns,
+        mode_names=MODE_NAMES,
+        fault_names=FAULT_NAMES,
+        meta={"plan": spec.to_dict(), "report_args": report_args},
+        estop_at_s=estop_at,
+        body_weight_n=body_weight_n,
+    )
+    report["run"] = result.summary()
+    return columns, report, result
+
+
+def write_parquet(path: Path, columns: Mapping[str, np.ndarray]) -> None:
+    import pyarrow as pa
+    import pyarrow.parquet as pq
+
+    arrays: dict[str, Any] = {}
+    for name, values in columns.items():
+        if name == "t_s":
+            arrays[name] = pa.array(values, type=pa.float64())
+        elif name == "tick":
+            arrays[name] = pa.array(values.astype(np.int64))
+        elif name == "mode":
+            labels = [MODE_NAMES.get(int(v), str(v)) for v in values]
+            arrays[name] = pa.array(labels).dictionary_encode()
+        elif name == "fault":
+            labels = [FAULT_NAMES.get(int(v), "") if v else "" for v in values]
+            arrays[name] = pa.array(labels).dictionary_encode()
+        else:
+            arrays[name] = pa.array(values.astype(np.float32))
+    pq.write_table(pa.table(arrays), path)
+
+
+def write_plots(
+    out: Path, columns: Mapping[str, np.ndarray], actuated: tuple[str, ...]
+) -> list[str]:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    t = columns["t_s"]
+    files = []
+    n = len(actuated)
+    fig, axes = plt.subplots(n, 1, figsize=(9, 1.6 * n + 1), sharex=True, squeeze=False)
+    for ax, j in zip(axes[:, 0], actuated, strict=True):
+        ax.plot(t, np.rad2deg(columns[f"q_ref_rad.{j}"]), "k--", lw=0.8, label="reference")
+        ax.plot(t, np.rad2deg(columns[f"q_rad.{j}"]), lw=0.9, label="measured")
+        ax.set_ylabel(f"{j}\n(deg)", fontsize=7)
+    axes[0, 0].legend(loc="upper right", fontsize=7)
+    axes[-1, 0].set_xlabel("t (s)")
+    fig.tight_layout()
+    fig.savefig(out / "tracking.png", dpi=80)
+    plt.close(fig)
+    files.append("tracking.png")
+    fig, ax = plt.subplots(figsize=(9, 4))
+    for j in actuated:
+        ax.plot(t, columns[f"tau_device_nm.{j}"], lw=0.7, label=j)
+    ax.set_xlabel("t (s)")
+    ax.set_ylabel("device torque (N·m)")
+    ax.legend(fontsize=6, ncol=2)
+    fig.tight_layout()
+    fig.savefig(out / "torque.png", dpi=80)
+    plt.close(fig)
+    files.append("torque.png")
+    return files
+
+
+def _fail(message: str) -> None:
+    typer.echo(f"error: {message}", err=True)
+    raise typer.Exit(code=2)
+
+
+def _float(name: str, value: str | None) -> float | None:
+    if value is None:
+        return None
+    try:
+        v = float(value)
+    except ValueError:
+        _fail(f"--{name} must be a number, got {value!r}")
+        raise AssertionError from None  # unreachable
+    if not math.isfinite(v):
+        _fail(f"--{name} must be finite, got {value!r}")
+    return v
+
+
+def _plan_from_args(args: Mapping[str, str | None]) -> dict[str, Any]:
+    plan: dict[str, Any] = {}
+    if args["plan"] is not None:
+        spec = SessionSpec.from_json(args["plan"])
+        plan = spec.to_dict()
+    for key in ("device", "scenario", "mode", "trajectory", "speed", "controller"):
+        if args[key] is not None:
+            plan[key] = args[key]
+    if args["duration"] is not None:
+        plan["duration_s"] = _float("duration", args["duration"])
+    if args["seed"] is not None:
+        try:
+            plan["seed"] = int(args["seed"])
+        except ValueError:
+            _fail(f"--seed must be an integer, got {args['seed']!r}")
+    if args["friction"] is not None:
+        if args["friction"] not in ("on", "off"):
+            _fail(f"--friction must be on or off, got {args['friction']!r}")
+        plan["friction"] = args["friction"] == "on"
+    patient = dict(plan.get("patient") or {"height_m": 1.70, "mass_kg": 70.0})
+    for key, field in (("height", "height_m"), ("mass", "mass_kg"), ("strength", "strength_pct")):
+        if args[key] is not None:
+            patient[field] = _float(key, args[key])
+    if args["affected_side"] is not None:
+        patient["affected_side"] = args["affected_side"]
+    plan["patient"] = patient
+    params = dict(plan.get("parameters") or {})
+    for key, field in (
+        ("guidance", "guidance_pct"),
+        ("resistance", "resistance"),
+        ("estop_at", "estop_at_s"),
+        ("stop_time", "stop_time_s"),
+        ("phase_offset", "phase_offset"),
+    ):
+        if args[key] is not None:
+            params[field] = _float(key.replace("_", "-"), args[key])
+    plan["parameters"] = params
+    return plan
+
+
+def register(app: typer.Typer) -> None:
+    @app.command(
+        "simulate",
+        context_settings={"ignore_unknown_options": True, "allow_extra_args": True},
+    )
+    def simulate(
+        ctx: typer.Context,
+        out: str = typer.Option(None, "--out", help="output folder (created)"),
+        device: str = typer.Option(None, help="device profile (exo model --list)"),
+        scenario: str = typer.Option(None, help="suspended | treadmill | overground | ..."),
+        mode: str = typer.Option(
+            None, help="passive | active | active-assist | active-resist | mirror"
+        ),
+        trajectory: str = typer.Option(
+            None, help="gait | exercise | sit_to_stand | step_up | hold"
+        ),
+        speed: str = typer.Option(None, help="VerySlow | Slow | Free | Fast | VeryFast"),
+        duration: str = typer.Option(None, help="session length (s)"),
+        height: str = typer.Option(None, help="patient height (m)"),
+        mass: str = typer.Option(None, help="patient mass (kg)"),
+        friction: str = typer.Option(None, help="joint friction in the simulator: on | off"),
+        seed: str = typer.Option(None, help="random seed"),
+        controller: str = typer.Option(None, help="pid | pd_gravity | computed_torque | ..."),
+        guidance: str = typer.Option(None, help="active-assist guidance (%)"),
+        resistance: str = typer.Option(None, help="active-resist viscous resistance (N·m·s/rad)"),
+        strength: str = typer.Option(None, help="simulated patient strength (%)"),
+        estop_at: str = typer.Option(None, "--estop-at", help="e-stop at this time (s)"),
+        stop_time: str = typer.Option(None, "--stop-time", help="e-stop stop time (s)"),
+        phase_offset: str = typer.Option(None, "--phase-offset", help="mirror phase (cycles)"),
+        affected_side: str = typer.Option(None, "--affected-side", help="left | right"),
+        plan: str = typer.Option(None, "--plan", help="plan JSON file (flags override it)"),
+        plots: bool = typer.Option(True, "--plots/--no-plots", help="write PNG plots"),
+    ) -> None:
+        """Run a therapy plan headless on the simulated exoskeleton."""
+        if ctx.args:
+            _fail(f"unexpected argument(s): {' '.join(ctx.args)}")
+        if out is None:
+            _fail("--out DIR is required")
+        args = {
+            "device": device,
+            "scenario": scenario,
+            "mode": mode,
+            "trajectory": trajectory,
+            "speed": speed,
+            "duration": duration,
+            "height": height,
+            "mass": mass,
+            "friction": friction,
+            "seed": seed,
+            "controller": controller,
+            "guidance": guidance,
+            "resistance": resistance,
+            "strength": strength,
+            "estop_at": estop_at,
+            "stop_time": stop_time,
+            "phase_offset": phase_offset,
+            "affected_side": affected_side,
+            "plan": plan,
+        }
+        try:
+            spec = normalise_plan(_plan_from_args(args))
+            from therapy.devices import list_devices
+
+            if spec.device not in list_devices():
+                _fail(f"--device must be one of {', '.join(list_devices())}, got {spec.device!r}")
+            exo = make_device(spec)
+        except ValueError as exc:
+            _fail(str(exc).splitlines()[0] if str(exc) else "invalid arguments")
+            return
+        out_dir = Path(out)
+        try:
+            out_dir.mkdir(parents=True, exist_ok=True)
+        except OSError as exc:
+            _fail(f"--out: cannot create {out}: {exc.strerror}")
+
+        from rich.progress import BarColumn, Progress, TextColumn, TimeRemainingColumn
+
+        with Progress(
+            TextColumn("[bold]simulate[/] {task.description}"),
+            BarColumn(),
+            TextColumn("{task.percentage:>5.1f} %"),
+            TimeRemainingColumn(),
+            transient=True,
+        ) as bar:
+            task = bar.add_task(f"{spec.device} {spec.mode} {spec.trajectory}", total=1.0)
+            columns, report, result = run_plan(
+                spec, device=exo, progress=lambda f: bar.update(task, completed=f)
+            )
+        from therapy.metrics import dumps_report
+
+        write_parquet(out_dir / "telemetry.parquet", columns)
+        (out_dir / "plan.json").write_text(json.dumps(spec.to_dict(), indent=2, sort_keys=True))
+        files = ["telemetry.parquet", "report.json", "plan.json"]
+        if plots:
+            actuated = tuple(
+                c[len("q_ref_rad.") :]
+                for c in columns
+                if c.startswith("q_ref_rad.") and np.isfinite(columns[c]).any()
+            )
+            files += write_plots(out_dir, columns, actuated)
+        report["files"] = files
+        (out_dir / "report.json").write_text(dumps_report(report))
+        summ = report.get("summary", {})
+        rms, mx = summ.get("tracking_rms_deg"), summ.get("tracking_max_deg")
+        line = (
+            f"{result.status}: {result.duration_s:.2f} s simulated in {result.wall_s:.1f} s"
+            f" ({result.duration_s / max(result.wall_s, 1e-9):.1f}x real time)"
+        )
+        if rms is not None and mx is not None:
+            line += f"; tracking rms {rms:.4f} deg, max {mx:.4f} deg"
+        if report.get("estop_stop_time_s") is not None:
+            line += f"; e-stop stop time {report['estop_stop_time_s']:.3f} s"
+        typer.echo(line)
+        typer.echo(f"wrote {', '.join(files)} to {out_dir}")

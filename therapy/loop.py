@@ -1,0 +1,1082 @@
+"""The therapy loop: a session spec, a pure control tick, and a runner that paces it.
+
+- `SessionSpec`: what to run (device, mode, trajectory, speed, controller, parameters,
+  duration, patient, seed…), built alike by the CLI (``exo simulate``) and the backend from a
+  dict / JSON plan (`SessionSpec.from_dict`, ValueError naming the field).
+- `ControlKernel`: everything one tick needs, allocated once (mode, controller, supervisor,
+  trajectory, buffers). `control_tick` is the pure tick: device state in → torque command out,
+  one telemetry row written; no I/O, no sleeping, no allocation of arrays per tick beyond numpy
+  temporaries inside the model.
+- `LoopRunner`: drives a kernel against any `therapy.device.ExoDevice`, paced at 1/dt (soft
+  real time: sleep, then spin to the deadline; lateness and overruns measured and recorded) or
+  headless as fast as it goes. Commands arrive while it runs through a thread-safe inbox
+  (`LoopRunner.send`: pause, resume, stop, estop, set); records are handed out one by one
+  (``on_record``) and/or in blocks (``on_block``). SIGINT/SIGTERM (when run in the main thread)
+  make a controlled stop.
+
+Telemetry columns are exactly those of docs/CONTRACTS.md (`telemetry_columns`).
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import queue
+import signal
+import threading
+import time
+from collections.abc import Callable, Mapping, Sequence
+from dataclasses import asdict, dataclass, field, fields
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+from numpy.typing import NDArray
+
+from therapy.control import (
+    CONTROLLERS,
+    NEEDS_MODEL,
+    ControlState,
+    DynamicsModel,
+    Reference,
+    device_model,
+    make_controller,
+)
+from therapy.device import FOOT_NAMES, TAXEL_NAMES, DeviceState, ExoDevice, FaultEvent
+from therapy.modes import (
+    MODES,
+    ActiveAssistMode,
+    ActiveMode,
+    ActiveResistMode,
+    MirrorMode,
+    Mode,
+    ModeCrossfade,
+    PassiveMode,
+    Transparency,
+    mirror_pairs,
+    mode_parameters,
+)
+from therapy.safety import FAULT_CODES, SafetyConfig, SafetySupervisor, SupervisorState
+from therapy.trajectories import (
+    DEFAULT_STRIDE_PERIOD_S,
+    GAIT_SPEEDS,
+    TRAJECTORY_KINDS,
+    Blended,
+    PlaybackClock,
+    build_trajectory,
+)
+
+FloatArray = NDArray[np.float64]
+
+#: Numeric codes of the telemetry ``mode`` column.
+MODE_CODES: dict[str, int] = {m: i + 1 for i, m in enumerate(MODES)} | {
+    "estop": 20,
+    "stopping": 21,
+}
+MODE_NAMES: dict[int, str] = {v: k for k, v in MODE_CODES.items()}
+#: Default controller per mode (when the plan names none).
+DEFAULT_CONTROLLER: dict[str, str] = {
+    "passive": "computed_torque",
+    "active": "pd_gravity",
+    "active-assist": "pd_gravity",
+    "active-resist": "pd_gravity",
+    "mirror": "computed_torque",
+}
+#: Aliases of gain tables in the device profiles.
+_GAIN_ALIASES: dict[str, tuple[str, ...]] = {
+    "pd_gravity": ("pd_gravity", "pd"),
+    "pid": ("pid",),
+    "computed_torque": ("computed_torque", "ctc"),
+    "smc_super_twisting": ("smc_super_twisting", "smc"),
+    "double_pi": ("double_pi",),
+    "impedance": ("impedance",),
+}
+
+
+# --------------------------------------------------------------------------------------------
+# Session spec
+# --------------------------------------------------------------------------------------------
+
+
+def _num(name: str, value: Any, lo: float, hi: float) -> float:
+    if isinstance(value, bool):
+        raise ValueError(f"{name} must be a number, got {value!r}")
+    try:
+        v = float(value)
+    except (TypeError, ValueError):
+        raise ValueError(f"{name} must be a number, got {value!r}") from None
+    if not math.isfinite(v) or not lo <= v <= hi:
+        raise ValueError(f"{name} must be within {lo:g}..{hi:g}, got {value!r}")
+    return v
+
+
+@dataclass
+class SessionSpec:
+    """One therapy session as planned. Units: SI; ``parameters`` are the mode's (see modes)."""
+
+    device: str = "full-7dof"
+    mode: str = "passive"
+    trajectory: str = "gait"
+    speed: str = "Free"
+    controller: str | None = None
+    duration_s: float = 20.0
+    scenario: str = "treadmill"
+    friction: bool = True
+    seed: int = 0
+    dt_s: float = 0.001
+    patient: dict[str, Any] = field(
+        default_factory=lambda: {"height_m": 1.70, "mass_kg": 70.0, "affected_side": "right"}
+    )
+    parameters: dict[str, Any] = field(default_factory=dict)
+    sim: dict[str, Any] = field(default_factory=dict)  # extra simulator options
+
+    def __post_init__(self) -> None:
+        self.validate()
+
+    def validate(self) -> None:
+        if self.mode not in MODES:
+            raise ValueError(f"mode must be one of {', '.join(MODES)}, got {self.mode!r}")
+        if self.trajectory not in TRAJECTORY_KINDS:
+            raise ValueError(
+                f"trajectory must be one of {', '.join(TRAJECTORY_KINDS)}, got {self.trajectory!r}"
+            )
+        if self.speed not in GAIT_SPEEDS:
+            raise ValueError(f"speed must be one of {', '.join(GAIT_SPEEDS)}, got {self.speed!r}")
+        if self.controller is not None and self.controller not in CONTROLLERS:
+            raise ValueError(
+                f"controller must be one of {', '.join(CONTROLLERS)}, got {self.controller!r}"
+            )
+        self.duration_s = _num("duration_s", self.duration_s, 0.01, 24 * 3600.0)
+        self.dt_s = _num("dt_s", self.dt_s, 1e-4, 0.02)
+        if not isinstance(self.seed, int) or isinstance(self.seed, bool):
+            raise ValueError(f"seed must be an integer, got {self.seed!r}")
+        if not isinstance(self.friction, bool):
+            raise ValueError(f"friction must be true or false, got {self.friction!r}")
+        if not isinstance(self.patient, Mapping):
+            raise ValueError("patient must be a mapping")
+        p = dict(self.patient)
+        p["height_m"] = _num("patient.height_m", p.get("height_m", 1.70), 1.0, 2.3)
+        p["mass_kg"] = _num("patient.mass_kg", p.get("mass_kg", 70.0), 20.0, 250.0)
+        side = p.get("affected_side", "right")
+        if side not in ("left", "right", "none"):
+            raise ValueError(f"patient.affected_side must be left, right or none, got {side!r}")
+        p["affected_side"] = side
+        if "strength_pct" in p and p["strength_pct"] is not None:
+            p["strength_pct"] = _num("patient.strength_pct", p["strength_pct"], 0.0, 100.0)
+        self.patient = p
+        self.parameters = mode_parameters(self.mode, dict(self.parameters))
+        prm = self.parameters
+        for key, lo, hi in (
+            ("estop_at_s", 0.0, 24 * 3600.0),
+            ("stop_time_s", 0.05, 10.0),
+            ("period_s", 0.3, 10.0),
+            ("amplitude_scale", 0.0, 1.5),
+            ("blend_s", 0.1, 10.0),
+        ):
+            if prm.get(key) is not None:
+                prm[key] = _num(key, prm[key], lo, hi)
+        if prm.get("estop_category", 1) not in (0, 1):
+            raise ValueError(f"estop_category must be 0 or 1, got {prm['estop_category']!r}")
+        if not isinstance(self.sim, Mapping):
+            raise ValueError("sim must be a mapping of simulator options")
+
+    @classmethod
+    def from_dict(cls, data: Mapping[str, Any]) -> SessionSpec:
+        """From a plan (dict / parsed JSON). Unknown keys are refused, naming them.
+
+        Accepts the backend's seam spec as well (``session_id``, ``telemetry_dir`` and
+        ``strides`` are ignored here; ``duration_s`` None means the default).
+        """
+        if not isinstance(data, Mapping):
+            raise ValueError("plan must be a JSON object")
+        known = {f.name for f in fields(cls)}
+        ignored = {"session_id", "telemetry_dir", "strides"}
+        unknown = set(data) - known - ignored
+        if unknown:
+            raise ValueError(f"plan: unknown field(s) {sorted(unknown)}; known: {sorted(known)}")
+        kwargs = {k: v for k, v in data.items() if k in known and v is not None}
+        return cls(**kwargs)
+
+    @classmethod
+    def from_json(cls, path: str | Path) -> SessionSpec:
+        try:
+            data = json.loads(Path(path).read_text(encoding="utf-8"))
+        except OSError as exc:
+            raise ValueError(f"plan: cannot read {path}: {exc.strerror}") from None
+        except json.JSONDecodeError as exc:
+            raise ValueError(
+                f"plan: {path} is not valid JSON ({exc.msg}, line {exc.lineno})"
+            ) from None
+        return cls.from_dict(data)
+
+    def to_dict(self) -> dict[str, Any]:
+        return asdict(self)
+
+    @property
+    def controller_name(self) -> str:
+        return self.controller or DEFAULT_CONTROLLER[self.mode]
+
+    @property
+    def period_s(self) -> float:
+        p = self.parameters.get("period_s")
+        return float(p) if p is not None else DEFAULT_STRIDE_PERIOD_S[self.speed]
+
+
+# --------------------------------------------------------------------------------------------
+# Telemetry layout
+# --------------------------------------------------------------------------------------------
+
+_JOINT_GROUPS: tuple[str, ...] = (
+    "q_rad",
+    "qd_rad_s",
+    "q_ref_rad",
+    "qd_ref_rad_s",
+    "tau_device_nm",
+    "tau_patient_nm",
+    "tau_interaction_nm",
+)
+
+
+def telemetry_columns(joint_names: Sequence[str]) -> tuple[str, ...]:
+    """The telemetry column names of a device, in CONTRACTS.md order."""
+    cols = ["t_s", "tick", "lateness_s", "mode", "fault"]
+    for group in _JOINT_GROUPS:
+        cols += [f"{group}.{j}" for j in joint_names]
+    cols += [f"plantar_n.{f}.{t}" for f in FOOT_NAMES for t in TAXEL_NAMES]
+    cols += [f"grf_n.{f}" for f in FOOT_NAMES]
+    cols += [f"cop_m.{f}.{ax}" for f in FOOT_NAMES for ax in ("x", "y")]
+    cols += ["harness_n", "guidance_pct"]
+    return tuple(cols)
+
+
+class Telemetry:
+    """Column store of the records: fixed-size float64 blocks, filled row by row."""
+
+    def __init__(self, columns: Sequence[str], block_rows: int = 4096) -> None:
+        self.columns = tuple(columns)
+        self.block_rows = block_rows
+        self._blocks: list[FloatArray] = []
+        self._block = np.full((block_rows, len(self.columns)), np.nan)
+        self._row = 0
+        self.rows = 0
+
+    def next_row(self) -> FloatArray:
+        if self._row == self.block_rows:
+            self._blocks.append(self._block)
+            self._block = np.full((self.block_rows, len(self.columns)), np.nan)
+            self._row = 0
+        r = self._block[self._row]
+        self._row += 1
+        self.rows += 1
+        return r
+
+    def last_rows(self, k: int) -> FloatArray:
+        """The last ``k`` rows written (k ≤ rows in the current block), as a view."""
+        k = min(k, self._row)
+        return self._block[self._row - k : self._row]
+
+    def array(self) -> FloatArray:
+        parts = [*self._blocks, self._block[: self._row]]
+        return np.concatenate(parts, axis=0) if parts else np.zeros((0, len(self.columns)))
+
+    def as_columns(self) -> dict[str, FloatArray]:
+        a = self.array()
+        return {c: np.ascontiguousarray(a[:, i]) for i, c in enumerate(self.columns)}
+
+
+# --------------------------------------------------------------------------------------------
+# The kernel and the pure tick
+# --------------------------------------------------------------------------------------------
+
+
+@dataclass
+class TickInfo:
+    """What the runner needs to know after a tick."""
+
+    finished: bool = False
+    status: str = "running"  # running | completed | stopped | estopped
+
+
+class ControlKernel:
+    """Preallocated state of one session's control: call `control_tick` once per period."""
+
+    def __init__(
+        self,
+        spec: SessionSpec,
+        *,
+        joint_names: Sequence[str],
+        actuated_joint_names: Sequence[str],
+        mode: Mode,
+        supervisor: SafetySupervisor,
+        trajectory_factory: Callable[[FloatArray, FloatArray], Blended],
+        model: DynamicsModel | None = None,
+        set_model_state: Callable[[FloatArray, FloatArray], None] | None = None,
+        mode_factory: Callable[[str], Mode] | None = None,
+        hold_after_stop_s: float = 3.0,
+    ) -> None:
+        self.spec = spec
+        self.dt_s = spec.dt_s
+        self.joint_names = tuple(joint_names)
+        self.actuated_joint_names = tuple(actuated_joint_names)
+        n_dev, n_act = len(self.joint_names), len(self.actuated_joint_names)
+        pos = {nm: i for i, nm in enumerate(self.joint_names)}
+        self.act_idx = np.array([pos[a] for a in self.actuated_joint_names], dtype=np.intp)
+        self.mode = mode
+        self.mode_name = spec.mode
+        self._crossfade: ModeCrossfade | None = None
+        self._mode_factory = mode_factory
+        self.supervisor = supervisor
+        self.model = model
+        self._set_model_state = set_model_state
+        self._trajectory_factory = trajectory_factory
+        self.trajectory: Blended | None = None
+        self.clock = PlaybackClock()
+        self.state = ControlState.zeros(n_act)
+        self.ref = Reference.zeros(n_act)
+        self.columns = telemetry_columns(self.joint_names)
+        self.hold_after_stop_s = hold_after_stop_s
+        self.estop_at_s: float | None = spec.parameters.get("estop_at_s")
+        self.estop_category = int(spec.parameters.get("estop_category", 1))
+        self.estop_requested_at_s: float | None = None
+        self.stop_requested = False
+        self.paused = False
+        self.tick_index = 0
+        self._stride = 0
+        self._n_faults_seen = 0
+        self.events: list[FaultEvent] = []
+        self.mode_changes: list[tuple[float, str]] = [(0.0, spec.mode)]
+        self._tau_dev = np.zeros(n_dev)
+        # record layout: slices into one row
+        c = {name: i for i, name in enumerate(self.columns)}
+        first = {g: c[f"{g}.{self.joint_names[0]}"] for g in _JOINT_GROUPS}
+        self._sl = {g: slice(first[g], first[g] + n_dev) for g in _JOINT_GROUPS}
+        self._ref_cols = np.array(
+            [c[f"q_ref_rad.{a}"] for a in self.actuated_joint_names], dtype=np.intp
+        )
+        self._refd_cols = np.array(
+            [c[f"qd_ref_rad_s.{a}"] for a in self.actuated_joint_names], dtype=np.intp
+        )
+        p0 = c[f"plantar_n.{FOOT_NAMES[0]}.{TAXEL_NAMES[0]}"]
+        self._sl_plantar = slice(p0, p0 + 2 * len(TAXEL_NAMES))
+        self._sl_grf = slice(c["grf_n.left"], c["grf_n.left"] + 2)
+        self._sl_cop = slice(c["cop_m.left.x"], c["cop_m.left.x"] + 4)
+        self._i_harness = c["harness_n"]
+        self._i_guidance = c["guidance_pct"]
+        self._ref_nan = np.full(n_dev, np.nan)
+        # the coming references, one block at a time (see _fill_block)
+        self.block_ticks = 200
+        self._bq = np.zeros((self.block_ticks, n_act))
+        self._bqd = np.zeros((self.block_ticks, n_act))
+        self._bqdd = np.zeros((self.block_ticks, n_act))
+        self._bi = self.block_ticks
+        self._bclean = False
+        self._table: tuple[Any, float, FloatArray, FloatArray, FloatArray, FloatArray] | None = None
+        self.blocks_filled = 0
+        self.blocks_from_table = 0
+
+    def invalidate_block(self) -> None:
+        """Drop the precomputed references (a command changed what comes next)."""
+        self._bi = self.block_ticks
+        ctrl = self.mode.block_controller
+        if ctrl is not None:
+            ctrl.drop_block()
+
+    def _fill_block(self, q_act: FloatArray) -> None:
+        dt, b = self.dt_s, self.block_ticks
+        traj = self.trajectory
+        assert traj is not None
+        taus, rates, rdots = self.clock.preview(b, dt)
+        q, qd, qdd = self._bq, self._bqd, self._bqdd
+        ctrl = self.mode.block_controller if self._crossfade is None else None
+        table = self._period_table(ctrl, traj, taus)
+        if table is not None:
+            n_tab = table[2].shape[0]
+            idx = np.rint(taus / dt).astype(np.intp) % n_tab
+            np.take(table[2], idx, axis=0, out=q)
+            np.take(table[3], idx, axis=0, out=qd)
+            np.take(table[4], idx, axis=0, out=qdd)
+            ff: FloatArray | None = table[5][idx]
+            self.blocks_from_table += 1
+        else:
+            traj.sample_block(taus, q, qd, qdd)
+            if not self.clock.steady or rates[-1] != 1.0:
+                qdd *= (rates * rates)[:, None]
+                qdd += rdots[:, None] * qd
+                qd *= rates[:, None]
+            ff = None
+        if ctrl is not None:
+            if ff is None:
+                ff = ctrl.feedforward_block(q, qd, qdd)
+            ctrl.prepare_block(q, qd, qdd, ff)
+        self._bclean = self.supervisor.check_block(q, qd, qdd, dt, q_act)
+        self._bi = 0
+        self.blocks_filled += 1
+
+    def _period_table(self, ctrl: Any, traj: Blended, taus: FloatArray) -> Any:
+        """One gait cycle of references and feed-forward at the tick grid, computed once."""
+        period = traj.period_s
+        dt = self.dt_s
+        if ctrl is None or period is None or not self.clock.steady:
+            return None
+        n_tab = int(round(period / dt))
+        if abs(n_tab * dt - period) > 1e-9 or not traj.steady_between(taus[0], taus[-1]):
+            return None
+        grid = taus / dt
+        if np.max(np.abs(grid - np.rint(grid))) > 1e-6:
+            return None
+        if self._table is None or self._table[0] is not ctrl or self._table[1] != period:
+            t = np.arange(n_tab, dtype=np.float64) * dt
+            n = len(self.actuated_joint_names)
+            tq, tqd, tqdd = np.zeros((n_tab, n)), np.zeros((n_tab, n)), np.zeros((n_tab, n))
+            traj.inner.sample_block(t, tq, tqd, tqdd)
+            self._table = (ctrl, period, tq, tqd, tqdd, ctrl.feedforward_block(tq, tqd, tqdd))
+        return self._table
+
+    # -------------------------------------------------------------- commands (runner thread)
+
+    def apply_command(self, cmd: str, t_s: float, args: Mapping[str, Any]) -> None:
+        """pause | resume | stop | estop | reset | set (name=value...) | mode (name=...)."""
+        sv = self.supervisor
+        self.invalidate_block()
+        if cmd == "pause":
+            self.paused = True
+            self.clock.set_rate(0.0)
+        elif cmd == "resume":
+            if sv.active:
+                self.paused = False
+                self.clock.set_rate(1.0)
+        elif cmd == "stop":
+            self.stop_requested = True
+            if self.trajectory is not None and self.mode_name in ("passive", "active-assist"):
+                self.trajectory.request_end(self.clock.tau_s)
+                self.clock.set_rate(1.0)
+            else:
+                sv.controlled_stop(t_s, self.state.q_rad, self.state.qd_rad_s)
+        elif cmd == "estop":
+            cat = int(args.get("category", 1))
+            self.estop_requested_at_s = (
+                t_s if self.estop_requested_at_s is None else self.estop_requested_at_s
+            )
+            sv.estop(t_s, self.state.q_rad, self.state.qd_rad_s, category=cat)
+        elif cmd == "reset":
+            sv.reset(self.state.qd_rad_s)
+            self.estop_requested_at_s = None
+        elif cmd == "set":
+            for name, value in args.items():
+                self.set_parameter(name, value)
+        elif cmd == "mode":
+            self.change_mode(str(args["name"]), t_s)
+        else:
+            raise ValueError(f"unknown command {cmd!r}")
+
+    def set_parameter(self, name: str, value: Any) -> None:
+        checked = mode_parameters(self.mode_name, {name: value})[name]
+        if name == "guidance_pct" and not isinstance(self.mode, ActiveAssistMode):
+            raise ValueError("guidance_pct applies to active-assist mode only")
+        self.mode.set_parameter(name, checked)
+        self.spec.parameters[name] = checked
+
+    def change_mode(self, name: str, t_s: float) -> None:
+        if self._mode_factory is None:
+            raise ValueError("this session cannot change mode")
+        if name not in MODES:
+            raise ValueError(f"mode must be one of {', '.join(MODES)}, got {name!r}")
+        new = self._mode_factory(name)
+        new.reset()
+        self._crossfade = ModeCrossfade(self.mode, new, 1.0)
+        self.mode = new
+        self.mode_name = name
+        self.mode_changes.append((t_s, name))
+
+    # -------------------------------------------------------------- status
+
+    @property
+    def mode_code(self) -> int:
+        sv = self.supervisor
+        if sv.state == SupervisorState.RUNNING:
+            return MODE_CODES[self.mode_name]
+        return MODE_CODES["estop"] if sv.fault_code else MODE_CODES["stopping"]
+
+
+def control_tick(
+    k: ControlKernel, dev: DeviceState, lateness_s: float, row: FloatArray
+) -> tuple[FloatArray, TickInfo]:
+    """One control period: state + reference + mode/controller + supervisor → torque, record.
+
+    Returns the torque for the actuated joints (a view of the supervisor's buffer) and whether
+    the session is finished. ``row`` (one telemetry row) is filled in place.
+    """
+    dt = k.dt_s
+    t = dev.t_s
+    st, ref, sv = k.state, k.ref, k.supervisor
+    np.take(dev.q_rad, k.act_idx, out=st.q_rad)
+    np.take(dev.qd_rad_s, k.act_idx, out=st.qd_rad_s)
+    st.t_s = t
+    if k._set_model_state is not None:
+        k._set_model_state(dev.q_rad, dev.qd_rad_s)
+    if k.trajectory is None:  # first tick: plan from the patient's current pose
+        k.trajectory = k._trajectory_factory(st.q_rad.copy(), st.qd_rad_s.copy())
+    if len(dev.faults) > k._n_faults_seen:
+        for f in dev.faults[k._n_faults_seen :]:
+            k.events.append(f)
+            sv.estop(
+                t, st.q_rad, st.qd_rad_s, reason="device_fault", message=f"{f.code}: {f.message}"
+            )
+        k._n_faults_seen = len(dev.faults)
+    if k.estop_at_s is not None and t >= k.estop_at_s and k.estop_requested_at_s is None:
+        k.estop_requested_at_s = t
+        sv.estop(t, st.q_rad, st.qd_rad_s, category=k.estop_category)
+    sv.check_state(t, st.q_rad, st.qd_rad_s, lateness_s)
+
+    # reference: the next row of the precomputed block
+    traj = k.trajectory
+    if k._bi >= k.block_ticks:
+        k._fill_block(st.q_rad)
+    i = k._bi
+    k._bi = i + 1
+    ref.q_rad, ref.qd_rad_s, ref.qdd_rad_s2 = k._bq[i], k._bqd[i], k._bqdd[i]
+    k.clock.advance(dt)
+    tau_s = k.clock.tau_s
+    stride = traj.stride_index(tau_s)
+    if stride != k._stride:
+        k._stride = stride
+        k.mode.on_stride(stride)
+    if k.mode.makes_reference:
+        k.mode.update_reference(t, dev.q_rad, dev.qd_rad_s, ref, dt)
+        sv.limit_reference(t, ref.q_rad, ref.qd_rad_s, ref.qdd_rad_s2, dt, st.q_rad)
+    elif k._bclean:
+        sv.accept_reference(ref.q_rad)
+    else:
+        sv.limit_reference(t, ref.q_rad, ref.qd_rad_s, ref.qdd_rad_s2, dt, st.q_rad)
+
+    # torque
+    if k._crossfade is not None:
+        tau = k._crossfade.torque(st, ref, dt)
+        if k._crossfade.done:
+            k._crossfade = None
+    else:
+        tau = k.mode.torque(st, ref, dt)
+    cmd = sv.filter_torque(t, tau, st.q_rad, st.qd_rad_s, dt)
+
+    # record
+    sl = k._sl
+    row[0] = t
+    row[1] = k.tick_index
+    row[2] = lateness_s
+    row[3] = k.mode_code
+    row[4] = sv.fault_code
+    row[sl["q_rad"]] = dev.q_rad
+    row[sl["qd_rad_s"]] = dev.qd_rad_s
+    row[sl["q_ref_rad"]] = k._ref_nan
+    row[sl["qd_ref_rad_s"]] = k._ref_nan
+    row[k._ref_cols] = ref.q_rad
+    row[k._refd_cols] = ref.qd_rad_s
+    tau_dev = k._tau_dev
+    tau_dev[k.act_idx] = cmd
+    row[sl["tau_device_nm"]] = tau_dev
+    row[sl["tau_patient_nm"]] = dev.tau_patient_nm if dev.tau_patient_nm is not None else k._ref_nan
+    interaction = getattr(dev, "tau_interaction_nm", None)
+    row[sl["tau_interaction_nm"]] = interaction if interaction is not None else k._ref_nan
+    row[k._sl_plantar] = dev.plantar_n.reshape(-1)
+    row[k._sl_grf] = dev.grf_n
+    row[k._sl_cop] = dev.cop_m.reshape(-1)
+    row[k._i_harness] = dev.harness_n
+    row[k._i_guidance] = k.mode.guidance_pct if sv.active else 0.0
+    k.tick_index += 1
+
+    # finished?
+    info = _TICK_RUNNING
+    if sv.state == SupervisorState.TORQUE_OFF:
+        info = _TICK_ESTOPPED
+    elif sv.state != SupervisorState.RUNNING:
+        if sv.at_rest_at_s is not None and t - sv.at_rest_at_s >= k.hold_after_stop_s:
+            info = _TICK_STOPPED if sv.fault_code == 0 else _TICK_ESTOPPED
+    elif k.stop_requested and tau_s >= traj.duration_s:
+        info = _TICK_STOPPED
+    if not info.finished and t + dt > k.spec.duration_s + 1e-9:
+        if sv.fault_code:
+            info = _TICK_ESTOPPED
+        else:
+            info = _TICK_STOPPED if k.stop_requested else _TICK_COMPLETED
+    return cmd, info
+
+
+_TICK_RUNNING = TickInfo(False, "running")
+_TICK_COMPLETED = TickInfo(True, "completed")
+_TICK_STOPPED = TickInfo(True, "stopped")
+_TICK_ESTOPPED = TickInfo(True, "estopped")
+
+
+# --------------------------------------------------------------------------------------------
+# Building a kernel from a spec and a device profile
+# --------------------------------------------------------------------------------------------
+
+
+def build_kernel(
+    spec: SessionSpec,
+    profile: Any,
+    *,
+    joint_names: Sequence[str] | None = None,
+    actuated_joint_names: Sequence[str] | None = None,
+    model: Any = None,
+    exo_model: Any = None,
+) -> ControlKernel:
+    """A kernel for ``spec`` on a `therapy.devices` profile (names default to the profile's).
+
+    ``model`` (full dynamics: exo + patient limbs) and ``exo_model`` (exo alone, for
+    transparency) default to `therapy.control.device_model` of the profile.
+    """
+    patient = dict(spec.patient)
+    side = patient.get("affected_side", "right")
+    names = tuple(joint_names) if joint_names is not None else tuple(profile.device_joint_names())
+    act = (
+        tuple(actuated_joint_names)
+        if actuated_joint_names is not None
+        else tuple(profile.actuated_joint_names(side if side != "none" else "right"))
+    )
+    if model is None:
+        model = device_model(profile, patient)
+    if exo_model is None:
+        exo_model = device_model(profile, patient, with_patient=False)
+    prm = spec.parameters
+    overrides: dict[str, Any] = {}
+    if prm.get("stop_time_s") is not None:
+        overrides["stop_time_s"] = prm["stop_time_s"]
+    rom_patient = {k: tuple(v) for k, v in profile.rom_rad(patient).items()}
+    cfg = SafetyConfig.from_profile(profile, act, rom_patient, **overrides)
+    supervisor = SafetySupervisor(cfg, model)
+    tau_lim = cfg.tau_limit_nm
+    gains_all = getattr(profile, "gains", {}) or {}
+
+    def controller_for(name: str) -> Any:
+        gains: dict[str, Any] = {}
+        for alias in _GAIN_ALIASES.get(name, (name,)):
+            if alias in gains_all:
+                gains = dict(gains_all[alias])
+                break
+        gains.update(prm.get("gains", {}) or {})
+        if name not in NEEDS_MODEL:
+            gains = {k: v for k, v in gains.items() if k != "model"}
+        return make_controller(
+            name,
+            tau_lim,
+            model=model
+            if name in NEEDS_MODEL or name in ("pid", "double_pi", "impedance")
+            else None,
+            gains=_filter_gains(name, gains),
+        )
+
+    def transparency() -> Transparency:
+        return Transparency(
+            len(act),
+            exo_model,
+            friction=getattr(exo_model, "friction", None),
+            armature_kgm2=getattr(model, "armature_kgm2", None),
+        )
+
+    def mode_for(name: str) -> Mode:
+        ctrl_name = spec.controller or DEFAULT_CONTROLLER[name]
+        if name == "passive":
+            return PassiveMode(controller_for(ctrl_name))
+        if name == "active":
+            return ActiveMode(transparency())
+        if name == "active-assist":
+            return ActiveAssistMode(
+                controller_for(ctrl_name),
+                transparency(),
+                guidance_pct=float(prm.get("guidance_pct", 100.0)),
+                band_rad=math.radians(float(prm.get("band_deg", 5.0))),
+                adaptive=bool(prm.get("adaptive", True)),
+            )
+        if name == "active-resist":
+            return ActiveResistMode(
+                transparency(),
+                viscous_nm_s_per_rad=float(prm.get("resistance", 5.0)),
+                stiffness_nm_per_rad=float(prm.get("stiffness_nm_per_rad", 0.0)),
+            )
+        if name == "mirror":
+            walking = spec.trajectory == "gait"
+            phase = float(prm.get("phase_offset", 0.5 if walking else 0.0))
+            pairs = mirror_pairs(names, act, side if side != "none" else "right")
+            return MirrorMode(
+                controller_for(ctrl_name),
+                transparency(),
+                pairs,
+                dt_s=spec.dt_s,
+                period_s=spec.period_s,
+                phase_offset=phase,
+            )
+        raise ValueError(f"mode must be one of {', '.join(MODES)}, got {name!r}")
+
+    rom = cfg.rom_mapping()
+
+    def trajectory_factory(q0: FloatArray, qd0: FloatArray) -> Blended:
+        blend = float(prm.get("blend_s", 2.0))
+        traj = build_trajectory(
+            spec.trajectory,
+            act,
+            q0,
+            qd0,
+            duration_s=spec.duration_s,
+            speed=spec.speed,
+            period_s=prm.get("period_s"),
+            rom_rad=rom,
+            amplitude_scale=float(prm.get("amplitude_scale", 1.0)),
+            blend_s=min(blend, max(spec.duration_s / 4.0, 0.1)),
+            options=prm.get("trajectory_options"),
+        )
+        if traj.duration_s > spec.duration_s:
+            traj.request_end(max(spec.duration_s - traj.blend_out_s, 0.0))
+        return traj
+
+    set_state = getattr(model, "set_state", None)
+    exo_set = getattr(exo_model, "set_state", None)
+
+    def set_states(q: FloatArray, qd: FloatArray) -> None:
+        if set_state is not None:
+            set_state(q, qd)
+        if exo_set is not None:
+            exo_set(q, qd)
+
+    return ControlKernel(
+        spec,
+        joint_names=names,
+        actuated_joint_names=act,
+        mode=mode_for(spec.mode),
+        supervisor=supervisor,
+        trajectory_factory=trajectory_factory,
+        model=model,
+        set_model_state=set_states if (set_state or exo_set) else None,
+        mode_factory=mode_for,
+    )
+
+
+_GAIN_KEYS: dict[str, frozenset[str]] = {
+    "pid": frozenset({"kp", "ki", "kd", "i_limit_nm"}),
+    "pd_gravity": frozenset({"kp", "kd"}),
+    "computed_torque": frozenset({"kp", "kd", "friction_compensation"}),
+    "smc_super_twisting": frozenset({"lam", "k1", "k2", "w_limit"}),
+    "double_pi": frozenset({"kp_pos", "ki_pos", "kp_vel", "ki_vel"}),
+    "impedance": frozenset({"stiffness_nm_per_rad", "damping_nm_s_per_rad"}),
+}
+
+
+def _filter_gains(name: str, gains: Mapping[str, Any]) -> dict[str, Any]:
+    keys = _GAIN_KEYS.get(name, frozenset())
+    return {k: v for k, v in gains.items() if k in keys}
+
+
+# --------------------------------------------------------------------------------------------
+# The runner
+# --------------------------------------------------------------------------------------------
+
+
+@dataclass
+class RunResult:
+    status: str
+    ticks: int
+    duration_s: float
+    wall_s: float
+    telemetry: Telemetry
+    events: list[FaultEvent]
+    lateness_p99_s: float
+    lateness_max_s: float
+    overruns: int
+    estop_requested_at_s: float | None
+    mode_changes: list[tuple[float, str]]
+
+    def summary(self) -> dict[str, Any]:
+        return {
+            "status": self.status,
+            "ticks": self.ticks,
+            "duration_s": self.duration_s,
+            "wall_s": self.wall_s,
+            "real_time_factor": self.duration_s / self.wall_s if self.wall_s > 0 else None,
+            "lateness_p99_s": self.lateness_p99_s,
+            "lateness_max_s": self.lateness_max_s,
+            "overruns": self.overruns,
+            "estop_requested_at_s": self.estop_requested_at_s,
+            "faults": [asdict(e) for e in self.events],
+            "mode_changes": [list(m) for m in self.mode_changes],
+        }
+
+
+RecordCallback = Callable[[FloatArray], None]
+BlockCallback = Callable[[tuple[str, ...], FloatArray, FloatArray], None]
+
+
+class LoopRunner:
+    """Runs a `ControlKernel` against an `ExoDevice` (paced at 1/dt, or headless).
+
+    ``on_record(row)`` gets each row (a view: copy it to keep); ``on_block(columns, rows,
+    wall_s)`` gets blocks of ``block_rows`` rows (copies) with the wall-clock time of each tick.
+    `send` is thread-safe and may be called from any thread while `run` runs.
+    """
+
+    def __init__(
+        self,
+        kernel: ControlKernel,
+        device: ExoDevice,
+        *,
+        paced: bool = True,
+        on_record: RecordCallback | None = None,
+        on_block: BlockCallback | None = None,
+        block_rows: int = 20,
+        spin_s: float = 0.0004,
+        handle_signals: bool = True,
+    ) -> None:
+        self.kernel = kernel
+        self.device = device
+        self.paced = paced
+        self.on_record = on_record
+        self.on_block = on_block
+        self.block_rows = max(int(block_rows), 1)
+        self.spin_s = spin_s
+        self.handle_signals = handle_signals
+        self._inbox: queue.SimpleQueue[tuple[str, dict[str, Any]]] = queue.SimpleQueue()
+        self._errors: queue.SimpleQueue[str] = queue.SimpleQueue()
+        self.telemetry = Telemetry(kernel.columns)
+        self.running = False
+        self.last_t_s = 0.0
+
+    def send(self, command: str, **args: Any) -> None:
+        """pause | resume | stop | estop(category=1) | reset | set(name=value) | mode(name=…)."""
+        if command not in ("pause", "resume", "stop", "estop", "reset", "set", "mode"):
+            raise ValueError(f"unknown command {command!r}")
+        if command == "set":  # validate here so the caller gets the ValueError
+            for name, value in args.items():
+                mode_parameters(self.kernel.mode_name, {name: value})
+        self._inbox.put((command, dict(args)))
+
+    def _drain(self, t_s: float) -> None:
+        while True:
+            try:
+                cmd, args = self._inbox.get_nowait()
+            except queue.Empty:
+                return
+            try:
+                self.kernel.apply_command(cmd, t_s, args)
+            except ValueError as exc:
+                self._errors.put(f"{cmd}: {exc}")
+
+    def command_errors(self) -> list[str]:
+        out = []
+        while True:
+            try:
+                out.append(self._errors.get_nowait())
+            except queue.Empty:
+                return out
+
+    def run(self, max_ticks: int | None = None) -> RunResult:
+        k, dev = self.kernel, self.device
+        dt = k.dt_s
+        limit = max_ticks if max_ticks is not None else int(math.ceil(k.spec.duration_s / dt)) + 10
+        lateness = np.zeros(limit)
+        wall = np.zeros(self.block_rows)
+        block = np.zeros((self.block_rows, len(k.columns)))
+        in_block = 0
+        overruns = 0
+        old_handlers: dict[int, Any] = {}
+        if self.handle_signals and threading.current_thread() is threading.main_thread():
+            for sig in (signal.SIGINT, signal.SIGTERM):
+                old_handlers[sig] = signal.signal(sig, self._on_signal)
+        status = "completed"
+        perf = time.perf_counter
+        tel = self.telemetry
+        self.running = True
+        t_wall0 = perf()
+        try:
+            dev.start()
+            t0 = perf()
+            i = 0
+            for i in range(limit):  # noqa: B007 - i used after the loop
+                if self.paced:
+                    deadline = t0 + i * dt
+                    now = perf()
+                    if deadline - now > self.spin_s:
+                        time.sleep(deadline - now - self.spin_s)
+                    while perf() < deadline:
+                        pass
+                    late = perf() - deadline
+                else:
+                    late = 0.0
+                t_start = perf()
+                state = dev.read()
+                if not self._inbox.empty():
+                    self._drain(state.t_s)
+                row = tel.next_row()
+                cmd, info = control_tick(k, state, late, row)
+                dev.command(cmd)
+                dev.advance()
+                lateness[i] = late
+                self.last_t_s = state.t_s
+                if self.on_record is not None:
+                    self.on_record(row)
+                if self.on_block is not None:
+                    block[in_block] = row
+                    wall[in_block] = time.time()
+                    in_block += 1
+                    if in_block == self.block_rows:
+                        self.on_block(k.columns, block.copy(), wall.copy())
+                        in_block = 0
+                if self.paced and perf() - t_start > dt:
+                    overruns += 1
+                if info.finished:
+                    status = info.status
+                    break
+            if self.on_block is not None and in_block:
+                self.on_block(k.columns, block[:in_block].copy(), wall[:in_block].copy())
+            ticks = i + 1
+        except BaseException:
+            dev.estop()
+            raise
+        finally:
+            self.running = False
+            for signum, handler in old_handlers.items():
+                signal.signal(signum, handler)
+        if k.supervisor.state == SupervisorState.TORQUE_OFF:
+            dev.estop()
+        wall_s = perf() - t_wall0
+        lat = lateness[:ticks]
+        k.events.extend(k.supervisor.events)
+        return RunResult(
+            status=status,
+            ticks=ticks,
+            duration_s=ticks * dt,
+            wall_s=wall_s,
+            telemetry=tel,
+            events=list(k.events),
+            lateness_p99_s=float(np.percentile(lat, 99)) if ticks else 0.0,
+            lateness_max_s=float(lat.max()) if ticks else 0.0,
+            overruns=overruns,
+            estop_requested_at_s=k.estop_requested_at_s,
+            mode_changes=list(k.mode_changes),
+        )
+
+    def _on_signal(self, signum: int, frame: Any) -> None:
+        # a signal means "stop safely": a controlled (category 1) stop, then the loop ends
+        self._inbox.put(("estop", {"category": 1}))
+
+
+FAULT_NAMES: dict[int, str] = {v: k for k, v in FAULT_CODES.items()}
+
+
+# --------------------------------------------------------------------------------------------
+# One tick at a time (the backend's worker paces it itself)
+# --------------------------------------------------------------------------------------------
+
+
+class SessionLoop:
+    """A session stepped by its caller: ``step()`` = read → control → command → advance.
+
+    For the backend's worker process, which does the pacing and I/O itself. Commands
+    (`pause`, `resume`, `stop`, `estop`, `set_parameters`) are applied between two steps;
+    `estop` makes the device safe in the same call (category 0 → torque off via
+    ``device.estop()``; category 1 → the next steps decelerate and hold).
+    """
+
+    def __init__(self, kernel: ControlKernel, device: ExoDevice) -> None:
+        self.kernel = kernel
+        self.device = device
+        self.columns = kernel.columns
+        self.dt_s = kernel.dt_s
+        self.finished = False
+        self.outcome = "running"
+        self._started = False
+        self._row = np.zeros(len(self.columns))
+        self._events: list[tuple[str, float, dict[str, Any]]] = []
+        self._n_sv_events = 0
+        self._n_mode_changes = 1
+        self._t_s = 0.0
+
+    def _ensure_started(self) -> None:
+        if not self._started:
+            self.device.start()
+            self._started = True
+
+    def step_row(self, lateness_s: float = 0.0) -> FloatArray:
+        """One tick; the telemetry row (a view, overwritten by the next step)."""
+        if self.finished:
+            raise RuntimeError("the session has finished")
+        self._ensure_started()
+        state = self.device.read()
+        self._t_s = state.t_s
+        cmd, info = control_tick(self.kernel, state, lateness_s, self._row)
+        if self.kernel.supervisor.state == SupervisorState.TORQUE_OFF:
+            self.device.estop()
+        else:
+            self.device.command(cmd)
+        self.device.advance()
+        self._collect_events()
+        if info.finished:
+            self.finished = True
+            self.outcome = info.status
+        return self._row
+
+    def step(self, lateness_s: float = 0.0) -> dict[str, float | str]:
+        """One tick; the record as a mapping (``mode``/``fault`` as names)."""
+        row = self.step_row(lateness_s)
+        rec: dict[str, float | str] = dict(zip(self.columns, row.tolist(), strict=True))
+        rec["mode"] = MODE_NAMES.get(int(row[3]), str(row[3]))
+        rec["fault"] = FAULT_NAMES.get(int(row[4]), "") if row[4] else ""
+        return rec
+
+    def _collect_events(self) -> None:
+        sv = self.kernel.supervisor
+        for ev in sv.events[self._n_sv_events :]:
+            self._events.append(("fault", ev.t_s, asdict(ev)))
+        self._n_sv_events = len(sv.events)
+        for t_s, name in self.kernel.mode_changes[self._n_mode_changes :]:
+            self._events.append(("mode_change", t_s, {"mode": name}))
+        self._n_mode_changes = len(self.kernel.mode_changes)
+
+    def pop_events(self) -> list[tuple[str, float, dict[str, Any]]]:
+        out, self._events = self._events, []
+        return out
+
+    def _command(self, cmd: str, **args: Any) -> None:
+        self.kernel.apply_command(cmd, self._t_s, args)
+
+    def pause(self) -> None:
+        self._command("pause")
+
+    def resume(self) -> None:
+        self._command("resume")
+
+    def stop(self) -> None:
+        self._command("stop")
+
+    def estop(self, category: int = 1) -> None:
+        self._ensure_started()
+        self._command("estop", category=category)
+        if category == 0:
+            self.device.estop()
+        self._collect_events()
+
+    def set_parameters(self, parameters: Mapping[str, Any]) -> None:
+        for name, value in parameters.items():
+            if name == "mode":
+                self.kernel.change_mode(str(value), self._t_s)
+            else:
+                self.kernel.set_parameter(name, value)
+
+    def close(self) -> None:
+        self.device.close()
+
+
+def build_session_loop(
+    spec: SessionSpec | Mapping[str, Any], device: ExoDevice, profile: Any = None
+) -> SessionLoop:
+    """A `SessionLoop` for a spec (or the backend's spec mapping) on ``device``."""
+    s = spec if isinstance(spec, SessionSpec) else SessionSpec.from_dict(spec)
+    if profile is None:
+        from therapy.devices import load_device
+
+        profile = load_device(s.device)
+    kernel = build_kernel(
+        s,
+        profile,
+        joint_names=device.joint_names,
+        actuated_joint_names=device.actuated_joint_names,
+    )
+    return SessionLoop(kernel, device)
