@@ -45,7 +45,10 @@ centre of mass). Methods:
 
 Segment frame (for ``inertia_kgm2``): x along the segment's long axis (proximal → distal; for
 the foot, heel → toe), y medio-lateral (the flexion axis), z = x × y. ``com_m`` is measured
-along x from the proximal joint (hip, knee, ankle).
+along x from the proximal joint for the thigh (hip) and shank (knee); for the foot it is
+measured from the heel, as the sources measure the foot's length (heel to toe; Winter's 0.50
+is applied to that length too). The ankle sits :data:`ANKLE_FROM_HEEL_FRAC` of the foot length
+ahead of the heel, so the foot's com lies ``com_m − 0.23·length`` ahead of the ankle.
 """
 
 from __future__ import annotations
@@ -67,6 +70,9 @@ MASS_RANGE_KG: tuple[float, float] = (10.0, 300.0)
 
 _M_PER_IN = 0.0254
 _KG_PER_LB = 0.45359237
+
+#: Where the ankle joint sits along the foot, from the heel, as a fraction of foot length.
+ANKLE_FROM_HEEL_FRAC = 0.23
 
 #: Thigh specific gravity (g/cm³) used by the thesis method; see the module docstring.
 THESIS_THIGH_DENSITY_G_CM3 = 1.035

@@ -7,7 +7,7 @@ import math
 import numpy as np
 import pytest
 
-from therapy.anthropometrics import segment_parameters
+from therapy.anthropometrics import ANKLE_FROM_HEEL_FRAC, segment_parameters
 from therapy.devices import DeviceProfile, list_devices, load_device
 
 NAMES = ("full-7dof", "hemiplegic-2dof", "hiprot-4dof", "loadcarry-2dof", "treadmill-3dof")
@@ -35,6 +35,12 @@ def _q(profile: DeviceProfile, **deg: float) -> np.ndarray:
 def _origin(profile: DeviceProfile, chain_q: np.ndarray, joint: str, side: str = "right"):
     chain = profile.chain(PATIENT, side=side)
     return chain.fk_all(chain_q)[profile.leg_joint_names.index(joint) + 1][:3, 3]
+
+
+def test_profiles_are_independent_copies() -> None:
+    a = load_device("treadmill-3dof")
+    a.gains["pd"]["kp"][0] = -1.0
+    assert load_device("treadmill-3dof").gains["pd"]["kp"][0] == 300.0
 
 
 def test_the_five_devices_are_listed() -> None:
@@ -205,9 +211,12 @@ def test_chain_masses_come_from_patient_and_exo(name: str) -> None:
     hip = p.leg_joint_names.index("hip_flexion")
     g = chain.gravity_torque(chain.qz)
     foot = bodies["foot"]
+    heel = -ANKLE_FROM_HEEL_FRAC * foot["length_m"]  # x of the heel, ankle at 0
     foot_arm = (
-        foot["human_mass_kg"] * foot["com_m"] + foot["exo_mass_kg"] * foot["length_m"] / 2
+        foot["human_mass_kg"] * (heel + foot["com_m"])
+        + foot["exo_mass_kg"] * (heel + foot["length_m"] / 2)
     ) * 9.81
+    assert foot_arm > 0.0
     assert g[hip] == pytest.approx(foot_arm, rel=1e-9)  # only the foot's forward com
 
 

@@ -27,6 +27,7 @@ Patients are mappings or objects with ``height_m``, ``mass_kg`` and optionally `
 
 from __future__ import annotations
 
+import copy
 import math
 import re
 import tomllib
@@ -40,6 +41,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from therapy.anthropometrics import (
+    ANKLE_FROM_HEEL_FRAC,
     SEGMENT_NAMES,
     ankle_height_m,
     check_patient_size,
@@ -393,8 +395,8 @@ def _segment_world(
 ) -> tuple[float, FloatArray, FloatArray]:
     """World mass, com and inertia of one segment (human + exo bar) at the standing pose.
 
-    Standing, thigh and shank hang along −z; the foot points along +x from the ankle with its
-    com half the ankle height below the ankle. Segment frame axes (x long, y medio-lateral,
+    Standing, thigh and shank hang along −z; the foot points along +x, its heel
+    ``ANKLE_FROM_HEEL_FRAC``·length behind the ankle, its com half the ankle height below it. Segment frame axes (x long, y medio-lateral,
     z = x × y) in world: thigh/shank (−z, y, x); foot (x, y, z).
     """
     down = np.array([0.0, 0.0, -1.0])
@@ -407,8 +409,9 @@ def _segment_world(
     elif name == "shank":
         start, axis, rot = knee, down, np.array([[0.0, 0, 1], [0, 1, 0], [-1, 0, 0]])
         offset = np.zeros(3)
-    else:
-        start, axis, rot = ankle, np.array([1.0, 0.0, 0.0]), np.eye(3)
+    else:  # the foot is measured from the heel, behind the ankle
+        axis, rot = np.array([1.0, 0.0, 0.0]), np.eye(3)
+        start = ankle - axis * ANKLE_FROM_HEEL_FRAC * length
         offset = down * 0.5 * lengths["ankle_height"]
     # columns of rot: the segment frame's axes in world
     human_com = start + axis * float(body["com_m"]) + offset
@@ -497,16 +500,23 @@ def list_devices() -> list[str]:
 
 
 @cache
+def _read(name: str) -> Mapping[str, Any]:
+    with (_DIR / f"{name}.toml").open("rb") as fh:
+        return tomllib.load(fh)
+
+
 def load_device(name: str) -> DeviceProfile:
-    """Read ``therapy/devices/<name>.toml``; ``ValueError`` for an unknown name."""
+    """Read ``therapy/devices/<name>.toml``; ``ValueError`` for an unknown name.
+
+    Each call returns a fresh profile (its mappings may be changed by the caller without
+    affecting other users); the file itself is read once per process.
+    """
     if not isinstance(name, str) or name not in list_devices():
         raise ValueError(f"unknown device {name!r}; choose one of {', '.join(list_devices())}")
-    with (_DIR / f"{name}.toml").open("rb") as fh:
-        raw = tomllib.load(fh)
     try:
-        return _parse(raw)
-    except (KeyError, TypeError) as exc:
-        raise ValueError(f"device file {name}.toml is malformed: {exc!r}") from exc
+        return _parse(copy.deepcopy(_read(name)))
+    except (KeyError, TypeError, ValueError) as exc:
+        raise ValueError(f"device file {name}.toml is malformed: {exc}") from exc
 
 
 def _pair_deg(v: Any) -> tuple[float, float]:
@@ -586,6 +596,8 @@ def _parse(raw: Mapping[str, Any]) -> DeviceProfile:
     base[:3, 3] = [float(x) for x in raw["base"].get("translation", (0, 0, 0))]
     tool = np.eye(4)
     tool[:3, :3] = np.asarray(raw["tool"]["rotation"], dtype=float)
+    base.setflags(write=False)
+    tool.setflags(write=False)
     tool_expr = tuple(_length(v) for v in raw["tool"]["translation"])
     features = dict(raw.get("features", {}))
     return DeviceProfile(
