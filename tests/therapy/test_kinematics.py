@@ -6,7 +6,7 @@ import math
 
 import numpy as np
 import pytest
-from hypothesis import given, settings
+from hypothesis import assume, given, settings
 from hypothesis import strategies as st
 
 from therapy.kinematics import (
@@ -248,3 +248,67 @@ def test_named_configurations() -> None:
     np.testing.assert_array_equal(chain.qz, [0.0, 0.0])
     with pytest.raises(ValueError, match="named"):
         DHChain([DHLink(0.4, 0.0, 0.0)], named={"bad": [0.1, 0.2]})
+
+
+def test_jacobian_in_base_and_tool_frames() -> None:
+    chain = random_chain(8, "modified", "RRPRR")
+    q = np.random.default_rng(9).uniform(-1, 1, chain.n)
+    jw = chain.jacobian(q)
+    rb, rt = chain.base[:3, :3], chain.fk(q)[:3, :3]
+    for frame, r in (("base", rb), ("tool", rt)):
+        j = chain.jacobian(q, frame=frame)  # type: ignore[arg-type]
+        np.testing.assert_allclose(r @ j[:3], jw[:3], atol=1e-13)
+        np.testing.assert_allclose(r @ j[3:], jw[3:], atol=1e-13)
+    with pytest.raises(ValueError, match="frame"):
+        chain.jacobian(q, frame="ee")  # type: ignore[arg-type]
+
+
+@pytest.mark.parametrize("position_only", [True, False])
+def test_full_7dof_device_ik_round_trip_within_limits(position_only: bool) -> None:
+    """The 8-joint leg (prismatic knee) of the full-7dof profile: targets from random
+    configurations inside its range of motion are reached without leaving it."""
+    from therapy.devices import load_device
+
+    chain = load_device("full-7dof").chain({"height_m": 1.75, "mass_kg": 70.0})
+    rng = np.random.default_rng(11)
+    for _ in range(4):
+        q_true = rng.uniform(chain.qlim[:, 0], chain.qlim[:, 1])
+        pose = chain.fk(q_true)
+        target = pose[:3, 3] if position_only else pose
+        q = chain.ik(target)
+        assert chain.within_limits(q)
+        got = chain.fk(q)
+        np.testing.assert_allclose(got[:3, 3], pose[:3, 3], atol=1e-8)
+        if not position_only:
+            np.testing.assert_allclose(got[:3, :3], pose[:3, :3], atol=1e-8)
+
+
+@settings(max_examples=40, deadline=None)
+@given(st.floats(-1.0, 1.0), st.floats(0.2, 2.5), st.floats(0.1, 2.0), st.floats(-1.0, 1.0))
+def test_paper001_analytic_ik_round_trip(t1: float, t2: float, t3: float, t4: float) -> None:
+    from therapy.kinematics import leg4dof_ik
+
+    l1, l2, l3 = 0.416, 0.384, 0.192
+    chain = DHChain(
+        [
+            DHLink(0.0, 0.0, 0.0),
+            DHLink(0.0, -math.pi / 2, 0.0),
+            DHLink(l1, 0.0, 0.0),
+            DHLink(l2, 0.0, 0.0),
+        ],
+        "modified",
+        tool=trans(x_m=l3),
+    )
+    q = np.array([t1, t2, t3, t4])
+    t = chain.fk(q)
+    x, y, z = t[:3, 3]
+    reach = l1 * math.cos(t2) + l2 * math.cos(t2 + t3) + l3 * math.cos(t2 + t3 + t4)
+    assume(reach > 1e-3)  # the foot in front of the rotation axis: the branch returned
+    sols = leg4dof_ik(x, y, z, t2 + t3 + t4, l1, l2, l3)
+    for sol in sols:
+        np.testing.assert_allclose(chain.fk(np.array(sol))[:3, 3], t[:3, 3], atol=1e-10)
+        np.testing.assert_allclose(chain.fk(np.array(sol))[:3, :3], t[:3, :3], atol=1e-10)
+    assert any(
+        np.allclose(np.remainder(np.array(s) - q + math.pi, math.tau) - math.pi, 0, atol=1e-8)
+        for s in sols
+    )

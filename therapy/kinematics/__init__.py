@@ -4,11 +4,20 @@
 thin methods on the chain (``chain.inverse_dynamics(...)``).
 """
 
-from therapy.kinematics._chain import DHChain, DHLink, rot_x, rot_z, trans
+from therapy.kinematics._chain import (
+    Convention,
+    DHChain,
+    DHLink,
+    JointKind,
+    rot_x,
+    rot_z,
+    trans,
+)
 from therapy.kinematics._ik import (
     IKError,
     IKResult,
     ik_dls,
+    leg4dof_ik,
     planar_2link_fk,
     planar_2link_ik,
     planar_3link_ik,
@@ -16,11 +25,14 @@ from therapy.kinematics._ik import (
 )
 
 __all__ = [
+    "Convention",
     "DHChain",
     "DHLink",
     "IKError",
     "IKResult",
+    "JointKind",
     "ik_dls",
+    "leg4dof_ik",
     "planar_2link_fk",
     "planar_2link_ik",
     "planar_3link_ik",

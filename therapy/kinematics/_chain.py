@@ -376,11 +376,15 @@ class DHChain:
         out = self._joint_frames(q2)[:, -1] @ self.frames.tool
         return out if batch else out[0]
 
-    def jacobian(self, q: ArrayLike) -> Float:
-        """Geometric Jacobian (6, n) in the world frame: rows vx, vy, vz, wx, wy, wz.
+    def jacobian(self, q: ArrayLike, frame: Literal["world", "base", "tool"] = "world") -> Float:
+        """Geometric Jacobian (6, n): rows vx, vy, vz, wx, wy, wz of the tool-frame origin.
 
-        Linear rows are the velocity of the tool-frame origin. (T, n) input gives (T, 6, n).
+        Expressed in the world frame (the frame of ``fk``; the base frame when ``base`` is
+        the identity), or with ``frame="base"`` / ``"tool"`` in those frames' axes.
+        (T, n) input gives (T, 6, n).
         """
+        if frame not in ("world", "base", "tool"):
+            raise ValueError(f"frame must be 'world', 'base' or 'tool', got {frame!r}")
         qa = self._check_q(q)
         batch = qa.ndim == 2
         q2 = qa if batch else qa[None]
@@ -394,6 +398,14 @@ class DHChain:
         jac[:, :3, rev] = np.cross(z[:, rev], tip[:, None, :] - o[:, rev]).transpose(0, 2, 1)
         jac[:, 3:, rev] = z[:, rev].transpose(0, 2, 1)
         jac[:, :3, pris] = z[:, pris].transpose(0, 2, 1)
+        if frame != "world":
+            r = self._base[:3, :3] if frame == "base" else None
+            rt = (
+                np.broadcast_to(r.T, (q2.shape[0], 3, 3))
+                if r is not None
+                else (jf[:, -1] @ self.frames.tool)[:, :3, :3].transpose(0, 2, 1)
+            )
+            jac = np.concatenate([rt @ jac[:, :3], rt @ jac[:, 3:]], axis=1)
         return jac if batch else jac[0]
 
     def ik(

@@ -98,38 +98,57 @@ def ik_dls(
         if start.ndim != 1:
             raise ValueError(f"q0 must have shape ({chain.n},)")
     rows = slice(0, 3) if position_only else slice(0, 6)
-    n_task = 3 if position_only else 6
+
+    def error(qv: Float) -> Float:
+        t = chain.fk(qv)
+        e = np.zeros(6)
+        e[:3] = p_t - t[:3, 3]
+        if not position_only:
+            e[3:] = rotation_error(r_t, t[:3, :3])
+        return e[rows]
+
+    def dls_step(jac: Float, err: Float, q: Float, lam: float) -> Float:
+        # Projected damped least squares: a joint at a limit whose step would push it
+        # further out is frozen and the step re-solved without it (an active set).
+        free = np.ones(chain.n, dtype=bool)
+        for _ in range(chain.n):
+            jf = jac[:, free]
+            step = np.zeros(chain.n)
+            # damped pseudo-inverse by SVD: safe where J loses rank (straight knee)
+            u, sv, vt = np.linalg.svd(jf, full_matrices=False)
+            step[free] = vt.T @ ((sv / (sv * sv + lam * lam)) * (u.T @ err))
+            blocked = free & (((q <= lo) & (step < 0)) | ((q >= hi) & (step > 0)))
+            if not blocked.any():
+                return step
+            free &= ~blocked
+            if not free.any():
+                break
+        return np.zeros(chain.n)
 
     best: tuple[float, Float, int] = (math.inf, start, 0)
     for attempt in range(restarts + 1):
         q = start.copy() if attempt == 0 else rng.uniform(span_lo, span_hi)
         lam = damping
-        err_norm = math.inf
+        err = error(q)
+        err_norm = float(np.linalg.norm(err))
         for it in range(1, max_iter + 1):
-            t = chain.fk(q)
-            e = np.empty(6)
-            e[:3] = p_t - t[:3, 3]
-            e[3:] = 0.0 if position_only else rotation_error(r_t, t[:3, :3])
-            err = e[rows]
-            err_norm = float(np.linalg.norm(err))
             if err_norm < tol:
                 return IKResult(q, err_norm, it, attempt)
             jac = chain.jacobian(q)[rows]
-            # Levenberg–Marquardt-style damping: shrink it when a step helps, grow otherwise.
+            # Levenberg–Marquardt damping: shrink it when a step helps, grow it otherwise.
             while True:
-                step = jac.T @ np.linalg.solve(jac @ jac.T + lam**2 * np.eye(n_task), err)
-                q_new = np.clip(q + step, lo, hi)
-                t_new = chain.fk(q_new)
-                e_new = np.empty(6)
-                e_new[:3] = p_t - t_new[:3, 3]
-                e_new[3:] = 0.0 if position_only else rotation_error(r_t, t_new[:3, :3])
-                if np.linalg.norm(e_new[rows]) < err_norm or lam > 1e3:
+                q_new = np.clip(q + dls_step(jac, err, q, lam), lo, hi)
+                err_new = error(q_new)
+                new_norm = float(np.linalg.norm(err_new))
+                if new_norm < err_norm or lam > 1e3:
                     break
                 lam *= 4.0
-            if lam > 1e3 or np.allclose(q_new, q, rtol=0, atol=1e-15):
-                break  # stuck (limit or singular): try another start
-            q = q_new
-            lam = max(lam / 4.0, 1e-6)
+            if new_norm >= err_norm:
+                break  # stuck (limits or singular): try another start
+            q, err, err_norm = q_new, err_new, new_norm
+            lam = max(lam / 8.0, 1e-9)
+        if err_norm < tol:
+            return IKResult(q, err_norm, max_iter, attempt)
         if err_norm < best[0]:
             best = (err_norm, q, attempt)
     raise IKError(
@@ -189,3 +208,25 @@ def planar_3link_ik(
     sols = planar_2link_ik(ax, ay, l1_m, l2_m)
     res = [(q1, q2, math.remainder(phi_rad - q1 - q2, math.tau)) for q1, q2 in sols]
     return res[0], res[1]
+
+
+def leg4dof_ik(
+    x_m: float,
+    y_m: float,
+    z_m: float,
+    phi_rad: float,
+    l1_m: float,
+    l2_m: float,
+    l3_m: float,
+) -> tuple[tuple[float, float, float, float], tuple[float, float, float, float]]:
+    """Paper 001's leg (Table I): hip rotation, then hip/knee/ankle flexion in a vertical plane.
+
+    (x, y, z) is the foot tip in the hip frame (z0 vertical) and ``phi = θ2+θ3+θ4`` the
+    foot's angle below the horizontal in the leg plane, as in (4): p_x = c1·r, p_y = s1·r,
+    p_z = −(l1 s2 + l2 s23 + l3 s234). Hip rotation θ1 = atan2(y, x) (the branch with the
+    foot in front of the rotation axis); both knee branches are returned.
+    """
+    theta1 = math.atan2(y_m, x_m) if math.hypot(x_m, y_m) > 1e-12 else 0.0
+    reach = math.hypot(x_m, y_m)
+    sols = planar_3link_ik(reach, -z_m, phi_rad, l1_m, l2_m, l3_m)
+    return (theta1, *sols[0]), (theta1, *sols[1])
