@@ -1,0 +1,182 @@
+"""The simulated patient inside the exoskeleton: voluntary torques, intent, spasticity, fatigue.
+
+Voluntary torque per joint is a PD pull toward the patient's *intent* (a reference trajectory
+delayed by a phase lag, plus smooth seeded variability), saturated at the patient's maximal
+voluntary torque × strength. Spasticity is a velocity-dependent resistance above a stretch-
+reflex threshold (a "catch", as felt in a Modified-Ashworth examination). Fatigue lowers the
+strength with accumulated effort. Everything random draws from one seeded generator.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Sequence
+from typing import Any, Protocol
+
+import numpy as np
+from numpy.typing import NDArray
+
+Float = NDArray[np.float64]
+
+#: Maximal voluntary joint torque per kg body mass (N·m/kg), a healthy adult, isometric
+#: (orders of magnitude from dynamometry: hip/knee ≈ 2–3, ankle ≈ 1.5–2 N·m/kg).
+MAX_TORQUE_NM_PER_KG: dict[str, float] = {
+    "hip_flexion": 2.0,
+    "knee_flexion": 2.0,
+    "ankle_dorsiflexion": 1.5,
+    "hip_abduction": 1.5,
+    "hip_rotation": 0.6,
+    "shank_rotation": 0.3,
+    "ankle_pronation": 0.4,
+    "knee_displacement": 0.0,  # passive: follows the knee angle
+}
+#: Stiffness of the voluntary PD pull: the torque saturates at ≈ 0.25 rad of error.
+_ERROR_AT_SATURATION_RAD = 0.25
+#: Rough inertia each joint drives (kg·m² per kg body mass) for the damping ratio.
+_INERTIA_PER_KG: dict[str, float] = {
+    "hip_flexion": 0.02,
+    "knee_flexion": 0.006,
+    "ankle_dorsiflexion": 0.0008,
+    "hip_abduction": 0.02,
+    "hip_rotation": 0.003,
+    "shank_rotation": 0.0008,
+    "ankle_pronation": 0.0004,
+    "knee_displacement": 0.0,
+}
+SPASTIC_THRESHOLD_RAD_S = 0.4  # stretch-reflex velocity threshold
+SPASTIC_GAIN_FRAC_PER_RAD_S = 0.4  # resistance, fraction of max torque per rad/s above it
+
+
+class Intent(Protocol):
+    def sample_into(self, t_s: float, q: Float, qd: Float, qdd: Float) -> None: ...
+
+
+class HoldPose:
+    """Intent that holds a fixed pose."""
+
+    def __init__(self, q_rad: Float) -> None:
+        self._q = np.array(q_rad, dtype=float)
+
+    def sample_into(self, t_s: float, q: Float, qd: Float, qdd: Float) -> None:
+        q[:] = self._q
+        qd[:] = 0.0
+        qdd[:] = 0.0
+
+
+class OffsetIntent:
+    """An intent shifted by a constant per joint (e.g. the pelvic tilt folded into the hip)."""
+
+    def __init__(self, inner: Intent, offset_rad: Float) -> None:
+        self.inner = inner
+        self.offset_rad = np.array(offset_rad, dtype=float)
+        self.period_s = getattr(inner, "period_s", None)
+
+    def sample_into(self, t_s: float, q: Float, qd: Float, qdd: Float) -> None:
+        self.inner.sample_into(t_s, q, qd, qdd)
+        q += self.offset_rad
+
+
+class SimulatedPatient:
+    """Voluntary torque of the patient on each device joint (``torque_nm(t, q, qd)``)."""
+
+    def __init__(
+        self,
+        joint_names: Sequence[str],
+        mass_kg: float,
+        *,
+        intent: Intent | None,
+        strength: Float,
+        spasticity: Float,
+        rng: np.random.Generator,
+        phase_lag_s: float = 0.0,
+        variability_rad: float = 0.0,
+        fatigue_per_min: float = 0.0,
+        torque_noise_nm: float = 0.0,
+        dt_s: float = 0.001,
+    ) -> None:
+        self.joint_names = tuple(joint_names)
+        n = len(self.joint_names)
+        leg = [name.split("_", 1)[1] for name in self.joint_names]
+        self.max_torque_nm = np.array([MAX_TORQUE_NM_PER_KG.get(j, 0.5) * mass_kg for j in leg])
+        self.kp = self.max_torque_nm / _ERROR_AT_SATURATION_RAD
+        inertia = np.array([_INERTIA_PER_KG.get(j, 0.001) * mass_kg for j in leg])
+        self.kd = 2.0 * 0.8 * np.sqrt(self.kp * inertia)
+        self.intent = intent
+        self.strength0 = np.clip(np.asarray(strength, dtype=float), 0.0, 1.0)
+        self.spasticity = np.clip(np.asarray(spasticity, dtype=float), 0.0, 1.0)
+        self.rng = rng
+        self.phase_lag_s = float(phase_lag_s)
+        self.variability_rad = float(variability_rad)
+        self.fatigue_per_min = float(fatigue_per_min)
+        self.torque_noise_nm = float(torque_noise_nm)
+        self.dt_s = float(dt_s)
+        # state and scratch (preallocated: this runs every tick)
+        self.effort_min = np.zeros(n)
+        self.strength = self.strength0.copy()
+        self._qr = np.zeros(n)
+        self._qdr = np.zeros(n)
+        self._qddr = np.zeros(n)
+        self._var = np.zeros(n)
+        self._tau = np.zeros(n)
+        self._tmp = np.zeros(n)
+        tau_c = 0.3  # s, correlation time of the variability (Ornstein–Uhlenbeck)
+        self._ou_a = math.exp(-self.dt_s / tau_c)
+        self._ou_b = self.variability_rad * math.sqrt(1.0 - self._ou_a**2)
+        self._spas_gain = SPASTIC_GAIN_FRAC_PER_RAD_S * self.max_torque_nm * self.spasticity
+        self._has_spas = bool(np.any(self._spas_gain > 0))
+
+    def reference(self, t_s: float) -> tuple[Float, Float]:
+        """The patient's intended pose and velocity at ``t_s`` (with lag and variability)."""
+        if self.intent is None:
+            return self._qr, self._qdr
+        self.intent.sample_into(max(0.0, t_s - self.phase_lag_s), self._qr, self._qdr, self._qddr)
+        if self._ou_b > 0.0:
+            self._var *= self._ou_a
+            self._var += self._ou_b * self.rng.standard_normal(self._var.shape[0])
+            self._qr += self._var
+        return self._qr, self._qdr
+
+    def torque_nm(self, t_s: float, q: Float, qd: Float) -> Float:
+        tau = self._tau
+        if self.intent is not None:
+            qr, qdr = self.reference(t_s)
+            np.subtract(qr, q, out=tau)
+            tau *= self.kp
+            np.subtract(qdr, qd, out=self._tmp)
+            self._tmp *= self.kd
+            tau += self._tmp
+            np.clip(tau, -self.max_torque_nm, self.max_torque_nm, out=tau)
+            tau *= self.strength  # strength scales the whole voluntary drive
+        else:
+            tau[:] = 0.0
+        if self._has_spas:
+            # resistance to fast stretch: −g·(|qd| − v_th)⁺·sign(qd), not scaled by strength
+            np.abs(qd, out=self._tmp)
+            self._tmp -= SPASTIC_THRESHOLD_RAD_S
+            np.maximum(self._tmp, 0.0, out=self._tmp)
+            self._tmp *= np.sign(qd)
+            self._tmp *= self._spas_gain
+            tau -= self._tmp
+        if self.fatigue_per_min > 0.0:
+            # effort: minutes at full voluntary torque; strength falls linearly to 20 %
+            np.divide(np.abs(tau), np.maximum(self.max_torque_nm, 1e-9), out=self._tmp)
+            self.effort_min += self._tmp * (self.dt_s / 60.0)
+            np.multiply(
+                self.strength0,
+                np.maximum(0.2, 1.0 - self.fatigue_per_min * self.effort_min),
+                out=self.strength,
+            )
+        if self.torque_noise_nm > 0.0:
+            tau += self.torque_noise_nm * self.rng.standard_normal(tau.shape[0])
+        return tau
+
+    def describe(self) -> dict[str, Any]:
+        return {
+            "joint_names": self.joint_names,
+            "max_torque_nm": self.max_torque_nm.tolist(),
+            "strength": self.strength.tolist(),
+            "spasticity": self.spasticity.tolist(),
+            "phase_lag_s": self.phase_lag_s,
+            "variability_rad": self.variability_rad,
+            "fatigue_per_min": self.fatigue_per_min,
+        }
