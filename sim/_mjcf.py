@@ -547,7 +547,7 @@ def build_model_spec(
                 after = np.eye(4)
                 for kk in group[group.index(k) + 1 :]:
                     after = after @ lay.local[kk]
-                in_body = np.linalg.inv(after)
+                in_body = np.asarray(np.linalg.inv(after), dtype=np.float64)
                 _sub(
                     body,
                     "joint",
@@ -606,9 +606,9 @@ def build_model_spec(
     else:
         resid = 0.0
     sens = _sub(root, "sensor")
-    for s in SIDES:
-        for k in TAXEL_NAMES:
-            _sub(sens, "touch", name=f"{s}_{k}", site=f"{s}_{k}_site")
+    for side in SIDES:
+        for taxel in TAXEL_NAMES:
+            _sub(sens, "touch", name=f"{side}_{taxel}", site=f"{side}_{taxel}_site")
 
     model_xml = _xml_text(root)
     scene_xml = _scene_xml(name, scenario, l_thigh, pelvis_pos, r_thigh)
