@@ -671,6 +671,8 @@ class ProcessSessionRunner:
         for key in ("session_id", "device", "mode", "telemetry_dir"):
             if key not in spec:
                 raise ValueError(f"session spec is missing {key!r}")
+        if self.loop_factory == DEFAULT_LOOP_FACTORY:
+            loop_spec(spec)  # a bad plan is a ValueError here (422), not a failed worker
         sid = int(spec["session_id"])
         with self._lock:
             old = self._sessions.get(sid)

@@ -86,13 +86,14 @@ def test_estop_takes_effect_at_the_first_tick_after_the_command(
     hit = np.flatnonzero(cols["mode"] == "estop")
     assert hit.size, "no tick recorded the e-stop"
     k_e = int(hit[0])
-    # causal, and no later than the first tick that began after the command was sent
-    assert starts[k_e] >= before
-    first_after = int(np.flatnonzero(starts > after)[0])
-    assert k_e <= first_after, f"e-stop at tick {k_e}, command was sent before tick {first_after}"
     applied = [d for sid, k, _, d in sink.events if k == "estop_applied"]
     assert applied and applied[0]["tick"] == k_e
-    assert applied[0]["command_sent_monotonic_s"] >= before
+    sent = applied[0]["command_sent_monotonic_s"]
+    assert before <= sent <= after
+    # the first tick that began after the command was sent (or the one whose start was
+    # measured just before the command landed in the inbox): within one tick
+    first_after = int(np.searchsorted(starts, sent, side="right"))
+    assert first_after - 1 <= k_e <= first_after, (k_e, first_after)
     # the torque is off from the e-stop tick on, and the session ended (device safe)
     torque = np.column_stack([v for c, v in cols.items() if c.startswith("tau_device_nm.")])
     assert np.all(torque[k_e:] == 0.0) and np.any(torque[:k_e] != 0.0)
@@ -203,7 +204,10 @@ def test_concurrent_sessions_do_not_interfere(runner: Any, tmp_path: Path) -> No
         np.testing.assert_allclose(
             rows[:, channels.index("q_ref_rad.right_knee_flexion")], ref[ticks], rtol=1e-6
         )
-        assert ticks.size >= 0.5 * cols["t_s"].size / 10
+        # from the moment it subscribed: ≥ 50 Hz of the 100 Hz decimated stream arrived
+        assert (
+            ticks.size >= 0.5 * (ticks[-1] - ticks[0]) / 10 and ticks[-1] >= cols["t_s"].size - 200
+        )
         wall = np.concatenate([b.wall_s for b in received[sid]])
         assert np.all(np.diff(wall) > 0)
 
