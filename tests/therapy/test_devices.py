@@ -270,7 +270,9 @@ def test_knee_displacement_eq1() -> None:
     assert d[0] == 0.0
     assert 0.005 < d.max() < 0.010  # a few mm
     i_max = int(np.argmax(d))
-    assert np.all(np.diff(d[: i_max + 1]) > 0)  # smooth rise with flexion
+    assert np.all(np.diff(d[: i_max + 1]) > 0)  # the leg lengthens with flexion ...
+    assert 80 < np.degrees(knee[i_max]) < 95  # ... up to the condyle's major axis near 90°
+    assert np.all(np.abs(np.diff(d, 2)) < 1e-5)  # smooth: no kinks between 0.5° samples
     rom = p.joint("knee_displacement").rom_rad
     assert rom[0] <= d.min() and d.max() <= rom[1]
     # the prismatic joint lengthens the shank: the sole drops by d when standing
@@ -296,3 +298,41 @@ def test_bad_arguments() -> None:
         p.joint("elbow")
     with pytest.raises(ValueError, match="knee displacement"):
         p.knee_displacement_m(0.1)
+
+
+def _about_y(profile: DeviceProfile, names: tuple[str, ...], pivot_z: float) -> float:
+    """Moment of inertia of the standing leg's segments about a medio-lateral axis through
+    (0, 0, pivot_z), summed by hand from the segment data (parallel-axis theorem)."""
+    lengths = profile.segment_lengths_m(PATIENT)
+    bodies = profile.segment_bodies(PATIENT)
+    knee_z, ankle_z = -lengths["thigh"], -lengths["thigh"] - lengths["shank"]
+    total = 0.0
+    for name in names:
+        b = bodies[name]
+        length = b["length_m"]
+        if name == "foot":
+            heel_x = -ANKLE_FROM_HEEL_FRAC * length
+            z = ankle_z - 0.5 * lengths["ankle_height"]
+            human = (heel_x + b["com_m"], z)
+            exo = (heel_x + 0.5 * length, z)
+        else:
+            top = 0.0 if name == "thigh" else knee_z
+            human = (0.0, top - b["com_m"])
+            exo = (0.0, top - 0.5 * length)
+        for m, (x, z), i_ml in (
+            (b["human_mass_kg"], human, b["inertia_kgm2"][1, 1]),
+            (b["exo_mass_kg"], exo, b["exo_mass_kg"] * length**2 / 12.0),
+        ):
+            total += i_ml + m * (x**2 + (z - pivot_z) ** 2)
+    return total
+
+
+@pytest.mark.parametrize("name", NAMES)
+def test_mass_matrix_matches_segment_sums(name: str) -> None:
+    p = load_device(name)
+    chain = p.chain(PATIENT)
+    mm = chain.mass_matrix(chain.qz)
+    hip, knee = p.leg_joint_names.index("hip_flexion"), p.leg_joint_names.index("knee_flexion")
+    thigh = p.segment_lengths_m(PATIENT)["thigh"]
+    assert mm[hip, hip] == pytest.approx(_about_y(p, ("thigh", "shank", "foot"), 0.0), rel=1e-9)
+    assert mm[knee, knee] == pytest.approx(_about_y(p, ("shank", "foot"), -thigh), rel=1e-9)
