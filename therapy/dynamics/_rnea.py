@@ -74,62 +74,87 @@ def _rnea_columns(chain: DHChain, q: Arr, qd: Arr, qdd: Arr, gravity: Float) -> 
     dw: Arr = np.zeros((3, t), dtype=dtype)
     acc: Arr = np.empty((3, t), dtype=dtype)
     acc[:] = -gravity[:, None]  # base accelerating upwards ≡ gravity on every link
+    moving = False  # w and dw are still exactly zero (skips work on the first link)
     cs: list[tuple[Arr, Arr]] = []
-    ps: list[Arr] = []
-    forces: list[Arr] = []
-    moments: list[Arr] = []
+    ps: list[Arr | None] = []  # None: the constant tree offset (revolute joints)
+    forces: list[Arr | None] = []
+    moments: list[Arr | None] = []
     for i in range(n):
         cr = f.tree[i, :3, :3]
         crt = np.ascontiguousarray(cr.T)
+        p0 = f.tree[i, :3, 3]
         if f.prismatic[i]:
             p = f.tree[i, :3, 3:4] + cr[:, 2:3] * q[i]
+            ps.append(p)
         else:
             p = np.broadcast_to(f.tree[i, :3, 3:4], (3, t))
-        ps.append(p)
+            ps.append(None)
         # acceleration of the new origin, still in the parent's axes
-        wp = np.einsum("it,it->t", w, p)
-        ww = np.einsum("it,it->t", w, w)
-        a_par = acc + _cross(dw, p) + w * wp - p * ww
-        u_w, u_dw, u_a = crt @ w, crt @ dw, crt @ a_par
+        if moving:
+            ww = w[0] * w[0] + w[1] * w[1] + w[2] * w[2]
+            if f.prismatic[i]:
+                wp = w[0] * p[0] + w[1] * p[1] + w[2] * p[2]
+                a_par = acc + _cross(dw, p) + w * wp - p * ww
+            else:
+                wp = p0[0] * w[0] + p0[1] * w[1] + p0[2] * w[2]
+                a_par = acc - _cross_const(p0, dw) + w * wp - p0[:, None] * ww
+            u_w, u_dw, u_a = crt @ w, crt @ dw, crt @ a_par
+        else:
+            u_w, u_dw, u_a = w, dw, crt @ acc
         if f.prismatic[i]:
             cs.append((np.ones(t), np.zeros(t)))
-            w, dw, acc = u_w, u_dw, u_a
+            w, dw, acc = u_w.copy(), u_dw.copy(), u_a
             acc[0] += 2.0 * qd[i] * w[1]
             acc[1] -= 2.0 * qd[i] * w[0]
             acc[2] += qdd[i]
         else:
             c, s = np.cos(q[i]), np.sin(q[i])
             cs.append((c, s))
-            w = _rotz_t(c, s, u_w)
-            dw = _rotz_t(c, s, u_dw)
             acc = _rotz_t(c, s, u_a)
-            dw[0] += qd[i] * w[1]
-            dw[1] -= qd[i] * w[0]
-            dw[2] += qdd[i]
-            w[2] += qd[i]
+            if moving:
+                w = _rotz_t(c, s, u_w)
+                dw = _rotz_t(c, s, u_dw)
+                dw[0] += qd[i] * w[1]
+                dw[1] -= qd[i] * w[0]
+                dw[2] += qdd[i]
+                w[2] += qd[i]
+            else:
+                w, dw = np.zeros((3, t), dtype=dtype), np.zeros((3, t), dtype=dtype)
+                w[2] = qd[i]
+                dw[2] = qdd[i]
+                moving = True
+        if f.mass[i] == 0.0 and not f.inertia_j[i].any():
+            forces.append(None)  # a massless link only passes its child's load on
+            moments.append(None)
+            continue
         com = f.com_j[i]
         # a_c = a + dw × c + w × (w × c), with dw × c = −(c × dw), w × (w × c) = w(w·c) − c|w|²
-        ac = acc - _cross_const(com, dw)
         wc = com[0] * w[0] + com[1] * w[1] + com[2] * w[2]
         ww = w[0] * w[0] + w[1] * w[1] + w[2] * w[2]
-        ac = ac + w * wc - com[:, None] * ww
+        ac = acc - _cross_const(com, dw) + w * wc - com[:, None] * ww
         inertia = f.inertia_j[i]
         iw = inertia @ w
         forces.append(f.mass[i] * ac)
         moments.append(inertia @ dw + _cross(w, iw))
-    tau = np.empty((n, t), dtype=dtype)
+    tau = np.zeros((n, t), dtype=dtype)
     fc: Arr | None = None
     nc: Arr | None = None
     for i in range(n - 1, -1, -1):
-        fi, ni = forces[i], moments[i] + _cross_const(f.com_j[i], forces[i])
+        fi, ni = forces[i], moments[i]
+        if fi is not None and ni is not None:
+            ni = ni + _cross_const(f.com_j[i], fi)
         if fc is not None and nc is not None:
             # child's force and moment into this joint frame: R_{i+1} = C_{i+1} Rz(q_{i+1})
             cr = f.tree[i + 1, :3, :3]
             c, s = cs[i + 1]
             fr = cr @ _rotz(c, s, fc)
             nr = cr @ _rotz(c, s, nc)
-            fi = fi + fr
-            ni = ni + nr + _cross(ps[i + 1], fr)
+            pc = ps[i + 1]
+            nr += _cross(pc, fr) if pc is not None else _cross_const(f.tree[i + 1, :3, 3], fr)
+            fi = fr if fi is None else fi + fr
+            ni = nr if ni is None else ni + nr
+        if fi is None or ni is None:
+            continue  # nothing with mass from here to the tip: zero torque
         tau[i] = fi[2] if f.prismatic[i] else ni[2]
         fc, nc = fi, ni
     return tau
