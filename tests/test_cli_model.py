@@ -133,3 +133,15 @@ def test_bad_arguments_exit_2_with_one_line(args: list[str], word: str) -> None:
 def test_unwritable_plot_path_exits_2(tmp_path: Path) -> None:
     r = RUNNER.invoke(APP, ["model", "--plot", str(tmp_path / "no" / "dir" / "x.png")])
     assert r.exit_code == 2 and r.output.startswith("error:")
+
+
+def test_knee_spring_share_is_reported_for_the_hemiplegic_device() -> None:
+    report = model_cli.build_report("hemiplegic-2dof", 1.75, 75.0)
+    g = report["gait"]
+    knee_q = np.radians(g["q_deg"]["knee_flexion"])
+    tau, drive = (
+        np.array(g["torque_nm"]["knee_flexion"]),
+        np.array(g["drive_torque_nm"]["knee_flexion"]),
+    )
+    assert np.allclose(drive, tau + 22.0 * knee_q)  # spring torque −K·q carries part of the load
+    assert np.allclose(g["drive_torque_nm"]["hip_flexion"], g["torque_nm"]["hip_flexion"])

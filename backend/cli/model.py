@@ -146,11 +146,18 @@ def build_report(
     gait = _gait(profile, speed, period_s, samples)
     tau = chain.inverse_dynamics(gait["q"], gait["qd"], gait["qdd"])
     names = profile.leg_joint_names
+    # what the drive supplies once a passive spring (paper 003's knee) gives its share
+    spring = np.column_stack(
+        [j.spring_torque_nm(gait["q"][:, i]) for i, j in enumerate(profile.joints)]
+    )
+    drive = tau - spring
     summary = {
         n: {
             "min_nm": float(tau[:, i].min()),
             "max_nm": float(tau[:, i].max()),
             "rms_nm": float(np.sqrt(np.mean(tau[:, i] ** 2))),
+            "drive_rms_nm": float(np.sqrt(np.mean(drive[:, i] ** 2))),
+            "spring_k_nm_per_rad": profile.joints[i].spring_k_nm_per_rad,
             "unit": "N" if profile.joints[i].kind == "prismatic" else "N*m",
             "peak_torque_nm": (
                 profile.joints[i].actuator.peak_torque_nm  # type: ignore[union-attr]
@@ -200,6 +207,7 @@ def build_report(
             "pct": gait["pct"].tolist(),
             "q_deg": {n: np.degrees(gait["q"][:, i]).tolist() for i, n in enumerate(names)},
             "torque_nm": {n: tau[:, i].tolist() for i, n in enumerate(names)},
+            "drive_torque_nm": {n: drive[:, i].tolist() for i, n in enumerate(names)},
             "summary": summary,
         },
     }
@@ -260,12 +268,13 @@ def _print(report: dict[str, Any], console: Console) -> None:
     t = Table(
         title=f"Joint torques over a {g['speed']} gait cycle ({g['period_s']} s, {g['condition']})"
     )
-    for col in ("joint", "min", "max", "rms", "unit", "drive peak (N·m)"):
+    for col in ("joint", "min", "max", "rms", "unit", "rms with spring", "drive peak (N·m)"):
         t.add_column(col)
     for name, s in g["summary"].items():
         peak = s["peak_torque_nm"]
         t.add_row(
             name, f"{s['min_nm']:+.2f}", f"{s['max_nm']:+.2f}", f"{s['rms_nm']:.2f}", s["unit"],
+            f"{s['drive_rms_nm']:.2f}" if s["spring_k_nm_per_rad"] else "-",
             "-" if peak is None else f"{peak:.0f}",
         )  # fmt: skip
     console.print(t)

@@ -138,7 +138,7 @@ class JointSpec:
         return -self.spring_k_nm_per_rad * (np.asarray(q, dtype=np.float64) - self.spring_rest_rad)
 
 
-@dataclass(frozen=True)
+@dataclass(frozen=True, eq=False)
 class DeviceProfile:
     """One device. See the module docstring; built by :func:`load_device`."""
 
