@@ -225,3 +225,17 @@ def test_paper001_energies_in_height_at_65_kg() -> None:
     # and linear in height² is not linear in height: a straight line misses it
     lin = np.polyval(np.polyfit(heights, ke, 1), heights)
     assert np.abs(lin - ke).max() > 1e-4 * ke.max()
+
+
+def test_leg4dof_takes_anthropometric_segments_directly() -> None:
+    seg = segment_parameters(1.6, 65.0, method="baluch")
+    segs = [seg[name] for name in ("thigh", "shank", "foot")]
+    rng = np.random.default_rng(12)
+    q, qd, qdd = state(rng, 4)
+    as_own = [Segment(s.mass_kg, s.length_m, s.com_m, s.inertia_kgm2) for s in segs]
+    terms = leg4dof_terms(segs, q, qd, G)
+    assert_terms_match(leg4dof_chain(as_own, 0.0), terms, q, qdd)
+    with pytest.raises(ValueError, match="diagonal"):
+        leg4dof_terms([Segment(1.0, 0.4, 0.2, np.ones((3, 3)))] * 3, q, qd)
+    with pytest.raises(ValueError, match="segments"):
+        planar_2link_terms(as_own, q[:2], qd[:2])

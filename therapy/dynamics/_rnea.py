@@ -174,6 +174,8 @@ def rnea(
     returns τ (N·m / N) of the same leading shape. ``gravity`` overrides the chain's.
     """
     g = chain.gravity if gravity is None else np.asarray(gravity, dtype=float)
+    if g.shape != (3,) or not np.all(np.isfinite(g)):
+        raise ValueError("gravity must be 3 finite numbers (m/s², world frame)")
     if np.ndim(q) == 1 and np.ndim(qd) == 1 and np.ndim(qdd) == 1:
         # one sample (a control tick): plain floats beat numpy's per-call overhead ~15×
         qa, qda, qdda = (chain._check_q(v, k) for k, v in (("q", q), ("qd", qd), ("qdd", qdd)))

@@ -25,6 +25,7 @@ from __future__ import annotations
 import math
 from collections.abc import Sequence
 from dataclasses import dataclass
+from typing import Any, Protocol
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
@@ -57,26 +58,36 @@ class Segment:
     """One rigid segment: mass (kg), length (m), com from the proximal joint (m), inertia.
 
     ``inertia_kgm2`` is about the com: a number (the moment about the joint axis, planar
-    models) or ``(Ixx, Iyy, Izz)`` principal moments in the segment's D-H frame (x along the
-    segment, z along the flexion axis), as ``leg4dof_terms`` needs.
+    models), or ``(Ixx, Iyy, Izz)`` / a diagonal 3×3 in the segment's D-H frame (x along the
+    segment, z along the flexion axis), as ``leg4dof_terms`` needs. Any object with these
+    four attributes works, e.g. ``therapy.anthropometrics.Segment``.
     """
 
     mass_kg: float
     length_m: float
     com_m: float
-    inertia_kgm2: float | tuple[float, float, float] = 0.0
+    inertia_kgm2: float | tuple[float, float, float] | Float = 0.0
+
+    def _principal(self) -> tuple[float, float, float]:
+        i = np.asarray(self.inertia_kgm2, dtype=float)
+        if i.ndim == 0:
+            return 0.0, 0.0, float(i)
+        if i.shape == (3,):
+            return float(i[0]), float(i[1]), float(i[2])
+        if i.shape == (3, 3):
+            if np.abs(i - np.diag(np.diag(i))).max() > 1e-12 * max(1.0, np.abs(i).max()):
+                raise ValueError("inertia_kgm2 must be diagonal in the segment's D-H frame")
+            return float(i[0, 0]), float(i[1, 1]), float(i[2, 2])
+        raise ValueError("inertia_kgm2 must be a number, 3 principal moments or a 3×3 matrix")
 
     @property
     def izz(self) -> float:
-        i = self.inertia_kgm2
-        return float(i) if isinstance(i, int | float) else float(i[2])
+        return self._principal()[2]
 
     @property
     def ixx_iyy(self) -> tuple[float, float]:
-        i = self.inertia_kgm2
-        if isinstance(i, int | float):
-            return 0.0, 0.0
-        return float(i[0]), float(i[1])
+        ixx, iyy, _ = self._principal()
+        return ixx, iyy
 
 
 def _vec(name: str, value: ArrayLike, n: int) -> Float:
@@ -86,14 +97,34 @@ def _vec(name: str, value: ArrayLike, n: int) -> Float:
     return arr
 
 
-def _segments(segments: Sequence[Segment], n: int) -> Sequence[Segment]:
+class SegmentLike(Protocol):
+    """Anything with a segment's four fields (``Segment``, ``therapy.anthropometrics.Segment``)."""
+
+    @property
+    def mass_kg(self) -> float: ...
+    @property
+    def length_m(self) -> float: ...
+    @property
+    def com_m(self) -> float: ...
+    @property
+    def inertia_kgm2(self) -> Any: ...
+
+
+def _segments(segments: Sequence[SegmentLike], n: int) -> list[Segment]:
     if len(segments) != n:
-        raise ValueError(f"segments must hold {n} Segment values, got {len(segments)}")
-    return segments
+        raise ValueError(f"segments must hold {n} segments, got {len(segments)}")
+    out = []
+    for s in segments:
+        seg = (
+            s if isinstance(s, Segment) else Segment(s.mass_kg, s.length_m, s.com_m, s.inertia_kgm2)
+        )
+        seg._principal()  # validates the inertia now, with a clear message
+        out.append(seg)
+    return out
 
 
 def planar_2link_terms(
-    segments: Sequence[Segment], q: ArrayLike, qd: ArrayLike, g_m_s2: float = 9.81
+    segments: Sequence[SegmentLike], q: ArrayLike, qd: ArrayLike, g_m_s2: float = 9.81
 ) -> LagrangeTerms:
     """Hip–knee planar leg (papers 003/004). q = (hip, knee) from +x, gravity −y."""
     s1, s2 = _segments(segments, 2)
@@ -119,7 +150,7 @@ def planar_2link_terms(
 
 
 def planar_3link_terms(
-    segments: Sequence[Segment], q: ArrayLike, qd: ArrayLike, g_m_s2: float = 9.81
+    segments: Sequence[SegmentLike], q: ArrayLike, qd: ArrayLike, g_m_s2: float = 9.81
 ) -> LagrangeTerms:
     """Hip–knee–ankle planar leg. q = (hip, knee, ankle) from +x, gravity −y."""
     sa, sb, sc = _segments(segments, 3)
@@ -149,7 +180,7 @@ def planar_3link_terms(
     m23 = i3 + m3 * (lc3**2 + l2 * lc3 * c3)
     m33 = i3 + m3 * lc3**2
     m = np.array([[m11, m12, m13], [m12, m22, m23], [m13, m23, m33]])
-    dm = _planar3_dm(segments, np.array([q1, q2, q3]))
+    dm = _planar3_dm([sa, sb, sc], np.array([q1, q2, q3]))
     c1, c12, c123 = math.cos(q1), math.cos(q1 + q2), math.cos(q1 + q2 + q3)
     g = g_m_s2 * np.array(
         [
@@ -236,7 +267,7 @@ def paper000_leg_torque(
 
 
 def leg4dof_terms(
-    segments: Sequence[Segment],
+    segments: Sequence[SegmentLike],
     q: ArrayLike,
     qd: ArrayLike,
     g_m_s2: float = 9.81,
