@@ -51,9 +51,9 @@ class CanopenConfig:
     interface: str = "socketcan"
     bitrate: int = 1_000_000
     master_node_id: int = 0x7F
-    heartbeat_ms: int = 20  # drive heartbeat producer period we configure
+    heartbeat_ms: int = 50  # drive heartbeat producer period we configure
     heartbeat_timeout_factor: float = 1.5  # consumer timeout = factor × period (< 2 periods)
-    master_heartbeat_ms: int = 20
+    master_heartbeat_ms: int = 50
     pdo_timeout_s: float = 0.005  # wait for a cycle's TPDOs at most this long (5 ticks)
     missed_cycles_fault: int = 3
     sdo_timeout_s: float = 0.5
@@ -433,7 +433,9 @@ class CanopenExo:
         value: float | None = None,
         limit: float | None = None,
     ) -> None:
-        if any(f.code == code and f.joint == joint for f in self.fault_log[-20:]):
+        if self._latched is not None and any(
+            f.code == code and f.joint == joint for f in self.fault_log[-20:]
+        ):
             return  # a fault that persists while latched is recorded once
         event = FaultEvent(
             code=code,
