@@ -13,7 +13,7 @@ app = typer.Typer(
 )
 
 # Sub-command modules: each defines ``register(app)``. Keep this list sorted.
-_COMMAND_MODULES: tuple[str, ...] = ("model", "simulate")
+_COMMAND_MODULES: tuple[str, ...] = ("batch", "model", "replay", "resimulate", "simulate")
 
 
 def _register_all() -> None:

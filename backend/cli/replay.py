@@ -1,0 +1,344 @@
+"""``exo replay SESSION_ID_OR_DIR``: play a recorded session back, recompute its report.
+
+Headless (default): reads the telemetry (an ``exo simulate`` output folder, or a session of
+the database in ``EXO_DATABASE_URL``), recomputes every metric with the arguments the stored
+report was made with, compares the result with the stored report (exit 1 if they differ) and
+writes ``report.json``, ``replay.json`` and plots to ``--out``.
+With ``--viewer``: drives the 3D view (``backend/services/viewer.py``) at ``--speed`` × real
+time, with play/pause, speed and a time slider to seek.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import time
+from collections.abc import Mapping, Sequence
+from pathlib import Path
+from typing import Annotated, Any
+
+import numpy as np
+import typer
+
+from backend.services import simulations as sims
+
+MAX_SPEED = 1000.0
+
+
+def _fail(message: str) -> typer.Exit:
+    typer.echo(f"error: {message}", err=True)
+    return typer.Exit(2)
+
+
+# ---------------------------------------------------------------------------------------------
+# plots
+# ---------------------------------------------------------------------------------------------
+def session_plots(
+    columns: Mapping[str, Any], report: Mapping[str, Any], out_dir: Path
+) -> list[Path]:
+    """PNG plots of a session: joint angles vs reference, tracking error per stride, foot
+    forces with the detected gait events, device and patient torques."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    out_dir.mkdir(parents=True, exist_ok=True)
+    t = np.asarray(columns["t_s"], dtype=np.float64)
+    joints = [k[len("q_rad.") :] for k in columns if k.startswith("q_rad.")]
+    paths: list[Path] = []
+    meta = {"Software": None}
+
+    if joints:
+        fig, axes = plt.subplots(len(joints), 1, figsize=(9, 1.6 * len(joints) + 1), sharex=True)
+        axes_list = np.atleast_1d(axes)
+        for ax, j in zip(axes_list, joints, strict=True):
+            ax.plot(t, np.rad2deg(columns[f"q_rad.{j}"]), lw=0.8, label="measured")
+            if f"q_ref_rad.{j}" in columns:
+                ax.plot(t, np.rad2deg(columns[f"q_ref_rad.{j}"]), lw=0.8, ls="--", label="ref")
+            ax.set_ylabel(f"{j}\n(deg)", fontsize=7)
+        axes_list[0].legend(fontsize=7, loc="upper right")
+        axes_list[-1].set_xlabel("t (s)")
+        fig.tight_layout()
+        paths.append(out_dir / "joints.png")
+        fig.savefig(paths[-1], dpi=90, metadata=meta)
+        plt.close(fig)
+
+    rows = report.get("strides") or []
+    if rows and joints:
+        fig, ax = plt.subplots(figsize=(9, 4))
+        for j in joints:
+            pts = [
+                (r["t_start_s"], r[f"{j}.tracking_rms_deg"])
+                for r in rows
+                if r.get(f"{j}.tracking_rms_deg") is not None
+            ]
+            if pts:
+                ax.plot(*zip(*pts, strict=True), marker=".", lw=0.8, label=j)
+        ax.set_xlabel("stride start (s)")
+        ax.set_ylabel("tracking RMS per stride (deg)")
+        ax.legend(fontsize=6, ncol=2)
+        fig.tight_layout()
+        paths.append(out_dir / "tracking_per_stride.png")
+        fig.savefig(paths[-1], dpi=90, metadata=meta)
+        plt.close(fig)
+
+    if "grf_n.left" in columns and "grf_n.right" in columns:
+        fig, ax = plt.subplots(figsize=(9, 3.5))
+        gait = report.get("gait") or {}
+        for side, color in (("left", "tab:blue"), ("right", "tab:red")):
+            ax.plot(t, columns[f"grf_n.{side}"], lw=0.7, color=color, label=f"{side} GRF")
+            for ts in gait.get(f"heel_strike_s_{side}") or []:
+                ax.axvline(ts, color=color, lw=0.4, alpha=0.5)
+        ax.set_xlabel("t (s)")
+        ax.set_ylabel("vertical force (N)")
+        ax.legend(fontsize=7)
+        fig.tight_layout()
+        paths.append(out_dir / "plantar.png")
+        fig.savefig(paths[-1], dpi=90, metadata=meta)
+        plt.close(fig)
+
+    if joints and any(f"tau_device_nm.{j}" in columns for j in joints):
+        fig, ax = plt.subplots(figsize=(9, 4))
+        for j in joints:
+            if f"tau_device_nm.{j}" in columns:
+                ax.plot(t, columns[f"tau_device_nm.{j}"], lw=0.6, label=f"device {j}")
+        ax.set_xlabel("t (s)")
+        ax.set_ylabel("device torque (N·m)")
+        ax.legend(fontsize=6, ncol=2)
+        fig.tight_layout()
+        paths.append(out_dir / "torques.png")
+        fig.savefig(paths[-1], dpi=90, metadata=meta)
+        plt.close(fig)
+    return paths
+
+
+# ---------------------------------------------------------------------------------------------
+# playback clock (viewer)
+# ---------------------------------------------------------------------------------------------
+class PlaybackClock:
+    """Session time played at ``speed`` × real time, with pause and seek (wall clock in)."""
+
+    def __init__(self, t_start_s: float, t_end_s: float, speed: float = 1.0) -> None:
+        if not (math.isfinite(speed) and 0.0 < speed <= MAX_SPEED):
+            raise ValueError(f"speed must be within 0..{MAX_SPEED:g} (exclusive 0), got {speed}")
+        self.t_start_s = t_start_s
+        self.t_end_s = t_end_s
+        self.speed = speed
+        self.playing = True
+        self._t = t_start_s
+        self._wall: float | None = None
+
+    def now(self, wall_s: float) -> float:
+        """Session time at wall-clock time ``wall_s`` (advances only while playing)."""
+        if self._wall is not None and self.playing:
+            self._t = min(self.t_end_s, self._t + (wall_s - self._wall) * self.speed)
+        self._wall = wall_s
+        return self._t
+
+    def pause(self, wall_s: float) -> None:
+        self.now(wall_s)
+        self.playing = False
+
+    def play(self, wall_s: float) -> None:
+        self.now(wall_s)
+        self.playing = True
+
+    def seek(self, t_s: float, wall_s: float) -> None:
+        self.now(wall_s)
+        self._t = min(max(t_s, self.t_start_s), self.t_end_s)
+
+    def set_speed(self, speed: float, wall_s: float) -> None:
+        if not (math.isfinite(speed) and 0.0 < speed <= MAX_SPEED):
+            raise ValueError(f"speed must be within 0..{MAX_SPEED:g} (exclusive 0), got {speed}")
+        self.now(wall_s)
+        self.speed = speed
+
+    @property
+    def finished(self) -> bool:
+        return self._t >= self.t_end_s
+
+
+def play_in_viewer(
+    columns: Mapping[str, Any],
+    *,
+    speed: float,
+    height_m: float,
+    label: str,
+    exit_at_end: bool,
+    on_ready: Any = None,
+) -> int:
+    """Drive the 3D view from the recorded rows; returns the number of frames shown."""
+    from backend.services.viewer import SessionViewer
+
+    numeric = [k for k, v in columns.items() if np.asarray(v).dtype.kind in "fiu"]
+    values = np.column_stack([np.asarray(columns[k], dtype=np.float64) for k in numeric])
+    t = np.asarray(columns["t_s"], dtype=np.float64)
+    clock = PlaybackClock(float(t[0]), float(t[-1]), speed)
+    viewer = SessionViewer(channels=numeric, height_m=height_m, label=label)
+    gui = viewer.server.gui
+    with gui.add_folder("Replay"):
+        play = gui.add_button("Pause")
+        speed_in = gui.add_number("speed ×", initial_value=speed, min=0.01, max=MAX_SPEED)
+        slider = gui.add_slider(
+            "time (s)", min=float(t[0]), max=float(t[-1]), step=0.01, initial_value=float(t[0])
+        )
+    seeking = {"from_code": False}
+
+    @play.on_click
+    def _toggle(_: Any) -> None:
+        wall = time.perf_counter()
+        if clock.playing:
+            clock.pause(wall)
+            play.label = "Play"
+        else:
+            clock.play(wall)
+            play.label = "Pause"
+
+    @speed_in.on_update
+    def _speed(_: Any) -> None:
+        try:
+            clock.set_speed(float(speed_in.value), time.perf_counter())
+        except ValueError:
+            speed_in.value = clock.speed  # type: ignore[misc]  # viser has a setter
+
+    @slider.on_update
+    def _seek(_: Any) -> None:
+        if not seeking["from_code"]:
+            clock.seek(float(slider.value), time.perf_counter())
+
+    typer.echo(f"viewer: http://127.0.0.1:{viewer.port}/  (Ctrl-C to stop)")
+    if on_ready is not None:
+        on_ready(viewer)
+    frames = 0
+    try:
+        while True:
+            now = clock.now(time.perf_counter())
+            i = min(int(np.searchsorted(t, now, side="right")) - 1, t.size - 1)
+            viewer.update(values[max(i, 0)])
+            frames += 1
+            seeking["from_code"] = True
+            slider.value = round(now, 2)  # type: ignore[misc]  # viser has a setter
+            seeking["from_code"] = False
+            if clock.finished and exit_at_end:
+                break
+            time.sleep(1.0 / viewer.fps_hz)
+    except KeyboardInterrupt:
+        pass
+    finally:
+        viewer.close()
+    return frames
+
+
+# ---------------------------------------------------------------------------------------------
+# the command
+# ---------------------------------------------------------------------------------------------
+def replay(
+    rec: sims.Recorded,
+    *,
+    out: Path | None,
+    plots: bool = True,
+    columns: Mapping[str, Any] | None = None,
+) -> tuple[dict[str, Any], dict[str, Any]]:
+    """Recompute a recorded session's report; returns (report, replay summary)."""
+    from therapy.metrics import dumps_report, recompute_report, report_differences
+
+    columns = rec.columns() if columns is None else columns
+    t0 = time.perf_counter()
+    if rec.report is not None:
+        report = recompute_report(columns, rec.report)
+    else:
+        from therapy.metrics import session_report
+
+        report = session_report(columns, meta={"plan": rec.plan} if rec.plan else None)
+    compute_s = time.perf_counter() - t0
+    # Keys a report's writer added beyond the metrics (e.g. ``run``: how the loop ran) are
+    # records of the original run, not recomputable from telemetry: carried over as they are.
+    carried = sorted(set(rec.report or {}) - set(report))
+    for key in carried:
+        assert rec.report is not None
+        report[key] = rec.report[key]
+    report = json.loads(dumps_report(report))
+    differences = report_differences(rec.report, report) if rec.report is not None else []
+    summary = {
+        "source": rec.label,
+        "samples": report["samples"],
+        "duration_s": report["duration_s"],
+        "compute_s": compute_s,
+        "stored_report": rec.report is not None,
+        "reproduced": rec.report is not None and not differences,
+        "carried_keys": carried,
+        "differences": differences,
+    }
+    if out is not None:
+        out.mkdir(parents=True, exist_ok=True)
+        (out / "report.json").write_text(dumps_report(report))
+        (out / "replay.json").write_text(json.dumps(summary, indent=1, sort_keys=True) + "\n")
+        if plots:
+            summary["plots"] = [p.name for p in session_plots(columns, report, out / "plots")]
+    return report, summary
+
+
+def register(app: typer.Typer) -> None:
+    @app.command("replay")
+    def replay_cmd(
+        source: Annotated[
+            str, typer.Argument(help="session id (database) or an `exo simulate` output folder")
+        ],
+        speed: Annotated[
+            float, typer.Option(help="playback speed for --viewer (× real time)")
+        ] = 1.0,
+        viewer: Annotated[bool, typer.Option("--viewer", help="drive the 3D view")] = False,
+        out: Annotated[
+            Path | None, typer.Option(help="folder for report.json, replay.json, plots")
+        ] = None,
+        plots: Annotated[bool, typer.Option(help="write PNG plots")] = True,
+        exit_at_end: Annotated[
+            bool, typer.Option(help="--viewer: quit when the playback reaches the end")
+        ] = False,
+    ) -> None:
+        """Play a recorded session back: recompute every metric, the report and the plots."""
+        if not (math.isfinite(speed) and 0.0 < speed <= MAX_SPEED):
+            raise _fail(f"--speed must be within 0..{MAX_SPEED:g} (exclusive 0), got {speed:g}")
+        if out is not None and out.exists() and not out.is_dir():
+            raise _fail(f"--out {out} exists and is not a folder")
+        try:
+            rec = sims.load_recorded(source)
+            target = out
+            if target is None and not viewer:
+                base = rec.telemetry_dir if rec.kind == "dir" else Path(".")
+                target = base / "replay" if rec.kind == "dir" else Path(f"replay-{source}")
+            columns = rec.columns()
+            report, summary = replay(rec, out=target, plots=plots, columns=columns)
+        except (sims.SourceError, ValueError, OSError) as exc:
+            raise _fail(str(exc).splitlines()[0] if str(exc) else type(exc).__name__) from None
+        s = report.get("summary") or {}
+        rms, mx = s.get("tracking_rms_deg"), s.get("tracking_max_deg")
+        typer.echo(
+            f"{summary['source']}: {summary['samples']} samples, {summary['duration_s']:.2f} s "
+            f"recomputed in {summary['compute_s']:.3f} s"
+            + (f"; tracking RMS {rms:.4f}°, max {mx:.4f}°" if rms is not None else "")
+        )
+        if target is not None:
+            typer.echo(f"wrote {target}/report.json, replay.json" + (", plots/" if plots else ""))
+        if summary["stored_report"]:
+            if summary["reproduced"]:
+                typer.echo("report reproduced exactly")
+            else:
+                typer.echo("report DIFFERS from the stored one:", err=True)
+                for line in summary["differences"][:10]:
+                    typer.echo(f"  {line}", err=True)
+        if viewer:
+            height = float(((rec.plan or {}).get("patient") or {}).get("height_m", 1.70))
+            play_in_viewer(
+                columns,
+                speed=speed,
+                height_m=height,
+                label=f"ExoClinic replay: {rec.label}",
+                exit_at_end=exit_at_end,
+            )
+        if summary["stored_report"] and not summary["reproduced"]:
+            raise typer.Exit(1)
+
+
+__all__: Sequence[str] = ("PlaybackClock", "play_in_viewer", "register", "replay", "session_plots")

@@ -1,0 +1,251 @@
+"""``exo resimulate SESSION_ID_OR_DIR``: re-run a session's plan with other parameters.
+
+Same simulated patient, same device options, same seed; only what the options change differs.
+Writes the new ``plan.json``, ``telemetry.parquet``, ``report.json`` and a side-by-side
+``comparison.csv`` / ``comparison.json`` (original vs re-simulated: tracking error, assistance,
+patient and device work, gait metrics). Without changes it checks that the re-simulation
+reproduces the original telemetry sample for sample (``lateness_s``, a wall-clock measure of a
+paced session, is not physics and is left out of that check).
+"""
+
+from __future__ import annotations
+
+import copy
+import json
+import time
+from collections.abc import Mapping, Sequence
+from pathlib import Path
+from typing import Annotated, Any
+
+import numpy as np
+import typer
+
+from backend.services import simulations as sims
+
+#: Columns that are not a function of the plan and seed (wall-clock timing of a paced loop).
+NON_PHYSICAL_COLUMNS: frozenset[str] = frozenset({"lateness_s"})
+
+
+def _fail(message: str) -> typer.Exit:
+    typer.echo(f"error: {message}", err=True)
+    return typer.Exit(2)
+
+
+def parse_assignment(text: str) -> tuple[str, Any]:
+    """``KEY=VALUE`` (VALUE parsed as JSON when it is JSON, else kept as text)."""
+    key, sep, raw = text.partition("=")
+    key = key.strip()
+    if not sep or not key:
+        raise ValueError(f"--set expects KEY=VALUE, got {text!r}")
+    try:
+        value: Any = json.loads(raw)
+    except json.JSONDecodeError:
+        value = raw
+    return key, value
+
+
+def apply_overrides(
+    plan: Mapping[str, Any], overrides: Sequence[tuple[str, Any]]
+) -> dict[str, Any]:
+    """A copy of ``plan`` with dotted-path overrides (short names as in GRID.toml axes)."""
+    out = copy.deepcopy(dict(plan))
+    for key, value in overrides:
+        sims._set_dotted(out, sims.axis_path(key), value)
+    return out
+
+
+def telemetry_differences(a: Mapping[str, Any], b: Mapping[str, Any]) -> list[str]:
+    """Columns that differ between two telemetries (physical columns, exact comparison)."""
+    out: list[str] = []
+    names_a = set(a) - NON_PHYSICAL_COLUMNS
+    names_b = set(b) - NON_PHYSICAL_COLUMNS
+    for name in sorted(names_a ^ names_b):
+        out.append(f"{name}: only in {'original' if name in names_a else 're-simulation'}")
+    for name in sorted(names_a & names_b):
+        x, y = np.asarray(a[name]), np.asarray(b[name])
+        if x.shape != y.shape:
+            out.append(f"{name}: {x.shape[0]} vs {y.shape[0]} samples")
+        elif x.dtype.kind in "fiu" and y.dtype.kind in "fiu":
+            xf, yf = x.astype(np.float64), y.astype(np.float64)
+            same = np.array_equal(xf, yf, equal_nan=True)
+            if not same:
+                i = int(np.flatnonzero(~((xf == yf) | (np.isnan(xf) & np.isnan(yf))))[0])
+                out.append(f"{name}: first difference at sample {i} ({xf[i]!r} vs {yf[i]!r})")
+        elif not np.array_equal(x.astype(str), y.astype(str)):
+            out.append(f"{name}: differs")
+    return out
+
+
+COMPARED: tuple[tuple[str, tuple[str, ...]], ...] = (
+    ("tracking RMS (deg)", ("summary", "tracking_rms_deg")),
+    ("tracking max (deg)", ("summary", "tracking_max_deg")),
+    ("assistance fraction", ("summary", "assistance_fraction")),
+    ("device work + (J)", ("summary", "device_work_positive_j")),
+    ("device work − (J)", ("summary", "device_work_negative_j")),
+    ("patient work + (J)", ("summary", "patient_work_positive_j")),
+    ("patient work − (J)", ("summary", "patient_work_negative_j")),
+    ("interaction torque RMS (N·m)", ("summary", "interaction_torque_rms_nm")),
+    ("strides", ("summary", "strides")),
+    ("cadence (steps/min)", ("gait", "cadence_steps_per_min")),
+    ("stance left (%)", ("gait", "stance_pct_left")),
+    ("stance right (%)", ("gait", "stance_pct_right")),
+    ("stance symmetry index (%)", ("gait", "stance_symmetry_index")),
+    ("double support (%)", ("gait", "double_support_pct")),
+    ("faults", ("faults", "count")),
+    ("e-stop stop time (s)", ("estop_stop_time_s",)),
+)
+
+
+def comparison_rows(original: Mapping[str, Any], new: Mapping[str, Any]) -> list[dict[str, Any]]:
+    """Side by side: metric, original, re-simulated, difference."""
+    rows = []
+    entries: list[tuple[str, tuple[str, ...]]] = list(COMPARED)
+    for joint in new.get("joints") or {}:
+        entries.append((f"{joint} tracking RMS (deg)", ("joints", joint, "tracking_rms_deg")))
+        entries.append(
+            (f"{joint} patient work + (J)", ("joints", joint, "patient_work_positive_j"))
+        )
+    for label, path in entries:
+        a, b = sims._get(original, path), sims._get(new, path)
+        if a is None and b is None:
+            continue
+        diff = b - a if isinstance(a, int | float) and isinstance(b, int | float) else None
+        rows.append({"metric": label, "original": a, "resimulated": b, "difference": diff})
+    return rows
+
+
+def resimulate(
+    rec: sims.Recorded,
+    overrides: Sequence[tuple[str, Any]],
+    out: Path,
+    *,
+    save_telemetry: bool = True,
+) -> dict[str, Any]:
+    """Run the changed plan; write files; return the comparison summary."""
+    from backend.services import telemetry_store as store
+    from therapy.metrics import dumps_report, recompute_report
+
+    if rec.plan is None:
+        raise sims.SourceError(f"{rec.label}: no plan.json (or plan in report.json) to re-run")
+    plan = sims.normalise_plan(apply_overrides(rec.plan, overrides))
+    original_columns = rec.columns()
+    original_report = (
+        rec.report if rec.report is not None else recompute_report(original_columns, {})
+    )
+    t0 = time.perf_counter()
+    columns, report = sims.run_plan(plan)
+    wall_s = time.perf_counter() - t0
+    report = json.loads(dumps_report(report))
+    out.mkdir(parents=True, exist_ok=True)
+    (out / "plan.json").write_text(json.dumps(plan, indent=1, sort_keys=True) + "\n")
+    (out / "report.json").write_text(dumps_report(report))
+    # Compare telemetry in its stored form (mode/fault as names, float32), as the original.
+    tel_path = out / "telemetry.parquet"
+    sims.write_columns_parquet(tel_path, columns)
+    stored_new = store.read_columns(out)
+    if not save_telemetry:
+        tel_path.unlink()
+    rows = comparison_rows(original_report, report)
+    (out / "comparison.csv").write_text(sims.rows_to_csv(rows), encoding="utf-8")
+    summary: dict[str, Any] = {
+        "source": rec.label,
+        "overrides": {k: v for k, v in overrides},
+        "plan": plan,
+        "wall_s": wall_s,
+        "simulated_s": report.get("duration_s"),
+        "comparison": rows,
+    }
+    if not overrides:
+        diffs = telemetry_differences(original_columns, stored_new)
+        summary["telemetry_identical"] = not diffs
+        summary["telemetry_differences"] = diffs[:20]
+    (out / "comparison.json").write_text(json.dumps(summary, indent=1, sort_keys=True) + "\n")
+    return summary
+
+
+def _fmt(value: Any) -> str:
+    if value is None:
+        return "—"
+    if isinstance(value, float):
+        return f"{value:.4g}"
+    return str(value)
+
+
+def register(app: typer.Typer) -> None:
+    @app.command("resimulate")
+    def resimulate_cmd(
+        source: Annotated[
+            str, typer.Argument(help="session id (database) or an `exo simulate` output folder")
+        ],
+        mode: Annotated[str | None, typer.Option(help="therapy mode")] = None,
+        controller: Annotated[str | None, typer.Option(help="controller name")] = None,
+        guidance: Annotated[float | None, typer.Option(help="active-assist guidance (%)")] = None,
+        resistance: Annotated[
+            float | None, typer.Option(help="active-resist viscous resistance (N·m·s/rad)")
+        ] = None,
+        strength: Annotated[
+            float | None, typer.Option(help="simulated patient's strength (%)")
+        ] = None,
+        spasticity: Annotated[
+            float | None, typer.Option(help="simulated patient's spasticity (0..1)")
+        ] = None,
+        duration: Annotated[float | None, typer.Option(help="duration (s)")] = None,
+        set_: Annotated[
+            list[str] | None,
+            typer.Option("--set", help="any plan field, KEY=VALUE (repeatable), e.g. band_deg=3"),
+        ] = None,
+        out: Annotated[Path | None, typer.Option(help="output folder")] = None,
+        telemetry: Annotated[bool, typer.Option(help="write telemetry.parquet")] = True,
+    ) -> None:
+        """Re-run a session's plan (same patient and seed) with other parameters; compare."""
+        overrides: list[tuple[str, Any]] = []
+        for key, value in (
+            ("mode", mode),
+            ("controller", controller),
+            ("guidance_pct", guidance),
+            ("resistance", resistance),
+            ("strength_pct", strength),
+            ("spasticity", spasticity),
+            ("duration_s", duration),
+        ):
+            if value is not None:
+                overrides.append((key, value))
+        try:
+            for text in set_ or []:
+                overrides.append(parse_assignment(text))
+            rec = sims.load_recorded(source)
+            target = out
+            if target is None:
+                target = (
+                    rec.telemetry_dir / "resim" if rec.kind == "dir" else Path(f"resim-{source}")
+                )
+            summary = resimulate(rec, overrides, target, save_telemetry=telemetry)
+        except (sims.SourceError, sims.GridError, ValueError, OSError) as exc:
+            raise _fail(str(exc).splitlines()[0] if str(exc) else type(exc).__name__) from None
+        from rich.console import Console
+        from rich.table import Table
+
+        table = Table(title=f"{summary['source']}: original vs re-simulated")
+        for col in ("metric", "original", "re-simulated", "difference"):
+            table.add_column(col, justify="left" if col == "metric" else "right")
+        for row in summary["comparison"]:
+            table.add_row(
+                row["metric"],
+                _fmt(row["original"]),
+                _fmt(row["resimulated"]),
+                _fmt(row["difference"]),
+            )
+        console = Console()
+        console.print(table)
+        rate = (summary["simulated_s"] or 0.0) / summary["wall_s"] if summary["wall_s"] else 0.0
+        typer.echo(
+            f"re-simulated {summary['simulated_s']:.2f} s in {summary['wall_s']:.2f} s ({rate:.0f}× real time); wrote {target}"
+        )
+        if "telemetry_identical" in summary:
+            if summary["telemetry_identical"]:
+                typer.echo("telemetry identical to the original")
+            else:
+                typer.echo("telemetry DIFFERS from the original:", err=True)
+                for line in summary["telemetry_differences"][:10]:
+                    typer.echo(f"  {line}", err=True)
+                raise typer.Exit(1)

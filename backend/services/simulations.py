@@ -1,0 +1,1020 @@
+"""Batch studies and simulation jobs: a grid of plans run headless in parallel processes.
+
+A *plan* is what ``exo simulate --plan plan.json`` accepts (control's plan format). A *grid*
+is a base plan plus axes; its cases are the cartesian product of the axes, in the order the
+axes are written::
+
+    [base]                      # every case starts from this plan
+    device = "full-7dof"
+    mode = "passive"
+    duration_s = 10
+    seed = 0
+
+    [grid]                      # each key: a list of values (one axis)
+    height_m = [1.6, 1.8]       # patient axes: height_m, mass_kg, strength_pct, spasticity
+    strength_pct = [0, 50]
+    mode = ["passive", "active-assist"]
+    guidance_pct = [40, 70]     # any plan field
+
+Each case runs in a worker process (``ProcessPoolExecutor``, forked from a warm fork server,
+at lowered priority so that a live therapy session on the same machine keeps its timing). Results are collected in case
+order, so the summary table does not depend on the number of workers: 1 worker and N workers
+give byte-identical tables (wall-clock times go to a separate ``timing.json``).
+
+The REST API (``backend/api/routes/simulations.py``) runs jobs through :class:`JobManager`:
+one job at a time per server, limits per job and per user, state on disk under
+``<data_dir>/simulations/<job id>/`` so results survive a restart.
+"""
+
+from __future__ import annotations
+
+import concurrent.futures as cf
+import contextlib
+import csv
+import io
+import itertools
+import json
+import math
+import multiprocessing as mp
+import os
+import threading
+import time
+import tomllib
+import uuid
+from collections.abc import Callable, Iterable, Mapping, Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+PATIENT_AXES: tuple[str, ...] = ("height_m", "mass_kg", "strength_pct", "spasticity")
+#: Where a short axis name goes in the plan (anything else that is not a top-level plan field
+#: is a mode parameter: ``guidance_pct`` → ``parameters.guidance_pct``).
+AXIS_PATHS: dict[str, str] = {
+    "height_m": "patient.height_m",
+    "mass_kg": "patient.mass_kg",
+    "strength_pct": "patient.strength_pct",
+    "affected_side": "patient.affected_side",
+    "spasticity": "sim.spasticity",
+}
+PLAN_FIELDS: frozenset[str] = frozenset(
+    {
+        "device",
+        "mode",
+        "trajectory",
+        "speed",
+        "controller",
+        "duration_s",
+        "scenario",
+        "friction",
+        "seed",
+        "dt_s",
+        "patient",
+        "parameters",
+        "sim",
+    }
+)
+
+
+def axis_path(key: str) -> str:
+    """The dotted plan path an axis (or a [base] shorthand) sets."""
+    if "." in key or key in PLAN_FIELDS:
+        return key
+    return AXIS_PATHS.get(key, f"parameters.{key}")
+
+
+GRID_SECTIONS: frozenset[str] = frozenset({"base", "grid", "patients", "study"})
+MAX_CASES_CLI = 100_000
+
+#: Report figures that make the summary table (report path → column name).
+SUMMARY_METRICS: tuple[tuple[tuple[str, ...], str], ...] = (
+    (("summary", "tracking_rms_deg"), "tracking_rms_deg"),
+    (("summary", "tracking_max_deg"), "tracking_max_deg"),
+    (("summary", "tracking_max_joint"), "tracking_max_joint"),
+    (("summary", "assistance_fraction"), "assistance_fraction"),
+    (("summary", "device_work_positive_j"), "device_work_positive_j"),
+    (("summary", "device_work_negative_j"), "device_work_negative_j"),
+    (("summary", "patient_work_positive_j"), "patient_work_positive_j"),
+    (("summary", "patient_work_negative_j"), "patient_work_negative_j"),
+    (("summary", "interaction_torque_rms_nm"), "interaction_torque_rms_nm"),
+    (("summary", "strides"), "strides"),
+    (("gait", "cadence_steps_per_min"), "cadence_steps_per_min"),
+    (("gait", "stance_pct_left"), "stance_pct_left"),
+    (("gait", "stance_pct_right"), "stance_pct_right"),
+    (("gait", "stance_symmetry_index"), "stance_symmetry_index"),
+    (("gait", "double_support_pct"), "double_support_pct"),
+    (("faults", "count"), "faults"),
+    (("estop_stop_time_s",), "estop_stop_time_s"),
+    (("duration_s",), "simulated_s"),
+)
+
+
+class GridError(ValueError):
+    """A grid (or plan) that cannot be run; the message names the field."""
+
+
+# =============================================================================================
+# The plan runner: control's headless simulation
+# =============================================================================================
+PlanRunner = Callable[[Mapping[str, Any]], tuple[Mapping[str, Any], Mapping[str, Any]]]
+
+
+def _plan_api() -> Any:
+    """Control's headless entry points (``backend/cli/simulate.py``)."""
+    import importlib
+
+    return importlib.import_module("backend.cli.simulate")
+
+
+def normalise_plan(plan: Mapping[str, Any]) -> dict[str, Any]:
+    """The complete plan ``exo simulate --plan`` would run; GridError naming a bad field."""
+    try:
+        spec = _plan_api().normalise_plan(dict(plan))
+    except (ValueError, TypeError, KeyError) as exc:
+        raise GridError(str(exc).strip("'\"")) from exc
+    out: dict[str, Any] = json.loads(json.dumps(spec.to_dict()))
+    return out
+
+
+#: Keys of ``report["run"]`` that measure the machine, not the session (left out so that the
+#: same plan and seed give byte-identical reports).
+WALL_CLOCK_RUN_KEYS: tuple[str, ...] = ("wall_s", "real_time_factor")
+
+
+def run_plan(plan: Mapping[str, Any]) -> tuple[dict[str, Any], dict[str, Any]]:
+    """Run one plan headless: (telemetry columns as stored, report without wall-clock data)."""
+    columns, report, _result = _plan_api().run_plan(dict(plan))
+    run = report.get("run")
+    if isinstance(run, dict):
+        for key in WALL_CLOCK_RUN_KEYS:
+            run.pop(key, None)
+    return columns, report
+
+
+def plan_duration_s(plan: Mapping[str, Any]) -> float:
+    """Simulated seconds a (normalised) plan asks for."""
+    value = plan.get("duration_s", plan.get("duration"))
+    try:
+        return float(value) if value is not None else 0.0
+    except (TypeError, ValueError):
+        return 0.0
+
+
+# =============================================================================================
+# Grids
+# =============================================================================================
+@dataclass(frozen=True)
+class Grid:
+    """A base plan, axes, and the expanded cases (normalised plans, in case order)."""
+
+    base: dict[str, Any]
+    axes: tuple[tuple[str, tuple[Any, ...]], ...]
+    cases: tuple[dict[str, Any], ...]
+    labels: tuple[dict[str, Any], ...]  # per case: axis name → value
+    name: str = "batch"
+
+    @property
+    def axis_names(self) -> tuple[str, ...]:
+        return tuple(name for name, _ in self.axes)
+
+    @property
+    def simulated_s(self) -> float:
+        return float(sum(plan_duration_s(c) for c in self.cases))
+
+
+def _flatten(prefix: str, table: Mapping[str, Any]) -> Iterable[tuple[str, Any]]:
+    for key, value in table.items():
+        name = f"{prefix}{key}"
+        if isinstance(value, Mapping):
+            yield from _flatten(name + ".", value)
+        else:
+            yield name, value
+
+
+def _set_dotted(target: dict[str, Any], dotted: str, value: Any) -> None:
+    parts = dotted.split(".")
+    node = target
+    for part in parts[:-1]:
+        child = node.get(part)
+        if not isinstance(child, dict):
+            child = {}
+            node[part] = child
+        node = child
+    node[parts[-1]] = value
+
+
+def grid_from_mapping(
+    data: Mapping[str, Any],
+    *,
+    max_cases: int = MAX_CASES_CLI,
+    normalise: Callable[[Mapping[str, Any]], dict[str, Any]] | None = None,
+) -> Grid:
+    """Validate and expand a grid given as a mapping (TOML or JSON). GridError if bad."""
+    if not isinstance(data, Mapping):
+        raise GridError("grid must be a table with [base] and [grid] sections")
+    unknown = sorted(set(data) - GRID_SECTIONS)
+    if unknown:
+        raise GridError(
+            f"grid: unknown section(s) {', '.join(unknown)} (expected base, grid, patients, study)"
+        )
+    base = data.get("base", {})
+    if not isinstance(base, Mapping):
+        raise GridError("grid: [base] must be a table of plan fields")
+    study = data.get("study", {})
+    if not isinstance(study, Mapping):
+        raise GridError("grid: [study] must be a table")
+    name = str(study.get("name", "batch"))
+    axes: list[tuple[str, tuple[Any, ...]]] = []
+    seen: set[str] = set()
+    for section in ("patients", "grid"):
+        table = data.get(section, {})
+        if not isinstance(table, Mapping):
+            raise GridError(f"grid: [{section}] must be a table of lists")
+        for key, values in _flatten("", table):
+            if section == "patients" and key not in PATIENT_AXES and "." not in key:
+                raise GridError(
+                    f"grid: [patients] {key}: unknown patient axis "
+                    f"(expected one of {', '.join(PATIENT_AXES)})"
+                )
+            if key in seen:
+                raise GridError(f"grid: axis {key} given twice")
+            seen.add(key)
+            if not isinstance(values, list):
+                raise GridError(f"grid: [{section}] {key} must be a list of values, got {values!r}")
+            if not values:
+                raise GridError(f"grid: [{section}] {key} is an empty list")
+            if len({json.dumps(v, sort_keys=True) for v in values}) != len(values):
+                raise GridError(f"grid: [{section}] {key} has duplicate values")
+            axes.append((key, tuple(values)))
+    n_cases = math.prod(len(v) for _, v in axes) if axes else 1
+    if n_cases > max_cases:
+        raise GridError(f"grid: {n_cases} cases exceed the limit of {max_cases}")
+    norm = normalise or normalise_plan
+    cases: list[dict[str, Any]] = []
+    labels: list[dict[str, Any]] = []
+    base_dict: dict[str, Any] = {}
+    for key, value in json.loads(json.dumps(dict(base))).items():
+        if isinstance(value, dict) and key in PLAN_FIELDS:
+            for sub, v in _flatten("", value):
+                _set_dotted(base_dict, f"{key}.{sub}", v)
+        else:
+            _set_dotted(base_dict, axis_path(key), value)
+    for combo in itertools.product(*(values for _, values in axes)):
+        plan = json.loads(json.dumps(base_dict))
+        label: dict[str, Any] = {}
+        for (key, _), value in zip(axes, combo, strict=True):
+            _set_dotted(plan, axis_path(key), value)
+            label[key] = value
+        try:
+            cases.append(norm(plan))
+        except GridError as exc:
+            where = ", ".join(f"{k}={v}" for k, v in label.items()) or "base"
+            raise GridError(f"grid case ({where}): {exc}") from exc
+        labels.append(label)
+    return Grid(base_dict, tuple(axes), tuple(cases), tuple(labels), name)
+
+
+def load_grid(path: Path, **kwargs: Any) -> Grid:
+    """Read a GRID.toml (see the module docstring)."""
+    path = Path(path)
+    if not path.is_file():
+        raise GridError(f"grid file not found: {path}")
+    try:
+        data = tomllib.loads(path.read_text(encoding="utf-8"))
+    except tomllib.TOMLDecodeError as exc:
+        raise GridError(f"{path.name}: not valid TOML: {exc}") from exc
+    except UnicodeDecodeError as exc:
+        raise GridError(f"{path.name}: not a UTF-8 text file") from exc
+    return grid_from_mapping(data, **kwargs)
+
+
+# =============================================================================================
+# Running cases
+# =============================================================================================
+#: Modules a worker needs, imported once in the fork server (workers fork from it warm).
+WORKER_PRELOAD: tuple[str, ...] = (
+    "numpy",
+    "mujoco",
+    "therapy.loop",
+    "therapy.metrics",
+    "sim",
+    "backend.cli.simulate",
+    "backend.services.simulations",
+)
+
+
+def _pool_context() -> Any:
+    """``forkserver`` where available: a clean server process (no threads of ours, no open
+    database) imports the simulation once; each worker forks from it, so a pool starts in
+    milliseconds instead of re-importing MuJoCo per worker (``spawn`` elsewhere)."""
+    if "forkserver" in mp.get_all_start_methods():
+        ctx = mp.get_context("forkserver")
+        ctx.set_forkserver_preload(list(WORKER_PRELOAD))
+        return ctx
+    return mp.get_context("spawn")
+
+
+def _lower_priority() -> None:
+    # Simulation workers yield the CPU to live sessions (their loop runs at normal priority).
+    with contextlib.suppress(OSError, AttributeError):
+        os.nice(10)
+
+
+def _get(report: Mapping[str, Any], path: Sequence[str]) -> Any:
+    node: Any = report
+    for key in path:
+        if not isinstance(node, Mapping) or key not in node:
+            return None
+        node = node[key]
+    return node
+
+
+def summary_row(
+    index: int, label: Mapping[str, Any], report: Mapping[str, Any] | None, error: str | None
+) -> dict[str, Any]:
+    """One row of the summary table: case index, axis values, the report's key figures."""
+    row: dict[str, Any] = {"case": index}
+    for key, value in label.items():
+        row[key] = value if isinstance(value, str | int | float | bool) else json.dumps(value)
+    for path, column in SUMMARY_METRICS:
+        row[column] = _get(report, path) if report is not None else None
+    row["error"] = error or ""
+    return row
+
+
+@dataclass
+class CaseOutcome:
+    index: int
+    report: dict[str, Any] | None
+    error: str | None
+    wall_s: float
+
+
+def _run_case(
+    index: int, plan: Mapping[str, Any], case_dir: str | None, save_telemetry: bool
+) -> CaseOutcome:
+    """Worker-process entry: one plan; files under ``case_dir`` when given."""
+    t0 = time.perf_counter()
+    try:
+        columns, report = run_plan(plan)
+        report_d = json.loads(json.dumps(report, allow_nan=False))
+        if case_dir is not None:
+            from therapy.metrics import dumps_report
+
+            d = Path(case_dir)
+            d.mkdir(parents=True, exist_ok=True)
+            (d / "plan.json").write_text(json.dumps(plan, indent=1, sort_keys=True) + "\n")
+            (d / "report.json").write_text(dumps_report(report_d))
+            if save_telemetry:
+                write_columns_parquet(d / "telemetry.parquet", columns)
+        return CaseOutcome(index, report_d, None, time.perf_counter() - t0)
+    except Exception as exc:  # one failed case must not sink the batch: it is a table row
+        message = f"{type(exc).__name__}: {exc}".splitlines()[0][:500]
+        return CaseOutcome(index, None, message, time.perf_counter() - t0)
+
+
+def write_columns_parquet(path: Path, columns: Mapping[str, Any]) -> None:
+    """Telemetry columns → Parquet, exactly as ``exo simulate`` writes ``telemetry.parquet``."""
+    _plan_api().write_parquet(Path(path), columns)
+
+
+ProgressFn = Callable[[int, int, CaseOutcome], None]
+
+
+def run_cases(
+    grid: Grid,
+    *,
+    workers: int = 1,
+    out_dir: Path | None = None,
+    save_telemetry: bool = False,
+    progress: ProgressFn | None = None,
+    cancel: threading.Event | None = None,
+) -> list[CaseOutcome]:
+    """Run every case; outcomes in case order whatever the number of workers."""
+    if workers < 1:
+        raise GridError(f"workers must be >= 1, got {workers}")
+    n = len(grid.cases)
+    outcomes: list[CaseOutcome | None] = [None] * n
+    case_dirs = [
+        str(out_dir / "cases" / f"{i:05d}") if out_dir is not None else None for i in range(n)
+    ]
+    done = 0
+    ctx = _pool_context()
+    with cf.ProcessPoolExecutor(
+        max_workers=min(workers, max(n, 1)), mp_context=ctx, initializer=_lower_priority
+    ) as pool:
+        pending = {
+            pool.submit(_run_case, i, grid.cases[i], case_dirs[i], save_telemetry): i
+            for i in range(n)
+        }
+        try:
+            for fut in cf.as_completed(pending):
+                outcome = fut.result()
+                outcomes[outcome.index] = outcome
+                done += 1
+                if progress is not None:
+                    progress(done, n, outcome)
+                if cancel is not None and cancel.is_set():
+                    for other in pending:
+                        other.cancel()
+                    break
+        except BaseException:
+            for other in pending:
+                other.cancel()
+            raise
+    return [o for o in outcomes if o is not None]
+
+
+# =============================================================================================
+# Results: table, plots
+# =============================================================================================
+def summary_rows(grid: Grid, outcomes: Sequence[CaseOutcome]) -> list[dict[str, Any]]:
+    return [
+        summary_row(o.index, grid.labels[o.index], o.report, o.error)
+        for o in sorted(outcomes, key=lambda o: o.index)
+    ]
+
+
+def _csv_value(value: Any) -> str:
+    if value is None:
+        return ""
+    if isinstance(value, float):
+        return repr(value)
+    return str(value)
+
+
+def rows_to_csv(rows: Sequence[Mapping[str, Any]]) -> str:
+    if not rows:
+        return ""
+    buf = io.StringIO()
+    writer = csv.writer(buf, lineterminator="\n")
+    header = list(rows[0].keys())
+    writer.writerow(header)
+    for row in rows:
+        writer.writerow([_csv_value(row.get(k)) for k in header])
+    return buf.getvalue()
+
+
+def write_summary(out_dir: Path, rows: Sequence[Mapping[str, Any]]) -> dict[str, Path]:
+    """``summary.csv`` and ``summary.parquet`` (same rows, same column order)."""
+    import pyarrow as pa
+    import pyarrow.parquet as pq
+
+    out_dir.mkdir(parents=True, exist_ok=True)
+    csv_path = out_dir / "summary.csv"
+    csv_path.write_text(rows_to_csv(rows), encoding="utf-8")
+    header = list(rows[0].keys()) if rows else ["case"]
+    columns: dict[str, list[Any]] = {k: [r.get(k) for r in rows] for k in header}
+    arrays = {}
+    for k, values in columns.items():
+        present = [v for v in values if v is not None]
+        if present and all(isinstance(v, bool) for v in present):
+            arrays[k] = pa.array(values, type=pa.bool_())
+        elif present and all(
+            isinstance(v, int | float) and not isinstance(v, bool) for v in present
+        ):
+            arrays[k] = pa.array([None if v is None else float(v) for v in values], pa.float64())
+        else:
+            arrays[k] = pa.array([None if v is None else str(v) for v in values], pa.string())
+    pq_path = out_dir / "summary.parquet"
+    pq.write_table(pa.table(arrays), pq_path, compression="zstd")
+    return {"csv": csv_path, "parquet": pq_path}
+
+
+PLOT_METRICS: tuple[tuple[str, str], ...] = (
+    ("tracking_rms_deg", "tracking RMS error (deg)"),
+    ("assistance_fraction", "assistance fraction (device share of positive work)"),
+    ("patient_work_positive_j", "patient positive work (J)"),
+    ("stance_symmetry_index", "stance symmetry index (%)"),
+)
+
+
+def comparison_plots(out_dir: Path, grid: Grid, rows: Sequence[Mapping[str, Any]]) -> list[Path]:
+    """One PNG per metric: x = the numeric axis with most values, one line per other combo."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    varying = [(k, v) for k, v in grid.axes if len(v) > 1]
+    numeric = [
+        (k, v)
+        for k, v in varying
+        if all(isinstance(x, int | float) and not isinstance(x, bool) for x in v)
+    ]
+    if not rows:
+        return []
+    x_axis = max(numeric, key=lambda kv: len(kv[1]))[0] if numeric else None
+    series_axes = [k for k, _ in varying if k != x_axis]
+    paths: list[Path] = []
+    out_dir.mkdir(parents=True, exist_ok=True)
+    for metric, title in PLOT_METRICS:
+        if all(r.get(metric) is None for r in rows):
+            continue
+        fig, ax = plt.subplots(figsize=(7.0, 4.2), dpi=100)
+        groups: dict[str, list[Mapping[str, Any]]] = {}
+        for r in rows:
+            key = ", ".join(f"{a}={r.get(a)}" for a in series_axes) or "all cases"
+            groups.setdefault(key, []).append(r)
+        for key, members in list(groups.items())[:12]:
+            pts: list[tuple[float, float]] = []
+            for r in members:
+                y = r.get(metric)
+                x = r.get(x_axis) if x_axis else r["case"]
+                if isinstance(y, int | float) and isinstance(x, int | float):
+                    pts.append((float(x), float(y)))
+            if not pts:
+                continue
+            # mean over cases sharing an x value (axes beyond 12 series are averaged)
+            xs = sorted({p[0] for p in pts})
+            ys = [
+                float(sum(p[1] for p in pts if p[0] == x) / sum(1 for p in pts if p[0] == x))
+                for x in xs
+            ]
+            ax.plot(xs, ys, marker="o", label=key)
+        ax.set_xlabel(x_axis or "case")
+        ax.set_ylabel(title)
+        ax.grid(True, alpha=0.3)
+        if len(groups) > 1:
+            ax.legend(fontsize=7)
+        ax.set_title(f"{grid.name}: {metric}")
+        fig.tight_layout()
+        path = out_dir / f"compare_{metric}.png"
+        fig.savefig(path, metadata={"Software": None})
+        plt.close(fig)
+        paths.append(path)
+    return paths
+
+
+@dataclass
+class BatchResult:
+    rows: list[dict[str, Any]]
+    files: dict[str, Path]
+    wall_s: float
+    failed: int
+
+
+def run_batch(
+    grid: Grid,
+    out_dir: Path,
+    *,
+    workers: int = 1,
+    save_telemetry: bool = False,
+    plots: bool = True,
+    progress: ProgressFn | None = None,
+    cancel: threading.Event | None = None,
+) -> BatchResult:
+    """Run a grid and write summary.csv, summary.parquet, grid.json, timing.json, plots."""
+    out_dir = Path(out_dir)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    t0 = time.perf_counter()
+    outcomes = run_cases(
+        grid,
+        workers=workers,
+        out_dir=out_dir,
+        save_telemetry=save_telemetry,
+        progress=progress,
+        cancel=cancel,
+    )
+    wall = time.perf_counter() - t0
+    rows = summary_rows(grid, outcomes)
+    files = write_summary(out_dir, rows)
+    grid_json = out_dir / "grid.json"
+    grid_json.write_text(
+        json.dumps(
+            {"name": grid.name, "base": grid.base, "axes": [[k, list(v)] for k, v in grid.axes]},
+            indent=1,
+            sort_keys=True,
+        )
+        + "\n"
+    )
+    files["grid"] = grid_json
+    timing = {
+        "workers": workers,
+        "wall_s": wall,
+        "cases": len(grid.cases),
+        "simulated_s": grid.simulated_s,
+        "case_wall_s": [o.wall_s for o in sorted(outcomes, key=lambda o: o.index)],
+    }
+    (out_dir / "timing.json").write_text(json.dumps(timing, indent=1) + "\n")
+    files["timing"] = out_dir / "timing.json"
+    if plots:
+        for i, p in enumerate(comparison_plots(out_dir, grid, rows)):
+            files[f"plot{i}"] = p
+    failed = sum(1 for r in rows if r["error"])
+    return BatchResult(rows, files, wall, failed)
+
+
+# =============================================================================================
+# Jobs for the REST API
+# =============================================================================================
+JOB_STATUSES: tuple[str, ...] = (
+    "queued",
+    "running",
+    "completed",
+    "failed",
+    "cancelled",
+    "interrupted",
+)
+
+
+@dataclass(frozen=True)
+class JobLimits:
+    """Per-job and per-user limits, so one user cannot starve the server."""
+
+    max_cases_per_job: int = 64
+    max_simulated_s_per_job: float = 3600.0
+    max_duration_s_per_case: float = 600.0
+    max_active_jobs_per_user: int = 2
+    max_queued_jobs_total: int = 32
+    workers: int = 1
+
+
+class JobLimitError(ValueError):
+    """A job over a limit; ``status_code`` 413 (too large) or 429 (too many)."""
+
+    def __init__(self, message: str, status_code: int) -> None:
+        super().__init__(message)
+        self.status_code = status_code
+
+
+@dataclass
+class Job:
+    id: str
+    owner_id: int
+    kind: str  # "plan" | "grid"
+    status: str
+    total: int
+    done: int = 0
+    failed: int = 0
+    created_at: float = field(default_factory=time.time)
+    started_at: float | None = None
+    finished_at: float | None = None
+    error: str | None = None
+    simulated_s: float = 0.0
+
+    def as_dict(self) -> dict[str, Any]:
+        return {
+            "id": self.id,
+            "owner_id": self.owner_id,
+            "kind": self.kind,
+            "status": self.status,
+            "progress": {
+                "done": self.done,
+                "total": self.total,
+                "failed": self.failed,
+                "fraction": (self.done / self.total) if self.total else 1.0,
+            },
+            "created_at": self.created_at,
+            "started_at": self.started_at,
+            "finished_at": self.finished_at,
+            "error": self.error,
+            "simulated_s": self.simulated_s,
+        }
+
+
+class JobManager:
+    """Queues simulation jobs and runs them one at a time in a background thread."""
+
+    def __init__(
+        self, root: Path, *, limits: JobLimits | None = None, execute: bool = True
+    ) -> None:
+        self.root = Path(root)
+        self.execute = execute  # False: jobs are accepted and stay queued (a server without
+        # a runner, e.g. API tests of other parts)
+        self.root.mkdir(parents=True, exist_ok=True)
+        self.limits = limits or JobLimits()
+        self._lock = threading.Lock()
+        self._jobs: dict[str, Job] = {}
+        self._grids: dict[str, Grid] = {}
+        self._queue: list[str] = []
+        self._cancel: dict[str, threading.Event] = {}
+        self._wake = threading.Condition(self._lock)
+        self._closed = False
+        self._load()
+        self._thread = threading.Thread(target=self._work, name="simulation-jobs", daemon=True)
+        if execute:
+            self._thread.start()
+
+    # -- persistence ---------------------------------------------------------------------------
+    def _job_dir(self, job_id: str) -> Path:
+        return self.root / job_id
+
+    def _save(self, job: Job) -> None:
+        d = self._job_dir(job.id)
+        d.mkdir(parents=True, exist_ok=True)
+        tmp = d / "job.json.tmp"
+        tmp.write_text(json.dumps(job.as_dict(), sort_keys=True))
+        os.replace(tmp, d / "job.json")
+
+    def _load(self) -> None:
+        for path in sorted(self.root.glob("*/job.json")):
+            try:
+                data = json.loads(path.read_text())
+                job = Job(
+                    id=data["id"],
+                    owner_id=int(data["owner_id"]),
+                    kind=data["kind"],
+                    status=data["status"],
+                    total=int(data["progress"]["total"]),
+                    done=int(data["progress"]["done"]),
+                    failed=int(data["progress"]["failed"]),
+                    created_at=float(data["created_at"]),
+                    started_at=data.get("started_at"),
+                    finished_at=data.get("finished_at"),
+                    error=data.get("error"),
+                    simulated_s=float(data.get("simulated_s", 0.0)),
+                )
+            except (OSError, ValueError, KeyError, TypeError):
+                continue
+            if job.status in ("queued", "running"):
+                # The server stopped under it; the request is not re-run behind anyone's back.
+                job.status = "interrupted"
+                job.error = "the server restarted before the job finished; submit it again"
+                self._save(job)
+            self._jobs[job.id] = job
+
+    # -- API -----------------------------------------------------------------------------------
+    def check_grid(self, grid: Grid) -> None:
+        lim = self.limits
+        n = len(grid.cases)
+        if n > lim.max_cases_per_job:
+            raise JobLimitError(
+                f"job too large: {n} cases (limit {lim.max_cases_per_job} per job)", 413
+            )
+        for i, case in enumerate(grid.cases):
+            d = plan_duration_s(case)
+            if d > lim.max_duration_s_per_case:
+                raise JobLimitError(
+                    f"case {i}: duration_s {d:g} exceeds {lim.max_duration_s_per_case:g} s", 413
+                )
+        if grid.simulated_s > lim.max_simulated_s_per_job:
+            raise JobLimitError(
+                f"job too large: {grid.simulated_s:g} simulated seconds "
+                f"(limit {lim.max_simulated_s_per_job:g} s per job)",
+                413,
+            )
+
+    def submit(self, owner_id: int, grid: Grid, *, kind: str) -> Job:
+        self.check_grid(grid)
+        with self._lock:
+            if self._closed:
+                raise JobLimitError("the simulation service is shutting down", 503)
+            active = [
+                j
+                for j in self._jobs.values()
+                if j.owner_id == owner_id and j.status in ("queued", "running")
+            ]
+            if len(active) >= self.limits.max_active_jobs_per_user:
+                raise JobLimitError(
+                    f"too many active jobs: {len(active)} queued or running "
+                    f"(limit {self.limits.max_active_jobs_per_user} per user); wait or cancel one",
+                    429,
+                )
+            if len(self._queue) >= self.limits.max_queued_jobs_total:
+                raise JobLimitError("the simulation queue is full; try again later", 429)
+            job = Job(
+                id=uuid.uuid4().hex,
+                owner_id=owner_id,
+                kind=kind,
+                status="queued",
+                total=len(grid.cases),
+                simulated_s=grid.simulated_s,
+            )
+            self._jobs[job.id] = job
+            self._grids[job.id] = grid
+            self._cancel[job.id] = threading.Event()
+            self._save(job)
+            self._queue.append(job.id)
+            self._wake.notify_all()
+        return job
+
+    def get(self, job_id: str) -> Job | None:
+        with self._lock:
+            return self._jobs.get(job_id)
+
+    def list(self, owner_id: int | None = None) -> list[Job]:
+        with self._lock:
+            jobs = [j for j in self._jobs.values() if owner_id is None or j.owner_id == owner_id]
+        return sorted(jobs, key=lambda j: j.created_at)
+
+    def cancel(self, job_id: str) -> Job:
+        with self._lock:
+            job = self._jobs[job_id]
+            if job.status == "queued":
+                self._queue.remove(job_id)
+                job.status = "cancelled"
+                job.finished_at = time.time()
+                self._save(job)
+            elif job.status == "running":
+                self._cancel[job_id].set()
+            return job
+
+    def results(self, job_id: str) -> dict[str, Any]:
+        """Summary rows (and per-case reports of a single-plan job)."""
+        d = self._job_dir(job_id)
+        path = d / "results.json"
+        if not path.exists():
+            raise FileNotFoundError(job_id)
+        data: dict[str, Any] = json.loads(path.read_text())
+        return data
+
+    def results_path(self, job_id: str, name: str) -> Path | None:
+        allowed = {"summary.csv", "summary.parquet", "results.json"}
+        if name not in allowed:
+            return None
+        path = self._job_dir(job_id) / name
+        return path if path.exists() else None
+
+    def wait(self, job_id: str, timeout_s: float = 60.0) -> Job:
+        """Block until the job is no longer queued/running (tests, CLI)."""
+        deadline = time.monotonic() + timeout_s
+        while time.monotonic() < deadline:
+            job = self.get(job_id)
+            if job is not None and job.status not in ("queued", "running"):
+                return job
+            time.sleep(0.05)
+        raise TimeoutError(f"job {job_id} still running after {timeout_s} s")
+
+    def close(self) -> None:
+        with self._lock:
+            self._closed = True
+            for ev in self._cancel.values():
+                ev.set()
+            self._wake.notify_all()
+        if self._thread.is_alive():
+            self._thread.join(timeout=30.0)
+
+    # -- worker ----------------------------------------------------------------------------------
+    def _work(self) -> None:
+        while True:
+            with self._lock:
+                while not self._queue and not self._closed:
+                    self._wake.wait()
+                if self._closed:
+                    return
+                job_id = self._queue.pop(0)
+                job = self._jobs[job_id]
+                grid = self._grids.pop(job_id)
+                job.status = "running"
+                job.started_at = time.time()
+                self._save(job)
+                cancel = self._cancel[job_id]
+            self._run_job(job, grid, cancel)
+
+    def _run_job(self, job: Job, grid: Grid, cancel: threading.Event) -> None:
+        def progress(done: int, total: int, outcome: CaseOutcome) -> None:
+            with self._lock:
+                job.done = done
+                job.failed += 1 if outcome.error else 0
+                self._save(job)
+
+        out_dir = self._job_dir(job.id)
+        try:
+            result = run_batch(
+                grid,
+                out_dir,
+                workers=self.limits.workers,
+                plots=False,
+                progress=progress,
+                cancel=cancel,
+            )
+            reports: list[Any] = []
+            if job.kind == "plan":
+                case = out_dir / "cases" / "00000" / "report.json"
+                reports = [json.loads(case.read_text())] if case.exists() else [None]
+            payload = {"rows": result.rows, "reports": reports}
+            (out_dir / "results.json").write_text(json.dumps(payload, sort_keys=True))
+            with self._lock:
+                job.status = "cancelled" if cancel.is_set() else "completed"
+                job.failed = result.failed
+        except Exception as exc:  # reported in the job, never a crashed server thread
+            with self._lock:
+                job.status = "failed"
+                job.error = f"{type(exc).__name__}: {exc}".splitlines()[0][:500]
+        with self._lock:
+            job.finished_at = time.time()
+            self._save(job)
+
+
+# =============================================================================================
+# Recorded sessions: an `exo simulate` output folder, or a session in the database
+# =============================================================================================
+class SourceError(ValueError):
+    """A session or folder that cannot be replayed; the message says which and why."""
+
+
+@dataclass
+class Recorded:
+    """What replay / resimulate need of a recorded session."""
+
+    label: str  # "session 42" or the folder
+    kind: str  # "dir" | "db"
+    telemetry_dir: Path
+    report: dict[str, Any] | None
+    plan: dict[str, Any] | None
+    patient: dict[str, Any] | None = None
+
+    def columns(self) -> dict[str, Any]:
+        from backend.services import telemetry_store as store
+
+        files = store.list_files(self.telemetry_dir)
+        if not files.readable:
+            raise SourceError(f"{self.label}: no telemetry in {self.telemetry_dir}")
+        return store.read_columns(self.telemetry_dir)
+
+
+def _read_json(path: Path, what: str) -> dict[str, Any] | None:
+    if not path.exists():
+        return None
+    try:
+        data = json.loads(path.read_text(encoding="utf-8"))
+    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as exc:
+        raise SourceError(f"{path}: {what} is not readable JSON ({exc})") from exc
+    if not isinstance(data, dict):
+        raise SourceError(f"{path}: {what} must be a JSON object")
+    return data
+
+
+def plan_from_db_session(
+    device: str, snapshot: Mapping[str, Any], patient: Mapping[str, Any]
+) -> dict[str, Any]:
+    """The headless plan of a recorded clinic session: its prescription, patient and seed."""
+    params = dict(snapshot.get("parameters") or {})
+    plan: dict[str, Any] = {
+        "device": device,
+        "mode": snapshot.get("mode"),
+        "trajectory": snapshot.get("trajectory"),
+        "patient": dict(patient),
+    }
+    if snapshot.get("duration_s") is not None:
+        plan["duration_s"] = snapshot["duration_s"]
+    if "seed" in params:
+        plan["seed"] = params.pop("seed")
+    options = dict(params.pop("device_options", None) or {})
+    if "scenario" in options:
+        plan["scenario"] = options.pop("scenario")
+    if "friction" in options:
+        plan["friction"] = options.pop("friction")
+    for key in ("speed", "controller"):
+        if key in params:
+            plan[key] = params.pop(key)
+    if options:
+        plan["sim"] = options
+    plan["parameters"] = params
+    return plan
+
+
+def load_recorded(source: str, *, settings: Any = None) -> Recorded:
+    """``source``: a folder written by ``exo simulate`` (or a telemetry folder), or the id of a
+    session in the database of ``settings`` (default: the environment's ``EXO_*``)."""
+    path = Path(source)
+    if path.is_dir():
+        report = _read_json(path / "report.json", "report.json")
+        plan = _read_json(path / "plan.json", "plan.json")
+        if plan is None and report is not None:
+            meta_plan = (report.get("meta") or {}).get("plan")
+            plan = dict(meta_plan) if isinstance(meta_plan, Mapping) else None
+        from backend.services import telemetry_store as store
+
+        if not store.list_files(path).readable:
+            raise SourceError(f"{path}: no telemetry here (expected telemetry.parquet)")
+        return Recorded(str(path), "dir", path, report, plan)
+    if not source.isdigit():
+        raise SourceError(f"no such session or folder: {source}")
+    session_id = int(source)
+    from backend.config import InsecureSecretError, load_settings
+    from backend.db.engine import Database
+    from backend.db.models import Patient, Report, TherapySession
+
+    if settings is None:
+        try:
+            settings = load_settings()
+        except InsecureSecretError:
+            settings = load_settings(demo=True)  # reading records needs no signing key
+    database = Database(settings.resolved_database_url)
+    try:
+        with database.session() as db:
+            row = db.get(TherapySession, session_id)
+            if row is None:
+                raise SourceError(f"session {session_id} not found in the database")
+            patient_row = db.get(Patient, row.patient_id)
+            report_row = db.query(Report).filter(Report.session_id == session_id).one_or_none()
+            patient = {
+                "height_m": patient_row.height_m if patient_row else 1.70,
+                "mass_kg": patient_row.mass_kg if patient_row else 70.0,
+                "affected_side": patient_row.affected_side if patient_row else "none",
+            }
+            if patient_row is not None and patient_row.rom_limits_rad:
+                patient["rom_rad"] = dict(patient_row.rom_limits_rad)
+            plan = plan_from_db_session(row.device, row.plan_snapshot or {}, patient)
+            report = dict(report_row.content) if report_row is not None else None
+            directory = row.telemetry_dir
+    except SourceError:
+        raise
+    except Exception as exc:  # an unreachable or unmigrated database: one line, not a trace
+        raise SourceError(f"session {session_id}: cannot read the database ({exc})") from exc
+    finally:
+        database.dispose()
+    if not directory:
+        raise SourceError(f"session {session_id} has no telemetry (never started?)")
+    return Recorded(f"session {session_id}", "db", Path(directory), report, plan, patient)

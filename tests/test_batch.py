@@ -1,0 +1,142 @@
+"""exo batch: grid validation, axis mapping, 1 worker = 2 workers, one-line errors."""
+
+from __future__ import annotations
+
+import json
+from collections.abc import Mapping
+from pathlib import Path
+from typing import Any
+
+import pyarrow.parquet as pq
+import pytest
+from typer.testing import CliRunner
+
+from backend.cli import app
+from backend.services import simulations as sims
+
+#: A small, quick grid: 2 strengths × 2 guidance levels on the 3-DOF treadmill robot.
+GRID_TOML = """
+[study]
+name = "assist-sweep"
+
+[base]
+device = "treadmill-3dof"
+mode = "active-assist"
+duration_s = 0.25
+seed = 3
+
+[patients]
+strength_pct = [10, 60]
+
+[grid]
+guidance_pct = [30, 80]
+"""
+
+
+def _identity(plan: Mapping[str, Any]) -> dict[str, Any]:
+    return dict(plan)
+
+
+def test_grid_expands_in_axis_order_and_maps_short_names() -> None:
+    data = {
+        "base": {"device": "full-7dof", "height_m": 1.7, "patient": {"mass_kg": 70}},
+        "patients": {"height_m": [1.6, 1.8], "spasticity": [0.0, 0.5]},
+        "grid": {"mode": ["passive", "active-assist"], "guidance_pct": [50]},
+    }
+    grid = sims.grid_from_mapping(data, normalise=_identity)
+    assert len(grid.cases) == 2 * 2 * 2 * 1
+    assert grid.axis_names == ("height_m", "spasticity", "mode", "guidance_pct")
+    first, last = grid.cases[0], grid.cases[-1]
+    assert first["patient"] == {"height_m": 1.6, "mass_kg": 70}
+    assert first["sim"] == {"spasticity": 0.0}
+    assert first["parameters"] == {"guidance_pct": 50}
+    assert last["patient"]["height_m"] == 1.8 and last["mode"] == "active-assist"
+    # the last axis varies fastest
+    assert [c["mode"] for c in grid.cases[:2]] == ["passive", "active-assist"]
+    assert grid.labels[1] == {
+        "height_m": 1.6,
+        "spasticity": 0.0,
+        "mode": "active-assist",
+        "guidance_pct": 50,
+    }
+
+
+@pytest.mark.parametrize(
+    ("data", "message"),
+    [
+        ({"bogus": {}}, "unknown section"),
+        ({"grid": {"mode": "passive"}}, "must be a list"),
+        ({"grid": {"mode": []}}, "empty list"),
+        ({"grid": {"mode": ["passive", "passive"]}}, "duplicate values"),
+        ({"patients": {"shoe_size": [40]}}, "unknown patient axis"),
+        ({"patients": {"height_m": [1.7]}, "grid": {"height_m": [1.8]}}, "given twice"),
+        ({"grid": {"seed": list(range(11))}}, "exceed the limit of 10"),
+        ({"base": [1, 2]}, "[base] must be a table"),
+    ],
+)
+def test_bad_grids_are_refused_naming_the_problem(data: dict[str, Any], message: str) -> None:
+    with pytest.raises(sims.GridError, match=message.replace("[", r"\[").replace("]", r"\]")):
+        sims.grid_from_mapping(data, max_cases=10, normalise=_identity)
+
+
+def test_a_bad_plan_value_names_the_case_and_field() -> None:
+    data = {"base": {"device": "treadmill-3dof"}, "grid": {"mode": ["passive", "flying"]}}
+    with pytest.raises(sims.GridError, match=r"mode=flying.*mode must be one of"):
+        sims.grid_from_mapping(data)
+
+
+def test_cli_bad_grids_give_one_line_errors_and_exit_2(tmp_path: Path) -> None:
+    runner = CliRunner()
+    cases = {
+        "missing.toml": None,
+        "broken.toml": "[base\nmode = 1",
+        "badmode.toml": '[base]\ndevice = "treadmill-3dof"\nmode = "flying"\n',
+        "notlist.toml": '[grid]\nmode = "passive"\n',
+    }
+    for name, text in cases.items():
+        path = tmp_path / name
+        if text is not None:
+            path.write_text(text)
+        result = runner.invoke(app, ["batch", str(path), "--out", str(tmp_path / "o")])
+        assert result.exit_code == 2, (name, result.output)
+        lines = [ln for ln in result.output.splitlines() if ln.strip()]
+        assert len(lines) == 1 and lines[0].startswith("error: "), (name, result.output)
+        assert "Traceback" not in result.output
+    grid = tmp_path / "g.toml"
+    grid.write_text(GRID_TOML)
+    bad_workers = runner.invoke(app, ["batch", str(grid), "--workers", "0"])
+    assert bad_workers.exit_code == 2 and "--workers" in bad_workers.output
+
+
+def test_two_workers_give_the_same_results_as_one(tmp_path: Path) -> None:
+    grid_path = tmp_path / "grid.toml"
+    grid_path.write_text(GRID_TOML)
+    runner = CliRunner()
+    outs = {}
+    for workers in (1, 2):
+        out = tmp_path / f"w{workers}"
+        result = runner.invoke(
+            app,
+            ["batch", str(grid_path), "--workers", str(workers), "--out", str(out),
+             "--no-progress", "--no-plots"],
+        )  # fmt: skip
+        assert result.exit_code == 0, result.output
+        outs[workers] = out
+    one, two = outs[1], outs[2]
+    assert (one / "summary.csv").read_bytes() == (two / "summary.csv").read_bytes()
+    assert pq.read_table(one / "summary.parquet").equals(pq.read_table(two / "summary.parquet"))
+    for case in sorted((one / "cases").iterdir()):
+        assert (case / "report.json").read_bytes() == (
+            two / "cases" / case.name / "report.json"
+        ).read_bytes()
+    rows = pq.read_table(one / "summary.parquet").to_pylist()
+    assert [r["case"] for r in rows] == [0.0, 1.0, 2.0, 3.0]
+    assert all(r["error"] == "" for r in rows)
+    assert {(r["strength_pct"], r["guidance_pct"]) for r in rows} == {
+        (10.0, 30.0), (10.0, 80.0), (60.0, 30.0), (60.0, 80.0)
+    }  # fmt: skip
+    # each case ran the plan of its row: the saved plan carries the axis values
+    plan = json.loads((one / "cases" / "00003" / "plan.json").read_text())
+    assert plan["patient"]["strength_pct"] == 60 and plan["parameters"]["guidance_pct"] == 80
+    timing = json.loads((two / "timing.json").read_text())
+    assert timing["workers"] == 2 and timing["cases"] == 4
