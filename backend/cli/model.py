@@ -11,6 +11,7 @@ from __future__ import annotations
 import json
 import math
 import sys
+from pathlib import Path
 from typing import Annotated, Any
 
 import numpy as np
@@ -334,6 +335,8 @@ def model(
             raise _BadArgument(f"--speed must be one of {', '.join(_GAIT_SPEEDS)}, got {speed!r}")
         if plot is not None and not plot.lower().endswith(".png"):
             raise _BadArgument(f"--plot must name a .png file, got {plot!r}")
+        if plot is not None and not Path(plot).resolve().parent.is_dir():
+            raise _BadArgument(f"--plot folder does not exist: {str(Path(plot).parent)!r}")
         h = _float("--height", height, 0.5, 2.5)
         m = _float("--mass", mass, 10.0, 300.0)
         t = _float("--period", period, 0.3, 10.0)
