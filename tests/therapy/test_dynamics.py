@@ -320,3 +320,30 @@ def test_device_profile_chains_against_mujoco(device: str, side: str) -> None:
         mujoco.mj_inverse(model, data)
         tau = chain.inverse_dynamics(q, qd, qdd)
         np.testing.assert_allclose(tau, data.qfrc_inverse, rtol=0, atol=1e-8 * np.abs(tau).max())
+
+
+def test_mujoco_forward_dynamics_matches_ours_and_mjcf_options() -> None:
+    chain = load_device("full-7dof").chain({"height_m": 1.8, "mass_kg": 80.0})
+    xml = chain_to_mjcf(chain, "leg", limits=True)
+    model = mujoco.MjModel.from_xml_string(xml)
+    data = mujoco.MjData(model)
+    lim = chain.qlim
+    np.testing.assert_allclose(model.jnt_range, lim, atol=1e-15)
+    assert all(model.jnt_limited)
+    assert [model.joint(i).name for i in range(model.njnt)] == [
+        f"leg_{name}" for name in chain.joint_names
+    ]
+    rng = np.random.default_rng(13)
+    for _ in range(5):
+        q = rng.uniform(
+            lim[:, 0] + 0.01 * (lim[:, 1] - lim[:, 0]), lim[:, 1] - 0.01 * (lim[:, 1] - lim[:, 0])
+        )
+        qd, tau = rng.uniform(-2, 2, chain.n), rng.uniform(-30, 30, chain.n)
+        data.qpos[:], data.qvel[:], data.qfrc_applied[:] = q, qd, tau
+        mujoco.mj_forward(model, data)
+        assert data.nefc == 0  # inside the limits: no constraint force
+        np.testing.assert_allclose(
+            chain.forward_dynamics(q, qd, tau), data.qacc, rtol=1e-8, atol=1e-7
+        )
+    with pytest.raises(ValueError, match="name"):
+        chain_to_mjcf(chain, "two words")
