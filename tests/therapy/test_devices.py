@@ -336,3 +336,19 @@ def test_mass_matrix_matches_segment_sums(name: str) -> None:
     thigh = p.segment_lengths_m(PATIENT)["thigh"]
     assert mm[hip, hip] == pytest.approx(_about_y(p, ("thigh", "shank", "foot"), 0.0), rel=1e-9)
     assert mm[knee, knee] == pytest.approx(_about_y(p, ("shank", "foot"), -thigh), rel=1e-9)
+
+
+@pytest.mark.parametrize(
+    ("q_deg", "down_cm", "forward_cm"), [((45.0, 45.0), 78.28, 28.28), ((30.0, 30.0), 84.641, 20.0)]
+)
+def test_hemiplegic_default_leg_reproduces_paper_003_fk(
+    q_deg: tuple[float, float], down_cm: float, forward_cm: float
+) -> None:
+    """Paper 003: l1 = 40, l2 = 50; θ = (π/4, −π/4) → (78.28, 28.28), (π/6, −π/6) → (84.641, 20).
+
+    Its θ2 is the knee angle with extension positive, so θ2 = −π/4 is 45° of knee flexion here;
+    its x runs down the standing leg and y forward. Our l2 is knee-to-sole (shank + ankle).
+    """
+    chain = load_device("hemiplegic-2dof").chain(None)
+    sole = chain.fk(np.radians(q_deg))[:3, 3]
+    assert sole == pytest.approx([forward_cm / 100, 0.0, -down_cm / 100], abs=5e-5)  # 0.01 cm
