@@ -312,3 +312,11 @@ def test_paper001_analytic_ik_round_trip(t1: float, t2: float, t3: float, t4: fl
         np.allclose(np.remainder(np.array(s) - q + math.pi, math.tau) - math.pi, 0, atol=1e-8)
         for s in sols
     )
+
+
+def test_links_compare_by_value() -> None:
+    a = DHLink(0.1, 0.2, 0.0, mass=1.0, inertia=np.diag([0.1, 0.2, 0.3]))
+    b = DHLink(0.1, 0.2, 0.0, mass=1.0, inertia=[0.1, 0.2, 0.3])
+    assert a == b and hash(a) == hash(b)
+    assert a != DHLink(0.1, 0.2, 0.0, mass=1.0)
+    assert len({a, b}) == 1

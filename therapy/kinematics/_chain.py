@@ -77,7 +77,7 @@ def _as_transform(name: str, value: ArrayLike | None) -> Float:
     return t
 
 
-@dataclass(frozen=True)
+@dataclass(frozen=True, eq=False)
 class DHLink:
     """One D-H link: geometry, joint kind, mass properties and joint limits.
 
@@ -94,7 +94,7 @@ class DHLink:
     kind: JointKind = "revolute"
     mass: float = 0.0
     com: tuple[float, float, float] | Sequence[float] | Float = (0.0, 0.0, 0.0)
-    inertia: Any = field(default_factory=lambda: np.zeros((3, 3)))
+    inertia: Any = field(default_factory=lambda: np.zeros((3, 3)), repr=False)
     qlim: tuple[float, float] | None = None
     theta: float = 0.0
     name: str = ""
@@ -128,6 +128,18 @@ class DHLink:
             if math.isnan(lo) or math.isnan(hi) or lo > hi:
                 raise ValueError(f"qlim must be (lo, hi) with lo <= hi, got {self.qlim!r}")
             object.__setattr__(self, "qlim", (lo, hi))
+
+    def _key(self) -> tuple[Any, ...]:
+        return (
+            self.a, self.alpha, self.d, self.offset, self.kind, self.mass, self.com,
+            tuple(self.inertia.ravel().tolist()), self.qlim, self.theta, self.name,
+        )  # fmt: skip
+
+    def __eq__(self, other: object) -> bool:
+        return isinstance(other, DHLink) and self._key() == other._key()
+
+    def __hash__(self) -> int:
+        return hash(self._key())
 
     @property
     def is_prismatic(self) -> bool:
