@@ -352,3 +352,19 @@ def test_hemiplegic_default_leg_reproduces_paper_003_fk(
     chain = load_device("hemiplegic-2dof").chain(None)
     sole = chain.fk(np.radians(q_deg))[:3, 3]
     assert sole == pytest.approx([forward_cm / 100, 0.0, -down_cm / 100], abs=5e-5)  # 0.01 cm
+
+
+def test_treadmill_default_leg_matches_paper_000_closed_form() -> None:
+    """Paper 000 (2-7) with the locked waist θ1 = 0: the ankle is at p_x = 410c2 + 390c23
+    (along the hanging leg) and p_z − 250 = 410s2 + 390s23 (forward), mm. Its θ2 is hip
+    flexion; its θ3 turns the same way, i.e. θ3 = −knee flexion."""
+    p = load_device("treadmill-3dof")
+    chain = p.chain(None)
+    rng = np.random.default_rng(3)
+    for hip, knee in rng.uniform([-0.5, 0.0], [1.5, 2.0], (10, 2)):
+        s2, c2 = math.sin(hip), math.cos(hip)
+        s23, c23 = math.sin(hip - knee), math.cos(hip - knee)
+        ankle = chain.fk_all(np.array([hip, knee, 0.0]))[3][:3, 3] * 1000.0
+        assert ankle == pytest.approx(
+            [410 * s2 + 390 * s23, 0.0, -(410 * c2 + 390 * c23)], abs=1e-9
+        )
