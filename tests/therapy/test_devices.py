@@ -168,9 +168,14 @@ def test_declared_axes_match_the_chain(name: str) -> None:
         for i, j in enumerate(p.joints):
             assert np.allclose(frames[i + 1][:3, 2], j.axis_world(side), atol=1e-12), j.name
     for j in p.joints:
-        ax = np.array(j.axis_right)
-        if j.kind == "revolute" and abs(ax[1]) == 1.0:  # sagittal: same for both legs
-            assert j.axis_world("left") == j.axis_right
+        if j.plane in ("sagittal", "axial"):  # same world axis for both legs
+            assert j.axis_world("left") == j.axis_right and j.left_axis_sign == 1.0
+        else:  # abduction, rotations, pronation: mirrored
+            assert j.left_axis_sign == -1.0
+    planes = {j.name: j.plane for j in p.joints}
+    assert planes.get("hip_flexion") == "sagittal"
+    assert planes.get("hip_abduction", "frontal") == "frontal"
+    assert planes.get("hip_rotation", "transverse") == "transverse"
 
 
 @pytest.mark.parametrize("name", NAMES)

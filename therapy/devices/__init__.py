@@ -133,6 +133,22 @@ class JointSpec:
             return (ax, -ay, az)
         return (-ax, ay, -az)
 
+    @property
+    def plane(self) -> str:
+        """Anatomical plane of the motion: sagittal (axis y), frontal (axis x), transverse
+        (axis z); ``"axial"`` for a translation."""
+        if self.kind == "prismatic":
+            return "axial"
+        i = int(np.argmax(np.abs(self.axis_right)))
+        return ("frontal", "sagittal", "transverse")[i]
+
+    @property
+    def left_axis_sign(self) -> float:
+        """+1 where the left leg's world axis equals the right's (sagittal), −1 where it is
+        reversed (frontal and transverse rotations), for the same clinical angle."""
+        right = np.asarray(self.axis_right)
+        return float(np.dot(right, self.axis_world("left")) / np.dot(right, right))
+
     def spring_torque_nm(self, q: FloatArray | float) -> FloatArray:
         """Torque of the passive spring on the joint (restoring: −K·(q − q_rest))."""
         return -self.spring_k_nm_per_rad * (np.asarray(q, dtype=np.float64) - self.spring_rest_rad)
