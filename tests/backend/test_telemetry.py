@@ -163,3 +163,43 @@ def test_kill_9_of_the_writing_process_loses_at_most_the_last_second(tmp_path: P
     assert lost_s <= 1.0, f"lost {lost_s:.3f} s of telemetry"
     cols = store.read_columns(tmp_path)
     np.testing.assert_array_equal(cols["tick"], np.arange(cols["tick"].size))
+
+
+def test_a_simulated_session_takes_at_most_60_percent_of_raw_float32(tmp_path: Path) -> None:
+    """The MuJoCo patient + exoskeleton under the therapy loop (sensor noise on), headless;
+    measured on the ticks where the therapy ran (not the quiet tail after a stop)."""
+    from backend.services.runner import therapy_loop_factory
+
+    spec = {
+        "session_id": 1,
+        "device": "full-7dof",
+        "mode": "passive",
+        "trajectory": "gait",
+        "duration_s": 3.0,
+        "parameters": {"scenario": "treadmill"},
+        "patient": {"height_m": 1.75, "mass_kg": 72.0, "affected_side": "right"},
+        "telemetry_dir": str(tmp_path),
+    }
+    loop, device = therapy_loop_factory(spec, "sim")
+    rows: list[np.ndarray] = []
+    with device:
+        device.start()
+        while not loop.finished and len(rows) < 2000:
+            row = np.asarray(loop.step(0.0))
+            if loop.label("mode", row[3]) != "passive":  # stopping / e-stop: not therapy
+                break
+            rows.append(row.copy())
+    assert len(rows) >= 500, f"the simulated therapy ran only {len(rows)} ticks"
+    data = np.array(rows)
+    writer = store.TelemetryWriter(tmp_path / "t", loop.columns)
+    for row in data:
+        writer.append_row(row)
+    writer.close()
+    raw = store.raw_float32_bytes(*data.shape)
+    ratio = store.disk_bytes(tmp_path / "t") / raw
+    assert ratio <= 0.60, f"telemetry on disk is {ratio:.0%} of raw float32"
+    # and it is lossless at float32: what comes back is the float32 of what went in
+    cols = store.read_columns(tmp_path / "t")
+    k = loop.columns.index("q_rad.right_knee_flexion")
+    np.testing.assert_array_equal(cols["q_rad.right_knee_flexion"], data[:, k].astype(np.float32))
+    assert np.ptp(data[:, k]) > 0.05  # the knee moved: this is not a constant signal
