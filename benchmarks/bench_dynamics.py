@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import argparse
 import math
+import os
 import sys
 import time
 from collections.abc import Callable
@@ -108,6 +109,9 @@ def main() -> None:
     print(f"{'mass_matrix one call, µs':34s}{m_s * us:12.1f}")
     print(f"{'coriolis_matrix one call, µs':34s}{c_s * us:12.1f}")
     print(f"max |tau_ours - tau_pinocchio| = {diff:.3g} N·m (max |tau| = {np.abs(tau).max():.1f})")
+    print(
+        f"load average {os.getloadavg()[0]:.1f} on {os.cpu_count()} CPUs (wall-clock best of runs)"
+    )
 
 
 if __name__ == "__main__":

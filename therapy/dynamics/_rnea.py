@@ -30,25 +30,47 @@ _COMPLEX_STEP = 1e-30  # complex-step size: no subtractive cancellation, so it c
 
 def _cross_const(c: Float, v: Arr) -> Arr:
     """c × v for a constant 3-vector c and a (3, T) array v."""
-    return np.array(
-        [c[1] * v[2] - c[2] * v[1], c[2] * v[0] - c[0] * v[2], c[0] * v[1] - c[1] * v[0]]
-    )
+    out = np.empty_like(v)
+    np.multiply(v[2], c[1], out=out[0])
+    out[0] -= c[2] * v[1]
+    np.multiply(v[0], c[2], out=out[1])
+    out[1] -= c[0] * v[2]
+    np.multiply(v[1], c[0], out=out[2])
+    out[2] -= c[1] * v[0]
+    return out
 
 
 def _cross(u: Arr, v: Arr) -> Arr:
-    return np.array(
-        [u[1] * v[2] - u[2] * v[1], u[2] * v[0] - u[0] * v[2], u[0] * v[1] - u[1] * v[0]]
-    )
+    out = np.empty(np.broadcast_shapes(u.shape, v.shape), dtype=np.result_type(u, v))
+    np.multiply(u[1], v[2], out=out[0])
+    out[0] -= u[2] * v[1]
+    np.multiply(u[2], v[0], out=out[1])
+    out[1] -= u[0] * v[2]
+    np.multiply(u[0], v[1], out=out[2])
+    out[2] -= u[1] * v[0]
+    return out
 
 
 def _rotz_t(c: Arr, s: Arr, v: Arr) -> Arr:
-    """Rz(q)ᵀ v."""
-    return np.array([c * v[0] + s * v[1], c * v[1] - s * v[0], v[2]])
+    """Rz(q)ᵀ v (v: (3, ...) with c, s broadcasting against v[0])."""
+    out = np.empty(np.broadcast_shapes(v.shape, (1, *np.shape(c))), dtype=np.result_type(v, c))
+    np.multiply(c, v[0], out=out[0])
+    out[0] += s * v[1]
+    np.multiply(c, v[1], out=out[1])
+    out[1] -= s * v[0]
+    out[2] = v[2]
+    return out
 
 
 def _rotz(c: Arr, s: Arr, v: Arr) -> Arr:
     """Rz(q) v."""
-    return np.array([c * v[0] - s * v[1], s * v[0] + c * v[1], v[2]])
+    out = np.empty(np.broadcast_shapes(v.shape, (1, *np.shape(c))), dtype=np.result_type(v, c))
+    np.multiply(c, v[0], out=out[0])
+    out[0] -= s * v[1]
+    np.multiply(c, v[1], out=out[1])
+    out[1] += s * v[0]
+    out[2] = v[2]
+    return out
 
 
 def _as_columns(chain: DHChain, **arrays: ArrayLike) -> tuple[bool, int, list[Arr]]:
