@@ -271,3 +271,34 @@ def test_worker_makes_the_device_safe_when_its_server_dies(tmp_path: Path) -> No
     k_lost = lost[0]["data"]["tick"]
     assert cols["mode"][k_lost] == "estop" and cols["mode"][k_lost - 1] != "estop"
     assert json.loads(json.dumps(meta))["session_id"] == 7
+
+
+def test_the_product_loop_runs_on_the_simulator_in_a_worker(tmp_path: Path) -> None:
+    """Default factory: device_factory's SimulatedExo driven by therapy.loop, end to end."""
+    from therapy.loop import MODE_NAMES, telemetry_columns
+
+    runner = ProcessSessionRunner()  # EXO_DEVICE=sim, therapy.loop
+    sink = Sink()
+    s = spec(tmp_path, duration_s=1.0)
+    s.update(device="full-7dof", trajectory="gait")
+    with pytest.raises(ValueError, match="mode"):
+        bad: Any = {**s, "mode": "levitate"}
+        runner.start(bad, sink)  # refused before any process starts
+    good: Any = s
+    runner.start(good, sink)
+    try:
+        assert runner.wait(1, 60)
+    finally:
+        runner.shutdown(timeout_s=5)
+    status, report, summary = sink.finished[1]
+    assert status in ("completed", "estopped", "stopped")
+    directory = Path(s["telemetry_dir"])
+    cols = store.read_columns(directory)
+    joints = [c.split(".", 1)[1] for c in cols if c.startswith("q_rad.")]
+    assert tuple(cols) == telemetry_columns(joints)
+    assert summary["ticks"] == cols["t_s"].size <= 1001
+    assert report is not None and report["samples"] == cols["t_s"].size
+    # a fault the supervisor saw in the loop reached the sink as an event
+    modes = {MODE_NAMES.get(int(m), "?") for m in cols["mode"]}
+    if "estop" in modes:
+        assert "fault" in sink.kinds(1) or "device_fault" in sink.kinds(1)
