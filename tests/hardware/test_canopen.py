@@ -78,6 +78,12 @@ def test_torque_and_angles_cross_the_bus_in_si_units(exo: EmulatedCanopenExo) ->
     n = len(exo.actuated_joint_names)
     cmd = np.linspace(-3.0, 3.0, n)
     _ticks(exo, 200, cmd)
+    # A cycle whose PDOs miss the wait (a loaded CI host) leaves last cycle's values: compare
+    # on a cycle that arrived whole.
+    for _ in range(20):
+        if all(n.got_tpdo1 and n.got_tpdo2 for n in exo.driver._nodes):
+            break
+        _ticks(exo, 1, cmd)
     over_can = exo.driver.read()
     direct = exo.sim.read()
     idx = [direct.joint_names.index(j) for j in exo.actuated_joint_names]
@@ -206,3 +212,41 @@ def test_context_manager_leaves_drives_safe_on_exception() -> None:
         _ticks(e, 20, np.full(len(e.actuated_joint_names), 2.0))
         raise RuntimeError("therapist pulled the plug")
     assert _all_states(e) == {State402.QUICK_STOP_ACTIVE}
+
+
+def test_build_exo_reads_can_settings_and_checks_node_ids(monkeypatch: pytest.MonkeyPatch) -> None:
+    from hardware.canopen import CanopenExo, build_exo
+
+    monkeypatch.setenv("EXO_CAN_INTERFACE", "virtual")
+    monkeypatch.setenv("EXO_CAN_CHANNEL", "exo-settings-test")
+    monkeypatch.setenv("EXO_CAN_NODE_IDS", "11,12,13,14,15,16")
+    dev = build_exo("treadmill-3dof", patient=PATIENT)
+    assert isinstance(dev, CanopenExo)
+    assert [s.node_id for s in dev.specs] == [11, 12, 13, 14, 15, 16]
+    assert dev.config.channel == "exo-settings-test"
+    # The hemiplegic device drives only the affected leg: two nodes.
+    monkeypatch.setenv("EXO_CAN_NODE_IDS", "3,4")
+    dev = build_exo("hemiplegic-2dof", patient={**PATIENT, "affected_side": "left"})
+    assert isinstance(dev, CanopenExo)
+    assert dev.joint_names == ("left_hip_flexion", "left_knee_flexion")
+    monkeypatch.setenv("EXO_CAN_NODE_IDS", "1,2,3")
+    with pytest.raises(ValueError, match="EXO_CAN_NODE_IDS lists 3 nodes"):
+        build_exo("treadmill-3dof", patient=PATIENT)
+    monkeypatch.setenv("EXO_CAN_NODE_IDS", "1,200")
+    with pytest.raises(ValueError, match="not a node id"):
+        build_exo("treadmill-3dof", patient=PATIENT)
+
+
+def test_emulated_backend_exposes_all_measured_joints() -> None:
+    from hardware.canopen import build_exo
+
+    dev = build_exo("hemiplegic-2dof", patient={**PATIENT, "affected_side": "right"}, emulated=True)
+    assert isinstance(dev, EmulatedCanopenExo)
+    # The healthy leg is measured (mirror source) but has no drive.
+    assert dev.joint_names == dev.sim.joint_names
+    assert dev.actuated_joint_names == ("right_hip_flexion", "right_knee_flexion")
+    with dev:
+        _ticks(dev, 10)
+        state = dev.read()
+    assert state.q_rad.shape == (len(dev.joint_names),)
+    assert state.plantar_n.shape[0] == 2
