@@ -39,8 +39,9 @@ def _origin(profile: DeviceProfile, chain_q: np.ndarray, joint: str, side: str =
 
 def test_profiles_are_independent_copies() -> None:
     a = load_device("treadmill-3dof")
+    before = a.gains["pd"]["kp"][0]
     a.gains["pd"]["kp"][0] = -1.0
-    assert load_device("treadmill-3dof").gains["pd"]["kp"][0] == 300.0
+    assert load_device("treadmill-3dof").gains["pd"]["kp"][0] == before > 0
 
 
 def test_the_five_devices_are_listed() -> None:
@@ -373,3 +374,27 @@ def test_treadmill_default_leg_matches_paper_000_closed_form() -> None:
         assert ankle == pytest.approx(
             [410 * s2 + 390 * s23, 0.0, -(410 * c2 + 390 * c23)], abs=1e-9
         )
+
+
+@pytest.mark.parametrize("name", NAMES)
+@pytest.mark.parametrize(
+    "patient", [None, {"height_m": 1.55, "mass_kg": 50.0}, {"height_m": 1.95, "mass_kg": 110.0}]
+)
+def test_pd_gains_give_a_well_damped_loop(name: str, patient: dict[str, float] | None) -> None:
+    """Linearised at standing (gravity compensated), M·q̈ + Kd·q̇ + Kp·q = 0 with M including
+    the reflected rotor inertia: stable, damped, and slow enough for a 1 kHz loop."""
+    p = load_device(name)
+    chain = p.chain(patient)
+    act = [i for i, j in enumerate(p.joints) if j.actuated]
+    arm = [p.joints[i].actuator.reflected_inertia_kgm2 for i in act]  # type: ignore[union-attr]
+    mass = chain.mass_matrix(chain.qz)[np.ix_(act, act)] + np.diag(arm)
+    kp, kd = np.diag(p.gains["pd"]["kp"]), np.diag(p.gains["pd"]["kd"])
+    k = len(act)
+    minv = np.linalg.inv(mass)
+    a = np.block([[np.zeros((k, k)), np.eye(k)], [-minv @ kp, -minv @ kd]])
+    ev = np.linalg.eigvals(a)
+    assert np.all(ev.real < 0)
+    # designed for ζ = 0.8 per joint on the reference patient; coupling and other patients'
+    # inertia lower it (fixed gains: ζ ∝ 1/√I)
+    assert np.min(-ev.real / np.abs(ev)) >= (0.5 if patient is None else 0.4)
+    assert np.max(np.abs(ev)) * 1e-3 < 0.2
