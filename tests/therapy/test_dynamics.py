@@ -347,3 +347,25 @@ def test_mujoco_forward_dynamics_matches_ours_and_mjcf_options() -> None:
         )
     with pytest.raises(ValueError, match="name"):
         chain_to_mjcf(chain, "two words")
+
+
+def test_tool_wrench_torque_matches_mujoco_apply_ft() -> None:
+    """A ground-reaction-like wrench on the sole: Jᵀ w against MuJoCo's mj_applyFT."""
+    chain = load_device("full-7dof").chain({"height_m": 1.7, "mass_kg": 70.0})
+    model = mujoco.MjModel.from_xml_string(chain_to_mjcf(chain, "leg"))
+    data = mujoco.MjData(model)
+    site = model.site("leg_tool")
+    rng = np.random.default_rng(14)
+    qs, ws = rng.uniform(-0.5, 0.5, (6, chain.n)), rng.uniform(-300, 300, (6, 6))
+    batch = chain.tool_wrench_torque(qs, ws)
+    for q, w, tau_b in zip(qs, ws, batch, strict=True):
+        data.qpos[:] = q
+        mujoco.mj_forward(model, data)
+        qfrc = np.zeros(model.nv)
+        point = data.site_xpos[site.id].copy()
+        mujoco.mj_applyFT(model, data, w[:3].copy(), w[3:].copy(), point, site.bodyid[0], qfrc)
+        tau = chain.tool_wrench_torque(q, w)
+        np.testing.assert_allclose(tau, qfrc, rtol=0, atol=1e-9 * np.abs(qfrc).max())
+        np.testing.assert_allclose(tau_b, tau, atol=1e-12)
+    with pytest.raises(ValueError, match="wrench"):
+        chain.tool_wrench_torque(qs[0], np.zeros(3))

@@ -15,6 +15,7 @@ from therapy.dynamics._rnea import (
     mass_matrix_derivative,
     potential_energy,
     rnea,
+    tool_wrench_torque,
 )
 
 inverse_dynamics = rnea
@@ -30,4 +31,5 @@ __all__ = [
     "mass_matrix_derivative",
     "potential_energy",
     "rnea",
+    "tool_wrench_torque",
 ]

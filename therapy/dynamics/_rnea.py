@@ -587,3 +587,19 @@ def potential_energy(chain: DHChain, q: ArrayLike) -> Float:
     pc = chain.com_positions(qa)
     pe = -np.einsum("...ni,n,i->...", pc, chain.frames.mass, chain.gravity)
     return np.asarray(pe)
+
+
+def tool_wrench_torque(chain: DHChain, q: ArrayLike, wrench: ArrayLike) -> Float:
+    """Joint torques (N·m / N) produced by a wrench acting ON the tool: Jᵀ w.
+
+    ``wrench`` = (fx, fy, fz, mx, my, mz) in world axes, the force applied at the tool-frame
+    origin (e.g. the ground reaction on the sole, or a load). The torque the drives must add
+    to follow a motion under that wrench is ``inverse_dynamics(...) − tool_wrench_torque(...)``.
+    (n,) or (T, n) for q (T, n) and wrench (6,) or (T, 6).
+    """
+    qa = chain._check_q(q)
+    w = np.asarray(wrench, dtype=float)
+    if w.shape[-1:] != (6,) or w.ndim > 2 or not np.all(np.isfinite(w)):
+        raise ValueError(f"wrench must have shape (6,) or (T, 6) and be finite, got {w.shape}")
+    jac = chain.jacobian(qa)
+    return np.asarray(np.einsum("...ki,...k->...i", jac, w))

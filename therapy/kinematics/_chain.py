@@ -486,6 +486,12 @@ class DHChain:
 
         return forward_dynamics(self, q, qd, tau)
 
+    def tool_wrench_torque(self, q: ArrayLike, wrench: ArrayLike) -> Float:
+        """Joint torques Jᵀ w from a wrench (force, moment; world axes) acting on the tool."""
+        from therapy.dynamics import tool_wrench_torque
+
+        return tool_wrench_torque(self, q, wrench)
+
     def kinetic_energy(self, q: ArrayLike, qd: ArrayLike) -> Float:
         """½ qdᵀ M qd in joules; scalar array or (T,)."""
         from therapy.dynamics import kinetic_energy
