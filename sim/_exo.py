@@ -28,6 +28,8 @@ Float = NDArray[np.float64]
 _BELT_WRAP_M = 20.0
 _COP_MIN_FORCE_N = 5.0
 GAIT_PELVIC_TILT_RAD = math.radians(12.0)
+GAIT_ANKLE_OFFSET_RAD = math.radians(8.0)
+GAIT_KNEE_SCALE = 1.0
 _BADQACC = int(mujoco.mjtWarning.mjWARN_BADQACC)
 _WARNINGS = tuple(range(int(mujoco.mjtWarning.mjNWARNING)))
 
@@ -164,6 +166,13 @@ class SimulatedExo:
         self._free_q = int(m.jnt_qposadr[free]) if free is not None else -1
         self._free_d = int(m.jnt_dofadr[free]) if free is not None else -1
         self._balance = free is not None and self.options.balance_assist
+        # overground body-weight support: an overhead spring-damper on the pelvis (a harness on
+        # a trolley), applied as a vertical force; its preload carries bws % at standing height
+        self._og_harness = free is not None and spec.harness_preload_n > 0.0
+        self._h_k = spec.harness_stiffness_n_per_m
+        self._h_c = 2.0 * 0.3 * math.sqrt(max(self._h_k, 1.0) * spec.total_mass_kg)
+        self._h_z0 = 0.0
+        self._harness_force_n = 0.0
         mass = spec.total_mass_kg
         # balance assist: a PD on the pelvis orientation (trunk balance, crutches, a therapist)
         self._bal_kp = 40.0 * mass
@@ -219,30 +228,44 @@ class SimulatedExo:
             return HoldPose(self.initial_q())
         return self.gait_reference()
 
-    def gait_reference(self, pelvic_tilt_rad: float | None = None, **kw: Any) -> OffsetIntent:
+    def gait_reference(
+        self,
+        pelvic_tilt_rad: float = GAIT_PELVIC_TILT_RAD,
+        ankle_offset_rad: float = GAIT_ANKLE_OFFSET_RAD,
+        knee_scale: float = GAIT_KNEE_SCALE,
+        **kw: Any,
+    ) -> OffsetIntent:
         """Normative gait on this device's joints, as the simulated walker does it.
 
-        ``therapy.trajectories.PeriodicGait`` (Schwartz 2008) with the hip angle taken relative
-        to the vertical: the source's hip angle is pelvis-relative and walking pelvises tilt
-        forward (≈ 12° here), while the simulated pelvis is held upright — so the thigh's
-        angle to the vertical is hip − tilt. Without it the leading heel meets the ground
-        12 cm above the trailing foot; with it the two feet agree to ~3 cm at double support.
+        ``therapy.trajectories.PeriodicGait`` (Schwartz 2008), adapted to a walker whose
+        pelvis the frame holds upright: the source's hip angle is pelvis-relative and walking
+        pelvises tilt forward, so the thigh's angle to the vertical is hip − tilt (without it
+        the leading heel meets the belt 12 cm above the trailing foot). The children's curves
+        leave a few mm of toe clearance on an adult foot; the walker adds knee flexion
+        (× ``knee_scale``) and a little dorsiflexion so the swing foot clears the belt.
         """
         from therapy.trajectories import PeriodicGait
 
-        tilt = GAIT_PELVIC_TILT_RAD if pelvic_tilt_rad is None else float(pelvic_tilt_rad)
         rom = {n: self.spec.joints[n].range for n in self.spec.joint_names}
         kw.setdefault("speed", self.options.gait_speed)
         kw.setdefault("period_s", self.options.gait_period_s)
-        offset = np.array([-tilt if n.endswith("_hip_flexion") else 0.0 for n in self.joint_names])
-        lo = np.array([rom[n][0] for n in self.joint_names])
-        # the tilt moves the hip curve down: keep it inside the range by fitting the shifted range
-        rom_shifted = {
-            n: (lo_ - off, rom[n][1] - off)
-            for n, lo_, off in zip(self.joint_names, lo, offset, strict=True)
+        names = self.joint_names
+        offset = np.zeros(len(names))
+        scale = np.ones(len(names))
+        for i, n in enumerate(names):
+            if n.endswith("_hip_flexion"):
+                offset[i] = -pelvic_tilt_rad
+            elif n.endswith("_ankle_dorsiflexion"):
+                offset[i] = ankle_offset_rad
+            elif n.endswith("_knee_flexion"):
+                scale[i] = knee_scale
+        # fit the source curve into the range that maps back inside the patient's ROM
+        rom_in = {
+            n: ((rom[n][0] - offset[i]) / scale[i], (rom[n][1] - offset[i]) / scale[i])
+            for i, n in enumerate(names)
         }
-        gait = PeriodicGait(self.spec.joint_names, rom_rad=rom_shifted, **kw)
-        return OffsetIntent(gait, offset)
+        gait = PeriodicGait(names, rom_rad=rom_in, **kw)
+        return OffsetIntent(gait, offset, scale)
 
     def initial_q(self) -> Float:
         return np.array([self.spec.init_q[n] for n in self.spec.joint_names])
@@ -263,13 +286,13 @@ class SimulatedExo:
             # stand on the floor: lowest taxel bottom at z = 0
             gz = self._lowest_taxel_z()
             d.qpos[self._free_q + 2] -= gz
+            self._h_z0 = float(d.qpos[self._free_q + 2])
         mujoco.mj_forward(m, d)
         self.patient = self._make_patient(np.random.default_rng(patient_ss))
         self._ctrl_cmd = np.zeros(len(self._act_names))
         self._tau_patient = np.zeros(self._n)
         self._faults: list[FaultEvent] = []
         self._sat_prev = np.zeros(len(self._act_names), dtype=bool)
-        self._lim_prev = np.zeros(self._n, dtype=bool)
         self._estopped = False
         self._closed = False
         self._started = False
@@ -277,6 +300,7 @@ class SimulatedExo:
         self._bad_seen = int(d.warning[_BADQACC].number)
         self._t = 0.0
         self._tick = 0
+        self._harness_force_n = 0.0
 
     def _couple_q(self) -> None:
         """Put passive coupled joints (knee displacement) where their coupling holds them."""
@@ -346,21 +370,6 @@ class SimulatedExo:
         loaded = grf > _COP_MIN_FORCE_N
         cop[loaded] /= grf[loaded, None]
         cop[~loaded] = 0.0
-        lim = (q < self._lo - 0.01) | (q > self._hi + 0.01)
-        if lim.any() and not np.array_equal(lim, self._lim_prev):
-            for i in np.flatnonzero(lim & ~self._lim_prev):
-                bound = self._lo[i] if q[i] < self._lo[i] else self._hi[i]
-                self._faults.append(
-                    FaultEvent(
-                        "joint_limit",
-                        f"{self.joint_names[i]} beyond its range",
-                        self._t,
-                        self.joint_names[i],
-                        float(q[i]),
-                        float(bound),
-                    )
-                )
-        self._lim_prev = lim
         faults: tuple[FaultEvent, ...] = ()
         if self._faults:
             faults = tuple(self._faults)
@@ -374,10 +383,15 @@ class SimulatedExo:
             plantar_n=plantar,
             grf_n=grf,
             cop_m=cop,
-            harness_n=float(d.qfrc_passive[self._harness_dof]) if self._harness_dof >= 0 else 0.0,
+            harness_n=self._harness_now(),
             tau_patient_nm=self._tau_patient.copy(),
             faults=faults,
         )
+
+    def _harness_now(self) -> float:
+        if self._harness_dof >= 0:
+            return float(self.data.qfrc_passive[self._harness_dof])
+        return self._harness_force_n
 
     def command(self, torque_nm: Float) -> None:
         tau = np.asarray(torque_nm, dtype=np.float64)
@@ -420,6 +434,12 @@ class SimulatedExo:
             d.qvel[self._belt_d] = -self.spec.belt_speed_m_s
             if d.qpos[self._belt_q] < -_BELT_WRAP_M:
                 d.qpos[self._belt_q] += _BELT_WRAP_M  # the belt is uniform: wrap its position
+        if self._og_harness:
+            z = d.qpos[self._free_q + 2]
+            zd = d.qvel[self._free_d + 2]
+            f = self.spec.harness_preload_n + self._h_k * (self._h_z0 - z) - self._h_c * zd
+            self._harness_force_n = max(0.0, float(f))  # a harness pulls, never pushes
+            d.xfrc_applied[self._pelvis_body, 2] = self._harness_force_n
         if self._balance:
             quat = d.qpos[self._free_q + 3 : self._free_q + 7]
             err = 2.0 * quat[1:] * (1.0 if quat[0] >= 0 else -1.0)  # small-angle rotation vector

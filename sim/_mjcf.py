@@ -60,8 +60,13 @@ _TAXEL_LAYOUT: dict[str, tuple[float, float]] = {
     "hallux": (0.68, 0.22),
 }
 TAXEL_RADIUS_M = 0.012
+HARNESS_WALK_DROP_M = 0.03
+#: Robot-assisted gait training runs slower than free overground walking (0.5–0.9 m/s); the
+#: walker's normal-cadence stride (Schwartz "Free", 1.14 s) matches the belt at ≈ 0.6 m/s.
+TREADMILL_DEFAULT_SPEED_M_S = 0.6
 #: Shoe sole and heel pad: a slightly over-damped contact (MuJoCo solref: time constant, ratio).
-TAXEL_SOLREF = "0.02 1"
+TAXEL_SOLREF = "0.04 1"
+TAXEL_SOLIMP = "0.3 0.95 0.01"
 FOOT_HEEL_FRAC = 0.23
 FOOT_WIDTH_FRAC = 0.38  # of foot length
 
@@ -116,7 +121,7 @@ class ModelSpec:
 
 
 def _f(x: float) -> str:
-    s = f"{x:.9g}"
+    s = f"{x:.12g}"
     return "0" if s == "-0" else s
 
 
@@ -267,7 +272,7 @@ def build_model_spec(
     pelvis_rot = np.eye(3)
     pelvis_pos = np.array([0.0, 0.0, stand_hip_z])
     pelvis_joint = "fixed"
-    bws_default = {"treadmill": 0.0, "hemiplegic": 30.0}.get(scenario, 0.0)
+    bws_default = {"treadmill": 30.0, "hemiplegic": 30.0}.get(scenario, 0.0)
     bws = opts.body_weight_support_pct if opts.body_weight_support_pct is not None else bws_default
     if bws and scenario not in ("treadmill", "hemiplegic", "overground"):
         raise ValueError(
@@ -278,7 +283,7 @@ def build_model_spec(
         belt_speed = (
             opts.treadmill_speed_m_s
             if opts.treadmill_speed_m_s is not None
-            else (1.0 if scenario == "treadmill" else 0.5)
+            else (TREADMILL_DEFAULT_SPEED_M_S if scenario == "treadmill" else 0.4)
         )
     elif opts.treadmill_speed_m_s:
         raise ValueError(f"treadmill_speed_m_s applies to treadmill and hemiplegic, not {scenario}")
@@ -304,7 +309,8 @@ def build_model_spec(
     # harness: vertical spring-damper whose preload carries bws % of the weight at the centre
     k_h = opts.harness_stiffness_n_per_m or (0.1 * weight_n / HARNESS_TRAVEL_M)
     preload = bws / 100.0 * weight_n
-    harness_centre = stand_hip_z  # the frame lets the pelvis travel ±50 mm about standing height
+    # the frame lets the pelvis travel ±50 mm about the walking hip height (2.5 cm below standing)
+    harness_centre = stand_hip_z - HARNESS_WALK_DROP_M
 
     # springs: the profile's, or paper 003's knee spring in sit-to-stand
     knee_k = opts.knee_spring_k_nm_per_rad
@@ -353,6 +359,7 @@ def build_model_spec(
         condim="3",
         friction="1.0 0.005 0.0001",
         solref=TAXEL_SOLREF,
+        solimp=TAXEL_SOLIMP,
         group="3",
         density="0",
         rgba="0.2 0.6 1 0.8",

@@ -64,15 +64,21 @@ class HoldPose:
 
 
 class OffsetIntent:
-    """An intent shifted by a constant per joint (e.g. the pelvic tilt folded into the hip)."""
+    """An intent scaled and shifted per joint: ``q = scale·q_inner + offset``."""
 
-    def __init__(self, inner: Intent, offset_rad: Float) -> None:
+    def __init__(self, inner: Intent, offset_rad: Float, scale: Float | None = None) -> None:
         self.inner = inner
         self.offset_rad = np.array(offset_rad, dtype=float)
+        self.scale = (
+            np.ones_like(self.offset_rad) if scale is None else np.array(scale, dtype=float)
+        )
         self.period_s = getattr(inner, "period_s", None)
 
     def sample_into(self, t_s: float, q: Float, qd: Float, qdd: Float) -> None:
         self.inner.sample_into(t_s, q, qd, qdd)
+        q *= self.scale
+        qd *= self.scale
+        qdd *= self.scale
         q += self.offset_rad
 
 

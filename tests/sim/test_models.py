@@ -1,0 +1,161 @@
+"""The generated models: every device × scenario steps cleanly; what the MJCF is made of."""
+
+from __future__ import annotations
+
+import math
+from pathlib import Path
+
+import mujoco
+import numpy as np
+import pytest
+
+import sim
+from therapy.device import TAXEL_NAMES
+from therapy.devices import list_devices, load_device
+from therapy.friction import StribeckFriction
+
+PATIENT = {"height_m": 1.70, "mass_kg": 70.0}
+DEVICES = list_devices()
+
+
+def _noisy_run(exo: sim.SimulatedExo, duration_s: float, seed: int) -> np.ndarray:
+    """Random device torques (±30 % of peak, a new draw every 50 ms) on top of the patient."""
+    rng = np.random.default_rng(seed)
+    peak = exo.peak_torque_nm
+    steps = int(round(duration_s / exo.dt_s))
+    q = np.empty((steps, len(exo.joint_names)))
+    tau = np.zeros_like(peak)
+    exo.start()
+    for i in range(steps):
+        if i % 50 == 0:
+            tau = rng.uniform(-0.3, 0.3, peak.shape) * peak
+        state = exo.read()
+        exo.command(tau)
+        exo.advance()
+        q[i] = state.q_rad
+    return q
+
+
+@pytest.mark.parametrize("scenario", sim.SCENARIOS)
+@pytest.mark.parametrize("device", DEVICES)
+def test_every_device_and_scenario_steps_5s_cleanly(device: str, scenario: str) -> None:
+    """The menagerie test: 5 s under random torque noise, no MuJoCo warning, no NaN."""
+    exo = sim.SimulatedExo(
+        device, PATIENT, scenario, seed=1, patient_torque_noise_nm=2.0, noise=0.001
+    )
+    q = _noisy_run(exo, 5.0, seed=2)
+    assert exo.warnings() == {}
+    assert np.all(np.isfinite(q))
+    assert np.all(np.isfinite(exo.data.qpos)) and np.all(np.isfinite(exo.data.qacc))
+    state = exo.read()
+    assert state.plantar_n.shape == (2, len(TAXEL_NAMES))
+    assert np.all(state.plantar_n >= 0.0)
+    assert state.tau_patient_nm is not None and state.tau_patient_nm.shape == q.shape[1:]
+
+
+def test_same_seed_same_trajectory_other_seed_differs() -> None:
+    opts = {"noise": 0.002, "quantisation": True, "intent_variability_rad": 0.05}
+    runs = [
+        _noisy_run(sim.SimulatedExo("full-7dof", PATIENT, "treadmill", seed=s, **opts), 1.0, 3)
+        for s in (5, 5, 6)
+    ]
+    np.testing.assert_array_equal(runs[0], runs[1])
+    assert np.max(np.abs(runs[0] - runs[2])) > 1e-4
+
+
+def test_quantisation_and_noise_are_what_was_asked() -> None:
+    counts = 4096
+    exo = sim.SimulatedExo("treadmill-3dof", PATIENT, "suspended", quantisation=counts)
+    exo.set_state(np.linspace(0.05, 0.3, len(exo.joint_names)))
+    q = exo.read().q_rad
+    steps = q / (2 * math.pi / counts)
+    np.testing.assert_allclose(steps, np.round(steps), atol=1e-9)
+    noisy = sim.SimulatedExo("treadmill-3dof", PATIENT, "suspended", noise={"q_rad": 0.01})
+    samples = np.array([noisy.read().q_rad for _ in range(400)])
+    assert samples.std(axis=0) == pytest.approx(np.full(samples.shape[1], 0.01), rel=0.2)
+
+
+def test_mjcf_is_written_menagerie_style(tmp_path: Path) -> None:
+    files = sim.write_mjcf(tmp_path, "full-7dof", PATIENT, "treadmill", back_load_kg=20.0)
+    assert [f.name for f in files] == ["exo.xml", "scene.xml", "README.md"]
+    scene = (tmp_path / "scene.xml").read_text()
+    model = (tmp_path / "exo.xml").read_text()
+    assert '<include file="exo.xml"' in scene
+    assert 'class="visual"' in model and 'class="collision"' in model and 'class="taxel"' in model
+    m = mujoco.MjModel.from_xml_path(str(tmp_path / "scene.xml"))
+    ref = sim.SimulatedExo("full-7dof", PATIENT, "treadmill", back_load_kg=20.0).model
+    assert (m.nq, m.nv, m.nu, m.nbody) == (ref.nq, ref.nv, ref.nu, ref.nbody)
+    # visual geoms never collide; every taxel geom does
+    vis = [i for i in range(m.ngeom) if m.geom(i).name.endswith("_visual")]
+    assert vis and all(m.geom_contype[i] == 0 and m.geom_conaffinity[i] == 0 for i in vis)
+    for side in ("left", "right"):
+        for k in TAXEL_NAMES:
+            assert m.geom_contype[m.geom(f"{side}_{k}").id] != 0
+
+
+@pytest.mark.parametrize("device", DEVICES)
+def test_model_mass_is_patient_plus_device(device: str) -> None:
+    profile = load_device(device)
+    exo_kg = 2.0 * sum(profile.exo_link_mass_kg.get(s, 0.0) for s in ("thigh", "shank", "foot"))
+    exo_kg += profile.exo_link_mass_kg.get("pelvis", 0.0)
+    for load in (0.0, 20.0):
+        exo = sim.SimulatedExo(device, PATIENT, "overground", back_load_kg=load)
+        bodies = [
+            i for i in range(exo.model.nbody) if exo.model.body(i).name not in ("world", "belt")
+        ]
+        model_kg = float(exo.model.body_mass[bodies].sum())
+        assert model_kg == pytest.approx(PATIENT["mass_kg"] + exo_kg + load, rel=1e-9)
+
+
+@pytest.mark.parametrize("device", DEVICES)
+def test_limits_actuators_and_armature_follow_the_profile(device: str) -> None:
+    profile = load_device(device)
+    # a patient with a stiff knee: 0..60 degrees
+    patient = {**PATIENT, "rom_rad": {"knee_flexion": (0.0, math.radians(60.0))}}
+    exo = sim.SimulatedExo(device, patient, "suspended")
+    m = exo.model
+    rom = profile.rom_rad(patient)
+    assert rom["knee_flexion"][1] == pytest.approx(math.radians(60.0))
+    for side in ("left", "right"):
+        for spec in profile.joints:
+            j = m.joint(f"{side}_{spec.name}")
+            np.testing.assert_allclose(j.range, rom[spec.name], rtol=1e-9)
+    for name in exo.actuated_joint_names:
+        spec = profile.joint(name.split("_", 1)[1])
+        assert spec.actuator is not None
+        act = m.actuator(name)
+        gear = spec.actuator.gear_ratio
+        assert act.gear[0] == pytest.approx(gear)
+        np.testing.assert_allclose(
+            act.ctrlrange * gear, [-spec.actuator.peak_torque_nm, spec.actuator.peak_torque_nm]
+        )
+        dof = m.joint(name).dofadr[0]
+        assert m.dof_armature[dof] == pytest.approx(spec.actuator.rotor_inertia_kgm2 * gear**2)
+    assert len(exo.actuated_joint_names) == len(
+        profile.actuated_joint_names(exo.spec.affected_side)
+    )
+
+
+def test_friction_matches_therapy_model_when_sliding() -> None:
+    """MuJoCo frictionloss (Coulomb) + damping (viscous) equal therapy's Stribeck model at
+    sliding speeds (the Stribeck hump is gone above a few ω_brk)."""
+    device = "treadmill-3dof"
+    profile = load_device(device)
+    exo = sim.SimulatedExo(device, PATIENT, "suspended", intent="none")
+    m, d = exo.model, exo.data
+    m.opt.gravity[:] = 0.0
+    for name in exo.actuated_joint_names:
+        spec = profile.joint(name.split("_", 1)[1])
+        model = StribeckFriction(spec.friction)
+        for w in (-1.5, -0.4, 0.4, 1.5):
+            mujoco.mj_resetData(m, d)
+            mid = [0.5 * sum(exo.spec.joints[n].range) for n in exo.joint_names]
+            exo.set_state(np.array(mid))
+            dof = m.joint(name).dofadr[0]
+            d.qvel[dof] = w
+            mujoco.mj_forward(m, d)
+            friction_mj = d.qfrc_passive[dof] + d.qfrc_constraint[dof]
+            assert friction_mj == pytest.approx(-float(model.torque_nm(w)), rel=0.02), name
+    # off means off
+    off = sim.SimulatedExo(device, PATIENT, "suspended", friction=False)
+    assert np.all(off.model.dof_frictionloss == 0.0) and np.all(off.model.dof_damping == 0.0)
