@@ -43,12 +43,15 @@ def pinocchio_model(chain: DHChain) -> Any:
     return model
 
 
+CLOCK = time.perf_counter
+
+
 def best_of(fn: Callable[[], object], repeats: int) -> float:
     times = []
     for _ in range(repeats):
-        t0 = time.perf_counter()
+        t0 = CLOCK()
         fn()
-        times.append(time.perf_counter() - t0)
+        times.append(CLOCK() - t0)
     return min(times)
 
 
@@ -56,7 +59,15 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--samples", type=int, default=10_000)
     ap.add_argument("--repeats", type=int, default=7)
+    ap.add_argument(
+        "--cpu-time",
+        action="store_true",
+        help="time with the process CPU clock (steadier on a busy machine) instead of wall clock",
+    )
     args = ap.parse_args()
+    global CLOCK
+    if args.cpu_time:
+        CLOCK = time.process_time
     t_n = args.samples
 
     profile = load_device("full-7dof")
@@ -110,7 +121,8 @@ def main() -> None:
     print(f"{'coriolis_matrix one call, µs':34s}{c_s * us:12.1f}")
     print(f"max |tau_ours - tau_pinocchio| = {diff:.3g} N·m (max |tau| = {np.abs(tau).max():.1f})")
     print(
-        f"load average {os.getloadavg()[0]:.1f} on {os.cpu_count()} CPUs (wall-clock best of runs)"
+        f"load average {os.getloadavg()[0]:.1f} on {os.cpu_count()} CPUs "
+        f"({'CPU' if args.cpu_time else 'wall'}-clock best of runs)"
     )
 
 
