@@ -54,7 +54,7 @@ def default_code_names() -> tuple[dict[int, str], dict[int, str]]:
     return dict(MODE_NAMES), {v: k for k, v in FAULT_CODES.items()}
 
 
-def _names(values: NDArray[Any], names: Mapping[int, str]) -> NDArray[Any]:
+def name_codes(values: NDArray[Any], names: Mapping[int, str]) -> NDArray[Any]:
     """Numeric codes → their names (``str(code)`` when unknown); text columns unchanged."""
     if values.dtype.kind not in "fiu":
         return values
@@ -370,7 +370,7 @@ def session_report(
         default_modes, default_faults = default_code_names()
         mode_names = default_modes if mode_names is None else mode_names
         fault_names = default_faults if fault_names is None else fault_names
-    modes = _names(np.asarray(columns["mode"]), mode_names) if "mode" in columns else None
+    modes = name_codes(np.asarray(columns["mode"]), mode_names) if "mode" in columns else None
     fault_raw = np.asarray(columns["fault"]) if "fault" in columns else None
     fault = _active_flags(fault_raw) if fault_raw is not None else None
     estop = _estop(t, joints, estop_at_s, modes, estop_speed_tol_rad_s)
@@ -606,7 +606,7 @@ def session_report(
         if raw_fault.size:
             changed = np.flatnonzero(fault[1:] & fault[:-1] & (raw_fault[1:] != raw_fault[:-1])) + 1
             onsets = np.union1d(onsets, changed)
-        named = _names(raw_fault[onsets[:MAX_FAULT_EVENTS]], fault_names)
+        named = name_codes(raw_fault[onsets[:MAX_FAULT_EVENTS]], fault_names)
         events = [
             {"t_s": float(t[i]), "code": str(c)}
             for i, c in zip(onsets[:MAX_FAULT_EVENTS], named, strict=True)

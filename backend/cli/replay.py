@@ -67,6 +67,7 @@ def session_plots(
     rows = report.get("strides") or []
     if rows and joints:
         fig, ax = plt.subplots(figsize=(9, 4))
+        drawn = 0
         for j in joints:
             pts = [
                 (r["t_start_s"], r[f"{j}.tracking_rms_deg"])
@@ -75,9 +76,11 @@ def session_plots(
             ]
             if pts:
                 ax.plot(*zip(*pts, strict=True), marker=".", lw=0.8, label=j)
+                drawn += 1
         ax.set_xlabel("stride start (s)")
         ax.set_ylabel("tracking RMS per stride (deg)")
-        ax.legend(fontsize=6, ncol=2)
+        if drawn:
+            ax.legend(fontsize=6, ncol=2)
         fig.tight_layout()
         paths.append(out_dir / "tracking_per_stride.png")
         fig.savefig(paths[-1], dpi=90, metadata=meta)
@@ -273,9 +276,9 @@ def replay(
     if out is not None:
         out.mkdir(parents=True, exist_ok=True)
         (out / "report.json").write_text(dumps_report(report))
-        (out / "replay.json").write_text(json.dumps(summary, indent=1, sort_keys=True) + "\n")
         if plots:
             summary["plots"] = [p.name for p in session_plots(columns, report, out / "plots")]
+        (out / "replay.json").write_text(json.dumps(summary, indent=1, sort_keys=True) + "\n")
     return report, summary
 
 

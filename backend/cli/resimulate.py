@@ -54,15 +54,27 @@ def apply_overrides(
     return out
 
 
+def _labels(name: str, values: Any) -> Any:
+    """``mode`` / ``fault`` as names whether stored as codes or as text (0 = no fault = "")."""
+    arr = np.asarray(values)
+    if name not in ("mode", "fault") or arr.dtype.kind not in "fiu":
+        return arr
+    from therapy.metrics import default_code_names, name_codes
+
+    modes, faults = default_code_names()
+    return name_codes(arr, modes if name == "mode" else {0: "", **faults})
+
+
 def telemetry_differences(a: Mapping[str, Any], b: Mapping[str, Any]) -> list[str]:
-    """Columns that differ between two telemetries (physical columns, exact comparison)."""
+    """Columns that differ between two telemetries (physical columns, exact comparison;
+    ``mode`` / ``fault`` compared by name, whether stored as codes or text)."""
     out: list[str] = []
     names_a = set(a) - NON_PHYSICAL_COLUMNS
     names_b = set(b) - NON_PHYSICAL_COLUMNS
     for name in sorted(names_a ^ names_b):
         out.append(f"{name}: only in {'original' if name in names_a else 're-simulation'}")
     for name in sorted(names_a & names_b):
-        x, y = np.asarray(a[name]), np.asarray(b[name])
+        x, y = _labels(name, a[name]), _labels(name, b[name])
         if x.shape != y.shape:
             out.append(f"{name}: {x.shape[0]} vs {y.shape[0]} samples")
         elif x.dtype.kind in "fiu" and y.dtype.kind in "fiu":

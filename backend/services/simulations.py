@@ -987,10 +987,16 @@ def load_recorded(source: str, *, settings: Any = None) -> Recorded:
     from backend.db.models import Patient, Report, TherapySession
 
     if settings is None:
+        from pydantic import ValidationError
+
         try:
-            settings = load_settings()
-        except InsecureSecretError:
-            settings = load_settings(demo=True)  # reading records needs no signing key
+            try:
+                settings = load_settings()
+            except (InsecureSecretError, ValidationError):
+                settings = load_settings(demo=True)  # reading records needs no signing key
+        except (ValidationError, ValueError) as exc:
+            first = str(exc).splitlines()
+            raise SourceError(f"settings (EXO_*): {first[-1].strip() if first else exc}") from exc
     database = Database(settings.resolved_database_url)
     try:
         with database.session() as db:

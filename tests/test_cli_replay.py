@@ -1,0 +1,236 @@
+"""exo replay / exo resimulate on `exo simulate` folders and on database sessions."""
+
+from __future__ import annotations
+
+import json
+import shutil
+from datetime import date
+from pathlib import Path
+
+import numpy as np
+import pytest
+from typer.testing import CliRunner
+
+from backend.cli import app
+from backend.cli.replay import PlaybackClock
+from backend.cli.resimulate import apply_overrides, parse_assignment, telemetry_differences
+from backend.services import telemetry_store as store
+
+SIM_ARGS = ["--device", "treadmill-3dof", "--mode", "active-assist", "--guidance", "70",
+            "--strength", "30", "--duration", "0.6", "--seed", "4", "--no-plots"]  # fmt: skip
+
+
+@pytest.fixture(scope="module")
+def simulated(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """One `exo simulate` output folder shared by the tests (read-only for them)."""
+    out = tmp_path_factory.mktemp("sim") / "run"
+    result = CliRunner().invoke(app, ["simulate", *SIM_ARGS, "--out", str(out)])
+    assert result.exit_code == 0, result.output
+    return out
+
+
+def _one_line_error(output: str) -> str:
+    lines = [ln for ln in output.splitlines() if ln.strip()]
+    assert len(lines) == 1, output
+    assert lines[0].startswith("error: "), output
+    return lines[0]
+
+
+def test_replay_of_a_simulate_folder_reproduces_its_report_exactly(
+    simulated: Path, tmp_path: Path
+) -> None:
+    out = tmp_path / "replay"
+    result = CliRunner().invoke(app, ["replay", str(simulated), "--out", str(out)])
+    assert result.exit_code == 0, result.output
+    assert "report reproduced exactly" in result.output
+    stored = json.loads((simulated / "report.json").read_text())
+    again = json.loads((out / "report.json").read_text())
+    assert again == stored
+    summary = json.loads((out / "replay.json").read_text())
+    assert summary["reproduced"] and summary["differences"] == []
+    assert set(summary["carried_keys"]) <= {"run", "files"}
+    assert {p for p in summary["plots"]} >= {"joints.png", "torques.png"}
+    assert (out / "plots" / "joints.png").stat().st_size > 1000
+
+
+def test_replay_detects_a_report_that_does_not_match_its_telemetry(
+    simulated: Path, tmp_path: Path
+) -> None:
+    folder = tmp_path / "tampered"
+    shutil.copytree(simulated, folder)
+    report = json.loads((folder / "report.json").read_text())
+    joint = next(iter(report["joints"]))
+    report["joints"][joint]["tracking_rms_deg"] *= 0.5  # someone "improved" the result
+    (folder / "report.json").write_text(json.dumps(report))
+    result = CliRunner().invoke(app, ["replay", str(folder), "--no-plots"])
+    assert result.exit_code == 1
+    assert f"/joints/{joint}/tracking_rms_deg" in result.output
+
+
+def test_unknown_sessions_and_bad_options_give_one_line_errors(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    monkeypatch.setenv("EXO_DATABASE_URL", _database(tmp_path))
+    runner = CliRunner()
+    for args in (
+        ["replay", str(tmp_path / "nowhere")],
+        ["replay", "987654"],
+        ["replay", str(tmp_path), "--no-plots"],  # a folder without telemetry
+        ["resimulate", "987654"],
+        ["resimulate", str(tmp_path / "nowhere")],
+        ["replay", str(tmp_path), "--speed", "0"],
+    ):
+        result = runner.invoke(app, args)
+        assert result.exit_code == 2, (args, result.output)
+        line = _one_line_error(result.output)
+        assert "Traceback" not in result.output
+        if "987654" in args:
+            assert "session 987654 not found" in line
+
+
+def test_resimulate_with_unchanged_parameters_reproduces_the_telemetry(
+    simulated: Path, tmp_path: Path
+) -> None:
+    out = tmp_path / "same"
+    result = CliRunner().invoke(app, ["resimulate", str(simulated), "--out", str(out)])
+    assert result.exit_code == 0, result.output
+    assert "telemetry identical to the original" in result.output
+    original, again = store.read_columns(simulated), store.read_columns(out)
+    assert telemetry_differences(original, again) == []
+    assert (out / "plan.json").read_text() == json.dumps(
+        json.loads((simulated / "plan.json").read_text()), indent=1, sort_keys=True
+    ) + "\n"
+    # the metrics agree too (the stored report's "run" block aside)
+    a = json.loads((simulated / "report.json").read_text())
+    b = json.loads((out / "report.json").read_text())
+    assert a["summary"] == b["summary"] and a["joints"] == b["joints"]
+
+
+def test_resimulate_with_other_guidance_reports_the_differences(
+    simulated: Path, tmp_path: Path
+) -> None:
+    out = tmp_path / "less"
+    result = CliRunner().invoke(
+        app, ["resimulate", str(simulated), "--guidance", "10", "--out", str(out), "--no-telemetry"]
+    )
+    assert result.exit_code == 0, result.output
+    comparison = json.loads((out / "comparison.json").read_text())
+    assert comparison["overrides"] == {"guidance_pct": 10.0}
+    assert comparison["plan"]["parameters"]["guidance_pct"] == 10.0
+    assert comparison["plan"]["seed"] == 4 and comparison["plan"]["patient"]["strength_pct"] == 30
+    rows = {r["metric"]: r for r in comparison["comparison"]}
+    assert rows["tracking RMS (deg)"]["original"] != rows["tracking RMS (deg)"]["resimulated"]
+    assert not (out / "telemetry.parquet").exists()
+    assert (out / "comparison.csv").read_text().startswith("metric,original,resimulated")
+    bad = CliRunner().invoke(app, ["resimulate", str(simulated), "--mode", "flying"])
+    assert bad.exit_code == 2 and "mode must be one of" in _one_line_error(bad.output)
+
+
+def test_overrides_and_assignments() -> None:
+    plan = {"patient": {"height_m": 1.7}, "parameters": {}, "mode": "passive"}
+    new = apply_overrides(
+        plan, [("guidance_pct", 40), ("strength_pct", 20), parse_assignment("sim.noise=0.01")]
+    )
+    assert new["parameters"] == {"guidance_pct": 40}
+    assert new["patient"] == {"height_m": 1.7, "strength_pct": 20}
+    assert new["sim"] == {"noise": 0.01}
+    assert plan["parameters"] == {}  # the original is untouched
+    assert parse_assignment("mode=passive") == ("mode", "passive")
+    with pytest.raises(ValueError, match="KEY=VALUE"):
+        parse_assignment("nonsense")
+
+
+def test_playback_clock_pause_seek_speed() -> None:
+    clock = PlaybackClock(0.0, 10.0, speed=2.0)
+    assert clock.now(100.0) == 0.0
+    assert clock.now(101.0) == pytest.approx(2.0)
+    clock.pause(101.5)
+    assert clock.now(105.0) == pytest.approx(3.0)  # paused: time stands still
+    clock.seek(8.0, 105.0)
+    clock.play(105.0)
+    assert clock.now(106.0) == pytest.approx(10.0)  # clamped at the end
+    assert clock.finished
+    clock.seek(-5.0, 106.0)
+    assert clock.now(106.0) == 0.0
+    clock.set_speed(0.5, 106.0)
+    assert clock.now(108.0) == pytest.approx(1.0)
+    with pytest.raises(ValueError, match="speed"):
+        PlaybackClock(0.0, 1.0, speed=float("nan"))
+
+
+# ---------------------------------------------------------------------------------------------
+# database sessions
+# ---------------------------------------------------------------------------------------------
+def _database(tmp_path: Path) -> str:
+    from backend.db.engine import make_engine
+    from backend.db.migrate import upgrade
+
+    url = f"sqlite:///{tmp_path / 'exo.db'}"
+    engine = make_engine(url)
+    upgrade(engine)
+    engine.dispose()
+    return url
+
+
+def test_replay_and_resimulate_a_database_session(
+    simulated: Path, tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """A clinic session: telemetry written by the telemetry store, report computed by the
+    runner from the stored files, rows in the database. Replay by id reproduces it; resimulate
+    re-runs its prescription with the same patient and seed."""
+    from backend.db import crud
+    from backend.db.engine import Database
+    from backend.services.runner import compute_report
+    from backend.services.simulations import load_recorded, plan_from_db_session, run_plan
+
+    url = _database(tmp_path)
+    monkeypatch.setenv("EXO_DATABASE_URL", url)
+    db = Database(url)
+    with db.session() as s:
+        user = crud.create_user(s, username="t", password="pw-for-test-only", role="therapist")
+        patient = crud.create_patient(
+            s,
+            user=user,
+            data={"mrn": "M1", "first_name": "A", "last_name": "B", "birth_date": date(1960, 1, 1),
+                  "sex": "female", "height_m": 1.66, "mass_kg": 64.0, "affected_side": "right"},
+        )  # fmt: skip
+        row = crud.create_session(
+            s,
+            user=user,
+            data={"patient_id": patient.id, "device": "treadmill-3dof", "mode": "passive",
+                  "trajectory": "gait", "duration_s": 0.5, "parameters": {"seed": 2}},
+        )  # fmt: skip
+        session_id = row.id
+        snapshot, device = dict(row.plan_snapshot), row.device
+    patient_spec = {"height_m": 1.66, "mass_kg": 64.0, "affected_side": "right"}
+    plan = plan_from_db_session(device, snapshot, patient_spec)
+    assert plan["seed"] == 2 and plan["patient"] == patient_spec and plan["parameters"] == {}
+    columns, _ = run_plan(plan)
+    directory = tmp_path / "sessions" / str(session_id)
+    names = list(columns)
+    strings = [c for c in names if np.asarray(columns[c]).dtype.kind not in "fiu"]
+    writer = store.TelemetryWriter(directory, names, string_columns=strings)
+    for i in range(len(columns["t_s"])):
+        writer.append({c: columns[c][i] for c in names})
+    writer.close()
+    spec = {"session_id": session_id, "device": device, "patient": patient_spec}
+    report = compute_report(store.read_columns(directory), spec)
+    with db.session() as s:
+        crud.transition(s, session_id=session_id, action="start")
+        crud.finish_session(s, session_id=session_id, status="completed", report=report, summary={})
+        r = s.get(type(row), session_id)
+        assert r is not None
+        r.telemetry_dir = str(directory)
+    db.dispose()
+
+    rec = load_recorded(str(session_id))
+    assert rec.kind == "db" and rec.plan == plan
+    out = tmp_path / "replay-db"
+    result = CliRunner().invoke(app, ["replay", str(session_id), "--out", str(out), "--no-plots"])
+    assert result.exit_code == 0, result.output
+    assert "report reproduced exactly" in result.output
+    resim = CliRunner().invoke(
+        app, ["resimulate", str(session_id), "--out", str(tmp_path / "resim-db")]
+    )
+    assert resim.exit_code == 0, resim.output
+    assert "telemetry identical to the original" in resim.output
