@@ -55,7 +55,7 @@ EVENTS_NAME = "events.jsonl"
 PID_NAME = "worker.pid"
 DEFAULT_LOOP_FACTORY = "backend.services.runner:therapy_loop_factory"
 READY_TIMEOUT_S = 30.0
-REPLY_TIMEOUT_S = 2.0
+REPLY_TIMEOUT_S = 5.0
 
 
 class LoopLike(Protocol):
@@ -441,8 +441,6 @@ def _run_loop(
                 "columns": columns,
                 "channels": channels,
                 "dt_s": dt_s,
-                "t0_monotonic_s": t0,
-                "t0_unix_s": writer.meta["t0_unix_s"],
                 "pid": os.getpid(),
             },
         )
@@ -554,6 +552,17 @@ def _run_loop(
             window = lateness[: min(k + 1, lateness.size)]
             sender.send(("status", _live(loop, mapping, window, status_name)), droppable=True)
         k += 1
+        if k == 1:
+            # The first tick carries one-off costs (planning from the current pose, first
+            # simulator step): start the 1 kHz clock after it, not before, so that it does
+            # not count as lateness. Tick k ≥ 1 is due at the new t0 + k·dt.
+            tick0 = t0 + late_s
+            t0 = time.monotonic() + 0.003 - dt_s
+            writer.update_meta(
+                t0_monotonic_s=t0,
+                t0_unix_s=time.time() + (t0 - time.monotonic()),
+                tick0_monotonic_s=tick0,
+            )
         if parent_lost_at is not None and (k - parent_lost_at) * dt_s >= PARENT_LOST_STOP_S:
             break
     if parent_lost_at is not None:
