@@ -148,7 +148,18 @@ class SimulatedExo:
         k = len(TAXEL_NAMES)
         contiguous = bool(np.all(np.diff(adr) == 1))
         self._touch = slice(int(adr[0]), int(adr[0]) + 2 * k) if contiguous else adr
-        self._taxel_xy = np.stack([self.spec.legs[s].taxel_foot_m for s in SIDES])  # (2, K, 2)
+        self._k = k
+        self._names = spec.joint_names
+        self._inv_gear = 1.0 / self._gear
+        self._inv_peak = 1.0 / np.maximum(self._peak, 1e-12)
+        # (2K, 6): plantar (flattened) → [F_left, F_right, Mx_l, My_l, Mx_r, My_r]
+        fm = np.zeros((2 * k, 6))
+        for f, side in enumerate(SIDES):
+            xy = self.spec.legs[side].taxel_foot_m
+            fm[f * k : (f + 1) * k, f] = 1.0
+            fm[f * k : (f + 1) * k, 2 + 2 * f] = xy[:, 0]
+            fm[f * k : (f + 1) * k, 3 + 2 * f] = xy[:, 1]
+        self._force_moment = fm
         self._pelvis_body = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_BODY, "pelvis")
 
         def joint_or_none(name: str) -> int | None:
@@ -182,6 +193,7 @@ class SimulatedExo:
         self._q_res = (
             2.0 * math.pi / o.quantisation_counts_per_rev if o.quantisation_counts_per_rev else 0.0
         )
+        self._noisy = bool(o.noise_q_rad or o.noise_qd_rad_s or o.noise_force_n)
 
     def _make_patient(self, rng: np.random.Generator) -> SimulatedPatient:
         o, spec = self.options, self.spec
@@ -289,7 +301,12 @@ class SimulatedExo:
             self._h_z0 = float(d.qpos[self._free_q + 2])
         mujoco.mj_forward(m, d)
         self.patient = self._make_patient(np.random.default_rng(patient_ss))
+        self._qpos, self._qvel, self._ctrl = d.qpos, d.qvel, d.ctrl
+        self._sensordata, self._qfrc_applied = d.sensordata, d.qfrc_applied
+        self._qfrc_actuator, self._qfrc_passive = d.qfrc_actuator, d.qfrc_passive
+        self._warning = d.warning
         self._ctrl_cmd = np.zeros(len(self._act_names))
+        self._sat_any = False
         self._tau_patient = np.zeros(self._n)
         self._faults: list[FaultEvent] = []
         self._sat_prev = np.zeros(len(self._act_names), dtype=bool)
@@ -350,48 +367,47 @@ class SimulatedExo:
         self._started = True
 
     def read(self) -> DeviceState:
-        d = self.data
-        q = d.qpos[self._qadr]
-        qd = d.qvel[self._dadr]
-        plantar = d.sensordata[self._touch].reshape(2, len(TAXEL_NAMES)).copy()
+        q = self._qpos[self._qadr]
+        qd = self._qvel[self._dadr]
+        plantar = self._sensordata[self._touch].reshape(2, self._k)
         if self._q_res:
             np.round(q / self._q_res, out=q)
             q *= self._q_res
-        o = self.options
-        if o.noise_q_rad:
-            q += self._rng.normal(0.0, o.noise_q_rad, self._n)
-        if o.noise_qd_rad_s:
-            qd += self._rng.normal(0.0, o.noise_qd_rad_s, self._n)
-        if o.noise_force_n:
-            plantar += self._rng.normal(0.0, o.noise_force_n, plantar.shape)
-            np.maximum(plantar, 0.0, out=plantar)
-        grf = plantar.sum(axis=1)
-        cop = np.einsum("fk,fkd->fd", plantar, self._taxel_xy)
-        loaded = grf > _COP_MIN_FORCE_N
-        cop[loaded] /= grf[loaded, None]
-        cop[~loaded] = 0.0
+        if self._noisy:
+            o = self.options
+            if o.noise_q_rad:
+                q += self._rng.normal(0.0, o.noise_q_rad, self._n)
+            if o.noise_qd_rad_s:
+                qd += self._rng.normal(0.0, o.noise_qd_rad_s, self._n)
+            if o.noise_force_n:
+                plantar = plantar + self._rng.normal(0.0, o.noise_force_n, plantar.shape)
+                np.maximum(plantar, 0.0, out=plantar)
+        # one product gives both feet's vertical force and first moments: [Fl, Fr, Mxl, Myl, ...]
+        fm = plantar.reshape(-1) @ self._force_moment
+        grf = fm[:2]
+        cop = np.zeros((2, 2))
+        np.divide(
+            fm[2:].reshape(2, 2), grf[:, None], out=cop, where=grf[:, None] > _COP_MIN_FORCE_N
+        )
         faults: tuple[FaultEvent, ...] = ()
         if self._faults:
             faults = tuple(self._faults)
             self._faults.clear()
         return DeviceState(
-            t_s=self._t,
-            joint_names=self.spec.joint_names,
-            q_rad=q,
-            qd_rad_s=qd,
-            tau_nm=d.qfrc_actuator[self._dadr],
-            plantar_n=plantar,
-            grf_n=grf,
-            cop_m=cop,
-            harness_n=self._harness_now(),
-            tau_patient_nm=self._tau_patient.copy(),
-            faults=faults,
+            self._t,
+            self._names,
+            q,
+            qd,
+            self._qfrc_actuator[self._dadr],
+            plantar.copy() if plantar.base is not None else plantar,
+            grf,
+            cop,
+            float(self._qfrc_passive[self._harness_dof])
+            if self._harness_dof >= 0
+            else self._harness_force_n,
+            self._tau_patient.copy(),
+            faults,
         )
-
-    def _harness_now(self) -> float:
-        if self._harness_dof >= 0:
-            return float(self.data.qfrc_passive[self._harness_dof])
-        return self._harness_force_n
 
     def command(self, torque_nm: Float) -> None:
         tau = np.asarray(torque_nm, dtype=np.float64)
@@ -400,57 +416,59 @@ class SimulatedExo:
                 f"torque_nm must have shape {self._ctrl_cmd.shape} "
                 f"(one per actuated joint: {', '.join(self._act_names)}), got {tau.shape}"
             )
-        if not np.all(np.isfinite(tau)):
+        worst = float(np.max(np.abs(tau) * self._inv_peak)) if tau.size else 0.0
+        if not math.isfinite(worst):
             raise ValueError("torque_nm must be finite")
         if self._estopped or self._closed:
-            return  # safe state holds until start()
+            return  # the safe state holds until start()
+        if worst > 1.0 or self._sat_any:
+            self._saturation(tau)
+        np.multiply(tau, self._inv_gear, out=self._ctrl_cmd)  # motor side; MuJoCo clamps
+        self._ctrl[:] = self._ctrl_cmd
+
+    def _saturation(self, tau: Float) -> None:
         sat = np.abs(tau) > self._peak
-        if sat.any() and not np.array_equal(sat, self._sat_prev):
-            for i in np.flatnonzero(sat & ~self._sat_prev):
-                self._faults.append(
-                    FaultEvent(
-                        "torque_limit",
-                        f"{self._act_names[i]} saturates at its peak torque",
-                        self._t,
-                        self._act_names[i],
-                        float(tau[i]),
-                        float(self._peak[i]),
-                    )
+        for i in np.flatnonzero(sat & ~self._sat_prev):
+            self._faults.append(
+                FaultEvent(
+                    "torque_limit",
+                    f"{self._act_names[i]} saturates at its peak torque",
+                    self._t,
+                    self._act_names[i],
+                    float(tau[i]),
+                    float(self._peak[i]),
                 )
+            )
         self._sat_prev = sat
-        np.divide(tau, self._gear, out=self._ctrl_cmd)  # motor-side; MuJoCo clamps to ctrlrange
-        self.data.ctrl[:] = self._ctrl_cmd
+        self._sat_any = bool(sat.any())
 
     def advance(self) -> None:
         if self._closed:
             raise RuntimeError("device is closed")
-        m, d = self.model, self.data
-        q = d.qpos[self._qadr]
-        qd = d.qvel[self._dadr]
-        tau_p = self.patient.torque_nm(self._t, q, qd)
+        d = self.data
+        tau_p = self.patient.torque_nm(self._t, self._qpos[self._qadr], self._qvel[self._dadr])
         self._tau_patient[:] = tau_p
-        d.qfrc_applied[self._dadr] = tau_p
+        self._qfrc_applied[self._dadr] = tau_p
         if self._belt_d >= 0:
-            d.qvel[self._belt_d] = -self.spec.belt_speed_m_s
-            if d.qpos[self._belt_q] < -_BELT_WRAP_M:
-                d.qpos[self._belt_q] += _BELT_WRAP_M  # the belt is uniform: wrap its position
+            self._qvel[self._belt_d] = -self.spec.belt_speed_m_s
+            if self._qpos[self._belt_q] < -_BELT_WRAP_M:
+                self._qpos[self._belt_q] += _BELT_WRAP_M  # the belt is uniform: wrap it
         if self._og_harness:
-            z = d.qpos[self._free_q + 2]
-            zd = d.qvel[self._free_d + 2]
+            z = self._qpos[self._free_q + 2]
+            zd = self._qvel[self._free_d + 2]
             f = self.spec.harness_preload_n + self._h_k * (self._h_z0 - z) - self._h_c * zd
             self._harness_force_n = max(0.0, float(f))  # a harness pulls, never pushes
             d.xfrc_applied[self._pelvis_body, 2] = self._harness_force_n
         if self._balance:
-            quat = d.qpos[self._free_q + 3 : self._free_q + 7]
+            quat = self._qpos[self._free_q + 3 : self._free_q + 7]
             err = 2.0 * quat[1:] * (1.0 if quat[0] >= 0 else -1.0)  # small-angle rotation vector
-            w = d.qvel[self._free_d + 3 : self._free_d + 6]
+            w = self._qvel[self._free_d + 3 : self._free_d + 6]
             d.xfrc_applied[self._pelvis_body, 3:] = -self._bal_kp * err - self._bal_kd * w
-        mujoco.mj_step(m, d)
+        mujoco.mj_step(self.model, d)
         self._t += self._dt
         self._tick += 1
-        n_bad = d.warning[_BADQACC].number
-        if n_bad > self._bad_seen:
-            self._bad_seen = n_bad
+        if self._warning[_BADQACC].number > self._bad_seen:
+            self._bad_seen = self._warning[_BADQACC].number
             self._faults.append(FaultEvent("nan_state", "simulation diverged (bad qacc)", self._t))
             self.estop()
 

@@ -73,12 +73,14 @@ class OffsetIntent:
             np.ones_like(self.offset_rad) if scale is None else np.array(scale, dtype=float)
         )
         self.period_s = getattr(inner, "period_s", None)
+        self._scaled = bool(np.any(self.scale != 1.0))
 
     def sample_into(self, t_s: float, q: Float, qd: Float, qdd: Float) -> None:
         self.inner.sample_into(t_s, q, qd, qdd)
-        q *= self.scale
-        qd *= self.scale
-        qdd *= self.scale
+        if self._scaled:
+            q *= self.scale
+            qd *= self.scale
+            qdd *= self.scale
         q += self.offset_rad
 
 
@@ -130,12 +132,39 @@ class SimulatedPatient:
         self._ou_b = self.variability_rad * math.sqrt(1.0 - self._ou_a**2)
         self._spas_gain = SPASTIC_GAIN_FRAC_PER_RAD_S * self.max_torque_nm * self.spasticity
         self._has_spas = bool(np.any(self._spas_gain > 0))
+        self._tabulate()
+
+    def _tabulate(self) -> None:
+        """A periodic intent (gait) is sampled once per control period over one stride, so the
+        1 kHz loop reads a row instead of evaluating the Fourier series (±dt/2 in phase)."""
+        self._table_q: Float | None = None
+        self._table_qd: Float | None = None
+        period = getattr(self.intent, "period_s", None)
+        if self.intent is None or not period or not math.isfinite(period):
+            return
+        rows = int(round(period / self.dt_s))
+        if rows < 2 or rows > 20000:
+            return
+        n = len(self.joint_names)
+        tq, tqd = np.empty((rows, n)), np.empty((rows, n))
+        scratch = np.empty(n)
+        for i in range(rows):
+            self.intent.sample_into(i * period / rows, tq[i], tqd[i], scratch)
+        self._table_q, self._table_qd = tq, tqd
+        self._period = float(period)
+        self._rows = rows
 
     def reference(self, t_s: float) -> tuple[Float, Float]:
         """The patient's intended pose and velocity at ``t_s`` (with lag and variability)."""
         if self.intent is None:
             return self._qr, self._qdr
-        self.intent.sample_into(max(0.0, t_s - self.phase_lag_s), self._qr, self._qdr, self._qddr)
+        t = max(0.0, t_s - self.phase_lag_s)
+        if self._table_q is not None and self._table_qd is not None:
+            i = int(round((t % self._period) / self._period * self._rows)) % self._rows
+            self._qr[:] = self._table_q[i]
+            self._qdr[:] = self._table_qd[i]
+        else:
+            self.intent.sample_into(t, self._qr, self._qdr, self._qddr)
         if self._ou_b > 0.0:
             self._var *= self._ou_a
             self._var += self._ou_b * self.rng.standard_normal(self._var.shape[0])

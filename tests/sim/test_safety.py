@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from typing import Any
+
 import numpy as np
 import pytest
 
@@ -9,7 +11,7 @@ import sim
 from therapy.device import ExoDevice
 
 
-def _exo(**kw: object) -> sim.SimulatedExo:
+def _exo(**kw: Any) -> sim.SimulatedExo:
     return sim.SimulatedExo("treadmill-3dof", scenario="suspended", intent="none", **kw)
 
 
