@@ -176,3 +176,6 @@ def _include_routers(app: FastAPI) -> None:
     app.include_router(stream.router, prefix=API_PREFIX)
     app.include_router(viewer.router, prefix=API_PREFIX)
     app.include_router(dashboard.router)
+    from backend.api.routes import simulations  # issue 7: simulation jobs for researchers
+
+    app.include_router(simulations.router, prefix=API_PREFIX)

@@ -140,3 +140,19 @@ def test_two_workers_give_the_same_results_as_one(tmp_path: Path) -> None:
     assert plan["patient"]["strength_pct"] == 60 and plan["parameters"]["guidance_pct"] == 80
     timing = json.loads((two / "timing.json").read_text())
     assert timing["workers"] == 2 and timing["cases"] == 4
+
+
+def test_unknown_short_names_are_refused_not_passed_on() -> None:
+    with pytest.raises(sims.GridError, match="unknown plan field 'guidence_pct'"):
+        sims.grid_from_mapping({"grid": {"guidence_pct": [40]}}, normalise=_identity)
+    with pytest.raises(sims.GridError, match="unknown plan field 'duratoin_s'"):
+        sims.grid_from_mapping({"base": {"duratoin_s": 3}}, normalise=_identity)
+    explicit = sims.grid_from_mapping(
+        {"grid": {"parameters.trajectory_options": [{"reps": 2}]}}, normalise=_identity
+    )
+    assert explicit.cases[0]["parameters"] == {"trajectory_options": {"reps": 2}}
+    # a plan taken verbatim (the API's single plan): no short names
+    verbatim = sims.grid_from_mapping(
+        {"base": {"guidance_pct": 3}}, normalise=_identity, shorthand=False
+    )
+    assert verbatim.cases[0] == {"guidance_pct": 3}

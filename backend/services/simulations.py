@@ -75,11 +75,37 @@ PLAN_FIELDS: frozenset[str] = frozenset(
 )
 
 
+#: Mode / session parameters that may be written without the ``parameters.`` prefix.
+PARAMETER_SHORTHANDS: frozenset[str] = frozenset(
+    {
+        "guidance_pct",
+        "band_deg",
+        "adaptive",
+        "resistance",
+        "stiffness_nm_per_rad",
+        "phase_offset",
+        "estop_at_s",
+        "estop_category",
+        "stop_time_s",
+        "period_s",
+        "amplitude_scale",
+        "blend_s",
+    }
+)
+
+
 def axis_path(key: str) -> str:
-    """The dotted plan path an axis (or a [base] shorthand) sets."""
+    """The dotted plan path an axis (or a [base] shorthand) sets; GridError if unknown."""
     if "." in key or key in PLAN_FIELDS:
         return key
-    return AXIS_PATHS.get(key, f"parameters.{key}")
+    if key in AXIS_PATHS:
+        return AXIS_PATHS[key]
+    if key in PARAMETER_SHORTHANDS:
+        return f"parameters.{key}"
+    raise GridError(
+        f"unknown plan field {key!r} (plan fields: {', '.join(sorted(PLAN_FIELDS))}; patient: "
+        f"{', '.join(AXIS_PATHS)}; write other mode parameters as parameters.{key})"
+    )
 
 
 GRID_SECTIONS: frozenset[str] = frozenset({"base", "grid", "patients", "study"})
@@ -207,8 +233,12 @@ def grid_from_mapping(
     *,
     max_cases: int = MAX_CASES_CLI,
     normalise: Callable[[Mapping[str, Any]], dict[str, Any]] | None = None,
+    shorthand: bool = True,
 ) -> Grid:
-    """Validate and expand a grid given as a mapping (TOML or JSON). GridError if bad."""
+    """Validate and expand a grid given as a mapping (TOML or JSON). GridError if bad.
+
+    With ``shorthand`` (grids) [base] may use the short axis names; without (a single plan
+    posted to the API) [base] is taken verbatim as an ``exo simulate --plan`` plan."""
     if not isinstance(data, Mapping):
         raise GridError("grid must be a table with [base] and [grid] sections")
     unknown = sorted(set(data) - GRID_SECTIONS)
@@ -253,8 +283,10 @@ def grid_from_mapping(
     labels: list[dict[str, Any]] = []
     base_dict: dict[str, Any] = {}
     for key, value in json.loads(json.dumps(dict(base))).items():
-        if isinstance(value, dict) and key in PLAN_FIELDS:
-            for sub, v in _flatten("", value):
+        if not shorthand:
+            base_dict[key] = value
+        elif isinstance(value, dict) and key in PLAN_FIELDS:
+            for sub, v in _flatten("", value):  # merged with shorthands given beside it
                 _set_dotted(base_dict, f"{key}.{sub}", v)
         else:
             _set_dotted(base_dict, axis_path(key), value)

@@ -132,7 +132,9 @@ def submit_simulation(
     data = {"base": body.plan} if body.plan is not None else body.grid
     assert data is not None
     try:
-        grid = sims.grid_from_mapping(data, max_cases=jobs.limits.max_cases_per_job)
+        grid = sims.grid_from_mapping(
+            data, max_cases=jobs.limits.max_cases_per_job, shorthand=kind == "grid"
+        )
     except sims.GridError as exc:  # a ValueError: 422 in FastAPI's shape, unless too large
         if "exceed the limit" in str(exc):
             raise HTTPException(status_code=413, detail=f"job too large: {exc}") from exc
