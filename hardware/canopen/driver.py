@@ -54,8 +54,8 @@ class CanopenConfig:
     heartbeat_ms: int = 50  # drive heartbeat producer period we configure
     heartbeat_timeout_factor: float = 1.5  # consumer timeout = factor × period (< 2 periods)
     master_heartbeat_ms: int = 50
-    pdo_timeout_s: float = 0.005  # wait for a cycle's TPDOs at most this long (5 ticks)
-    missed_cycles_fault: int = 3
+    pdo_timeout_s: float = 0.010  # wait for a cycle's TPDOs at most this long
+    missed_cycles_fault: int = 5
     sdo_timeout_s: float = 0.5
     eds_path: str | None = None
 

@@ -172,6 +172,7 @@ def test_estop_quick_stops_every_drive_holds_and_needs_a_reset(exo: EmulatedCano
     peak_nm = np.array([s.peak_torque_nm for s in exo.driver.specs])
     push = 0.3 * peak_nm * np.array([1.0, -1.0, 1.0, 1.0, -1.0, 1.0])
     _ticks(exo, 150, push)
+    assert exo.driver.faulted is None, exo.driver.faulted
     assert np.abs(exo.sim.read().qd_rad_s).max() > 0.05  # the legs are moving
     exo.estop()
     _ticks(exo, 5, push)
