@@ -5,7 +5,7 @@
 - ``canopen``: the CANopen driver on a real bus.
 
 The two CANopen branches call ``hardware.canopen.build_exo(...)`` (hardware engineer's
-function; see ``_canopen``). Nothing else in ``backend`` builds a device.
+function). Nothing else in ``backend`` builds a device.
 """
 
 from __future__ import annotations
@@ -51,31 +51,16 @@ def make_device(
             device=profile, patient=dict(patient), scenario=scenario, seed=seed, dt_s=dt_s, **opts
         )
         return device
-    return _canopen(
-        profile, patient=patient, dt_s=dt_s, emulated=backend == "canopen-emulated", options=opts
+    # EXO_DEVICE=canopen | canopen-emulated: the hardware engineer's factory (bus settings
+    # from EXO_CAN_*; emulated = the simulation behind emulated CiA 402 drives).
+    from hardware.canopen import build_exo
+
+    hw_device: ExoDevice = build_exo(
+        profile,
+        patient=dict(patient),
+        dt_s=dt_s,
+        emulated=backend == "canopen-emulated",
+        seed=seed,
+        **opts,
     )
-
-
-def _canopen(
-    profile: str,
-    *,
-    patient: Mapping[str, Any],
-    dt_s: float,
-    emulated: bool,
-    options: Mapping[str, Any],
-) -> ExoDevice:
-    # Branch point for the hardware engineer: hardware.canopen.build_exo(profile, patient=...,
-    # dt_s=..., emulated=..., **options) -> ExoDevice (drives from the profile's actuators;
-    # emulated=True puts DriveEmulator nodes on a virtual bus in the same process).
-    import hardware.canopen as hw
-
-    build = getattr(hw, "build_exo", None)
-    if build is None:
-        raise ValueError(
-            "EXO_DEVICE=canopen needs hardware.canopen.build_exo(...), which is not available "
-            "in this build; use EXO_DEVICE=sim"
-        )
-    device: ExoDevice = build(
-        profile, patient=dict(patient), dt_s=dt_s, emulated=emulated, **options
-    )
-    return device
+    return hw_device

@@ -367,7 +367,7 @@ def worker_main(
         sender.send(("finished", "stopped", None, failed))
         sender.close()
         return
-    with device:  # __exit__ closes the device (safe) whatever happens below
+    with device:  # __enter__ starts it; __exit__ makes it safe and closes it, whatever happens
         result = _run_loop(spec, loop, device, conn, parent_pid, sender, event, directory)
     # The device is safe and closed before the slow part: merge files, compute the report.
     summary: dict[str, Any] = dict(result["summary"])
@@ -421,7 +421,7 @@ def _run_loop(
     # The loop thread must get the GIL back within a fraction of a tick when the writer or
     # sender thread holds it (default switch interval: 5 ms).
     sys.setswitchinterval(1e-4)
-    device.start()
+    # (the device was started by ``with device:`` — ExoDevice.__enter__ starts it)
     # Tick k is due at t0 + k·dt on CLOCK_MONOTONIC (time.monotonic, the same clock in every
     # process, so the server's command timestamps compare with the ticks').
     writer = store.TelemetryWriter(

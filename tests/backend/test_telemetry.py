@@ -182,8 +182,7 @@ def test_a_simulated_session_takes_at_most_60_percent_of_raw_float32(tmp_path: P
     }
     loop, device = therapy_loop_factory(spec, "sim")
     rows: list[np.ndarray] = []
-    with device:
-        device.start()
+    with device:  # __enter__ starts it
         while not loop.finished and len(rows) < 2000:
             row = np.asarray(loop.step(0.0))
             if loop.label("mode", row[3]) != "passive":  # stopping / e-stop: not therapy
