@@ -20,19 +20,21 @@ delta-encoded); text columns (``mode``, ``fault`` when they are strings) diction
 from __future__ import annotations
 
 import contextlib
+import io
 import json
 import os
 import queue
 import re
 import threading
 import time
-from collections.abc import Iterable, Mapping, Sequence
+from collections.abc import Iterable, Iterator, Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 import pyarrow as pa
+import pyarrow.csv as pacsv
 import pyarrow.parquet as pq
 from numpy.typing import NDArray
 
@@ -179,17 +181,40 @@ def read_table(directory: Path) -> pa.Table:
     return pa.concat_tables(tables, promote_options="permissive")
 
 
-def read_columns(directory: Path) -> dict[str, NDArray[Any]]:
-    """Telemetry as ``column name → numpy array`` (numbers as float64, text as str objects)."""
+def read_columns(directory: Path, *, as_stored: bool = False) -> dict[str, NDArray[Any]]:
+    """Telemetry as ``column name → numpy array``: numbers as float64 (``as_stored``: in their
+    stored type, float32 mostly — half the memory, for exports), text as str objects."""
     table = read_table(directory)
     out: dict[str, NDArray[Any]] = {}
     for name in table.column_names:
         col = table.column(name)
         if pa.types.is_dictionary(col.type) or pa.types.is_string(col.type):
             out[name] = np.asarray(col.to_pylist(), dtype=object)
+        elif as_stored:
+            out[name] = col.to_numpy()
         else:
             out[name] = col.to_numpy().astype(np.float64)
     return out
+
+
+def iter_csv(directory: Path, *, batch_rows: int = 65_536) -> Iterator[bytes]:
+    """The telemetry as CSV (header = column names), in pieces: constant memory, any length."""
+    files = list_files(Path(directory))
+    first = True
+    for path in files.readable:
+        for batch in pq.ParquetFile(path).iter_batches(batch_size=batch_rows):
+            if any(pa.types.is_dictionary(f.type) for f in batch.schema):
+                batch = pa.RecordBatch.from_arrays(
+                    [
+                        c.cast(pa.string()) if pa.types.is_dictionary(c.type) else c
+                        for c in batch.columns
+                    ],
+                    names=batch.schema.names,
+                )
+            sink = io.BytesIO()
+            pacsv.write_csv(batch, sink, write_options=pacsv.WriteOptions(include_header=first))
+            first = False
+            yield sink.getvalue()
 
 
 def disk_bytes(directory: Path) -> int:

@@ -10,6 +10,7 @@ from pathlib import Path
 from typing import Annotated, Any
 
 from fastapi import APIRouter, HTTPException, Query, Request, Response
+from fastapi.responses import FileResponse, StreamingResponse
 
 from backend.api.deps import (
     CurrentUser,
@@ -102,15 +103,37 @@ def export_session(
 ) -> Response:
     row = get_session_for_user(db, user, session_id, request)
     deidentified = user.role not in IDENTIFIED_ROLES
+    directory = Path(row.telemetry_dir) if row.telemetry_dir else None
+    files = store.list_files(directory) if directory is not None else None
+    if fmt != "json" and (files is None or not files.readable):
+        raise HTTPException(status_code=409, detail="this session has no telemetry yet")
+    disposition = {"Content-Disposition": f'attachment; filename="session-{row.id}.{fmt}"'}
+
+    def audited(size: int | None) -> None:
+        detail: dict[str, Any] = {"format": fmt, "deidentified": deidentified}
+        if size is not None:
+            detail["bytes"] = size
+        audit(db, request, user, "export", "session", session_id, detail=detail)
+
+    # Whole-session channels at 1 kHz can be large: CSV streams from the Parquet files in
+    # pieces, and the finished session's Parquet file is sent as it is stored (it holds no
+    # identity: columns, clocks, session id, device).
+    if fmt == "csv" and files is not None:
+        audited(None)
+        return StreamingResponse(
+            store.iter_csv(files.readable[0].parent), media_type="text/csv", headers=disposition
+        )
+    if fmt == "parquet" and files is not None and files.final is not None:
+        audited(files.final.stat().st_size)
+        return FileResponse(
+            files.final, media_type=exports.MEDIA_TYPES["parquet"], headers=disposition
+        )
     info = session_info(db, row)
     report_row = crud.get_report(db, session_id=row.id)
     report = report_row.content if report_row is not None else None
     columns = None
-    if fmt != "json":
-        directory = Path(row.telemetry_dir) if row.telemetry_dir else None
-        if directory is None or not store.list_files(directory).readable:
-            raise HTTPException(status_code=409, detail="this session has no telemetry yet")
-        columns = store.read_columns(directory)
+    if fmt != "json" and directory is not None:
+        columns = store.read_columns(directory, as_stored=True)
     try:
         result = exports.build_export(
             fmt,
@@ -122,17 +145,5 @@ def export_session(
         )
     except exports.ExportError as exc:
         raise HTTPException(status_code=409, detail=str(exc)) from exc
-    audit(
-        db,
-        request,
-        user,
-        "export",
-        "session",
-        session_id,
-        detail={"format": fmt, "deidentified": deidentified, "bytes": len(result.content)},
-    )
-    return Response(
-        content=result.content,
-        media_type=result.media_type,
-        headers={"Content-Disposition": f'attachment; filename="{result.filename}"'},
-    )
+    audited(len(result.content))
+    return Response(content=result.content, media_type=result.media_type, headers=disposition)
