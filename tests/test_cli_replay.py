@@ -6,6 +6,7 @@ import json
 import shutil
 from datetime import date
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import pytest
@@ -27,6 +28,21 @@ def simulated(tmp_path_factory: pytest.TempPathFactory) -> Path:
     result = CliRunner().invoke(app, ["simulate", *SIM_ARGS, "--out", str(out)])
     assert result.exit_code == 0, result.output
     return out
+
+
+def _assert_same_columns(a: dict[str, Any], b: dict[str, Any]) -> None:
+    assert list(a) == list(b)
+    for name in a:
+        assert a[name].dtype == b[name].dtype, name
+        assert np.array_equal(a[name], b[name], equal_nan=a[name].dtype.kind == "f"), name
+
+
+def test_fast_telemetry_reader_equals_the_store_reader(simulated: Path) -> None:
+    from backend.services.simulations import read_telemetry
+
+    fast, slow = read_telemetry(simulated), store.read_columns(simulated)
+    _assert_same_columns(fast, slow)
+    assert fast["mode"].dtype == object and isinstance(fast["mode"][0], str)
 
 
 def _one_line_error(output: str) -> str:
@@ -181,7 +197,12 @@ def test_replay_and_resimulate_a_database_session(
     from backend.db import crud
     from backend.db.engine import Database
     from backend.services.runner import compute_report
-    from backend.services.simulations import load_recorded, plan_from_db_session, run_plan
+    from backend.services.simulations import (
+        load_recorded,
+        plan_from_db_session,
+        read_telemetry,
+        run_plan,
+    )
 
     url = _database(tmp_path)
     monkeypatch.setenv("EXO_DATABASE_URL", url)
@@ -225,6 +246,7 @@ def test_replay_and_resimulate_a_database_session(
 
     rec = load_recorded(str(session_id))
     assert rec.kind == "db" and rec.plan == plan
+    _assert_same_columns(read_telemetry(directory), store.read_columns(directory))
     out = tmp_path / "replay-db"
     result = CliRunner().invoke(app, ["replay", str(session_id), "--out", str(out), "--no-plots"])
     assert result.exit_code == 0, result.output

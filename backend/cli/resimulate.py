@@ -134,7 +134,6 @@ def resimulate(
     save_telemetry: bool = True,
 ) -> dict[str, Any]:
     """Run the changed plan; write files; return the comparison summary."""
-    from backend.services import telemetry_store as store
     from therapy.metrics import dumps_report, recompute_report
 
     if rec.plan is None:
@@ -154,7 +153,7 @@ def resimulate(
     # Compare telemetry in its stored form (mode/fault as names, float32), as the original.
     tel_path = out / "telemetry.parquet"
     sims.write_columns_parquet(tel_path, columns)
-    stored_new = store.read_columns(out)
+    stored_new = sims.read_telemetry(out)
     if not save_telemetry:
         tel_path.unlink()
     rows = comparison_rows(original_report, report)

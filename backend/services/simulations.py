@@ -952,7 +952,34 @@ class Recorded:
         files = store.list_files(self.telemetry_dir)
         if not files.readable:
             raise SourceError(f"{self.label}: no telemetry in {self.telemetry_dir}")
-        return store.read_columns(self.telemetry_dir)
+        return read_telemetry(self.telemetry_dir)
+
+
+def read_telemetry(directory: Path) -> dict[str, Any]:
+    """``telemetry_store.read_columns``, value for value, without its per-row Python
+    conversion of text columns (decoded through their dictionary instead): reading is most of
+    a replay's time."""
+    import numpy as np
+    import pyarrow as pa
+
+    from backend.services import telemetry_store as store
+
+    table = store.read_table(Path(directory))
+    out: dict[str, Any] = {}
+    for name in table.column_names:
+        col = table.column(name)
+        if pa.types.is_dictionary(col.type) or pa.types.is_string(col.type):
+            parts = []
+            for chunk in col.chunks:
+                if pa.types.is_dictionary(chunk.type) and chunk.null_count == 0:
+                    labels = np.asarray(chunk.dictionary.to_pylist() + [None], dtype=object)
+                    parts.append(labels[chunk.indices.to_numpy(zero_copy_only=False)])
+                else:  # nulls or plain strings: the exact per-row conversion
+                    parts.append(np.asarray(chunk.to_pylist(), dtype=object))
+            out[name] = np.concatenate(parts) if parts else np.zeros(0, dtype=object)
+        else:
+            out[name] = col.to_numpy().astype(np.float64)
+    return out
 
 
 def _read_json(path: Path, what: str) -> dict[str, Any] | None:
