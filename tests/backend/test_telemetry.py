@@ -45,6 +45,11 @@ def test_round_trip_through_segments_and_chunks(tmp_path: Path) -> None:
     writer.flush()
     live = store.read_columns(tmp_path)
     np.testing.assert_array_equal(live["tick"], np.arange(n))
+    assert len(store.list_files(tmp_path).parts) > 2  # chunks and segments
+    text = b"".join(store.iter_csv(tmp_path, batch_rows=64)).decode()
+    lines = text.splitlines()
+    assert len(lines) == n + 1 and lines[0].replace('"', "").split(",") == list(COLUMNS)
+    assert [line.split(",")[1] for line in lines[1:]] == [str(k) for k in range(n)]
     final = writer.close()
     assert final is not None and final.name == store.FINAL_NAME
     assert sorted(p.name for p in tmp_path.glob("*.parquet")) == [store.FINAL_NAME]
