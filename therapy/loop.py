@@ -382,27 +382,41 @@ class ControlKernel:
             ctrl.drop_block()
 
     def _fill_block(self, q_act: FloatArray) -> None:
+        """Sample the next ``block_ticks`` references (and feed-forward) in one go.
+
+        The controller gets the *discrete* derivatives of the reference samples on the tick
+        grid, q̇_k = (q_k − q_{k−1})/dt and q̈_k = (q_{k+1} − 2q_k + q_{k−1})/dt²: exactly what a
+        sampled plant integrated with (semi-implicit) Euler must do to land on the next sample,
+        so an exact model tracks with zero error instead of an O(dt·q⃛/Kp) lag. They differ
+        from the analytic derivatives by O(dt) (≈ 0.05 rad/s in gait).
+        """
         dt, b = self.dt_s, self.block_ticks
         traj = self.trajectory
         assert traj is not None
-        taus, rates, rdots = self.clock.preview(b, dt)
+        taus, rates, rdots = self.clock.preview(b + 1, dt)
+        t_ext = np.concatenate(([self.clock.tau_s], taus))
         q, qd, qdd = self._bq, self._bqd, self._bqdd
         ctrl = self.mode.block_controller if self._crossfade is None else None
-        table = self._period_table(ctrl, traj, taus)
+        table = self._period_table(ctrl, traj, t_ext)
         if table is not None:
             n_tab = table[2].shape[0]
-            idx = np.rint(taus / dt).astype(np.intp) % n_tab
+            idx = np.rint(taus[:b] / dt).astype(np.intp) % n_tab
             np.take(table[2], idx, axis=0, out=q)
             np.take(table[3], idx, axis=0, out=qd)
             np.take(table[4], idx, axis=0, out=qdd)
             ff: FloatArray | None = table[5][idx]
             self.blocks_from_table += 1
         else:
-            traj.sample_block(taus, q, qd, qdd)
-            if not self.clock.steady or rates[-1] != 1.0:
-                qdd *= (rates * rates)[:, None]
-                qdd += rdots[:, None] * qd
-                qd *= rates[:, None]
+            n = q.shape[1]
+            qe = np.empty((b + 2, n))
+            traj.sample_block(t_ext, qe, np.empty((b + 2, n)), np.empty((b + 2, n)))
+            q[:] = qe[1:-1]
+            np.subtract(qe[1:-1], qe[:-2], out=qd)
+            qd /= dt
+            np.subtract(qe[2:], qe[1:-1], out=qdd)
+            qdd -= qe[1:-1]
+            qdd += qe[:-2]
+            qdd /= dt * dt
             ff = None
         if ctrl is not None:
             if ff is None:
@@ -427,8 +441,11 @@ class ControlKernel:
         if self._table is None or self._table[0] is not ctrl or self._table[1] != period:
             t = np.arange(n_tab, dtype=np.float64) * dt
             n = len(self.actuated_joint_names)
-            tq, tqd, tqdd = np.zeros((n_tab, n)), np.zeros((n_tab, n)), np.zeros((n_tab, n))
-            traj.inner.sample_block(t, tq, tqd, tqdd)
+            tq = np.zeros((n_tab, n))
+            traj.inner.sample_block(t, tq, np.zeros((n_tab, n)), np.zeros((n_tab, n)))
+            prev, nxt = np.roll(tq, 1, axis=0), np.roll(tq, -1, axis=0)
+            tqd = (tq - prev) / dt
+            tqdd = (nxt - 2.0 * tq + prev) / (dt * dt)
             self._table = (ctrl, period, tq, tqd, tqdd, ctrl.feedforward_block(tq, tqd, tqdd))
         return self._table
 
@@ -635,9 +652,9 @@ def build_kernel(
         else tuple(profile.actuated_joint_names(side if side != "none" else "right"))
     )
     if model is None:
-        model = device_model(profile, patient)
+        model = device_model(profile, patient, friction=spec.friction)
     if exo_model is None:
-        exo_model = device_model(profile, patient, with_patient=False)
+        exo_model = device_model(profile, patient, with_patient=False, friction=spec.friction)
     prm = spec.parameters
     overrides: dict[str, Any] = {}
     if prm.get("stop_time_s") is not None:
@@ -654,6 +671,8 @@ def build_kernel(
             if alias in gains_all:
                 gains = dict(gains_all[alias])
                 break
+        if name == "computed_torque":  # compensate the friction the device has (002: < 1°)
+            gains.setdefault("friction_compensation", spec.friction)
         gains.update(prm.get("gains", {}) or {})
         if name not in NEEDS_MODEL:
             gains = {k: v for k, v in gains.items() if k != "model"}
@@ -709,6 +728,7 @@ def build_kernel(
         raise ValueError(f"mode must be one of {', '.join(MODES)}, got {name!r}")
 
     rom = cfg.rom_mapping()
+    vmax = dict(zip(act, cfg.max_speed_rad_s.tolist(), strict=True))
 
     def trajectory_factory(q0: FloatArray, qd0: FloatArray) -> Blended:
         blend = float(prm.get("blend_s", 2.0))
@@ -724,6 +744,7 @@ def build_kernel(
             amplitude_scale=float(prm.get("amplitude_scale", 1.0)),
             blend_s=min(blend, max(spec.duration_s / 4.0, 0.1)),
             options=prm.get("trajectory_options"),
+            max_speed_rad_s=vmax,
         )
         if traj.duration_s > spec.duration_s:
             traj.request_end(max(spec.duration_s - traj.blend_out_s, 0.0))
@@ -754,7 +775,7 @@ def build_kernel(
 _GAIN_KEYS: dict[str, frozenset[str]] = {
     "pid": frozenset({"kp", "ki", "kd", "i_limit_nm"}),
     "pd_gravity": frozenset({"kp", "kd"}),
-    "computed_torque": frozenset({"kp", "kd", "friction_compensation"}),
+    "computed_torque": frozenset({"kp", "kd", "friction_compensation", "model_at"}),
     "smc_super_twisting": frozenset({"lam", "k1", "k2", "w_limit"}),
     "double_pi": frozenset({"kp_pos", "ki_pos", "kp_vel", "ki_vel"}),
     "impedance": frozenset({"stiffness_nm_per_rad", "damping_nm_s_per_rad"}),

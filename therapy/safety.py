@@ -34,6 +34,11 @@ from therapy.device import FaultEvent
 FloatArray = NDArray[np.float64]
 
 
+def _finite(x: FloatArray) -> bool:
+    """All entries finite (no overflow warnings, unlike a sum)."""
+    return bool(np.isfinite(x).all())
+
+
 class SupervisorState(enum.IntEnum):
     RUNNING = 0
     STOPPING = 1  # category 1: controlled deceleration
@@ -73,8 +78,7 @@ class SafetyConfig:
     max_speed_rad_s: FloatArray
     tau_limit_nm: FloatArray
     tau_rate_nm_s: FloatArray
-    soft_margin_rad: float = math.radians(5.0)
-    soft_push_fraction: float = 0.3  # of the torque limit, at the range edge
+    soft_push_fraction: float = 0.5  # of the torque limit, at the hard limit
     hard_margin_rad: float = math.radians(4.0)
     speed_fault_factor: float = 1.25  # measured speed above factor × limit → stop
     stop_time_s: float = 1.0  # category 1: at rest (< 0.01 rad/s) within this
@@ -193,9 +197,11 @@ class SafetySupervisor:
         c = config
         self._lo, self._hi = c.rom_lo_rad, c.rom_hi_rad
         self._hard_lo, self._hard_hi = c.hard_lo_rad, c.hard_hi_rad
-        self._soft_lo = np.minimum(c.rom_lo_rad + c.soft_margin_rad, 0.5 * (self._lo + self._hi))
-        self._soft_hi = np.maximum(c.rom_hi_rad - c.soft_margin_rad, 0.5 * (self._lo + self._hi))
-        self._k_soft = c.soft_push_fraction * c.tau_limit_nm / c.soft_margin_rad
+        # soft limits: a spring beyond the patient's range pushes back (the reference never goes
+        # there); reaching the hard limit (range + hard margin) stops
+        self._soft_lo = c.rom_lo_rad
+        self._soft_hi = c.rom_hi_rad
+        self._k_soft = c.soft_push_fraction * c.tau_limit_nm / max(c.hard_margin_rad, 1e-3)
         self._vmax = c.max_speed_rad_s
         self._v_fault = c.max_speed_rad_s * c.speed_fault_factor
         self._tau_max = c.tau_limit_nm
@@ -320,8 +326,7 @@ class SafetySupervisor:
         """Watchdog and hard limits on the measured state of the actuated joints."""
         if self.state == SupervisorState.TORQUE_OFF:
             return
-        total = float(q_rad.sum() + qd_rad_s.sum())
-        if not math.isfinite(total) or not math.isfinite(t_s):
+        if not (_finite(q_rad) and _finite(qd_rad_s) and math.isfinite(t_s)):
             j = int(np.argmax(~(np.isfinite(q_rad) & np.isfinite(qd_rad_s))))
             self.estop(
                 t_s if math.isfinite(t_s) else self._last_t,
@@ -424,7 +429,7 @@ class SafetySupervisor:
         prev = self._ref_prev
         if math.isnan(prev[0]):
             np.clip(np.nan_to_num(q_rad), self._lo, self._hi, out=prev)
-        if not math.isfinite(float(q_ref.sum() + qd_ref.sum() + qdd_ref.sum())):
+        if not (_finite(q_ref) and _finite(qd_ref) and _finite(qdd_ref)):
             return False
         if np.any(q_ref < self._lo) or np.any(q_ref > self._hi):
             return False
@@ -452,8 +457,7 @@ class SafetySupervisor:
         prev = self._ref_prev
         if math.isnan(prev[0]):  # first tick: start from the measured pose
             np.clip(np.nan_to_num(q_rad), self._lo, self._hi, out=prev)
-        total = float(q_ref.sum() + qd_ref.sum() + qdd_ref.sum())
-        if not math.isfinite(total):
+        if not (_finite(q_ref) and _finite(qd_ref) and _finite(qdd_ref)):
             bad = ~(np.isfinite(q_ref) & np.isfinite(qd_ref) & np.isfinite(qdd_ref))
             j = int(np.argmax(bad))
             if self.state == SupervisorState.RUNNING:
@@ -492,7 +496,7 @@ class SafetySupervisor:
             self._stop_torque(t_s, q_rad, qd_rad_s, tau)
             rate_scale = 4.0  # stopping may change torque faster
         else:
-            if not math.isfinite(float(tau_nm.sum())):
+            if not _finite(tau_nm):
                 j = int(np.argmax(~np.isfinite(tau_nm)))
                 self.estop(
                     t_s,

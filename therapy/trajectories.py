@@ -183,6 +183,8 @@ class PeriodicGait(Trajectory):
         rom_margin_rad: float = math.radians(2.0),
         harmonics: int = DEFAULT_FOURIER_HARMONICS,
         left_phase_offset: float = 0.5,
+        max_speed_rad_s: Mapping[str, float] | None = None,
+        speed_fraction: float = 0.8,
     ) -> None:
         if speed not in GAIT_SPEEDS:
             raise ValueError(f"speed must be one of {', '.join(GAIT_SPEEDS)}, got {speed!r}")
@@ -202,7 +204,7 @@ class PeriodicGait(Trajectory):
         a = np.zeros((n, k_max))
         b = np.zeros((n, k_max))
         k = np.arange(1, k_max + 1, dtype=np.float64)
-        dense = np.linspace(0.0, 2.0 * np.pi, 721)
+        dense = np.linspace(0.0, 2.0 * np.pi, 4097)
         for j, name in enumerate(self.joint_names):
             side, _, joint = name.partition("_")
             lo, hi = (rom_rad or {}).get(name, (-math.inf, math.inf))
@@ -215,6 +217,16 @@ class PeriodicGait(Trajectory):
                 ca, cb = ca * amplitude_scale, cb * amplitude_scale
                 curve = c0 + np.cos(np.outer(dense, k)) @ ca + np.sin(np.outer(dense, k)) @ cb
                 c0, gain = _fit_into_range(curve, c0, lo + rom_margin_rad, hi - rom_margin_rad)
+                vmax = (max_speed_rad_s or {}).get(name)
+                if vmax is not None:  # a drive too slow for this cadence: smaller excursion
+                    w = 2.0 * np.pi / period
+                    speed = w * (
+                        -np.sin(np.outer(dense, k)) @ (ca * k)
+                        + np.cos(np.outer(dense, k)) @ (cb * k)
+                    )
+                    peak = gain * float(np.max(np.abs(speed)))
+                    if peak > speed_fraction * vmax:
+                        gain *= speed_fraction * vmax / peak
                 a0[j], a[j], b[j] = c0, ca * gain, cb * gain
             else:
                 a0[j] = min(max(0.0, lo + rom_margin_rad), hi - rom_margin_rad)
@@ -830,6 +842,7 @@ def build_trajectory(
     amplitude_scale: float = 1.0,
     blend_s: float = 2.0,
     options: Mapping[str, object] | None = None,
+    max_speed_rad_s: Mapping[str, float] | None = None,
 ) -> Blended:
     """One entry point for plans: ``kind`` in gait | exercise | sit_to_stand | step_up | hold."""
     names = tuple(joint_names)
@@ -842,7 +855,12 @@ def build_trajectory(
     end: float | None
     if kind == "gait":
         inner = PeriodicGait(
-            names, speed=speed, period_s=period_s, rom_rad=rom, amplitude_scale=amplitude_scale
+            names,
+            speed=speed,
+            period_s=period_s,
+            rom_rad=rom,
+            amplitude_scale=amplitude_scale,
+            max_speed_rad_s=max_speed_rad_s,
         )
         end = max(duration_s - blend_s, blend_s)
         q_rest = np.zeros(len(names))  # standing, inside the range

@@ -58,6 +58,9 @@ def make_controller(
         if isinstance(value, bool) or key == "friction_compensation":
             kwargs[key] = bool(value)
             continue
+        if isinstance(value, str):
+            kwargs[key] = value
+            continue
         arr = np.asarray(value, dtype=np.float64)
         if arr.ndim == 1 and arr.size not in (n, 1) and n % arr.size == 0:
             arr = np.tile(arr, n // arr.size)

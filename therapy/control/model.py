@@ -158,14 +158,23 @@ class DeviceModel:
         return self.inverse_dynamics(q_rad, z, z)
 
     def mass_matrix(self, q_rad: FloatArray) -> FloatArray:
-        """Joint-space inertia of the actuated joints at q (n, n), from n inverse dynamics."""
+        """Joint-space inertia of the actuated joints at q (n, n): Jᵀ M_leg J per leg, J the
+        Jacobian of the leg's joints w.r.t. the actuated ones (coupled joints: f'), + armature."""
         q = np.asarray(q_rad, dtype=np.float64)
         n = self._n
-        qs = np.broadcast_to(q, (n + 1, n)).copy()
-        acc = np.vstack([np.zeros(n), np.eye(n)])
-        zero = np.zeros((n + 1, n))
-        tau = self.inverse_dynamics(qs, zero, acc)
-        m = tau[1:] - tau[0]  # row j: M[:, j]
+        m = np.diag(self.armature_kgm2.astype(np.float64))
+        z = np.zeros(n)
+        for leg in self._legs:
+            lq, _, _ = self._leg_arrays(leg, q, z, z)
+            mc = getattr(leg.chain, "mass_matrix", None)
+            if mc is None:
+                raise ValueError("the chain has no mass_matrix")
+            ml = np.asarray(mc(lq), dtype=np.float64)
+            jac = np.zeros((leg.dev.size, n))
+            jac[leg.act_chain, leg.act_out] = 1.0
+            for c in leg.couplings:
+                jac[c.passive] = c.derivatives(lq[c.driver : c.driver + 1])[1][0] * jac[c.driver]
+            m += jac.T @ ml @ jac
         return np.asarray(0.5 * (m + m.T))
 
     def friction_torque(self, qd_rad_s: FloatArray) -> FloatArray:
@@ -198,9 +207,18 @@ def _exo_only(profile: Any, chain: Any, patient: Any) -> Any:
 
 
 def device_model(
-    profile: Any, patient: Any = None, *, with_patient: bool = True, friction: bool = True
+    profile: Any,
+    patient: Any = None,
+    *,
+    with_patient: bool = True,
+    friction: bool = True,
+    coupling_fns: Mapping[str, Callable[[FloatArray], FloatArray]] | None = None,
 ) -> DeviceModel:
-    """The model of a `therapy.devices` profile: exo + patient limbs, or the exo alone."""
+    """The model of a `therapy.devices` profile: exo + patient limbs, or the exo alone.
+
+    ``coupling_fns`` (side → f(q_knee) in m) replaces the profile's knee-displacement curve, e.g.
+    with the one a simulator or a calibrated device really follows.
+    """
     legs = ("left", "right")
     leg_names = tuple(profile.leg_joint_names)
     joint_names = [f"{s}_{j}" for s in legs for j in leg_names]
@@ -214,7 +232,8 @@ def device_model(
         cs = []
         for i, js in enumerate(profile.joints):
             if getattr(js, "coupling", "") == "knee_eq1":
-                cs.append(Coupling(i, leg_names.index("knee_flexion"), profile.knee_displacement_m))
+                fn = (coupling_fns or {}).get(side, profile.knee_displacement_m)
+                cs.append(Coupling(i, leg_names.index("knee_flexion"), fn))
         couplings[side] = cs
     spec = {js.name: js for js in profile.joints}
     armature, k, rest = [], [], []
