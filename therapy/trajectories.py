@@ -220,11 +220,11 @@ class PeriodicGait(Trajectory):
                 vmax = (max_speed_rad_s or {}).get(name)
                 if vmax is not None:  # a drive too slow for this cadence: smaller excursion
                     w = 2.0 * np.pi / period
-                    speed = w * (
+                    rate = w * (
                         -np.sin(np.outer(dense, k)) @ (ca * k)
                         + np.cos(np.outer(dense, k)) @ (cb * k)
                     )
-                    peak = gain * float(np.max(np.abs(speed)))
+                    peak = gain * float(np.max(np.abs(rate)))
                     if peak > speed_fraction * vmax:
                         gain *= speed_fraction * vmax / peak
                 a0[j], a[j], b[j] = c0, ca * gain, cb * gain
