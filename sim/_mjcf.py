@@ -60,7 +60,8 @@ _TAXEL_LAYOUT: dict[str, tuple[float, float]] = {
     "hallux": (0.68, 0.22),
 }
 TAXEL_RADIUS_M = 0.012
-HARNESS_WALK_DROP_M = 0.03
+HARNESS_WALK_DROP_M = 0.03  # the support spring's preload point, below standing height
+HARNESS_TRAVEL_CENTRE_M = -0.02  # the ±50 mm travel is centred here (relative to standing)
 #: Robot-assisted gait training runs slower than free overground walking (0.5–0.9 m/s); the
 #: walker's normal-cadence stride (Schwartz "Free", 1.14 s) matches the belt at ≈ 0.6 m/s.
 TREADMILL_DEFAULT_SPEED_M_S = 0.6
@@ -435,7 +436,10 @@ def build_model_spec(
                 type="slide",
                 axis="0 0 1",
                 range=_v(
-                    (harness_centre - stand_hip_z - travel, harness_centre - stand_hip_z + travel)
+                    (
+                        HARNESS_TRAVEL_CENTRE_M - travel,
+                        HARNESS_TRAVEL_CENTRE_M + travel,
+                    )
                 ),
                 stiffness=_f(k_h if preload else 0.0),
                 springref=_f(ref),
