@@ -135,3 +135,42 @@ def test_a_finished_session_exports_every_format(run_api: Api) -> None:
     )
     bad = api.get(f"{V1}/sessions/{sid}/export", "ther1", params={"format": "xlsx"})
     assert bad.status_code == 422
+
+
+def test_concurrent_sessions_through_the_api_keep_their_own_records(run_api: Api) -> None:
+    from backend.api.devices import device_names
+
+    api = run_api
+    amplitudes = [0.2, 0.35, 0.5]
+    sids = []
+    for i, amp in enumerate(amplitudes):
+        pid = api.post(f"{V1}/patients", "ther1", json=patient_body(mrn=f"MRN-K{i}")).json()["id"]
+        sid = api.post(
+            f"{V1}/sessions",
+            "ther1",
+            json={
+                "patient_id": pid,
+                "device": device_names()[0],
+                "mode": "passive",
+                "trajectory": "gait",
+                "duration_s": 2.0 if i != 1 else 30.0,
+                "parameters": {"amplitude_rad": amp},
+            },
+        ).json()["id"]
+        sids.append(sid)
+    for sid in sids:  # all three run at once, each in its own worker
+        assert api.post(f"{V1}/sessions/{sid}/start", "ther1").status_code == 200
+    _wait_live(api, sids[1], 0.5)
+    assert api.post(f"{V1}/sessions/{sids[1]}/estop", "ther1").status_code == 200
+    for sid in sids:
+        assert api.app.state.runner.wait(sid, 30)
+    rows = [api.get(f"{V1}/sessions/{sid}", "ther1").json() for sid in sids]
+    assert [r["status"] for r in rows] == ["completed", "estopped", "completed"]
+    for sid, amp, row in zip(sids, amplitudes, rows, strict=True):
+        kinds = [e["kind"] for e in row["events"]]
+        assert ("estop_applied" in kinds) == (sid == sids[1])
+        cols = store.read_columns(Path(api.app.state.settings.data_dir) / "sessions" / str(sid))
+        assert np.max(np.abs(cols["q_ref_rad.left_knee_flexion"])) == pytest.approx(amp, abs=0.01)
+        assert row["summary"]["ticks"] == cols["t_s"].size
+        report = api.get(f"{V1}/sessions/{sid}/report", "ther1").json()["report"]
+        assert report["samples"] == cols["t_s"].size
