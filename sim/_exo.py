@@ -304,7 +304,9 @@ class SimulatedExo:
         self._qpos, self._qvel, self._ctrl = d.qpos, d.qvel, d.ctrl
         self._sensordata, self._qfrc_applied = d.sensordata, d.qfrc_applied
         self._qfrc_actuator, self._qfrc_passive = d.qfrc_actuator, d.qfrc_passive
-        self._warning = d.warning
+        self._w_qpos = d.warning[int(mujoco.mjtWarning.mjWARN_BADQPOS)]
+        self._w_qvel = d.warning[int(mujoco.mjtWarning.mjWARN_BADQVEL)]
+        self._w_qacc = d.warning[_BADQACC]
         self._ctrl_cmd = np.zeros(len(self._act_names))
         self._sat_any = False
         self._tau_patient = np.zeros(self._n)
@@ -314,7 +316,7 @@ class SimulatedExo:
         self._closed = False
         self._started = False
         self._warn0 = np.array([d.warning[w].number for w in _WARNINGS])
-        self._bad_seen = int(d.warning[_BADQACC].number)
+        self._bad_seen = int(self._w_qpos.number + self._w_qvel.number + self._w_qacc.number)
         self._t = 0.0
         self._tick = 0
         self._harness_force_n = 0.0
@@ -385,10 +387,10 @@ class SimulatedExo:
         # one product gives both feet's vertical force and first moments: [Fl, Fr, Mxl, Myl, ...]
         fm = plantar.reshape(-1) @ self._force_moment
         grf = fm[:2]
-        cop = np.zeros((2, 2))
-        np.divide(
-            fm[2:].reshape(2, 2), grf[:, None], out=cop, where=grf[:, None] > _COP_MIN_FORCE_N
-        )
+        fl, fr = float(fm[0]), float(fm[1])
+        il = 1.0 / fl if fl > _COP_MIN_FORCE_N else 0.0  # an unloaded foot has no CoP: 0
+        ir = 1.0 / fr if fr > _COP_MIN_FORCE_N else 0.0
+        cop = np.array(((fm[2] * il, fm[3] * il), (fm[4] * ir, fm[5] * ir)))
         faults: tuple[FaultEvent, ...] = ()
         if self._faults:
             faults = tuple(self._faults)
@@ -416,7 +418,7 @@ class SimulatedExo:
                 f"torque_nm must have shape {self._ctrl_cmd.shape} "
                 f"(one per actuated joint: {', '.join(self._act_names)}), got {tau.shape}"
             )
-        worst = float(np.max(np.abs(tau) * self._inv_peak)) if tau.size else 0.0
+        worst = float(np.abs(tau * self._inv_peak).max()) if tau.size else 0.0
         if not math.isfinite(worst):
             raise ValueError("torque_nm must be finite")
         if self._estopped or self._closed:
@@ -467,9 +469,11 @@ class SimulatedExo:
         mujoco.mj_step(self.model, d)
         self._t += self._dt
         self._tick += 1
-        if self._warning[_BADQACC].number > self._bad_seen:
-            self._bad_seen = self._warning[_BADQACC].number
-            self._faults.append(FaultEvent("nan_state", "simulation diverged (bad qacc)", self._t))
+        bad = self._w_qpos.number + self._w_qvel.number + self._w_qacc.number
+        if bad > self._bad_seen:
+            # MuJoCo found NaN/huge values and reset the state: a fault, and the motors off
+            self._bad_seen = bad
+            self._faults.append(FaultEvent("nan_state", "simulation diverged (bad state)", self._t))
             self.estop()
 
     def estop(self) -> None:

@@ -132,6 +132,7 @@ class SimulatedPatient:
         self._ou_b = self.variability_rad * math.sqrt(1.0 - self._ou_a**2)
         self._spas_gain = SPASTIC_GAIN_FRAC_PER_RAD_S * self.max_torque_nm * self.spasticity
         self._has_spas = bool(np.any(self._spas_gain > 0))
+        self._neg_max = -self.max_torque_nm
         self._tabulate()
 
     def _tabulate(self) -> None:
@@ -161,6 +162,8 @@ class SimulatedPatient:
         t = max(0.0, t_s - self.phase_lag_s)
         if self._table_q is not None and self._table_qd is not None:
             i = int(round((t % self._period) / self._period * self._rows)) % self._rows
+            if self._ou_b <= 0.0:
+                return self._table_q[i], self._table_qd[i]  # read-only rows, no copy
             self._qr[:] = self._table_q[i]
             self._qdr[:] = self._table_qd[i]
         else:
@@ -180,7 +183,8 @@ class SimulatedPatient:
             np.subtract(qdr, qd, out=self._tmp)
             self._tmp *= self.kd
             tau += self._tmp
-            np.clip(tau, -self.max_torque_nm, self.max_torque_nm, out=tau)
+            np.minimum(tau, self.max_torque_nm, out=tau)
+            np.maximum(tau, self._neg_max, out=tau)
             tau *= self.strength  # strength scales the whole voluntary drive
         else:
             tau[:] = 0.0
