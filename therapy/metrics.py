@@ -160,8 +160,10 @@ def _active_flags(values: NDArray[Any]) -> BoolArray:
     if values.dtype.kind in "fiub":
         v = values.astype(np.float64)
         return np.isfinite(v) & (v != 0.0)
-    text = values.astype(str)
-    return (text != "") & (text != "None") & (text != "nan") & (text != "0")
+    # Text: decide once per run of equal values (a session has few), not once per sample.
+    starts, ends = _runs(values)
+    active = np.array([str(values[i]) not in ("", "None", "nan", "0") for i in starts], dtype=bool)
+    return np.repeat(active, ends - starts)
 
 
 def _runs(values: NDArray[Any]) -> tuple[IntArray, IntArray]:
@@ -283,8 +285,9 @@ def _estop(
     speed_tol_rad_s: float,
 ) -> dict[str, Any] | None:
     if estop_at_s is None and modes is not None and modes.dtype.kind in "OUS":
-        hit = np.flatnonzero(np.isin(modes.astype(str), list(ESTOP_MODES)))
-        if hit.size:
+        starts, _ = _runs(modes)
+        hit = [i for i in starts if str(modes[i]) in ESTOP_MODES]
+        if hit:
             estop_at_s = float(t[hit[0]])
     if estop_at_s is None:
         return None
@@ -443,29 +446,44 @@ def session_report(
     dev_pos_total = dev_neg_total = pat_pos_total = pat_neg_total = 0.0
     int_sq, int_cnt = 0.0, 0
     have_tracking = have_dev = have_pat = have_int = False
+    tracking_all = bool(tracking.all())
     for j in joints:
         res: dict[str, Any] = {}
-        q_deg_ok = np.isfinite(j.q)
-        res["q_min_deg"] = _f(np.min(j.q[q_deg_ok]) * RAD_TO_DEG) if q_deg_ok.any() else None
-        res["q_max_deg"] = _f(np.max(j.q[q_deg_ok]) * RAD_TO_DEG) if q_deg_ok.any() else None
-        rom = float(np.max(j.q[q_deg_ok]) - np.min(j.q[q_deg_ok])) if q_deg_ok.any() else None
+        q_ok = np.isfinite(j.q)
+        q_all = bool(q_ok.all())
+        q_vals = j.q if q_all else j.q[q_ok]  # fast path: no copy when all samples are finite
+        rom: float | None = None
+        if q_vals.size:
+            q_lo_v, q_hi_v = float(np.min(q_vals)), float(np.max(q_vals))
+            rom = q_hi_v - q_lo_v
+            res["q_min_deg"], res["q_max_deg"] = _f(q_lo_v * RAD_TO_DEG), _f(q_hi_v * RAD_TO_DEG)
+        else:
+            res["q_min_deg"] = res["q_max_deg"] = None
         res["rom_deg"] = _f(None if rom is None else rom * RAD_TO_DEG)
         target: float | None = None
         err: FloatArray | None = None
-        mask = tracking & q_deg_ok
+        mask: BoolArray | None = None  # None: every sample is a tracking sample
         if target_rom_rad and j.name in target_rom_rad:
             lo, hi = target_rom_rad[j.name]
             target = float(hi - lo)
+        cnt_all = 0
         if j.q_ref is not None:
-            mask = mask & np.isfinite(j.q_ref)
-            err = np.where(mask, j.q - j.q_ref, 0.0)
-            if target is None and mask.any():
-                target = float(np.max(j.q_ref[mask]) - np.min(j.q_ref[mask]))
+            ref_ok = np.isfinite(j.q_ref)
+            if tracking_all and q_all and bool(ref_ok.all()):
+                err = j.q - j.q_ref
+                ref_vals = j.q_ref
+                cnt_all = n
+            else:
+                mask = tracking & q_ok & ref_ok
+                err = np.where(mask, j.q - j.q_ref, 0.0)
+                ref_vals = j.q_ref[mask]
+                cnt_all = int(ref_vals.size)
+            if target is None and ref_vals.size:
+                target = float(np.max(ref_vals) - np.min(ref_vals))
         res["rom_target_deg"] = _f(None if target is None else target * RAD_TO_DEG)
         res["rom_ratio"] = _f(rom / target) if rom is not None and target else None
-        sq = cnt = absmax = None
+        sq = absmax = None
         if err is not None:
-            cnt_all = int(mask.sum())
             res["tracking_samples"] = cnt_all
             if cnt_all:
                 sq = err * err
@@ -480,26 +498,34 @@ def session_report(
                 if mx >= pooled_max:
                     pooled_max, max_joint = mx, j.name
                 have_tracking = True
-                cnt = mask.astype(np.float64)
             else:
                 res["tracking_rms_deg"] = res["tracking_max_deg"] = None
                 res["tracking_mean_deg"] = None
 
+        # cumulative work: (total, positive) per sample; negative = total - positive
         works: dict[str, tuple[FloatArray, FloatArray]] = {}
         for label, tau in (("device", j.tau_device), ("patient", j.tau_patient)):
             if tau is None or j.qd is None:
                 continue
-            power = np.nan_to_num(tau * j.qd, nan=0.0, posinf=0.0, neginf=0.0)
+            power = tau * j.qd
+            finite = np.isfinite(power)
+            if not finite.all():
+                power = np.where(finite, power, 0.0)
+            tot = trapezoid_cumulative(power, dt_int)
             pos = trapezoid_cumulative(np.maximum(power, 0.0), dt_int)
-            neg = trapezoid_cumulative(np.minimum(power, 0.0), dt_int)
-            works[label] = (pos, neg)
-            p, m = (float(pos[-1]), float(neg[-1])) if n else (0.0, 0.0)
-            res[f"{label}_work_j"] = p + m
+            works[label] = (tot, pos)
+            w_tot, p = (float(tot[-1]), float(pos[-1])) if n else (0.0, 0.0)
+            m = w_tot - p
+            res[f"{label}_work_j"] = w_tot
             res[f"{label}_work_positive_j"] = p
             res[f"{label}_work_negative_j"] = m
-            good = tau[np.isfinite(tau)]
-            res[f"{label}_torque_rms_nm"] = _f(np.sqrt(np.mean(good**2))) if good.size else None
-            res[f"{label}_torque_max_nm"] = _f(np.max(np.abs(good))) if good.size else None
+            good = tau if bool(finite.all()) else tau[np.isfinite(tau)]
+            res[f"{label}_torque_rms_nm"] = (
+                _f(np.sqrt(np.sum(np.square(good)) / good.size)) if good.size else None
+            )
+            res[f"{label}_torque_max_nm"] = (
+                _f(max(float(np.max(good)), -float(np.min(good)))) if good.size else None
+            )
             if label == "device":
                 dev_pos_total += p
                 dev_neg_total += m
@@ -514,16 +540,26 @@ def session_report(
                 _f(res["device_work_positive_j"] / denom) if denom > 0 else None
             )
         if j.tau_interaction is not None:
-            good = j.tau_interaction[np.isfinite(j.tau_interaction)]
+            ti = j.tau_interaction
+            ok = np.isfinite(ti)
+            good = ti if bool(ok.all()) else ti[ok]
             if good.size:
-                res["interaction_torque_rms_nm"] = _f(np.sqrt(np.mean(good**2)))
-                res["interaction_torque_max_nm"] = _f(np.max(np.abs(good)))
-                int_sq += float(np.sum(good**2))
+                ssq = float(np.sum(np.square(good)))
+                res["interaction_torque_rms_nm"] = _f(np.sqrt(ssq / good.size))
+                res["interaction_torque_max_nm"] = _f(
+                    max(float(np.max(good)), -float(np.min(good)))
+                )
+                int_sq += ssq
                 int_cnt += good.size
                 have_int = True
         if j.qd is not None:
-            good = j.qd[np.isfinite(j.qd)]
-            res["speed_max_deg_s"] = _f(np.max(np.abs(good)) * RAD_TO_DEG) if good.size else None
+            ok = np.isfinite(j.qd)
+            good = j.qd if bool(ok.all()) else j.qd[ok]
+            res["speed_max_deg_s"] = (
+                _f(max(float(np.max(good)), -float(np.min(good))) * RAD_TO_DEG)
+                if good.size
+                else None
+            )
         joint_out[j.name] = res
 
         # per stride, for the joints of the stride's side
@@ -534,9 +570,13 @@ def session_report(
         pre = j.name + "."
         s_rms: FloatArray | None = None
         s_max: FloatArray | None = None
-        if sq is not None and cnt is not None and absmax is not None:
+        if sq is not None and absmax is not None:
             s_sq = _sum_between(_cumsum0(sq), a, b)
-            s_cnt = _sum_between(_cumsum0(cnt), a, b)
+            s_cnt = (
+                (b - a).astype(np.float64)
+                if mask is None
+                else _sum_between(_cumsum0(mask.astype(np.float64)), a, b)
+            )
             s_max = _segments_reduce(np.maximum, absmax, a, b, np.nan)
             with np.errstate(invalid="ignore", divide="ignore"):
                 s_rms = np.sqrt(s_sq / s_cnt) * RAD_TO_DEG
@@ -544,15 +584,22 @@ def session_report(
         q_hi = _segments_reduce(np.fmax, j.q, a, b, np.nan)
         q_lo = _segments_reduce(np.fmin, j.q, a, b, np.nan)
         s_rom = (q_hi - q_lo) * RAD_TO_DEG
-        s_work = {label: (pos[b] - pos[a], neg[b] - neg[a]) for label, (pos, neg) in works.items()}
+        s_work = {
+            label: ((tot[b] - tot[a]).tolist(), (pos[b] - pos[a]).tolist())
+            for label, (tot, pos) in works.items()
+        }
+        k_rms, k_max, k_rom = pre + "tracking_rms_deg", pre + "tracking_max_deg", pre + "rom_deg"
+        rms_l = None if s_rms is None else s_rms.tolist()
+        max_l = None if s_max is None else s_max.tolist()
+        rom_l = s_rom.tolist()
         for i, row in enumerate(rows):
-            if s_rms is not None and s_max is not None:
-                row[pre + "tracking_rms_deg"] = _f(s_rms[i])
-                row[pre + "tracking_max_deg"] = _f(s_max[i])
-            row[pre + "rom_deg"] = _f(s_rom[i])
-            for label, (wp, wn) in s_work.items():
-                row[pre + f"{label}_work_j"] = float(wp[i] + wn[i])
-                row[pre + f"{label}_work_positive_j"] = float(wp[i])
+            if rms_l is not None and max_l is not None:
+                row[k_rms] = _f(rms_l[i])
+                row[k_max] = _f(max_l[i])
+            row[k_rom] = _f(rom_l[i])
+            for label, (wt, wp) in s_work.items():
+                row[pre + f"{label}_work_j"] = wt[i]
+                row[pre + f"{label}_work_positive_j"] = wp[i]
 
     guidance = _column(columns, "guidance_pct", n)
     if guidance is not None and stride_rows:
