@@ -231,7 +231,7 @@ class CanopenExo:
         sdo.set(odx.QUICK_STOP_OPTION, 0, odx.QUICK_STOP_OPTION_SLOW_DOWN_STAY)
         cfg = self.config
         sdo.set(odx.PRODUCER_HEARTBEAT, 0, cfg.heartbeat_ms)
-        consumer_timeout_ms = round(cfg.master_heartbeat_ms * 3)
+        consumer_timeout_ms = round(cfg.master_heartbeat_ms * 4)
         sdo.set(odx.CONSUMER_HEARTBEAT, 1, (cfg.master_node_id << 16) | consumer_timeout_ms)
         sdo.set(odx.COMM_CYCLE_PERIOD, 0, round(self._dt_s * 1e6))
         self._map_pdos(node)

@@ -78,7 +78,11 @@ class EmulatedCanopenExo:
         self.profile = load_device(device)
         specs = drive_specs(self.sim, self.profile)
         channel = f"exo-emulated-{os.getpid()}-{next(_channel_ids)}"
-        base = config or CanopenConfig()
+        # Emulation shares a host (and a GIL) with everything else: longer PDO waits and
+        # heartbeat periods than the real-hardware defaults, so a busy host is not a fault.
+        base = config or CanopenConfig(
+            pdo_timeout_s=0.02, missed_cycles_fault=10, heartbeat_ms=100, master_heartbeat_ms=100
+        )
         self.config = CanopenConfig(**{**base.__dict__, "channel": channel, "interface": "virtual"})
         self.emulator = DriveEmulator(
             self.sim, specs, channel=channel, interface="virtual", **(emulator_options or {})

@@ -98,6 +98,8 @@ class _Drive:
     target_torque_permille: int = 0
     hold_q_rad: float | None = None
     heartbeat_stopped: bool = False
+    heartbeat_period_s: float = 0.0
+    heartbeat_sent_s: float = 0.0
     nan_sensor: bool = False
     master_timeout_ms: int = 0
     applied_torque_nm: float = 0.0
@@ -183,7 +185,9 @@ class DriveEmulator:
         self.device.start()
         for d in self.drives:
             d.node.nmt.send_command(0x81)  # reset: boot-up message
-            d.node.nmt.send_command(0x80)  # pre-operational: heartbeat starts (0x1017)
+            d.node.nmt.send_command(0x80)  # pre-operational
+            d.node.nmt.stop_heartbeat()  # produced by _send_heartbeats, not a thread per node
+            d.heartbeat_period_s = d.sdo.get(odx.PRODUCER_HEARTBEAT) / 1000.0
         self._watch.start()
 
     def close(self) -> None:
@@ -227,6 +231,13 @@ class DriveEmulator:
                 self._apply_controlword(drive, cw)
             elif index == odx.MODES_OF_OPERATION:
                 drive.node.data_store.setdefault(odx.MODES_DISPLAY, {})[0] = bytes(data)
+            elif index == odx.PRODUCER_HEARTBEAT:
+                # canopen's NmtSlave starts a timer thread per node on this write; one producer
+                # for all emulated drives (SYNC handler + watch thread) keeps a loaded host from
+                # starving six timer threads of the GIL.
+                drive.node.nmt.stop_heartbeat()
+                (period_ms,) = struct.unpack("<H", data)
+                drive.heartbeat_period_s = period_ms / 1000.0
             elif index == odx.CONSUMER_HEARTBEAT and subindex == 1:
                 (value,) = struct.unpack("<L", data)
                 drive.master_timeout_ms = value & 0xFFFF
@@ -303,9 +314,19 @@ class DriveEmulator:
     def _on_master_heartbeat(self, can_id: int, data: bytearray, timestamp: float) -> None:
         self._last_master_hb = time.monotonic()
 
+    def _send_heartbeats(self) -> None:
+        now = time.monotonic()
+        for d in self.drives:
+            if d.heartbeat_stopped or d.heartbeat_period_s <= 0:
+                continue
+            if now - d.heartbeat_sent_s >= d.heartbeat_period_s:
+                d.heartbeat_sent_s = now
+                self.network.send_message(0x700 + d.spec.node_id, bytes([d.node.nmt._state]))
+
     def _watch_master(self) -> None:
         # A drive whose consumer-heartbeat time elapses faults and switches its motor off.
         while not self._watch_stop.wait(0.002):
+            self._send_heartbeats()
             silent_ms = (time.monotonic() - self._last_master_hb) * 1000.0
             for d in self.drives:
                 if (
@@ -337,6 +358,7 @@ class DriveEmulator:
 
     def _on_sync(self, can_id: int, data: bytearray, timestamp: float) -> None:
         self.sync_count += 1
+        self._send_heartbeats()
         state = self.device.read()
         index = {name: i for i, name in enumerate(state.joint_names)}
         torques = np.zeros(len(self.drives))

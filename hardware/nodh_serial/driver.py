@@ -8,7 +8,6 @@ non-finite command safe-stops (``E``) and latches a fault until ``reset()``.
 
 from __future__ import annotations
 
-import contextlib
 import math
 import time
 from types import TracebackType
@@ -84,10 +83,11 @@ class NodhSerialExo:
     def start(self) -> None:
         self._serial = serial.Serial(self.port, baudrate=p.BAUD, timeout=self.reply_timeout_s)
         self._serial.reset_input_buffer()
-        self._transact(p.frame("R"))
+        # Start-up handshake: generous time-outs (the board may still be booting).
+        self._transact(p.frame("R"), timeout_s=1.0)
         if self.patient_mass_kg is not None:
-            self._transact(p.frame(f"W {round(self.patient_mass_kg * 10)}"))
-        status = self._transact(p.frame("C 0 0 0"))
+            self._transact(p.frame(f"W {round(self.patient_mass_kg * 10)}"), timeout_s=1.0)
+        status = self._transact(p.frame("C 0 0 0"), 0, timeout_s=1.0)
         if status is None:
             raise RuntimeError(f"NOD-H board on {self.port} does not answer")
         angles = self._angles(status)
@@ -113,10 +113,12 @@ class NodhSerialExo:
         line, _, self._rx = self._rx.partition(b"\n")
         return line + b"\n"
 
-    def _transact(self, line: bytes, seq: int | None = None) -> p.StatusLine | None:
+    def _transact(
+        self, line: bytes, seq: int | None = None, timeout_s: float | None = None
+    ) -> p.StatusLine | None:
         """Send ``line``; the board's answer (the one for ``seq``; late answers are dropped)."""
         assert self._serial is not None
-        deadline = time.monotonic() + self.reply_timeout_s
+        deadline = time.monotonic() + (timeout_s or self.reply_timeout_s)
         try:
             self._serial.write(line)
             while True:
@@ -201,10 +203,10 @@ class NodhSerialExo:
             self._send_estop()
 
     def _send_estop(self) -> None:
+        # Wait for the board's acknowledgement; if the line is gone, the board's own watchdog
+        # stops the motors.
         if self._serial is not None:
-            # If the line is gone, the board's own watchdog stops the motors.
-            with contextlib.suppress(serial.SerialException):
-                self._serial.write(p.frame("E"))
+            self._transact(p.frame("E"), -1, timeout_s=0.1)
 
     def estop(self) -> None:
         if self._latched is None:

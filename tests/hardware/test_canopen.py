@@ -84,6 +84,7 @@ def test_torque_and_angles_cross_the_bus_in_si_units(exo: EmulatedCanopenExo) ->
         if all(n.got_tpdo1 and n.got_tpdo2 for n in exo.driver._nodes):
             break
         _ticks(exo, 1, cmd)
+    assert exo.driver.faulted is None, exo.driver.faulted
     over_can = exo.driver.read()
     direct = exo.sim.read()
     idx = [direct.joint_names.index(j) for j in exo.actuated_joint_names]

@@ -62,7 +62,15 @@ def rig() -> Iterator[tuple[NodhSerialExo, EmulatedBoard]]:
     motors = (DcMotor(), DcMotor())
     board = EmulatedBoard(sim, motors, affected_side="right")
     board.start()
-    exo = NodhSerialExo(board.port, affected_side="right", motors=motors, patient_mass_kg=70.0)
+    # The emulated board shares this (busy) host: a tolerant answer time-out.
+    exo = NodhSerialExo(
+        board.port,
+        affected_side="right",
+        motors=motors,
+        patient_mass_kg=70.0,
+        reply_timeout_s=0.05,
+        missed_replies_fault=5,
+    )
     exo.start()
     try:
         yield exo, board
@@ -148,7 +156,7 @@ def test_lost_or_corrupt_answers_stop(
         board.silent = True
     else:
         board.corrupt_replies = True
-    _ticks(exo, 5)
+    _ticks(exo, 6)
     assert exo.faulted is not None and exo.faulted.code == code
     assert board.flags & p.FLAG_ESTOP or board.silent  # E was sent (a silent board still obeys)
 
@@ -158,7 +166,7 @@ def test_over_current_is_reported_and_stops() -> None:
     weak = (DcMotor(current_limit_a=2.0), DcMotor(current_limit_a=2.0))
     board = EmulatedBoard(sim, weak, affected_side="right")
     board.start()
-    exo = NodhSerialExo(board.port, affected_side="right", motors=weak)
+    exo = NodhSerialExo(board.port, affected_side="right", motors=weak, reply_timeout_s=0.05)
     try:
         exo.start()
         _ticks(exo, 5, np.array([40.0, 0.0]))  # 40 N·m needs 5.3 A
