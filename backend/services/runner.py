@@ -30,6 +30,7 @@ import json
 import logging
 import multiprocessing as mp
 import os
+import signal
 import sys
 import threading
 import time
@@ -367,8 +368,15 @@ def worker_main(
         sender.send(("finished", "stopped", None, failed))
         sender.close()
         return
+    signals: list[int] = []
+
+    def on_signal(signum: int, frame: Any) -> None:
+        signals.append(signum)
+
+    for signum in (signal.SIGTERM, signal.SIGINT):
+        signal.signal(signum, on_signal)
     with device:  # __enter__ starts it; __exit__ makes it safe and closes it, whatever happens
-        result = _run_loop(spec, loop, device, conn, parent_pid, sender, event, directory)
+        result = _run_loop(spec, loop, device, conn, parent_pid, sender, event, directory, signals)
     # The device is safe and closed before the slow part: merge files, compute the report.
     summary: dict[str, Any] = dict(result["summary"])
     try:
@@ -403,6 +411,7 @@ def _run_loop(
     sender: _Sender,
     event: Callable[[str, float | None, Mapping[str, Any]], None],
     directory: Path,
+    signals: list[int],
 ) -> dict[str, Any]:
     dt_s = CONTROL_DT_S
     columns = tuple(loop.columns)
@@ -416,6 +425,7 @@ def _run_loop(
     in_batch = 0
     forced_outcome: str | None = None
     parent_lost_at: int | None = None
+    signal_at: int | None = None
     estop_at_s: float | None = None
     status_name = "running"
     # The loop thread must get the GIL back within a fraction of a tick when the writer or
@@ -505,6 +515,12 @@ def _run_loop(
             loop.estop()
             forced_outcome = "interrupted"
             event("parent_lost", k * dt_s, {"tick": k, "action": "estop"})
+        if signals and signal_at is None:
+            # SIGTERM / SIGINT (Ctrl-C reaches the whole process group): safe stop, recorded.
+            signal_at = k
+            loop.estop()
+            forced_outcome = "interrupted"
+            event("signal", k * dt_s, {"tick": k, "signal": signals[0], "action": "estop"})
         # -- one control tick; a fault in the loop → device safe, recorded, session stopped
         try:
             record = loop.step(late_s)
@@ -563,9 +579,10 @@ def _run_loop(
                 t0_unix_s=time.time() + (t0 - time.monotonic()),
                 tick0_monotonic_s=tick0,
             )
-        if parent_lost_at is not None and (k - parent_lost_at) * dt_s >= PARENT_LOST_STOP_S:
+        abort_at = parent_lost_at if parent_lost_at is not None else signal_at
+        if abort_at is not None and (k - abort_at) * dt_s >= PARENT_LOST_STOP_S:
             break
-    if parent_lost_at is not None:
+    if parent_lost_at is not None or signal_at is not None:
         with contextlib.suppress(Exception):
             device.estop()
     outcome = forced_outcome or str(loop.outcome)
@@ -869,8 +886,10 @@ class ProcessSessionRunner:
         deadline = time.monotonic() + timeout_s
         for s in sessions:
             if not s.done.wait(max(0.0, deadline - time.monotonic())) and s.process is not None:
-                s.process.kill()
-                s.done.wait(2.0)
+                s.process.terminate()  # SIGTERM: the worker e-stops and flushes
+                if not s.done.wait(PARENT_LOST_STOP_S + 2.0):
+                    s.process.kill()
+                    s.done.wait(2.0)
 
 
 def _wait_for_orphan(directory: Path, timeout_s: float = 5.0) -> None:

@@ -302,3 +302,21 @@ def test_the_product_loop_runs_on_the_simulator_in_a_worker(tmp_path: Path) -> N
     modes = {MODE_NAMES.get(int(m), "?") for m in cols["mode"]}
     if "estop" in modes:
         assert "fault" in sink.kinds(1) or "device_fault" in sink.kinds(1)
+
+
+def test_sigterm_to_the_worker_is_a_recorded_safe_stop(runner: Any, tmp_path: Path) -> None:
+    sink = Sink()
+    s = spec(tmp_path, duration_s=30.0)
+    runner.start(s, sink)
+    pid = runner.session_info(1)["pid"]
+    sub = runner.subscribe(1)
+    while (b := sub.get(5.0)) is not None and b.values[-1, 0] < 0.3:
+        pass
+    os.kill(pid, signal.SIGTERM)
+    assert runner.wait(1, 15)
+    assert sink.finished[1][0] == "interrupted"
+    sig = next(d for _, k, _, d in sink.events if k == "signal")
+    assert sig["signal"] == signal.SIGTERM and sig["action"] == "estop"
+    cols = store.read_columns(Path(s["telemetry_dir"]))
+    assert cols["mode"][sig["tick"]] == "estop" and cols["mode"][sig["tick"] - 1] == "passive"
+    assert sink.finished[1][2]["telemetry_files"] == [store.FINAL_NAME]
