@@ -94,6 +94,21 @@ class Settings(BaseSettings):
         return self.secret_key.get_secret_value()
 
 
+class DatabaseSettings(BaseSettings):
+    """Only what the database commands need (no secret): ``exo db upgrade``, ``exo users``."""
+
+    model_config = SettingsConfigDict(env_prefix="EXO_", extra="ignore")
+
+    database_url: str = ""
+    data_dir: Path = Path("data")
+
+    @property
+    def resolved_database_url(self) -> str:
+        if self.database_url:
+            return self.database_url
+        return f"sqlite:///{(self.data_dir / 'exoclinic.db').resolve()}"
+
+
 def load_settings(**overrides: object) -> Settings:
     """Settings from the environment, with explicit overrides (CLI flags) on top."""
     return Settings(**overrides)  # type: ignore[arg-type]

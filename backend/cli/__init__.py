@@ -13,7 +13,16 @@ app = typer.Typer(
 )
 
 # Sub-command modules: each defines ``register(app)``. Keep this list sorted.
-_COMMAND_MODULES: tuple[str, ...] = ("batch", "model", "replay", "resimulate", "simulate")
+_COMMAND_MODULES: tuple[str, ...] = (
+    "batch",
+    "db",
+    "model",
+    "replay",
+    "resimulate",
+    "serve",
+    "simulate",
+    "users",
+)
 
 
 def _register_all() -> None:
