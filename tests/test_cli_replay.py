@@ -256,3 +256,22 @@ def test_replay_and_resimulate_a_database_session(
     )
     assert resim.exit_code == 0, resim.output
     assert "telemetry identical to the original" in resim.output
+
+
+def test_replay_drives_the_3d_viewer_to_the_end(simulated: Path) -> None:
+    from backend.cli.replay import play_in_viewer
+    from backend.services.simulations import read_telemetry
+
+    columns = read_telemetry(simulated)
+    seen: list[Any] = []
+    frames = play_in_viewer(
+        columns, speed=3.0, height_m=1.7, label="test", exit_at_end=True, on_ready=seen.append
+    )
+    (viewer,) = seen
+    assert frames >= 5
+    assert viewer.frames_rendered >= 1
+    # the last row handed over is the session's last sample (played to the end)
+    numeric = [k for k, v in columns.items() if np.asarray(v).dtype.kind in "fiu"]
+    last = np.array([columns[k][-1] for k in numeric])
+    assert viewer._latest is not None
+    assert np.array_equal(viewer._latest, last, equal_nan=True)
