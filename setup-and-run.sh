@@ -3,4 +3,4 @@
 set -euo pipefail
 cd "$(dirname "$0")"
 bash scripts/bootstrap.sh
-exec .venv/bin/exo model --device full-7dof --height 1.70 --mass 70 "$@"
+exec .venv/bin/exo serve --demo "$@"
