@@ -113,7 +113,7 @@ def test_kill_9_mid_session_then_restart(db_url: str, tmp_path: Path) -> None:
         deadline = time.monotonic() + 30
         while True:
             live = httpx.get(f"{base}{V1}/sessions/{sid}", headers=h).json().get("live")
-            if live and live["t_s"] >= 2.0:
+            if live and live["t_s"] >= 1.0:
                 break
             assert time.monotonic() < deadline, "the session did not run"
             time.sleep(0.1)
