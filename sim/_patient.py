@@ -197,7 +197,8 @@ class SimulatedPatient:
             self._tmp *= self._spas_gain
             tau -= self._tmp
         if self.fatigue_per_min > 0.0:
-            # effort: minutes at full voluntary torque; strength falls linearly to 20 %
+            # effort: minutes at full voluntary torque (of the torque produced, so a sustained
+            # maximal pull decays as exp(−rate·t)); strength falls linearly with it, floor 20 %
             np.divide(np.abs(tau), np.maximum(self.max_torque_nm, 1e-9), out=self._tmp)
             self.effort_min += self._tmp * (self.dt_s / 60.0)
             np.multiply(

@@ -19,20 +19,19 @@ DEVICES = list_devices()
 
 
 def _noisy_run(exo: sim.SimulatedExo, duration_s: float, seed: int) -> np.ndarray:
-    """Random device torques (±30 % of peak, a new draw every 50 ms) on top of the patient."""
+    """Random device torques (±30 % of peak, a new draw every 50 ms) on top of the patient;
+    the state is sampled every 10 ms (every tick steps)."""
     rng = np.random.default_rng(seed)
     peak = exo.peak_torque_nm
     steps = int(round(duration_s / exo.dt_s))
-    q = np.empty((steps, len(exo.joint_names)))
-    tau = np.zeros_like(peak)
+    q = np.empty((steps // 10, len(exo.joint_names)))
     exo.start()
     for i in range(steps):
         if i % 50 == 0:
-            tau = rng.uniform(-0.3, 0.3, peak.shape) * peak
-        state = exo.read()
-        exo.command(tau)
+            exo.command(rng.uniform(-0.3, 0.3, peak.shape) * peak)
+        if i % 10 == 0:
+            q[i // 10] = exo.read().q_rad
         exo.advance()
-        q[i] = state.q_rad
     return q
 
 
