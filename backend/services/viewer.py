@@ -32,8 +32,9 @@ from therapy.device import FOOT_NAMES, TAXEL_NAMES
 FloatArray = NDArray[np.float64]
 SIDES: tuple[str, str] = FOOT_NAMES  # ("left", "right")
 
-#: Render rate of the 3D view; the issue asks for >= 30 Hz.
-DEFAULT_FPS_HZ = 40.0
+#: Pose updates per second of the 3D view (the issue asks for >= 30 Hz); each update makes
+#: every connected browser render a frame, so no faster than needed.
+DEFAULT_FPS_HZ = 32.0
 GRF_ARROW_M_PER_N = 0.6 / 1000.0  # 1000 N draws a 0.6 m arrow
 HARNESS_ARROW_M_PER_N = 0.5 / 500.0
 COP_TRACE_LEN = 120
@@ -42,7 +43,7 @@ MIN_CONTACT_N = 20.0  # below this the CoP is noise: not traced
 
 @dataclass(frozen=True)
 class BodyDims:
-    """Segment sizes of the displayed patient (Winter 2009 ratios of height)."""
+    """Segment sizes of the displayed leg (the device's link lengths where it has a profile)."""
 
     thigh_m: float
     shank_m: float
@@ -54,6 +55,7 @@ class BodyDims:
 
     @classmethod
     def from_height(cls, height_m: float) -> BodyDims:
+        """Winter's (2009) ratios of body height."""
         if not (0.5 <= height_m <= 2.5):
             raise ValueError(f"height_m must be within 0.5..2.5 m, got {height_m}")
         return cls(
@@ -64,6 +66,23 @@ class BodyDims:
             ankle_height_m=0.039 * height_m,
             hip_width_m=0.191 * height_m,
             foot_width_m=0.055 * height_m,
+        )
+
+    @classmethod
+    def from_profile(cls, profile: Any, height_m: float, mass_kg: float) -> BodyDims:
+        """The device's link lengths for this patient (``DeviceProfile.segment_lengths_m``),
+        so the drawn legs are the profile's chain."""
+        base = cls.from_height(height_m)
+        seg = profile.segment_lengths_m({"height_m": height_m, "mass_kg": mass_kg})
+        foot = float(seg.get("foot", base.foot_m))
+        return cls(
+            thigh_m=float(seg["thigh"]),
+            shank_m=float(seg["shank"]),
+            foot_m=foot,
+            heel_m=0.26 * foot,
+            ankle_height_m=float(seg.get("ankle_height", base.ankle_height_m)),
+            hip_width_m=base.hip_width_m,
+            foot_width_m=base.foot_width_m,
         )
 
     @property
@@ -86,6 +105,29 @@ def _rz(a: float) -> FloatArray:
     return np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
 
 
+#: One leg's joints in the contract's chain order (a profile uses a subset, maybe reordered).
+LEG_JOINTS: tuple[str, ...] = (
+    "hip_abduction",
+    "hip_flexion",
+    "hip_rotation",
+    "knee_flexion",
+    "knee_displacement",
+    "shank_rotation",
+    "ankle_dorsiflexion",
+    "ankle_pronation",
+)
+_SEGMENT_OF = {
+    "hip_abduction": 0,
+    "hip_flexion": 0,
+    "hip_rotation": 0,
+    "knee_flexion": 1,
+    "knee_displacement": 1,
+    "shank_rotation": 1,
+    "ankle_dorsiflexion": 2,
+    "ankle_pronation": 2,
+}
+
+
 @dataclass(frozen=True)
 class LegPose:
     """World poses of one leg's segment frames. Each frame's -z runs down the segment (thigh,
@@ -103,23 +145,59 @@ class LegPose:
         return self.sole_m + self.foot_R @ np.array([dims.foot_m - dims.heel_m, 0.0, 0.0])
 
 
-def leg_pose(q_rad: Mapping[str, float], side: str, dims: BodyDims) -> LegPose:
-    """Forward kinematics of one leg in clinical coordinates (``q_rad`` keyed by the one-leg
-    joint names, missing joints = 0). Left/right mirror: abduction moves the foot away from the
-    midline, internal rotation turns the toes toward it, pronation lifts the lateral edge."""
+def _joint_rotation(name: str, q: float, m: float) -> FloatArray | None:
+    """Rotation of one revolute joint in clinical coordinates (None: not a rotation)."""
+    if name == "hip_abduction":
+        return _rx(m * q)  # the foot moves away from the midline
+    if name in ("hip_flexion", "ankle_dorsiflexion"):
+        return _ry(-q)  # knee forward / toes up
+    if name == "knee_flexion":
+        return _ry(q)  # the shank swings back
+    if name in ("hip_rotation", "shank_rotation"):
+        return _rz(-m * q)  # internal rotation: toes toward the midline
+    if name == "ankle_pronation":
+        return _rx(m * q)  # the lateral edge of the sole rises
+    return None
+
+
+def leg_pose(
+    q_rad: Mapping[str, float],
+    side: str,
+    dims: BodyDims,
+    order: Sequence[str] = LEG_JOINTS,
+    hip_m: FloatArray | None = None,
+) -> LegPose:
+    """Forward kinematics of one leg in clinical coordinates: ``q_rad`` keyed by one-leg joint
+    names (missing = 0), rotations composed in the profile's chain ``order`` within each
+    segment. Left and right mirror about the sagittal plane. Matches the profile's D-H chain
+    when ``dims`` are its link lengths (tests/backend/test_stream_viewer.py checks it)."""
     if side not in SIDES:
         raise ValueError(f"side must be 'left' or 'right', got {side!r}")
-    m = 1.0 if side == "left" else -1.0  # mirror about the sagittal plane
-
-    def g(name: str) -> float:
-        return float(q_rad.get(name, 0.0))
-
-    hip = np.array([0.0, m * dims.hip_width_m / 2.0, dims.hip_height_m])
-    thigh_R = _rx(m * g("hip_abduction")) @ _ry(-g("hip_flexion")) @ _rz(-m * g("hip_rotation"))
+    unknown = [n for n in order if n not in _SEGMENT_OF]
+    if unknown:
+        raise ValueError(f"unknown leg joint(s) {unknown}; known: {', '.join(LEG_JOINTS)}")
+    m = 1.0 if side == "left" else -1.0
+    Rs = [np.eye(3), np.eye(3), np.eye(3)]  # rotation inside thigh, shank, foot groups
+    disp_m = 0.0
+    for name in order:
+        q = float(q_rad.get(name, 0.0))
+        if name == "knee_displacement":
+            disp_m += q
+            continue
+        R = _joint_rotation(name, q, m)
+        assert R is not None
+        k = _SEGMENT_OF[name]
+        Rs[k] = Rs[k] @ R
+    hip = (
+        np.array([0.0, m * dims.hip_width_m / 2.0, dims.hip_height_m])
+        if hip_m is None
+        else np.asarray(hip_m, dtype=np.float64)
+    )
+    thigh_R = Rs[0]
     knee = hip + thigh_R @ np.array([0.0, 0.0, -dims.thigh_m])
-    shank_R = thigh_R @ _ry(g("knee_flexion")) @ _rz(-m * g("shank_rotation"))
-    ankle = knee + shank_R @ np.array([0.0, 0.0, -dims.shank_m - g("knee_displacement")])
-    foot_R = shank_R @ _ry(-g("ankle_dorsiflexion")) @ _rx(m * g("ankle_pronation"))
+    shank_R = thigh_R @ Rs[1]
+    ankle = knee + shank_R @ np.array([0.0, 0.0, -dims.shank_m - disp_m])
+    foot_R = shank_R @ Rs[2]
     sole = ankle + foot_R @ np.array([0.0, 0.0, -dims.ankle_height_m])
     return LegPose(hip, knee, ankle, sole, thigh_R, shank_R, foot_R)
 
@@ -309,9 +387,10 @@ class SessionViewer:
         self,
         *,
         channels: Sequence[str],
+        device: str | None = None,
         height_m: float = 1.70,
-        actuated_joints: Sequence[str] | None = None,
-        rated_torque_nm: Mapping[str, float] | None = None,
+        mass_kg: float = 70.0,
+        affected_side: str = "right",
         label: str = "ExoClinic",
         fps_hz: float = DEFAULT_FPS_HZ,
         host: str = "127.0.0.1",
@@ -320,12 +399,27 @@ class SessionViewer:
             raise ValueError(f"host must be a loopback address (the viewer is proxied), got {host}")
         if fps_hz < 30.0:
             raise ValueError(f"fps_hz must be >= 30, got {fps_hz}")
-        self.dims = BodyDims.from_height(height_m)
         self.ch = _Channels(channels)
         if not any(self.ch.joints.values()):
             raise ValueError("channels has no q_rad.<side>_<joint> column: nothing to pose")
+        actuated_joints: Sequence[str] | None = None
+        self._rated: dict[str, float] = {}
+        if device is not None:
+            from therapy.devices import load_device  # ValueError for an unknown profile
+
+            profile = load_device(device)
+            self.dims = BodyDims.from_profile(profile, height_m, mass_kg)
+            self.order: tuple[str, ...] = tuple(profile.leg_joint_names)
+            side = affected_side if affected_side in SIDES else "right"
+            actuated_joints = profile.actuated_joint_names(side)
+            for j in profile.joints:
+                if j.actuator is not None:
+                    for s in SIDES:
+                        self._rated[f"{s}_{j.name}"] = float(j.actuator.rated_torque_nm)
+        else:
+            self.dims = BodyDims.from_height(height_m)
+            self.order = LEG_JOINTS
         self.fps_hz = fps_hz
-        self._rated = dict(rated_torque_nm or {})
         self._latest: FloatArray | None = None
         self._latest_seq = 0
         self._rendered_seq = 0
@@ -349,6 +443,10 @@ class SessionViewer:
     def _build_scene(self, actuated_joints: Sequence[str] | None) -> None:
         scene, d = self.server.scene, self.dims
         scene.set_up_direction("+z")
+        # Plain lights, no shadows, no environment map: cheap enough for software WebGL (a
+        # clinic PC without a GPU, the CI machine), and the view stays readable.
+        scene.configure_environment_map(None)
+        scene.configure_default_lights(True, cast_shadow=False)
         scene.add_grid("/floor", width=3.0, height=2.0, cell_size=0.25, position=(0.3, 0.0, 0.0))
         scene.add_box(
             "/pelvis",
@@ -517,7 +615,8 @@ class SessionViewer:
         out = {}
         for side in SIDES:
             q = {j: _pick(row, i) for j, i in zip(self.ch.joints[side], cols[side], strict=True)}
-            out[side] = leg_pose(q, side, self.dims)
+            order = [j for j in self.order if j in q] + [j for j in q if j not in self.order]
+            out[side] = leg_pose(q, side, self.dims, order=order)
         return out
 
     def _pose(self, row: FloatArray) -> None:
@@ -592,9 +691,10 @@ class ViewerManager:
         session_id: int,
         subscribe: Callable[[], _Subscription],
         *,
+        device: str | None,
         height_m: float,
-        actuated_joints: Sequence[str] | None = None,
-        rated_torque_nm: Mapping[str, float] | None = None,
+        mass_kg: float,
+        affected_side: str = "right",
         label: str = "ExoClinic",
     ) -> SessionViewer:
         """The session's viewer, started (and subscribed) if it is not running yet. Raises
@@ -612,9 +712,10 @@ class ViewerManager:
             try:
                 viewer = SessionViewer(
                     channels=sub.channels,
+                    device=device,
                     height_m=height_m,
-                    actuated_joints=actuated_joints,
-                    rated_torque_nm=rated_torque_nm,
+                    mass_kg=mass_kg,
+                    affected_side=affected_side,
                     label=label,
                 )
             except Exception:

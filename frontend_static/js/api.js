@@ -25,7 +25,10 @@ function detailText(body, status) {
   if (typeof d === "string") return d;
   if (Array.isArray(d)) {
     return d
-      .map((e) => `${(e.loc || []).filter((x) => x !== "body").join(".")}: ${e.msg || e}`)
+      .map((e) => {
+        const loc = (e.loc || []).filter((x) => x !== "body").join(".");
+        return loc ? `${loc}: ${e.msg || e}` : `${e.msg || e}`;
+      })
       .join("; ");
   }
   return JSON.stringify(d);

@@ -426,14 +426,37 @@ const EXPORTS = [
 ];
 
 async function renderReport(id) {
-  let s, rep;
+  let s;
   try {
     s = await api.get(`sessions/${id}`);
-    rep = await api.get(`sessions/${id}/report`);
   } catch (err) {
-    page(`Session ${id} report`, h("h1", {}, `Session ${id} report`), errorBox(err), h("div", { class: "export-bar" }, exportButtons(id)));
+    page(`Session ${id} report`, h("h1", {}, `Session ${id} report`), errorBox(err));
     return;
   }
+  const body = h("div", { id: "report-body" }, h("p", { class: "muted", role: "status" }, "Preparing the report…"));
+  page(
+    `Session ${id} report`,
+    h("div", { class: "row-between" }, h("h1", {}, `Session ${id} report`), h("a", { class: "btn", href: `#/patients/${s.patient_id}` }, "Back to patient")),
+    h("section", { class: "card", "aria-labelledby": "exports-title" }, h("h2", { id: "exports-title" }, "Export"), h("div", { class: "export-bar" }, exportButtons(id))),
+    body,
+  );
+  // The report is computed when the session's loop has ended: wait for it a little.
+  let rep = null;
+  for (let attempt = 0; attempt < 60 && location.hash === `#/sessions/${id}/report`; attempt++) {
+    try {
+      rep = await api.get(`sessions/${id}/report`);
+      break;
+    } catch (err) {
+      if (err.status !== 404 && err.status !== 409) {
+        body.replaceChildren(errorBox(err));
+        return;
+      }
+      body.firstChild.textContent = `Preparing the report… (${err.message})`;
+      await new Promise((r) => setTimeout(r, 1000));
+    }
+  }
+  if (!rep) return;
+  s = await api.get(`sessions/${id}`);
   const r = rep.report || {};
   const sm = r.summary || {};
   const gait = r.gait || {};
@@ -462,10 +485,7 @@ async function renderReport(id) {
     ),
   );
   const charts = h("div", { class: "charts-grid" });
-  page(
-    `Session ${id} report`,
-    h("div", { class: "row-between" }, h("h1", {}, `Session ${id} report`), h("a", { class: "btn", href: `#/patients/${s.patient_id}` }, "Back to patient")),
-    h("section", { class: "card", "aria-labelledby": "exports-title" }, h("h2", { id: "exports-title" }, "Export"), h("div", { class: "export-bar" }, exportButtons(id))),
+  body.replaceChildren(
     h("section", { class: "card", "aria-labelledby": "summary-title" }, h("h2", { id: "summary-title" }, "Summary"), h("dl", { class: "details" }, kv.map(([k, v]) => [h("dt", {}, k), h("dd", {}, String(v))]))),
     h("section", { class: "card", "aria-labelledby": "charts-title" }, h("h2", { id: "charts-title" }, "Per stride"), charts),
     h("section", { class: "card", "aria-labelledby": "joints-title" }, h("h2", { id: "joints-title" }, "Joints"), jointTable),

@@ -29,7 +29,7 @@ export class LiveChart {
     this.ys = series.map(() => []);
     this.dirty = false;
     const opts = {
-      title,
+      title: `${title} (${unit})`,
       width: chartWidth(el),
       height,
       legend: { live: false },
@@ -37,7 +37,7 @@ export class LiveChart {
       scales: { x: { time: false }, y: yRange ? { range: yRange } : { auto: true } },
       axes: [
         { label: "time (s)", stroke: "#374151", grid: { stroke: "#e5e7eb" } },
-        { label: unit, stroke: "#374151", grid: { stroke: "#e5e7eb" }, size: 50 },
+        { stroke: "#374151", grid: { stroke: "#e5e7eb" }, size: 48 },
       ],
       series: [
         {},
@@ -95,13 +95,13 @@ export class LiveChart {
 // A static line/points chart: xs and several y series.
 export function staticChart(el, { title, xLabel, unit, xs, series, height = 200, points = true }) {
   const opts = {
-    title,
+    title: `${title} (${unit})`,
     width: chartWidth(el),
     height,
     scales: { x: { time: false } },
     axes: [
       { label: xLabel, stroke: "#374151", grid: { stroke: "#e5e7eb" } },
-      { label: unit, stroke: "#374151", grid: { stroke: "#e5e7eb" }, size: 55 },
+      { stroke: "#374151", grid: { stroke: "#e5e7eb" }, size: 50 },
     ],
     series: [
       {},

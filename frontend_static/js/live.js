@@ -30,6 +30,7 @@ export async function renderLive(main, id, page) {
   Object.assign(liveStats, { frames: 0, rows: 0, draws: 0, reconnects: 0, latencyMs: [], sessionId: id, state: "idle" });
   const snap = session.plan_snapshot || {};
   const mode = snap.mode || "";
+  let currentMode = session.parameters?.mode || mode;
 
   // ---- layout ----
   const statusBadge = h("span", { class: `badge badge-${session.status}`, id: "session-status", "aria-live": "polite" }, session.status);
@@ -70,7 +71,14 @@ export async function renderLive(main, id, page) {
     { class: "card controls", "aria-labelledby": "controls-title" },
     h("h2", { id: "controls-title" }, "Controls"),
     h("div", { class: "button-row" }, pauseBtn, stopBtn),
-    slider("guidance_pct", "Guidance", { min: 0, max: 100, step: 5, value: params.guidance_pct ?? 100, format: (v) => `${v} %`, hint: "100 % = position control" }),
+    slider("guidance_pct", "Guidance", {
+      min: 0,
+      max: 100,
+      step: 5,
+      value: params.guidance_pct ?? 100,
+      format: (v) => `${v} %`,
+      hint: mode === "passive" ? "passive = 100 %; lowering it switches to active-assist" : "100 % = position control",
+    }),
     slider("resistance", "Resistance", { min: 0, max: 200, step: 5, value: params.resistance ?? 0, format: (v) => `${v} N·m·s/rad`, hint: mode === "active-resist" ? "" : "used in active-resist mode" }),
     slider("speed", "Walking speed", { min: 0, max: SPEEDS.length - 1, step: 1, value: speedIdx, format: (v) => SPEEDS[v], hint: snap.trajectory === "gait" ? "" : "used by gait trajectories" }),
     h(
@@ -90,13 +98,29 @@ export async function renderLive(main, id, page) {
   );
   const iframe = h("iframe", { id: "viewer-frame", title: "3D view of the patient and exoskeleton", loading: "eager" });
   const viewerNote = h("p", { class: "muted small", id: "viewer-note" }, "Starting the 3D view…");
+  // Hiding the view unloads it: on a machine without a GPU the 3D view costs the most CPU.
+  const viewerToggle = h("button", { class: "btn btn-small", id: "viewer-toggle", type: "button", "aria-pressed": "false" }, "Hide 3D view");
   const viewer = h(
     "section",
     { class: "card viewer", "aria-labelledby": "viewer-title" },
-    h("h2", { id: "viewer-title" }, "3D view"),
+    h("div", { class: "row-between" }, h("h2", { id: "viewer-title" }, "3D view"), viewerToggle),
     iframe,
     viewerNote,
   );
+  let viewerUrl = null;
+  let viewerHidden = sessionStorage.getItem("exoclinic.hide3d") === "1";
+  function applyViewerVisibility() {
+    viewerToggle.textContent = viewerHidden ? "Show 3D view" : "Hide 3D view";
+    viewerToggle.setAttribute("aria-pressed", String(viewerHidden));
+    iframe.hidden = viewerHidden;
+    if (viewerHidden) iframe.removeAttribute("src");
+    else if (viewerUrl && !iframe.getAttribute("src")) iframe.src = viewerUrl;
+  }
+  viewerToggle.addEventListener("click", () => {
+    viewerHidden = !viewerHidden;
+    sessionStorage.setItem("exoclinic.hide3d", viewerHidden ? "1" : "0");
+    applyViewerVisibility();
+  });
   const chartsEl = h("div", { class: "charts-grid live-charts", id: "live-charts" });
   page(
     `Session ${id} live`,
@@ -216,12 +240,19 @@ export async function renderLive(main, id, page) {
     const send = async () => {
       const raw = Number(s.input.value);
       const value = key === "speed" ? SPEEDS[raw] : raw;
+      const change = { [key]: value };
+      // Lokomat practice: guidance below 100 % in a passive session is assist-as-needed.
+      if (key === "guidance_pct" && currentMode === "passive") change.mode = "active-assist";
+      const parameters = change.mode ? { mode: change.mode, [key]: value } : change;
       s.state.textContent = "sending…";
       try {
-        const res = await api.patch(`sessions/${id}/parameters`, { parameters: { [key]: value } });
+        const res = await api.patch(`sessions/${id}/parameters`, { parameters });
         const applied = res.parameters?.[key];
-        s.state.textContent = applied === value ? "applied" : `sent (now ${applied ?? value})`;
+        if (change.mode) currentMode = change.mode;
+        const modeNote = change.mode ? ` (mode now ${change.mode})` : "";
+        s.state.textContent = (applied === value ? "applied" : `sent (now ${applied ?? value})`) + modeNote;
         s.input.dataset.applied = String(value);
+        updateSliderAvailability();
       } catch (err) {
         s.state.textContent = `not applied: ${err.message}`;
       }
@@ -234,6 +265,16 @@ export async function renderLive(main, id, page) {
       timer = setTimeout(send, 250);
     });
   }
+
+  function updateSliderAvailability() {
+    const resist = sliders.resistance;
+    resist.input.disabled = ended || currentMode !== "active-resist";
+    if (currentMode !== "active-resist") resist.state.textContent = "used in active-resist mode";
+    const speed = sliders.speed;
+    speed.input.disabled = ended || snap.trajectory !== "gait";
+    if (snap.trajectory !== "gait") speed.state.textContent = "used by gait trajectories";
+  }
+  updateSliderAvailability();
 
   // ---- charts from the stream header ----
   function buildCharts(channels) {
@@ -367,13 +408,15 @@ export async function renderLive(main, id, page) {
   async function openViewer() {
     try {
       const v = await api.post(`sessions/${id}/viewer`);
-      if (!iframe.getAttribute("src")) iframe.src = v.url;
+      viewerUrl = v.url;
+      applyViewerVisibility();
       viewerNote.textContent = "Drag to orbit, scroll to zoom; camera presets in the panel.";
     } catch (err) {
       viewerNote.textContent = `3D view unavailable: ${err.message}`;
     }
   }
 
+  applyViewerVisibility();
   if (TERMINAL.has(session.status)) {
     setStatus(session.status, session.live);
   } else {

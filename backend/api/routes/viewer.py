@@ -107,13 +107,16 @@ def open_viewer(
         get_manager(request.app).ensure(
             session_id,
             lambda: runner.subscribe(session_id, max_queue=8),
+            device=row.device,
             height_m=min(max(height_m, 0.5), 2.5),
+            mass_kg=float(patient.mass_kg) if patient is not None else 70.0,
+            affected_side=patient.affected_side if patient is not None else "right",
             label=f"Session {session_id}",
         )
     except KeyError as exc:
         raise HTTPException(409, f"session {session_id} is not live") from exc
-    except RuntimeError as exc:
-        raise HTTPException(409, str(exc)) from exc
+    except (RuntimeError, ValueError) as exc:
+        raise HTTPException(409, f"3D view unavailable: {exc}") from exc
     token = make_viewer_token(
         user_id=user.id,
         session_id=session_id,

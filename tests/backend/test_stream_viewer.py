@@ -1,0 +1,169 @@
+"""The 3D view's kinematics and scene: the posed legs are the device profile's D-H chain (two
+methods agree), the clinical sign conventions hold, the sole heat map follows the taxels, the
+ground-reaction arrow sits at the centre of pressure, and every device profile renders."""
+
+from __future__ import annotations
+
+import time
+import zlib
+
+import numpy as np
+import pytest
+
+from backend.services.viewer import (
+    GRF_ARROW_M_PER_N,
+    BodyDims,
+    SessionViewer,
+    heat_weights,
+    leg_pose,
+    pressure_colors,
+    sole_grid_m,
+    taxel_positions_m,
+)
+from therapy.device import TAXEL_NAMES
+from therapy.devices import list_devices, load_device
+
+PATIENT = {"height_m": 1.75, "mass_kg": 72.0}
+
+
+@pytest.mark.parametrize("name", list_devices())
+@pytest.mark.parametrize("side", ["left", "right"])
+def test_pose_equals_the_profile_chain_fk(name: str, side: str) -> None:
+    """Knee, ankle and sole positions and the foot's orientation from ``leg_pose`` (clinical
+    rotations composed per segment) equal the profile's D-H ``fk_all``/``fk``."""
+    profile = load_device(name)
+    names = list(profile.leg_joint_names)
+    dims = BodyDims.from_profile(profile, PATIENT["height_m"], PATIENT["mass_kg"])
+    chain = profile.chain(PATIENT, side=side)
+    rng = np.random.default_rng(zlib.crc32(f"{name}-{side}".encode()))
+    for _ in range(20):
+        q = np.array([rng.uniform(*j.rom_rad) for j in profile.joints])
+        frames = np.asarray(chain.fk_all(q))
+        tool = np.asarray(chain.fk(q))
+        pose = leg_pose(dict(zip(names, q, strict=True)), side, dims, names, frames[0][:3, 3])
+        if "knee_flexion" in names:
+            knee = frames[names.index("knee_flexion") + 1][:3, 3]  # modified D-H: frame at joint
+            np.testing.assert_allclose(pose.knee_m, knee, atol=1e-9)
+        if "ankle_dorsiflexion" in names:
+            ankle = frames[names.index("ankle_dorsiflexion") + 1][:3, 3]
+            np.testing.assert_allclose(pose.ankle_m, ankle, atol=1e-9)
+        np.testing.assert_allclose(pose.sole_m, tool[:3, 3], atol=1e-9)
+        np.testing.assert_allclose(pose.foot_R, tool[:3, :3], atol=1e-9)
+
+
+def test_clinical_sign_conventions_and_mirror_symmetry() -> None:
+    d = BodyDims.from_height(1.75)
+    stand = {s: leg_pose({}, s, d) for s in ("left", "right")}
+    for s, p in stand.items():
+        assert p.sole_m[2] == pytest.approx(0.0, abs=1e-12)  # standing on the floor
+        assert np.allclose(p.foot_R, np.eye(3))
+        assert (p.hip_m[1] > 0) == (s == "left")  # world y points to the patient's left
+    flexed = leg_pose({"hip_flexion": 0.5}, "left", d)
+    assert flexed.knee_m[0] > 0.1  # hip flexion: knee forward (+x)
+    knee = leg_pose({"knee_flexion": 0.8}, "left", d)
+    assert knee.ankle_m[0] < -0.1  # knee flexion: ankle back
+    dorsi = leg_pose({"ankle_dorsiflexion": 0.3}, "left", d)
+    assert dorsi.toe_m(d)[2] > 0.05  # dorsiflexion: toes up
+    for joint in ("hip_abduction", "hip_rotation", "ankle_pronation"):
+        q = {joint: 0.3, "knee_flexion": 0.4, "hip_flexion": 0.2}
+        left, right = leg_pose(q, "left", d), leg_pose(q, "right", d)
+        mirror = np.diag([1.0, -1.0, 1.0])
+        np.testing.assert_allclose(right.toe_m(d), mirror @ left.toe_m(d), atol=1e-12)
+        np.testing.assert_allclose(right.foot_R, mirror @ left.foot_R @ mirror, atol=1e-12)
+    abd = leg_pose({"hip_abduction": 0.3}, "left", d)
+    assert abd.ankle_m[1] > stand["left"].ankle_m[1] + 0.1  # abduction: away from the midline
+    with pytest.raises(ValueError, match="side"):
+        leg_pose({}, "middle", d)
+    with pytest.raises(ValueError, match="unknown leg joint"):
+        leg_pose({}, "left", d, order=("elbow",))
+    with pytest.raises(ValueError, match="height_m"):
+        BodyDims.from_height(3.2)
+
+
+def test_sole_heat_map_follows_the_taxels() -> None:
+    d = BodyDims.from_height(1.75)
+    for side in ("left", "right"):
+        grid = sole_grid_m(side, d)
+        taxels = taxel_positions_m(side, d)
+        w = heat_weights(grid, taxels, 0.22 * d.foot_m)
+        assert np.all(w.sum(axis=1) <= 1.0 + 1e-12) and np.all(w >= 0)
+        heel_only = np.zeros(len(TAXEL_NAMES))
+        heel_only[TAXEL_NAMES.index("heel")] = 300.0
+        p = w @ heel_only
+        near_heel = grid[:, 0] < taxels[TAXEL_NAMES.index("heel"), 0] + 0.02
+        near_toes = grid[:, 0] > taxels[TAXEL_NAMES.index("hallux"), 0] - 0.02
+        assert p[near_heel].mean() > 10 * p[near_toes].mean()
+        # met1 (big toe side) is medial: toward the midline, i.e. -y on the left foot.
+        assert (taxels[TAXEL_NAMES.index("met1"), 1] < 0) == (side == "left")
+    colors = pressure_colors(np.array([0.0, 125.0, 250.0, 1e6]), 250.0)
+    assert colors[0, 2] > colors[0, 0] and colors[-2, 0] > colors[-2, 2]  # blue low, red high
+    np.testing.assert_array_equal(colors[-1], colors[-2])  # clipped at full scale
+
+
+def _row(channels: tuple[str, ...], values: dict[str, float]) -> np.ndarray:
+    row = np.zeros(len(channels))
+    for k, v in values.items():
+        row[channels.index(k)] = v
+    return row
+
+
+def _channels(profile_name: str) -> tuple[str, ...]:
+    p = load_device(profile_name)
+    cols = ["t_s"]
+    for prefix in ("q_rad", "q_ref_rad", "tau_device_nm"):
+        cols += [f"{prefix}.{j}" for j in p.device_joint_names()]
+    for s in ("left", "right"):
+        cols += [f"plantar_n.{s}.{t}" for t in TAXEL_NAMES]
+        cols += [f"grf_n.{s}", f"cop_m.{s}.x", f"cop_m.{s}.y"]
+    return (*cols, "harness_n")
+
+
+@pytest.mark.parametrize("name", list_devices())
+def test_every_device_profile_renders_posed_from_telemetry(name: str) -> None:
+    ch = _channels(name)
+    viewer = SessionViewer(channels=ch, device=name, height_m=1.75, mass_kg=72.0)
+    try:
+        assert viewer.server.get_host() == "127.0.0.1"
+        values = {
+            "q_rad.left_hip_flexion": 0.4,
+            "q_ref_rad.left_hip_flexion": 0.5,
+            "q_rad.left_knee_flexion": 0.6,
+            "grf_n.right": 600.0,
+            "cop_m.right.x": 0.08,
+            "cop_m.right.y": -0.01,
+            "plantar_n.right.heel": 250.0,
+            "harness_n": 200.0,
+        }
+        row = _row(ch, values)
+        viewer.update(row)
+        deadline = time.monotonic() + 5.0
+        while viewer.frames_rendered < 1 and time.monotonic() < deadline:
+            time.sleep(0.01)
+        assert viewer.frames_rendered >= 1
+        poses, ghosts = viewer.pose_of(row), viewer.pose_of(row, reference=True)
+        # The ghost is the reference pose: a different hip angle, the same knee.
+        assert poses["left"].knee_m[0] < ghosts["left"].knee_m[0]
+        shown = viewer.legs["left"].frames["shank"].position
+        np.testing.assert_allclose(shown, poses["left"].knee_m, atol=1e-6)
+        # The right foot's arrow starts at its centre of pressure and scales with the force.
+        r = poses["right"]
+        cop = r.sole_m + r.foot_R @ np.array([0.08, -0.01, 0.0])
+        arrow = np.asarray(viewer.grf_arrows["right"].points)[0]
+        np.testing.assert_allclose(arrow[0], cop, atol=1e-5)
+        assert arrow[1][2] - arrow[0][2] == pytest.approx(600.0 * GRF_ARROW_M_PER_N, rel=1e-5)
+        assert np.asarray(viewer.heat["right"].colors)[:, 0].max() > 200  # the heel is hot
+        assert viewer.harness_label.text == "harness 200 N"
+        for preset in ("side", "front", "feet"):
+            pos, look = viewer.camera_preset(preset)
+            assert np.linalg.norm(pos - look) > 0.5
+    finally:
+        viewer.close()
+
+
+def test_viewer_refuses_bad_setup() -> None:
+    with pytest.raises(ValueError, match="loopback"):
+        SessionViewer(channels=_channels("treadmill-3dof"), host="0.0.0.0")
+    with pytest.raises(ValueError, match="nothing to pose"):
+        SessionViewer(channels=("t_s", "grf_n.left"))
+    with pytest.raises(ValueError, match="fps_hz"):
+        SessionViewer(channels=_channels("treadmill-3dof"), fps_hz=10.0)

@@ -1,0 +1,211 @@
+"""The dashboard in real Chromium against the real server (uvicorn on loopback, temp SQLite,
+simulated device): log in, create a patient, start a passive session, watch the 3D view and
+the charts update, move the guidance slider, survive a dropped stream, e-stop with the
+keyboard, open the report and download a CSV. Screenshots go to test-artifacts/."""
+
+from __future__ import annotations
+
+import csv
+import io
+import os
+import time
+from collections.abc import Iterator
+from pathlib import Path
+
+import httpx
+import pytest
+
+from tests.browser.server import PASSWORD, USERNAME, LiveServer
+
+pytestmark = pytest.mark.browser
+
+CHROMIUM = "/usr/bin/chromium"
+CHROMIUM_ARGS = [
+    "--no-sandbox",
+    "--disable-gpu",
+    "--disable-background-networking",
+    "--disable-component-update",
+    "--disable-sync",
+    "--no-first-run",
+    "--disable-quic",
+]
+ARTIFACTS = Path(__file__).resolve().parents[2] / "test-artifacts"
+DEVICE = "treadmill-3dof"
+
+
+@pytest.fixture(scope="module")
+def server(tmp_path_factory: pytest.TempPathFactory) -> Iterator[LiveServer]:
+    with LiveServer(tmp_path_factory.mktemp("exo-browser")) as srv:
+        yield srv
+
+
+@pytest.fixture(scope="module")
+def browser() -> Iterator[object]:
+    # Missing Chromium is a failure, never a skip: CI installs it (.ci/run).
+    if not os.path.exists(CHROMIUM):
+        pytest.fail(f"{CHROMIUM} is missing: install Debian's chromium (apt-get install chromium)")
+    from playwright.sync_api import sync_playwright
+
+    with sync_playwright() as pw:
+        b = pw.chromium.launch(executable_path=CHROMIUM, args=CHROMIUM_ARGS)
+        try:
+            yield b
+        finally:
+            b.close()
+
+
+def shot(page: object, name: str, *, full_page: bool = True) -> None:
+    ARTIFACTS.mkdir(exist_ok=True)
+    page.screenshot(  # type: ignore[attr-defined]
+        path=str(ARTIFACTS / f"{name}.png"), full_page=full_page, timeout=60_000
+    )
+
+
+def api(server: LiveServer) -> httpx.Client:
+    return httpx.Client(
+        base_url=f"{server.url}/api/v1",
+        headers={"Authorization": f"Bearer {server.token()}"},
+        timeout=10.0,
+    )
+
+
+def wait_for(predicate: object, timeout_s: float, what: str) -> object:
+    deadline = time.monotonic() + timeout_s
+    last: object = None
+    while time.monotonic() < deadline:
+        last = predicate()  # type: ignore[operator]
+        if last:
+            return last
+        time.sleep(0.2)
+    raise AssertionError(f"timed out after {timeout_s} s waiting for {what} (last: {last!r})")
+
+
+def test_clinician_flow(server: LiveServer, browser: object, tmp_path: Path) -> None:
+    context = browser.new_context(  # type: ignore[attr-defined]
+        viewport={"width": 1400, "height": 1000}, accept_downloads=True
+    )
+    page = context.new_page()
+    errors: list[str] = []
+    page.on("pageerror", lambda e: errors.append(str(e)))
+    client = api(server)
+    request_close = client.close
+
+    # -- log in --------------------------------------------------------------------------
+    page.goto(server.url + "/")
+    page.get_by_label("Username").fill(USERNAME)
+    page.get_by_label("Password").fill("wrong-password")
+    page.get_by_role("button", name="Log in").click()
+    page.get_by_text("Wrong username or password.").wait_for()
+    shot(page, "01-login")
+    page.get_by_label("Password").fill(PASSWORD)
+    page.get_by_role("button", name="Log in").click()
+    page.get_by_role("heading", name="Patients", exact=True).wait_for()
+
+    # -- create a patient (client-side validation first) ---------------------------------
+    page.get_by_text("New patient").click()
+    page.get_by_label("MRN").fill("BRW-001")
+    page.get_by_label("First name").fill("Grace")
+    page.get_by_label("Last name").fill("Hopper")
+    page.get_by_label("Birth date").fill("1956-12-09")
+    page.get_by_label("Height (m)").fill("7")  # invalid: refused before sending
+    page.get_by_label("Mass (kg)").fill("62")
+    page.get_by_label("Affected side").select_option("left")
+    page.get_by_role("button", name="Create patient").click()
+    page.get_by_text("Height must be 0.5–2.5 m.").wait_for()
+    assert client.get("/patients").json()["total"] == 0
+    page.get_by_label("Height (m)").fill("1.68")
+    page.get_by_role("button", name="Create patient").click()
+    page.get_by_role("heading", name="Hopper, Grace").wait_for()
+    patients = client.get("/patients", params={"q": "Hopper"}).json()
+    assert patients["total"] == 1
+    patient_id = patients["items"][0]["id"]
+    page.goto(server.url + "/#/patients")
+    page.get_by_label("Search patients").fill("Hopp")
+    page.get_by_role("link", name="Hopper, Grace").wait_for()
+    shot(page, "02-patients")
+    page.get_by_role("link", name="Hopper, Grace").click()
+    page.get_by_role("heading", name="New session").wait_for()
+    shot(page, "03-patient")
+
+    # -- new session: validated, then a passive gait session -----------------------------
+    page.get_by_label("Device").select_option(DEVICE)
+    page.get_by_label("Mode").select_option("passive")
+    page.get_by_label("Trajectory").select_option("gait")
+    page.get_by_label("Duration (s)").fill("2")
+    page.get_by_role("button", name="Start session").click()
+    page.get_by_text("Duration must be a whole number of seconds, 5–7200.").wait_for()
+    assert client.get("/sessions", params={"patient_id": patient_id}).json()["total"] == 0
+    page.get_by_label("Duration (s)").fill("120")
+    page.get_by_role("button", name="Start session").click()
+    page.wait_for_url("**/#/sessions/*/live")
+    session_id = int(page.url.split("/sessions/")[1].split("/")[0])
+    assert client.get(f"/sessions/{session_id}").json()["status"] in ("running", "paused")
+
+    # -- the 3D view (viser through the authenticated proxy) and the live charts ---------
+    frame = page.frame_locator("#viewer-frame")
+    frame.locator("canvas").first.wait_for(state="visible", timeout=40_000)
+    assert page.locator("#estop").is_visible()
+    wait_for(lambda: page.evaluate("window.exoLive.draws") >= 3, 30, "the live charts to draw")
+    shot(page, "04-live", full_page=False)
+    # The rest runs without the 3D view: on a CPU-only machine it costs the most (the toggle
+    # unloads it; it is a control the therapist has too).
+    page.get_by_role("button", name="Hide 3D view").click()
+    assert page.locator("#viewer-frame").is_hidden()
+    draws_1 = page.evaluate("window.exoLive.draws")
+    wall_1 = page.evaluate("window.exoLive.lastWallS")
+    wait_for(
+        lambda: page.evaluate("window.exoLive.draws") >= draws_1 + 10,
+        20,
+        "the live charts to keep updating",
+    )
+    assert page.evaluate("window.exoLive.lastWallS") > wall_1, "no newer sample was drawn"
+    assert page.locator("#live-charts .uplot").count() >= 4
+
+    # -- guidance slider: keyboard, then the API sees the new value ----------------------
+    slider = page.get_by_label("Guidance")
+    slider.focus()
+    for _ in range(4):
+        slider.press("ArrowLeft")  # 100 → 80 %, step 5
+    state = page.locator("#slider-guidance_pct-state")
+    wait_for(lambda: state.inner_text().startswith(("applied", "not applied")), 15, "the slider")
+    assert state.inner_text().startswith("applied"), state.inner_text()
+    row = client.get(f"/sessions/{session_id}").json()
+    assert row["parameters"]["guidance_pct"] == 80
+    events = client.get(f"/sessions/{session_id}/events").json()
+    assert any(e["kind"] == "parameter_change" for e in events)
+
+    # -- a dropped stream reconnects and resumes from the newest sample ------------------
+    frames_before = page.evaluate("window.exoLive.frames")
+    page.evaluate("window.exoStream.drop()")
+    wait_for(lambda: page.evaluate("window.exoLive.reconnects") >= 1, 10, "a reconnect")
+    wait_for(
+        lambda: page.evaluate("window.exoLive.frames") > frames_before + 20,
+        15,
+        "frames after the reconnect",
+    )
+
+    # -- e-stop with the keyboard shortcut (Esc) → the session is estopped in the API ----
+    page.locator("body").press("Escape")
+    wait_for(
+        lambda: client.get(f"/sessions/{session_id}").json()["status"] == "estopped",
+        10,
+        "status estopped",
+    )
+    page.locator("#fault-banner").get_by_text("Emergency stop").wait_for()
+    shot(page, "05-estopped")
+
+    # -- report and CSV export -----------------------------------------------------------
+    page.locator("#report-link").click()
+    page.get_by_role("heading", name="Summary").wait_for(timeout=60_000)
+    shot(page, "06-report")
+    with page.expect_download(timeout=30_000) as dl:
+        page.get_by_role("button", name="Download CSV").click()
+    path = tmp_path / "session.csv"
+    dl.value.save_as(path)
+    rows = list(csv.reader(io.StringIO(path.read_text())))
+    header = rows[0]
+    assert "t_s" in header and any(c.startswith("q_rad.") for c in header)
+    assert len(rows) > 100
+    assert not errors, f"page errors: {errors}"
+    context.close()
+    request_close()
