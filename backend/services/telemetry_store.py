@@ -46,6 +46,7 @@ CHUNK_RE = re.compile(r"^chunk-(\d{6,})-(\d{6,})\.parquet$")
 FLOAT64_COLUMNS: frozenset[str] = frozenset({"t_s"})
 INT_COLUMNS: frozenset[str] = frozenset({"tick"})
 ZSTD_LEVEL = 6
+ROW_GROUP_ROWS = 65_536
 
 
 class TelemetryError(RuntimeError):
@@ -105,7 +106,9 @@ def _write_options(schema: pa.Schema) -> dict[str, Any]:
     }
 
 
-def write_table_atomic(path: Path, table: pa.Table, *, row_group_rows: int = 65_536) -> None:
+def write_table_atomic(
+    path: Path, table: pa.Table, *, row_group_rows: int = ROW_GROUP_ROWS
+) -> None:
     """Write ``table`` as one Parquet file under ``path``, complete or not at all."""
     options = _write_options(table.schema)
 
@@ -251,10 +254,26 @@ def finalize(directory: Path) -> Path | None:
     directory = Path(directory)
     files = list_files(directory)
     if files.final is None and files.parts:
-        tables = [pq.read_table(p) for p in files.parts]
-        table = tables[0] if len(tables) == 1 else pa.concat_tables(tables)
-        table = table.replace_schema_metadata(tables[0].schema.metadata)
-        write_table_atomic(directory / FINAL_NAME, table)
+        # One part in memory at a time (a chunk is 60 s): any session length fits.
+        schema = pq.read_schema(files.parts[-1])  # the last part has the final metadata
+        options = _write_options(schema)
+        parts = files.parts
+
+        def write(handle: Any) -> None:
+            with pq.ParquetWriter(handle, schema, **options) as writer:
+                pending: list[pa.Table] = []  # small segments gathered into big row groups
+                rows = 0
+                for part in parts:
+                    table = pq.read_table(part).replace_schema_metadata(schema.metadata)
+                    pending.append(table.cast(schema))
+                    rows += table.num_rows
+                    if rows >= ROW_GROUP_ROWS:
+                        writer.write_table(pa.concat_tables(pending), row_group_size=ROW_GROUP_ROWS)
+                        pending, rows = [], 0
+                if pending:
+                    writer.write_table(pa.concat_tables(pending), row_group_size=ROW_GROUP_ROWS)
+
+        _atomic_write(directory / FINAL_NAME, write)
         files = list_files(directory)
     for stale in files.stale:
         stale.unlink(missing_ok=True)

@@ -63,6 +63,7 @@ def test_round_trip_through_segments_and_chunks(tmp_path: Path) -> None:
     assert str(schema.field("q_rad.left_knee_flexion").type) == "float"
     meta = json.loads(schema.metadata[b"exoclinic"])
     assert meta["columns"] == list(COLUMNS) and meta["dt_s"] == 0.001
+    assert pq.ParquetFile(final).metadata.num_row_groups == 1  # parts merged, not appended
     md = pq.ParquetFile(final).metadata.row_group(0).column(5)
     assert "BYTE_STREAM_SPLIT" in str(md.encodings) and md.compression == "ZSTD"
 
