@@ -16,8 +16,8 @@ axes are written::
     mode = ["passive", "active-assist"]
     guidance_pct = [40, 70]     # any plan field
 
-Each case runs in a worker process (``ProcessPoolExecutor``, forked from a warm fork server,
-at lowered priority so that a live therapy session on the same machine keeps its timing). Results are collected in case
+Each case runs in a worker process (``ProcessPoolExecutor``, forked from a warm fork server;
+for the server's jobs at lowered priority so that a live therapy session keeps its timing). Results are collected in case
 order, so the summary table does not depend on the number of workers: 1 worker and N workers
 give byte-identical tables (wall-clock times go to a separate ``timing.json``).
 
@@ -345,10 +345,11 @@ def _pool_context() -> Any:
     return mp.get_context("spawn")
 
 
-def _lower_priority() -> None:
-    # Simulation workers yield the CPU to live sessions (their loop runs at normal priority).
-    with contextlib.suppress(OSError, AttributeError):
-        os.nice(10)
+def _lower_priority(niceness: int) -> None:
+    # Server-side jobs yield the CPU to live sessions (their loop runs at normal priority).
+    if niceness > 0:
+        with contextlib.suppress(OSError, AttributeError):
+            os.nice(niceness)
 
 
 def _get(report: Mapping[str, Any], path: Sequence[str]) -> Any:
@@ -420,6 +421,7 @@ def run_cases(
     save_telemetry: bool = False,
     progress: ProgressFn | None = None,
     cancel: threading.Event | None = None,
+    niceness: int = 0,
 ) -> list[CaseOutcome]:
     """Run every case; outcomes in case order whatever the number of workers."""
     if workers < 1:
@@ -432,7 +434,10 @@ def run_cases(
     done = 0
     ctx = _pool_context()
     with cf.ProcessPoolExecutor(
-        max_workers=min(workers, max(n, 1)), mp_context=ctx, initializer=_lower_priority
+        max_workers=min(workers, max(n, 1)),
+        mp_context=ctx,
+        initializer=_lower_priority,
+        initargs=(niceness,),
     ) as pool:
         pending = {
             pool.submit(_run_case, i, grid.cases[i], case_dirs[i], save_telemetry): i
@@ -594,8 +599,10 @@ def run_batch(
     plots: bool = True,
     progress: ProgressFn | None = None,
     cancel: threading.Event | None = None,
+    niceness: int = 0,
 ) -> BatchResult:
-    """Run a grid and write summary.csv, summary.parquet, grid.json, timing.json, plots."""
+    """Run a grid and write summary.csv, summary.parquet, grid.json, timing.json, plots.
+    ``niceness`` > 0 lowers the workers' priority (the server's jobs use it)."""
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
     t0 = time.perf_counter()
@@ -606,6 +613,7 @@ def run_batch(
         save_telemetry=save_telemetry,
         progress=progress,
         cancel=cancel,
+        niceness=niceness,
     )
     wall = time.perf_counter() - t0
     rows = summary_rows(grid, outcomes)
@@ -659,6 +667,7 @@ class JobLimits:
     max_active_jobs_per_user: int = 2
     max_queued_jobs_total: int = 32
     workers: int = 1
+    niceness: int = 10  # simulation workers yield the CPU to live therapy sessions
 
 
 class JobLimitError(ValueError):
@@ -906,6 +915,7 @@ class JobManager:
                 grid,
                 out_dir,
                 workers=self.limits.workers,
+                niceness=self.limits.niceness,
                 plots=False,
                 progress=progress,
                 cancel=cancel,
