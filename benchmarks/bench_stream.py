@@ -1,0 +1,215 @@
+"""Live streaming to the dashboard, end to end, on the real server (uvicorn on loopback, temp
+SQLite, simulated device, one 1 kHz passive gait session):
+
+1. tick → chart latency: ``Date.now()`` when a chart redraw shows a sample minus that tick's
+   wall-clock time (``time.time()`` in the worker), p50/p95 over 5 Chromium pages on the live
+   page (3D view hidden: software WebGL would measure the renderer, not the stream), next to a
+   floor: a bare Python WebSocket client on the same stream (tick → frame received).
+2. the loop's p99 tick lateness (the per-tick ``lateness_s`` column of the session's telemetry)
+   with 0 browsers and with the 5 browsers connected, same session.
+3. the dashboard's first paint (``first-contentful-paint`` of ``/``), next to the floor of a
+   one-line page from a ``data:`` URL in the same browser.
+
+Targets (issue 6): p95 ≤ 100 ms with 5 browsers; Δ p99 lateness ≤ 0.2 ms; first paint ≤ 1 s.
+Run: ``.venv/bin/python benchmarks/bench_stream.py [--seconds 15] [--browsers 5]``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import asyncio
+import io
+import json
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import httpx
+import numpy as np
+import pyarrow.parquet as pq
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+
+from backend.services.streaming import decode_frame  # noqa: E402
+from tests.browser.server import LiveServer  # noqa: E402
+from tests.browser.test_dashboard import CHROMIUM, CHROMIUM_ARGS  # noqa: E402
+
+
+def pct(a: list[float] | np.ndarray, q: float) -> float:
+    return float(np.percentile(np.asarray(a, dtype=float), q)) if len(a) else float("nan")
+
+
+async def ws_floor(url: str, token: str, seconds: float) -> list[float]:
+    """Tick → frame received (ms) for a bare WebSocket client: the server path alone."""
+    import websockets
+
+    out: list[float] = []
+    async with websockets.connect(url) as ws:
+        await ws.send(json.dumps({"token": token}))
+        deadline = time.time() + seconds
+        while time.time() < deadline:
+            msg = await asyncio.wait_for(ws.recv(), 5.0)
+            if isinstance(msg, bytes):
+                _, wall, _ = decode_frame(msg)
+                out.append((time.time() - float(wall[-1])) * 1e3)
+    return out
+
+
+def lateness_p99_ms(
+    server: LiveServer, client: httpx.Client, sid: int, t0: float, t1: float
+) -> float:
+    r = client.get(f"/sessions/{sid}/export", params={"format": "parquet"}, timeout=60.0)
+    r.raise_for_status()
+    table = pq.read_table(io.BytesIO(r.content), columns=["t_s", "lateness_s"])
+    t = table.column("t_s").to_numpy()
+    late = table.column("lateness_s").to_numpy()
+    sel = (t >= t0) & (t < t1)
+    return pct(late[sel] * 1e3, 99)
+
+
+def main() -> int:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    ap.add_argument("--seconds", type=float, default=15.0, help="length of each phase")
+    ap.add_argument("--browsers", type=int, default=5)
+    ap.add_argument("--device", default="treadmill-3dof")
+    ap.add_argument(
+        "--nice",
+        type=int,
+        default=10,
+        help="run the browsers at this niceness (0 = as a local tab; a clinic's browsers run on "
+        "other machines, the loop's server should not lend them its CPU)",
+    )
+    args = ap.parse_args()
+    if args.seconds < 5 or args.browsers < 1:
+        print("--seconds must be >= 5 and --browsers >= 1", file=sys.stderr)
+        return 2
+    from playwright.sync_api import sync_playwright
+
+    with LiveServer(Path(tempfile.mkdtemp(prefix="bench-stream-"))) as server:
+        token = server.token()
+        client = httpx.Client(
+            base_url=f"{server.url}/api/v1",
+            headers={"Authorization": f"Bearer {token}"},
+            timeout=20.0,
+        )
+        pid = client.post(
+            "/patients",
+            json={
+                "mrn": "BENCH-1",
+                "first_name": "Bench",
+                "last_name": "Mark",
+                "birth_date": "1970-01-01",
+                "sex": "other",
+                "height_m": 1.75,
+                "mass_kg": 72,
+                "affected_side": "left",
+            },
+        ).json()["id"]
+        duration = 3 * args.seconds + 20
+        sid = client.post(
+            "/sessions",
+            json={
+                "patient_id": pid,
+                "device": args.device,
+                "mode": "passive",
+                "trajectory": "gait",
+                "duration_s": duration,
+            },
+        ).json()["id"]
+        client.post(f"/sessions/{sid}/start").raise_for_status()
+        # wait for the first telemetry
+        for _ in range(200):
+            live = client.get(f"/sessions/{sid}").json().get("live")
+            if live and live.get("t_s", 0) > 1.0:
+                break
+            time.sleep(0.1)
+        t_session0 = time.time() - float(client.get(f"/sessions/{sid}").json()["live"]["t_s"])
+
+        # Phase A: no browser (the floor of the lateness), and the bare-client latency floor.
+        ws_url = server.url.replace("http", "ws") + f"/api/v1/sessions/{sid}/stream"
+        a0 = time.time() - t_session0
+        floor_ms = asyncio.run(ws_floor(ws_url, token, args.seconds))
+        a1 = time.time() - t_session0
+
+        # Phase B: N browsers on the live page.
+        wrapper = Path(tempfile.mkdtemp(prefix="bench-chromium-")) / "chromium"
+        wrapper.write_text(f'#!/bin/sh\nexec nice -n {args.nice} {CHROMIUM} "$@"\n')
+        wrapper.chmod(0o755)
+        with sync_playwright() as pw:
+            browser = pw.chromium.launch(executable_path=str(wrapper), args=CHROMIUM_ARGS)
+            pages = []
+            for _ in range(args.browsers):
+                ctx = browser.new_context(viewport={"width": 1280, "height": 900})
+                page = ctx.new_page()
+                page.goto(server.url + "/")
+                page.evaluate(
+                    "([t]) => { sessionStorage.setItem('exoclinic.token', t);"
+                    " sessionStorage.setItem('exoclinic.hide3d', '1'); }",
+                    [token],
+                )
+                page.goto(f"{server.url}/#/sessions/{sid}/live")
+                pages.append(page)
+            for page in pages:
+                page.wait_for_function("window.exoLive && window.exoLive.draws > 3", timeout=60_000)
+                page.evaluate("window.exoLive.latencyMs.length = 0")
+            b0 = time.time() - t_session0
+            time.sleep(args.seconds)
+            b1 = time.time() - t_session0
+            lat: list[float] = []
+            draws = []
+            for page in pages:
+                lat += page.evaluate("window.exoLive.latencyMs.slice()")
+                draws.append(page.evaluate("window.exoLive.draws"))
+            # First paint of the dashboard (fresh context, cold cache) and the browser's floor.
+            ctx = browser.new_context()
+            fp = ctx.new_page()
+            fp.goto("data:text/html,<p>floor</p>")
+            floor_paint = fp.evaluate(
+                "performance.getEntriesByName('first-contentful-paint')[0]?.startTime ?? NaN"
+            )
+            fp.goto(server.url + "/")
+            fp.wait_for_selector("form, h1")
+            first_paint = fp.evaluate(
+                "performance.getEntriesByName('first-contentful-paint')[0]?.startTime ?? NaN"
+            )
+            browser.close()
+        time.sleep(1.0)
+        client.post(f"/sessions/{sid}/stop")
+        for _ in range(300):  # the telemetry file is complete once the worker has finished
+            if client.get(f"/sessions/{sid}").json()["status"] not in ("running", "paused"):
+                break
+            time.sleep(0.2)
+        time.sleep(2.0)
+        late_a = lateness_p99_ms(server, client, sid, a0, a1)
+        late_b = lateness_p99_ms(server, client, sid, b0, b1)
+        client.close()
+
+    import os
+
+    print(
+        f"bench_stream ({args.browsers} browsers at nice {args.nice}, {args.seconds:.0f} s phases,"
+        f" {args.device}, {os.cpu_count()} CPUs, load average {os.getloadavg()[0]:.1f})"
+    )
+    print(
+        f"  tick → chart latency  p50 {pct(lat, 50):7.1f} ms  p95 {pct(lat, 95):7.1f} ms"
+        f"  (n={len(lat)}, redraws/page {min(draws)}–{max(draws)})   target p95 ≤ 100 ms"
+    )
+    print(
+        f"  floor: bare WS client p50 {pct(floor_ms, 50):7.1f} ms  p95 {pct(floor_ms, 95):7.1f} ms"
+        f"  (n={len(floor_ms)})"
+    )
+    print(
+        f"  loop p99 tick lateness: 0 browsers {late_a:.3f} ms, {args.browsers} browsers "
+        f"{late_b:.3f} ms, Δ {late_b - late_a:+.3f} ms   target Δ ≤ 0.2 ms"
+    )
+    print(
+        f"  first paint of /       {first_paint:7.1f} ms  (floor: data: page {floor_paint:.1f} ms)"
+        f"   target ≤ 1000 ms"
+    )
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
