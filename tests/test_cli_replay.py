@@ -113,6 +113,10 @@ def test_resimulate_with_unchanged_parameters_reproduces_the_telemetry(
     assert "telemetry identical to the original" in result.output
     original, again = store.read_columns(simulated), store.read_columns(out)
     assert telemetry_differences(original, again) == []
+    # same plan and seed -> byte-identical telemetry file
+    assert (out / "telemetry.parquet").read_bytes() == (
+        simulated / "telemetry.parquet"
+    ).read_bytes()
     assert (out / "plan.json").read_text() == json.dumps(
         json.loads((simulated / "plan.json").read_text()), indent=1, sort_keys=True
     ) + "\n"
