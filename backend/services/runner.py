@@ -44,7 +44,7 @@ from numpy.typing import NDArray
 
 from backend.services import FinishStatus, SessionSink, SessionSpec
 from backend.services import telemetry_store as store
-from backend.services.device_factory import CONTROL_DT_S, check_backend, make_device
+from backend.services.device_factory import CONTROL_DT_S, check_backend, make_session_device
 
 log = logging.getLogger(__name__)
 
@@ -52,6 +52,7 @@ STREAM_DECIMATION = 10  # every 10th tick → 100 Hz to subscribers
 BATCH_PERIOD_TICKS = 20  # one batch per 20 ms
 STATUS_PERIOD_TICKS = 100  # live status at 10 Hz
 PARENT_CHECK_TICKS = 50
+WORKER_NICE = -5
 EVENTS_NAME = "events.jsonl"
 PID_NAME = "worker.pid"
 DEFAULT_LOOP_FACTORY = "backend.services.runner:therapy_loop_factory"
@@ -205,16 +206,7 @@ def _fault_dict(ev: Any) -> dict[str, Any]:
 def therapy_loop_factory(spec: Mapping[str, Any], backend: str) -> tuple[LoopLike, Any]:
     """The product's loop: the configured device (device_factory) driven by ``therapy.loop``."""
     lspec = loop_spec(spec)
-    options = dict(lspec.sim)
-    options.setdefault("friction", lspec.friction)
-    device = make_device(
-        backend,
-        profile=lspec.device,
-        patient=lspec.patient,
-        dt_s=lspec.dt_s,
-        seed=lspec.seed,
-        options={"scenario": lspec.scenario, **options},
-    )
+    device = make_session_device(lspec, backend)
     return TherapyLoop(lspec, device), device
 
 
@@ -368,6 +360,10 @@ def worker_main(
         sender.send(("finished", "stopped", None, failed))
         sender.close()
         return
+    # Best effort: favour the control loop over request handling on a busy host (CFS weight,
+    # not a real-time class, so the server is never starved and an e-stop request gets in).
+    with contextlib.suppress(OSError, AttributeError):
+        os.setpriority(os.PRIO_PROCESS, 0, WORKER_NICE)
     signals: list[int] = []
 
     def on_signal(signum: int, frame: Any) -> None:
