@@ -39,32 +39,11 @@ def normalise_plan(plan: Mapping[str, Any]) -> SessionSpec:
     return SessionSpec.from_dict(plan)
 
 
-def make_device(spec: SessionSpec) -> Any:
-    """The simulated exoskeleton for a spec (patient, scenario, friction, seed, sim options)."""
-    from sim import SimulatedExo
+def make_device(spec: SessionSpec, backend: str = "sim") -> Any:
+    """The exoskeleton for a spec: simulated, or the CANopen driver against emulated drives."""
+    from backend.services.device_factory import make_session_device
 
-    patient = {
-        k: v
-        for k, v in spec.patient.items()
-        if k in ("height_m", "mass_kg", "affected_side", "rom_rad", "anthropometrics")
-    }
-    options: dict[str, Any] = dict(spec.sim)
-    options.setdefault("friction", spec.friction)
-    if spec.patient.get("strength_pct") is not None:
-        options.setdefault("strength_pct", spec.patient["strength_pct"])
-    elif spec.mode == "passive":
-        options.setdefault("strength_pct", 0.0)  # passive therapy: the patient is relaxed
-    if spec.trajectory == "gait":
-        options.setdefault("gait_speed", spec.speed)
-        options.setdefault("gait_period_s", spec.period_s)
-    return SimulatedExo(
-        spec.device,
-        patient=patient,
-        scenario=spec.scenario,
-        seed=spec.seed,
-        dt_s=spec.dt_s,
-        **options,
-    )
+    return make_session_device(spec, backend)
 
 
 def stored_columns(result: RunResult) -> dict[str, np.ndarray]:
@@ -278,6 +257,12 @@ def register(app: typer.Typer) -> None:
         affected_side: str = typer.Option(None, "--affected-side", help="left | right"),
         plan: str = typer.Option(None, "--plan", help="plan JSON file (flags override it)"),
         plots: bool = typer.Option(True, "--plots/--no-plots", help="write PNG plots"),
+        backend: str = typer.Option(
+            "sim",
+            "--backend",
+            help="sim (MuJoCo directly) | canopen-emulated (the CANopen driver against "
+            "emulated CiA 402 drives whose motors are the simulation)",
+        ),
     ) -> None:
         """Run a therapy plan headless on the simulated exoskeleton."""
         if ctx.args:
@@ -311,7 +296,9 @@ def register(app: typer.Typer) -> None:
 
             if spec.device not in list_devices():
                 _fail(f"--device must be one of {', '.join(list_devices())}, got {spec.device!r}")
-            exo = make_device(spec)
+            if backend not in ("sim", "canopen-emulated"):
+                _fail(f"--backend must be sim or canopen-emulated, got {backend!r}")
+            exo = make_device(spec, backend)
         except ValueError as exc:
             _fail(str(exc).splitlines()[0] if str(exc) else "invalid arguments")
             return

@@ -26,6 +26,41 @@ def check_backend(backend: str) -> str:
     return backend
 
 
+def session_device_args(spec: Any) -> tuple[dict[str, Any], dict[str, Any]]:
+    """(patient, device options) of a ``therapy.loop.SessionSpec``, the same for every entry
+    point (server sessions, ``exo simulate``, replays): scenario, friction, the simulated
+    patient's strength (relaxed in passive therapy unless given) and walking pace."""
+    patient = {
+        k: v
+        for k, v in spec.patient.items()
+        if k in ("height_m", "mass_kg", "affected_side", "rom_rad", "anthropometrics")
+    }
+    options: dict[str, Any] = dict(spec.sim)
+    options.setdefault("scenario", spec.scenario)
+    options.setdefault("friction", spec.friction)
+    if spec.patient.get("strength_pct") is not None:
+        options.setdefault("strength_pct", spec.patient["strength_pct"])
+    elif spec.mode == "passive":
+        options.setdefault("strength_pct", 0.0)  # passive therapy: the patient is relaxed
+    if spec.trajectory == "gait":
+        options.setdefault("gait_speed", spec.speed)
+        options.setdefault("gait_period_s", spec.period_s)
+    return patient, options
+
+
+def make_session_device(spec: Any, backend: str = "sim") -> ExoDevice:
+    """The device of a ``therapy.loop.SessionSpec`` on ``backend``."""
+    patient, options = session_device_args(spec)
+    return make_device(
+        backend,
+        profile=spec.device,
+        patient=patient,
+        dt_s=spec.dt_s,
+        seed=spec.seed,
+        options=options,
+    )
+
+
 def make_device(
     backend: str,
     *,
