@@ -35,13 +35,13 @@ from numpy.typing import NDArray
 
 from therapy.control import (
     CONTROLLERS,
-    NEEDS_MODEL,
     ControlState,
     DynamicsModel,
     Reference,
     device_model,
     make_controller,
 )
+from therapy.control.model import DecimatedModel, DeviceModel
 from therapy.device import FOOT_NAMES, TAXEL_NAMES, DeviceState, ExoDevice, FaultEvent
 from therapy.modes import (
     MODES,
@@ -393,8 +393,11 @@ class ControlKernel:
         dt, b = self.dt_s, self.block_ticks
         traj = self.trajectory
         assert traj is not None
-        taus, rates, rdots = self.clock.preview(b + 1, dt)
-        t_ext = np.concatenate(([self.clock.tau_s], taus))
+        # τ of this tick, the next b, and (approximately) the previous one
+        ahead, rates, rdots = self.clock.preview(b, dt)
+        tau_now = self.clock.tau_s
+        t_ext = np.concatenate(([tau_now - self.clock.rate * dt, tau_now], ahead))
+        taus = t_ext[1:]
         q, qd, qdd = self._bq, self._bqd, self._bqdd
         ctrl = self.mode.block_controller if self._crossfade is None else None
         table = self._period_table(ctrl, traj, t_ext)
@@ -552,8 +555,8 @@ def control_tick(
     i = k._bi
     k._bi = i + 1
     ref.q_rad, ref.qd_rad_s, ref.qdd_rad_s2 = k._bq[i], k._bqd[i], k._bqdd[i]
+    tau_s = k.clock.tau_s  # trajectory time of this tick (advanced after it)
     k.clock.advance(dt)
-    tau_s = k.clock.tau_s
     stride = traj.stride_index(tau_s)
     if stride != k._stride:
         k._stride = stride
@@ -656,12 +659,18 @@ def build_kernel(
     if exo_model is None:
         exo_model = device_model(profile, patient, with_patient=False, friction=spec.friction)
     prm = spec.parameters
+    hold = int(prm.get("model_every_ticks", 10))
+    # per-tick compensation at the measured pose: the gravity model every `hold` ticks
+    fast_model = DecimatedModel(model, hold) if isinstance(model, DeviceModel) else model
+    fast_exo = DecimatedModel(exo_model, hold) if isinstance(exo_model, DeviceModel) else exo_model
     overrides: dict[str, Any] = {}
     if prm.get("stop_time_s") is not None:
         overrides["stop_time_s"] = prm["stop_time_s"]
     rom_patient = {k: tuple(v) for k, v in profile.rom_rad(patient).items()}
     cfg = SafetyConfig.from_profile(profile, act, rom_patient, **overrides)
-    supervisor = SafetySupervisor(cfg, model)
+    supervisor = SafetySupervisor(
+        cfg, DecimatedModel(model, hold) if isinstance(model, DeviceModel) else model
+    )
     tau_lim = cfg.tau_limit_nm
     gains_all = getattr(profile, "gains", {}) or {}
 
@@ -674,21 +683,17 @@ def build_kernel(
         if name == "computed_torque":  # compensate the friction the device has (002: < 1°)
             gains.setdefault("friction_compensation", spec.friction)
         gains.update(prm.get("gains", {}) or {})
-        if name not in NEEDS_MODEL:
-            gains = {k: v for k, v in gains.items() if k != "model"}
         return make_controller(
             name,
             tau_lim,
-            model=model
-            if name in NEEDS_MODEL or name in ("pid", "double_pi", "impedance")
-            else None,
+            model=model if name == "computed_torque" else fast_model,
             gains=_filter_gains(name, gains),
         )
 
     def transparency() -> Transparency:
         return Transparency(
             len(act),
-            exo_model,
+            fast_exo,
             friction=getattr(exo_model, "friction", None),
             armature_kgm2=getattr(model, "armature_kgm2", None),
         )

@@ -137,6 +137,8 @@ class Mode:
     @property
     def block_controller(self) -> Any:
         """The controller that takes `prepare_block` feed-forward, if any."""
+        if self.makes_reference:  # its reference is only known tick by tick
+            return None
         ctrl = getattr(self, "controller", None)
         return ctrl if getattr(ctrl, "wants_block", False) else None
 
@@ -383,11 +385,24 @@ class MirrorMode(Mode):
         self._hist_q[i] = q_all[self.healthy]
         self._hist_qd[i] = qd_all[self.healthy]
         self._count += 1
-        lag = min(int(round(self.delay_s / self.dt_s)), self._size - 2, self._count - 1)
-        j = (self._count - 1 - lag) % self._size
-        mq, mqd = self._hist_q[j], self._hist_qd[j]
-        jp = (j - 1) % self._size
-        mqdd = (mqd - self._hist_qd[jp]) / self.dt_s if self._count > lag + 1 else 0.0 * mqd
+        lag = min(int(round(self.delay_s / self.dt_s)), self._size - 3, self._count - 1)
+        # discrete-consistent reference from the recorded samples (see therapy.loop): with a
+        # delay of ≥ 1 tick the next sample is known, else backward differences
+        size, dt = self._size, self.dt_s
+        c = self._count - 1
+        j = (c - lag) % size
+        if lag >= 1 and self._count > lag + 1:
+            qn, q0, qp = self._hist_q[(j + 1) % size], self._hist_q[j], self._hist_q[(j - 1) % size]
+            mq, mqd, mqdd = q0, (q0 - qp) / dt, (qn - 2.0 * q0 + qp) / (dt * dt)
+        elif self._count > lag + 2:
+            q0, qp, qpp = (
+                self._hist_q[j],
+                self._hist_q[(j - 1) % size],
+                self._hist_q[(j - 2) % size],
+            )
+            mq, mqd, mqdd = q0, (q0 - qp) / dt, (q0 - 2.0 * qp + qpp) / (dt * dt)
+        else:
+            mq, mqd, mqdd = self._hist_q[j], self._hist_qd[j], 0.0 * self._hist_qd[j]
         if self._t0 is None:
             self._t0 = t_s
             self._q0[:] = ref.q_rad[self.affected]

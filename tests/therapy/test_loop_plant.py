@@ -54,6 +54,8 @@ class ChainPlant:
         self.estopped = False
         self.nan_at_s: float | None = None
         self.freeze_at_s: float | None = None
+        self._m_inv: Float | None = None
+        self._ticks = 0
 
     @property
     def joint_names(self) -> tuple[str, ...]:
@@ -103,7 +105,10 @@ class ChainPlant:
         bias = m.inverse_dynamics(qa, qda, np.zeros_like(qa))
         if self.friction:
             bias = bias + m.friction_torque(qda)
-        qdd = np.linalg.solve(m.mass_matrix(qa), drive - bias)
+        if self._m_inv is None or self._ticks % 5 == 0:  # M changes slowly: every 5 ms
+            self._m_inv = np.linalg.inv(m.mass_matrix(qa))
+        self._ticks += 1
+        qdd = self._m_inv @ (drive - bias)
         self.qd[idx] = qda + self._dt * qdd
         self.q[idx] = qa + self._dt * self.qd[idx]
         self.t += self._dt

@@ -84,6 +84,8 @@ class DeviceModel:
         for side, chain in chains.items():
             names = [f"{side}_{j}" for j in chain_joint_names[side]]
             act_chain = [i for i, nm in enumerate(names) if nm in act_pos]
+            if not act_chain:  # a leg the device does not drive (fixed-base legs: independent)
+                continue
             self._legs.append(
                 _Leg(
                     chain,
@@ -256,3 +258,64 @@ def device_model(
         friction=StribeckFriction(fric).torque_nm if friction and fric else None,
         couplings=couplings,
     )
+
+
+class DecimatedModel:
+    """Evaluates the (slow) gravity model every ``every_ticks`` calls, extrapolated between.
+
+    For the interaction modes (transparent, assist, resist, mirror) and the stop controller,
+    where the torque is a gravity (+ friction) compensation at the *measured* pose that cannot
+    be computed ahead: G(q) changes slowly against a 1 kHz tick, so a linear extrapolation from
+    the last two evaluations (every 10 ms: error ≈ ½·G̈·Δt², < 0.1 N·m in gait) replaces ten
+    rigid-body recursions. Inverse dynamics and the mass matrix pass straight through.
+    """
+
+    def __init__(self, model: DeviceModel, every_ticks: int = 10) -> None:
+        if every_ticks < 1:
+            raise ValueError(f"every_ticks must be ≥ 1, got {every_ticks}")
+        self.model = model
+        self.every_ticks = every_ticks
+        self._count = 0
+        self._g0 = np.zeros(model.n)
+        self._g1 = np.zeros(model.n)
+        self._slope = np.zeros(model.n)
+        self._out = np.zeros(model.n)
+        self._have = 0
+        self.friction = model.friction
+        self.armature_kgm2 = model.armature_kgm2
+
+    @property
+    def n(self) -> int:
+        return self.model.n
+
+    def set_state(self, q_rad: FloatArray, qd_rad_s: FloatArray) -> None:
+        self.model.set_state(q_rad, qd_rad_s)
+
+    def reset(self) -> None:
+        self._have = 0
+        self._count = 0
+
+    def gravity_torque(self, q_rad: FloatArray) -> FloatArray:
+        if self._have == 0 or self._count >= self.every_ticks:
+            self._g0[:] = self._g1
+            self._g1[:] = self.model.gravity_torque(q_rad)
+            if self._have:
+                np.subtract(self._g1, self._g0, out=self._slope)
+                self._slope /= self._count
+            self._have = min(self._have + 1, 2)
+            self._count = 0
+        np.multiply(self._slope, self._count, out=self._out)
+        self._out += self._g1
+        self._count += 1
+        return self._out
+
+    def inverse_dynamics(
+        self, q_rad: FloatArray, qd_rad_s: FloatArray, qdd_rad_s2: FloatArray
+    ) -> FloatArray:
+        return self.model.inverse_dynamics(q_rad, qd_rad_s, qdd_rad_s2)
+
+    def mass_matrix(self, q_rad: FloatArray) -> FloatArray:
+        return self.model.mass_matrix(q_rad)
+
+    def friction_torque(self, qd_rad_s: FloatArray) -> FloatArray:
+        return self.model.friction_torque(qd_rad_s)

@@ -1,0 +1,133 @@
+"""Therapy modes on a rigid-body plant with a simulated patient (test-local, see _patient)."""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+
+import numpy as np
+import pytest
+
+from tests.therapy.test_loop_plant import ChainPlant
+from therapy.devices import load_device
+from therapy.loop import LoopRunner, SessionSpec, build_kernel
+from therapy.metrics import session_report
+from therapy.modes import ActiveAssistMode
+from therapy.trajectories import build_trajectory
+
+DEV = "hemiplegic-2dof"  # one driven leg: the cheapest plant
+PROFILE = load_device(DEV)
+ACT = PROFILE.actuated_joint_names("right")
+
+
+def _intent(duration_s: float, speed: str = "Slow") -> object:
+    rom = {a: PROFILE.joint(a.split("_", 1)[1]).rom_rad for a in ACT}
+    vmax = {a: PROFILE.joint(a.split("_", 1)[1]).actuator.max_speed_rad_s for a in ACT}  # type: ignore[union-attr]
+    return build_trajectory(
+        "gait",
+        ACT,
+        np.zeros(len(ACT)),
+        duration_s=duration_s,
+        speed=speed,
+        rom_rad=rom,
+        max_speed_rad_s=vmax,
+    )
+
+
+def _patient(plant: ChainPlant, strength: float, duration_s: float) -> Callable[..., np.ndarray]:
+    """A patient who walks the same gait: strength × (the limb torque the motion needs + a PD
+    pull toward it), saturated at strength × a maximal voluntary torque."""
+    intent = _intent(duration_s)
+    tmax = np.array([150.0, 120.0]) * strength
+
+    def torque(t: float, q: np.ndarray, qd: np.ndarray) -> np.ndarray:
+        qi, qdi, qddi = intent.sample(t)  # type: ignore[attr-defined]
+        ff = plant.model.inverse_dynamics(qi, qdi, qddi)
+        return np.clip(strength * (ff + 400.0 * (qi - q) + 20.0 * (qdi - qd)), -tmax, tmax)
+
+    return torque
+
+
+def _run(mode: str, strength: float, duration_s: float, **params: object) -> tuple[dict, object]:
+    plant = ChainPlant(DEV)
+    plant.patient_torque = _patient(plant, strength, duration_s)
+    spec = SessionSpec(
+        device=DEV, mode=mode, duration_s=duration_s, speed="Slow", parameters=dict(params)
+    )
+    kernel = build_kernel(
+        spec,
+        PROFILE,
+        joint_names=plant.joint_names,
+        actuated_joint_names=plant.actuated_joint_names,
+    )
+    result = LoopRunner(kernel, plant, paced=False).run()
+    assert result.status == "completed", result.events
+    return session_report(result.telemetry.as_columns())["summary"], kernel
+
+
+def test_weaker_patient_receives_more_assistance() -> None:
+    weak, k_weak = _run("active-assist", 0.2, 5.0, guidance_pct=60.0)
+    strong, k_strong = _run("active-assist", 0.9, 5.0, guidance_pct=60.0)
+    assert weak["assistance_fraction"] > strong["assistance_fraction"] + 0.05
+    assert weak["device_work_positive_j"] > 1.1 * strong["device_work_positive_j"]
+    assert strong["patient_work_positive_j"] > weak["patient_work_positive_j"]
+    # the guidance adapted stride by stride (strides of 1.3 s)
+    mode = k_weak.mode  # type: ignore[attr-defined]
+    assert isinstance(mode, ActiveAssistMode) and len(mode.stride_errors_rad) >= 3
+    assert mode.guidance_pct != 60.0
+
+
+def test_patient_work_rises_with_resistance() -> None:
+    works = [
+        _run("active-resist", 1.0, 3.0, resistance=b)[0]["patient_work_positive_j"]
+        for b in (0.0, 10.0)
+    ]
+    assert works[1] > 1.4 * works[0]
+
+
+def test_mirror_affected_leg_follows_the_healthy_leg_within_2_deg() -> None:
+    period = 1.3
+    healthy = build_trajectory(
+        "gait",
+        ("left_hip_flexion", "left_knee_flexion"),
+        np.zeros(2),
+        duration_s=5.0,
+        speed="Slow",
+        period_s=period,
+    )
+
+    def healthy_motion(t: float) -> tuple[np.ndarray, np.ndarray]:
+        q, qd, _ = healthy.sample(t)
+        return q, qd
+
+    plant = ChainPlant(DEV, passive_motion=healthy_motion)
+    spec = SessionSpec(
+        device=DEV,
+        mode="mirror",
+        duration_s=5.0,
+        speed="Slow",
+        parameters={"phase_offset": 0.5, "period_s": period},
+    )
+    k = build_kernel(
+        spec,
+        PROFILE,
+        joint_names=plant.joint_names,
+        actuated_joint_names=plant.actuated_joint_names,
+    )
+    res = LoopRunner(k, plant, paced=False).run()
+    c = res.telemetry.as_columns()
+    t = c["t_s"]
+    lag = int(round(0.5 * period / 1e-3))
+    for j in ("hip_flexion", "knee_flexion"):
+        affected = c[f"q_rad.right_{j}"][lag:]
+        mirrored = c[f"q_rad.left_{j}"][:-lag]
+        window = t[lag:] > 2.5  # after the blend-in
+        err = np.rad2deg(np.abs(affected - mirrored))[window]
+        assert err.max() < 2.0, (j, err.max())
+        assert np.rad2deg(np.ptp(affected[window])) > 20.0  # it really walks
+
+
+def test_mode_parameters_are_validated_and_ramp() -> None:
+    with pytest.raises(ValueError, match="guidance_pct"):
+        SessionSpec(mode="active-assist", parameters={"guidance_pct": 150})
+    with pytest.raises(ValueError, match="resistance"):
+        SessionSpec(mode="active-resist", parameters={"resistance": float("nan")})
