@@ -38,6 +38,8 @@ import pyarrow.csv as pacsv
 import pyarrow.parquet as pq
 from numpy.typing import NDArray
 
+from backend.services.telemetry_store import write_options
+
 ExportFormat = Literal["csv", "parquet", "mot", "sto", "c3d", "json"]
 FORMATS: tuple[str, ...] = ("csv", "parquet", "mot", "sto", "c3d", "json")
 MEDIA_TYPES: dict[str, str] = {
@@ -142,7 +144,6 @@ def to_csv(columns: Columns) -> bytes:
 
 def to_parquet(columns: Columns, meta: Mapping[str, Any] | None = None) -> bytes:
     """Every telemetry column (float32 / BYTE_STREAM_SPLIT / zstd like the store)."""
-    from backend.services.telemetry_store import _write_options
 
     arrays: dict[str, pa.Array] = {}
     for name, values in columns.items():
@@ -159,7 +160,7 @@ def to_parquet(columns: Columns, meta: Mapping[str, Any] | None = None) -> bytes
     if meta:
         table = table.replace_schema_metadata({"exoclinic": json.dumps(meta, default=str)})
     sink = io.BytesIO()
-    pq.write_table(table, sink, **_write_options(table.schema))
+    pq.write_table(table, sink, **write_options(table.schema))
     return sink.getvalue()
 
 
@@ -318,9 +319,7 @@ def c3d_angle_points(columns: Columns) -> list[tuple[str, NDArray[np.float64]]]:
     return out
 
 
-def to_c3d(
-    columns: Columns, *, analog_per_frame: int = 10, subject: str = "", description: str = ""
-) -> bytes:
+def to_c3d(columns: Columns, *, analog_per_frame: int = 10, subject: str = "") -> bytes:
     """C3D: every channel as an analog channel at the control rate; angle points at
     1/``analog_per_frame`` of it. Trailing ticks that do not fill a point frame are left out."""
     import c3d
@@ -368,7 +367,6 @@ def to_c3d(
     writer.add_frames(frame_list)
     sink = io.BytesIO()
     writer.write(sink)
-    del description
     return sink.getvalue()
 
 

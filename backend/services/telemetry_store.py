@@ -89,7 +89,8 @@ def _schema(
     return pa.schema(fields, metadata={k.encode(): v.encode() for k, v in meta.items()})
 
 
-def _write_options(schema: pa.Schema) -> dict[str, Any]:
+def write_options(schema: pa.Schema) -> dict[str, Any]:
+    """Parquet options of every telemetry file: float BYTE_STREAM_SPLIT, int delta, zstd."""
     encodings: dict[str, str] = {}
     for f in schema:
         if pa.types.is_floating(f.type):
@@ -110,7 +111,7 @@ def write_table_atomic(
     path: Path, table: pa.Table, *, row_group_rows: int = ROW_GROUP_ROWS
 ) -> None:
     """Write ``table`` as one Parquet file under ``path``, complete or not at all."""
-    options = _write_options(table.schema)
+    options = write_options(table.schema)
 
     def write(handle: Any) -> None:
         with pq.ParquetWriter(handle, table.schema, **options) as writer:
@@ -256,7 +257,7 @@ def finalize(directory: Path) -> Path | None:
     if files.final is None and files.parts:
         # One part in memory at a time (a chunk is 60 s): any session length fits.
         schema = pq.read_schema(files.parts[-1])  # the last part has the final metadata
-        options = _write_options(schema)
+        options = write_options(schema)
         parts = files.parts
 
         def write(handle: Any) -> None:
