@@ -150,6 +150,18 @@ class SimulatedExo:
         self._touch = slice(int(adr[0]), int(adr[0]) + 2 * k) if contiguous else adr
         self._k = k
         self._names = spec.joint_names
+        n_dev = len(self._act_names)
+        pat = [
+            (i, mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_ACTUATOR, f"patient_{nm}"))
+            for i, nm in enumerate(names)
+        ]
+        pat = [(i, a) for i, a in pat if a >= 0]
+        self._pat_pos = np.array([i for i, _ in pat], dtype=np.intp)  # joints the patient drives
+        self._pat_act = np.array([a for _, a in pat], dtype=np.intp)
+        if len(pat) and not np.array_equal(self._pat_act, np.arange(n_dev, n_dev + len(pat))):
+            raise RuntimeError("patient servos must follow the device motors in the model")
+        self._pat_slice = slice(n_dev, n_dev + len(pat))
+        self._dev_slice = slice(0, n_dev)
         self._inv_gear = 1.0 / self._gear
         self._inv_peak = 1.0 / np.maximum(self._peak, 1e-12)
         # (2K, 6): plantar (flattened) → [F_left, F_right, Mx_l, My_l, Mx_r, My_r]
@@ -227,6 +239,20 @@ class SimulatedExo:
             dt_s=self._dt,
         )
 
+    def _apply_patient_strength(self) -> None:
+        """Servo gains and force range = the patient's nominal values × strength (0 when the
+        patient has no intent)."""
+        p, m = self.patient, self.model
+        on = 0.0 if p.intent is None else 1.0
+        sel = self._pat_pos
+        s = p.strength[sel] * on
+        a = self._pat_act
+        m.actuator_gainprm[a, 0] = p.kp[sel] * s
+        m.actuator_biasprm[a, 1] = -p.kp[sel] * s
+        m.actuator_biasprm[a, 2] = -p.kd[sel] * s
+        m.actuator_forcerange[a, 0] = -p.max_torque_nm[sel] * s
+        m.actuator_forcerange[a, 1] = p.max_torque_nm[sel] * s
+
     def _intent(self) -> Intent | None:
         o = self.options
         kind = o.intent
@@ -301,6 +327,7 @@ class SimulatedExo:
             self._h_z0 = float(d.qpos[self._free_q + 2])
         mujoco.mj_forward(m, d)
         self.patient = self._make_patient(np.random.default_rng(patient_ss))
+        self._apply_patient_strength()
         self._qpos, self._qvel, self._ctrl = d.qpos, d.qvel, d.ctrl
         self._sensordata, self._qfrc_applied = d.sensordata, d.qfrc_applied
         self._qfrc_actuator, self._qfrc_passive = d.qfrc_actuator, d.qfrc_passive
@@ -309,7 +336,11 @@ class SimulatedExo:
         self._w_qacc = d.warning[_BADQACC]
         self._ctrl_cmd = np.zeros(len(self._act_names))
         self._sat_any = False
-        self._tau_patient = np.zeros(self._n)
+        self._extra = np.zeros(self._n)
+        self._tmp_n = np.zeros(self._n)
+        self._act_force = d.actuator_force
+        self._pat_extras = self.patient.has_extras
+        self._pat_fatigue = self.patient.fatigue_per_min > 0.0
         self._faults: list[FaultEvent] = []
         self._sat_prev = np.zeros(len(self._act_names), dtype=bool)
         self._estopped = False
@@ -395,19 +426,26 @@ class SimulatedExo:
         if self._faults:
             faults = tuple(self._faults)
             self._faults.clear()
+        force = self._act_force
+        tau_dev = np.zeros(self._n)  # joint side: motor force × gear (0 where unactuated)
+        tau_dev[self._act_pos] = force[self._dev_slice] * self._gear
+        tau_p = np.zeros(self._n)  # the patient's servos (+ spasticity, noise)
+        tau_p[self._pat_pos] = force[self._pat_slice]
+        if self._pat_extras:
+            tau_p += self._extra
         return DeviceState(
             self._t,
             self._names,
             q,
             qd,
-            self._qfrc_actuator[self._dadr],
+            tau_dev,
             plantar.copy() if plantar.base is not None else plantar,
             grf,
             cop,
             float(self._qfrc_passive[self._harness_dof])
             if self._harness_dof >= 0
             else self._harness_force_n,
-            self._tau_patient.copy(),
+            tau_p,
             faults,
         )
 
@@ -426,7 +464,7 @@ class SimulatedExo:
         if worst > 1.0 or self._sat_any:
             self._saturation(tau)
         np.multiply(tau, self._inv_gear, out=self._ctrl_cmd)  # motor side; MuJoCo clamps
-        self._ctrl[:] = self._ctrl_cmd
+        self._ctrl[self._dev_slice] = self._ctrl_cmd
 
     def _saturation(self, tau: Float) -> None:
         sat = np.abs(tau) > self._peak
@@ -448,9 +486,17 @@ class SimulatedExo:
         if self._closed:
             raise RuntimeError("device is closed")
         d = self.data
-        tau_p = self.patient.torque_nm(self._t, self._qpos[self._qadr], self._qvel[self._dadr])
-        self._tau_patient[:] = tau_p
-        self._qfrc_applied[self._dadr] = tau_p
+        patient = self.patient
+        self._ctrl[self._pat_slice] = patient.ctrl_ref(self._t)[self._pat_pos]
+        if self._pat_extras:
+            extra = patient.extra_torque_nm(self._qpos[self._qadr], self._qvel[self._dadr])
+            self._extra[:] = extra
+            self._qfrc_applied[self._dadr] = extra
+        if self._pat_fatigue:
+            self._tmp_n[:] = 0.0
+            self._tmp_n[self._pat_pos] = np.abs(self._act_force[self._pat_slice])
+            patient.fatigue_step(self._tmp_n)
+            self._apply_patient_strength()
         if self._belt_d >= 0:
             self._qvel[self._belt_d] = -self.spec.belt_speed_m_s
             if self._qpos[self._belt_q] < -_BELT_WRAP_M:
@@ -479,7 +525,7 @@ class SimulatedExo:
     def estop(self) -> None:
         self._estopped = True
         self._ctrl_cmd[:] = 0.0
-        self.data.ctrl[:] = 0.0
+        self.data.ctrl[self._dev_slice] = 0.0  # the motors; the patient's muscles stay theirs
 
     def close(self) -> None:
         self.estop()

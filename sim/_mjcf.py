@@ -43,6 +43,7 @@ from sim._options import (
     SCENARIOS,
     SimOptions,
 )
+from sim._patient import patient_gains
 from therapy import anthropometrics
 from therapy.device import TAXEL_NAMES
 
@@ -368,6 +369,8 @@ def build_model_spec(
     _sub(d_tax, "site", type="sphere", size=_f(TAXEL_RADIUS_M + 0.006), group="4")
     d_mot = _sub(d_exo, "default", **{"class": "motor"})
     _sub(d_mot, "motor", ctrllimited="true")
+    d_pat = _sub(d_exo, "default", **{"class": "patient"})
+    _sub(d_pat, "general", ctrllimited="false", forcelimited="true", group="3")
 
     asset = _sub(root, "asset")
     _sub(asset, "material", name="skin", rgba="0.87 0.72 0.62 1")
@@ -590,6 +593,23 @@ def build_model_spec(
             gear=_f(jm.gear_ratio),
             ctrlrange=_v((-lim, lim)),
             **{"class": "motor"},
+        )
+    # the patient's own muscles: one position servo per joint (gains set at run time from the
+    # patient's strength; here the nominal, full-strength values)
+    max_t, kp_p, kd_p = patient_gains(device_joint_names, m)
+    for i, full in enumerate(device_joint_names):
+        if max_t[i] <= 0.0:
+            continue
+        _sub(
+            act_el,
+            "general",
+            name=f"patient_{full}",
+            joint=full,
+            gainprm=_f(kp_p[i]),
+            biastype="affine",
+            biasprm=_v((0.0, -kp_p[i], -kd_p[i])),
+            forcerange=_v((-max_t[i], max_t[i])),
+            **{"class": "patient"},
         )
     couplings = [(s, jm) for s in SIDES for jm in joints if jm.coupling == "knee_eq1"]
     if couplings and "knee_flexion" in leg_names:

@@ -84,8 +84,24 @@ class OffsetIntent:
         q += self.offset_rad
 
 
+def patient_gains(joint_names: Sequence[str], mass_kg: float) -> tuple[Float, Float, Float]:
+    """(max voluntary torque N·m, kp N·m/rad, kd N·m·s/rad) per device joint."""
+    leg = [name.split("_", 1)[1] for name in joint_names]
+    max_torque = np.array([MAX_TORQUE_NM_PER_KG.get(j, 0.5) * mass_kg for j in leg])
+    kp = max_torque / _ERROR_AT_SATURATION_RAD
+    inertia = np.array([_INERTIA_PER_KG.get(j, 0.001) * mass_kg for j in leg])
+    kd = 2.0 * 0.8 * np.sqrt(kp * inertia)
+    return max_torque, kp, kd
+
+
 class SimulatedPatient:
-    """Voluntary torque of the patient on each device joint (``torque_nm(t, q, qd)``)."""
+    """Voluntary torque of the patient on each device joint.
+
+    ``torque_nm(t, q, qd)`` is the whole model in numpy (the reference). The simulator runs the
+    PD part inside MuJoCo instead (one position-servo actuator per joint: ``ctrl_ref(t)`` is its
+    target, gains × strength, force range ± max torque × strength) and adds only the extras
+    (spasticity, noise: ``extra_torque_nm``) and fatigue (``fatigue_step``) from Python.
+    """
 
     def __init__(
         self,
@@ -104,11 +120,9 @@ class SimulatedPatient:
     ) -> None:
         self.joint_names = tuple(joint_names)
         n = len(self.joint_names)
-        leg = [name.split("_", 1)[1] for name in self.joint_names]
-        self.max_torque_nm = np.array([MAX_TORQUE_NM_PER_KG.get(j, 0.5) * mass_kg for j in leg])
-        self.kp = self.max_torque_nm / _ERROR_AT_SATURATION_RAD
-        inertia = np.array([_INERTIA_PER_KG.get(j, 0.001) * mass_kg for j in leg])
-        self.kd = 2.0 * 0.8 * np.sqrt(self.kp * inertia)
+        self.max_torque_nm, self.kp, self.kd = patient_gains(self.joint_names, mass_kg)
+        self._kd_kp = np.divide(self.kd, self.kp, out=np.zeros(n), where=self.kp > 0)
+        self._ctrl = np.zeros(n)
         self.intent = intent
         self.strength0 = np.clip(np.asarray(strength, dtype=float), 0.0, 1.0)
         self.spasticity = np.clip(np.asarray(spasticity, dtype=float), 0.0, 1.0)
@@ -152,6 +166,7 @@ class SimulatedPatient:
         for i in range(rows):
             self.intent.sample_into(i * period / rows, tq[i], tqd[i], scratch)
         self._table_q, self._table_qd = tq, tqd
+        self._table_ctrl = tq + self._kd_kp * tqd
         self._period = float(period)
         self._rows = rows
 
@@ -173,6 +188,49 @@ class SimulatedPatient:
             self._var += self._ou_b * self.rng.standard_normal(self._var.shape[0])
             self._qr += self._var
         return self._qr, self._qdr
+
+    @property
+    def has_extras(self) -> bool:
+        return self._has_spas or self.torque_noise_nm > 0.0
+
+    def ctrl_ref(self, t_s: float) -> Float:
+        """Target of the joint servos: q_ref + (kd/kp)·qd_ref, so kp·(target − q) − kd·qd is
+        the PD pull kp·(q_ref − q) + kd·(qd_ref − qd)."""
+        if self.intent is None:
+            return self._ctrl
+        if self._table_q is not None and self._ou_b <= 0.0:
+            t = max(0.0, t_s - self.phase_lag_s)
+            i = int(round((t % self._period) / self._period * self._rows)) % self._rows
+            return self._table_ctrl[i]
+        qr, qdr = self.reference(t_s)
+        np.multiply(qdr, self._kd_kp, out=self._ctrl)
+        self._ctrl += qr
+        return self._ctrl
+
+    def extra_torque_nm(self, q: Float, qd: Float) -> Float:
+        """Spasticity and torque noise (added to the servo torque)."""
+        tau = self._tau
+        tau[:] = 0.0
+        if self._has_spas:
+            np.abs(qd, out=self._tmp)
+            self._tmp -= SPASTIC_THRESHOLD_RAD_S
+            np.maximum(self._tmp, 0.0, out=self._tmp)
+            self._tmp *= np.sign(qd)
+            self._tmp *= self._spas_gain
+            tau -= self._tmp
+        if self.torque_noise_nm > 0.0:
+            tau += self.torque_noise_nm * self.rng.standard_normal(tau.shape[0])
+        return tau
+
+    def fatigue_step(self, voluntary_abs_nm: Float) -> None:
+        """Accumulate effort from the voluntary torque produced; update ``strength``."""
+        np.divide(voluntary_abs_nm, np.maximum(self.max_torque_nm, 1e-9), out=self._tmp)
+        self.effort_min += self._tmp * (self.dt_s / 60.0)
+        np.multiply(
+            self.strength0,
+            np.maximum(0.2, 1.0 - self.fatigue_per_min * self.effort_min),
+            out=self.strength,
+        )
 
     def torque_nm(self, t_s: float, q: Float, qd: Float) -> Float:
         tau = self._tau

@@ -53,6 +53,27 @@ def test_fatigue_lowers_strength_with_effort() -> None:
     np.testing.assert_allclose(later / first, np.exp(-0.5), rtol=0.02)
 
 
+@pytest.mark.parametrize("strength_pct", [100.0, 40.0, 0.0])
+def test_mujoco_servos_equal_the_patient_model(strength_pct: float) -> None:
+    """The simulator runs the patient's PD as MuJoCo servos: their torque equals the numpy
+    reference ``SimulatedPatient.torque_nm`` at the same state (saturation included)."""
+    exo = sim.SimulatedExo(
+        "full-7dof", scenario="treadmill", strength_pct=strength_pct, spasticity=0.5, seed=4
+    )
+    rng = np.random.default_rng(1)
+    for _sample in range(5):
+        for _ in range(97):
+            exo.advance()
+        q, qd = exo.data.qpos[exo._qadr].copy(), exo.data.qvel[exo._dadr].copy()
+        qd += rng.normal(0.0, 1.0, qd.shape)  # fast enough for the spastic catch
+        exo.data.qvel[exo._dadr] = qd
+        t = exo.t_s
+        exo.advance()  # the servo torque of this step is computed from (t, q, qd)
+        got = exo.read().tau_patient_nm
+        ref = exo.patient.torque_nm(t, q, qd)
+        np.testing.assert_allclose(got, ref, atol=1e-9)
+
+
 def test_intent_lag_and_seeded_variability() -> None:
     exo = sim.SimulatedExo("treadmill-3dof", scenario="treadmill")
     ref = exo.gait_reference()

@@ -25,12 +25,12 @@ def test_exit_on_exception_leaves_actuators_safe() -> None:
     with pytest.raises(RuntimeError, match="controller bug"), exo:
         exo.command(np.full(n, 10.0))
         exo.advance()
-        assert np.all(exo.data.ctrl != 0.0)
+        assert np.all(exo.data.ctrl[:n] != 0.0)  # the motors (the patient's servos follow)
         raise RuntimeError("controller bug")
-    assert np.all(exo.data.ctrl == 0.0)
+    assert np.all(exo.data.ctrl[:n] == 0.0)
     # the closed device refuses to move: a command is ignored, advance raises
     exo.command(np.full(n, 10.0))
-    assert np.all(exo.data.ctrl == 0.0)
+    assert np.all(exo.data.ctrl[:n] == 0.0)
     with pytest.raises(RuntimeError, match="closed"):
         exo.advance()
 
