@@ -156,3 +156,21 @@ def test_unknown_short_names_are_refused_not_passed_on() -> None:
         {"base": {"guidance_pct": 3}}, normalise=_identity, shorthand=False
     )
     assert verbatim.cases[0] == {"guidance_pct": 3}
+
+
+def test_comparison_plots_one_per_metric(tmp_path: Path) -> None:
+    grid = sims.grid_from_mapping(
+        {"grid": {"strength_pct": [0, 50, 100], "mode": ["passive", "active-assist"]}},
+        normalise=_identity,
+    )
+    rows = [
+        sims.summary_row(i, label, {"summary": {"tracking_rms_deg": 0.1 * i}}, None)
+        for i, label in enumerate(grid.labels)
+    ]
+    paths = sims.comparison_plots(tmp_path, grid, rows)
+    # only the metric present in the rows is plotted (x = strength, one line per mode)
+    assert [p.name for p in paths] == ["compare_tracking_rms_deg.png"]
+    assert paths[0].read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    csv = sims.rows_to_csv(rows).splitlines()
+    assert csv[0].startswith("case,strength_pct,mode,tracking_rms_deg")
+    assert len(csv) == 1 + 6
