@@ -422,6 +422,7 @@ def _run_loop(
     forced_outcome: str | None = None
     parent_lost_at: int | None = None
     signal_at: int | None = None
+    faults: list[str] = []  # codes of the faults the loop reported, for the live status
     estop_at_s: float | None = None
     status_name = "running"
     # The loop thread must get the GIL back within a fraction of a tick when the writer or
@@ -545,6 +546,8 @@ def _run_loop(
         lateness[k % lateness.size] = late_s
         for kind_ev, t_ev, data in loop.pop_events():
             event(kind_ev, t_ev, data)
+            if kind_ev in ("fault", "device_fault"):
+                faults.append(str(data.get("code")))
         if k % STREAM_DECIMATION == 0:
             batch_wall[in_batch] = time.time()
             if isinstance(record, np.ndarray):
@@ -562,7 +565,9 @@ def _run_loop(
                 else record
             )
             window = lateness[: min(k + 1, lateness.size)]
-            sender.send(("status", _live(loop, mapping, window, status_name)), droppable=True)
+            live = _live(loop, mapping, window, status_name)
+            live["faults"] = faults[-10:]
+            sender.send(("status", live), droppable=True)
         k += 1
         if k == 1:
             # The first tick carries one-off costs (planning from the current pose, first
