@@ -13,7 +13,8 @@ Definitions
   ``*_work_positive_j`` integrates only the positive power (energy delivered to the leg),
   ``*_work_negative_j`` only the negative (absorbed); they add up to ``*_work_j``.
 - ``assistance_fraction`` = W⁺_device / (W⁺_device + W⁺_patient): the share of the positive
-  mechanical work done on the joints that came from the device (1 = fully passive patient).
+  mechanical work done on the joints that came from the device (1 = fully passive patient);
+  per joint, per session, and per stride (the stride's side's joints pooled).
 - range of motion achieved = max q − min q; target = the reference's range, or the
   ``target_rom_rad`` given per joint.
 - strides: from heel strikes (:mod:`therapy.gait`) when the feet touch the ground; otherwise
@@ -592,6 +593,15 @@ def session_report(
         rms_l = None if s_rms is None else s_rms.tolist()
         max_l = None if s_max is None else s_max.tolist()
         rom_l = s_rom.tolist()
+        int_l: list[float] | None = None
+        if j.tau_interaction is not None:
+            ti = j.tau_interaction
+            ok = np.isfinite(ti)
+            if ok.any():
+                s_isq = _sum_between(_cumsum0(np.where(ok, ti * ti, 0.0)), a, b)
+                s_icnt = _sum_between(_cumsum0(ok.astype(np.float64)), a, b)
+                with np.errstate(invalid="ignore", divide="ignore"):
+                    int_l = np.sqrt(s_isq / s_icnt).tolist()
         for i, row in enumerate(rows):
             if rms_l is not None and max_l is not None:
                 row[k_rms] = _f(rms_l[i])
@@ -600,6 +610,17 @@ def session_report(
             for label, (wt, wp) in s_work.items():
                 row[pre + f"{label}_work_j"] = wt[i]
                 row[pre + f"{label}_work_positive_j"] = wp[i]
+                # pooled over the side's joints for the stride's assistance fraction
+                key = f"_{label}_positive_j"
+                row[key] = row.get(key, 0.0) + wp[i]
+            if int_l is not None:
+                row[pre + "interaction_torque_rms_nm"] = _f(int_l[i])
+
+    for row in stride_rows:
+        dev_p = row.pop("_device_positive_j", None)
+        pat_p = row.pop("_patient_positive_j", None)
+        if dev_p is not None and pat_p is not None:
+            row["assistance_fraction"] = _f(dev_p / (dev_p + pat_p)) if dev_p + pat_p > 0 else None
 
     guidance = _column(columns, "guidance_pct", n)
     if guidance is not None and stride_rows:

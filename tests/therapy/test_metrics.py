@@ -138,6 +138,13 @@ def test_session_work_matches_independent_integration_and_strides_add_up() -> No
     # per-stride ROM of a sinusoid of amplitude 0.4 rad over a whole cycle ≈ 0.8 rad
     roms = np.array([r[f"{name}.rom_deg"] for r in rows])
     assert np.all(np.abs(roms - np.rad2deg(0.8)) < 3.0)
+    # per-stride assistance: the side's joints pooled, from the per-stride works
+    for r in rows[:3]:
+        dev = sum(r[f"left_{j}.device_work_positive_j"] for j in LEG_JOINTS)
+        pat = sum(r[f"left_{j}.patient_work_positive_j"] for j in LEG_JOINTS)
+        assert r["assistance_fraction"] == pytest.approx(dev / (dev + pat))
+        # interaction torque 3 sin(wt): RMS over a whole cycle = 3/sqrt(2)
+        assert r[f"{name}.interaction_torque_rms_nm"] == pytest.approx(3 / np.sqrt(2), rel=0.02)
     # right-side rows carry right-side joints only
     assert all("left_knee_flexion.rom_deg" not in r for r in rep["strides"] if r["side"] == "right")
 
