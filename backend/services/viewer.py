@@ -429,7 +429,10 @@ class SessionViewer:
         self.render_times_s: deque[float] = deque(maxlen=256)
         self.server = viser.ViserServer(host=host, port=0, label=label, verbose=False)
         self.server.gui.configure_theme(
-            control_layout="floating", show_logo=False, show_share_button=False
+            control_layout="floating",
+            control_width="small",
+            show_logo=False,
+            show_share_button=False,
         )
         self._build_scene(actuated_joints)
         self._thread = threading.Thread(target=self._render_loop, name="viewer", daemon=True)
@@ -528,11 +531,12 @@ class SessionViewer:
             for name in ("side", "front", "feet"):
                 button = self.server.gui.add_button(f"{name.capitalize()} view")
                 button.on_click(self._camera_cb(name))
-        self.server.gui.add_markdown(
-            "Solid: measured pose. Blue ghost: reference. Soles: plantar pressure "
-            "(blue low → red high). Orange arrows: ground reaction at the centre of "
-            "pressure (yellow trace). Green: harness force."
-        )
+        with self.server.gui.add_folder("Legend", expand_by_default=False):
+            self.server.gui.add_markdown(
+                "Solid: measured pose. Blue ghost: reference. Soles: plantar pressure "
+                "(blue low → red high). Orange arrows: ground reaction at the centre of "
+                "pressure (yellow trace). Green: harness force."
+            )
         # A neutral pose before the first sample arrives.
         self._pose(np.zeros(max(1, self._ncols())))
 

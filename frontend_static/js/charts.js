@@ -37,7 +37,7 @@ export class LiveChart {
       scales: { x: { time: false }, y: yRange ? { range: yRange } : { auto: true } },
       axes: [
         { label: "time (s)", stroke: "#374151", grid: { stroke: "#e5e7eb" } },
-        { stroke: "#374151", grid: { stroke: "#e5e7eb" }, size: 48 },
+        { stroke: "#374151", grid: { stroke: "#e5e7eb" }, size: 48, space: 24 },
       ],
       series: [
         {},

@@ -277,7 +277,12 @@ export async function renderLive(main, id, page) {
   updateSliderAvailability();
 
   // ---- charts from the stream header ----
+  let builtFor = "";
   function buildCharts(channels) {
+    // A reconnect announces the same channels: keep the charts and their history.
+    const key = channels.join("|");
+    if (key === builtFor && charts.length) return;
+    builtFor = key;
     for (const c of charts) c.destroy();
     charts = [];
     chartsEl.replaceChildren();

@@ -61,12 +61,15 @@ def shot(page: object, name: str, *, full_page: bool = True) -> None:
     )
 
 
-def api(server: LiveServer) -> httpx.Client:
-    return httpx.Client(
+@pytest.fixture
+def client(server: LiveServer) -> Iterator[httpx.Client]:
+    """The API as the same therapist (to check what the browser did)."""
+    with httpx.Client(
         base_url=f"{server.url}/api/v1",
         headers={"Authorization": f"Bearer {server.token()}"},
         timeout=10.0,
-    )
+    ) as c:
+        yield c
 
 
 def wait_for(predicate: object, timeout_s: float, what: str) -> object:
@@ -80,15 +83,15 @@ def wait_for(predicate: object, timeout_s: float, what: str) -> object:
     raise AssertionError(f"timed out after {timeout_s} s waiting for {what} (last: {last!r})")
 
 
-def test_clinician_flow(server: LiveServer, browser: object, tmp_path: Path) -> None:
+def test_clinician_flow(
+    server: LiveServer, browser: object, client: httpx.Client, tmp_path: Path
+) -> None:
     context = browser.new_context(  # type: ignore[attr-defined]
         viewport={"width": 1400, "height": 1000}, accept_downloads=True
     )
     page = context.new_page()
     errors: list[str] = []
     page.on("pageerror", lambda e: errors.append(str(e)))
-    client = api(server)
-    request_close = client.close
 
     # -- log in --------------------------------------------------------------------------
     page.goto(server.url + "/")
@@ -206,6 +209,11 @@ def test_clinician_flow(server: LiveServer, browser: object, tmp_path: Path) -> 
     header = rows[0]
     assert "t_s" in header and any(c.startswith("q_rad.") for c in header)
     assert len(rows) > 100
+    # The patient's page now charts progress across the finished session(s).
+    page.get_by_role("link", name="Back to patient").click()
+    page.get_by_role("heading", name="Progress across sessions").wait_for()
+    page.locator("#progress-charts .uplot").first.wait_for(timeout=20_000)
+    page.get_by_role("link", name="Report").first.wait_for()
+    shot(page, "07-patient-progress")
     assert not errors, f"page errors: {errors}"
     context.close()
-    request_close()
