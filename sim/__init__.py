@@ -13,13 +13,15 @@ from sim._options import (
     SCENARIOS,
     SimOptions,
 )
-from sim._patient import HoldPose, SimulatedPatient
+from sim._patient import HoldPose, OffsetIntent, RecordedIntent, SimulatedPatient
 
 __all__ = [
     "PAPER_003_KNEE_SPRING_NM_PER_RAD",
     "PAPER_004_BACK_LOAD_KG",
     "SCENARIOS",
     "HoldPose",
+    "OffsetIntent",
+    "RecordedIntent",
     "ModelSpec",
     "SimOptions",
     "SimulatedExo",

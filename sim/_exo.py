@@ -419,9 +419,9 @@ class SimulatedExo:
         fm = plantar.reshape(-1) @ self._force_moment
         grf = fm[:2]
         fl, fr = float(fm[0]), float(fm[1])
-        il = 1.0 / fl if fl > _COP_MIN_FORCE_N else 0.0  # an unloaded foot has no CoP: 0
-        ir = 1.0 / fr if fr > _COP_MIN_FORCE_N else 0.0
-        cop = np.array(((fm[2] * il, fm[3] * il), (fm[4] * ir, fm[5] * ir)))
+        cop = fm[2:].reshape(2, 2)  # first moments → CoP in place (fm is this read's own)
+        cop[0] *= 1.0 / fl if fl > _COP_MIN_FORCE_N else 0.0  # an unloaded foot: CoP 0
+        cop[1] *= 1.0 / fr if fr > _COP_MIN_FORCE_N else 0.0
         faults: tuple[FaultEvent, ...] = ()
         if self._faults:
             faults = tuple(self._faults)

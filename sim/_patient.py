@@ -63,6 +63,33 @@ class HoldPose:
         qdd[:] = 0.0
 
 
+class RecordedIntent:
+    """Intent from a recording: joint angles ``q_rad`` (T, n) at times ``t_s`` (T,), linearly
+    interpolated (held at the ends); velocity from the samples' finite differences."""
+
+    def __init__(self, t_s: Float, q_rad: Float, *, loop: bool = False) -> None:
+        t = np.asarray(t_s, dtype=float)
+        q = np.asarray(q_rad, dtype=float)
+        if t.ndim != 1 or q.ndim != 2 or q.shape[0] != t.shape[0] or t.shape[0] < 2:
+            raise ValueError("RecordedIntent needs t_s (T,) and q_rad (T, n) with T >= 2")
+        if not np.all(np.diff(t) > 0) or not np.all(np.isfinite(q)):
+            raise ValueError("t_s must increase and q_rad must be finite")
+        self._t, self._q = t, q
+        self._qd = np.gradient(q, t, axis=0)
+        self.period_s = float(t[-1] - t[0]) if loop else None
+
+    def sample_into(self, t_s: float, q: Float, qd: Float, qdd: Float) -> None:
+        t = self._t
+        x = t_s
+        if self.period_s:
+            x = t[0] + (t_s - t[0]) % self.period_s
+        i = int(np.clip(np.searchsorted(t, x) - 1, 0, t.shape[0] - 2))
+        w = min(max((x - t[i]) / (t[i + 1] - t[i]), 0.0), 1.0)
+        q[:] = (1.0 - w) * self._q[i] + w * self._q[i + 1]
+        qd[:] = (1.0 - w) * self._qd[i] + w * self._qd[i + 1]
+        qdd[:] = 0.0
+
+
 class OffsetIntent:
     """An intent scaled and shifted per joint: ``q = scale·q_inner + offset``."""
 

@@ -165,6 +165,24 @@ def test_hemiplegic_healthy_leg_is_the_mirror_source() -> None:
     assert mirrored["mirror"] < np.radians(25.0)
 
 
+def test_recorded_intent_drives_the_leg() -> None:
+    """A recorded knee trajectory as the patient's intent (suspended leg, full strength)."""
+    exo0 = sim.SimulatedExo("treadmill-3dof", scenario="suspended")
+    t = np.linspace(0.0, 2.0, 201)
+    q = np.zeros((t.size, len(exo0.joint_names)))
+    knee = exo0.joint_names.index("right_knee_flexion")
+    q[:, knee] = 0.6 * (1.0 - np.cos(np.pi * t))  # 0 → 1.2 rad → 0
+    exo = sim.SimulatedExo("treadmill-3dof", scenario="suspended", intent=sim.RecordedIntent(t, q))
+    seen = []
+    for _ in range(2000):
+        exo.advance()
+        seen.append(exo.read().q_rad[knee])
+    assert max(seen) == pytest.approx(1.2, abs=0.15)
+    assert abs(seen[-1]) < 0.15
+    with pytest.raises(ValueError, match="increase"):
+        sim.RecordedIntent(t[::-1], q)
+
+
 @pytest.mark.parametrize("bad", [{"strength_pct": 120}, {"spasticity": -1}, {"intent": "dance"}])
 def test_bad_patient_options(bad: dict) -> None:
     with pytest.raises(ValueError):
