@@ -121,14 +121,14 @@ def create_app(
     async def lifespan(app: FastAPI) -> AsyncIterator[None]:
         runner = factory(settings) if settings.start_runner else None
         app.state.runner = runner
-        recover_orphans(database, runner)
+        recover_orphans(app.state.db, runner)
         try:
             yield
         finally:
             if runner is not None:
                 runner.shutdown()
             app.state.runner = None
-            database.dispose()
+            app.state.db.dispose()  # closes pooled connections; the engine reconnects if reused
 
     app = FastAPI(
         title="ExoClinic",

@@ -10,6 +10,7 @@ from typing import Any
 from sqlalchemy import Engine, create_engine, event
 from sqlalchemy.engine import make_url
 from sqlalchemy.orm import Session, sessionmaker
+from sqlalchemy.pool import StaticPool
 
 
 def normalise_url(url: str) -> str:
@@ -43,14 +44,14 @@ def make_engine(url: str, *, pool_size: int = 20, max_overflow: int = 40) -> Eng
     parsed = make_url(url)
     if parsed.get_backend_name() == "sqlite":
         database = parsed.database or ""
+        connect_args = {"check_same_thread": False, "timeout": 30}
         if database and database != ":memory:":
             Path(database).parent.mkdir(parents=True, exist_ok=True)
-        engine = create_engine(
-            url,
-            connect_args={"check_same_thread": False, "timeout": 30},
-            pool_size=pool_size,
-            max_overflow=max_overflow,
-        )
+            engine = create_engine(
+                url, connect_args=connect_args, pool_size=pool_size, max_overflow=max_overflow
+            )
+        else:  # in memory: one shared connection, or every thread would see its own database
+            engine = create_engine(url, connect_args=connect_args, poolclass=StaticPool)
         event.listen(engine, "connect", _sqlite_pragmas)
         event.listen(engine, "begin", _sqlite_begin)
         return engine

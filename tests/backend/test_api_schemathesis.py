@@ -24,28 +24,42 @@ _STATE: dict[str, Any] = {}
 
 
 def _build_app() -> Any:
-    """One app for the module (SQLite in a temp dir), with a patient, a plan and a session to
-    hit. Built at import: schemathesis' pytest integration needs the schema at collection."""
-    import tempfile
-    from pathlib import Path
-
+    """The app, built at import (schemathesis' pytest integration needs the schema at
+    collection); its database is attached by the ``_st_database`` fixture at run time."""
     from backend.config import Settings
-    from tests.backend.conftest import TEST_SECRET, _seeded
+    from tests.backend.conftest import TEST_SECRET
 
-    tmp = Path(tempfile.mkdtemp(prefix="exo-st-"))
-    _STATE["tmp"] = tmp
-    url = f"sqlite:///{tmp / 'st.db'}"
-    next(_seeded(url))
-    app = create_app(
+    return create_app(
         Settings(
-            database_url=url,
+            database_url="sqlite://",  # in memory; replaced before the tests run
             secret_key=TEST_SECRET,
-            data_dir=tmp / "data",
             start_runner=False,
             login_rate_limit_per_minute=10_000,
         )
     )
-    with app.state.db.session() as db:
+
+
+ST_APP = _build_app()
+schema = schemathesis.openapi.from_asgi("/openapi.json", ST_APP)
+# Bounded for CI's budget: the explicit examples and a few generated cases per operation; the
+# exhaustive "coverage" phase (hundreds of boundary cases per operation) is left to manual runs.
+schema.config.phases.coverage.enabled = False
+
+
+@pytest.fixture(scope="module", autouse=True)
+def _st_database(tmp_path_factory: pytest.TempPathFactory) -> Iterator[None]:
+    """A SQLite database with the test users, a patient, a plan and a session to hit."""
+    from backend.db.engine import Database
+    from tests.backend.conftest import _seeded
+
+    tmp = tmp_path_factory.mktemp("st")
+    url = f"sqlite:///{tmp / 'st.db'}"
+    next(_seeded(url))
+    placeholder = ST_APP.state.db
+    database = Database(url)
+    ST_APP.state.db = database
+    ST_APP.state.settings.data_dir = tmp / "data"
+    with database.session() as db:
         ther = db.scalar(select(User).where(User.username == "ther1"))
         assert ther is not None
         p = crud.create_patient(db, user=ther, data=PatientCreate(**patient_body()).model_dump())
@@ -57,24 +71,11 @@ def _build_app() -> Any:
                   "duration_s": 10.0, "progression": []},
         )  # fmt: skip
         crud.create_session(db, user=ther, data={"plan_id": plan.id})
-    _STATE["users"] = user_ids(app)
-    return app
-
-
-ST_APP = _build_app()
-schema = schemathesis.openapi.from_asgi("/openapi.json", ST_APP)
-# Bounded for CI's budget: the explicit examples and a few generated cases per operation; the
-# exhaustive "coverage" phase (hundreds of boundary cases per operation) is left to manual runs.
-schema.config.phases.coverage.enabled = False
-
-
-@pytest.fixture(scope="module", autouse=True)
-def _cleanup() -> Iterator[None]:
+    _STATE["users"] = user_ids(ST_APP)
     yield
-    import shutil
-
-    ST_APP.state.db.dispose()
-    shutil.rmtree(_STATE["tmp"], ignore_errors=True)
+    database.dispose()
+    placeholder.dispose()
+    ST_APP.state.db = placeholder
 
 
 @pytest.fixture
