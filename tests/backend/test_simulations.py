@@ -118,3 +118,20 @@ def test_bad_requests_are_422_naming_the_field(make_api: ApiFactory) -> None:
     assert post({"plan": PLAN, "extra": 1}).status_code == 422
     assert api.get("/api/v1/simulations", "res").json() == []  # nothing was queued
     api.app.state.simulations.close()
+
+
+def test_jobs_survive_a_restart_as_interrupted(tmp_path: Any) -> None:
+    from backend.services.simulations import JobManager, grid_from_mapping
+
+    grid = grid_from_mapping({"base": PLAN}, shorthand=False)
+    first = JobManager(tmp_path, limits=LIMITS, execute=False)
+    job = first.submit(7, grid, kind="plan")
+    first.close()
+    again = JobManager(tmp_path, limits=LIMITS, execute=False)
+    (found,) = again.list(7)
+    assert found.id == job.id and found.status == "interrupted"
+    assert found.error is not None and "submit it again" in found.error
+    assert again.list(8) == []
+    # an interrupted job no longer counts against the user's active jobs
+    again.submit(7, grid, kind="plan")
+    again.close()
