@@ -111,6 +111,7 @@ class CanopenExo:
         self.fault_log: list[FaultEvent] = []
         self._t0 = time.monotonic()
         self._t_s = 0.0
+        self._cycles = 0
         self._target_permille = np.zeros(len(self.specs), dtype=np.int64)
         self._controlword = cia402.CW_ENABLE_OPERATION
         self._hb_sent_s = 0.0
@@ -369,7 +370,8 @@ class CanopenExo:
             return
         with self._cycle:
             self._cycle.wait_for(lambda: self._pending <= 0, timeout=self.config.pdo_timeout_s)
-        self._t_s = time.monotonic() - self._t0
+        self._cycles += 1
+        self._t_s = self._cycles * self._dt_s  # the SYNC instants are the sampling times
         self._decode_and_check()
 
     def _decode_and_check(self) -> None:

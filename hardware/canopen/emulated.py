@@ -123,7 +123,7 @@ class EmulatedCanopenExo:
         qd[self._drive_index] = over_can.qd_rad_s
         tau[self._drive_index] = over_can.tau_nm
         return DeviceState(
-            t_s=direct.t_s,
+            t_s=over_can.t_s,
             joint_names=direct.joint_names,
             q_rad=q,
             qd_rad_s=qd,

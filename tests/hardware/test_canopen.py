@@ -252,3 +252,36 @@ def test_emulated_backend_exposes_all_measured_joints() -> None:
         state = dev.read()
     assert state.q_rad.shape == (len(dev.joint_names),)
     assert state.plantar_n.shape[0] == 2
+
+
+def test_passive_gait_through_emulated_drives_tracks_as_the_direct_simulation() -> None:
+    """The same plan on MuJoCo directly and through the CANopen driver + emulated drives."""
+    from backend.cli.simulate import make_device, run_plan
+    from therapy.loop import SessionSpec
+
+    spec = SessionSpec(
+        device="treadmill-3dof",
+        mode="passive",
+        trajectory="gait",
+        duration_s=3.0,
+        scenario="suspended",
+        friction=True,
+        patient={**PATIENT, "affected_side": "right"},
+    )
+    _, direct, _ = run_plan(spec, device=make_device(spec, "sim"))
+    _, over_can, result = run_plan(spec, device=make_device(spec, "canopen-emulated"))
+    assert result.status == "completed", result.events
+    rms_direct = {
+        j: v["tracking_rms_deg"] for j, v in direct["joints"].items() if "tracking_rms_deg" in v
+    }
+    rms_can = {
+        j: v["tracking_rms_deg"] for j, v in over_can["joints"].items() if "tracking_rms_deg" in v
+    }
+    assert set(rms_can) == set(rms_direct) and len(rms_can) == 6
+    for joint, err in rms_direct.items():
+        # Per-mille torque resolution and one-count encoders change tracking by a sliver.
+        assert abs(rms_can[joint] - err) <= 0.05 * err + 0.05, (joint, err, rms_can[joint])
+    print(
+        "tracking rms deg, direct vs CANopen:",
+        {j: (round(rms_direct[j], 4), round(rms_can[j], 4)) for j in rms_direct},
+    )
