@@ -158,3 +158,43 @@ def test_friction_matches_therapy_model_when_sliding() -> None:
     # off means off
     off = sim.SimulatedExo(device, PATIENT, "suspended", friction=False)
     assert np.all(off.model.dof_frictionloss == 0.0) and np.all(off.model.dof_damping == 0.0)
+
+
+def _contact_pairs(exo: sim.SimulatedExo) -> set[tuple[str, str]]:
+    m, d = exo.model, exo.data
+    out = set()
+    for c in d.contact[: d.ncon]:
+        a, b = m.geom(c.geom1).name, m.geom(c.geom2).name
+        out.add((a, b) if a < b else (b, a))
+    return out
+
+
+@pytest.mark.parametrize("scenario", sim.SCENARIOS)
+def test_scenario_setting(scenario: str) -> None:
+    """Each scenario puts the patient where it says (1 s, patient holding or walking)."""
+    exo = sim.SimulatedExo("full-7dof", PATIENT, scenario)
+    for _ in range(1000):
+        exo.advance()
+    s = exo.read()
+    pairs = _contact_pairs(exo)
+    hip = s.q_rad[exo.joint_names.index("right_hip_flexion")]
+    knee = s.q_rad[exo.joint_names.index("right_knee_flexion")]
+    touching = {g for p in pairs for g in p}
+    if scenario == "suspended":
+        assert pairs == set() and np.all(s.grf_n == 0.0)  # legs free of any contact
+    elif scenario in ("treadmill", "hemiplegic"):
+        assert "belt" in touching and s.harness_n > 0.0
+        belt = exo.model.joint("belt_x").dofadr[0]
+        # held at speed every tick (the walker nudges it by < 0.1 % within one step)
+        assert exo.data.qvel[belt] == pytest.approx(-exo.spec.belt_speed_m_s, rel=1e-3)
+    elif scenario == "overground":
+        assert np.all(s.grf_n > 100.0) and "floor" in touching
+    elif scenario in ("seated", "sit-to-stand"):
+        assert hip == pytest.approx(math.pi / 2, abs=0.05)
+        assert knee == pytest.approx(math.pi / 2, abs=0.05)
+        assert np.all(s.grf_n > 10.0)  # feet on the floor
+        if scenario == "sit-to-stand":
+            assert "chair" in touching  # sitting on it until they rise
+    elif scenario == "supine":
+        assert "bed" in touching and np.all(s.grf_n == 0.0)
+        assert abs(hip) < 0.05 and abs(knee) < 0.05
