@@ -242,6 +242,9 @@ def test_replay_and_resimulate_a_database_session(
     report = compute_report(store.read_columns(directory), spec)
     with db.session() as s:
         crud.transition(s, session_id=session_id, action="start")
+        crud.add_event(
+            s, session_id=session_id, kind="parameter_change", t_s=0.3, data={"band_deg": 3.0}
+        )
         crud.finish_session(s, session_id=session_id, status="completed", report=report, summary={})
         r = s.get(type(row), session_id)
         assert r is not None
@@ -260,6 +263,11 @@ def test_replay_and_resimulate_a_database_session(
     )
     assert resim.exit_code == 0, resim.output
     assert "telemetry identical to the original" in resim.output
+    assert "1 live command(s) (parameter_change)" in resim.output
+    comparison = json.loads((tmp_path / "resim-db" / "comparison.json").read_text())
+    assert comparison["live_events_not_reapplied"] == [
+        {"kind": "parameter_change", "t_s": 0.3, "data": {"band_deg": 3.0}}
+    ]
 
 
 def test_replay_drives_the_3d_viewer_to_the_end(simulated: Path) -> None:

@@ -5,7 +5,9 @@ Writes the new ``plan.json``, ``telemetry.parquet``, ``report.json`` and a side-
 ``comparison.csv`` / ``comparison.json`` (original vs re-simulated: tracking error, assistance,
 patient and device work, gait metrics). Without changes it checks that the re-simulation
 reproduces the original telemetry sample for sample (``lateness_s``, a wall-clock measure of a
-paced session, is not physics and is left out of that check).
+paced session, is not physics and is left out of that check). Commands given while a clinic
+session ran (parameter changes, pause, e-stop) are listed, not re-applied: the re-simulation
+runs the session's plan.
 """
 
 from __future__ import annotations
@@ -166,6 +168,7 @@ def resimulate(
         "simulated_s": report.get("duration_s"),
         "comparison": rows,
     }
+    summary["live_events_not_reapplied"] = rec.live_events
     if not overrides:
         diffs = telemetry_differences(original_columns, stored_new)
         summary["telemetry_identical"] = not diffs
@@ -252,6 +255,13 @@ def register(app: typer.Typer) -> None:
         typer.echo(
             f"re-simulated {summary['simulated_s']:.2f} s in {summary['wall_s']:.2f} s ({rate:.0f}× real time); wrote {target}"
         )
+        if summary["live_events_not_reapplied"]:
+            kinds = sorted({e["kind"] for e in summary["live_events_not_reapplied"]})
+            typer.echo(
+                f"note: the session had {len(summary['live_events_not_reapplied'])} live "
+                f"command(s) ({', '.join(kinds)}); the re-simulation runs its plan without them",
+                err=True,
+            )
         if "telemetry_identical" in summary:
             if summary["telemetry_identical"]:
                 typer.echo("telemetry identical to the original")

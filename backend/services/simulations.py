@@ -941,6 +941,10 @@ class JobManager:
 # =============================================================================================
 # Recorded sessions: an `exo simulate` output folder, or a session in the database
 # =============================================================================================
+#: Session events that changed a running session (re-simulation starts from the plan instead).
+LIVE_EVENT_KINDS: tuple[str, ...] = ("parameter_change", "pause", "resume", "stop", "estop")
+
+
 class SourceError(ValueError):
     """A session or folder that cannot be replayed; the message says which and why."""
 
@@ -955,6 +959,8 @@ class Recorded:
     report: dict[str, Any] | None
     plan: dict[str, Any] | None
     patient: dict[str, Any] | None = None
+    # commands given while a clinic session ran (kind, t_s, data): not part of its plan
+    live_events: list[dict[str, Any]] = field(default_factory=list)
 
     def columns(self) -> dict[str, Any]:
         from backend.services import telemetry_store as store
@@ -1053,7 +1059,7 @@ def load_recorded(source: str, *, settings: Any = None) -> Recorded:
     session_id = int(source)
     from backend.config import InsecureSecretError, load_settings
     from backend.db.engine import Database
-    from backend.db.models import Patient, Report, TherapySession
+    from backend.db.models import Patient, Report, SessionEvent, TherapySession
 
     if settings is None:
         from pydantic import ValidationError
@@ -1084,6 +1090,13 @@ def load_recorded(source: str, *, settings: Any = None) -> Recorded:
             plan = plan_from_db_session(row.device, row.plan_snapshot or {}, patient)
             report = dict(report_row.content) if report_row is not None else None
             directory = row.telemetry_dir
+            live = [
+                {"kind": e.kind, "t_s": e.t_s, "data": dict(e.data or {})}
+                for e in db.query(SessionEvent)
+                .filter(SessionEvent.session_id == session_id)
+                .filter(SessionEvent.kind.in_(LIVE_EVENT_KINDS))
+                .order_by(SessionEvent.id)
+            ]
     except SourceError:
         raise
     except Exception as exc:  # an unreachable or unmigrated database: one line, not a trace
@@ -1092,4 +1105,4 @@ def load_recorded(source: str, *, settings: Any = None) -> Recorded:
         database.dispose()
     if not directory:
         raise SourceError(f"session {session_id} has no telemetry (never started?)")
-    return Recorded(f"session {session_id}", "db", Path(directory), report, plan, patient)
+    return Recorded(f"session {session_id}", "db", Path(directory), report, plan, patient, live)
