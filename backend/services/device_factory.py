@@ -41,7 +41,10 @@ def session_device_args(spec: Any) -> tuple[dict[str, Any], dict[str, Any]]:
     if spec.patient.get("strength_pct") is not None:
         options.setdefault("strength_pct", spec.patient["strength_pct"])
     elif spec.mode == "passive":
-        options.setdefault("strength_pct", 0.0)  # passive therapy: the patient is relaxed
+        # Passive therapy: the patient is relaxed, both legs (a hemiplegic patient's healthy
+        # leg would otherwise hold its pose against the device).
+        options.setdefault("strength_pct", 0.0)
+        options.setdefault("intent", "none")
     if spec.trajectory == "gait":
         options.setdefault("gait_speed", spec.speed)
         options.setdefault("gait_period_s", spec.period_s)
