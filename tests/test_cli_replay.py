@@ -67,6 +67,13 @@ def test_replay_of_a_simulate_folder_reproduces_its_report_exactly(
     assert set(summary["carried_keys"]) <= {"run", "files"}
     assert {p for p in summary["plots"]} >= {"joints.png", "torques.png"}
     assert (out / "plots" / "joints.png").stat().st_size > 1000
+    # the session played back in time order: starts in its mode, ends at its last sample
+    events = summary["timeline"]
+    assert events[0] == {"t_s": 0.0, "event": "mode", "detail": "active-assist"}
+    assert events[-1]["event"] == "end"
+    assert [e["t_s"] for e in events] == sorted(e["t_s"] for e in events)
+    faults = [e for e in events if e["event"] == "fault"]
+    assert len(faults) == (stored["faults"] or {}).get("count", 0)
 
 
 def test_replay_detects_a_report_that_does_not_match_its_telemetry(

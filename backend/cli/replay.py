@@ -117,6 +117,36 @@ def session_plots(
 
 
 # ---------------------------------------------------------------------------------------------
+# timeline
+# ---------------------------------------------------------------------------------------------
+def timeline(columns: Mapping[str, Any], report: Mapping[str, Any]) -> list[dict[str, Any]]:
+    """What happened, in time order: mode changes, faults, the e-stop and the stop."""
+    from therapy.metrics import default_code_names, name_codes
+
+    t = np.asarray(columns["t_s"], dtype=np.float64)
+    events: list[dict[str, Any]] = []
+    if "mode" in columns and t.size:
+        modes, _ = default_code_names()
+        mode = name_codes(np.asarray(columns["mode"]), modes)
+        change = np.flatnonzero(mode[1:] != mode[:-1]) + 1
+        for i in np.concatenate(([0], change)):
+            events.append({"t_s": float(t[i]), "event": "mode", "detail": str(mode[i])})
+    for ev in (report.get("faults") or {}).get("events", []):
+        events.append({"t_s": ev["t_s"], "event": "fault", "detail": ev["code"]})
+    estop = report.get("estop")
+    if estop and estop.get("requested_at_s") is not None:
+        events.append({"t_s": estop["requested_at_s"], "event": "estop", "detail": "requested"})
+        if estop.get("stop_time_s") is not None:
+            t_stop = estop["requested_at_s"] + estop["stop_time_s"]
+            events.append({"t_s": t_stop, "event": "estop", "detail": "at rest"})
+    if t.size:
+        events.append({"t_s": float(t[-1]), "event": "end", "detail": f"{t.size} samples"})
+    order = {"mode": 0, "estop": 1, "fault": 2, "end": 3}
+    events.sort(key=lambda e: (e["t_s"], order[e["event"]]))
+    return events
+
+
+# ---------------------------------------------------------------------------------------------
 # playback clock (viewer)
 # ---------------------------------------------------------------------------------------------
 class PlaybackClock:
@@ -271,6 +301,7 @@ def replay(
         "stored_report": rec.report is not None,
         "reproduced": rec.report is not None and not differences,
         "carried_keys": carried,
+        "timeline": timeline(columns, report),
         "differences": differences,
     }
     if out is not None:
@@ -322,6 +353,10 @@ def register(app: typer.Typer) -> None:
             f"recomputed in {summary['compute_s']:.3f} s"
             + (f"; tracking RMS {rms:.4f}°, max {mx:.4f}°" if rms is not None else "")
         )
+        for ev in summary["timeline"][:12]:
+            typer.echo(f"  {ev['t_s']:9.3f} s  {ev['event']:<6} {ev['detail']}")
+        if len(summary["timeline"]) > 12:
+            typer.echo(f"  ... {len(summary['timeline']) - 12} more events in replay.json")
         if target is not None:
             typer.echo(f"wrote {target}/report.json, replay.json" + (", plots/" if plots else ""))
         if summary["stored_report"]:
@@ -344,4 +379,11 @@ def register(app: typer.Typer) -> None:
             raise typer.Exit(1)
 
 
-__all__: Sequence[str] = ("PlaybackClock", "play_in_viewer", "register", "replay", "session_plots")
+__all__: Sequence[str] = (
+    "PlaybackClock",
+    "play_in_viewer",
+    "register",
+    "replay",
+    "session_plots",
+    "timeline",
+)
