@@ -57,6 +57,37 @@ async def ws_floor(url: str, token: str, seconds: float) -> list[float]:
     return out
 
 
+def viewer_rate(seconds: float = 4.0) -> tuple[float, float, float]:
+    """Pose updates per second of one session's 3D view fed at 100 Hz (target ≥ 30 Hz), and
+    the p95 time to pose one frame; the floor is the telemetry rate offered."""
+    from backend.services.viewer import SessionViewer
+    from therapy.device import TAXEL_NAMES
+    from therapy.devices import load_device
+
+    p = load_device("full-7dof")
+    ch = ["t_s"]
+    for prefix in ("q_rad", "q_ref_rad", "tau_device_nm"):
+        ch += [f"{prefix}.{j}" for j in p.device_joint_names()]
+    for side in ("left", "right"):
+        ch += [f"plantar_n.{side}.{t}" for t in TAXEL_NAMES]
+        ch += [f"grf_n.{side}", f"cop_m.{side}.x", f"cop_m.{side}.y"]
+    ch.append("harness_n")
+    viewer = SessionViewer(channels=ch, device="full-7dof", height_m=1.75, mass_kg=72.0)
+    rng = np.random.default_rng(0)
+    n0 = viewer.frames_rendered
+    t0 = time.perf_counter()
+    sent = 0
+    while time.perf_counter() - t0 < seconds:
+        viewer.update(rng.uniform(-0.3, 0.3, len(ch)))
+        sent += 1
+        time.sleep(0.01)
+    elapsed = time.perf_counter() - t0
+    fps = (viewer.frames_rendered - n0) / elapsed
+    p95 = pct(list(viewer.render_times_s), 95) * 1e3
+    viewer.close()
+    return fps, p95, sent / elapsed
+
+
 def lateness_p99_ms(
     server: LiveServer, client: httpx.Client, sid: int, t0: float, t1: float
 ) -> float:
@@ -87,6 +118,7 @@ def main() -> int:
         return 2
     from playwright.sync_api import sync_playwright
 
+    v_fps, v_p95, v_offered = viewer_rate()
     with LiveServer(Path(tempfile.mkdtemp(prefix="bench-stream-"))) as server:
         token = server.token()
         client = httpx.Client(

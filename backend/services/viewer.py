@@ -252,12 +252,34 @@ def pressure_colors(values: FloatArray, full_scale: float) -> NDArray[np.uint8]:
     return rgb.astype(np.uint8)
 
 
-def _wxyz(R: FloatArray) -> NDArray[np.float64]:
-    return np.asarray(vtf.SO3.from_matrix(R).wxyz, dtype=np.float64)
+def _wxyz(R: FloatArray) -> tuple[float, float, float, float]:
+    """Unit quaternion (w, x, y, z) of a rotation matrix (Shepperd's method, plain floats: the
+    view converts a few dozen per frame)."""
+    m00, m01, m02 = float(R[0, 0]), float(R[0, 1]), float(R[0, 2])
+    m10, m11, m12 = float(R[1, 0]), float(R[1, 1]), float(R[1, 2])
+    m20, m21, m22 = float(R[2, 0]), float(R[2, 1]), float(R[2, 2])
+    tr = m00 + m11 + m22
+    if tr > 0.0:
+        s = 2.0 * (tr + 1.0) ** 0.5
+        q = (0.25 * s, (m21 - m12) / s, (m02 - m20) / s, (m10 - m01) / s)
+    elif m00 > m11 and m00 > m22:
+        s = 2.0 * (1.0 + m00 - m11 - m22) ** 0.5
+        q = ((m21 - m12) / s, 0.25 * s, (m01 + m10) / s, (m02 + m20) / s)
+    elif m11 > m22:
+        s = 2.0 * (1.0 + m11 - m00 - m22) ** 0.5
+        q = ((m02 - m20) / s, (m01 + m10) / s, 0.25 * s, (m12 + m21) / s)
+    else:
+        s = 2.0 * (1.0 + m22 - m00 - m11) ** 0.5
+        q = ((m10 - m01) / s, (m02 + m20) / s, (m12 + m21) / s, 0.25 * s)
+    n = (q[0] ** 2 + q[1] ** 2 + q[2] ** 2 + q[3] ** 2) ** 0.5
+    sign = 1.0 if q[0] >= 0.0 else -1.0
+    return (sign * q[0] / n, sign * q[1] / n, sign * q[2] / n, sign * q[3] / n)
 
 
 class _SegmentSet:
-    """Thigh, shank and foot frames of one leg (actual pose or ghost)."""
+    """One leg (actual pose or ghost) as a kinematic tree: thigh at the hip, shank at the knee,
+    foot at the ankle, the sole below it. Only the joints' rotations change per frame (and the
+    knee-displacement length), so a frame costs three rotations per leg."""
 
     def __init__(
         self,
@@ -265,19 +287,26 @@ class _SegmentSet:
         root: str,
         dims: BodyDims,
         *,
+        hip_m: FloatArray,
         color: tuple[int, int, int],
         opacity: float | None,
         with_exo: bool,
         actuated: Sequence[str],
         side: str,
     ) -> None:
+        self.dims = dims
+        thigh, shank, foot = f"{root}/thigh", f"{root}/thigh/shank", f"{root}/thigh/shank/foot"
+        self.sole_path = f"{foot}/sole"
         self.frames = {
-            seg: scene.add_frame(f"{root}/{seg}", show_axes=False)
-            for seg in ("thigh", "shank", "foot")
+            "thigh": scene.add_frame(thigh, show_axes=False, position=tuple(hip_m)),
+            "shank": scene.add_frame(shank, show_axes=False, position=(0.0, 0.0, -dims.thigh_m)),
+            "foot": scene.add_frame(foot, show_axes=False, position=(0.0, 0.0, -dims.shank_m)),
         }
+        scene.add_frame(self.sole_path, show_axes=False, position=(0.0, 0.0, -dims.ankle_height_m))
+        self._last: dict[str, tuple[float, ...]] = {}
         r_thigh, r_shank = 0.075 * dims.thigh_m / 0.42, 0.05 * dims.shank_m / 0.42
         scene.add_cylinder(
-            f"{root}/thigh/limb",
+            f"{thigh}/limb",
             radius=r_thigh,
             height=dims.thigh_m,
             color=color,
@@ -285,7 +314,7 @@ class _SegmentSet:
             position=(0.0, 0.0, -dims.thigh_m / 2),
         )
         scene.add_cylinder(
-            f"{root}/shank/limb",
+            f"{shank}/limb",
             radius=r_shank,
             height=dims.shank_m,
             color=color,
@@ -293,28 +322,29 @@ class _SegmentSet:
             position=(0.0, 0.0, -dims.shank_m / 2),
         )
         scene.add_box(
-            f"{root}/foot/limb",
+            f"{self.sole_path}/limb",
             dimensions=(dims.foot_m, dims.foot_width_m, dims.ankle_height_m * 0.8),
             color=color,
             opacity=0.2 if opacity is None else opacity * 0.45,
             position=(dims.foot_m / 2 - dims.heel_m, 0.0, dims.ankle_height_m * 0.45),
         )
         self.actuators: dict[str, Any] = {}
+        self._actuator_color: dict[str, tuple[int, int, int]] = {}
         if not with_exo:
             return
         m = 1.0 if side == "left" else -1.0
         steel = (150, 160, 175)
         # Exoskeleton: lateral uprights along thigh and shank, a foot plate, and an actuator
         # disc at each actuated sagittal joint (coloured by its torque load while running).
-        for seg, L, r in (("thigh", dims.thigh_m, r_thigh), ("shank", dims.shank_m, r_shank)):
+        for seg, L, r in ((thigh, dims.thigh_m, r_thigh), (shank, dims.shank_m, r_shank)):
             scene.add_box(
-                f"{root}/{seg}/exo_bar",
+                f"{seg}/exo_bar",
                 dimensions=(0.025, 0.012, L * 0.9),
                 color=steel,
                 position=(0.0, m * (r + 0.02), -L / 2),
             )
         scene.add_box(
-            f"{root}/foot/exo_plate",
+            f"{self.sole_path}/exo_plate",
             dimensions=(dims.foot_m * 1.02, dims.foot_width_m * 1.1, 0.006),
             color=steel,
             position=(dims.foot_m / 2 - dims.heel_m, 0.0, 0.0),
@@ -322,31 +352,40 @@ class _SegmentSet:
         disc_y = {"hip": m * (r_thigh + 0.03), "knee": m * (r_thigh + 0.03)}
         disc_y["ankle"] = m * (r_shank + 0.03)
         spin_y = vtf.SO3.from_x_radians(np.pi / 2).wxyz
-        for joint, seg, z in (
-            ("hip_flexion", "thigh", 0.0),
-            ("knee_flexion", "shank", 0.0),
-            ("ankle_dorsiflexion", "foot", dims.ankle_height_m),
+        for joint, seg in (
+            ("hip_flexion", thigh),
+            ("knee_flexion", shank),
+            ("ankle_dorsiflexion", foot),
         ):
             if joint not in actuated:
                 continue
             key = joint.split("_")[0]
             self.actuators[joint] = scene.add_cylinder(
-                f"{root}/{seg}/actuator_{key}",
+                f"{seg}/actuator_{key}",
                 radius=0.045,
                 height=0.03,
                 color=(60, 70, 90),
                 wxyz=spin_y,
-                position=(0.0, disc_y[key], z),
+                position=(0.0, disc_y[key], 0.0),
             )
 
+    def _set(self, key: str, attr: str, value: tuple[float, ...]) -> None:
+        # viser compares with allclose on every assignment; skipping equal values is cheaper.
+        if self._last.get(key + attr) != value:
+            self._last[key + attr] = value
+            setattr(self.frames[key], attr, value)
+
     def set_pose(self, pose: LegPose) -> None:
-        for seg, p, R in (
-            ("thigh", pose.hip_m, pose.thigh_R),
-            ("shank", pose.knee_m, pose.shank_R),
-            ("foot", pose.sole_m, pose.foot_R),
-        ):
-            self.frames[seg].position = p
-            self.frames[seg].wxyz = _wxyz(R)
+        self._set("thigh", "wxyz", _wxyz(pose.thigh_R))
+        self._set("shank", "wxyz", _wxyz(pose.thigh_R.T @ pose.shank_R))
+        self._set("foot", "wxyz", _wxyz(pose.shank_R.T @ pose.foot_R))
+        shank_len = float(pose.shank_R[:, 2] @ (pose.knee_m - pose.ankle_m))
+        self._set("foot", "position", (0.0, 0.0, -round(shank_len, 6)))
+
+    def set_actuator_color(self, joint: str, rgb: tuple[int, int, int]) -> None:
+        if self._actuator_color.get(joint) != rgb:
+            self._actuator_color[joint] = rgb
+            self.actuators[joint].color = rgb
 
 
 class _Channels:
@@ -464,13 +503,16 @@ class SessionViewer:
         self.grf_arrows: dict[str, Any] = {}
         self.cop_trace: dict[str, Any] = {}
         self._trace: dict[str, deque[FloatArray]] = {}
+        self._last_taxels: dict[str, bytes] = {}
         for side in SIDES:
             joints = self.ch.joints[side]
             act = [j for j in joints if actuated_joints is None or f"{side}_{j}" in actuated_joints]
+            hip = leg_pose({}, side, d).hip_m
             self.legs[side] = _SegmentSet(
                 scene,
                 f"/{side}",
                 d,
+                hip_m=hip,
                 color=(225, 185, 150),
                 opacity=0.7,  # see-through so the ground-reaction arrows inside stay visible
                 with_exo=True,
@@ -481,6 +523,7 @@ class SessionViewer:
                 scene,
                 f"/ghost_{side}",
                 d,
+                hip_m=hip,
                 color=(80, 200, 255),
                 opacity=0.28,
                 with_exo=False,
@@ -490,7 +533,7 @@ class SessionViewer:
             grid = sole_grid_m(side, d)
             self.heat_w[side] = heat_weights(grid, taxel_positions_m(side, d), 0.22 * d.foot_m)
             self.heat[side] = scene.add_point_cloud(
-                f"/{side}/foot/heatmap",
+                f"{self.legs[side].sole_path}/heatmap",
                 points=grid.astype(np.float32),
                 colors=pressure_colors(np.zeros(len(grid)), 1.0),
                 point_size=0.011,
@@ -634,7 +677,10 @@ class SessionViewer:
                 self.legs[side].set_pose(pose)
                 self.ghosts[side].set_pose(ghosts[side])
                 taxels = np.array([_pick(row, i) for i in self.ch.taxels[side]])
-                self.heat[side].colors = pressure_colors(self.heat_w[side] @ taxels, 250.0)
+                key = taxels.tobytes()
+                if self._last_taxels.get(side) != key:
+                    self._last_taxels[side] = key
+                    self.heat[side].colors = pressure_colors(self.heat_w[side] @ taxels, 250.0)
                 grf = _pick(row, self.ch.grf[side])
                 cx, cy = (_pick(row, i) for i in self.ch.cop[side])
                 cop_w = pose.sole_m + pose.foot_R @ np.array([cx, cy, 0.0])
@@ -642,19 +688,23 @@ class SessionViewer:
                 self.grf_arrows[side].points = np.array([[cop_w, tip]], dtype=np.float32)
                 if grf > MIN_CONTACT_N:
                     self._trace[side].append(cop_w)
-                if self._trace[side]:
                     self.cop_trace[side].points = np.array(self._trace[side], dtype=np.float32)
-                for joint, disc in self.legs[side].actuators.items():
+                for joint in self.legs[side].actuators:
                     tau = abs(_pick(row, self.ch.tau[side].get(joint, -1)))
                     rated = self._rated.get(f"{side}_{joint}", 60.0)
-                    disc.color = tuple(int(c) for c in pressure_colors(np.array([tau]), rated)[0])
+                    rgb = pressure_colors(np.array([tau]), rated)[0]
+                    self.legs[side].set_actuator_color(
+                        joint, (int(rgb[0]), int(rgb[1]), int(rgb[2]))
+                    )
             harness = _pick(row, self.ch.harness)
             top = self._harness_base
             self.harness_arrow.points = np.array(
                 [[top, top + np.array([0.0, 0.0, max(harness, 0.0) * HARNESS_ARROW_M_PER_N])]],
                 dtype=np.float32,
             )
-            self.harness_label.text = f"harness {harness:.0f} N"
+            text = f"harness {harness:.0f} N"
+            if self.harness_label.text != text:
+                self.harness_label.text = text
 
     def close(self) -> None:
         self._stop.set()

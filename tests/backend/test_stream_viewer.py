@@ -9,6 +9,7 @@ import zlib
 
 import numpy as np
 import pytest
+import viser.transforms as vtf
 
 from backend.services.viewer import (
     GRF_ARROW_M_PER_N,
@@ -143,8 +144,13 @@ def test_every_device_profile_renders_posed_from_telemetry(name: str) -> None:
         poses, ghosts = viewer.pose_of(row), viewer.pose_of(row, reference=True)
         # The ghost is the reference pose: a different hip angle, the same knee.
         assert poses["left"].knee_m[0] < ghosts["left"].knee_m[0]
-        shown = viewer.legs["left"].frames["shank"].position
-        np.testing.assert_allclose(shown, poses["left"].knee_m, atol=1e-6)
+        # What the scene shows (a kinematic tree: hip → knee → ankle) is that pose.
+        frames = viewer.legs["left"].frames
+        R_thigh = vtf.SO3(np.asarray(frames["thigh"].wxyz)).as_matrix()
+        knee = np.asarray(frames["thigh"].position) + R_thigh @ np.asarray(frames["shank"].position)
+        np.testing.assert_allclose(knee, poses["left"].knee_m, atol=1e-6)
+        R_shank = R_thigh @ vtf.SO3(np.asarray(frames["shank"].wxyz)).as_matrix()
+        np.testing.assert_allclose(R_shank, poses["left"].shank_R, atol=1e-6)
         # The right foot's arrow starts at its centre of pressure and scales with the force.
         r = poses["right"]
         cop = r.sole_m + r.foot_R @ np.array([0.08, -0.01, 0.0])
