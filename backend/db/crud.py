@@ -606,6 +606,10 @@ def finish_session(
         transition(db, session_id=session_id, action=action)
         row = db.get(TherapySession, session_id)
         assert row is not None
+    elif row.status == "stopped" and status == "estopped":
+        # The loop e-stopped (a fault) before or while it carried out the stop: the record
+        # says what happened to the patient, the more severe outcome.
+        row.status = "estopped"
     row.summary = {**(row.summary or {}), **dict(summary)}
     if row.ended_at is None:
         row.ended_at = utcnow()
