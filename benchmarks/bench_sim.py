@@ -22,8 +22,12 @@ import sim
 _clock = time.process_time
 
 
-def _walker(device: str) -> tuple[sim.SimulatedExo, object, np.ndarray, np.ndarray, list[int]]:
-    exo = sim.SimulatedExo(device, {"height_m": 1.70, "mass_kg": 70.0}, "treadmill")
+def _walker(
+    device: str, visuals: bool
+) -> tuple[sim.SimulatedExo, object, np.ndarray, np.ndarray, list[int]]:
+    exo = sim.SimulatedExo(
+        device, {"height_m": 1.70, "mass_kg": 70.0}, "treadmill", visuals=visuals
+    )
     gains = exo.profile.gains["pd"]
     leg = [j.name for j in exo.profile.joints if j.actuated]
     kp_leg, kd_leg = (
@@ -86,8 +90,8 @@ def _raw(model: mujoco.MjModel, data: mujoco.MjData, steps: int) -> float:
     return (_clock() - t0) / steps
 
 
-def bench(device: str, steps: int, repeats: int) -> dict[str, float]:
-    exo, ref, kp, kd, act = _walker(device)
+def bench(device: str, steps: int, repeats: int, visuals: bool) -> dict[str, float]:
+    exo, ref, kp, kd, act = _walker(device, visuals)
     table = _table(exo, ref, act)
     _walk(exo, table, kp, kd, act, 2000)  # into the periodic gait
     contacts = exo.data.ncon
@@ -120,15 +124,17 @@ def main() -> None:
     p.add_argument("--devices", default="treadmill-3dof,full-7dof")
     args = p.parse_args()
     print(
-        f"{'device':16s} {'raw mj_step':>12s} {'read+cmd+adv':>13s} {'ratio':>6s} "
+        f"{'device':27s} {'raw mj_step':>12s} {'read+cmd+adv':>13s} {'ratio':>6s} "
         f"{'walk loop':>10s} {'ratio':>6s} {'x real time (walk / raw)':>26s}"
     )
     for device in args.devices.split(","):
-        r = bench(device, args.steps, args.repeats)
-        print(
-            f"{device:16s} {r['raw_us']:10.1f}us {r['iface_us']:11.1f}us {r['ratio_iface']:6.2f} "
-            f"{r['walk_us']:8.1f}us {r['ratio_walk']:6.2f} {r['rt_walk']:12.0f}x / {r['rt_raw']:.0f}x"
-        )
+        for visuals in (True, False):
+            r = bench(device, args.steps, args.repeats, visuals)
+            label = device + ("" if visuals else " (headless)")
+            print(
+                f"{label:27s} {r['raw_us']:10.1f}us {r['iface_us']:11.1f}us {r['ratio_iface']:6.2f} "
+                f"{r['walk_us']:8.1f}us {r['ratio_walk']:6.2f} {r['rt_walk']:12.0f}x / {r['rt_raw']:.0f}x"
+            )
     print("goals: ratio <= 2.0 against raw mj_step; treadmill walker >= 100x real time at 1 kHz")
 
 

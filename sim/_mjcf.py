@@ -641,6 +641,12 @@ def build_model_spec(
         for taxel in TAXEL_NAMES:
             _sub(sens, "touch", name=f"{side}_{taxel}", site=f"{side}_{taxel}_site")
 
+    if not opts.visuals:
+        # headless: drop the look-only geoms (≈ 20 % of an mj_step goes to placing them)
+        for parent in root.iter():
+            for child in list(parent):
+                if child.tag == "geom" and child.get("class") == "visual":
+                    parent.remove(child)
     model_xml = _xml_text(root)
     scene_xml = _scene_xml(name, scenario, l_thigh, pelvis_pos, r_thigh)
     init_pelvis = (float(pelvis_pos[0]), float(pelvis_pos[1]), float(pelvis_pos[2]))

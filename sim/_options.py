@@ -60,6 +60,7 @@ class SimOptions:
     )
     patient_torque_noise_nm: float = 0.0  # the "random torque noise" of the menagerie test
     contacts: bool = True
+    visuals: bool = True  # False: no look-only geoms (headless runs, benchmarks)
     # simulated patient
     strength_pct: float | None = None  # None: 100 %, affected leg in hemiplegic 10 %
     spasticity: float = 0.0  # 0..1: velocity-dependent resistance (0 none, 1 severe)
@@ -134,6 +135,6 @@ class SimOptions:
             )
         if not isinstance(self.intent, str) and not hasattr(self.intent, "sample_into"):
             raise ValueError("intent trajectory must have sample_into(t_s, q, qd, qdd)")
-        for name in ("friction", "spring", "balance_assist", "contacts"):
+        for name in ("friction", "spring", "balance_assist", "contacts", "visuals"):
             if not isinstance(getattr(self, name), bool):
                 raise ValueError(f"{name} must be True or False")
