@@ -198,3 +198,15 @@ def test_scenario_setting(scenario: str) -> None:
     elif scenario == "supine":
         assert "bed" in touching and np.all(s.grf_n == 0.0)
         assert abs(hip) < 0.05 and abs(knee) < 0.05
+
+
+def test_headless_model_has_the_same_dynamics() -> None:
+    full = sim.SimulatedExo("full-7dof", PATIENT, "overground")
+    bare = sim.SimulatedExo("full-7dof", PATIENT, "overground", visuals=False)
+    assert bare.model.ngeom < full.model.ngeom
+    assert all(not bare.model.geom(i).name.endswith("_visual") for i in range(bare.model.ngeom))
+    np.testing.assert_array_equal(bare.model.body_mass, full.model.body_mass)
+    for _ in range(300):
+        full.advance()
+        bare.advance()
+    np.testing.assert_allclose(bare.read().q_rad, full.read().q_rad, atol=1e-12)
