@@ -94,13 +94,22 @@ export class LiveChart {
 
 // A static line/points chart: xs and several y series.
 export function staticChart(el, { title, xLabel, unit, xs, series, height = 200, points = true }) {
+  // Sessions and strides are counted: whole-number ticks only, a half step of margin.
+  const lo = xs.length ? Math.min(...xs) - 0.5 : 0;
+  const hi = xs.length ? Math.max(...xs) + 0.5 : 1;
   const opts = {
     title: `${title} (${unit})`,
     width: chartWidth(el),
     height,
-    scales: { x: { time: false } },
+    legend: { live: false },
+    scales: { x: { time: false, range: [lo, hi] } },
     axes: [
-      { label: xLabel, stroke: "#374151", grid: { stroke: "#e5e7eb" } },
+      {
+        label: xLabel,
+        stroke: "#374151",
+        grid: { stroke: "#e5e7eb" },
+        values: (u, vals) => vals.map((v) => (Number.isInteger(v) ? String(v) : "")),
+      },
       { stroke: "#374151", grid: { stroke: "#e5e7eb" }, size: 50 },
     ],
     series: [

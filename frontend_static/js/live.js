@@ -124,6 +124,7 @@ export async function renderLive(main, id, page) {
   const chartsEl = h("div", { class: "charts-grid live-charts", id: "live-charts" });
   page(
     `Session ${id} live`,
+    estop, // first in the tab order; fixed in the corner so it is always in view
     h(
       "div",
       { class: "live-head" },
@@ -138,7 +139,6 @@ export async function renderLive(main, id, page) {
     endNote,
     h("div", { class: "live-grid" }, viewer, controls),
     h("section", { class: "card", "aria-labelledby": "charts-title" }, h("h2", { id: "charts-title" }, "Live charts"), chartsEl),
-    estop,
   );
 
   // ---- state ----
@@ -155,9 +155,10 @@ export async function renderLive(main, id, page) {
     statusBadge.textContent = status;
     statusBadge.className = `badge badge-${status}`;
     pauseBtn.textContent = status === "paused" ? "Resume" : "Pause";
-    const fault = live?.fault;
+    const fault = live?.fault == null ? "" : String(live.fault);
+    const noFault = ["", "none", "ok", "0", "0.0"].includes(fault);
     if (status === "estopped") showBanner("Emergency stop: the actuators are off. The session is over.");
-    else if (fault && fault !== "" && fault !== "none") showBanner(`Fault: ${humanise(fault)} — the device made itself safe.`);
+    else if (!noFault) showBanner(`Fault: ${humanise(fault)} — the device made itself safe.`);
     if (TERMINAL.has(status) && !ended) finish(status);
   }
 
