@@ -546,7 +546,7 @@ def control_tick(
     if k.estop_at_s is not None and t >= k.estop_at_s and k.estop_requested_at_s is None:
         k.estop_requested_at_s = t
         sv.estop(t, st.q_rad, st.qd_rad_s, category=k.estop_category)
-    sv.check_state(t, st.q_rad, st.qd_rad_s, lateness_s)
+    sv.check_state(t, st.q_rad, st.qd_rad_s, lateness_s, dev.q_rad, dev.qd_rad_s)
 
     # reference: the next row of the precomputed block
     traj = k.trajectory

@@ -321,13 +321,26 @@ class SafetySupervisor:
     # ---------------------------------------------------------------- per tick
 
     def check_state(
-        self, t_s: float, q_rad: FloatArray, qd_rad_s: FloatArray, lateness_s: float = 0.0
+        self,
+        t_s: float,
+        q_rad: FloatArray,
+        qd_rad_s: FloatArray,
+        lateness_s: float = 0.0,
+        q_all_rad: FloatArray | None = None,
+        qd_all_rad_s: FloatArray | None = None,
     ) -> None:
-        """Watchdog and hard limits on the measured state of the actuated joints."""
+        """Watchdog and hard limits on the measured state of the actuated joints.
+
+        ``q_all_rad`` / ``qd_all_rad_s``: the whole device state (unactuated joints too, e.g.
+        the healthy leg that mirror therapy copies); a non-finite value anywhere stops.
+        """
         if self.state == SupervisorState.TORQUE_OFF:
             return
-        if not (_finite(q_rad) and _finite(qd_rad_s) and math.isfinite(t_s)):
-            j = int(np.argmax(~(np.isfinite(q_rad) & np.isfinite(qd_rad_s))))
+        qa = q_rad if q_all_rad is None else q_all_rad
+        qda = qd_rad_s if qd_all_rad_s is None else qd_all_rad_s
+        if not (_finite(qa) and _finite(qda) and math.isfinite(t_s)):
+            bad = ~(np.isfinite(q_rad) & np.isfinite(qd_rad_s))
+            j: int | None = int(np.argmax(bad)) if bad.any() else None
             self.estop(
                 t_s if math.isfinite(t_s) else self._last_t,
                 q_rad,

@@ -818,7 +818,7 @@ class PlaybackClock:
 
     @property
     def steady(self) -> bool:
-        return self.rate == 1.0 and self.rate_dot == 0.0
+        return self.rate == 1.0 and self.rate_dot == 0.0 and self._to == 1.0
 
     def apply(self, qd: FloatArray, qdd: FloatArray) -> None:
         """Turn f'(τ), f''(τ) (in place) into time derivatives."""
