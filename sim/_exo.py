@@ -259,7 +259,11 @@ class SimulatedExo:
         if not isinstance(kind, str):
             return kind  # a Trajectory (recorded or generated) over device joint names
         if kind == "auto":
-            kind = "gait" if self.scenario in ("treadmill", "hemiplegic") else "hold"
+            # walkers walk; in sit-to-stand the patient lets the device rise them (holding the
+            # seated pose would fight it); everyone else holds the initial pose
+            kind = {"treadmill": "gait", "hemiplegic": "gait", "sit-to-stand": "none"}.get(
+                self.scenario, "hold"
+            )
         if kind == "none":
             return None
         if kind == "hold":
