@@ -1,0 +1,116 @@
+"""``exo simulate``: files, report, re-run from plan.json, and one-line errors (exit 2)."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+import pyarrow.parquet as pq
+import pytest
+from typer.testing import CliRunner
+
+from backend.cli import app
+from therapy.devices import load_device
+
+pytest.importorskip("sim")
+runner = CliRunner()
+
+
+def _simulate(out: Path, *extra: str) -> object:
+    return runner.invoke(
+        app,
+        [
+            "simulate",
+            "--device",
+            "treadmill-3dof",
+            "--scenario",
+            "suspended",
+            "--mode",
+            "passive",
+            "--trajectory",
+            "gait",
+            "--speed",
+            "Slow",
+            "--height",
+            "1.70",
+            "--mass",
+            "70",
+            "--friction",
+            "on",
+            "--seed",
+            "0",
+            "--out",
+            str(out),
+            *extra,
+        ],
+    )
+
+
+def test_simulate_writes_telemetry_report_plan_and_plots(tmp_path: Path) -> None:
+    out = tmp_path / "run"
+    res = _simulate(out, "--duration", "3", "--estop-at", "2")
+    assert res.exit_code == 0, res.output
+    for name in ("telemetry.parquet", "report.json", "plan.json", "tracking.png", "torque.png"):
+        assert (out / name).stat().st_size > 0
+    table = pq.read_table(out / "telemetry.parquet")
+    names = load_device("treadmill-3dof").device_joint_names()
+    assert table.column_names[:5] == ["t_s", "tick", "lateness_s", "mode", "fault"]
+    assert {f"q_ref_rad.{j}" for j in names} <= set(table.column_names)
+    assert table.num_rows > 2000
+    report = json.loads((out / "report.json").read_text())
+    for j in load_device("treadmill-3dof").actuated_joint_names():
+        assert (
+            0.0
+            <= report["joints"][j]["tracking_rms_deg"]
+            <= report["joints"][j]["tracking_max_deg"]
+            < 2.0
+        )
+    assert 0.0 < report["estop_stop_time_s"] <= 1.0
+    modes = set(table.column("mode").to_pylist())
+    assert modes == {"passive", "estop"}
+    t = np.asarray(table.column("t_s"))
+    assert t[-1] > 2.95  # held after the stop until the end of the session
+
+
+def test_plan_json_reproduces_the_run(tmp_path: Path) -> None:
+    a, b = tmp_path / "a", tmp_path / "b"
+    assert _simulate(a, "--duration", "1.0").exit_code == 0
+    res = runner.invoke(
+        app, ["simulate", "--plan", str(a / "plan.json"), "--out", str(b), "--no-plots"]
+    )
+    assert res.exit_code == 0, res.output
+    ra = json.loads((a / "report.json").read_text())
+    rb = json.loads((b / "report.json").read_text())
+    assert ra["joints"] == rb["joints"] and ra["summary"] == rb["summary"]
+
+
+@pytest.mark.parametrize(
+    ("args", "needle"),
+    [
+        (["--mode", "dance"], "mode"),
+        (["--duration", "abc"], "--duration"),
+        (["--duration", "-3"], "duration_s"),
+        (["--device", "nope"], "device"),
+        (["--friction", "maybe"], "--friction"),
+        (["--speed", "Sprint"], "speed"),
+        (["--guidance", "150", "--mode", "active-assist"], "guidance_pct"),
+        (["--height", "nan"], "--height"),
+        (["--plan", "/nonexistent/plan.json"], "plan"),
+        (["--bogus", "1"], "--bogus"),
+        (["--seed", "x"], "--seed"),
+    ],
+)
+def test_bad_arguments_give_one_line_and_exit_code_2(
+    tmp_path: Path, args: list[str], needle: str
+) -> None:
+    res = runner.invoke(app, ["simulate", "--out", str(tmp_path / "x"), *args])
+    assert res.exit_code == 2
+    lines = [ln for ln in res.output.splitlines() if ln.strip()]
+    assert len(lines) == 1 and needle in lines[0], res.output
+    assert "Traceback" not in res.output
+
+
+def test_out_is_required(tmp_path: Path) -> None:
+    res = runner.invoke(app, ["simulate", "--duration", "1"])
+    assert res.exit_code == 2 and "--out" in res.output
