@@ -8,6 +8,7 @@ from pathlib import Path
 import numpy as np
 import pyarrow.parquet as pq
 import pytest
+from click.testing import Result
 from typer.testing import CliRunner
 
 from backend.cli import app
@@ -17,7 +18,7 @@ pytest.importorskip("sim")
 runner = CliRunner()
 
 
-def _simulate(out: Path, *extra: str) -> object:
+def _simulate(out: Path, *extra: str) -> Result:
     return runner.invoke(
         app,
         [
