@@ -43,12 +43,12 @@ def test_spasticity_resists_fast_stretch_only() -> None:
 
 
 def test_fatigue_lowers_strength_with_effort() -> None:
-    p = _patient(fatigue_per_min=0.5)
+    p = _patient(fatigue_per_min=5.0)
     q, qd = np.full(4, 1.0), np.zeros(4)  # hard pull: full voluntary torque
     first = np.abs(p.torque_nm(0.0, q, qd)).copy()
-    for i in range(60_000):  # one minute at full effort
+    for i in range(6_000):  # six seconds at full effort: rate 5/min × 0.1 min = 0.5
         p.torque_nm(i * 1e-3, q, qd)
-    later = np.abs(p.torque_nm(60.0, q, qd))
+    later = np.abs(p.torque_nm(6.0, q, qd))
     # effort counts the torque produced, so a sustained maximal pull decays as exp(−rate·t)
     np.testing.assert_allclose(later / first, np.exp(-0.5), rtol=0.02)
 
