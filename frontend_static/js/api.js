@@ -14,9 +14,17 @@ export function token() {
   return sessionStorage.getItem(TOKEN_KEY);
 }
 
-export function setToken(value) {
+export function setToken(value, expiresInS) {
   if (value) sessionStorage.setItem(TOKEN_KEY, value);
   else sessionStorage.removeItem(TOKEN_KEY);
+  if (value && expiresInS) sessionStorage.setItem(`${TOKEN_KEY}.exp`, String(Date.now() + expiresInS * 1000));
+  if (!value) sessionStorage.removeItem(`${TOKEN_KEY}.exp`);
+}
+
+// Milliseconds until the bearer token expires (Infinity when unknown).
+export function tokenLeftMs() {
+  const exp = Number(sessionStorage.getItem(`${TOKEN_KEY}.exp`));
+  return exp ? exp - Date.now() : Infinity;
 }
 
 function detailText(body, status) {
@@ -73,6 +81,10 @@ export async function request(method, path, { json, form, query, raw } = {}) {
   return type.includes("json") ? res.json() : res.text();
 }
 
+export function lastUsername() {
+  return sessionStorage.getItem(`${TOKEN_KEY}.user`) || "";
+}
+
 export const get = (path, query) => request("GET", path, { query });
 export const post = (path, json) => request("POST", path, { json });
 export const patch = (path, json) => request("PATCH", path, { json });
@@ -81,7 +93,8 @@ export async function login(username, password) {
   const tok = await request("POST", "auth/token", {
     form: { username, password, grant_type: "password" },
   });
-  setToken(tok.access_token);
+  setToken(tok.access_token, tok.expires_in);
+  sessionStorage.setItem(`${TOKEN_KEY}.user`, username);
   return tok;
 }
 

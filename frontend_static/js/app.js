@@ -553,6 +553,40 @@ function exportButtons(id) {
   );
 }
 
+// -- staying logged in --------------------------------------------------------------------
+// Bearer tokens are short-lived. A live session must never lose the right to e-stop, so before
+// the token runs out the therapist is asked for the password again, in place (no navigation).
+function reloginDialog() {
+  if (document.getElementById("relogin")) return;
+  const pass = field("Password", { name: "relogin-password", type: "password", autocomplete: "current-password" });
+  const status = h("p", { class: "form-status", role: "alert" });
+  const form = h(
+    "form",
+    { id: "relogin", class: "relogin", role: "dialog", "aria-modal": "false", "aria-labelledby": "relogin-title", novalidate: true },
+    h("h2", { id: "relogin-title" }, "Your login expires soon"),
+    h("p", {}, `Enter the password of ${api.lastUsername() || "your account"} to stay logged in. The session keeps running.`),
+    pass.wrap,
+    h("div", { class: "button-row" }, h("button", { class: "btn btn-primary", type: "submit" }, "Stay logged in")),
+    status,
+  );
+  form.addEventListener("submit", async (ev) => {
+    ev.preventDefault();
+    try {
+      await api.login(api.lastUsername(), pass.control.value);
+      form.remove();
+      toast("Still logged in.");
+    } catch (err) {
+      status.textContent = err.status === 401 ? "Wrong password." : err.message;
+    }
+  });
+  document.body.append(form);
+  pass.control.focus();
+}
+
+setInterval(() => {
+  if (api.token() && api.lastUsername() && api.tokenLeftMs() < 120_000) reloginDialog();
+}, 5_000);
+
 // -- router -------------------------------------------------------------------------------
 async function route() {
   if (cleanup) {

@@ -217,5 +217,15 @@ def test_clinician_flow(
     page.locator("#progress-charts .uplot").first.wait_for(timeout=20_000)
     page.get_by_role("link", name="Report").first.wait_for()
     shot(page, "07-patient-progress")
+
+    # -- the token is about to expire: asked for the password in place, the page stays ----
+    old_token = page.evaluate("sessionStorage.getItem('exoclinic.token')")
+    page.evaluate("sessionStorage.setItem('exoclinic.token.exp', String(Date.now() + 60000))")
+    page.get_by_role("heading", name="Your login expires soon").wait_for(timeout=15_000)
+    page.locator("#relogin").get_by_label("Password").fill(PASSWORD)
+    page.get_by_role("button", name="Stay logged in").click()
+    page.locator("#relogin").wait_for(state="detached")
+    assert page.evaluate("sessionStorage.getItem('exoclinic.token')") != old_token
+    assert page.get_by_role("heading", name="Progress across sessions").is_visible()
     assert not errors, f"page errors: {errors}"
     context.close()
