@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import threading
 from collections.abc import Iterator
 from contextlib import contextmanager
 from pathlib import Path
@@ -32,10 +33,33 @@ def _sqlite_pragmas(dbapi_conn: Any, _record: Any) -> None:
     cur.close()
 
 
-def _sqlite_begin(conn: Any) -> None:
-    # Every transaction of the API writes (at least an audit row): take the write lock at BEGIN
-    # so a read→write upgrade never fails with SQLITE_BUSY under concurrent writers.
-    conn.exec_driver_sql("BEGIN IMMEDIATE")
+class _WriteGate:
+    """One SQLite writer per process at a time, queued on a lock.
+
+    Every API transaction writes (at least an audit row), so each takes SQLite's write lock at
+    BEGIN (IMMEDIATE: a read→write upgrade never fails with SQLITE_BUSY). Left to SQLite alone,
+    waiting writers poll with sleeps of up to 100 ms (its busy handler) and latency goes
+    bimodal under load; queuing them here first hands the lock over without the sleeps.
+    Other processes still meet SQLite's busy timeout.
+    """
+
+    def __init__(self, timeout_s: float = 30.0) -> None:
+        self.lock = threading.Lock()
+        self.timeout_s = timeout_s
+
+    def begin(self, conn: Any) -> None:
+        if not self.lock.acquire(timeout=self.timeout_s):
+            raise TimeoutError("database busy: no write slot within 30 s")
+        conn.info["exo_gate"] = True
+        try:
+            conn.exec_driver_sql("BEGIN IMMEDIATE")
+        except BaseException:
+            self.end(conn)
+            raise
+
+    def end(self, conn: Any) -> None:
+        if conn.info.pop("exo_gate", False):
+            self.lock.release()
 
 
 def make_engine(url: str, *, pool_size: int = 20, max_overflow: int = 40) -> Engine:
@@ -52,8 +76,11 @@ def make_engine(url: str, *, pool_size: int = 20, max_overflow: int = 40) -> Eng
             )
         else:  # in memory: one shared connection, or every thread would see its own database
             engine = create_engine(url, connect_args=connect_args, poolclass=StaticPool)
+        gate = _WriteGate()
         event.listen(engine, "connect", _sqlite_pragmas)
-        event.listen(engine, "begin", _sqlite_begin)
+        event.listen(engine, "begin", gate.begin)
+        event.listen(engine, "commit", gate.end)
+        event.listen(engine, "rollback", gate.end)
         return engine
     return create_engine(url, pool_size=pool_size, max_overflow=max_overflow, pool_pre_ping=True)
 

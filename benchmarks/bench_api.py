@@ -1,0 +1,301 @@
+"""API throughput and latency against a floor measured in the same run, same server.
+
+    python benchmarks/bench_api.py [--db sqlite|postgresql] [--seconds 8] [--connections 32]
+                                   [--no-session]
+
+One real uvicorn server on loopback (its own process) serves the ExoClinic app plus a bare
+route ``GET /bare/patients`` that returns the same 50 patient rows from the same database with
+nothing else (no auth, no audit, no validation): the floor. A load generator (this process,
+httpx async, N connections) alternates floor and ``GET /api/v1/patients?limit=50`` (bearer
+JWT, object-level authorization, an audit row per request, pydantic response). Targets:
+authenticated ≥ 50 % of the floor's throughput, p99 ≤ 50 ms at 32 connections.
+
+With the session part (default): a 1 kHz passive session (simulated device, product loop in
+the runner's worker process) runs in the same server while the authenticated load runs; its
+p99 tick lateness is printed next to the same session run without load (target ≤ 1 ms).
+"""
+
+from __future__ import annotations
+
+import argparse
+import asyncio
+import json
+import os
+import secrets
+import subprocess
+import sys
+import tempfile
+import time
+from datetime import date
+from pathlib import Path
+from typing import Any
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+
+SECRET = "bench-secret-" + "z" * 40
+N_PATIENTS = 50
+
+
+# ----------------------------------------------------------------------------- server side
+def serve(url: str, port: int, data_dir: str) -> None:
+    """The server process: the product app plus the bare floor route."""
+    import uvicorn
+    from sqlalchemy import select
+
+    from backend.config import Settings
+    from backend.db.models import Patient
+    from backend.main import create_app
+
+    app = create_app(
+        Settings(database_url=url, secret_key=SECRET, data_dir=Path(data_dir), start_runner=True)
+    )
+    table = Patient.__table__
+
+    @app.get("/bare/patients")
+    def bare_patients() -> list[dict[str, Any]]:
+        with app.state.db.session() as db:
+            rows = db.execute(
+                select(table).order_by(table.c.last_name, table.c.id).limit(N_PATIENTS)
+            ).mappings()
+            return [dict(r) for r in rows]
+
+    uvicorn.run(app, host="127.0.0.1", port=port, log_level="warning", access_log=False)
+
+
+# ----------------------------------------------------------------------------- set-up
+def seed(url: str) -> dict[str, Any]:
+    from backend.db import crud
+    from backend.db.engine import Database
+    from backend.db.migrate import upgrade
+    from backend.schemas.patients import PatientCreate
+    from backend.security import create_access_token
+
+    database = Database(url)
+    upgrade(database.engine)
+    with database.session() as db:
+        ther = crud.create_user(
+            db,
+            username=f"bench-{secrets.token_hex(3)}",
+            password="bench-password",
+            role="therapist",
+        )
+        for i in range(N_PATIENTS):
+            body = PatientCreate(
+                mrn=f"B-{ther.id}-{i:03d}",
+                first_name=f"First{i}",
+                last_name=f"Last{i:03d}",
+                birth_date=date(1950 + i % 40, 1 + i % 12, 1 + i % 28),
+                sex=("female", "male")[i % 2],
+                height_m=1.5 + 0.01 * i,
+                mass_kg=50 + i,
+                affected_side=("left", "right", "none")[i % 3],
+                diagnosis="stroke",
+            )
+            crud.create_patient(db, user=ther, data=body.model_dump())
+        pid = crud.search_patients(db, user=ther, limit=1)[0][0].id
+        token = create_access_token(
+            user_id=ther.id, role="therapist", secret=SECRET, expire_minutes=60
+        )[0]
+    database.dispose()
+    return {"token": token, "patient_id": pid}
+
+
+def pg_database() -> tuple[str, str]:
+    from sqlalchemy import create_engine, text
+
+    name = f"exo_bench_{secrets.token_hex(4)}"
+    admin = create_engine(
+        "postgresql+psycopg://postgres@127.0.0.1:5432/postgres", isolation_level="AUTOCOMMIT"
+    )
+    with admin.connect() as conn:
+        conn.execute(text(f'CREATE DATABASE "{name}"'))
+    admin.dispose()
+    return f"postgresql+psycopg://postgres@127.0.0.1:5432/{name}", name
+
+
+def pg_drop(name: str) -> None:
+    from sqlalchemy import create_engine, text
+
+    admin = create_engine(
+        "postgresql+psycopg://postgres@127.0.0.1:5432/postgres", isolation_level="AUTOCOMMIT"
+    )
+    with admin.connect() as conn:
+        conn.execute(text(f'DROP DATABASE IF EXISTS "{name}" WITH (FORCE)'))
+    admin.dispose()
+
+
+# ----------------------------------------------------------------------------- load
+async def load(
+    base: str, path: str, headers: dict[str, str], seconds: float, conns: int
+) -> dict[str, float]:
+    import httpx
+
+    lat: list[float] = []
+    errors = 0
+    statuses: dict[int, int] = {}
+    limits = httpx.Limits(max_connections=conns, max_keepalive_connections=conns)
+    async with httpx.AsyncClient(base_url=base, headers=headers, limits=limits, timeout=30) as c:
+        deadline = time.perf_counter() + seconds
+
+        async def worker() -> None:
+            nonlocal errors
+            while time.perf_counter() < deadline:
+                t0 = time.perf_counter()
+                try:
+                    r = await c.get(path)
+                    statuses[r.status_code] = statuses.get(r.status_code, 0) + 1
+                    if r.status_code != 200:
+                        errors += 1
+                    else:
+                        lat.append(time.perf_counter() - t0)
+                except httpx.HTTPError:
+                    errors += 1
+
+        t_start = time.perf_counter()
+        await asyncio.gather(*(worker() for _ in range(conns)))
+        elapsed = time.perf_counter() - t_start
+    lat.sort()
+
+    def pct(q: float) -> float:
+        return lat[min(len(lat) - 1, int(q * len(lat)))] * 1e3 if lat else float("nan")
+
+    return {
+        "rps": len(lat) / elapsed,
+        "p50_ms": pct(0.50),
+        "p99_ms": pct(0.99),
+        "errors": float(errors),
+        "n": float(len(lat)),
+    }
+
+
+def session_lateness(
+    base: str, token: str, patient_id: int, seconds: float, during: Any = None
+) -> dict[str, Any]:
+    """Run a 1 kHz passive session for ``seconds`` (optionally while ``during()`` runs)."""
+    import httpx
+
+    h = {"Authorization": f"Bearer {token}"}
+    with httpx.Client(base_url=base, headers=h, timeout=60) as c:
+        sid = c.post(
+            "/api/v1/sessions",
+            json={"patient_id": patient_id, "device": "treadmill-3dof", "mode": "passive",
+                  "trajectory": "gait", "duration_s": seconds, "parameters": {"speed": "Free"}},
+        ).json()["id"]  # fmt: skip
+        assert c.post(f"/api/v1/sessions/{sid}/start").status_code == 200
+        deadline = time.monotonic() + 120
+        while time.monotonic() < deadline:  # wait for the worker's first ticks
+            live = c.get(f"/api/v1/sessions/{sid}").json().get("live") or {}
+            if live.get("t_s", 0) > 0.2:
+                break
+            time.sleep(0.1)
+        result = during() if during is not None else None
+        while time.monotonic() < deadline:
+            row = c.get(f"/api/v1/sessions/{sid}").json()
+            if any(e["kind"] == "finished" for e in row["events"]):
+                break
+            time.sleep(0.2)
+        faults = [e["data"].get("code") for e in row["events"] if e["kind"] == "fault"]
+        return {
+            "summary": row["summary"],
+            "status": row["status"],
+            "faults": faults,
+            "load": result,
+        }
+
+
+# ----------------------------------------------------------------------------- main
+def main() -> int:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    ap.add_argument("--db", choices=("sqlite", "postgresql"), default="sqlite")
+    ap.add_argument("--seconds", type=float, default=8.0)
+    ap.add_argument("--connections", type=int, default=32)
+    ap.add_argument("--no-session", action="store_true")
+    ap.add_argument("--serve", nargs=3, metavar=("URL", "PORT", "DATA_DIR"), help=argparse.SUPPRESS)
+    args = ap.parse_args()
+    if args.serve:
+        serve(args.serve[0], int(args.serve[1]), args.serve[2])
+        return 0
+
+    tmp = Path(tempfile.mkdtemp(prefix="exo-bench-"))
+    pg_name = None
+    if args.db == "postgresql":
+        url, pg_name = pg_database()
+    else:
+        url = f"sqlite:///{tmp / 'bench.db'}"
+    seeded = seed(url)
+    from tests.backend.live_server import free_port
+
+    port = free_port()
+    base = f"http://127.0.0.1:{port}"
+    env = {k: v for k, v in os.environ.items() if k != "EXO_RUNNER_LOOP"}
+    env["PYTHONPATH"] = str(ROOT)
+    server = subprocess.Popen(
+        [sys.executable, __file__, "--serve", url, str(port), str(tmp / "data")], env=env, cwd=ROOT
+    )
+    try:
+        import httpx
+
+        for _ in range(600):
+            try:
+                if httpx.get(f"{base}/api/v1/health", timeout=1).status_code == 200:
+                    break
+            except httpx.HTTPError:
+                time.sleep(0.1)
+        auth = {"Authorization": f"Bearer {seeded['token']}"}
+        n = httpx.get(f"{base}/api/v1/patients?limit=50", headers=auth).json()["total"]
+        assert n == N_PATIENTS and len(httpx.get(f"{base}/bare/patients").json()) == N_PATIENTS
+        conns, secs = args.connections, args.seconds
+        asyncio.run(load(base, "/bare/patients", {}, 1.5, conns))  # warm-up
+        asyncio.run(load(base, "/api/v1/patients?limit=50", auth, 1.5, conns))
+        floors, auths = [], []
+        for _ in range(2):  # interleaved: machine drift hits both alike
+            floors.append(asyncio.run(load(base, "/bare/patients", {}, secs / 2, conns)))
+            auths.append(
+                asyncio.run(load(base, "/api/v1/patients?limit=50", auth, secs / 2, conns))
+            )
+
+        def merge(runs: list[dict[str, float]]) -> dict[str, float]:
+            return {
+                "rps": sum(r["rps"] for r in runs) / len(runs),
+                "p50_ms": max(r["p50_ms"] for r in runs),
+                "p99_ms": max(r["p99_ms"] for r in runs),
+                "errors": sum(r["errors"] for r in runs),
+            }
+
+        floor, authd = merge(floors), merge(auths)
+        ratio = authd["rps"] / floor["rps"]
+        out: dict[str, Any] = {"db": args.db, "connections": conns, "floor": floor, "auth": authd,
+                               "ratio": ratio}  # fmt: skip
+        print(f"db={args.db} connections={conns} cores={os.cpu_count()} "
+              f"load_avg={os.getloadavg()[0]:.1f}")  # fmt: skip
+        print(f"floor  GET /bare/patients        {floor['rps']:8.1f} req/s  p50 {floor['p50_ms']:6.1f} ms  p99 {floor['p99_ms']:6.1f} ms  errors {floor['errors']:.0f}")  # fmt: skip
+        print(f"auth   GET /api/v1/patients (50) {authd['rps']:8.1f} req/s  p50 {authd['p50_ms']:6.1f} ms  p99 {authd['p99_ms']:6.1f} ms  errors {authd['errors']:.0f}")  # fmt: skip
+        print(f"auth/floor throughput {100 * ratio:.0f} %  (target >= 50 %);  auth p99 {authd['p99_ms']:.1f} ms (target <= 50 ms)")  # fmt: skip
+
+        if not args.no_session:
+            quiet = session_lateness(base, seeded["token"], seeded["patient_id"], secs + 4)
+            loaded = session_lateness(
+                base, seeded["token"], seeded["patient_id"], secs + 4,
+                during=lambda: asyncio.run(load(base, "/api/v1/patients?limit=50", auth, secs, conns)),
+            )  # fmt: skip
+            for label, res in (("no load ", quiet), ("API load", loaded)):
+                s = res["summary"]
+                print(f"1 kHz session, {label}: p99 tick lateness {s.get('lateness_p99_ms', float('nan')):.3f} ms, "
+                      f"max {s.get('lateness_max_ms', float('nan')):.3f} ms, ticks {s.get('ticks')}, "
+                      f"status {res['status']}, faults {res['faults']}")  # fmt: skip
+            lr = loaded["load"]
+            print(f"   (API during the session: {lr['rps']:.1f} req/s, p99 {lr['p99_ms']:.1f} ms; target: session p99 lateness <= 1 ms)")  # fmt: skip
+            out["session_quiet"], out["session_loaded"] = quiet, loaded
+        (tmp / "result.json").write_text(json.dumps(out, default=str, indent=1))
+        print(f"result: {tmp / 'result.json'}")
+    finally:
+        server.terminate()
+        server.wait(30)
+        if pg_name:
+            pg_drop(pg_name)
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
