@@ -20,7 +20,7 @@ from starlette.websockets import WebSocketDisconnect
 
 from backend.api.routes.viewer import VIEWER_COOKIE, make_viewer_token
 from backend.services.streaming import StreamHub, decode_frame, encode_frame, pump
-from tests.backend.conftest import TEST_SECRET, Api, ApiFactory, patient_body
+from tests.backend.conftest import TEST_SECRET, Api, ApiFactory, _seeded, patient_body
 from therapy.device import TAXEL_NAMES
 
 JOINTS = ("hip_flexion", "knee_flexion", "ankle_dorsiflexion")
@@ -128,6 +128,13 @@ class FakeRunner:
 
     def shutdown(self) -> None:
         self.end_all()
+
+
+@pytest.fixture(scope="module")
+def db_url(tmp_path_factory: pytest.TempPathFactory) -> Iterator[str]:
+    """SQLite only: streaming and the proxy do not touch the database beyond the auth checks,
+    which the records suite runs on both databases."""
+    yield from _seeded(f"sqlite:///{tmp_path_factory.mktemp('stream-db') / 'exo.db'}")
 
 
 @pytest.fixture
