@@ -162,6 +162,10 @@ class SimulatedExo:
             raise RuntimeError("patient servos must follow the device motors in the model")
         self._pat_slice = slice(n_dev, n_dev + len(pat))
         self._dev_slice = slice(0, n_dev)
+        act_map = np.zeros((m.nu, 2 * self._n))
+        act_map[np.arange(n_dev), self._act_pos] = self._gear
+        act_map[self._pat_act, self._n + self._pat_pos] = 1.0
+        self._act_map = act_map
         self._inv_gear = 1.0 / self._gear
         self._inv_peak = 1.0 / np.maximum(self._peak, 1e-12)
         # (2K, 6): plantar (flattened) → [F_left, F_right, Mx_l, My_l, Mx_r, My_r]
@@ -430,11 +434,10 @@ class SimulatedExo:
         if self._faults:
             faults = tuple(self._faults)
             self._faults.clear()
-        force = self._act_force
-        tau_dev = np.zeros(self._n)  # joint side: motor force × gear (0 where unactuated)
-        tau_dev[self._act_pos] = force[self._dev_slice] * self._gear
-        tau_p = np.zeros(self._n)  # the patient's servos (+ spasticity, noise)
-        tau_p[self._pat_pos] = force[self._pat_slice]
+        # actuator forces → [device joint torques (force × gear, 0 where unactuated) | the
+        # patient's servo torques], one product
+        both = self._act_force @ self._act_map
+        tau_dev, tau_p = both[: self._n], both[self._n :]
         if self._pat_extras:
             tau_p += self._extra
         return DeviceState(
