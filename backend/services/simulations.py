@@ -993,6 +993,17 @@ def read_telemetry(directory: Path) -> dict[str, Any]:
                 else:  # nulls or plain strings: the exact per-row conversion
                     parts.append(np.asarray(chunk.to_pylist(), dtype=object))
             out[name] = np.concatenate(parts) if parts else np.zeros(0, dtype=object)
+        elif col.null_count == 0 and (
+            pa.types.is_floating(col.type) or pa.types.is_integer(col.type)
+        ):
+            # one pass per column: each chunk converted straight into the float64 result
+            arr = np.empty(len(col), dtype=np.float64)
+            offset = 0
+            for chunk in col.chunks:
+                k = len(chunk)
+                arr[offset : offset + k] = chunk.to_numpy(zero_copy_only=False)
+                offset += k
+            out[name] = arr
         else:
             out[name] = col.to_numpy().astype(np.float64)
     return out
