@@ -55,9 +55,8 @@ class SimOptions:
     spring: bool = True
     knee_spring_k_nm_per_rad: float | None = None  # None: profile's, or 003's in sit-to-stand
     harness_stiffness_n_per_m: float | None = None  # None: 10 % body weight per 50 mm travel
-    balance_assist: bool = (
-        True  # overground: the patient's balance/crutches keep the pelvis upright
-    )
+    # overground: the patient's trunk balance / crutches keep the pelvis upright
+    balance_assist: bool = True
     patient_torque_noise_nm: float = 0.0  # the "random torque noise" of the menagerie test
     contacts: bool = True
     visuals: bool = True  # False: no look-only geoms (headless runs, benchmarks)
@@ -135,6 +134,11 @@ class SimOptions:
             )
         if not isinstance(self.intent, str) and not hasattr(self.intent, "sample_into"):
             raise ValueError("intent trajectory must have sample_into(t_s, q, qd, qdd)")
+        speeds = ("VerySlow", "Slow", "Free", "Fast", "VeryFast")  # therapy.trajectories
+        if self.gait_speed not in speeds:
+            raise ValueError(
+                f"gait_speed must be one of {', '.join(speeds)}, got {self.gait_speed!r}"
+            )
         for name in ("friction", "spring", "balance_assist", "contacts", "visuals"):
             if not isinstance(getattr(self, name), bool):
                 raise ValueError(f"{name} must be True or False")
