@@ -585,18 +585,19 @@ def control_tick(
     row[2] = lateness_s
     row[3] = k.mode_code
     row[4] = sv.fault_code
+    # (rows start as NaN: references of undriven joints and unknown torques stay NaN)
     row[sl["q_rad"]] = dev.q_rad
     row[sl["qd_rad_s"]] = dev.qd_rad_s
-    row[sl["q_ref_rad"]] = k._ref_nan
-    row[sl["qd_ref_rad_s"]] = k._ref_nan
     row[k._ref_cols] = ref.q_rad
     row[k._refd_cols] = ref.qd_rad_s
     tau_dev = k._tau_dev
     tau_dev[k.act_idx] = cmd
     row[sl["tau_device_nm"]] = tau_dev
-    row[sl["tau_patient_nm"]] = dev.tau_patient_nm if dev.tau_patient_nm is not None else k._ref_nan
+    if dev.tau_patient_nm is not None:
+        row[sl["tau_patient_nm"]] = dev.tau_patient_nm
     interaction = getattr(dev, "tau_interaction_nm", None)
-    row[sl["tau_interaction_nm"]] = interaction if interaction is not None else k._ref_nan
+    if interaction is not None:
+        row[sl["tau_interaction_nm"]] = interaction
     row[k._sl_plantar] = dev.plantar_n.reshape(-1)
     row[k._sl_grf] = dev.grf_n
     row[k._sl_cop] = dev.cop_m.reshape(-1)
@@ -1009,7 +1010,7 @@ class SessionLoop:
         self.finished = False
         self.outcome = "running"
         self._started = False
-        self._row = np.zeros(len(self.columns))
+        self._row = np.full(len(self.columns), np.nan)
         self._events: list[tuple[str, float, dict[str, Any]]] = []
         self._n_sv_events = 0
         self._n_mode_changes = 1

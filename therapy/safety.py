@@ -34,9 +34,17 @@ from therapy.device import FaultEvent
 FloatArray = NDArray[np.float64]
 
 
+_land = np.logical_and.reduce
+_lor = np.logical_or.reduce
+
+
+def _any(m: NDArray[np.bool_]) -> bool:
+    return bool(_lor(m, axis=None))
+
+
 def _finite(x: FloatArray) -> bool:
-    """All entries finite (no overflow warnings, unlike a sum)."""
-    return bool(np.isfinite(x).all())
+    """All entries finite (no overflow warnings, unlike a sum; ufunc reduce: no wrapper)."""
+    return bool(_land(np.isfinite(x), axis=None))
 
 
 class SupervisorState(enum.IntEnum):
@@ -214,6 +222,9 @@ class SafetySupervisor:
         self._tmp2 = np.zeros(n)
         self._mask = np.zeros(n, dtype=bool)
         self._last_t = -math.inf
+        self._outside = True  # until a state was checked: apply the soft limits
+        self._rate_dt = np.zeros(n)
+        self._rate_dt_for = -1.0
         self._stale = 0
         self._late = 0
         self._stop: _Stop | None = None
@@ -381,19 +392,25 @@ class SafetySupervisor:
             )
             return
         m = self._mask
-        np.less(q_rad, self._hard_lo, out=m)
-        if m.any():
-            j = int(np.argmax(m))
-            self._limit_fault("joint_limit", t_s, j, q_rad, qd_rad_s, float(self._hard_lo[j]))
-            return
-        np.greater(q_rad, self._hard_hi, out=m)
-        if m.any():
-            j = int(np.argmax(m))
-            self._limit_fault("joint_limit", t_s, j, q_rad, qd_rad_s, float(self._hard_hi[j]))
-            return
+        # outside the patient's range at all? (then soft limits push, hard limits stop)
+        np.less(q_rad, self._lo, out=m)
+        low = bool(_any(m))
+        np.greater(q_rad, self._hi, out=m)
+        self._outside = low or bool(_any(m))
+        if self._outside:
+            np.less(q_rad, self._hard_lo, out=m)
+            if _any(m):
+                j = int(np.argmax(m))
+                self._limit_fault("joint_limit", t_s, j, q_rad, qd_rad_s, float(self._hard_lo[j]))
+                return
+            np.greater(q_rad, self._hard_hi, out=m)
+            if _any(m):
+                j = int(np.argmax(m))
+                self._limit_fault("joint_limit", t_s, j, q_rad, qd_rad_s, float(self._hard_hi[j]))
+                return
         np.abs(qd_rad_s, out=self._tmp)
         np.greater(self._tmp, self._v_fault, out=m)
-        if m.any():
+        if _any(m):
             j = int(np.argmax(m))
             self._limit_fault(
                 "joint_speed", t_s, j, qd_rad_s, qd_rad_s, float(self._v_fault[j]), q=q_rad
@@ -521,17 +538,24 @@ class SafetySupervisor:
                 self._stop_torque(t_s, q_rad, qd_rad_s, tau)
             else:
                 np.copyto(tau, tau_nm)
-                self._soft_limits(q_rad, qd_rad_s, tau)
+                if self._outside:
+                    self._soft_limits(q_rad, qd_rad_s, tau)
             rate_scale = 1.0
-        # saturate, then bound the torque rate
-        np.clip(tau, self._tau_min, self._tau_max, out=tau)
+        # saturate, then bound the torque rate (ufuncs with out=: no wrapper, no allocation).
+        # Both the previous and the saturated new torque are within the limits, so is any
+        # point between them: no second clip needed.
+        np.minimum(tau, self._tau_max, out=tau)
+        np.maximum(tau, self._tau_min, out=tau)
+        step = dt_s * rate_scale
+        if step != self._rate_dt_for:
+            np.multiply(self.config.tau_rate_nm_s, step, out=self._rate_dt)
+            self._rate_dt_for = step
         d = self._dtau
         np.subtract(tau, self._tau_prev, out=d)
-        np.multiply(self.config.tau_rate_nm_s, dt_s * rate_scale, out=self._tmp)
-        np.clip(d, -self._tmp, self._tmp, out=d)
+        np.minimum(d, self._rate_dt, out=d)
+        np.negative(self._rate_dt, out=self._tmp)
+        np.maximum(d, self._tmp, out=d)
         np.add(self._tau_prev, d, out=tau)
-        np.nan_to_num(tau, copy=False)
-        np.clip(tau, self._tau_min, self._tau_max, out=tau)
         np.copyto(self._tau_prev, tau)
         return tau
 

@@ -90,11 +90,11 @@ class Controller:
         np.subtract(ref.qd_rad_s, state.qd_rad_s, out=self._ed)
 
     def _saturate(self) -> FloatArray:
-        """Clip the output at the actuator limits; NaN becomes 0 (the supervisor stops)."""
+        """Clip the output at the actuator limits (a NaN stays NaN: the supervisor stops)."""
         tau = self._tau
         np.greater(np.abs(tau), self.tau_limit_nm, out=self.saturated)
-        np.clip(tau, self._neg_limit, self.tau_limit_nm, out=tau)
-        np.nan_to_num(tau, copy=False, nan=0.0)
+        np.minimum(tau, self.tau_limit_nm, out=tau)
+        np.maximum(tau, self._neg_limit, out=tau)
         return tau
 
 

@@ -193,7 +193,8 @@ class ComputedTorque(Controller):
             self._tau[:] = self.model.inverse_dynamics(state.q_rad, state.qd_rad_s, v)
             if self.friction_compensation:
                 self._tau += self.model.friction_torque(ref.qd_rad_s)
-        np.clip(self._tau, self._neg_limit, self.tau_limit_nm, out=self._tau)
+        np.minimum(self._tau, self.tau_limit_nm, out=self._tau)
+        np.maximum(self._tau, self._neg_limit, out=self._tau)
         return self._tau
 
 

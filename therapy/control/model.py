@@ -114,9 +114,11 @@ class DeviceModel:
         return self._n
 
     def set_state(self, q_rad: FloatArray, qd_rad_s: FloatArray) -> None:
-        """Whole measured device state (device joint order): positions of passive joints."""
-        self.q_full[:] = q_rad
-        self.qd_full[:] = qd_rad_s
+        """Whole measured device state (device joint order): positions of passive joints.
+
+        Kept by reference (no copy per tick); the model never writes into these arrays."""
+        self.q_full = q_rad
+        self.qd_full = qd_rad_s
 
     def _leg_arrays(
         self, leg: _Leg, q: FloatArray, qd: FloatArray, qdd: FloatArray

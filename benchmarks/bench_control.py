@@ -1,0 +1,183 @@
+"""Control-loop benchmarks: the tick, a headless session, and a paced 1 kHz run.
+
+    python benchmarks/bench_control.py [--session-s 600] [--paced-s 10] [--ticks 20000]
+
+1. Control tick (mode + controller + supervisor + telemetry record; physics excluded: the
+   device state is replayed from a buffer) on full-7dof (14 driven joints), median and p99 per
+   mode, next to a floor measured in the same run: a bare numpy PD law on 14 joints with
+   preallocated buffers (the least any tick can cost).
+2. A passive full-7dof session headless on the MuJoCo simulator: real-time factor, next to the
+   floor of stepping the same simulator with zero torque (``read/command/advance`` only).
+3. Paced at 1 kHz (LoopRunner, soft real time): lateness p50 / p99 / max and overruns.
+Goals (issue 4): tick median ≤ 20 µs; 10-min session ≥ 50× real time; p99 lateness ≤ 0.5 ms,
+no tick > 2 ms.
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import time
+
+import numpy as np
+
+from therapy.device import DeviceState
+from therapy.devices import load_device
+from therapy.loop import LoopRunner, SessionSpec, Telemetry, build_kernel, control_tick
+
+PATIENT = {"height_m": 1.70, "mass_kg": 70.0, "affected_side": "right"}
+
+
+def _pct(x: np.ndarray) -> str:
+    return f"median {np.median(x) * 1e6:7.1f} µs  p99 {np.percentile(x, 99) * 1e6:7.1f} µs"
+
+
+def bench_floor(ticks: int) -> np.ndarray:
+    n = 14
+    q, qd, qr, qdr = (np.random.default_rng(0).normal(size=n) for _ in range(4))
+    kp, kd = np.full(n, 500.0), np.full(n, 10.0)
+    tau, tmp = np.zeros(n), np.zeros(n)
+    lim = np.full(n, 100.0)
+    out = np.empty(ticks)
+    perf = time.perf_counter
+    for i in range(ticks):
+        t0 = perf()
+        np.subtract(qr, q, out=tau)
+        tau *= kp
+        np.subtract(qdr, qd, out=tmp)
+        tmp *= kd
+        tau += tmp
+        np.clip(tau, -lim, lim, out=tau)
+        out[i] = perf() - t0
+    return out
+
+
+def bench_tick(mode: str, ticks: int, controller: str | None = None) -> np.ndarray:
+    """Tick time with the state replayed: the joints sit on the reference (steady gait)."""
+    profile = load_device("full-7dof")
+    names = profile.device_joint_names()
+    act = profile.actuated_joint_names()
+    spec = SessionSpec(
+        device="full-7dof",
+        mode=mode,
+        duration_s=ticks / 1000.0 + 10.0,
+        controller=controller,
+        patient=PATIENT,
+        friction=True,
+    )
+    k = build_kernel(spec, profile, joint_names=names, actuated_joint_names=act)
+    n = len(names)
+    idx = k.act_idx
+    q, qd = np.zeros(n), np.zeros(n)
+    state = DeviceState(0.0, names, q, qd, np.zeros(n), tau_patient_nm=np.zeros(n))
+    tel = Telemetry(k.columns, block_rows=ticks + 10)
+    warm = 3000  # past the blend-in: steady gait
+    out = np.empty(ticks)
+    perf = time.perf_counter
+    for i in range(warm + ticks):
+        state.t_s = i * 1e-3
+        row = tel.next_row()
+        t0 = perf()
+        control_tick(k, state, 0.0, row)
+        dt = perf() - t0
+        q[idx] = k.ref.q_rad  # the plant follows perfectly (physics excluded)
+        qd[idx] = k.ref.qd_rad_s
+        if i >= warm:
+            out[i - warm] = dt
+    return out
+
+
+def bench_session(session_s: float) -> tuple[float, float]:
+    import sim
+
+    def exo() -> object:
+        return sim.SimulatedExo(
+            "full-7dof", patient=PATIENT, scenario="suspended", seed=0, intent="none"
+        )
+
+    floor_dev = exo()
+    floor_dev.start()  # type: ignore[attr-defined]
+    zero = np.zeros(14)
+    n_floor = int(min(session_s, 20.0) * 1000)
+    t0 = time.perf_counter()
+    for _ in range(n_floor):
+        floor_dev.read()  # type: ignore[attr-defined]
+        floor_dev.command(zero)  # type: ignore[attr-defined]
+        floor_dev.advance()  # type: ignore[attr-defined]
+    floor_rtf = (n_floor / 1000.0) / (time.perf_counter() - t0)
+    dev = exo()
+    spec = SessionSpec(
+        device="full-7dof", scenario="suspended", duration_s=session_s, patient=PATIENT
+    )
+    k = build_kernel(
+        spec,
+        load_device("full-7dof"),
+        joint_names=dev.joint_names,  # type: ignore[attr-defined]
+        actuated_joint_names=dev.actuated_joint_names,  # type: ignore[attr-defined]
+    )
+    res = LoopRunner(k, dev, paced=False, handle_signals=False).run()  # type: ignore[arg-type]
+    return res.duration_s / res.wall_s, floor_rtf
+
+
+def bench_paced(paced_s: float) -> dict[str, float]:
+    import sim
+
+    dev = sim.SimulatedExo(
+        "full-7dof", patient=PATIENT, scenario="suspended", seed=0, intent="none"
+    )
+    spec = SessionSpec(
+        device="full-7dof", scenario="suspended", duration_s=paced_s, patient=PATIENT
+    )
+    k = build_kernel(
+        spec,
+        load_device("full-7dof"),
+        joint_names=dev.joint_names,
+        actuated_joint_names=dev.actuated_joint_names,
+    )
+    res = LoopRunner(k, dev, paced=True).run()
+    lat = res.telemetry.as_columns()["lateness_s"]
+    return {
+        "p50_ms": float(np.median(lat) * 1e3),
+        "p99_ms": float(np.percentile(lat, 99) * 1e3),
+        "max_ms": float(lat.max() * 1e3),
+        "over_2ms": int(np.sum(lat > 2e-3)),
+        "overruns": res.overruns,
+        "ticks": res.ticks,
+    }
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--ticks", type=int, default=20000)
+    ap.add_argument("--session-s", type=float, default=600.0, help="headless session length")
+    ap.add_argument("--paced-s", type=float, default=10.0, help="paced run length (issue: 60)")
+    ap.add_argument("--skip-sim", action="store_true")
+    a = ap.parse_args()
+    print(f"load average {os.getloadavg()[0]:.2f} on {os.cpu_count()} CPUs")
+    print(f"floor  bare numpy PD, 14 joints        {_pct(bench_floor(a.ticks))}")
+    for mode, ctrl in (
+        ("passive", "computed_torque"),
+        ("passive", "pid"),
+        ("active-assist", None),
+        ("active-resist", None),
+        ("active", None),
+    ):
+        x = bench_tick(mode, a.ticks, ctrl)
+        print(f"tick   {mode:13s} {ctrl or 'default':16s} {_pct(x)}   (goal median ≤ 20 µs)")
+    if a.skip_sim:
+        return
+    rtf, floor_rtf = bench_session(a.session_s)
+    print(
+        f"session passive full-7dof {a.session_s:.0f} s headless: {rtf:6.1f}× real time"
+        f"   (floor: simulator alone {floor_rtf:6.1f}×; goal ≥ 50×)"
+    )
+    p = bench_paced(a.paced_s)
+    print(
+        f"paced  1 kHz {a.paced_s:.0f} s: lateness p50 {p['p50_ms']:.3f} ms, p99 {p['p99_ms']:.3f} ms,"
+        f" max {p['max_ms']:.3f} ms, ticks > 2 ms late {p['over_2ms']}, overruns {p['overruns']}"
+        f"   (goal p99 ≤ 0.5 ms, none > 2 ms)"
+    )
+
+
+if __name__ == "__main__":
+    main()
