@@ -190,6 +190,8 @@ def session_lateness(
                 break
             time.sleep(0.1)
         result = during() if during is not None else None
+        row: dict[str, Any] = {"summary": {}, "status": "?", "events": []}
+        deadline = time.monotonic() + seconds + 120
         while time.monotonic() < deadline:
             row = c.get(f"/api/v1/sessions/{sid}").json()
             if any(e["kind"] == "finished" for e in row["events"]):
@@ -202,6 +204,13 @@ def session_lateness(
             "faults": faults,
             "load": result,
         }
+
+
+def _print_session(label: str, res: dict[str, Any]) -> None:
+    s = res["summary"]
+    print(f"1 kHz session, {label}: p99 tick lateness {s.get('lateness_p99_ms', float('nan')):.3f} ms, "
+          f"max {s.get('lateness_max_ms', float('nan')):.3f} ms, ticks {s.get('ticks')}, "
+          f"status {res['status']}, faults {res['faults']}", flush=True)  # fmt: skip
 
 
 # ----------------------------------------------------------------------------- main
@@ -275,15 +284,12 @@ def main() -> int:
 
         if not args.no_session:
             quiet = session_lateness(base, seeded["token"], seeded["patient_id"], secs + 4)
+            _print_session("no load ", quiet)
             loaded = session_lateness(
                 base, seeded["token"], seeded["patient_id"], secs + 4,
                 during=lambda: asyncio.run(load(base, "/api/v1/patients?limit=50", auth, secs, conns)),
             )  # fmt: skip
-            for label, res in (("no load ", quiet), ("API load", loaded)):
-                s = res["summary"]
-                print(f"1 kHz session, {label}: p99 tick lateness {s.get('lateness_p99_ms', float('nan')):.3f} ms, "
-                      f"max {s.get('lateness_max_ms', float('nan')):.3f} ms, ticks {s.get('ticks')}, "
-                      f"status {res['status']}, faults {res['faults']}")  # fmt: skip
+            _print_session("API load", loaded)
             lr = loaded["load"]
             print(f"   (API during the session: {lr['rps']:.1f} req/s, p99 {lr['p99_ms']:.1f} ms; target: session p99 lateness <= 1 ms)")  # fmt: skip
             out["session_quiet"], out["session_loaded"] = quiet, loaded
