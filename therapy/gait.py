@@ -52,6 +52,9 @@ class GaitDetectionConfig:
     max_stride_s: float = 4.0
     min_span_n: float = 20.0  # a foot whose force varies less than this is not walking
     refine_window_s: float = 0.15
+    # a heel strike less than this fraction of the typical stride after the previous one is a
+    # long dropout splitting one stance (not a new step): the two stances are merged
+    split_stride_fraction: float = 0.6
 
     def __post_init__(self) -> None:
         if not 0.0 < self.off_fraction < self.on_fraction < 1.0:
@@ -218,6 +221,9 @@ def detect_contact(
     cand = next_below[np.minimum(to, n - 1)]
     ok = real_to & (cand <= to + window) & (cand < next_start)
     to[ok] = cand[ok]
+    hs, to = _merge_split_stances(hs, to, cfg.split_stride_fraction)
+    real_hs = hs > 0
+    real_to = to < n
 
     delta = np.zeros(n + 1, dtype=np.int64)
     np.add.at(delta, hs, 1)
@@ -235,6 +241,30 @@ def detect_contact(
         on_n=on,
         off_n=off,
     )
+
+
+def _merge_split_stances(
+    start: IntArray, end: IntArray, fraction: float
+) -> tuple[IntArray, IntArray]:
+    """Merge stances whose start comes implausibly soon after the previous one's (a dropout
+    longer than ``min_swing_s`` in the middle of a stance), judged against the typical stride."""
+    if start.size < 4 or fraction <= 0.0:
+        return start, end
+    interior = start[start > 0]
+    if interior.size < 3:
+        return start, end
+    # 75th percentile, not the median: each split adds two short intervals, so up to a third
+    # of the stances may be split before the typical stride is misjudged
+    typical = float(np.percentile(np.diff(interior), 75.0))
+    keep_start = [int(start[0])]
+    keep_end = [int(end[0])]
+    for a, b in zip(start[1:].tolist(), end[1:].tolist(), strict=True):
+        if keep_start[-1] > 0 and a - keep_start[-1] < fraction * typical:
+            keep_end[-1] = b  # same stance: the dropout's gap is filled
+        else:
+            keep_start.append(a)
+            keep_end.append(b)
+    return np.asarray(keep_start, dtype=np.intp), np.asarray(keep_end, dtype=np.intp)
 
 
 def symmetry_index(left: float | None, right: float | None) -> float | None:

@@ -249,3 +249,18 @@ def test_arbitrary_garbage_never_crashes(values: list[float]) -> None:
     x = np.asarray(values, dtype=np.float64)
     g = gait_metrics(x, x[::-1].copy(), FS_HZ)
     assert g["strides_left"] >= 0
+
+
+def test_a_long_dropout_inside_a_stance_is_not_a_new_step() -> None:
+    # 200 ms of zero force in the middle of every third stance (packet loss of a wireless
+    # insole): both halves look like stances of their own, longer than min_stance_s.
+    rng = np.random.default_rng(21)
+    truth = synth_walk(rng, dropouts=False)
+    left = truth.left_n.copy()
+    for a, b in list(zip(truth.heel_strike_s["left"], truth.toe_off_s["left"], strict=False))[::3]:
+        mid = int((a + 0.45 * (b - a)) * FS_HZ)
+        left[mid : mid + 200] = 0.0
+    g = gait_metrics(left, truth.right_n, FS_HZ)
+    assert g["strides_left"] == truth.complete_strides["left"]
+    assert len(g["heel_strike_s_left"]) == truth.heel_strike_s["left"].size
+    assert g["stance_pct_left"] == pytest.approx(truth.stance_pct["left"], abs=1.5)
