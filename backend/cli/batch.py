@@ -93,6 +93,9 @@ def register(app: typer.Typer) -> None:
                 )
             except OSError as exc:
                 raise _fail(f"cannot write {out}: {exc.strerror or exc}") from None
+            except KeyboardInterrupt:
+                typer.echo("interrupted: cases not finished are not in the table", err=True)
+                raise typer.Exit(130) from None
         table = Table(title=f"{grid.name}: {n} cases in {result.wall_s:.1f} s")
         shown = ["case", *grid.axis_names, "tracking_rms_deg", "assistance_fraction",
                  "patient_work_positive_j", "error"]  # fmt: skip

@@ -236,6 +236,9 @@ def register(app: typer.Typer) -> None:
             summary = resimulate(rec, overrides, target, save_telemetry=telemetry)
         except (sims.SourceError, sims.GridError, ValueError, OSError) as exc:
             raise _fail(str(exc).splitlines()[0] if str(exc) else type(exc).__name__) from None
+        except KeyboardInterrupt:
+            typer.echo("interrupted", err=True)
+            raise typer.Exit(130) from None
         from rich.console import Console
         from rich.table import Table
 

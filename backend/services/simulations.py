@@ -605,6 +605,14 @@ def run_batch(
     ``niceness`` > 0 lowers the workers' priority (the server's jobs use it)."""
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
+    # case folders of an earlier, larger grid in the same folder would be mistaken for ours
+    cases_dir = out_dir / "cases"
+    if cases_dir.is_dir():
+        import shutil
+
+        for old in cases_dir.iterdir():
+            if old.is_dir() and old.name.isdigit() and int(old.name) >= len(grid.cases):
+                shutil.rmtree(old)
     t0 = time.perf_counter()
     outcomes = run_cases(
         grid,
