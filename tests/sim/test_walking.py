@@ -67,3 +67,18 @@ def test_patient_and_device_torques_are_reported_apart(walk: tuple[sim.Simulated
     # the harness carries about 30 % of the weight on average
     weight_n = exo.spec.total_mass_kg * 9.81
     assert run.harness_n[SETTLE:].mean() == pytest.approx(0.3 * weight_n, rel=0.25)
+
+
+def test_overground_walker_moves_forward() -> None:
+    """Overground, the walking patient (intent "gait") and the device PD carry the body
+    forward by itself: ≈ 1 m/s at the normal cadence, both feet stepping."""
+    exo = sim.SimulatedExo(
+        "full-7dof", {"height_m": 1.70, "mass_kg": 70.0}, "overground", intent="gait"
+    )
+    run = track(exo, 6.0)
+    assert exo.warnings() == {}
+    x = float(exo.data.qpos[0])  # the free pelvis's forward position
+    assert 0.6 * 5.0 < x < 1.6 * 6.0  # 0.6 … 1.6 m/s after the first second
+    m = gait_metrics(run.grf_n[SETTLE:, 0], run.grf_n[SETTLE:, 1], 1.0 / exo.dt_s)
+    assert m["strides_left"] >= 2 and m["strides_right"] >= 2
+    assert 45.0 < m["stance_pct_left"] < 75.0 and 45.0 < m["stance_pct_right"] < 75.0
