@@ -14,12 +14,14 @@ axes are written::
     height_m = [1.6, 1.8]       # patient axes: height_m, mass_kg, strength_pct, spasticity
     strength_pct = [0, 50]
     mode = ["passive", "active-assist"]
-    guidance_pct = [40, 70]     # any plan field
+    guidance_pct = [40, 70]     # a mode parameter (short names: PARAMETER_SHORTHANDS;
+                                # any other as parameters.<name>, sim.<option>, patient.<field>)
 
 Each case runs in a worker process (``ProcessPoolExecutor``, forked from a warm fork server;
-for the server's jobs at lowered priority so that a live therapy session keeps its timing). Results are collected in case
-order, so the summary table does not depend on the number of workers: 1 worker and N workers
-give byte-identical tables (wall-clock times go to a separate ``timing.json``).
+for the server's jobs at lowered priority so that a live therapy session keeps its timing).
+Results are collected in case order, so the summary table does not depend on the number of
+workers: 1 worker and N workers give byte-identical tables (wall-clock times go to a separate
+``timing.json``).
 
 The REST API (``backend/api/routes/simulations.py``) runs jobs through :class:`JobManager`:
 one job at a time per server, limits per job and per user, state on disk under
@@ -47,8 +49,7 @@ from pathlib import Path
 from typing import Any
 
 PATIENT_AXES: tuple[str, ...] = ("height_m", "mass_kg", "strength_pct", "spasticity")
-#: Where a short axis name goes in the plan (anything else that is not a top-level plan field
-#: is a mode parameter: ``guidance_pct`` → ``parameters.guidance_pct``).
+#: Where a short axis name goes in the plan (see also PARAMETER_SHORTHANDS).
 AXIS_PATHS: dict[str, str] = {
     "height_m": "patient.height_m",
     "mass_kg": "patient.mass_kg",
