@@ -536,13 +536,17 @@ def control_tick(
         k._set_model_state(dev.q_rad, dev.qd_rad_s)
     if k.trajectory is None:  # first tick: plan from the patient's current pose
         k.trajectory = k._trajectory_factory(st.q_rad.copy(), st.qd_rad_s.copy())
-    if len(dev.faults) > k._n_faults_seen:
-        for f in dev.faults[k._n_faults_seen :]:
+    if dev.faults:  # a device reports each fault once (edge-triggered)
+        for f in dev.faults:
             k.events.append(f)
-            sv.estop(
-                t, st.q_rad, st.qd_rad_s, reason="device_fault", message=f"{f.code}: {f.message}"
-            )
-        k._n_faults_seen = len(dev.faults)
+            if f.code not in _INFO_FAULTS:
+                sv.estop(
+                    t,
+                    st.q_rad,
+                    st.qd_rad_s,
+                    reason="device_fault",
+                    message=f"{f.code}: {f.message}",
+                )
     if k.estop_at_s is not None and t >= k.estop_at_s and k.estop_requested_at_s is None:
         k.estop_requested_at_s = t
         sv.estop(t, st.q_rad, st.qd_rad_s, category=k.estop_category)
@@ -621,6 +625,9 @@ def control_tick(
             info = _TICK_STOPPED if k.stop_requested else _TICK_COMPLETED
     return cmd, info
 
+
+#: Device faults that are reported but need no stop (the supervisor already saturates).
+_INFO_FAULTS: frozenset[str] = frozenset({"torque_limit"})
 
 _TICK_RUNNING = TickInfo(False, "running")
 _TICK_COMPLETED = TickInfo(True, "completed")
@@ -1013,6 +1020,7 @@ class SessionLoop:
         self._row = np.full(len(self.columns), np.nan)
         self._events: list[tuple[str, float, dict[str, Any]]] = []
         self._n_sv_events = 0
+        self._n_dev_events = 0
         self._n_mode_changes = 1
         self._t_s = 0.0
 
@@ -1049,6 +1057,9 @@ class SessionLoop:
         return rec
 
     def _collect_events(self) -> None:
+        for ev in self.kernel.events[self._n_dev_events :]:
+            self._events.append(("device_fault", ev.t_s, asdict(ev)))
+        self._n_dev_events = len(self.kernel.events)
         sv = self.kernel.supervisor
         for ev in sv.events[self._n_sv_events :]:
             self._events.append(("fault", ev.t_s, asdict(ev)))

@@ -176,6 +176,22 @@ def test_watchdog_nan_state_stops_with_torque_off() -> None:
     assert res.events[0].code == "nan_state" and res.events[0].t_s == pytest.approx(0.3, abs=2e-3)
 
 
+@pytest.mark.parametrize(("code", "stops"), [("heartbeat_lost", True), ("torque_limit", False)])
+def test_device_faults_are_recorded_and_stop_unless_informational(code: str, stops: bool) -> None:
+    from therapy.device import FaultEvent
+
+    plant = ChainPlant("hemiplegic-2dof")
+    spec = SessionSpec(device="hemiplegic-2dof", duration_s=0.6, trajectory="hold")
+    loop = build_session_loop(spec, plant)
+    for i in range(300):
+        if i == 100:
+            plant.faults.append(FaultEvent(code, "from the drive", plant.t, "right_knee_flexion"))
+        loop.step_row()
+    kind, t_s, data = loop.pop_events()[0]
+    assert kind == "device_fault" and data["code"] == code and t_s == pytest.approx(0.1, abs=2e-3)
+    assert (not loop.kernel.supervisor.active) is stops
+
+
 class _Frozen:
     """A device that reports given states (no physics): for fuzzing the tick."""
 

@@ -81,14 +81,9 @@ class ChainPlant:
             t = self.freeze_at_s
         tau = np.zeros(len(self._joint_names))
         tau[self.act_idx] = self.tau
+        faults, self.faults = tuple(self.faults), []  # each fault reported once
         return DeviceState(
-            t,
-            self._joint_names,
-            q,
-            qd,
-            tau,
-            tau_patient_nm=self.tau_patient.copy(),
-            faults=tuple(self.faults),
+            t, self._joint_names, q, qd, tau, tau_patient_nm=self.tau_patient.copy(), faults=faults
         )
 
     def command(self, torque_nm: Float) -> None:
