@@ -174,3 +174,20 @@ def test_comparison_plots_one_per_metric(tmp_path: Path) -> None:
     csv = sims.rows_to_csv(rows).splitlines()
     assert csv[0].startswith("case,strength_pct,mode,tracking_rms_deg")
     assert len(csv) == 1 + 6
+
+
+def test_a_failing_case_is_a_row_with_its_error_and_exit_1(tmp_path: Path) -> None:
+    grid = tmp_path / "g.toml"
+    # noise 5.0 passes the plan check but the simulator refuses it when the case starts
+    grid.write_text(
+        '[base]\ndevice = "treadmill-3dof"\nduration_s = 0.05\n[grid]\n"sim.noise" = [0.0, 5.0]\n'
+    )
+    out = tmp_path / "o"
+    result = CliRunner().invoke(
+        app, ["batch", str(grid), "--out", str(out), "--no-progress", "--no-plots"]
+    )
+    assert result.exit_code == 1, result.output
+    assert "1 of 2 cases failed" in result.output
+    rows = pq.read_table(out / "summary.parquet").to_pylist()
+    assert rows[0]["error"] == "" and rows[0]["simulated_s"] is not None
+    assert "noise" in rows[1]["error"] and rows[1]["tracking_rms_deg"] is None
