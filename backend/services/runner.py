@@ -439,8 +439,7 @@ def _run_loop(
         metadata={k: spec.get(k) for k in ("session_id", "device", "mode", "trajectory")},
     )
     np.percentile(lateness[:4], 99)  # first-call costs outside the schedule
-    t0 = time.monotonic() + 0.002
-    writer.update_meta(t0_monotonic_s=t0, t0_unix_s=time.time() + (t0 - time.monotonic()))
+    t0 = time.monotonic()  # tick 0 is due now; the clock is re-anchored after it (below)
     sender.send(
         (
             "ready",

@@ -61,6 +61,11 @@ def _fsync_dir(directory: Path) -> None:
         os.close(fd)
 
 
+def _write_meta(directory: Path, meta: Mapping[str, Any]) -> None:
+    text = json.dumps(meta, indent=1).encode()
+    _atomic_write(directory / META_NAME, lambda h: h.write(text))
+
+
 def _atomic_write(path: Path, write: Any) -> None:
     """``write(handle)`` into ``path.tmp``, fsync, rename to ``path``, fsync the directory."""
     tmp = path.with_name(path.name + ".tmp")
@@ -376,9 +381,9 @@ class TelemetryWriter:
         self._new_buffer()
         self.rows_written = 0  # rows handed to the writer thread
         self._error: BaseException | None = None
-        self._queue: queue.Queue[tuple[int, NDArray[np.float64], list[list[str]]] | None] = (
-            queue.Queue()
-        )
+        self._queue: queue.Queue[
+            tuple[int, NDArray[np.float64], list[list[str]]] | dict[str, Any] | None
+        ] = queue.Queue()
         self._pending_segments: list[tuple[int, Path]] = []
         self._closed = False
         self._thread = threading.Thread(target=self._writer, name="telemetry-writer", daemon=True)
@@ -389,11 +394,10 @@ class TelemetryWriter:
         if self._next_seq != self._first_seq or self.rows_written:
             raise RuntimeError("update_meta after telemetry was written")
         self.meta.update(values)
-        meta = self.meta
-        _atomic_write(
-            self.directory / META_NAME, lambda h: h.write(json.dumps(meta, indent=1).encode())
-        )
-        self.schema = self.schema.with_metadata({"exoclinic": json.dumps(meta)})
+        self.schema = self.schema.with_metadata({"exoclinic": json.dumps(self.meta)})
+        # meta.json is rewritten (fsync'ed) by the writer thread, ahead of any segment: the
+        # control loop calling this between two ticks does not wait for the disk.
+        self._queue.put(dict(self.meta))
 
     @staticmethod
     def _max_seq(files: TelemetryFiles) -> int:
@@ -489,7 +493,9 @@ class TelemetryWriter:
             try:
                 if item is None:
                     return
-                if self._error is None:
+                if isinstance(item, dict):
+                    _write_meta(self.directory, item)
+                elif self._error is None:
                     seq, numbers, strings = item
                     path = self.directory / f"seg-{seq:06d}.parquet"
                     write_table_atomic(path, self._table(numbers, strings))
