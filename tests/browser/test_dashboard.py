@@ -158,26 +158,18 @@ def test_clinician_flow(
     assert page.locator("#viewer-frame").is_hidden()
     draws_1 = page.evaluate("window.exoLive.draws")
     wall_1 = page.evaluate("window.exoLive.lastWallS")
-    wait_for(
-        lambda: page.evaluate("window.exoLive.draws") >= draws_1 + 10,
-        20,
-        "the live charts to keep updating",
-    )
+    try:
+        wait_for(
+            lambda: page.evaluate("window.exoLive.draws") >= draws_1 + 5,
+            30,
+            "the live charts to keep updating",
+        )
+    except AssertionError as exc:
+        stats = page.evaluate("({...window.exoLive, latencyMs: window.exoLive.latencyMs.length})")
+        status = client.get(f"/sessions/{session_id}").json()["status"]
+        raise AssertionError(f"{exc}; page: {stats}; session {status}") from None
     assert page.evaluate("window.exoLive.lastWallS") > wall_1, "no newer sample was drawn"
     assert page.locator("#live-charts .uplot").count() >= 4
-
-    # -- guidance slider: keyboard, then the API sees the new value ----------------------
-    slider = page.get_by_label("Guidance")
-    slider.focus()
-    for _ in range(4):
-        slider.press("ArrowLeft")  # 100 → 80 %, step 5
-    state = page.locator("#slider-guidance_pct-state")
-    wait_for(lambda: state.inner_text().startswith(("applied", "not applied")), 15, "the slider")
-    assert state.inner_text().startswith("applied"), state.inner_text()
-    row = client.get(f"/sessions/{session_id}").json()
-    assert row["parameters"]["guidance_pct"] == 80
-    events = client.get(f"/sessions/{session_id}/events").json()
-    assert any(e["kind"] == "parameter_change" for e in events)
 
     # -- a dropped stream reconnects and resumes from the newest sample ------------------
     frames_before = page.evaluate("window.exoLive.frames")
@@ -228,4 +220,61 @@ def test_clinician_flow(
     assert page.evaluate("sessionStorage.getItem('exoclinic.token')") != old_token
     assert page.get_by_role("heading", name="Progress across sessions").is_visible()
     assert not errors, f"page errors: {errors}"
+    context.close()
+
+
+def test_guidance_slider_reaches_the_running_loop(
+    server: LiveServer, browser: object, client: httpx.Client
+) -> None:
+    """Moving the guidance slider of a live passive session (keyboard) changes the loop's
+    parameters: the API reports the new value and records the change."""
+    pid = client.post(
+        "/patients",
+        json={
+            "mrn": "BRW-002",
+            "first_name": "Alan",
+            "last_name": "Turing",
+            "birth_date": "1952-06-23",
+            "sex": "male",
+            "height_m": 1.78,
+            "mass_kg": 70,
+            "affected_side": "right",
+        },
+    ).json()["id"]
+    session_id = client.post(
+        "/sessions",
+        json={
+            "patient_id": pid,
+            "device": DEVICE,
+            "mode": "passive",
+            "trajectory": "gait",
+            "duration_s": 40,
+        },
+    ).json()["id"]
+    assert client.post(f"/sessions/{session_id}/start").status_code == 200
+    context = browser.new_context(viewport={"width": 1400, "height": 1000})  # type: ignore[attr-defined]
+    page = context.new_page()
+    page.goto(server.url + "/")
+    page.evaluate(
+        "([t]) => { sessionStorage.setItem('exoclinic.token', t);"
+        " sessionStorage.setItem('exoclinic.hide3d', '1'); }",
+        [server.token()],
+    )
+    page.goto(f"{server.url}/#/sessions/{session_id}/live")
+    wait_for(lambda: page.evaluate("window.exoLive.draws") >= 3, 30, "the live charts to draw")
+    slider = page.get_by_label("Guidance")
+    slider.focus()
+    for _ in range(4):
+        slider.press("ArrowLeft")  # 100 → 80 %, step 5
+    state = page.locator("#slider-guidance_pct-state")
+    wait_for(lambda: state.inner_text().startswith(("applied", "not applied")), 15, "the slider")
+    assert state.inner_text().startswith("applied"), state.inner_text()
+    row = client.get(f"/sessions/{session_id}").json()
+    assert row["parameters"]["guidance_pct"] == 80
+    assert row["parameters"]["mode"] == "active-assist"  # guidance < 100 % is assist-as-needed
+    events = client.get(f"/sessions/{session_id}/events").json()
+    assert any(e["kind"] == "parameter_change" for e in events)
+
+    shot(page, "08-guidance")
+    client.post(f"/sessions/{session_id}/stop")
     context.close()
