@@ -125,6 +125,9 @@ def create_app(
         try:
             yield
         finally:
+            simulations = getattr(app.state, "simulations", None)
+            if simulations is not None:  # analysis' job manager: stop batches with the server
+                simulations.close()
             if runner is not None:
                 runner.shutdown()
             app.state.runner = None

@@ -99,6 +99,7 @@ def _plan_body(w: World, which: str) -> dict[str, Any]:
 
 ENDPOINTS: tuple[Endpoint, ...] = (
     Endpoint("GET", "/users/me", READ, False, (200,)),
+    Endpoint("POST", "/auth/refresh", READ, False, (200,)),
     Endpoint("GET", "/users", ADMIN_ONLY, False, (200,)),
     Endpoint("POST", "/users", ADMIN_ONLY, False, (201,),
              body=lambda w, k: {"username": f"u{k}{id(w)}", "password": "long-enough-pw",

@@ -28,6 +28,13 @@ def test_login_issues_a_token_that_works_and_failures_are_audited(api: Api) -> N
     assert r.json()["expires_in"] == 15 * 60
     me = api.client.get(f"{V1}/users/me", headers={"Authorization": f"Bearer {token}"})
     assert me.json()["username"] == "ther1"
+    fresh = api.client.post(f"{V1}/auth/refresh", headers={"Authorization": f"Bearer {token}"})
+    assert fresh.status_code == 200 and fresh.json()["expires_in"] == 15 * 60
+    again = api.client.get(
+        f"{V1}/users/me", headers={"Authorization": f"Bearer {fresh.json()['access_token']}"}
+    )
+    assert again.json()["username"] == "ther1"
+    assert api.client.post(f"{V1}/auth/refresh").status_code == 401
     bad = _login(api, "ther1", "wrong-password")
     assert bad.status_code == 401 and "incorrect" in bad.json()["detail"]
     nobody = _login(api, "nobody", "wrong-password")

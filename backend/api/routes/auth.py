@@ -6,7 +6,7 @@ from typing import Annotated
 
 from fastapi import APIRouter, Form, HTTPException, Request, status
 
-from backend.api.deps import SessionDep, SettingsDep, audit, client_ip
+from backend.api.deps import CurrentUser, SessionDep, SettingsDep, audit, client_ip
 from backend.api.errors import error_responses
 from backend.db import crud
 from backend.schemas.common import clean_text
@@ -78,4 +78,22 @@ def login(
         algorithm=settings.jwt_algorithm,
     )
     audit(db, request, user, "login", "user", user.id)
+    return Token(access_token=token, token_type="bearer", expires_in=expires_in_s)
+
+
+@router.post(
+    "/refresh",
+    response_model=Token,
+    responses=error_responses(401),
+    summary="A fresh token for a valid one (a long session keeps its right to e-stop)",
+)
+def refresh(request: Request, db: SessionDep, settings: SettingsDep, user: CurrentUser) -> Token:
+    token, expires_in_s = create_access_token(
+        user_id=user.id,
+        role=user.role,
+        secret=settings.secret,
+        expire_minutes=settings.access_token_expire_minutes,
+        algorithm=settings.jwt_algorithm,
+    )
+    audit(db, request, user, "token_refresh", "user", user.id)
     return Token(access_token=token, token_type="bearer", expires_in=expires_in_s)

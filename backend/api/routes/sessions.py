@@ -261,6 +261,7 @@ def estop_session(
     row = get_session_for_user(db, user, session_id, request)
     runner: SessionRunner | None = getattr(request.app.state, "runner", None)
     reached = False
+    db.commit()  # hold no database lock while the runner acts (its sink writes from a thread)
     if runner is not None:
         try:
             runner.estop(row.id)  # safety first: before any database work
@@ -311,6 +312,9 @@ def change_parameters(
     row = get_session_for_user(db, user, session_id, request)
     if row.status in ("running", "paused"):
         runner = _runner(request)
+        # End the transaction first: the runner's reader thread records the worker's events
+        # (sink → DB) before it reads the reply this call waits for.
+        db.commit()
         try:
             runner.set_parameters(row.id, body.parameters)  # ValueError → 422, nothing changed
         except KeyError as exc:
