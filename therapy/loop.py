@@ -760,7 +760,7 @@ def build_kernel(
             max_speed_rad_s=vmax,
         )
         if traj.duration_s > spec.duration_s:
-            traj.request_end(max(spec.duration_s - traj.blend_out_s, 0.0))
+            traj.end_by(spec.duration_s)
         return traj
 
     set_state = getattr(model, "set_state", None)

@@ -664,6 +664,7 @@ class Blended(Trajectory):
             raise ValueError("q0_rad must be finite")
         self.blend_in_s = max(float(blend_in_s), 0.0)
         self.blend_out_s = max(float(blend_out_s), 1e-3)
+        self._blend_out_nominal = self.blend_out_s
         inner_end = inner.duration_s
         self.end_s = float(end_s) if end_s is not None else inner_end
         if not math.isfinite(self.end_s):
@@ -679,11 +680,27 @@ class Blended(Trajectory):
         self._pd = np.empty(n)
         self._tmp = np.empty(n)
 
-    def request_end(self, t_s: float) -> None:
-        """Start blending out to rest at ``t_s`` (no later than already planned)."""
+    def blend_out_needed_s(self, t_s: float, blend_speed_rad_s: float = 0.5) -> float:
+        """How long a blend-out starting at ``t_s`` must last so that the move to rest stays
+        slow: the minimum-jerk peak speed 1.875·Δq/T ≤ ``blend_speed_rad_s``."""
+        q, _, _ = self.inner.sample(max(t_s, 0.0))
+        dist = float(np.max(np.abs(q - self.q_rest), initial=0.0))
+        return max(self._blend_out_nominal, MIN_JERK_PEAK_SPEED_FACTOR * dist / blend_speed_rad_s)
+
+    def request_end(self, t_s: float, blend_speed_rad_s: float = 0.5) -> None:
+        """Start blending out to rest at ``t_s`` (no later than already planned); the blend
+        lasts long enough to keep the move to rest slow (`blend_out_needed_s`)."""
         if t_s < self.end_s:
             self.end_s = max(float(t_s), 0.0)
+            self.blend_out_s = self.blend_out_needed_s(self.end_s, blend_speed_rad_s)
             self.duration_s = self.end_s + self.blend_out_s
+
+    def end_by(self, t_s: float) -> None:
+        """Be at rest by ``t_s``: the latest end whose (slow) blend-out fits before it."""
+        end = t_s - self.blend_out_s
+        for _ in range(4):
+            end = max(t_s - self.blend_out_needed_s(end), 0.0)
+        self.request_end(end)
 
     def stride_index(self, t_s: float) -> int:
         return self.inner.stride_index(t_s)
