@@ -237,6 +237,10 @@ def main() -> int:
         f"{late_b:.3f} ms, Δ {late_b - late_a:+.3f} ms   target Δ ≤ 0.2 ms"
     )
     print(
+        f"  3D view pose updates  {v_fps:7.1f} Hz  (pose+send p95 {v_p95:.2f} ms; telemetry"
+        f" offered {v_offered:.0f} Hz)   target ≥ 30 Hz"
+    )
+    print(
         f"  first paint of /       {first_paint:7.1f} ms  (floor: data: page {floor_paint:.1f} ms)"
         f"   target ≤ 1000 ms"
     )
