@@ -678,6 +678,7 @@ class _Session:
         self.replies: dict[int, tuple[threading.Event, list[str | None]]] = {}
         self.seq = 0
         self.finished = False
+        self.commands: collections.deque[dict[str, Any]] = collections.deque(maxlen=100)
 
 
 class ProcessSessionRunner:
@@ -798,11 +799,14 @@ class ProcessSessionRunner:
             waiter: tuple[threading.Event, list[str | None]] = (threading.Event(), [])
             if wait:
                 s.replies[seq] = waiter
+            stamped = time.monotonic()
             try:
-                s.conn.send(("cmd", seq, kind, payload, time.monotonic()))
+                s.conn.send(("cmd", seq, kind, payload, stamped))
             except (OSError, ValueError) as exc:
                 s.replies.pop(seq, None)
                 raise KeyError(session_id) from exc
+            # [stamped, written]: when the command was in the worker's pipe, at the latest
+            s.commands.append({"kind": kind, "stamped_s": stamped, "written_s": time.monotonic()})
         if not wait:
             return None
         if not waiter[0].wait(REPLY_TIMEOUT_S):
@@ -851,6 +855,12 @@ class ProcessSessionRunner:
         if s.done.is_set():
             sub._end()
         return sub
+
+    def command_log(self, session_id: int) -> list[dict[str, Any]]:
+        """The last commands sent to a session: ``kind``, ``stamped_s`` (the monotonic time in
+        the message) and ``written_s`` (when it was in the worker's pipe)."""
+        s = self._sessions[int(session_id)]
+        return list(s.commands)
 
     def session_info(self, session_id: int) -> dict[str, Any]:
         """Worker's start-up info (columns, clocks at tick 0, pid) once ready."""

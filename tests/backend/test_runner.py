@@ -88,12 +88,12 @@ def test_estop_takes_effect_at_the_first_tick_after_the_command(
     k_e = int(hit[0])
     applied = [d for sid, k, _, d in sink.events if k == "estop_applied"]
     assert applied and applied[0]["tick"] == k_e
-    sent = applied[0]["command_sent_monotonic_s"]
-    assert before <= sent <= after
-    # the first tick that began after the command was sent (or the one whose start was
-    # measured just before the command landed in the inbox): within one tick
-    first_after = int(np.searchsorted(starts, sent, side="right"))
-    assert first_after - 1 <= k_e <= first_after, (k_e, first_after)
+    sent = next(c for c in runner.command_log(1) if c["kind"] == "estop")
+    assert before <= sent["stamped_s"] == applied[0]["command_sent_monotonic_s"] <= after
+    # Within one tick: not before the tick during which it was sent, and no later than the
+    # first tick that began once it was in the worker's pipe.
+    assert k_e >= int(np.searchsorted(starts, sent["stamped_s"], side="right")) - 1
+    assert k_e <= int(np.searchsorted(starts, sent["written_s"], side="right")), k_e
     # the torque is off from the e-stop tick on, and the session ended (device safe)
     torque = np.column_stack([v for c, v in cols.items() if c.startswith("tau_device_nm.")])
     assert np.all(torque[k_e:] == 0.0) and np.any(torque[:k_e] != 0.0)

@@ -84,12 +84,13 @@ def test_estop_over_the_api_reaches_the_loop_within_one_tick(run_api: Api) -> No
     k_e = int(np.flatnonzero(cols["mode"] == "estop")[0])
     applied = next(e for e in row["events"] if e["kind"] == "estop_applied")
     assert applied["data"]["tick"] == k_e
-    sent = applied["data"]["command_sent_monotonic_s"]  # stamped by the route as it sent it
-    assert before <= sent <= after
-    # k_e is the first tick that began after the command was sent (or the one whose start
-    # was measured just before the command landed in its inbox): within one tick.
-    first_after = int(np.searchsorted(starts, sent, side="right"))
-    assert first_after - 1 <= k_e <= first_after, (k_e, first_after)
+    # the route handed the command to the runner inside the request
+    sent = next(c for c in api.app.state.runner.command_log(sid) if c["kind"] == "estop")
+    assert before <= sent["stamped_s"] == applied["data"]["command_sent_monotonic_s"] <= after
+    # Within one tick: not before the tick during which it was sent, and no later than the
+    # first tick that began once it was in the worker's pipe.
+    assert k_e >= int(np.searchsorted(starts, sent["stamped_s"], side="right")) - 1
+    assert k_e <= int(np.searchsorted(starts, sent["written_s"], side="right")), k_e
     audit = api.audit_rows(action="estop", resource_id=str(sid))
     assert audit, "e-stops are audited"
 
