@@ -529,8 +529,8 @@ def control_tick(
     dt = k.dt_s
     t = dev.t_s
     st, ref, sv = k.state, k.ref, k.supervisor
-    np.take(dev.q_rad, k.act_idx, out=st.q_rad)
-    np.take(dev.qd_rad_s, k.act_idx, out=st.qd_rad_s)
+    dev.q_rad.take(k.act_idx, out=st.q_rad)
+    dev.qd_rad_s.take(k.act_idx, out=st.qd_rad_s)
     st.t_s = t
     if k._set_model_state is not None:
         k._set_model_state(dev.q_rad, dev.qd_rad_s)
