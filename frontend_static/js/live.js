@@ -406,6 +406,11 @@ export async function renderLive(main, id, page) {
     try {
       session = await api.get(`sessions/${id}`);
       setStatus(session.status, session.live);
+      const faults = (session.events || []).filter((e) => e.kind === "fault");
+      if (faults.length && session.status !== "estopped") {
+        const f = faults[faults.length - 1].data || {};
+        showBanner(`Fault: ${humanise(f.code || "fault")}${f.message ? ` (${f.message})` : ""} — the device made itself safe.`);
+      }
     } catch {
       /* keep the last state; the next poll retries */
     }
