@@ -793,6 +793,14 @@ class ViewerManager:
             sub.close()
             with self._lock:
                 self._ended_at[session_id] = time.monotonic()
+            # Keep the last pose on screen a while, then free the port and threads.
+            timer = threading.Timer(self.linger_s, self._reap)
+            timer.daemon = True
+            timer.start()
+
+    def _reap(self) -> None:
+        with self._lock:
+            self._reap_locked()
 
     def _reap_locked(self) -> None:
         now = time.monotonic()

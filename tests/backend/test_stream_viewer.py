@@ -173,3 +173,51 @@ def test_viewer_refuses_bad_setup() -> None:
         SessionViewer(channels=("t_s", "grf_n.left"))
     with pytest.raises(ValueError, match="fps_hz"):
         SessionViewer(channels=_channels("treadmill-3dof"), fps_hz=10.0)
+
+
+class _EndingSubscription:
+    """Two telemetry batches, then the session ends."""
+
+    def __init__(self, channels: tuple[str, ...]) -> None:
+        self.channels = channels
+        self.batches = [np.zeros((2, len(channels))), np.ones((2, len(channels))) * 0.1]
+        self.closed_called = False
+
+    @property
+    def closed(self) -> bool:
+        return not self.batches
+
+    def get(self, timeout_s: float) -> object | None:
+        if not self.batches:
+            time.sleep(min(timeout_s, 0.01))
+            return None
+        values = self.batches.pop(0)
+
+        class B:
+            pass
+
+        b = B()
+        b.values = values  # type: ignore[attr-defined]
+        b.wall_s = np.zeros(len(values))  # type: ignore[attr-defined]
+        return b
+
+    def close(self) -> None:
+        self.closed_called = True
+
+
+def test_viewer_manager_feeds_then_frees_the_view_after_the_session() -> None:
+    from backend.services.viewer import ViewerManager
+
+    manager = ViewerManager(linger_s=0.2)
+    sub = _EndingSubscription(_channels("treadmill-3dof"))
+    viewer = manager.ensure(7, lambda: sub, device="treadmill-3dof", height_m=1.7, mass_kg=70.0)
+    assert manager.ensure(7, lambda: sub, device=None, height_m=1.7, mass_kg=70.0) is viewer
+    deadline = time.monotonic() + 10.0
+    while manager.get(7) is not None and time.monotonic() < deadline:
+        time.sleep(0.05)
+    assert manager.get(7) is None  # closed and removed once the session ended + linger
+    assert sub.closed_called
+    assert viewer._latest is not None and viewer._latest[1] == pytest.approx(0.1)
+    manager.close()
+    with pytest.raises(RuntimeError, match="shut down"):
+        manager.ensure(8, lambda: sub, device=None, height_m=1.7, mass_kg=70.0)
