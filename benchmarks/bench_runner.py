@@ -2,8 +2,8 @@
 
     .venv/bin/python benchmarks/bench_runner.py [--seconds 5]
 
-Floor: a spawned process that does nothing but sleep to a 1 kHz schedule (the best this host
-can pace). Then the runner's worker with the runner-only test loop (runner overhead: pipe,
+Floor: a spawned process, at the workers' priority, that does nothing but sleep to a 1 kHz
+schedule (the best this host can pace). Then the runner's worker with the runner-only test loop (runner overhead: pipe,
 telemetry, stream) and with the product loop (MuJoCo + therapy.loop). Prints tick lateness
 p50/p99/max, the e-stop command → applied latency, and telemetry bytes vs raw float32.
 """
@@ -28,6 +28,13 @@ from backend.services.runner import ProcessSessionRunner  # noqa: E402
 
 
 def _floor(seconds: float, out: Any) -> None:
+    import contextlib
+    import os
+
+    from backend.services.runner import WORKER_NICE
+
+    with contextlib.suppress(OSError):  # the same priority the session workers get
+        os.setpriority(os.PRIO_PROCESS, 0, WORKER_NICE)
     dt = 0.001
     n = int(seconds / dt)
     late = np.zeros(n)
