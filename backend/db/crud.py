@@ -170,6 +170,22 @@ def _order(stmt: Select[Any], sort: Sequence[str], fields: Mapping[str, Any]) ->
     return stmt.order_by(*order)
 
 
+def _page(
+    db: Session,
+    stmt: Select[Any],
+    sort: Sequence[str],
+    fields: Mapping[str, Any],
+    limit: int,
+    offset: int,
+) -> tuple[list[Any], int]:
+    """One page and the total; the COUNT query only when the page does not tell the total."""
+    rows = list(db.scalars(_order(stmt, sort, fields).limit(limit).offset(offset)).all())
+    if len(rows) < limit and (rows or offset == 0):
+        return rows, offset + len(rows)
+    total = db.scalar(select(func.count()).select_from(stmt.subquery())) or 0
+    return rows, int(total)
+
+
 def search_patients(
     db: Session,
     *,
@@ -199,9 +215,21 @@ def search_patients(
         stmt = stmt.where(Patient.sex == sex)
     if affected_side:
         stmt = stmt.where(Patient.affected_side == affected_side)
-    total = db.scalar(select(func.count()).select_from(stmt.subquery())) or 0
-    rows = db.scalars(_order(stmt, sort, PATIENT_SORT_FIELDS).limit(limit).offset(offset)).all()
-    return list(rows), int(total)
+    return _page(db, stmt, sort, PATIENT_SORT_FIELDS, limit, offset)
+
+
+def care_team_ids(db: Session, *, patient_ids: Sequence[int]) -> dict[int, list[int]]:
+    """Care-team user ids per patient, in one query (lists need no User objects)."""
+    out: dict[int, list[int]] = {pid: [] for pid in patient_ids}
+    if patient_ids:
+        rows = db.execute(
+            select(care_team.c.patient_id, care_team.c.user_id)
+            .where(care_team.c.patient_id.in_(list(patient_ids)))
+            .order_by(care_team.c.user_id)
+        )
+        for pid, uid in rows:
+            out[pid].append(uid)
+    return out
 
 
 def _care_team_users(db: Session, ids: Iterable[int]) -> list[User]:
@@ -330,9 +358,7 @@ def search_plans(
         stmt = stmt.where(func.lower(TherapyPlan.name).like(f"%{q.lower()}%"))
     if active is not None:
         stmt = stmt.where(TherapyPlan.active == active)
-    total = db.scalar(select(func.count()).select_from(stmt.subquery())) or 0
-    rows = db.scalars(_order(stmt, sort, PLAN_SORT_FIELDS).limit(limit).offset(offset)).all()
-    return list(rows), int(total)
+    return _page(db, stmt, sort, PLAN_SORT_FIELDS, limit, offset)
 
 
 def create_plan(db: Session, *, user: User, data: Mapping[str, Any]) -> TherapyPlan:
@@ -436,9 +462,7 @@ def search_sessions(
         stmt = stmt.where(TherapySession.status == status)
     if device:
         stmt = stmt.where(TherapySession.device == device)
-    total = db.scalar(select(func.count()).select_from(stmt.subquery())) or 0
-    rows = db.scalars(_order(stmt, sort, SESSION_SORT_FIELDS).limit(limit).offset(offset)).all()
-    return list(rows), int(total)
+    return _page(db, stmt, sort, SESSION_SORT_FIELDS, limit, offset)
 
 
 def create_session(db: Session, *, user: User, data: Mapping[str, Any]) -> TherapySession:

@@ -82,7 +82,7 @@ class Patient(Base):
     updated_at: Mapped[datetime] = mapped_column(UTCDateTime(), default=utcnow, onupdate=utcnow)
     version: Mapped[int] = mapped_column(Integer, default=1)
 
-    care_team: Mapped[list[User]] = relationship(secondary=care_team, lazy="selectin")
+    care_team: Mapped[list[User]] = relationship(secondary=care_team, lazy="select")
 
     __mapper_args__ = {"version_id_col": version}
 

@@ -50,7 +50,7 @@ def parse_if_match(value: str | None) -> int | None:
     return int(value.removeprefix("W/").strip('"'))
 
 
-def patient_out(p: Patient) -> PatientOut:
+def patient_out(p: Patient, team_ids: list[int] | None = None) -> PatientOut:
     return PatientOut(
         id=p.id,
         mrn=p.mrn,
@@ -64,7 +64,7 @@ def patient_out(p: Patient) -> PatientOut:
         diagnosis=p.diagnosis,
         notes=p.notes,
         rom_limits_rad={k: list(v) for k, v in (p.rom_limits_rad or {}).items()},
-        care_team_ids=sorted(u.id for u in p.care_team),
+        care_team_ids=sorted(u.id for u in p.care_team) if team_ids is None else team_ids,
         created_at=p.created_at,
         updated_at=p.updated_at,
         version=p.version,
@@ -139,8 +139,9 @@ def list_patients(
         return Page[PatientDeidentifiedOut](
             items=[patient_deidentified(p) for p in rows], total=total, limit=limit, offset=offset
         )
+    teams = crud.care_team_ids(db, patient_ids=[p.id for p in rows])
     return Page[PatientOut](
-        items=[patient_out(p) for p in rows], total=total, limit=limit, offset=offset
+        items=[patient_out(p, teams[p.id]) for p in rows], total=total, limit=limit, offset=offset
     )
 
 
