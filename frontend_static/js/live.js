@@ -25,6 +25,54 @@ export const liveStats = {
 };
 window.exoLive = liveStats;
 
+// Taxel positions on a 100×240 sole drawing, seen from above (left foot; the right one is
+// mirrored), in the order of therapy.device.TAXEL_NAMES. Medial is toward the other foot.
+const TAXELS = [
+  ["heel", 50, 205],
+  ["midfoot_medial", 68, 140],
+  ["midfoot_lateral", 30, 140],
+  ["met1", 70, 75],
+  ["met5", 26, 85],
+  ["hallux", 66, 25],
+];
+const SVG_NS = "http://www.w3.org/2000/svg";
+
+function svg(tag, attrs) {
+  const el = document.createElementNS(SVG_NS, tag);
+  for (const [k, v] of Object.entries(attrs)) el.setAttribute(k, String(v));
+  return el;
+}
+
+// Blue → red, like the 3D view's sole heat map.
+function pressureColor(v, full = 250) {
+  const x = Math.max(0, Math.min(1, v / full));
+  const stops = [[40, 60, 140], [30, 150, 200], [90, 200, 90], [250, 210, 40], [220, 40, 30]];
+  const f = x * (stops.length - 1);
+  const i = Math.min(stops.length - 2, Math.floor(f));
+  const t = f - i;
+  const c = stops[i].map((a, k) => Math.round(a + (stops[i + 1][k] - a) * t));
+  return `rgb(${c[0]},${c[1]},${c[2]})`;
+}
+
+function soleMap() {
+  const root = svg("svg", { viewBox: "0 0 250 250", width: 250, height: 250, role: "img", "aria-label": "Plantar pressure per taxel, both feet" });
+  const cells = { left: [], right: [] };
+  for (const [side, x0, mirror] of [["left", 15, false], ["right", 135, true]]) {
+    const g = svg("g", { transform: mirror ? `translate(${x0 + 100},5) scale(-1,1)` : `translate(${x0},5)` });
+    g.append(svg("path", { d: "M50 0 C85 0 95 40 90 90 C88 130 80 170 78 200 C76 235 24 235 22 200 C20 170 8 130 10 90 C5 40 15 0 50 0 Z", fill: "#f3f4f6", stroke: "#6b7280", "stroke-width": 2 }));
+    for (const [, x, y] of TAXELS) {
+      const c = svg("circle", { cx: x, cy: y, r: 14, fill: pressureColor(0), stroke: "#111827", "stroke-width": 1 });
+      g.append(c);
+      cells[side].push(c);
+    }
+    root.append(g);
+    const label = svg("text", { x: x0 + 50, y: 248, "text-anchor": "middle", "font-size": 13, fill: "#111827" });
+    label.textContent = side;
+    root.append(label);
+  }
+  return { root, cells };
+}
+
 export async function renderLive(main, id, page) {
   let session = await api.get(`sessions/${id}`);
   Object.assign(liveStats, { frames: 0, rows: 0, draws: 0, reconnects: 0, latencyMs: [], sessionId: id, state: "idle" });
@@ -54,6 +102,8 @@ export async function renderLive(main, id, page) {
   const pauseBtn = h("button", { class: "btn", id: "pause", type: "button" }, session.status === "paused" ? "Resume" : "Pause");
   const stopBtn = h("button", { class: "btn", id: "stop", type: "button" }, "End session");
 
+  const soles = soleMap();
+  const solesBox = h("figure", { class: "soles", id: "sole-map" }, soles.root, h("figcaption", { class: "muted small" }, "Plantar pressure (blue low → red high, 250 N full scale)"));
   const sliders = {};
   function slider(key, label, { min, max, step, value, format, hint }) {
     const id = `slider-${key}`;
@@ -71,6 +121,7 @@ export async function renderLive(main, id, page) {
     { class: "card controls", "aria-labelledby": "controls-title" },
     h("h2", { id: "controls-title" }, "Controls"),
     h("div", { class: "button-row" }, pauseBtn, stopBtn),
+    solesBox,
     slider("guidance_pct", "Guidance", {
       min: 0,
       max: 100,
@@ -289,6 +340,9 @@ export async function renderLive(main, id, page) {
     chartsEl.replaceChildren();
     const idx = new Map(channels.map((c, i) => [c, i]));
     tIndex = idx.get("t_s") ?? -1;
+    taxelIdx = Object.fromEntries(
+      ["left", "right"].map((side) => [side, TAXELS.map(([n]) => idx.get(`plantar_n.${side}.${n}`) ?? -1)]),
+    );
     const joints = [];
     for (const c of channels) {
       const m = /^q_rad\.(left|right)_(.+)$/.exec(c);
@@ -338,6 +392,8 @@ export async function renderLive(main, id, page) {
   }
 
   let pendingWall = 0;
+  let taxelIdx = null;
+  let lastRow = null;
   function onFrame({ rows, cols, wall, values }) {
     liveStats.frames += 1;
     liveStats.rows += rows;
@@ -346,6 +402,7 @@ export async function renderLive(main, id, page) {
       for (const c of charts) c.push(t, values, cols, r);
     }
     if (rows) {
+      lastRow = values.subarray((rows - 1) * cols, rows * cols);
       pendingWall = wall[rows - 1];
       if (tIndex >= 0) clock.textContent = `t = ${values[(rows - 1) * cols + tIndex].toFixed(1)} s`;
     }
@@ -361,6 +418,13 @@ export async function renderLive(main, id, page) {
     lastDraw = now;
     let drew = false;
     for (const c of charts) drew = c.draw() || drew;
+    if (drew && lastRow && taxelIdx) {
+      for (const side of ["left", "right"]) {
+        taxelIdx[side].forEach((i, k) => {
+          if (i >= 0) soles.cells[side][k].setAttribute("fill", pressureColor(lastRow[i]));
+        });
+      }
+    }
     if (drew && pendingWall) {
       // End-to-end latency: the tick's wall-clock time → its sample on screen.
       liveStats.latencyMs.push(Date.now() - pendingWall * 1000);
