@@ -34,7 +34,7 @@ SIDES: tuple[str, str] = FOOT_NAMES  # ("left", "right")
 
 #: Pose updates per second of the 3D view (the issue asks for >= 30 Hz); each update makes
 #: every connected browser render a frame, so no faster than needed.
-DEFAULT_FPS_HZ = 32.0
+DEFAULT_FPS_HZ = 36.0  # a margin over 30 Hz on a busy host
 GRF_ARROW_M_PER_N = 0.6 / 1000.0  # 1000 N draws a 0.6 m arrow
 HARNESS_ARROW_M_PER_N = 0.5 / 500.0
 COP_TRACE_LEN = 120
