@@ -737,6 +737,8 @@ def build_kernel(
                 dt_s=spec.dt_s,
                 period_s=spec.period_s,
                 phase_offset=phase,
+                estimate_period=bool(prm.get("estimate_period", False)),
+                hip_indices=[i for i, a in enumerate(act) if a.endswith("hip_flexion")],
             )
         raise ValueError(f"mode must be one of {', '.join(MODES)}, got {name!r}")
 

@@ -336,6 +336,8 @@ class MirrorMode(Mode):
         phase_offset: float = 0.0,
         blend_s: float = 1.0,
         max_delay_s: float = 5.0,
+        estimate_period: bool = True,
+        hip_indices: Sequence[int] = (),
     ) -> None:
         super().__init__(controller.n)
         self.controller = controller
@@ -350,7 +352,16 @@ class MirrorMode(Mode):
         self._hist_q = np.zeros((self._size, self.affected.size))
         self._hist_qd = np.zeros((self._size, self.affected.size))
         self._count = 0
+        # the delay follows the patient's own cadence (paper 003: the healthy leg's speed):
+        # cycle time between successive maxima of the healthy hip's flexion
         self._period = _Ramp(period_s, 0.5, 0.3, 10.0, "period_s")
+        self.estimate_period = estimate_period
+        hips = [k for k, (a, _) in enumerate(pairs) if a in hip_indices] if hip_indices else []
+        self._hip = hips[0] if hips else 0
+        self._qd_hip_prev: float | None = None
+        self._above = False
+        self._last_cross_s: float | None = None
+        self.measured_periods_s: list[float] = []
         self._phase = _Ramp(phase_offset, 0.25, 0.0, 1.0, "phase_offset")
         self.blend_s = blend_s
         self._t0: float | None = None
@@ -372,6 +383,25 @@ class MirrorMode(Mode):
         else:
             super().set_parameter(name, value)
 
+    def _track_cadence(self, t_s: float, hip_rad_s: float, dt_s: float) -> None:
+        """Cycle time between maxima of healthy hip flexion: the hip speed crossing zero
+        downward (after exceeding +0.3 rad/s), interpolated between the two ticks."""
+        prev = self._qd_hip_prev
+        self._qd_hip_prev = hip_rad_s
+        if prev is None:
+            return
+        if hip_rad_s > 0.3:
+            self._above = True
+        elif self._above and prev > 0.0 >= hip_rad_s:
+            self._above = False
+            t_cross = t_s - dt_s * (-hip_rad_s) / (prev - hip_rad_s) if prev != hip_rad_s else t_s
+            if self._last_cross_s is not None:
+                period = t_cross - self._last_cross_s
+                if 0.5 <= period <= 4.0:
+                    self.measured_periods_s.append(period)
+                    self._period.set(period)
+            self._last_cross_s = t_cross
+
     @property
     def delay_s(self) -> float:
         return self._phase.value * self._period.value
@@ -381,6 +411,8 @@ class MirrorMode(Mode):
     ) -> None:
         self._period.step(dt_s)
         self._phase.step(dt_s)
+        if self.estimate_period:
+            self._track_cadence(t_s, float(qd_all[self.healthy[self._hip]]), dt_s)
         i = self._count % self._size
         self._hist_q[i] = q_all[self.healthy]
         self._hist_qd[i] = qd_all[self.healthy]

@@ -85,6 +85,7 @@ def test_patient_work_rises_with_resistance() -> None:
 
 
 def test_mirror_affected_leg_follows_the_healthy_leg_within_2_deg() -> None:
+    """Walking: the affected leg half a cycle behind the healthy one."""
     period = 1.3
     healthy = build_trajectory(
         "gait",
@@ -124,6 +125,32 @@ def test_mirror_affected_leg_follows_the_healthy_leg_within_2_deg() -> None:
         err = np.rad2deg(np.abs(affected - mirrored))[window]
         assert err.max() < 2.0, (j, err.max())
         assert np.rad2deg(np.ptp(affected[window])) > 20.0  # it really walks
+
+
+def test_mirror_measures_the_healthy_legs_cadence() -> None:
+    """Paper 003 follows the patient's own speed: cycle time from the healthy hip's maxima."""
+    from therapy.control import PID, Reference
+    from therapy.modes import MirrorMode, Transparency
+
+    mode = MirrorMode(
+        PID(np.full(2, 50.0)),
+        Transparency(2),
+        [(0, 0), (1, 1)],
+        dt_s=1e-3,
+        period_s=1.14,
+        phase_offset=0.5,
+        estimate_period=True,
+        hip_indices=[0],
+    )
+    ref = Reference.zeros(2)
+    w = 2.0 * np.pi / 1.5
+    for i in range(8000):
+        t = i * 1e-3
+        q = np.array([0.4 * np.sin(w * t), 0.5 * np.sin(w * t - 1.0)])
+        qd = np.array([0.4 * w * np.cos(w * t), 0.5 * w * np.cos(w * t - 1.0)])
+        mode.update_reference(t, q, qd, ref, 1e-3)
+    assert mode.measured_periods_s[-1] == pytest.approx(1.5, abs=2e-3)
+    assert mode.delay_s == pytest.approx(0.75, abs=2e-3)
 
 
 def test_mode_parameters_are_validated_and_ramp() -> None:
