@@ -760,6 +760,9 @@ def build_kernel(
             blend_s=min(blend, max(spec.duration_s / 4.0, 0.1)),
             options=prm.get("trajectory_options"),
             max_speed_rad_s=vmax,
+            offsets_rad={
+                k: math.radians(float(v)) for k, v in (prm.get("gait_offsets_deg") or {}).items()
+            },
         )
         if traj.duration_s > spec.duration_s:
             traj.end_by(spec.duration_s)

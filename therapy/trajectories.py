@@ -185,6 +185,7 @@ class PeriodicGait(Trajectory):
         left_phase_offset: float = 0.5,
         max_speed_rad_s: Mapping[str, float] | None = None,
         speed_fraction: float = 0.8,
+        offsets_rad: Mapping[str, float] | None = None,
     ) -> None:
         if speed not in GAIT_SPEEDS:
             raise ValueError(f"speed must be one of {', '.join(GAIT_SPEEDS)}, got {speed!r}")
@@ -210,6 +211,8 @@ class PeriodicGait(Trajectory):
             lo, hi = (rom_rad or {}).get(name, (-math.inf, math.inf))
             if joint in GAIT_JOINTS:
                 c0, ca, cb = fit_fourier(data[joint], harmonics)
+                # a clinical offset per joint (e.g. hip −12° for a pelvis held upright)
+                c0 += float((offsets_rad or {}).get(joint, 0.0))
                 if side == "left" and left_phase_offset:
                     d = 2.0 * np.pi * left_phase_offset * k  # f(θ + Δ): rotate the coefficients
                     ca, cb = ca * np.cos(d) + cb * np.sin(d), cb * np.cos(d) - ca * np.sin(d)
@@ -860,6 +863,7 @@ def build_trajectory(
     blend_s: float = 2.0,
     options: Mapping[str, object] | None = None,
     max_speed_rad_s: Mapping[str, float] | None = None,
+    offsets_rad: Mapping[str, float] | None = None,
 ) -> Blended:
     """One entry point for plans: ``kind`` in gait | exercise | sit_to_stand | step_up | hold."""
     names = tuple(joint_names)
@@ -878,6 +882,7 @@ def build_trajectory(
             rom_rad=rom,
             amplitude_scale=amplitude_scale,
             max_speed_rad_s=max_speed_rad_s,
+            offsets_rad=offsets_rad,
         )
         end = max(duration_s - blend_s, blend_s)
         q_rest = np.zeros(len(names))  # standing, inside the range
