@@ -254,27 +254,31 @@ def test_guidance_slider_reaches_the_running_loop(
     assert client.post(f"/sessions/{session_id}/start").status_code == 200
     context = browser.new_context(viewport={"width": 1400, "height": 1000})  # type: ignore[attr-defined]
     page = context.new_page()
-    page.goto(server.url + "/")
-    page.evaluate(
-        "([t]) => { sessionStorage.setItem('exoclinic.token', t);"
-        " sessionStorage.setItem('exoclinic.hide3d', '1'); }",
-        [server.token()],
-    )
-    page.goto(f"{server.url}/#/sessions/{session_id}/live")
-    wait_for(lambda: page.evaluate("window.exoLive.draws") >= 3, 30, "the live charts to draw")
-    slider = page.get_by_label("Guidance")
-    slider.focus()
-    for _ in range(4):
-        slider.press("ArrowLeft")  # 100 → 80 %, step 5
-    state = page.locator("#slider-guidance_pct-state")
-    wait_for(lambda: state.inner_text().startswith(("applied", "not applied")), 15, "the slider")
-    assert state.inner_text().startswith("applied"), state.inner_text()
-    row = client.get(f"/sessions/{session_id}").json()
-    assert row["parameters"]["guidance_pct"] == 80
-    assert row["parameters"]["mode"] == "active-assist"  # guidance < 100 % is assist-as-needed
-    events = client.get(f"/sessions/{session_id}/events").json()
-    assert any(e["kind"] == "parameter_change" for e in events)
+    try:
+        page.goto(server.url + "/")
+        page.evaluate(
+            "([t]) => { sessionStorage.setItem('exoclinic.token', t);"
+            " sessionStorage.setItem('exoclinic.hide3d', '1'); }",
+            [server.token()],
+        )
+        page.goto(f"{server.url}/#/sessions/{session_id}/live")
+        wait_for(lambda: page.evaluate("window.exoLive.draws") >= 3, 30, "the live charts to draw")
+        slider = page.get_by_label("Guidance")
+        slider.focus()
+        for _ in range(4):
+            slider.press("ArrowLeft")  # 100 → 80 %, step 5
+        state = page.locator("#slider-guidance_pct-state")
+        wait_for(
+            lambda: state.inner_text().startswith(("applied", "not applied")), 15, "the slider"
+        )
+        assert state.inner_text().startswith("applied"), state.inner_text()
+        row = client.get(f"/sessions/{session_id}").json()
+        assert row["parameters"]["guidance_pct"] == 80
+        assert row["parameters"]["mode"] == "active-assist"  # guidance < 100 % is assist-as-needed
+        events = client.get(f"/sessions/{session_id}/events").json()
+        assert any(e["kind"] == "parameter_change" for e in events)
 
-    shot(page, "08-guidance")
-    client.post(f"/sessions/{session_id}/stop")
-    context.close()
+        shot(page, "08-guidance")
+    finally:
+        client.post(f"/sessions/{session_id}/stop")  # the server's shutdown need not wait
+        context.close()
