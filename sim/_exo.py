@@ -10,7 +10,6 @@ from __future__ import annotations
 import math
 from collections.abc import Mapping
 from pathlib import Path
-from types import TracebackType
 from typing import Any
 
 import mujoco
@@ -21,7 +20,7 @@ from sim._legs import SIDES, patient_from
 from sim._mjcf import ModelSpec, build_model_spec
 from sim._options import SimOptions
 from sim._patient import HoldPose, Intent, OffsetIntent, SimulatedPatient
-from therapy.device import TAXEL_NAMES, DeviceState, FaultEvent
+from therapy.device import TAXEL_NAMES, DeviceState, FaultEvent, SafeContext
 from therapy.devices import DeviceProfile, load_device
 
 Float = NDArray[np.float64]
@@ -86,7 +85,7 @@ def write_mjcf(
     return files
 
 
-class SimulatedExo:
+class SimulatedExo(SafeContext):
     """Exoskeleton and patient simulated in MuJoCo; implements ``therapy.device.ExoDevice``.
 
     ``device``: profile name (``therapy.devices.list_devices()``) or a ``DeviceProfile``;
@@ -537,18 +536,6 @@ class SimulatedExo:
     def close(self) -> None:
         self.estop()
         self._closed = True
-
-    def __enter__(self) -> SimulatedExo:
-        self.start()
-        return self
-
-    def __exit__(
-        self,
-        exc_type: type[BaseException] | None,
-        exc: BaseException | None,
-        tb: TracebackType | None,
-    ) -> None:
-        self.close()
 
     # -- simulation extras (not part of ExoDevice) -----------------------------------------------
     @property

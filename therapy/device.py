@@ -9,12 +9,13 @@ from __future__ import annotations
 
 from dataclasses import dataclass, field
 from types import TracebackType
-from typing import Protocol, runtime_checkable
+from typing import Protocol, TypeVar, runtime_checkable
 
 import numpy as np
 from numpy.typing import NDArray
 
 FloatArray = NDArray[np.float64]
+_Self = TypeVar("_Self", bound="SafeContext")
 
 #: Order of the plantar taxels in ``DeviceState.plantar_n`` (per foot).
 TAXEL_NAMES: tuple[str, ...] = (
@@ -55,6 +56,38 @@ class DeviceState:
     harness_n: float = 0.0
     tau_patient_nm: FloatArray | None = None  # the (simulated) patient's own torque, if known
     faults: tuple[FaultEvent, ...] = ()
+
+
+class SafeContext:
+    """The context-manager half of an ``ExoDevice``, shared by every implementation.
+
+    ``with device:`` starts it; leaving the block (normally or by an exception) e-stops it and
+    then closes it, so the actuators are always left safe.
+    """
+
+    def start(self) -> None:
+        raise NotImplementedError
+
+    def estop(self) -> None:
+        raise NotImplementedError
+
+    def close(self) -> None:
+        raise NotImplementedError
+
+    def __enter__(self: _Self) -> _Self:
+        self.start()
+        return self
+
+    def __exit__(
+        self,
+        exc_type: type[BaseException] | None,
+        exc: BaseException | None,
+        tb: TracebackType | None,
+    ) -> None:
+        try:
+            self.estop()
+        finally:
+            self.close()
 
 
 @runtime_checkable

@@ -18,7 +18,6 @@ import threading
 import time
 from collections.abc import Sequence
 from dataclasses import dataclass
-from types import TracebackType
 
 import can
 import canopen
@@ -28,7 +27,7 @@ from hardware.canopen import cia402
 from hardware.canopen import od as odx
 from hardware.canopen.cia402 import State402
 from hardware.canopen.emulator import DriveSpec, gear_fraction
-from therapy.device import DeviceState, FaultEvent, FloatArray
+from therapy.device import DeviceState, FaultEvent, FloatArray, SafeContext
 
 EMCY_NAMES = {
     0x2310: "over_current",
@@ -84,7 +83,7 @@ class _Node:
         self.missed_cycles = 0
 
 
-class CanopenExo:
+class CanopenExo(SafeContext):
     """The exoskeleton's drives on a CAN bus (one node per actuated joint)."""
 
     def __init__(
@@ -493,18 +492,3 @@ class CanopenExo:
             if self.network.bus is not None:
                 self.network.disconnect()
             self._started = False
-
-    def __enter__(self) -> CanopenExo:
-        self.start()
-        return self
-
-    def __exit__(
-        self,
-        exc_type: type[BaseException] | None,
-        exc: BaseException | None,
-        tb: TracebackType | None,
-    ) -> None:
-        try:
-            self.estop()
-        finally:
-            self.close()

@@ -19,7 +19,7 @@ import numpy as np
 
 from hardware.canopen.driver import CanopenConfig, CanopenExo
 from hardware.canopen.emulator import DriveEmulator, DriveSpec, FaultInjectingBus
-from therapy.device import DeviceState, ExoDevice, FloatArray
+from therapy.device import DeviceState, ExoDevice, FloatArray, SafeContext
 
 _channel_ids = itertools.count()
 
@@ -54,7 +54,7 @@ def drive_specs(
     return specs
 
 
-class EmulatedCanopenExo:
+class EmulatedCanopenExo(SafeContext):
     """``ExoDevice``: the CANopen driver against emulated drives whose motors are a simulation."""
 
     def __init__(
@@ -81,7 +81,7 @@ class EmulatedCanopenExo:
         # Emulation shares a host (and a GIL) with everything else: longer PDO waits and
         # heartbeat periods than the real-hardware defaults, so a busy host is not a fault.
         base = config or CanopenConfig(
-            pdo_timeout_s=0.02, missed_cycles_fault=10, heartbeat_ms=100, master_heartbeat_ms=100
+            pdo_timeout_s=0.02, missed_cycles_fault=10, heartbeat_ms=200, master_heartbeat_ms=200
         )
         self.config = CanopenConfig(**{**base.__dict__, "channel": channel, "interface": "virtual"})
         self.emulator = DriveEmulator(
@@ -155,10 +155,6 @@ class EmulatedCanopenExo:
             self.bus.shutdown()
             self.emulator.close()
             self.sim.close()
-
-    def __enter__(self) -> EmulatedCanopenExo:
-        self.start()
-        return self
 
     def __exit__(
         self,

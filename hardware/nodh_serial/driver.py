@@ -10,16 +10,15 @@ from __future__ import annotations
 
 import math
 import time
-from types import TracebackType
 
 import numpy as np
 import serial
 
 from hardware.nodh_serial import protocol as p
-from therapy.device import DeviceState, FaultEvent, FloatArray
+from therapy.device import DeviceState, FaultEvent, FloatArray, SafeContext
 
 
-class NodhSerialExo:
+class NodhSerialExo(SafeContext):
     def __init__(
         self,
         port: str,
@@ -225,18 +224,3 @@ class NodhSerialExo:
             self._send_estop()
             self._serial.close()
             self._serial = None
-
-    def __enter__(self) -> NodhSerialExo:
-        self.start()
-        return self
-
-    def __exit__(
-        self,
-        exc_type: type[BaseException] | None,
-        exc: BaseException | None,
-        tb: TracebackType | None,
-    ) -> None:
-        try:
-            self.estop()
-        finally:
-            self.close()
