@@ -142,6 +142,7 @@ def bench_paced(paced_s: float) -> dict[str, float]:
         "max_ms": float(lat.max() * 1e3),
         "over_2ms": int(np.sum(lat > 2e-3)),
         "overruns": res.overruns,
+        "missed": res.missed_ticks,
         "ticks": res.ticks,
     }
 
@@ -174,7 +175,8 @@ def main() -> None:
     p = bench_paced(a.paced_s)
     print(
         f"paced  1 kHz {a.paced_s:.0f} s: lateness p50 {p['p50_ms']:.3f} ms, p99 {p['p99_ms']:.3f} ms,"
-        f" max {p['max_ms']:.3f} ms, ticks > 2 ms late {p['over_2ms']}, overruns {p['overruns']}"
+        f" max {p['max_ms']:.3f} ms, ticks > 2 ms late {p['over_2ms']}, overruns {p['overruns']},"
+        f" missed periods {p['missed']}"
         f"   (goal p99 ≤ 0.5 ms, none > 2 ms)"
     )
 

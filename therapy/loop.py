@@ -821,6 +821,7 @@ class RunResult:
     lateness_p99_s: float
     lateness_max_s: float
     overruns: int
+    missed_ticks: int
     estop_requested_at_s: float | None
     mode_changes: list[tuple[float, str]]
 
@@ -834,6 +835,7 @@ class RunResult:
             "lateness_p99_s": self.lateness_p99_s,
             "lateness_max_s": self.lateness_max_s,
             "overruns": self.overruns,
+            "missed_ticks": self.missed_ticks,
             "estop_requested_at_s": self.estop_requested_at_s,
             "faults": [asdict(e) for e in self.events],
             "mode_changes": [list(m) for m in self.mode_changes],
@@ -915,6 +917,7 @@ class LoopRunner:
         block = np.zeros((self.block_rows, len(k.columns)))
         in_block = 0
         overruns = 0
+        missed = 0
         old_handlers: dict[int, Any] = {}
         if self.handle_signals and threading.current_thread() is threading.main_thread():
             for sig in (signal.SIGINT, signal.SIGTERM):
@@ -937,6 +940,10 @@ class LoopRunner:
                     while perf() < deadline:
                         pass
                     late = perf() - deadline
+                    if late > dt:  # soft real time: resynchronise, do not pile up debt
+                        behind = int(late / dt)
+                        t0 += behind * dt
+                        missed += behind
                 else:
                     late = 0.0
                 t_start = perf()
@@ -988,6 +995,7 @@ class LoopRunner:
             lateness_p99_s=float(np.percentile(lat, 99)) if ticks else 0.0,
             lateness_max_s=float(lat.max()) if ticks else 0.0,
             overruns=overruns,
+            missed_ticks=missed,
             estop_requested_at_s=k.estop_requested_at_s,
             mode_changes=list(k.mode_changes),
         )
