@@ -288,6 +288,31 @@ def test_session_spec_from_dict_json_and_the_backend_seam() -> None:
             SessionSpec.from_dict(bad)
 
 
+def test_mode_change_mid_session_is_smooth() -> None:
+    """passive → active-resist → passive while walking: the torque never steps faster than
+    the torque-rate limit, and the new mode takes over (crossfade of 1 s)."""
+    exo = sim.SimulatedExo("treadmill-3dof", patient=PATIENT, scenario="suspended", intent="none")
+    loop = build_session_loop(
+        {"device": "treadmill-3dof", "duration_s": 6.0, "patient": PATIENT}, exo
+    )
+    cols = loop.columns
+    act = [cols.index(f"tau_device_nm.{j}") for j in exo.actuated_joint_names]
+    taus, modes = [], []
+    for i in range(5000):
+        if i == 2500:
+            loop.set_parameters({"mode": "active-resist"})
+        if i == 4000:
+            loop.set_parameters({"mode": "passive"})
+        row = loop.step_row()
+        taus.append(row[act].copy())
+        modes.append(row[3])
+    tau = np.array(taus)
+    rate = loop.kernel.supervisor.config.tau_rate_nm_s * 1e-3
+    assert np.all(np.abs(np.diff(tau, axis=0)) <= rate + 1e-9)
+    assert modes[2400] == MODE_CODES["passive"] and modes[3000] == MODE_CODES["active-resist"]
+    assert modes[4500] == MODE_CODES["passive"] and loop.kernel.supervisor.active
+
+
 def test_session_loop_steps_for_the_backend_worker(tmp_path: Path) -> None:
     exo = sim.SimulatedExo("treadmill-3dof", patient=PATIENT, scenario="suspended", intent="none")
     loop = build_session_loop(
