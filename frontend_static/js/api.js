@@ -62,7 +62,7 @@ export async function request(method, path, { json, form, query, raw } = {}) {
     if ([...q].length) url += `?${q}`;
   }
   const res = await fetch(url, { method, headers, body, credentials: "same-origin" });
-  if (res.status === 401 && !path.includes("auth/token")) {
+  if (res.status === 401 && !path.startsWith("auth/")) {
     setToken(null);
     window.dispatchEvent(new CustomEvent("exo:unauthorized"));
   }
@@ -79,6 +79,17 @@ export async function request(method, path, { json, form, query, raw } = {}) {
   if (res.status === 204) return null;
   const type = res.headers.get("Content-Type") || "";
   return type.includes("json") ? res.json() : res.text();
+}
+
+// A fresh token for the current one (POST /auth/refresh); false when it cannot be refreshed.
+export async function refreshToken() {
+  try {
+    const tok = await request("POST", "auth/refresh");
+    setToken(tok.access_token, tok.expires_in);
+    return true;
+  } catch {
+    return false;
+  }
 }
 
 export function lastUsername() {

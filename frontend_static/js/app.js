@@ -554,8 +554,9 @@ function exportButtons(id) {
 }
 
 // -- staying logged in --------------------------------------------------------------------
-// Bearer tokens are short-lived. A live session must never lose the right to e-stop, so before
-// the token runs out the therapist is asked for the password again, in place (no navigation).
+// Bearer tokens are short-lived. A live session must never lose the right to e-stop: the token
+// is refreshed before it runs out; if that fails the therapist is asked for the password again,
+// in place (no navigation).
 function reloginDialog() {
   if (document.getElementById("relogin")) return;
   const pass = field("Password", { name: "relogin-password", type: "password", autocomplete: "current-password" });
@@ -583,8 +584,17 @@ function reloginDialog() {
   pass.control.focus();
 }
 
-setInterval(() => {
-  if (api.token() && api.lastUsername() && api.tokenLeftMs() < 120_000) reloginDialog();
+let refreshing = false;
+setInterval(async () => {
+  if (!api.token() || refreshing) return;
+  const left = api.tokenLeftMs();
+  if (left < 180_000 && left > 30_000 && !document.getElementById("relogin")) {
+    refreshing = true;
+    const ok = await api.refreshToken();
+    refreshing = false;
+    if (ok) return;
+  }
+  if (api.tokenLeftMs() < 120_000 && api.lastUsername()) reloginDialog();
 }, 5_000);
 
 // -- router -------------------------------------------------------------------------------

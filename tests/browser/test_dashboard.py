@@ -210,7 +210,17 @@ def test_clinician_flow(
     page.get_by_role("link", name="Report").first.wait_for()
     shot(page, "07-patient-progress")
 
-    # -- the token is about to expire: asked for the password in place, the page stays ----
+    # -- the token is about to expire: refreshed silently; if that fails, the password is
+    # asked for in place and the page stays -----------------------------------------------
+    old_token = page.evaluate("sessionStorage.getItem('exoclinic.token')")
+    page.evaluate("sessionStorage.setItem('exoclinic.token.exp', String(Date.now() + 90000))")
+    wait_for(
+        lambda: page.evaluate("sessionStorage.getItem('exoclinic.token')") != old_token,
+        15,
+        "a refreshed token",
+    )
+    assert page.locator("#relogin").count() == 0
+    page.route("**/api/v1/auth/refresh", lambda route: route.fulfill(status=503, body="{}"))
     old_token = page.evaluate("sessionStorage.getItem('exoclinic.token')")
     page.evaluate("sessionStorage.setItem('exoclinic.token.exp', String(Date.now() + 60000))")
     page.get_by_role("heading", name="Your login expires soon").wait_for(timeout=15_000)
