@@ -321,6 +321,7 @@ class ControlKernel:
         n_dev, n_act = len(self.joint_names), len(self.actuated_joint_names)
         pos = {nm: i for i, nm in enumerate(self.joint_names)}
         self.act_idx = np.array([pos[a] for a in self.actuated_joint_names], dtype=np.intp)
+        self.has_undriven_joints = n_dev > n_act
         self.mode = mode
         self.mode_name = spec.mode
         self._crossfade: ModeCrossfade | None = None
@@ -550,7 +551,10 @@ def control_tick(
     if k.estop_at_s is not None and t >= k.estop_at_s and k.estop_requested_at_s is None:
         k.estop_requested_at_s = t
         sv.estop(t, st.q_rad, st.qd_rad_s, category=k.estop_category)
-    sv.check_state(t, st.q_rad, st.qd_rad_s, lateness_s, dev.q_rad, dev.qd_rad_s)
+    if k.has_undriven_joints:  # the whole state must be finite (mirror copies the healthy leg)
+        sv.check_state(t, st.q_rad, st.qd_rad_s, lateness_s, dev.q_rad, dev.qd_rad_s)
+    else:
+        sv.check_state(t, st.q_rad, st.qd_rad_s, lateness_s)
 
     # reference: the next row of the precomputed block
     traj = k.trajectory

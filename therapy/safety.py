@@ -221,9 +221,11 @@ class SafetySupervisor:
         self._tmp = np.zeros(n)
         self._tmp2 = np.zeros(n)
         self._mask = np.zeros(n, dtype=bool)
+        self._mask2 = np.zeros(n, dtype=bool)
         self._last_t = -math.inf
         self._outside = True  # until a state was checked: apply the soft limits
         self._rate_dt = np.zeros(n)
+        self._neg_rate_dt = np.zeros(n)
         self._rate_dt_for = -1.0
         self._stale = 0
         self._late = 0
@@ -347,6 +349,27 @@ class SafetySupervisor:
         """
         if self.state == SupervisorState.TORQUE_OFF:
             return
+        if (
+            self.state == SupervisorState.RUNNING
+            and self._last_t < t_s <= math.inf
+            and lateness_s <= self.config.max_lateness_s
+        ):
+            # fast path, the usual tick: every joint inside its range and below its speed
+            # limit (comparisons with NaN are False, so a NaN takes the full path below)
+            m, m2 = self._mask, self._mask2
+            np.greater_equal(q_rad, self._lo, out=m)
+            np.less_equal(q_rad, self._hi, out=m2)
+            np.logical_and(m, m2, out=m)
+            np.abs(qd_rad_s, out=self._tmp)
+            np.less_equal(self._tmp, self._v_fault, out=m2)
+            np.logical_and(m, m2, out=m)
+            if bool(_land(m)) and (
+                q_all_rad is None or (_finite(q_all_rad) and _finite(qd_all_rad_s))  # type: ignore[arg-type]
+            ):
+                self._stale = 0
+                self._last_t = t_s
+                self._outside = False
+                return
         qa = q_rad if q_all_rad is None else q_all_rad
         qda = qd_rad_s if qd_all_rad_s is None else qd_all_rad_s
         if not (_finite(qa) and _finite(qda) and math.isfinite(t_s)):
@@ -536,25 +559,30 @@ class SafetySupervisor:
                     message=f"non-finite torque for {self.config.joint_names[j]}",
                 )
                 self._stop_torque(t_s, q_rad, qd_rad_s, tau)
+                np.minimum(tau, self._tau_max, out=tau)
             else:
-                np.copyto(tau, tau_nm)
                 if self._outside:
+                    np.copyto(tau, tau_nm)
                     self._soft_limits(q_rad, qd_rad_s, tau)
+                    np.minimum(tau, self._tau_max, out=tau)
+                else:
+                    np.minimum(tau_nm, self._tau_max, out=tau)
             rate_scale = 1.0
         # saturate, then bound the torque rate (ufuncs with out=: no wrapper, no allocation).
         # Both the previous and the saturated new torque are within the limits, so is any
         # point between them: no second clip needed.
-        np.minimum(tau, self._tau_max, out=tau)
+        if rate_scale != 1.0:
+            np.minimum(tau, self._tau_max, out=tau)
         np.maximum(tau, self._tau_min, out=tau)
         step = dt_s * rate_scale
         if step != self._rate_dt_for:
             np.multiply(self.config.tau_rate_nm_s, step, out=self._rate_dt)
+            np.negative(self._rate_dt, out=self._neg_rate_dt)
             self._rate_dt_for = step
         d = self._dtau
         np.subtract(tau, self._tau_prev, out=d)
         np.minimum(d, self._rate_dt, out=d)
-        np.negative(self._rate_dt, out=self._tmp)
-        np.maximum(d, self._tmp, out=d)
+        np.maximum(d, self._neg_rate_dt, out=d)
         np.add(self._tau_prev, d, out=tau)
         np.copyto(self._tau_prev, tau)
         return tau
