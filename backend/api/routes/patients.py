@@ -110,7 +110,7 @@ def list_patients(
     ] = None,
     limit: Annotated[int, Query(ge=1, le=200)] = 50,
     offset: Annotated[int, Query(ge=0, le=INT32_MAX)] = 0,
-) -> Page[PatientOut] | Page[PatientDeidentifiedOut]:
+) -> Response:
     if sort is None:
         sort = "id" if user.role == "researcher" else "last_name"
     if user.role == "researcher" and sort.lstrip("-") not in crud.DEIDENTIFIED_SORT_FIELDS:
@@ -135,14 +135,21 @@ def list_patients(
         offset=offset,
     )
     audit(db, request, user, "list", "patient", "", detail={"count": len(rows)})
+    page: Page[PatientOut] | Page[PatientDeidentifiedOut]
     if user.role == "researcher":
-        return Page[PatientDeidentifiedOut](
+        page = Page[PatientDeidentifiedOut](
             items=[patient_deidentified(p) for p in rows], total=total, limit=limit, offset=offset
         )
-    teams = crud.care_team_ids(db, patient_ids=[p.id for p in rows])
-    return Page[PatientOut](
-        items=[patient_out(p, teams[p.id]) for p in rows], total=total, limit=limit, offset=offset
-    )
+    else:
+        teams = crud.care_team_ids(db, patient_ids=[p.id for p in rows])
+        page = Page[PatientOut](
+            items=[patient_out(p, teams[p.id]) for p in rows],
+            total=total,
+            limit=limit,
+            offset=offset,
+        )
+    # Already validated models: serialise once (FastAPI would validate the union again).
+    return Response(content=page.model_dump_json(), media_type="application/json")
 
 
 @router.post(
