@@ -1,5 +1,10 @@
 # ExoClinic service image: `docker compose up` (see docker-compose.yml) or
 #   docker build -t exoclinic . && docker run -p 8000:8000 -e EXO_SECRET_KEY=... exoclinic
+FROM node:20-slim AS web
+WORKDIR /web
+COPY frontend_static/package.json frontend_static/package-lock.json ./
+RUN npm ci --omit=dev --no-audit --no-fund
+
 FROM python:3.11-slim
 
 ENV PYTHONDONTWRITEBYTECODE=1 \
@@ -20,6 +25,7 @@ COPY hardware ./hardware
 COPY backend ./backend
 COPY migrations ./migrations
 COPY frontend_static ./frontend_static
+COPY --from=web /web/node_modules ./frontend_static/node_modules
 RUN pip install . \
     && useradd --system --home-dir /var/lib/exoclinic --create-home exo
 USER exo
