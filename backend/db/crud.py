@@ -313,6 +313,16 @@ PLAN_SORT_FIELDS: dict[str, Any] = {
 }
 
 
+def check_mode_parameters(mode: str, parameters: Mapping[str, Any]) -> None:
+    """The therapy domain's own check of a mode's parameters (ValueError naming the field)."""
+    from therapy.modes import mode_parameters
+
+    try:
+        mode_parameters(mode, parameters)
+    except ValueError as exc:
+        raise ValueError(f"parameters: {exc}") from exc
+
+
 def _check_progression(
     parameters: Mapping[str, Any], progression: Sequence[Mapping[str, Any]]
 ) -> None:
@@ -364,6 +374,7 @@ def search_plans(
 def create_plan(db: Session, *, user: User, data: Mapping[str, Any]) -> TherapyPlan:
     get_patient(db, user=user, patient_id=data["patient_id"])
     _check_progression(data.get("parameters") or {}, data.get("progression") or [])
+    check_mode_parameters(data["mode"], data.get("parameters") or {})
     plan = TherapyPlan(**data, created_by_id=user.id)
     db.add(plan)
     db.flush()
@@ -377,6 +388,7 @@ def update_plan(
     params = changes.get("parameters", plan.parameters)
     progression = changes.get("progression", plan.progression)
     _check_progression(params or {}, progression or [])
+    check_mode_parameters(changes.get("mode", plan.mode), params or {})
     duration = changes.get("duration_s", plan.duration_s)
     strides = changes.get("strides", plan.strides)
     if duration is None and strides is None:
@@ -503,6 +515,7 @@ def create_session(db: Session, *, user: User, data: Mapping[str, Any]) -> Thera
             "strides": data.get("strides"),
         }
         device = data["device"]
+    check_mode_parameters(str(snapshot["mode"]), params)
     row = TherapySession(
         patient_id=patient_id,
         therapist_id=user.id,

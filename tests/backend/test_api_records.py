@@ -224,6 +224,12 @@ def test_plan_progression_changes_parameters_session_by_session(api: Api) -> Non
         },
     )
     assert unknown_device.status_code == 422 and "device" in unknown_device.text
+    too_much = api.post(
+        f"{V1}/sessions",
+        "ther1",
+        json={"plan_id": plan_id, "parameters": {"guidance_pct": 180}},
+    )
+    assert too_much.status_code == 422 and "guidance_pct" in too_much.text
 
 
 def test_status_machine_refuses_illegal_transitions_with_409(api: Api) -> None:
