@@ -198,11 +198,19 @@ def main() -> int:
             ctx = browser.new_context()
             fp = ctx.new_page()
             fp.goto("data:text/html,<p>floor</p>")
+            fp.wait_for_function(
+                "performance.getEntriesByName('first-contentful-paint').length > 0",
+                timeout=10_000,
+            )
             floor_paint = fp.evaluate(
                 "performance.getEntriesByName('first-contentful-paint')[0]?.startTime ?? NaN"
             )
             fp.goto(server.url + "/")
             fp.wait_for_selector("form, h1")
+            fp.wait_for_function(
+                "performance.getEntriesByName('first-contentful-paint').length > 0",
+                timeout=10_000,
+            )
             first_paint = fp.evaluate(
                 "performance.getEntriesByName('first-contentful-paint')[0]?.startTime ?? NaN"
             )

@@ -21,7 +21,7 @@ function chartWidth(el) {
 
 // A chart of the last `windowS` seconds of some channels; push rows, draw on demand.
 export class LiveChart {
-  constructor(el, { title, unit, series, windowS = 10, height = 170, yRange = null }) {
+  constructor(el, { title, unit, series, windowS = 8, height = 170, yRange = null }) {
     this.el = el;
     this.series = series; // [{label, color, dash, index, scale}]
     this.windowS = windowS;

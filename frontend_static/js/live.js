@@ -10,6 +10,7 @@ const SPEEDS = ["VerySlow", "Slow", "Free", "Fast", "VeryFast"];
 const TERMINAL = new Set(["completed", "stopped", "estopped", "interrupted"]);
 const RAD2DEG = 180 / Math.PI;
 const DRAW_PERIOD_MS = 33; // charts redraw at ≤ 30 Hz: enough for the eye, cheap for the CPU
+const CHART_EVERY = 2;
 const VIEWER_REFRESH_MS = 4 * 60 * 1000; // the viewer cookie lives 10 min
 
 // Numbers the benchmark and the browser tests read.
@@ -392,6 +393,7 @@ export async function renderLive(main, id, page) {
   }
 
   let pendingWall = 0;
+  let rowCount = 0;
   let taxelIdx = null;
   let lastRow = null;
   function onFrame({ rows, cols, wall, values }) {
@@ -399,7 +401,11 @@ export async function renderLive(main, id, page) {
     liveStats.rows += rows;
     for (let r = 0; r < rows; r++) {
       const t = tIndex >= 0 ? values[r * cols + tIndex] : wall[r];
-      for (const c of charts) c.push(t, values, cols, r);
+      // Charts plot every CHART_EVERY-th sample (50 Hz: a gait cycle is ~1 s); the newest one
+      // is always plotted, so the latency is that of the stream.
+      if (++rowCount % CHART_EVERY === 0 || r === rows - 1) {
+        for (const c of charts) c.push(t, values, cols, r);
+      }
     }
     if (rows) {
       lastRow = values.subarray((rows - 1) * cols, rows * cols);
