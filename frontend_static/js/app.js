@@ -363,7 +363,7 @@ async function newSessionForm(patient) {
     mode: field("Mode", { name: "mode" }, { options: MODES }),
     trajectory: field("Trajectory", { name: "trajectory" }, { options: TRAJECTORIES }),
     speed: field("Walking speed", { name: "speed" }, { options: SPEEDS.map((s) => ({ value: s, label: s, selected: s === "Free" })) }),
-    guidance_pct: field("Guidance (%)", { name: "guidance_pct", type: "number", min: "0", max: "100", step: "1", value: "100" }, { hint: "0 = transparent, 100 = position control" }),
+    guidance_pct: field("Guidance (%)", { name: "guidance_pct", type: "number", min: "0", max: "100", step: "1", value: "100" }, { hint: "Active-assist mode: 0 = transparent, 100 = position control" }),
     resistance: field("Resistance (N·m·s/rad)", { name: "resistance", type: "number", min: "0", max: "200", step: "1", value: "0" }, { hint: "Active-resist mode: 0–200" }),
     duration_s: field("Duration (s)", { name: "duration_s", type: "number", min: "5", max: "7200", step: "1", value: "120", required: true }),
   };
@@ -393,7 +393,9 @@ async function newSessionForm(patient) {
       f[Object.keys(errors)[0]].control.focus();
       return;
     }
-    const parameters = { guidance_pct: g };
+    // Only the parameters the chosen mode has (passive is 100 % guidance by definition).
+    const parameters = {};
+    if (v.mode === "active-assist") parameters.guidance_pct = g;
     if (v.trajectory === "gait") parameters.speed = v.speed;
     if (v.mode === "active-resist") parameters.resistance = r;
     status.textContent = "Starting…";
