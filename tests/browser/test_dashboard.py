@@ -258,7 +258,7 @@ def test_guidance_slider_reaches_the_running_loop(
             "device": DEVICE,
             "mode": "passive",
             "trajectory": "gait",
-            "duration_s": 40,
+            "duration_s": 25,
         },
     ).json()["id"]
     assert client.post(f"/sessions/{session_id}/start").status_code == 200
