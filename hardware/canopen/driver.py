@@ -481,6 +481,7 @@ class CanopenExo(SafeContext):
             sdo.set(odx.CONTROLWORD, 0, cia402.CW_FAULT_RESET)
             sdo.set(odx.CONTROLWORD, 0, 0)
             self._enable(node)
+            self._send_heartbeat(force=True)
             node.last_heartbeat_s = time.monotonic()
             node.missed_cycles = 0
 

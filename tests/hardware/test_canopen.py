@@ -188,6 +188,7 @@ def test_estop_quick_stops_every_drive_holds_and_needs_a_reset(exo: EmulatedCano
     exo.reset()
     assert _all_states(exo) == {State402.OPERATION_ENABLED}
     _ticks(exo, 100, push)
+    assert exo.driver.faulted is None, exo.driver.fault_log[-3:]
     assert np.abs(exo.driver.read().tau_nm - push).max() < 0.1  # torque flows again
 
 
