@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import math
 from collections.abc import Mapping
+from dataclasses import replace
 from pathlib import Path
 from typing import Any
 
@@ -29,6 +30,8 @@ _COP_MIN_FORCE_N = 5.0
 GAIT_PELVIC_TILT_RAD = math.radians(12.0)
 GAIT_ANKLE_OFFSET_RAD = math.radians(8.0)
 GAIT_KNEE_SCALE = 1.0
+#: Toe-off at 60 % of the cycle: the stance fraction of normal walking (Perry; Schwartz 2008).
+GAIT_TOE_OFF_PHASE = 0.6
 _BADQACC = int(mujoco.mjtWarning.mjWARN_BADQACC)
 _WARNINGS = tuple(range(int(mujoco.mjtWarning.mjNWARNING)))
 
@@ -122,6 +125,15 @@ class SimulatedExo(SafeContext):
         self.model.opt.timestep = dt
         self.data = mujoco.MjData(self.model)
         self._index()
+        self._belt_ramp_s = 0.0
+        if (
+            self._belt_d >= 0
+            and self.options.treadmill_speed_m_s is None
+            and self.options.gait_pace_known
+        ):
+            # Lokomat-style: the belt follows the gait pattern, ramping up with its blend-in
+            self.spec = replace(self.spec, belt_speed_m_s=self.gait_belt_speed_m_s())
+            self._belt_ramp_s = self.options.belt_ramp_s
         self.reset(seed)
 
     # -- construction ------------------------------------------------------------------------
@@ -292,7 +304,7 @@ class SimulatedExo(SafeContext):
         from therapy.trajectories import PeriodicGait
 
         rom = {n: self.spec.joints[n].range for n in self.spec.joint_names}
-        kw.setdefault("speed", self.options.gait_speed)
+        kw.setdefault("speed", self.options.gait_speed or "Free")
         kw.setdefault("period_s", self.options.gait_period_s)
         names = self.joint_names
         offset = np.zeros(len(names))
@@ -311,6 +323,44 @@ class SimulatedExo(SafeContext):
         }
         gait = PeriodicGait(names, rom_rad=rom_in, **kw)
         return OffsetIntent(gait, offset, scale)
+
+    def gait_belt_speed_m_s(self) -> float:
+        """Belt speed that carries the stance foot of this device's gait (``gait_reference``
+        at the session's pace): the mean backward speed of the foot's contact point over
+        stance, relative to the held pelvis, from the model's forward kinematics (the
+        profile's chain on this patient). Stance runs from heel strike (phase 0 of the
+        normative cycle) to toe-off (``GAIT_TOE_OFF_PHASE``); the contact point is the lowest
+        taxel (the heel at heel strike, the toes at toe-off); both legs are averaged."""
+        ref = self.gait_reference()
+        period = float(ref.period_s or 1.0)
+        d = mujoco.MjData(self.model)
+        left_lag = 0.5  # therapy.trajectories.PeriodicGait: the left leg half a cycle later
+        travel: list[float] = []
+        for side, lag in (("right", 0.0), ("left", left_lag)):
+            x_hs = self._contact_x_m(d, ref, side, lag * period)
+            x_to = self._contact_x_m(d, ref, side, (lag + GAIT_TOE_OFF_PHASE) * period)
+            travel.append(x_hs - x_to)
+        return max(sum(travel) / len(travel), 0.0) / (GAIT_TOE_OFF_PHASE * period)
+
+    def _contact_x_m(self, d: mujoco.MjData, ref: OffsetIntent, side: str, t_s: float) -> float:
+        """x of a foot's lowest taxel relative to the pelvis, the legs at ``ref(t_s)``."""
+        m = self.model
+        q, qd, qdd = (np.zeros(self._n) for _ in range(3))
+        ref.sample_into(t_s, q, qd, qdd)
+        d.qpos[self._qadr] = q
+        self._couple_q(d)
+        mujoco.mj_kinematics(m, d)
+        geoms = [mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_GEOM, f"{side}_{k}") for k in TAXEL_NAMES]
+        z = d.geom_xpos[geoms, 2] - m.geom_size[geoms, 0]
+        return float(d.geom_xpos[geoms[int(np.argmin(z))], 0] - d.xpos[self._pelvis_body, 0])
+
+    def belt_speed_m_s(self, t_s: float) -> float:
+        """Belt speed at time ``t_s`` (quintic ramp from 0 when synchronised to the gait)."""
+        v = self.spec.belt_speed_m_s
+        if self._belt_ramp_s <= 0.0 or t_s >= self._belt_ramp_s:
+            return v
+        x = max(t_s, 0.0) / self._belt_ramp_s
+        return v * x * x * x * (10.0 - 15.0 * x + 6.0 * x * x)
 
     def initial_q(self) -> Float:
         return np.array([self.spec.init_q[n] for n in self.spec.joint_names])
@@ -359,9 +409,10 @@ class SimulatedExo(SafeContext):
         self._tick = 0
         self._harness_force_n = 0.0
 
-    def _couple_q(self) -> None:
+    def _couple_q(self, data: mujoco.MjData | None = None) -> None:
         """Put passive coupled joints (knee displacement) where their coupling holds them."""
-        spec, d = self.spec, self.data
+        spec = self.spec
+        d = self.data if data is None else data
         for s in SIDES:
             for jm in spec.legs[s].joints:
                 if jm.coupling == "knee_eq1":
@@ -504,7 +555,9 @@ class SimulatedExo(SafeContext):
             patient.fatigue_step(self._tmp_n)
             self._apply_patient_strength()
         if self._belt_d >= 0:
-            self._qvel[self._belt_d] = -self.spec.belt_speed_m_s
+            self._qvel[self._belt_d] = -(
+                self.belt_speed_m_s(self._t) if self._belt_ramp_s else self.spec.belt_speed_m_s
+            )
             if self._qpos[self._belt_q] < -_BELT_WRAP_M:
                 self._qpos[self._belt_q] += _BELT_WRAP_M  # the belt is uniform: wrap it
         if self._og_harness:

@@ -68,7 +68,10 @@ class SimOptions:
     intent_phase_lag_s: float = 0.0
     intent_variability_rad: float = 0.0
     gait_period_s: float | None = None
-    gait_speed: str = "Free"
+    gait_speed: str | None = None  # None: "Free" (and no gait pace known, see belt sync)
+    # treadmill/hemiplegic with a known gait pace and no treadmill_speed_m_s: the belt is
+    # synchronised to the gait and ramps up from 0 over this time (the trajectory's blend-in)
+    belt_ramp_s: float = 2.0
 
     @classmethod
     def from_kwargs(cls, kwargs: Mapping[str, Any]) -> SimOptions:
@@ -103,6 +106,11 @@ class SimOptions:
         opts.validate()
         return opts
 
+    @property
+    def gait_pace_known(self) -> bool:
+        """True when the session names a gait pace (speed class or stride period)."""
+        return self.gait_speed is not None or self.gait_period_s is not None
+
     def validate(self) -> None:
         _num("noise_q_rad", self.noise_q_rad, 0.0, 1.0)
         _num("noise_qd_rad_s", self.noise_qd_rad_s, 0.0, 100.0)
@@ -115,6 +123,7 @@ class SimOptions:
         _num("back_load_kg", self.back_load_kg, 0.0, 60.0)
         if self.treadmill_speed_m_s is not None:
             _num("treadmill_speed_m_s", self.treadmill_speed_m_s, 0.0, 3.0)
+        _num("belt_ramp_s", self.belt_ramp_s, 0.0, 60.0)
         if self.knee_spring_k_nm_per_rad is not None:
             _num("knee_spring_k_nm_per_rad", self.knee_spring_k_nm_per_rad, 0.0, 500.0)
         if self.harness_stiffness_n_per_m is not None:
@@ -135,7 +144,7 @@ class SimOptions:
         if not isinstance(self.intent, str) and not hasattr(self.intent, "sample_into"):
             raise ValueError("intent trajectory must have sample_into(t_s, q, qd, qdd)")
         speeds = ("VerySlow", "Slow", "Free", "Fast", "VeryFast")  # therapy.trajectories
-        if self.gait_speed not in speeds:
+        if self.gait_speed is not None and self.gait_speed not in speeds:
             raise ValueError(
                 f"gait_speed must be one of {', '.join(speeds)}, got {self.gait_speed!r}"
             )
