@@ -221,6 +221,44 @@ class SimulatedExo(SafeContext):
             2.0 * math.pi / o.quantisation_counts_per_rev if o.quantisation_counts_per_rev else 0.0
         )
         self._noisy = bool(o.noise_q_rad or o.noise_qd_rad_s or o.noise_force_n)
+        # knee-displacement couplings: MuJoCo's joint equality is a quartic; the profile's curve
+        # (paper 002 eq. 1) a quintic. Each tick the equality gets the quintic's 4th-order
+        # Taylor expansion about the current knee angle (re-expanded in powers of q), so the
+        # simulated displacement follows the profile's curve exactly at the operating point
+        # (the dropped term c5·(q − q_now)^5 is < 1e-12 m within one tick).
+        eqs, knees = [], []
+        for side in SIDES:
+            for jm in spec.legs[side].joints:
+                if jm.coupling == "knee_eq1":
+                    eqs.append(
+                        mujoco.mj_name2id(
+                            m, mujoco.mjtObj.mjOBJ_EQUALITY, f"{side}_{jm.name}_coupling"
+                        )
+                    )
+                    knees.append(int(self._qadr[spec.joint_names.index(f"{side}_knee_flexion")]))
+        self._eq_ids = np.array(eqs, dtype=np.intp)
+        self._eq_knee_q = np.array(knees, dtype=np.intp)
+        if len(eqs):
+            mm_deg = np.asarray(self.profile.features["knee_displacement_poly_mm_deg"], dtype=float)
+            powers = np.arange(len(mm_deg) - 1, -1, -1)  # polyval order: highest power first
+            c = (mm_deg * np.degrees(1.0) ** powers * 1e-3)[::-1]  # metres, powers of rad, ascending
+            c[0] = 0.0  # displacement 0 at 0 rad (profile.knee_displacement_m)
+            if len(c) > 6:
+                raise ValueError("knee displacement polynomial above degree 5 is not supported")
+            self._kd_c = np.zeros(6)
+            self._kd_c[: len(c)] = c
+            self._kd_binom = np.array([1.0, 5.0, 10.0, 10.0, 5.0])
+            self._kd_pow = np.arange(5, 0, -1, dtype=float)  # 5 − i for i = 0..4
+            self._set_couplings()
+
+    def _set_couplings(self) -> None:
+        """The equality's quartic = the profile's quintic minus c5·(q − q_c)^5, about q_c."""
+        c5 = self._kd_c[5]
+        for e, qa in zip(self._eq_ids, self._eq_knee_q, strict=True):
+            x_c = float(self.data.qpos[qa])
+            self.model.eq_data[e, :5] = (
+                self._kd_c[:5] - c5 * self._kd_binom * (-x_c) ** self._kd_pow
+            )
 
     def _make_patient(self, rng: np.random.Generator) -> SimulatedPatient:
         o, spec = self.options, self.spec
@@ -376,6 +414,8 @@ class SimulatedExo(SafeContext):
         mujoco.mj_resetData(m, d)
         d.qpos[self._qadr] = self.initial_q()
         self._couple_q()
+        if self._eq_ids.size:
+            self._set_couplings()
         mujoco.mj_kinematics(m, d)
         if self._free_q >= 0:
             # stand on the floor: lowest taxel bottom at z = 0
@@ -571,6 +611,8 @@ class SimulatedExo(SafeContext):
             err = 2.0 * quat[1:] * (1.0 if quat[0] >= 0 else -1.0)  # small-angle rotation vector
             w = self._qvel[self._free_d + 3 : self._free_d + 6]
             d.xfrc_applied[self._pelvis_body, 3:] = -self._bal_kp * err - self._bal_kd * w
+        if self._eq_ids.size:
+            self._set_couplings()
         mujoco.mj_step(self.model, d)
         self._t += self._dt
         self._tick += 1
@@ -617,6 +659,8 @@ class SimulatedExo(SafeContext):
         self.data.qpos[self._qadr] = q_rad
         if qd_rad_s is not None:
             self.data.qvel[self._dadr] = qd_rad_s
+        if self._eq_ids.size:
+            self._set_couplings()
         mujoco.mj_forward(self.model, self.data)
 
     def describe(self) -> Mapping[str, Any]:

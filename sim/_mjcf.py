@@ -69,6 +69,10 @@ TREADMILL_DEFAULT_SPEED_M_S = 0.6
 #: Shoe sole and heel pad: a slightly over-damped contact (MuJoCo solref: time constant, ratio).
 TAXEL_SOLREF = "0.04 1"
 TAXEL_SOLIMP = "0.3 0.95 0.01"
+#: The knee-displacement coupling is a rigid mechanism (paper 002's cam): a hard equality
+#: (2 ms time constant, impedance 0.9999 at any violation) so it does not sag under load.
+KNEE_COUPLING_SOLREF = "0.002 1"
+KNEE_COUPLING_SOLIMP = "0.9999 0.9999 0.001 0.5 2"
 FOOT_HEEL_FRAC = 0.23
 FOOT_WIDTH_FRAC = 0.38  # of foot length
 
@@ -617,7 +621,8 @@ def build_model_spec(
         lo, hi = joints[leg_names.index("knee_flexion")].range
         x = np.linspace(lo, hi, 200)
         # paper 002 eq. (1) is a quintic in degrees; MuJoCo's joint coupling takes a quartic
-        # in rad: least-squares fit over the patient's knee range (residual in extras)
+        # in rad: the file carries a least-squares fit over the patient's knee range (residual
+        # in extras); SimulatedExo replaces it each tick by the quintic's local expansion
         coef = np.polynomial.polynomial.polyfit(x, profile.knee_displacement_m(x), 4)
         resid = float(
             np.max(
@@ -632,7 +637,8 @@ def build_model_spec(
                 joint1=f"{s}_{jm.name}",
                 joint2=f"{s}_knee_flexion",
                 polycoef=_v(coef),
-                solref="0.005 1",
+                solref=KNEE_COUPLING_SOLREF,
+                solimp=KNEE_COUPLING_SOLIMP,
             )
     else:
         resid = 0.0

@@ -67,10 +67,6 @@ def _passive_gait(
     }
 
 
-@pytest.mark.xfail(
-    reason="sim's soft, quartic knee-displacement coupling (docs/notes/control.md): 0.004°",
-    strict=True,
-)
 def test_paper_002_computed_torque_without_friction_below_0_001_deg() -> None:
     err = _passive_gait("full-7dof", False)
     assert max(err.values()) < 0.001, err
