@@ -603,7 +603,13 @@ def control_tick(
     row[sl["tau_device_nm"]] = tau_dev
     if dev.tau_patient_nm is not None:
         row[sl["tau_patient_nm"]] = dev.tau_patient_nm
+    # Interaction torque (patient on device, per joint): a measured one (cuff force sensors)
+    # when the device reports it; else, with the exo rigidly bound to the limb (the simulation),
+    # everything the patient's muscles apply at a joint passes through the cuffs, so it is the
+    # patient's own torque. A device with neither leaves the column NaN (unknown).
     interaction = getattr(dev, "tau_interaction_nm", None)
+    if interaction is None:
+        interaction = dev.tau_patient_nm
     if interaction is not None:
         row[sl["tau_interaction_nm"]] = interaction
     row[k._sl_plantar] = dev.plantar_n.reshape(-1)

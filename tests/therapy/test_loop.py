@@ -92,6 +92,12 @@ def test_estop_category_1_brings_every_joint_to_rest_within_the_stop_time_and_ho
     rep = session_report(cols, estop_at_s=res.estop_requested_at_s)
     assert rep["estop_stop_time_s"] is not None and rep["estop_stop_time_s"] <= stop_time
     assert [e.code for e in res.events] == ["estop"]
+    # the exo is rigidly bound to the limb: the interaction torque is the patient's own
+    for j in exo.joint_names:
+        ti = cols[f"tau_interaction_nm.{j}"]
+        assert np.all(np.isfinite(ti)) and np.array_equal(ti, cols[f"tau_patient_nm.{j}"])
+    for j in exo.actuated_joint_names:
+        assert isinstance(rep["joints"][j]["interaction_torque_rms_nm"], float)
 
 
 def test_estop_category_0_turns_the_torque_off_at_once() -> None:
