@@ -133,7 +133,7 @@ class SimulatedExo(SafeContext):
         ):
             # Lokomat-style: the belt follows the gait pattern, ramping up with its blend-in
             self.spec = replace(self.spec, belt_speed_m_s=self.gait_belt_speed_m_s())
-            self._belt_ramp_s = self.options.belt_ramp_s
+            self._belt_ramp_s = self.options.gait_blend_in_s
         self.reset(seed)
 
     # -- construction ------------------------------------------------------------------------
@@ -241,7 +241,9 @@ class SimulatedExo(SafeContext):
         if len(eqs):
             mm_deg = np.asarray(self.profile.features["knee_displacement_poly_mm_deg"], dtype=float)
             powers = np.arange(len(mm_deg) - 1, -1, -1)  # polyval order: highest power first
-            c = (mm_deg * np.degrees(1.0) ** powers * 1e-3)[::-1]  # metres, powers of rad, ascending
+            c = (mm_deg * np.degrees(1.0) ** powers * 1e-3)[
+                ::-1
+            ]  # metres, powers of rad, ascending
             c[0] = 0.0  # displacement 0 at 0 rad (profile.knee_displacement_m)
             if len(c) > 6:
                 raise ValueError("knee displacement polynomial above degree 5 is not supported")
@@ -278,6 +280,7 @@ class SimulatedExo(SafeContext):
                 strength[i] = (o.strength_pct if o.strength_pct is not None else default) / 100.0
                 spas[i] = o.spasticity
         intent = self._intent()
+        walking = self._intent_kind() == "gait" and o.gait_pace_known
         return SimulatedPatient(
             names,
             self.patient_info.mass_kg,
@@ -290,6 +293,8 @@ class SimulatedExo(SafeContext):
             fatigue_per_min=o.fatigue_per_min,
             torque_noise_nm=o.patient_torque_noise_nm,
             dt_s=self._dt,
+            blend_in_s=o.gait_blend_in_s if walking else 0.0,
+            q_start_rad=self.initial_q(),
         )
 
     def _apply_patient_strength(self) -> None:
@@ -306,17 +311,24 @@ class SimulatedExo(SafeContext):
         m.actuator_forcerange[a, 0] = -p.max_torque_nm[sel] * s
         m.actuator_forcerange[a, 1] = p.max_torque_nm[sel] * s
 
-    def _intent(self) -> Intent | None:
-        o = self.options
-        kind = o.intent
+    def _intent_kind(self) -> str:
+        """The resolved intent: "gait", "hold", "none" or "trajectory"."""
+        kind = self.options.intent
         if not isinstance(kind, str):
-            return kind  # a Trajectory (recorded or generated) over device joint names
+            return "trajectory"
         if kind == "auto":
             # walkers walk; in sit-to-stand the patient lets the device rise them (holding the
             # seated pose would fight it); everyone else holds the initial pose
             kind = {"treadmill": "gait", "hemiplegic": "gait", "sit-to-stand": "none"}.get(
                 self.scenario, "hold"
             )
+        return kind
+
+    def _intent(self) -> Intent | None:
+        kind = self._intent_kind()
+        if kind == "trajectory":
+            intent: Intent = self.options.intent
+            return intent  # a Trajectory (recorded or generated) over device joint names
         if kind == "none":
             return None
         if kind == "hold":

@@ -69,9 +69,10 @@ class SimOptions:
     intent_variability_rad: float = 0.0
     gait_period_s: float | None = None
     gait_speed: str | None = None  # None: "Free" (and no gait pace known, see belt sync)
-    # treadmill/hemiplegic with a known gait pace and no treadmill_speed_m_s: the belt is
-    # synchronised to the gait and ramps up from 0 over this time (the trajectory's blend-in)
-    belt_ramp_s: float = 2.0
+    # with a known gait pace: the walker's gait intent blends in from the initial pose over
+    # this time, and (treadmill/hemiplegic, no treadmill_speed_m_s) the belt, synchronised to
+    # the gait, ramps up from 0 with it (the loop trajectory's blend-in is 2 s by default)
+    gait_blend_in_s: float = 2.0
 
     @classmethod
     def from_kwargs(cls, kwargs: Mapping[str, Any]) -> SimOptions:
@@ -123,7 +124,7 @@ class SimOptions:
         _num("back_load_kg", self.back_load_kg, 0.0, 60.0)
         if self.treadmill_speed_m_s is not None:
             _num("treadmill_speed_m_s", self.treadmill_speed_m_s, 0.0, 3.0)
-        _num("belt_ramp_s", self.belt_ramp_s, 0.0, 60.0)
+        _num("gait_blend_in_s", self.gait_blend_in_s, 0.0, 60.0)
         if self.knee_spring_k_nm_per_rad is not None:
             _num("knee_spring_k_nm_per_rad", self.knee_spring_k_nm_per_rad, 0.0, 500.0)
         if self.harness_stiffness_n_per_m is not None:

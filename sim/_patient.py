@@ -144,9 +144,16 @@ class SimulatedPatient:
         fatigue_per_min: float = 0.0,
         torque_noise_nm: float = 0.0,
         dt_s: float = 0.001,
+        blend_in_s: float = 0.0,
+        q_start_rad: Float | None = None,
     ) -> None:
         self.joint_names = tuple(joint_names)
         n = len(self.joint_names)
+        # start walking from the initial pose: a quintic blend from q_start into the intent
+        self.blend_in_s = max(float(blend_in_s), 0.0)
+        self._q_start = np.zeros(n) if q_start_rad is None else np.array(q_start_rad, dtype=float)
+        self._qb = np.zeros(n)
+        self._qdb = np.zeros(n)
         self.max_torque_nm, self.kp, self.kd = patient_gains(self.joint_names, mass_kg)
         self._kd_kp = np.divide(self.kd, self.kp, out=np.zeros(n), where=self.kp > 0)
         self._ctrl = np.zeros(n)
@@ -198,7 +205,14 @@ class SimulatedPatient:
         self._rows = rows
 
     def reference(self, t_s: float) -> tuple[Float, Float]:
-        """The patient's intended pose and velocity at ``t_s`` (with lag and variability)."""
+        """The patient's intended pose and velocity at ``t_s`` (with lag and variability),
+        blended in from the start pose over ``blend_in_s``."""
+        qr, qdr = self._reference_raw(t_s)
+        if self.intent is not None and t_s < self.blend_in_s:
+            return self._blended(t_s, qr, qdr)
+        return qr, qdr
+
+    def _reference_raw(self, t_s: float) -> tuple[Float, Float]:
         if self.intent is None:
             return self._qr, self._qdr
         t = max(0.0, t_s - self.phase_lag_s)
@@ -216,6 +230,18 @@ class SimulatedPatient:
             self._qr += self._var
         return self._qr, self._qdr
 
+    def _blended(self, t_s: float, qr: Float, qdr: Float) -> tuple[Float, Float]:
+        x = min(max(t_s / self.blend_in_s, 0.0), 1.0)
+        sb = x * x * x * (10.0 - 15.0 * x + 6.0 * x * x)
+        dsb = 30.0 * x * x * (1.0 - x) ** 2 / self.blend_in_s
+        q0 = self._q_start
+        np.subtract(qr, q0, out=self._qdb)
+        self._qdb *= dsb  # ds/dt · (q_intent − q_start)
+        self._qdb += sb * qdr
+        np.multiply(qr, sb, out=self._qb)
+        self._qb += (1.0 - sb) * q0
+        return self._qb, self._qdb
+
     @property
     def has_extras(self) -> bool:
         return self._has_spas or self.torque_noise_nm > 0.0
@@ -225,7 +251,7 @@ class SimulatedPatient:
         the PD pull kp·(q_ref − q) + kd·(qd_ref − qd)."""
         if self.intent is None:
             return self._ctrl
-        if self._table_q is not None and self._ou_b <= 0.0:
+        if self._table_q is not None and self._ou_b <= 0.0 and t_s >= self.blend_in_s:
             t = max(0.0, t_s - self.phase_lag_s)
             i = int(round((t % self._period) / self._period * self._rows)) % self._rows
             return self._table_ctrl[i]

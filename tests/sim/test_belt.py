@@ -62,8 +62,8 @@ def test_synchronised_belt_ramps_up_from_rest() -> None:
     assert seen[0] == pytest.approx(0.0, abs=1e-6)  # starts at rest
     assert seen[999] == pytest.approx(0.5 * v, rel=0.01)  # quintic midpoint at 1 s of 2 s
     assert seen[2599] == pytest.approx(v, rel=1e-3)
-    with pytest.raises(ValueError, match="belt_ramp_s"):
-        sim.SimulatedExo("treadmill-3dof", PATIENT, "treadmill", belt_ramp_s=-1.0)
+    with pytest.raises(ValueError, match="gait_blend_in_s"):
+        sim.SimulatedExo("treadmill-3dof", PATIENT, "treadmill", gait_blend_in_s=-1.0)
 
 
 @pytest.mark.xfail(
@@ -94,3 +94,23 @@ def test_passive_gait_on_the_treadmill_tracks() -> None:
     for name, joint in report["joints"].items():
         if name.endswith(("hip_flexion", "knee_flexion")):
             assert joint["tracking_rms_deg"] < 5.0, name
+
+
+def test_walker_with_a_known_pace_starts_from_standing() -> None:
+    """With a gait pace the walker's intent blends in from the initial pose with the belt (a
+    patient does not start mid-stride at full speed); without one it starts at once."""
+    exo = sim.SimulatedExo("treadmill-3dof", PATIENT, "treadmill", gait_speed="Free")
+    p, ref = exo.patient, exo.gait_reference()
+    n = len(exo.joint_names)
+    q, qd, qdd = np.zeros(n), np.zeros(n), np.zeros(n)
+    q0, qd0 = (a.copy() for a in p.reference(0.0))
+    assert np.allclose(q0, exo.initial_q()) and np.allclose(qd0, 0.0)
+    mid, _ = p.reference(1.0)
+    ref.sample_into(1.0, q, qd, qdd)
+    assert np.allclose(mid, 0.5 * (exo.initial_q() + q), atol=1e-3)  # quintic midpoint
+    late, _ = p.reference(2.5)
+    ref.sample_into(2.5, q, qd, qdd)
+    assert np.allclose(late, q, atol=2e-3)  # the tabulated intent itself (±dt/2 in phase)
+    plain = sim.SimulatedExo("treadmill-3dof", PATIENT, "treadmill").patient
+    ref.sample_into(0.0, q, qd, qdd)
+    assert np.allclose(plain.reference(0.0)[0], q, atol=2e-3)
