@@ -68,9 +68,11 @@ def test_synchronised_belt_ramps_up_from_rest() -> None:
 
 @pytest.mark.xfail(
     strict=True,
-    reason="relaxed 70 kg patient, 30 % BWS, synchronised belt: treadmill-3dof stops on a "
-    "knee joint-speed fault at 1.0 s; full-7dof completes 20 s at 40 deg hip rms (stance drives "
-    "saturate under the load; the same PD tracks at 2 deg rms with 95 % BWS)",
+    reason="the normative stance foot (pelvis held) does not move at one speed (contact "
+    "point 0.9-1.3 m/s), so it slips on any constant-speed belt and the sliding friction "
+    "(mu 1) saturates the hip/knee drives: treadmill-3dof stops on a knee joint-speed fault at "
+    "1.0 s, full-7dof completes 20 s at 40 deg hip rms; with mu 0.3 the same PD tracks at "
+    "2-8 deg rms, with 95 % BWS at 2 deg. Needs a belt-adapted stance trajectory",
 )
 def test_passive_gait_on_the_treadmill_tracks() -> None:
     """The issue's command, short: passive gait at the synchronised belt completes and tracks
