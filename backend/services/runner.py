@@ -149,8 +149,8 @@ class TherapyLoop:
                 self.device.estop()
         return self.row
 
-    def _command(self, name: str, **args: Any) -> None:
-        self.kernel.apply_command(name, self._t_s, args)
+    def _command(self, command: str, **args: Any) -> None:
+        self.kernel.apply_command(command, self._t_s, args)
 
     def pause(self) -> None:
         self._command("pause")
@@ -165,10 +165,18 @@ class TherapyLoop:
         self._command("estop", category=int(self.spec.parameters.get("estop_category", 1)))
 
     def set_parameters(self, parameters: Mapping[str, Any]) -> None:
+        """Live parameter change; a ``"mode"`` key switches mode first (crossfaded), as when a
+        therapist lowers guidance in a passive session (→ active-assist, like Lokomat)."""
         from therapy.modes import mode_parameters
 
-        mode_parameters(self.kernel.mode_name, dict(parameters))  # all valid, or none applied
-        self._command("set", **dict(parameters))
+        params = dict(parameters)
+        mode = params.pop("mode", None)
+        target = self.kernel.mode_name if mode is None else str(mode)
+        mode_parameters(target, params)  # all valid, or none applied
+        if target != self.kernel.mode_name:
+            self._command("mode", name=target)
+        if params:
+            self._command("set", **params)
 
     def pop_events(self) -> list[tuple[str, float | None, dict[str, Any]]]:
         out: list[tuple[str, float | None, dict[str, Any]]] = []

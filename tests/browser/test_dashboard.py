@@ -233,20 +233,7 @@ def test_clinician_flow(
     context.close()
 
 
-@pytest.mark.parametrize(
-    "mode",
-    [
-        "active-assist",
-        pytest.param(
-            "passive",
-            marks=pytest.mark.xfail(
-                strict=True,
-                reason="runner's set_parameters does not switch the mode yet: "
-                "{'mode': 'active-assist', 'guidance_pct': 80} → 422 (docs/notes/dashboard.md)",
-            ),
-        ),
-    ],
-)
+@pytest.mark.parametrize("mode", ["active-assist", "passive"])
 def test_guidance_slider_reaches_the_running_loop(
     server: LiveServer, browser: object, client: httpx.Client, mode: str
 ) -> None:
@@ -301,6 +288,17 @@ def test_guidance_slider_reaches_the_running_loop(
         assert row["parameters"]["guidance_pct"] == 80
         if mode == "passive":  # guidance < 100 % is assist-as-needed
             assert row["parameters"]["mode"] == "active-assist"
+
+            def loop_switched() -> bool:
+                evs = client.get(f"/sessions/{session_id}/events").json()
+                return any(
+                    e["kind"] == "mode_change"
+                    and (e.get("data") or {}).get("mode") == "active-assist"
+                    for e in evs
+                )
+
+            # The loop itself switched (crossfaded) to active-assist and recorded it.
+            wait_for(loop_switched, 10, "the loop's mode change event")
         events = client.get(f"/sessions/{session_id}/events").json()
         assert any(e["kind"] == "parameter_change" for e in events)
 
