@@ -52,9 +52,11 @@ def main() -> None:
     next_t = time.perf_counter()
     for k in range(args.ticks):
         if args.paced:
+            # Sleep, not spin: the emulated drives run in this process's other threads.
             next_t += 0.001
-            while time.perf_counter() < next_t:
-                pass
+            delay = next_t - time.perf_counter()
+            if delay > 0:
+                time.sleep(delay)
         w0 = time.perf_counter()
         c0 = time.thread_time()
         exo.read()
