@@ -11,7 +11,7 @@ Other parts' routes (exports, stream, simulations) use these too::
 from __future__ import annotations
 
 from collections.abc import Callable, Iterator
-from typing import Annotated, Any
+from typing import Annotated, Any, TypeVar
 
 from fastapi import Depends, HTTPException, Path, Request, status
 from fastapi.security import OAuth2PasswordBearer
@@ -23,6 +23,8 @@ from backend.db.engine import Database
 from backend.db.models import Patient, TherapyPlan, TherapySession, User
 from backend.schemas.common import INT32_MAX
 from backend.security import TokenError, decode_access_token
+
+_Row = TypeVar("_Row")
 
 API_PREFIX = "/api/v1"
 
@@ -173,35 +175,52 @@ PlanIdPath = Annotated[int, Path(ge=1, le=INT32_MAX, description="plan id")]
 SessionIdPath = Annotated[int, Path(ge=1, le=INT32_MAX, description="session id")]
 
 
-def get_patient_for_user(
-    db: Session, user: User, patient_id: int, request: Request | None = None
-) -> Patient:
-    """The patient if ``user`` may see it; 404 (never 403: existence is not revealed)."""
+def _get_or_deny(
+    db: Session,
+    user: User,
+    request: Request | None,
+    kind: str,
+    object_id: int,
+    fetch: Callable[[], _Row],
+) -> _Row:
+    """The record if ``user`` may see it; 404 (never 403: existence is not revealed)."""
     try:
-        return crud.get_patient(db, user=user, patient_id=patient_id)
+        return fetch()
     except LookupError as exc:
         if request is None:
             raise HTTPException(status_code=404, detail=str(exc)) from exc
-        raise deny(db, request, user, "read", "patient", patient_id, 404, str(exc)) from exc
+        raise deny(db, request, user, "read", kind, object_id, 404, str(exc)) from exc
+
+
+def get_patient_for_user(
+    db: Session, user: User, patient_id: int, request: Request | None = None
+) -> Patient:
+    return _get_or_deny(
+        db,
+        user,
+        request,
+        "patient",
+        patient_id,
+        lambda: crud.get_patient(db, user=user, patient_id=patient_id),
+    )
 
 
 def get_plan_for_user(
     db: Session, user: User, plan_id: int, request: Request | None = None
 ) -> TherapyPlan:
-    try:
-        return crud.get_plan(db, user=user, plan_id=plan_id)
-    except LookupError as exc:
-        if request is None:
-            raise HTTPException(status_code=404, detail=str(exc)) from exc
-        raise deny(db, request, user, "read", "plan", plan_id, 404, str(exc)) from exc
+    return _get_or_deny(
+        db, user, request, "plan", plan_id, lambda: crud.get_plan(db, user=user, plan_id=plan_id)
+    )
 
 
 def get_session_for_user(
     db: Session, user: User, session_id: int, request: Request | None = None
 ) -> TherapySession:
-    try:
-        return crud.get_session(db, user=user, session_id=session_id)
-    except LookupError as exc:
-        if request is None:
-            raise HTTPException(status_code=404, detail=str(exc)) from exc
-        raise deny(db, request, user, "read", "session", session_id, 404, str(exc)) from exc
+    return _get_or_deny(
+        db,
+        user,
+        request,
+        "session",
+        session_id,
+        lambda: crud.get_session(db, user=user, session_id=session_id),
+    )

@@ -174,6 +174,8 @@ class DriveEmulator:
             node.add_write_callback(self._make_write_cb(drive))
             node.add_read_callback(self._make_read_cb(drive))
             self.drives.append(drive)
+        self._joint_index = [list(device.joint_names).index(s.joint) for s in specs]
+        self._state = device.read()
         self.network.subscribe(0x80, self._on_sync)
         self.network.subscribe(0, self._on_nmt)
         self.network.subscribe(0x700 + master_node_id, self._on_master_heartbeat)
@@ -183,6 +185,7 @@ class DriveEmulator:
     # -- life cycle -------------------------------------------------------------------------
     def start(self) -> None:
         self.device.start()
+        self._state = self.device.read()
         for d in self.drives:
             d.node.nmt.send_command(0x81)  # reset: boot-up message
             d.node.nmt.send_command(0x80)  # pre-operational
@@ -359,23 +362,22 @@ class DriveEmulator:
     def _on_sync(self, can_id: int, data: bytearray, timestamp: float) -> None:
         self.sync_count += 1
         self._send_heartbeats()
-        state = self.device.read()
-        index = {name: i for i, name in enumerate(state.joint_names)}
+        state = self._state  # only this handler steps the device: last SYNC's reading holds
         torques = np.zeros(len(self.drives))
         with self._lock:
             for k, d in enumerate(self.drives):
-                i = index[d.spec.joint]
+                i = self._joint_index[k]
                 torques[k] = self._drive_torque_nm(
                     d, float(state.q_rad[i]), float(state.qd_rad_s[i])
                 )
                 d.applied_torque_nm = float(torques[k])
         self.device.command(torques)
         self.device.advance()
-        state = self.device.read()
-        for d in self.drives:
+        state = self._state = self.device.read()
+        for k, d in enumerate(self.drives):
             if d.heartbeat_stopped or not d.tpdo_layout:
                 continue
-            i = index[d.spec.joint]
+            i = self._joint_index[k]
             q = float(state.q_rad[i])
             qd = float(state.qd_rad_s[i])
             sensor = float("nan") if d.nan_sensor else float(state.tau_nm[i])
