@@ -199,21 +199,184 @@ def _database(tmp_path: Path) -> str:
     return url
 
 
-def test_replay_and_resimulate_a_database_session(
-    simulated: Path, tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+# ---------------------------------------------------------------------------------------------
+# sessions with in-session commands
+# ---------------------------------------------------------------------------------------------
+CMD_PLAN = {"device": "treadmill-3dof", "scenario": "suspended", "mode": "passive", "trajectory": "gait",
+            "duration_s": 2.0, "seed": 3,
+            "patient": {"height_m": 1.66, "mass_kg": 64.0, "affected_side": "right",
+                        "strength_pct": 60}}  # fmt: skip
+#: (tick, command, payload): a live mode switch with a guidance, a guidance change, a pause
+#: and a resume, an e-stop
+CMD_SCRIPT: list[tuple[int, str, dict[str, Any]]] = [
+    (100, "set_parameters", {"mode": "active-assist", "guidance_pct": 80.0}),
+    (1200, "set_parameters", {"guidance_pct": 70.0}),
+    (1300, "pause", {}),
+    (1500, "resume", {}),
+    (1850, "estop", {}),
+]
+
+
+def _record_like_the_runner(
+    plan: dict[str, Any], script: list[tuple[int, str, dict[str, Any]]], directory: Path
+) -> list[dict[str, Any]]:
+    """A clinic session as the session runner's worker records it, without its 1 kHz pacing:
+    the worker's own loop (``runner.TherapyLoop``) stepped tick by tick, each command applied
+    before its tick's step (as ``runner._run_loop`` drains its pipe), telemetry through the
+    telemetry store's writer. Returns the events in the order the database gets them: the
+    API's request record (no tick), then the worker's record of applying it (t_s = tick·dt;
+    ``estop_applied`` with the tick; pause/resume with the tick — see docs/notes/analysis.md
+    for that runner hook)."""
+    from backend.cli.simulate import make_device
+    from backend.services.runner import TherapyLoop
+    from therapy.loop import SessionSpec
+
+    spec = SessionSpec.from_dict(plan)
+    loop = TherapyLoop(spec, make_device(spec))
+    writer = store.TelemetryWriter(directory, loop.columns, dt_s=spec.dt_s)
+    events: list[dict[str, Any]] = [{"kind": "start", "t_s": None, "data": {}}]
+    todo = sorted(script, key=lambda c: c[0])
+    k = 0
+    loop.device.start()
+    while not loop.finished:
+        while todo and todo[0][0] == k:
+            _, kind, payload = todo.pop(0)
+            t_s = k * spec.dt_s
+            if kind == "set_parameters":
+                events.append({"kind": "parameter_change", "t_s": None,
+                               "data": {"parameters": payload}})  # fmt: skip
+                loop.set_parameters(payload)
+                events.append({"kind": "parameter_change", "t_s": t_s,
+                               "data": {"parameters": payload}})  # fmt: skip
+            elif kind == "estop":
+                loop.estop()
+                events.append({"kind": "estop_applied", "t_s": t_s, "data": {"tick": k}})
+                events.append({"kind": "estop", "t_s": None,
+                               "data": {"source": "api", "reached_runner": True}})  # fmt: skip
+            else:
+                events.append({"kind": kind, "t_s": None, "data": {}})
+                getattr(loop, kind)()
+                events.append({"kind": kind, "t_s": t_s, "data": {"tick": k}})
+        writer.append_row(loop.step(0.0))
+        k += 1
+    writer.close()
+    loop.device.close()
+    assert not todo, "the script outlived the session"
+    return events
+
+
+def _modes(columns: dict[str, Any]) -> np.ndarray:
+    """The mode column as names (the runner stores codes, `exo simulate` names)."""
+    from backend.cli.resimulate import _labels
+
+    return np.asarray(_labels("mode", columns["mode"])).astype(str)
+
+
+def test_resimulate_reapplies_live_commands_at_their_ticks(tmp_path: Path) -> None:
+    """A session with a live mode switch, guidance changes, a pause/resume and an e-stop:
+    re-simulating it with unchanged parameters gives the same telemetry, sample for sample;
+    running its plan alone does not (the commands mattered)."""
+    src = tmp_path / "session"
+    events = _record_like_the_runner(CMD_PLAN, CMD_SCRIPT, src)
+    (src / "plan.json").write_text(json.dumps(CMD_PLAN))
+    with open(src / "events.jsonl", "w") as fh:  # the worker's own records only
+        for ev in events:
+            if ev["t_s"] is not None:
+                fh.write(json.dumps(ev) + "\n")
+    original = store.read_columns(src)
+    # the commands took effect: guidance ramps down from 100 % (passive) once switched
+    g, modes = original["guidance_pct"], _modes(original)
+    assert g[99] == 100.0 and g[200:1850].min() < 90.0
+    assert set(modes[:100]) == {"passive"} and set(modes[200:1850]) == {"active-assist"}
+
+    out = tmp_path / "same"
+    res = CliRunner().invoke(app, ["resimulate", str(src), "--out", str(out)])
+    assert res.exit_code == 0, res.output
+    assert "telemetry identical to the original" in res.output
+    assert "re-applied 5 of 5 session command(s)" in res.output
+    again = store.read_columns(out)
+    assert telemetry_differences(original, again) == []
+    comparison = json.loads((out / "comparison.json").read_text())
+    assert [(c["tick"], c["kind"], c["applied"]) for c in comparison["commands"]["reapplied"]] == [
+        (t, kind, True) for t, kind, _ in CMD_SCRIPT
+    ]
+    assert comparison["commands"]["unplaced"] == []
+
+    plain = tmp_path / "plan-alone"
+    res = CliRunner().invoke(
+        app, ["resimulate", str(src), "--ignore-commands", "--out", str(plain)]
+    )
+    assert res.exit_code == 0, res.output
+    alone = store.read_columns(plain)
+    assert telemetry_differences(original, alone) != []
+    assert set(_modes(alone)) == {"passive"}
+
+
+def test_an_override_wins_over_recorded_commands_that_set_the_same_parameter(
+    tmp_path: Path,
 ) -> None:
-    """A clinic session: telemetry written by the telemetry store, report computed by the
-    runner from the stored files, rows in the database. Replay by id reproduces it; resimulate
-    re-runs its prescription with the same patient and seed."""
+    src = tmp_path / "session"
+    events = _record_like_the_runner(CMD_PLAN, CMD_SCRIPT, src)
+    (src / "plan.json").write_text(json.dumps(CMD_PLAN))
+    with open(src / "events.jsonl", "w") as fh:
+        for ev in events:
+            fh.write(json.dumps(ev) + "\n")
+    out = tmp_path / "g40"
+    res = CliRunner().invoke(app, ["resimulate", str(src), "--guidance", "40", "--out", str(out)])
+    assert res.exit_code == 0, res.output
+    comparison = json.loads((out / "comparison.json").read_text())
+    cmds = comparison["commands"]
+    assert cmds["dropped"] == [
+        {"tick": 100, "kind": "set_parameters", "parameters": {"guidance_pct": 80.0}},
+        {"tick": 1200, "kind": "set_parameters", "parameters": {"guidance_pct": 70.0}},
+    ]
+    # the mode switch, pause, resume and e-stop still happen, at their ticks
+    assert [(c["tick"], c["kind"], c.get("parameters")) for c in cmds["reapplied"]] == [
+        (100, "set_parameters", {"mode": "active-assist"}),
+        (1300, "pause", None),
+        (1500, "resume", None),
+        (1850, "estop", None),
+    ]
+    assert all(c["applied"] for c in cmds["reapplied"])
+    cols = store.read_columns(out)
+    modes = _modes(cols)
+    assert set(modes[:100]) == {"passive"} and set(modes[200:1850]) == {"active-assist"}
+    assert modes[-1] in ("estop", "stopping")
+    # 40 % throughout: the guidance goes lower than in the recorded session (80 %, 70 %)
+    g, g_rec = cols["guidance_pct"], store.read_columns(src)["guidance_pct"]
+    assert g[1849] < g_rec[1849] - 5.0 and g[:100].tolist() == g_rec[:100].tolist()
+
+
+def test_commands_without_a_recorded_tick_are_reported_not_guessed() -> None:
+    from backend.services.simulations import command_schedule
+
+    events = [
+        {"kind": "parameter_change", "t_s": None, "data": {"parameters": {"band_deg": 2.0}}},
+        {"kind": "start", "t_s": None, "data": {}},
+        {"kind": "parameter_change", "t_s": None, "data": {"parameters": {"guidance_pct": 5}}},
+        {"kind": "parameter_change", "t_s": 0.25, "data": {"parameters": {"guidance_pct": 5}}},
+        {"kind": "pause", "t_s": None, "data": {}},  # the API's record; the runner gave no tick
+        {"kind": "estop", "t_s": None, "data": {"reached_runner": False}},
+    ]
+    commands, unplaced = command_schedule(events)
+    assert [c.as_dict() for c in commands] == [
+        {"tick": 250, "kind": "set_parameters", "parameters": {"guidance_pct": 5}}
+    ]
+    assert unplaced == [{"kind": "pause", "t_s": None, "data": {}}]
+
+
+def test_replay_and_resimulate_a_database_session(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """A clinic session with live commands: telemetry written by the worker's loop and the
+    telemetry store, report computed by the runner from the stored files, events as the API
+    and the worker record them. Replay by id reproduces the report; resimulate re-runs its
+    prescription with the same patient and seed and its commands, and reproduces the
+    telemetry."""
     from backend.db import crud
     from backend.db.engine import Database
     from backend.services.runner import compute_report
-    from backend.services.simulations import (
-        load_recorded,
-        plan_from_db_session,
-        read_telemetry,
-        run_plan,
-    )
+    from backend.services.simulations import load_recorded, plan_from_db_session, read_telemetry
 
     url = _database(tmp_path)
     monkeypatch.setenv("EXO_DATABASE_URL", url)
@@ -230,28 +393,22 @@ def test_replay_and_resimulate_a_database_session(
             s,
             user=user,
             data={"patient_id": patient.id, "device": "treadmill-3dof", "mode": "passive",
-                  "trajectory": "gait", "duration_s": 0.5, "parameters": {"seed": 2}},
+                  "trajectory": "gait", "duration_s": 1.6, "parameters": {"seed": 3}},
         )  # fmt: skip
         session_id = row.id
         snapshot, device = dict(row.plan_snapshot), row.device
     patient_spec = {"height_m": 1.66, "mass_kg": 64.0, "affected_side": "right"}
     plan = plan_from_db_session(device, snapshot, patient_spec)
-    assert plan["seed"] == 2 and plan["patient"] == patient_spec and plan["parameters"] == {}
-    columns, _ = run_plan(plan)
+    assert plan["seed"] == 3 and plan["patient"] == patient_spec and plan["parameters"] == {}
     directory = tmp_path / "sessions" / str(session_id)
-    names = list(columns)
-    strings = [c for c in names if np.asarray(columns[c]).dtype.kind not in "fiu"]
-    writer = store.TelemetryWriter(directory, names, string_columns=strings)
-    for i in range(len(columns["t_s"])):
-        writer.append({c: columns[c][i] for c in names})
-    writer.close()
+    events = _record_like_the_runner({**plan, "duration_s": 1.6}, CMD_SCRIPT[:4], directory)
     spec = {"session_id": session_id, "device": device, "patient": patient_spec}
     report = compute_report(store.read_columns(directory), spec)
     with db.session() as s:
         crud.transition(s, session_id=session_id, action="start")
-        crud.add_event(
-            s, session_id=session_id, kind="parameter_change", t_s=0.3, data={"band_deg": 3.0}
-        )
+        for ev in events:
+            crud.add_event(s, session_id=session_id, kind=ev["kind"], t_s=ev["t_s"],
+                           data=ev["data"])  # fmt: skip
         crud.finish_session(s, session_id=session_id, status="completed", report=report, summary={})
         r = s.get(type(row), session_id)
         assert r is not None
@@ -269,12 +426,8 @@ def test_replay_and_resimulate_a_database_session(
         app, ["resimulate", str(session_id), "--out", str(tmp_path / "resim-db")]
     )
     assert resim.exit_code == 0, resim.output
+    assert "re-applied 4 of 4 session command(s)" in resim.output
     assert "telemetry identical to the original" in resim.output
-    assert "1 live command(s) (parameter_change)" in resim.output
-    comparison = json.loads((tmp_path / "resim-db" / "comparison.json").read_text())
-    assert comparison["live_events_not_reapplied"] == [
-        {"kind": "parameter_change", "t_s": 0.3, "data": {"band_deg": 3.0}}
-    ]
 
 
 def test_replay_drives_the_3d_viewer_to_the_end(simulated: Path) -> None:

@@ -1,13 +1,20 @@
 """``exo resimulate SESSION_ID_OR_DIR``: re-run a session's plan with other parameters.
 
 Same simulated patient, same device options, same seed; only what the options change differs.
-Writes the new ``plan.json``, ``telemetry.parquet``, ``report.json`` and a side-by-side
+Writes the new ``plan.json``, ``telemetry.parquet``, ``report.json``, a side-by-side
 ``comparison.csv`` / ``comparison.json`` (original vs re-simulated: tracking error, assistance,
-patient and device work, gait metrics). Without changes it checks that the re-simulation
-reproduces the original telemetry sample for sample (``lateness_s``, a wall-clock measure of a
-paced session, is not physics and is left out of that check). Commands given while a clinic
-session ran (parameter changes, pause, e-stop) are listed, not re-applied: the re-simulation
-runs the session's plan.
+patient and device work, gait metrics) and ``run.json`` (wall-clock time of this run; every
+other file is a function of the inputs only: the same inputs give byte-identical files).
+
+Commands given while a clinic session ran (live parameter changes, a mode switch, pause,
+resume, stop, e-stop) are re-applied at the tick the session recorded applying them, the way
+the session runner applied them (before that tick's control step). A parameter the researcher
+overrides holds for the whole re-simulation: recorded commands that set that same parameter
+are dropped (``--mode`` drops recorded mode switches), the rest of each command still applies
+(``comparison.json`` lists what was re-applied, dropped, refused). ``--ignore-commands`` runs
+the plan alone. Without changes it checks that the re-simulation reproduces the original
+telemetry sample for sample (``lateness_s``, a wall-clock measure of a paced session, is not
+physics and is left out of that check).
 """
 
 from __future__ import annotations
@@ -128,25 +135,47 @@ def comparison_rows(original: Mapping[str, Any], new: Mapping[str, Any]) -> list
     return rows
 
 
+def overridden_command_parameters(overrides: Sequence[tuple[str, Any]]) -> set[str]:
+    """Names, as live commands carry them, of the parameters the overrides set
+    (``guidance_pct`` for ``--guidance``, ``mode`` for ``--mode``)."""
+    names: set[str] = set()
+    for key, _value in overrides:
+        path = sims.axis_path(key)
+        if path == "mode":
+            names.add("mode")
+        elif path.startswith("parameters."):
+            names.add(path[len("parameters.") :])
+    return names
+
+
 def resimulate(
     rec: sims.Recorded,
     overrides: Sequence[tuple[str, Any]],
     out: Path,
     *,
     save_telemetry: bool = True,
+    ignore_commands: bool = False,
 ) -> dict[str, Any]:
-    """Run the changed plan; write files; return the comparison summary."""
+    """Run the changed plan (with the session's commands); write files; return the summary."""
     from therapy.metrics import dumps_report, recompute_report
 
     if rec.plan is None:
         raise sims.SourceError(f"{rec.label}: no plan.json (or plan in report.json) to re-run")
     plan = sims.normalise_plan(apply_overrides(rec.plan, overrides))
+    recorded, unplaced = sims.command_schedule(rec.live_events, float(plan.get("dt_s") or 0.001))
+    if ignore_commands:
+        commands: list[sims.Command] = []
+        dropped = [c.as_dict() for c in recorded]
+    else:
+        commands, dropped = sims.without_overridden(
+            recorded, overridden_command_parameters(overrides)
+        )
     original_columns = rec.columns()
     original_report = (
         rec.report if rec.report is not None else recompute_report(original_columns, {})
     )
     t0 = time.perf_counter()
-    columns, report = sims.run_plan(plan)
+    columns, report, outcomes = sims.run_plan_with_commands(plan, commands)
     wall_s = time.perf_counter() - t0
     report = json.loads(dumps_report(report))
     out.mkdir(parents=True, exist_ok=True)
@@ -164,16 +193,25 @@ def resimulate(
         "source": rec.label,
         "overrides": {k: v for k, v in overrides},
         "plan": plan,
-        "wall_s": wall_s,
         "simulated_s": report.get("duration_s"),
         "comparison": rows,
+        "commands": {
+            "reapplied": outcomes,
+            "dropped": dropped,
+            "dropped_because": "--ignore-commands"
+            if ignore_commands
+            else "overridden (the override holds for the whole re-simulation)",
+            "unplaced": unplaced,
+        },
     }
-    summary["live_events_not_reapplied"] = rec.live_events
-    if not overrides:
+    if not overrides and not ignore_commands:
         diffs = telemetry_differences(original_columns, stored_new)
         summary["telemetry_identical"] = not diffs
         summary["telemetry_differences"] = diffs[:20]
     (out / "comparison.json").write_text(json.dumps(summary, indent=1, sort_keys=True) + "\n")
+    run_info = {"wall_s": wall_s, "real_time_factor": (summary["simulated_s"] or 0.0) / wall_s}
+    (out / "run.json").write_text(json.dumps(run_info, indent=1, sort_keys=True) + "\n")
+    summary["wall_s"] = wall_s
     return summary
 
 
@@ -210,8 +248,23 @@ def register(app: typer.Typer) -> None:
         ] = None,
         out: Annotated[Path | None, typer.Option(help="output folder")] = None,
         telemetry: Annotated[bool, typer.Option(help="write telemetry.parquet")] = True,
+        ignore_commands: Annotated[
+            bool,
+            typer.Option(
+                "--ignore-commands",
+                help="run the plan alone, without the commands given during the session",
+            ),
+        ] = False,
     ) -> None:
-        """Re-run a session's plan (same patient and seed) with other parameters; compare."""
+        """Re-run a session's plan (same patient and seed) with other parameters; compare.
+
+        Commands given during the session (live parameter changes and mode switches, pause,
+        resume, stop, e-stop) are re-applied at the tick they were applied. An option you
+        give wins over the session's commands for that parameter: with --guidance 40 the
+        guidance is 40 % throughout (recorded guidance changes are dropped; --mode drops
+        recorded mode switches); everything else in those commands, and every other command,
+        is still re-applied. --ignore-commands runs the plan alone.
+        """
         overrides: list[tuple[str, Any]] = []
         for key, value in (
             ("mode", mode),
@@ -233,7 +286,13 @@ def register(app: typer.Typer) -> None:
                 target = (
                     rec.telemetry_dir / "resim" if rec.kind == "dir" else Path(f"resim-{source}")
                 )
-            summary = resimulate(rec, overrides, target, save_telemetry=telemetry)
+            summary = resimulate(
+                rec,
+                overrides,
+                target,
+                save_telemetry=telemetry,
+                ignore_commands=ignore_commands,
+            )
         except (sims.SourceError, sims.GridError, ValueError, OSError) as exc:
             raise _fail(str(exc).splitlines()[0] if str(exc) else type(exc).__name__) from None
         except KeyboardInterrupt:
@@ -258,11 +317,31 @@ def register(app: typer.Typer) -> None:
         typer.echo(
             f"re-simulated {summary['simulated_s']:.2f} s in {summary['wall_s']:.2f} s ({rate:.0f}× real time); wrote {target}"
         )
-        if summary["live_events_not_reapplied"]:
-            kinds = sorted({e["kind"] for e in summary["live_events_not_reapplied"]})
+        cmds = summary["commands"]
+        if cmds["reapplied"]:
+            applied = [c for c in cmds["reapplied"] if c["applied"]]
+            kinds = sorted({c["kind"] for c in applied})
             typer.echo(
-                f"note: the session had {len(summary['live_events_not_reapplied'])} live "
-                f"command(s) ({', '.join(kinds)}); the re-simulation runs its plan without them",
+                f"re-applied {len(applied)} of {len(cmds['reapplied'])} session command(s)"
+                + (f" ({', '.join(kinds)})" if kinds else "")
+                + " at their recorded ticks"
+            )
+            for c in cmds["reapplied"]:
+                if not c["applied"]:
+                    typer.echo(
+                        f"note: command at tick {c['tick']} ({c['kind']}) not applied: {c['error']}",
+                        err=True,
+                    )
+        if cmds["dropped"]:
+            typer.echo(
+                f"note: {len(cmds['dropped'])} recorded command(s) dropped: {cmds['dropped_because']}",
+                err=True,
+            )
+        if cmds["unplaced"]:
+            kinds = sorted({e["kind"] for e in cmds["unplaced"]})
+            typer.echo(
+                f"note: {len(cmds['unplaced'])} session command(s) ({', '.join(kinds)}) have no "
+                "recorded tick and are not re-applied; the telemetry differs from there on",
                 err=True,
             )
         if "telemetry_identical" in summary:

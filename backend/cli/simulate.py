@@ -3,7 +3,10 @@
 Writes to ``--out``: ``telemetry.parquet`` (the CONTRACTS columns; float32 except ``t_s``,
 ``tick``; ``mode``/``fault`` as names), ``report.json`` (`therapy.metrics.session_report` of the
 columns as stored, plus the run summary), ``plan.json`` (the resolved plan: ``--plan`` of it
-re-runs the same session) and PNG plots. Bad arguments: one line on stderr, exit code 2.
+re-runs the same session), ``run.json`` (wall-clock figures of this run: ``wall_s``,
+``real_time_factor``) and PNG plots. The same plan and seed give byte-identical
+``telemetry.parquet``, ``report.json`` and ``plan.json``; only ``run.json`` measures the machine.
+Bad arguments: one line on stderr, exit code 2.
 
 `run_plan` is the one headless entry point (also for ``exo batch`` / ``exo resimulate``).
 """
@@ -32,6 +35,17 @@ FloatArray = np.ndarray
 
 #: Plan fields that are simulator options rather than therapy (`SessionSpec.sim`).
 _FLOAT32_EXEMPT = ("t_s", "tick")
+
+#: Keys of `RunResult.summary()` that measure the machine, not the session: they go to
+#: ``run.json``, not into the report (same plan and seed → byte-identical report.json).
+WALL_CLOCK_KEYS: tuple[str, ...] = ("wall_s", "real_time_factor")
+
+
+def split_wall_clock(summary: Mapping[str, Any]) -> tuple[dict[str, Any], dict[str, Any]]:
+    """(the run summary without wall-clock figures, the wall-clock figures)."""
+    run = {k: v for k, v in summary.items() if k not in WALL_CLOCK_KEYS}
+    wall = {k: summary[k] for k in WALL_CLOCK_KEYS if k in summary}
+    return run, wall
 
 
 def normalise_plan(plan: Mapping[str, Any]) -> SessionSpec:
@@ -63,8 +77,13 @@ def run_plan(
     *,
     progress: Callable[[float], None] | None = None,
     device: Any = None,
+    on_kernel: Callable[[Any], Callable[[np.ndarray], None] | None] | None = None,
 ) -> tuple[dict[str, np.ndarray], dict[str, Any], RunResult]:
-    """Run a plan headless: (columns as stored, report, run result)."""
+    """Run a plan headless: (columns as stored, report, run result).
+
+    The report holds no wall-clock figures (they are in ``result.wall_s``). ``on_kernel``
+    (re-simulation of in-session commands) is called with the built `ControlKernel` before
+    the first tick and may return an ``on_record(row)`` callback, called after every tick."""
     from therapy.devices import load_device
     from therapy.metrics import body_weight_from_mass, session_report
 
@@ -83,10 +102,12 @@ def run_plan(
         if progress is not None and rows.size:
             progress(min(float(rows[-1, 0]) / total, 1.0))
 
+    on_record = on_kernel(kernel) if on_kernel is not None else None
     runner = LoopRunner(
         kernel,
         exo,
         paced=False,
+        on_record=on_record,
         on_block=on_block if progress else None,
         block_rows=500,
         handle_signals=False,
@@ -107,7 +128,7 @@ def run_plan(
         estop_at_s=estop_at,
         body_weight_n=body_weight_n,
     )
-    report["run"] = result.summary()
+    report["run"], _wall = split_wall_clock(result.summary())
     return columns, report, result
 
 
@@ -333,8 +354,11 @@ def register(app: typer.Typer) -> None:
                 if c.startswith("q_ref_rad.") and np.isfinite(columns[c]).any()
             )
             files += write_plots(out_dir, columns, actuated)
+        files.append("run.json")
         report["files"] = files
         (out_dir / "report.json").write_text(dumps_report(report))
+        _run, wall = split_wall_clock(result.summary())
+        (out_dir / "run.json").write_text(json.dumps(wall, indent=2, sort_keys=True) + "\n")
         summ = report.get("summary", {})
         rms, mx = summ.get("tracking_rms_deg"), summ.get("tracking_max_deg")
         line = (

@@ -169,12 +169,24 @@ WALL_CLOCK_RUN_KEYS: tuple[str, ...] = ("wall_s", "real_time_factor")
 
 def run_plan(plan: Mapping[str, Any]) -> tuple[dict[str, Any], dict[str, Any]]:
     """Run one plan headless: (telemetry columns as stored, report without wall-clock data)."""
-    columns, report, _result = _plan_api().run_plan(dict(plan))
+    columns, report, _ = run_plan_with_commands(plan, ())
+    return columns, report
+
+
+def run_plan_with_commands(
+    plan: Mapping[str, Any], commands: Sequence[Command]
+) -> tuple[dict[str, Any], dict[str, Any], list[dict[str, Any]]]:
+    """`run_plan` with in-session commands re-applied at their recorded ticks, as the session
+    runner applied them: (columns, report, what became of each command)."""
+    schedule = CommandSchedule(commands) if commands else None
+    columns, report, _result = _plan_api().run_plan(
+        dict(plan), on_kernel=schedule.attach if schedule is not None else None
+    )
     run = report.get("run")
     if isinstance(run, dict):
         for key in WALL_CLOCK_RUN_KEYS:
             run.pop(key, None)
-    return columns, report
+    return columns, report, schedule.outcomes() if schedule is not None else []
 
 
 def plan_duration_s(plan: Mapping[str, Any]) -> float:
@@ -950,8 +962,210 @@ class JobManager:
 # =============================================================================================
 # Recorded sessions: an `exo simulate` output folder, or a session in the database
 # =============================================================================================
-#: Session events that changed a running session (re-simulation starts from the plan instead).
-LIVE_EVENT_KINDS: tuple[str, ...] = ("parameter_change", "pause", "resume", "stop", "estop")
+#: Session events that changed a running session: commands, as the API recorded the request
+#: (no tick) and as the session's worker recorded applying it (``t_s`` = tick · dt, and for
+#: ``estop_applied`` the ``tick``). ``start`` marks where the running session begins.
+LIVE_EVENT_KINDS: tuple[str, ...] = (
+    "start",
+    "parameter_change",
+    "pause",
+    "resume",
+    "stop",
+    "estop",
+    "estop_applied",
+)
+#: Commands (their names in :class:`Command`) and the event kinds that record applying them.
+COMMAND_KINDS: tuple[str, ...] = ("set_parameters", "pause", "resume", "stop", "estop")
+_APPLIED_KIND = {
+    "parameter_change": "set_parameters",
+    "pause": "pause",
+    "resume": "resume",
+    "stop": "stop",
+    "estop_applied": "estop",
+}
+_REQUEST_KIND = {
+    "parameter_change": "set_parameters",
+    "pause": "pause",
+    "resume": "resume",
+    "stop": "stop",
+    "estop": "estop",
+}
+CONTROL_DT_S = 0.001
+
+
+@dataclass(frozen=True)
+class Command:
+    """One in-session command: applied before tick ``tick`` (as the session runner does: its
+    worker drains its command pipe at the start of every tick, before the control step)."""
+
+    tick: int
+    kind: str  # one of COMMAND_KINDS
+    parameters: Mapping[str, Any] = field(default_factory=dict)  # set_parameters only
+
+    def as_dict(self) -> dict[str, Any]:
+        out: dict[str, Any] = {"tick": self.tick, "kind": self.kind}
+        if self.kind == "set_parameters":
+            out["parameters"] = dict(self.parameters)
+        return out
+
+
+def _event_tick(event: Mapping[str, Any], dt_s: float) -> int | None:
+    data = event.get("data") or {}
+    tick = data.get("tick") if isinstance(data, Mapping) else None
+    if isinstance(tick, int | float) and not isinstance(tick, bool):
+        return int(tick)
+    t_s = event.get("t_s")
+    if isinstance(t_s, int | float) and not isinstance(t_s, bool) and math.isfinite(t_s):
+        return int(round(float(t_s) / dt_s))
+    return None
+
+
+def command_schedule(
+    events: Sequence[Mapping[str, Any]], dt_s: float = CONTROL_DT_S
+) -> tuple[list[Command], list[dict[str, Any]]]:
+    """The commands of a recorded session, in tick order, and the ones that cannot be placed.
+
+    A command is placed at the tick its worker recorded applying it (``parameter_change`` with
+    ``t_s``; ``estop_applied``; ``pause`` / ``resume`` / ``stop`` with ``t_s`` or a ``tick``).
+    The API's own records of the requests (no ``t_s``) are duplicates of those; a request of a
+    kind with fewer applied records than requests has no tick and is returned as unplaced.
+    Requests recorded before the session's ``start`` changed its plan, not the running session.
+    """
+    started = not any(e.get("kind") == "start" for e in events)
+    placed: list[tuple[int, int, Command]] = []
+    requests: dict[str, list[dict[str, Any]]] = {k: [] for k in COMMAND_KINDS}
+    applied: dict[str, int] = dict.fromkeys(COMMAND_KINDS, 0)
+    for order, ev in enumerate(events):
+        kind = str(ev.get("kind"))
+        if kind == "start":
+            started = True
+            continue
+        data = ev.get("data") or {}
+        tick = _event_tick(ev, dt_s) if kind in _APPLIED_KIND else None
+        if tick is not None and kind != "estop":
+            name = _APPLIED_KIND[kind]
+            params: dict[str, Any] = {}
+            if name == "set_parameters":
+                raw = data.get("parameters", data) if isinstance(data, Mapping) else {}
+                params = {k: v for k, v in dict(raw).items() if k != "tick"}
+            placed.append((tick, order, Command(tick, name, params)))
+            applied[name] += 1
+        elif kind in _REQUEST_KIND and started:
+            if (
+                kind == "estop"
+                and isinstance(data, Mapping)
+                and not data.get("reached_runner", True)
+            ):
+                continue  # never reached the loop
+            requests[_REQUEST_KIND[kind]].append(dict(ev))
+    unplaced: list[dict[str, Any]] = []
+    for name in COMMAND_KINDS:
+        extra = len(requests[name]) - applied[name]
+        if extra > 0:
+            unplaced.extend(requests[name][-extra:])
+    placed.sort(key=lambda x: (x[0], x[1]))
+    return [c for _, _, c in placed], unplaced
+
+
+def without_overridden(
+    commands: Sequence[Command], overridden: Iterable[str]
+) -> tuple[list[Command], list[dict[str, Any]]]:
+    """Commands with the parameters the researcher overrode taken out (the override holds for
+    the whole re-simulation: ``--guidance 40`` means 40 % throughout, so a recorded guidance
+    change is dropped; a recorded mode switch is dropped when ``--mode`` is given). Returns
+    (the commands left, what was dropped)."""
+    names = set(overridden)
+    kept: list[Command] = []
+    dropped: list[dict[str, Any]] = []
+    for cmd in commands:
+        if cmd.kind != "set_parameters" or not names & set(cmd.parameters):
+            kept.append(cmd)
+            continue
+        gone = {k: v for k, v in cmd.parameters.items() if k in names}
+        rest = {k: v for k, v in cmd.parameters.items() if k not in names}
+        dropped.append({"tick": cmd.tick, "kind": cmd.kind, "parameters": gone})
+        if rest:
+            kept.append(Command(cmd.tick, cmd.kind, rest))
+    return kept, dropped
+
+
+class CommandSchedule:
+    """Applies commands to a `ControlKernel` at their ticks, exactly as the session runner's
+    worker does (``backend.services.runner.TherapyLoop``): before the tick's control step,
+    with the previous tick's time, a ``mode`` key switching the mode first, every parameter
+    of a change checked before any is applied; a command the loop refuses (ValueError) is
+    not applied and is reported."""
+
+    def __init__(self, commands: Sequence[Command]) -> None:
+        self.commands = sorted(commands, key=lambda c: c.tick)  # stable: recorded order kept
+        self._next = 0
+        self._kernel: Any = None
+        self._results: list[dict[str, Any]] = []
+
+    def attach(self, kernel: Any) -> Any:
+        """``run_plan``'s ``on_kernel``: commands due before tick 0 now; the rest after the
+        tick before theirs (``on_record``), which is the same moment as before theirs."""
+        self._kernel = kernel
+        self._apply_due(0, 0.0)
+        if self._next >= len(self.commands):
+            return None
+        next_tick = self.commands[self._next].tick
+
+        def on_record(row: Any) -> None:
+            nonlocal next_tick
+            tick = int(row[1]) + 1
+            if tick >= next_tick:
+                self._apply_due(tick, float(row[0]))
+                if self._next < len(self.commands):
+                    next_tick = self.commands[self._next].tick
+                else:
+                    next_tick = 1 << 62
+
+        return on_record
+
+    def _apply_due(self, tick: int, t_prev_s: float) -> None:
+        while self._next < len(self.commands) and self.commands[self._next].tick <= tick:
+            cmd = self.commands[self._next]
+            self._next += 1
+            result = cmd.as_dict()
+            try:
+                self._apply(cmd, t_prev_s)
+                result["applied"] = True
+            except ValueError as exc:
+                result["applied"] = False
+                result["error"] = str(exc).splitlines()[0] if str(exc) else "ValueError"
+            self._results.append(result)
+
+    def _apply(self, cmd: Command, t_s: float) -> None:
+        k = self._kernel
+        if cmd.kind == "estop":
+            k.apply_command(
+                "estop", t_s, {"category": int(k.spec.parameters.get("estop_category", 1))}
+            )
+        elif cmd.kind in ("pause", "resume", "stop"):
+            k.apply_command(cmd.kind, t_s, {})
+        elif cmd.kind == "set_parameters":
+            from therapy.modes import mode_parameters
+
+            params = dict(cmd.parameters)
+            mode = params.pop("mode", None)
+            target = k.mode_name if mode is None else str(mode)
+            mode_parameters(target, params)  # all valid, or none applied
+            if target != k.mode_name:
+                k.apply_command("mode", t_s, {"name": target})
+            if params:
+                k.apply_command("set", t_s, params)
+        else:
+            raise ValueError(f"unknown command {cmd.kind!r}")
+
+    def outcomes(self) -> list[dict[str, Any]]:
+        """Each command with ``applied`` (and the loop's ``error`` when refused); commands
+        after the end of the session are ``applied: false``, ``error: "after the end"``."""
+        rest = [
+            {**c.as_dict(), "applied": False, "error": "after the end of the session"}
+            for c in self.commands[self._next :]
+        ]
+        return [*self._results, *rest]
 
 
 class SourceError(ValueError):
@@ -968,7 +1182,8 @@ class Recorded:
     report: dict[str, Any] | None
     plan: dict[str, Any] | None
     patient: dict[str, Any] | None = None
-    # commands given while a clinic session ran (kind, t_s, data): not part of its plan
+    # commands given while a clinic session ran (kind, t_s, data), in recorded order; see
+    # command_schedule for how they become ticks
     live_events: list[dict[str, Any]] = field(default_factory=list)
 
     def columns(self) -> dict[str, Any]:
@@ -1030,6 +1245,20 @@ def _read_json(path: Path, what: str) -> dict[str, Any] | None:
     return data
 
 
+def _folder_events(directory: Path) -> list[dict[str, Any]]:
+    """Command events of a session runner's telemetry folder (``events.jsonl``: the worker's
+    own records; a torn last line is skipped)."""
+    path = directory / "events.jsonl"
+    out: list[dict[str, Any]] = []
+    if path.exists():
+        for line in path.read_text(encoding="utf-8").splitlines():
+            with contextlib.suppress(json.JSONDecodeError):
+                ev = json.loads(line)
+                if isinstance(ev, dict) and ev.get("kind") in LIVE_EVENT_KINDS:
+                    out.append({k: ev.get(k) for k in ("kind", "t_s", "data")})
+    return out
+
+
 def plan_from_db_session(
     device: str, snapshot: Mapping[str, Any], patient: Mapping[str, Any]
 ) -> dict[str, Any]:
@@ -1073,7 +1302,7 @@ def load_recorded(source: str, *, settings: Any = None) -> Recorded:
 
         if not store.list_files(path).readable:
             raise SourceError(f"{path}: no telemetry here (expected telemetry.parquet)")
-        return Recorded(str(path), "dir", path, report, plan)
+        return Recorded(str(path), "dir", path, report, plan, live_events=_folder_events(path))
     if not source.isdigit():
         raise SourceError(f"no such session or folder: {source}")
     session_id = int(source)
