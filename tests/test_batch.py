@@ -118,17 +118,18 @@ def test_two_workers_give_the_same_results_as_one(tmp_path: Path) -> None:
         result = runner.invoke(
             app,
             ["batch", str(grid_path), "--workers", str(workers), "--out", str(out),
-             "--no-progress", "--no-plots"],
+             "--no-progress", "--no-plots", "--telemetry"],
         )  # fmt: skip
         assert result.exit_code == 0, result.output
         outs[workers] = out
     one, two = outs[1], outs[2]
     assert (one / "summary.csv").read_bytes() == (two / "summary.csv").read_bytes()
-    assert pq.read_table(one / "summary.parquet").equals(pq.read_table(two / "summary.parquet"))
+    assert (one / "summary.parquet").read_bytes() == (two / "summary.parquet").read_bytes()
+    # same inputs and seed: every case's files byte for byte (wall clock only in timing.json)
     for case in sorted((one / "cases").iterdir()):
-        assert (case / "report.json").read_bytes() == (
-            two / "cases" / case.name / "report.json"
-        ).read_bytes()
+        for name in ("report.json", "telemetry.parquet", "plan.json"):
+            assert (case / name).read_bytes() == (two / "cases" / case.name / name).read_bytes()
+        assert "wall_s" not in (case / "report.json").read_text()
     rows = pq.read_table(one / "summary.parquet").to_pylist()
     assert [r["case"] for r in rows] == [0.0, 1.0, 2.0, 3.0]
     assert all(r["error"] == "" for r in rows)

@@ -131,6 +131,18 @@ def test_resimulate_with_unchanged_parameters_reproduces_the_telemetry(
     a = json.loads((simulated / "report.json").read_text())
     b = json.loads((out / "report.json").read_text())
     assert a["summary"] == b["summary"] and a["joints"] == b["joints"]
+    # a second identical re-simulation: every file byte for byte, wall clock only in run.json
+    out2 = tmp_path / "same-again"
+    result = CliRunner().invoke(app, ["resimulate", str(simulated), "--out", str(out2)])
+    assert result.exit_code == 0, result.output
+    names = sorted(p.name for p in out.iterdir())
+    assert names == sorted(p.name for p in out2.iterdir())
+    assert {"report.json", "telemetry.parquet", "comparison.json", "run.json"} <= set(names)
+    for name in names:
+        if name != "run.json":
+            assert (out / name).read_bytes() == (out2 / name).read_bytes(), name
+    assert "wall_s" not in (out / "comparison.json").read_text()
+    assert json.loads((out / "run.json").read_text())["wall_s"] > 0
 
 
 def test_resimulate_with_other_guidance_reports_the_differences(

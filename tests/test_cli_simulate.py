@@ -73,16 +73,25 @@ def test_simulate_writes_telemetry_report_plan_and_plots(tmp_path: Path) -> None
     assert t[-1] > 2.95  # held after the stop until the end of the session
 
 
-def test_plan_json_reproduces_the_run(tmp_path: Path) -> None:
-    a, b = tmp_path / "a", tmp_path / "b"
-    assert _simulate(a, "--duration", "1.0").exit_code == 0
+def test_same_inputs_and_seed_give_byte_identical_files(tmp_path: Path) -> None:
+    """Two runs of the same arguments, and a run of the first one's plan.json: telemetry,
+    report and plan byte for byte; wall-clock figures only in run.json."""
+    a, b, c = tmp_path / "a", tmp_path / "b", tmp_path / "c"
+    for out in (a, b):
+        res = _simulate(out, "--duration", "1.0", "--no-plots")
+        assert res.exit_code == 0, res.output
     res = runner.invoke(
-        app, ["simulate", "--plan", str(a / "plan.json"), "--out", str(b), "--no-plots"]
+        app, ["simulate", "--plan", str(a / "plan.json"), "--out", str(c), "--no-plots"]
     )
     assert res.exit_code == 0, res.output
-    ra = json.loads((a / "report.json").read_text())
-    rb = json.loads((b / "report.json").read_text())
-    assert ra["joints"] == rb["joints"] and ra["summary"] == rb["summary"]
+    for name in ("telemetry.parquet", "report.json", "plan.json"):
+        assert (a / name).read_bytes() == (b / name).read_bytes(), name
+        assert (a / name).read_bytes() == (c / name).read_bytes(), name
+    report = json.loads((a / "report.json").read_text())
+    assert "wall_s" not in json.dumps(report) and "real_time_factor" not in json.dumps(report)
+    assert report["run"]["ticks"] > 900 and "run.json" in report["files"]
+    run = json.loads((a / "run.json").read_text())
+    assert run["wall_s"] > 0 and run["real_time_factor"] > 0
 
 
 @pytest.mark.parametrize(
