@@ -14,11 +14,12 @@ from pathlib import Path
 from typing import Any
 
 import mujoco
+import mujoco.rollout
 import numpy as np
 from numpy.typing import NDArray
 
 from sim._legs import SIDES, patient_from
-from sim._mjcf import ModelSpec, build_model_spec
+from sim._mjcf import BELT_DRIVE, ModelSpec, build_model_spec
 from sim._options import SimOptions
 from sim._patient import HoldPose, Intent, OffsetIntent, SimulatedPatient
 from therapy.device import TAXEL_NAMES, DeviceState, FaultEvent, SafeContext
@@ -32,7 +33,21 @@ GAIT_ANKLE_OFFSET_RAD = math.radians(8.0)
 GAIT_KNEE_SCALE = 1.0
 #: Toe-off at 60 % of the cycle: the stance fraction of normal walking (Perry; Schwartz 2008).
 GAIT_TOE_OFF_PHASE = 0.6
+#: A knee-displacement coupling is re-expanded when its knee moved this far (see
+#: ``SimulatedExo._update_couplings``).
+COUPLING_REEXPAND_RAD = 0.02
+#: Sensor noise is drawn this many ticks at a time (same seed → same draws).
+_NOISE_BLOCK_TICKS = 1024
 _BADQACC = int(mujoco.mjtWarning.mjWARN_BADQACC)
+#: ``advance_many``: at most this many ticks per C-stepped chunk (knee couplings are
+#: re-expanded between chunks), and the belt servo's gain as h·kv / belt mass: 0.05 is a
+#: 20-tick time constant, adds 5 % to the belt's inertia within a step and keeps its speed
+#: to ≈ 20 × the per-tick path's in-step drift (h·F/M: 4e-3 m/s at a 200 N foot shear). Of
+#: 0 (coasting), 0.01, 0.03, 0.1, 1 this one followed the per-tick path closest (walker, 2 s).
+FAST_CHUNK_MAX_TICKS = 50
+BELT_SERVO_KV_SCALE = 0.05
+_FULLPHYSICS = int(mujoco.mjtState.mjSTATE_FULLPHYSICS)
+_CTRL_SPEC = int(mujoco.mjtState.mjSTATE_CTRL)
 _WARNINGS = tuple(range(int(mujoco.mjtWarning.mjNWARNING)))
 
 
@@ -197,6 +212,10 @@ class SimulatedExo(SafeContext):
         self._harness_dof = (
             int(m.jnt_dofadr[tz]) if tz is not None and spec.harness_preload_n else -1
         )
+        self._belt_act = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_ACTUATOR, BELT_DRIVE)
+        self._belt_body = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_BODY, "belt")
+        self._belt_mass = float(m.body_mass[self._belt_body]) if self._belt_body >= 0 else 0.0
+        self._belt_kv = BELT_SERVO_KV_SCALE * self._belt_mass / self._dt
         belt = joint_or_none("belt_x")
         self._belt_q = int(m.jnt_qposadr[belt]) if belt is not None else -1
         self._belt_d = int(m.jnt_dofadr[belt]) if belt is not None else -1
@@ -251,16 +270,34 @@ class SimulatedExo(SafeContext):
             self._kd_c[: len(c)] = c
             self._kd_binom = np.array([1.0, 5.0, 10.0, 10.0, 5.0])
             self._kd_pow = np.arange(5, 0, -1, dtype=float)  # 5 − i for i = 0..4
+            self._kd_c5binom = self._kd_c[5] * self._kd_binom
+            self._kd_xc = [0.0] * len(eqs)
+            self._eq_data = m.eq_data
             self._set_couplings()
 
     def _set_couplings(self) -> None:
         """The equality's quartic = the profile's quintic minus c5·(q − q_c)^5, about q_c."""
         c5 = self._kd_c[5]
-        for e, qa in zip(self._eq_ids, self._eq_knee_q, strict=True):
+        eq_data = self.model.eq_data
+        for k, (e, qa) in enumerate(zip(self._eq_ids, self._eq_knee_q, strict=True)):
             x_c = float(self.data.qpos[qa])
-            self.model.eq_data[e, :5] = (
-                self._kd_c[:5] - c5 * self._kd_binom * (-x_c) ** self._kd_pow
-            )
+            eq_data[e, :5] = self._kd_c[:5] - c5 * self._kd_binom * (-x_c) ** self._kd_pow
+            self._kd_xc[k] = x_c
+        self._kd_pairs = [
+            (int(e), int(qa), k)
+            for k, (e, qa) in enumerate(zip(self._eq_ids, self._eq_knee_q, strict=True))
+        ]
+
+    def _update_couplings(self) -> None:
+        """Re-expand a coupling only when its knee has moved ``COUPLING_REEXPAND_RAD`` from the
+        expansion point: the dropped term c5·(q − q_c)^5 stays below 1e-12 m (c5 ≈ 2e-4 m/rad⁵
+        on full-7dof), so the displacement is the profile's curve as if re-expanded every tick."""
+        qpos, xc = self._qpos, self._kd_xc
+        for e, qa, k in self._kd_pairs:
+            x = qpos[qa]
+            if abs(x - xc[k]) > COUPLING_REEXPAND_RAD:
+                self._eq_data[e, :5] = self._kd_c[:5] - self._kd_c5binom * (-x) ** self._kd_pow
+                xc[k] = x
 
     def _make_patient(self, rng: np.random.Generator) -> SimulatedPatient:
         o, spec = self.options, self.spec
@@ -444,6 +481,28 @@ class SimulatedExo(SafeContext):
         self._w_qvel = d.warning[int(mujoco.mjtWarning.mjWARN_BADQVEL)]
         self._w_qacc = d.warning[_BADQACC]
         self._ctrl_cmd = np.zeros(len(self._act_names))
+        self._cmd_shape = self._ctrl_cmd.shape
+        self._ctrl_dev = d.ctrl[self._dev_slice]  # views into MjData: written in place per tick
+        self._ctrl_pat = d.ctrl[self._pat_slice]
+        k2 = 2 * self._k
+        touch = self._touch
+        self._touch_flat = (
+            d.sensordata[touch] if isinstance(touch, slice) else None
+        )  # a view when the taxel sensors are contiguous (always, as generated)
+        self._touch_k2 = k2
+        self._noise_i = _NOISE_BLOCK_TICKS
+        self._noise_q: Float | None = None
+        self._noise_qd: Float | None = None
+        self._noise_f: Float | None = None
+        # the patient's servo targets: constant, a table row per tick, or ctrl_ref(t)
+        self._pat_const = self.patient.constant_ctrl
+        tab = self.patient.ctrl_table()
+        self._pat_tab: Float | None = None
+        if tab is not None:
+            table, self._pat_period, self._pat_rows, self._pat_lag, self._pat_from = tab
+            self._pat_tab = np.ascontiguousarray(table[:, self._pat_pos])
+        self._ctrl_pat[:] = self.patient.ctrl_ref(0.0)[self._pat_pos]
+        self._coupled = bool(self._eq_ids.size)
         self._sat_any = False
         self._extra = np.zeros(self._n)
         self._tmp_n = np.zeros(self._n)
@@ -510,36 +569,51 @@ class SimulatedExo(SafeContext):
         self._started = True
 
     def read(self) -> DeviceState:
+        # every array handed out is this read's own (consumers may keep states across ticks)
         q = self._qpos[self._qadr]
         qd = self._qvel[self._dadr]
-        plantar = self._sensordata[self._touch].reshape(2, self._k)
         if self._q_res:
             np.round(q / self._q_res, out=q)
             q *= self._q_res
+        noise_f = None
         if self._noisy:
-            o = self.options
-            if o.noise_q_rad:
-                q += self._rng.normal(0.0, o.noise_q_rad, self._n)
-            if o.noise_qd_rad_s:
-                qd += self._rng.normal(0.0, o.noise_qd_rad_s, self._n)
-            if o.noise_force_n:
-                plantar = plantar + self._rng.normal(0.0, o.noise_force_n, plantar.shape)
-                np.maximum(plantar, 0.0, out=plantar)
+            i = self._noise_i
+            if i == _NOISE_BLOCK_TICKS:
+                self._draw_noise()
+                i = 0
+            self._noise_i = i + 1
+            if self._noise_q is not None:
+                q += self._noise_q[i]
+            if self._noise_qd is not None:
+                qd += self._noise_qd[i]
+            if self._noise_f is not None:
+                noise_f = self._noise_f[i]
+        flat = self._touch_flat
+        plantar = (self._sensordata[self._touch] if flat is None else flat.copy()).reshape(
+            2, self._k
+        )
+        if noise_f is not None:
+            plantar += noise_f
+            np.maximum(plantar, 0.0, out=plantar)
         # one product gives both feet's vertical force and first moments: [Fl, Fr, Mxl, Myl, ...]
-        fm = plantar.reshape(-1) @ self._force_moment
+        fm = plantar.reshape(-1).dot(self._force_moment)
+        fl, fr, mxl, myl, mxr, myr = fm.tolist()
         grf = fm[:2]
-        fl, fr = float(fm[0]), float(fm[1])
-        cop = fm[2:].reshape(2, 2)  # first moments → CoP in place (fm is this read's own)
-        cop[0] *= 1.0 / fl if fl > _COP_MIN_FORCE_N else 0.0  # an unloaded foot: CoP 0
-        cop[1] *= 1.0 / fr if fr > _COP_MIN_FORCE_N else 0.0
+        cop = np.array(
+            (
+                (mxl / fl, myl / fl) if fl > _COP_MIN_FORCE_N else (0.0, 0.0),  # unloaded: 0
+                (mxr / fr, myr / fr) if fr > _COP_MIN_FORCE_N else (0.0, 0.0),
+            )
+        )
         faults: tuple[FaultEvent, ...] = ()
         if self._faults:
             faults = tuple(self._faults)
             self._faults.clear()
         # actuator forces → [device joint torques (force × gear, 0 where unactuated) | the
         # patient's servo torques], one product
-        both = self._act_force @ self._act_map
-        tau_dev, tau_p = both[: self._n], both[self._n :]
+        both = self._act_force.dot(self._act_map)
+        n = self._n
+        tau_p = both[n:]
         if self._pat_extras:
             tau_p += self._extra
         return DeviceState(
@@ -547,8 +621,8 @@ class SimulatedExo(SafeContext):
             self._names,
             q,
             qd,
-            tau_dev,
-            plantar.copy() if plantar.base is not None else plantar,
+            both[:n],
+            plantar,
             grf,
             cop,
             float(self._qfrc_passive[self._harness_dof])
@@ -558,22 +632,31 @@ class SimulatedExo(SafeContext):
             faults,
         )
 
+    def _draw_noise(self) -> None:
+        """The next block of sensor noise (q, qd, plantar force), drawn in that order."""
+        o, rng, b = self.options, self._rng, _NOISE_BLOCK_TICKS
+        if o.noise_q_rad:
+            self._noise_q = rng.normal(0.0, o.noise_q_rad, (b, self._n))
+        if o.noise_qd_rad_s:
+            self._noise_qd = rng.normal(0.0, o.noise_qd_rad_s, (b, self._n))
+        if o.noise_force_n:
+            self._noise_f = rng.normal(0.0, o.noise_force_n, (b, 2, self._k))
+
     def command(self, torque_nm: Float) -> None:
         tau = np.asarray(torque_nm, dtype=np.float64)
-        if tau.shape != self._ctrl_cmd.shape:
+        if tau.shape != self._cmd_shape:
             raise ValueError(
-                f"torque_nm must have shape {self._ctrl_cmd.shape} "
+                f"torque_nm must have shape {self._cmd_shape} "
                 f"(one per actuated joint: {', '.join(self._act_names)}), got {tau.shape}"
             )
-        worst = float(np.abs(tau * self._inv_peak).max()) if tau.size else 0.0
-        if not math.isfinite(worst):
+        rel = (tau * self._inv_peak).tolist()  # per-joint fraction of the peak torque
+        if not math.isfinite(sum(rel)) and not np.all(np.isfinite(tau)):
             raise ValueError("torque_nm must be finite")
         if self._estopped or self._closed:
             return  # the safe state holds until start()
-        if worst > 1.0 or self._sat_any:
+        if self._sat_any or (rel and max(map(abs, rel)) > 1.0):
             self._saturation(tau)
-        np.multiply(tau, self._inv_gear, out=self._ctrl_cmd)  # motor side; MuJoCo clamps
-        self._ctrl[self._dev_slice] = self._ctrl_cmd
+        np.multiply(tau, self._inv_gear, out=self._ctrl_dev)  # motor side; MuJoCo clamps
 
     def _saturation(self, tau: Float) -> None:
         sat = np.abs(tau) > self._peak
@@ -596,7 +679,13 @@ class SimulatedExo(SafeContext):
             raise RuntimeError("device is closed")
         d = self.data
         patient = self.patient
-        self._ctrl[self._pat_slice] = patient.ctrl_ref(self._t)[self._pat_pos]
+        t = self._t
+        tab = self._pat_tab
+        if tab is not None and t >= self._pat_from:
+            period, rows = self._pat_period, self._pat_rows
+            self._ctrl_pat[:] = tab[int(round((t - self._pat_lag) % period / period * rows)) % rows]
+        elif not self._pat_const:
+            self._ctrl_pat[:] = patient.ctrl_ref(t)[self._pat_pos]
         if self._pat_extras:
             extra = patient.extra_torque_nm(self._qpos[self._qadr], self._qvel[self._dadr])
             self._extra[:] = extra
@@ -623,17 +712,118 @@ class SimulatedExo(SafeContext):
             err = 2.0 * quat[1:] * (1.0 if quat[0] >= 0 else -1.0)  # small-angle rotation vector
             w = self._qvel[self._free_d + 3 : self._free_d + 6]
             d.xfrc_applied[self._pelvis_body, 3:] = -self._bal_kp * err - self._bal_kd * w
-        if self._eq_ids.size:
-            self._set_couplings()
+        if self._coupled:
+            self._update_couplings()
         mujoco.mj_step(self.model, d)
-        self._t += self._dt
+        self._t = t = t + self._dt
         self._tick += 1
+        # MuJoCo resets a diverged state (time back to 0); the warning counters say why. The
+        # clock is the cheap check; the first tick (time 0 → dt either way) checks the counters
+        if d.time != t or self._tick == 1:
+            self._check_diverged()
+
+    def _check_diverged(self) -> None:
         bad = self._w_qpos.number + self._w_qvel.number + self._w_qacc.number
         if bad > self._bad_seen:
             # MuJoCo found NaN/huge values and reset the state: a fault, and the motors off
             self._bad_seen = bad
             self._faults.append(FaultEvent("nan_state", "simulation diverged (bad state)", self._t))
             self.estop()
+        self.data.time = self._t  # back in step with the clock (a reset, or a copied state)
+
+    def advance_many(self, n_ticks: int) -> None:
+        """``n_ticks`` control periods stepped in C (``mujoco.rollout``), the last command held.
+
+        The headless fast path for stretches without a per-tick controller (a transparent
+        device: command zeros once): the same model and step as ``n_ticks`` × ``advance()``,
+        and the patient's servo targets still change every tick (its gait table). Two things
+        differ, both small and tested against the per-tick path: the treadmill belt is held at
+        speed by a stiff velocity servo instead of having its velocity set before each tick,
+        and knee-displacement couplings are re-expanded only between chunks of at most
+        ``FAST_CHUNK_MAX_TICKS``. ``read()`` afterwards gives the state at the end, as after
+        ``advance()``. Effects computed in Python every tick are refused (``ValueError``): the
+        patient's spasticity or torque noise, fatigue, the overground harness and balance assist.
+        """
+        if self._closed:
+            raise RuntimeError("device is closed")
+        n = int(n_ticks)
+        if n < 1:
+            raise ValueError(f"n_ticks must be >= 1, got {n_ticks!r}")
+        if self._pat_extras or self._pat_fatigue or self._og_harness or self._balance:
+            raise ValueError(
+                "advance_many needs a model without per-tick Python effects (patient "
+                "spasticity/torque noise, fatigue, overground harness or balance assist)"
+            )
+        while n > 0:
+            k = min(n, FAST_CHUNK_MAX_TICKS)
+            self._advance_chunk(k)
+            n -= k
+
+    def _advance_chunk(self, n: int) -> None:
+        m, d = self.model, self.data
+        if getattr(self, "_fast", None) is None:
+            nstate = mujoco.mj_stateSize(m, _FULLPHYSICS)
+            self._fast = (
+                mujoco.rollout.Rollout(nthread=0),
+                np.empty((1, nstate)),
+                np.empty((1, FAST_CHUNK_MAX_TICKS, m.nu)),
+                np.empty((1, FAST_CHUNK_MAX_TICKS, nstate)),
+                np.empty((1, FAST_CHUNK_MAX_TICKS, max(m.nsensordata, 1))),
+                np.full(FAST_CHUNK_MAX_TICKS, self._dt),
+            )
+        pool, state0, control, states, sensors, steps = self._fast
+        ctrl = control[0, :n]
+        # tick times exactly as advance() accumulates them (sequential sums)
+        steps[0] = self._t
+        ts = np.add.accumulate(steps[:n])
+        steps[0] = self._dt
+        ctrl[:] = d.ctrl  # the device motors hold the last command
+        pat = self._pat_slice
+        tab = self._pat_tab
+        if tab is not None and ts[0] >= self._pat_from:
+            period, rows = self._pat_period, self._pat_rows
+            idx = np.round((ts - self._pat_lag) % period / period * rows).astype(np.intp) % rows
+            ctrl[:, pat] = tab[idx]
+        elif not self._pat_const:
+            for i, t in enumerate(ts.tolist()):
+                ctrl[i, pat] = self.patient.ctrl_ref(t)[self._pat_pos]
+        if self._belt_d >= 0:
+            if self._qpos[self._belt_q] < -_BELT_WRAP_M:
+                self._qpos[self._belt_q] += _BELT_WRAP_M  # the belt is uniform: wrap it
+            if self._belt_ramp_s:
+                v = [-self.belt_speed_m_s(t) for t in ts.tolist()]
+            else:
+                v = [-self.spec.belt_speed_m_s] * n
+            ctrl[:, self._belt_act] = v
+            self._qvel[self._belt_d] = v[0]
+            kv = self._belt_kv
+            m.actuator_gainprm[self._belt_act, 0] = kv
+            m.actuator_biasprm[self._belt_act, 2] = -kv
+        if self._coupled:
+            self._update_couplings()
+        mujoco.mj_getState(m, d, state0[0], _FULLPHYSICS)
+        try:
+            pool.rollout(
+                [m],
+                [d],
+                state0,
+                control[:, :n],
+                control_spec=_CTRL_SPEC,
+                skip_checks=True,
+                nstep=n,
+                initial_warmstart=d.qacc_warmstart.reshape(1, -1).copy(),
+                state=states[:, :n],
+                sensordata=sensors[:, :n],
+            )
+        finally:
+            if self._belt_d >= 0:
+                m.actuator_gainprm[self._belt_act, 0] = 0.0
+                m.actuator_biasprm[self._belt_act, 2] = 0.0
+        self._t = float(ts[-1]) + self._dt
+        self._tick += n
+        d.ctrl[:] = ctrl[-1]
+        if d.time != self._t:
+            self._check_diverged()
 
     def estop(self) -> None:
         self._estopped = True

@@ -69,6 +69,37 @@ TREADMILL_DEFAULT_SPEED_M_S = 0.6
 #: Shoe sole and heel pad: a slightly over-damped contact (MuJoCo solref: time constant, ratio).
 TAXEL_SOLREF = "0.04 1"
 TAXEL_SOLIMP = "0.3 0.95 0.01"
+#: The belt keeps MuJoCo's default contact parameters; a taxel–belt contact mixes the two
+#: (solmix 1 each: the mean of solref and solimp, the larger friction), as MuJoCo does for a
+#: geom pair found by its collision detection.
+_MJ_DEFAULT_SOLREF = (0.02, 1.0)
+_MJ_DEFAULT_SOLIMP = (0.9, 0.95, 0.001, 0.5, 2.0)
+BELT_FRICTION = (1.0, 0.005, 0.0001)
+#: Scenarios whose world has furniture for the limb capsules (conaffinity 2).
+_FURNITURE_SCENARIOS = ("seated", "sit-to-stand", "supine")
+#: The belt's velocity servo (last actuator; off unless SimulatedExo.advance_many runs).
+BELT_DRIVE = "belt_drive"
+#: Scenarios where the feet stand on the treadmill belt.
+BELT_SCENARIOS = ("treadmill", "hemiplegic")
+
+
+def belt_pair_params() -> dict[str, str]:
+    """The ``<pair>`` attributes of a taxel–belt contact: exactly what MuJoCo's mixing of the
+    taxel's and the belt's geom parameters gives a dynamically found contact."""
+    t_ref = [float(x) for x in TAXEL_SOLREF.split()]
+    t_imp = [float(x) for x in TAXEL_SOLIMP.split()] + list(_MJ_DEFAULT_SOLIMP[3:])
+    mix = 0.5
+    ref = [mix * a + (1.0 - mix) * b for a, b in zip(t_ref, _MJ_DEFAULT_SOLREF, strict=True)]
+    imp = [mix * a + (1.0 - mix) * b for a, b in zip(t_imp, _MJ_DEFAULT_SOLIMP, strict=True)]
+    slide, spin, roll = BELT_FRICTION  # taxel and belt friction are equal: max = either
+    return {
+        "condim": "3",
+        "friction": " ".join(repr(x) for x in (slide, slide, spin, roll, roll)),
+        "solref": " ".join(repr(x) for x in ref),
+        "solimp": " ".join(repr(x) for x in imp),
+    }
+
+
 #: The knee-displacement coupling is a rigid mechanism (paper 002's cam): a hard equality
 #: (2 ms time constant, impedance 0.9999 at any violation) so it does not sag under load.
 KNEE_COUPLING_SOLREF = "0.002 1"
@@ -341,8 +372,9 @@ def build_model_spec(
         iterations="30",
         ls_iterations="10",
     )
-    if not opts.contacts:
-        _sub(opt, "flag", contact="disable")
+    # one kinematic tree and a handful of contacts: island discovery costs ≈ 10 % of an
+    # mj_step and solves the same system (identical trajectories)
+    _sub(opt, "flag", island="disable", **({} if opts.contacts else {"contact": "disable"}))
 
     # defaults ------------------------------------------------------------------------------
     default = _sub(root, "default")
@@ -351,8 +383,16 @@ def build_model_spec(
     d_vis = _sub(d_exo, "default", **{"class": "visual"})
     _sub(d_vis, "geom", contype="0", conaffinity="0", group="2", density="0")
     d_col = _sub(d_exo, "default", **{"class": "collision"})
+    # limb capsules touch only furniture (chair, bed); elsewhere they stay out of the
+    # collision detection altogether
     _sub(
-        d_col, "geom", group="3", density="0", contype="2", conaffinity="0", rgba="0.8 0.3 0.3 0.3"
+        d_col,
+        "geom",
+        group="3",
+        density="0",
+        contype="2" if scenario in _FURNITURE_SCENARIOS else "0",
+        conaffinity="0",
+        rgba="0.8 0.3 0.3 0.3",
     )
     d_tax = _sub(d_exo, "default", **{"class": "taxel"})
     _sub(
@@ -360,10 +400,11 @@ def build_model_spec(
         "geom",
         type="sphere",
         size=_f(TAXEL_RADIUS_M),
-        contype="1",
+        # on the belt, the taxels touch it through explicit pairs (scene.xml): no broad phase
+        contype="0" if scenario in BELT_SCENARIOS else "1",
         conaffinity="0",
         condim="3",
-        friction="1.0 0.005 0.0001",
+        friction=" ".join(repr(x) for x in BELT_FRICTION),
         solref=TAXEL_SOLREF,
         solimp=TAXEL_SOLIMP,
         group="3",
@@ -805,6 +846,16 @@ def _foot(
     )
 
 
+def _belt_pairs(root: ET.Element) -> None:
+    """Taxel–belt contacts as explicit pairs (the same parameters MuJoCo would mix for them):
+    the collision detection then skips its broad phase and every other geom pair."""
+    contact = _sub(root, "contact")
+    params = belt_pair_params()
+    for side in SIDES:
+        for k in TAXEL_NAMES:
+            _sub(contact, "pair", geom1=f"{side}_{k}", geom2="belt", **params)
+
+
 def _scene_xml(name: str, scenario: str, l_thigh: float, pelvis_pos: Float, r_thigh: float) -> str:
     root = ET.Element("mujoco", model=f"{name} scene ({scenario})")
     _sub(root, "include", file="exo.xml")
@@ -887,6 +938,10 @@ def _scene_xml(name: str, scenario: str, l_thigh: float, pelvis_pos: Float, r_th
             conaffinity="0",
             rgba="0.7 0.7 0.7 1",
         )
+        _belt_pairs(root)
+        # the belt's drive for SimulatedExo.advance_many (C-stepped chunks, where the belt
+        # velocity cannot be set per tick): a velocity servo, gain 0 (off) in the model
+        _sub(_sub(root, "actuator"), "velocity", name=BELT_DRIVE, joint="belt_x", kv="0")
     if scenario in ("seated", "sit-to-stand"):
         top = float(pelvis_pos[2]) - r_thigh
         depth = 0.6 * l_thigh + 0.25

@@ -242,6 +242,27 @@ class SimulatedPatient:
         self._qb += (1.0 - sb) * q0
         return self._qb, self._qdb
 
+    def ctrl_table(self) -> tuple[Float, float, int, float, float] | None:
+        """``(table, period_s, rows, phase_lag_s, from_s)`` when ``ctrl_ref(t)`` is a row of a
+        fixed table for every ``t >= from_s`` (a periodic intent without variability): row
+        ``int(round(((t - lag) % period) / period * rows)) % rows``, as ``ctrl_ref`` picks it."""
+        if self.intent is None or self._table_q is None or self._ou_b > 0.0:
+            return None
+        return (
+            self._table_ctrl,
+            self._period,
+            self._rows,
+            self.phase_lag_s,
+            max(self.blend_in_s, self.phase_lag_s),
+        )
+
+    @property
+    def constant_ctrl(self) -> bool:
+        """``ctrl_ref(t)`` never changes: no intent, or a held pose without variability."""
+        if self.intent is None:
+            return True
+        return isinstance(self.intent, HoldPose) and self._ou_b <= 0.0 and self.blend_in_s <= 0.0
+
     @property
     def has_extras(self) -> bool:
         return self._has_spas or self.torque_noise_nm > 0.0

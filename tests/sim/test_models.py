@@ -84,12 +84,53 @@ def test_mjcf_is_written_menagerie_style(tmp_path: Path) -> None:
     m = mujoco.MjModel.from_xml_path(str(tmp_path / "scene.xml"))
     ref = sim.SimulatedExo("full-7dof", PATIENT, "treadmill", back_load_kg=20.0).model
     assert (m.nq, m.nv, m.nu, m.nbody) == (ref.nq, ref.nv, ref.nu, ref.nbody)
-    # visual geoms never collide; every taxel geom does
+    # visual geoms never collide; every taxel geom touches the belt (an explicit pair each:
+    # nothing else is in the collision detection on the treadmill)
     vis = [i for i in range(m.ngeom) if m.geom(i).name.endswith("_visual")]
     assert vis and all(m.geom_contype[i] == 0 and m.geom_conaffinity[i] == 0 for i in vis)
-    for side in ("left", "right"):
-        for k in TAXEL_NAMES:
-            assert m.geom_contype[m.geom(f"{side}_{k}").id] != 0
+    belt = m.geom("belt").id
+    pairs = {(int(a), int(b)) for a, b in zip(m.pair_geom1, m.pair_geom2, strict=True)}
+    taxels = {m.geom(f"{side}_{k}").id for side in ("left", "right") for k in TAXEL_NAMES}
+    assert pairs == {(t, belt) for t in taxels}
+    assert all(m.geom_contype[i] == 0 and m.geom_conaffinity[i] == 0 for i in taxels)
+    # overground, the taxels collide with the floor by collision detection
+    og = sim.SimulatedExo("full-7dof", PATIENT, "overground").model
+    assert og.npair == 0
+    assert all(
+        og.geom_contype[og.geom(f"{s}_{k}").id] != 0 for s in ("left", "right") for k in TAXEL_NAMES
+    )
+
+
+def test_belt_pairs_match_what_collision_detection_finds() -> None:
+    """The explicit taxel–belt pairs carry exactly the parameters MuJoCo mixes for the same
+    geoms found dynamically, so the contact is the one the model had before (same step)."""
+    exo = sim.SimulatedExo("treadmill-3dof", PATIENT, "treadmill", visuals=False)
+    m = exo.model
+    dyn = mujoco.MjModel.from_xml_string(
+        exo.spec.scene_xml.replace("<contact>", "<!--").replace("</contact>", "-->"),
+        {
+            "exo.xml": exo.spec.model_xml.replace(
+                'contype="0" conaffinity="0" condim="3"', 'contype="1" conaffinity="0" condim="3"'
+            ).encode()
+        },
+    )
+    assert dyn.npair == 0 and m.npair == 12
+    for model in (m, dyn):
+        model.opt.timestep = exo.dt_s
+    runs = []
+    for model in (m, dyn):
+        d = mujoco.MjData(model)
+        d.qpos[:] = exo.data.qpos
+        model.actuator_gainprm[:] = m.actuator_gainprm
+        model.actuator_biasprm[:] = m.actuator_biasprm
+        model.actuator_forcerange[:] = m.actuator_forcerange
+        d.ctrl[:] = exo.data.ctrl
+        for _ in range(500):
+            mujoco.mj_step(model, d)
+        assert d.ncon > 0
+        runs.append((d.qpos.copy(), d.sensordata.copy()))
+    np.testing.assert_allclose(runs[0][0], runs[1][0], atol=1e-9)
+    np.testing.assert_allclose(runs[0][1], runs[1][1], atol=1e-6)
 
 
 @pytest.mark.parametrize("device", DEVICES)
