@@ -64,6 +64,7 @@ def bench_tick(mode: str, ticks: int, controller: str | None = None) -> np.ndarr
         controller=controller,
         patient=PATIENT,
         friction=True,
+        scenario="suspended",  # the normative gait (the treadmill's belt-adapted one is slower to plan)
     )
     k = build_kernel(spec, profile, joint_names=names, actuated_joint_names=act)
     n = len(names)

@@ -56,6 +56,7 @@ from therapy.modes import (
     mirror_pairs,
     mode_parameters,
 )
+from therapy.realtime import QuietGC, RealtimeStatus, enter_realtime, leave_realtime
 from therapy.safety import FAULT_CODES, SafetyConfig, SafetySupervisor, SupervisorState
 from therapy.trajectories import (
     DEFAULT_STRIDE_PERIOD_S,
@@ -250,7 +251,10 @@ def telemetry_columns(joint_names: Sequence[str]) -> tuple[str, ...]:
 
 
 class Telemetry:
-    """Column store of the records: fixed-size float64 blocks, filled row by row."""
+    """Column store of the records: fixed-size float64 blocks, filled row by row.
+
+    The next block is made ahead of need (`prepare`, which a paced loop calls in its slack
+    time, a part at a time), so that starting a block costs the tick nothing."""
 
     def __init__(self, columns: Sequence[str], block_rows: int = 4096) -> None:
         self.columns = tuple(columns)
@@ -259,16 +263,35 @@ class Telemetry:
         self._block = np.full((block_rows, len(self.columns)), np.nan)
         self._row = 0
         self.rows = 0
+        self._spare: FloatArray | None = None
+        self._spare_ready = 0  # rows of the spare block already set to NaN
+
+    def prepare(self, max_rows: int | None = None) -> bool:
+        """Make (``max_rows`` more rows of) the next block; True once it is complete."""
+        if self._spare is None:
+            self._spare = np.empty((self.block_rows, len(self.columns)))
+            self._spare_ready = 0
+        r0 = self._spare_ready
+        if r0 < self.block_rows:
+            r1 = self.block_rows if max_rows is None else min(self.block_rows, r0 + max_rows)
+            self._spare[r0:r1] = np.nan
+            self._spare_ready = r1
+        return self._spare_ready == self.block_rows
 
     def next_row(self) -> FloatArray:
         if self._row == self.block_rows:
-            self._blocks.append(self._block)
-            self._block = np.full((self.block_rows, len(self.columns)), np.nan)
-            self._row = 0
+            self._next_block()
         r = self._block[self._row]
         self._row += 1
         self.rows += 1
         return r
+
+    def _next_block(self) -> None:
+        self.prepare()
+        assert self._spare is not None
+        self._blocks.append(self._block)
+        self._block, self._spare = self._spare, None
+        self._row = 0
 
     def last_rows(self, k: int) -> FloatArray:
         """The last ``k`` rows written (k ≤ rows in the current block), as a view."""
@@ -313,7 +336,11 @@ class ControlKernel:
         set_model_state: Callable[[FloatArray, FloatArray], None] | None = None,
         mode_factory: Callable[[str], Mode] | None = None,
         hold_after_stop_s: float = 3.0,
+        trajectory_restartable: bool = False,
     ) -> None:
+        """``trajectory_restartable``: the factory's trajectory depends on the start pose only
+        through its blend-in (a periodic gait), so the one planned by `warm_up` from a nominal
+        pose is restarted from the measured pose at the first tick instead of rebuilt."""
         self.spec = spec
         self.dt_s = spec.dt_s
         self.joint_names = tuple(joint_names)
@@ -321,7 +348,16 @@ class ControlKernel:
         n_dev, n_act = len(self.joint_names), len(self.actuated_joint_names)
         pos = {nm: i for i, nm in enumerate(self.joint_names)}
         self.act_idx = np.array([pos[a] for a in self.actuated_joint_names], dtype=np.intp)
+        acted = set(self.act_idx.tolist())
+        undriven = [i for i in range(n_dev) if i not in acted]
         self.has_undriven_joints = n_dev > n_act
+        # the measured state laid out [q_act, q_undriven; q̇_act, q̇_undriven]: filled by two
+        # gathers per tick; the controllers see the actuated columns, the supervisor checks
+        # the whole of it in one go
+        self._perm = np.array([*self.act_idx.tolist(), *undriven], dtype=np.intp)
+        self._w = np.zeros((2, n_dev))
+        self._w_flat = self._w.reshape(-1)
+        self._wq, self._wqd = self._w[0], self._w[1]
         self.mode = mode
         self.mode_name = spec.mode
         self._crossfade: ModeCrossfade | None = None
@@ -332,7 +368,7 @@ class ControlKernel:
         self._trajectory_factory = trajectory_factory
         self.trajectory: Blended | None = None
         self.clock = PlaybackClock()
-        self.state = ControlState.zeros(n_act)
+        self.state = ControlState.on(self._w[:, :n_act])
         self.ref = Reference.zeros(n_act)
         self.columns = telemetry_columns(self.joint_names)
         self.hold_after_stop_s = hold_after_stop_s
@@ -346,32 +382,46 @@ class ControlKernel:
         self._n_faults_seen = 0
         self.events: list[FaultEvent] = []
         self.mode_changes: list[tuple[float, str]] = [(0.0, spec.mode)]
-        self._tau_dev = np.zeros(n_dev)
-        # record layout: slices into one row
+        self._mode_code = MODE_CODES[spec.mode]
+        # record layout: column indices into one row (rows start as NaN: references of
+        # undriven joints and unknown torques stay NaN)
         c = {name: i for i, name in enumerate(self.columns)}
-        first = {g: c[f"{g}.{self.joint_names[0]}"] for g in _JOINT_GROUPS}
-        self._sl = {g: slice(first[g], first[g] + n_dev) for g in _JOINT_GROUPS}
-        self._ref_cols = np.array(
-            [c[f"q_ref_rad.{a}"] for a in self.actuated_joint_names], dtype=np.intp
+
+        def cols(group: str, joints: Sequence[str]) -> NDArray[np.intp]:
+            return np.array([c[f"{group}.{j}"] for j in joints], dtype=np.intp)
+
+        def span(group: str) -> slice:
+            first = c[f"{group}.{self.joint_names[0]}"]
+            return slice(first, first + n_dev)
+
+        act = self.actuated_joint_names
+        self._c_q, self._c_qd = span("q_rad"), span("qd_rad_s")
+        self._c_ref = np.stack([cols("q_ref_rad", act), cols("qd_ref_rad_s", act)])
+        self._c_tau = cols("tau_device_nm", act)
+        self._c_tau_undriven = cols("tau_device_nm", [self.joint_names[i] for i in undriven])
+        self._c_tau_p, self._c_tau_i = span("tau_patient_nm"), span("tau_interaction_nm")
+        self._c_plantar = np.array(
+            [[c[f"plantar_n.{f}.{t}"] for t in TAXEL_NAMES] for f in FOOT_NAMES], dtype=np.intp
         )
-        self._refd_cols = np.array(
-            [c[f"qd_ref_rad_s.{a}"] for a in self.actuated_joint_names], dtype=np.intp
+        self._c_grf = cols("grf_n", FOOT_NAMES)
+        self._c_cop = np.array(
+            [[c[f"cop_m.{f}.{ax}"] for ax in ("x", "y")] for f in FOOT_NAMES], dtype=np.intp
         )
-        p0 = c[f"plantar_n.{FOOT_NAMES[0]}.{TAXEL_NAMES[0]}"]
-        self._sl_plantar = slice(p0, p0 + 2 * len(TAXEL_NAMES))
-        self._sl_grf = slice(c["grf_n.left"], c["grf_n.left"] + 2)
-        self._sl_cop = slice(c["cop_m.left.x"], c["cop_m.left.x"] + 4)
         self._i_harness = c["harness_n"]
         self._i_guidance = c["guidance_pct"]
-        self._ref_nan = np.full(n_dev, np.nan)
-        # the coming references, one block at a time (see _fill_block)
+        # the coming references, one block at a time (see _fill_block): rows [q; q̇; q̈] of
+        # one (ticks, 3, n) array, one Reference (views) per row, made once
         self.block_ticks = 200
-        self._bq = np.zeros((self.block_ticks, n_act))
-        self._bqd = np.zeros((self.block_ticks, n_act))
-        self._bqdd = np.zeros((self.block_ticks, n_act))
+        self._block = np.zeros((self.block_ticks, 3, n_act))
+        self._bq, self._bqd, self._bqdd = (self._block[:, j] for j in range(3))
+        self._refs = [Reference.on(self._block[i]) for i in range(self.block_ticks)]
         self._bi = self.block_ticks
         self._bclean = False
-        self._table: tuple[Any, float, FloatArray, FloatArray, FloatArray, FloatArray] | None = None
+        self._one_stride = False  # the whole block lies in one stride (no per-tick lookup)
+        self._table: _CycleTable | None = None
+        self._trajectory_restartable = trajectory_restartable
+        self._warm_trajectory: Blended | None = None
+        self.warm = False
         self.blocks_filled = 0
         self.blocks_from_table = 0
 
@@ -389,7 +439,9 @@ class ControlKernel:
         grid, q̇_k = (q_k − q_{k−1})/dt and q̈_k = (q_{k+1} − 2q_k + q_{k−1})/dt²: exactly what a
         sampled plant integrated with (semi-implicit) Euler must do to land on the next sample,
         so an exact model tracks with zero error instead of an O(dt·q⃛/Kp) lag. They differ
-        from the analytic derivatives by O(dt) (≈ 0.05 rad/s in gait).
+        from the analytic derivatives by O(dt) (≈ 0.05 rad/s in gait). In the steady gait the
+        rows come from the cycle table (`warm_up`): references, feed-forward and mass matrix
+        are looked up, not computed.
         """
         dt, b = self.dt_s, self.block_ticks
         traj = self.trajectory
@@ -400,38 +452,38 @@ class ControlKernel:
         t_ext = np.concatenate(([tau_now - self.clock.rate * dt, tau_now], ahead))
         taus = t_ext[1:]
         q, qd, qdd = self._bq, self._bqd, self._bqdd
+        sv = self.supervisor
         ctrl = self.mode.block_controller if self._crossfade is None else None
         table = self._period_table(ctrl, traj, t_ext)
-        if table is not None:
-            n_tab = table[2].shape[0]
-            idx = np.rint(taus[:b] / dt).astype(np.intp) % n_tab
-            np.take(table[2], idx, axis=0, out=q)
-            np.take(table[3], idx, axis=0, out=qd)
-            np.take(table[4], idx, axis=0, out=qdd)
-            ff: FloatArray | None = table[5][idx]
+        if table is not None and ctrl is not None:
+            idx = np.rint(taus[:b] / dt).astype(np.intp) % table.ref.shape[0]
+            self._block[...] = table.ref[idx]
+            ctrl.prepare_block(q, qd, qdd, table.ff[idx], mass_matrix=table.mass_at(int(idx[0])))
+            self._bclean = sv.check_block(q, qd, qdd, dt, q_act, rows_within_limits=table.clean)
             self.blocks_from_table += 1
         else:
             n = q.shape[1]
             qe = np.empty((b + 2, n))
             traj.sample_block(t_ext, qe, np.empty((b + 2, n)), np.empty((b + 2, n)))
-            q[:] = qe[1:-1]
+            q[...] = qe[1:-1]
             np.subtract(qe[1:-1], qe[:-2], out=qd)
             qd /= dt
             np.subtract(qe[2:], qe[1:-1], out=qdd)
             qdd -= qe[1:-1]
             qdd += qe[:-2]
             qdd /= dt * dt
-            ff = None
-        if ctrl is not None:
-            if ff is None:
-                ff = ctrl.feedforward_block(q, qd, qdd)
-            ctrl.prepare_block(q, qd, qdd, ff)
-        self._bclean = self.supervisor.check_block(q, qd, qdd, dt, q_act)
+            if ctrl is not None:
+                ctrl.prepare_block(q, qd, qdd)
+            self._bclean = sv.check_block(q, qd, qdd, dt, q_act)
+        # strides are monotone in τ: one lookup per block when no stride starts inside it
+        self._one_stride = traj.stride_index(float(taus[0])) == traj.stride_index(
+            float(taus[b - 1]) + dt
+        )
         self._bi = 0
         self.blocks_filled += 1
 
-    def _period_table(self, ctrl: Any, traj: Blended, taus: FloatArray) -> Any:
-        """One gait cycle of references and feed-forward at the tick grid, computed once."""
+    def _period_table(self, ctrl: Any, traj: Blended, taus: FloatArray) -> _CycleTable | None:
+        """The gait-cycle table, when this block lies on it (steady gait, tick grid)."""
         period = traj.period_s
         dt = self.dt_s
         if ctrl is None or period is None or not self.clock.steady:
@@ -442,16 +494,65 @@ class ControlKernel:
         grid = taus / dt
         if np.max(np.abs(grid - np.rint(grid))) > 1e-6:
             return None
-        if self._table is None or self._table[0] is not ctrl or self._table[1] != period:
-            t = np.arange(n_tab, dtype=np.float64) * dt
-            n = len(self.actuated_joint_names)
-            tq = np.zeros((n_tab, n))
-            traj.inner.sample_block(t, tq, np.zeros((n_tab, n)), np.zeros((n_tab, n)))
-            prev, nxt = np.roll(tq, 1, axis=0), np.roll(tq, -1, axis=0)
-            tqd = (tq - prev) / dt
-            tqdd = (nxt - 2.0 * tq + prev) / (dt * dt)
-            self._table = (ctrl, period, tq, tqd, tqdd, ctrl.feedforward_block(tq, tqd, tqdd))
-        return self._table
+        tab = self._table
+        if tab is None or tab.ctrl is not ctrl or tab.inner is not traj.inner:
+            tab = self._table = self._build_table(ctrl, traj.inner, n_tab)
+        return tab
+
+    def _build_table(self, ctrl: Any, inner: Any, n_tab: int) -> _CycleTable:
+        """One gait cycle of references (discrete derivatives, cyclic), feed-forward and mass
+        matrices at the tick grid, computed once (vectorised)."""
+        dt = self.dt_s
+        t = np.arange(n_tab, dtype=np.float64) * dt
+        n = len(self.actuated_joint_names)
+        tq = np.zeros((n_tab, n))
+        inner.sample_block(t, tq, np.zeros((n_tab, n)), np.zeros((n_tab, n)))
+        prev, nxt = np.roll(tq, 1, axis=0), np.roll(tq, -1, axis=0)
+        ref = np.empty((n_tab, 3, n))
+        ref[:, 0] = tq
+        ref[:, 1] = (tq - prev) / dt
+        ref[:, 2] = (nxt - 2.0 * tq + prev) / (dt * dt)
+        q, qd, qdd = ref[:, 0], ref[:, 1], ref[:, 2]
+        ff = np.ascontiguousarray(ctrl.feedforward_block(q, qd, qdd))
+        mm = getattr(ctrl, "mass_matrices", None)
+        masses = mm(q) if mm is not None and n_tab <= _FULL_MASS_TABLE_ROWS else None
+        clean = self.supervisor.references_within_limits(q, qd, qdd, dt, cyclic=True)
+        return _CycleTable(ctrl, inner, ref, ff, masses, clean, ctrl.model)
+
+    def warm_up(self) -> None:
+        """Do now what the first ticks would otherwise do (call before ``device.start()``):
+        plan the trajectory from a nominal pose (the standing pose, inside the range), build
+        the gait-cycle table, evaluate every model once. Idempotent.
+
+        Only a plan that depends on the start pose through its blend-in alone (a gait) is made
+        here, and the first tick restarts it from the measured pose (`Blended.restarted_from`);
+        other plans are made at the first tick (they are cheap: no table)."""
+        if self.warm:
+            return
+        self.warm = True
+        cfg = self.supervisor.config
+        q0 = np.clip(np.zeros(len(self.actuated_joint_names)), cfg.rom_lo_rad, cfg.rom_hi_rad)
+        z = np.zeros_like(q0)
+        ctrl = self.mode.block_controller
+        if self.trajectory is None and self._trajectory_restartable:
+            traj = self._warm_trajectory = self._trajectory_factory(q0.copy(), z.copy())
+            period = traj.period_s
+            if ctrl is not None and period is not None:
+                n_tab = int(round(period / self.dt_s))
+                if abs(n_tab * self.dt_s - period) <= 1e-9:
+                    self._table = self._build_table(ctrl, traj.inner, n_tab)
+        for model in (self.model, getattr(ctrl, "model", None)):
+            if model is not None:  # first calls import and cache (numeric code, constants)
+                model.gravity_torque(q0)
+                model.inverse_dynamics(q0, z, z)
+                model.inverse_dynamics(q0[None, :], z[None, :], z[None, :])
+                model.mass_matrix(q0)
+
+    def _plan(self, q: FloatArray, qd: FloatArray) -> Blended:
+        warm, self._warm_trajectory = self._warm_trajectory, None
+        if warm is not None:
+            return warm.restarted_from(q, qd)
+        return self._trajectory_factory(q.copy(), qd.copy())
 
     # -------------------------------------------------------------- commands (runner thread)
 
@@ -507,6 +608,7 @@ class ControlKernel:
         self._crossfade = ModeCrossfade(self.mode, new, 1.0)
         self.mode = new
         self.mode_name = name
+        self._mode_code = MODE_CODES[name]
         self.mode_changes.append((t_s, name))
 
     # -------------------------------------------------------------- status
@@ -515,8 +617,35 @@ class ControlKernel:
     def mode_code(self) -> int:
         sv = self.supervisor
         if sv.state == SupervisorState.RUNNING:
-            return MODE_CODES[self.mode_name]
+            return self._mode_code
         return MODE_CODES["estop"] if sv.fault_code else MODE_CODES["stopping"]
+
+
+#: Up to this many ticks per cycle the table holds every row's mass matrix (10 s at 1 kHz ≈
+#: 16 MB on 14 joints); longer cycles compute it per block (cached by row).
+_FULL_MASS_TABLE_ROWS = 4096
+
+
+@dataclass
+class _CycleTable:
+    """One gait cycle at the tick grid (see `ControlKernel._build_table`)."""
+
+    ctrl: Any
+    inner: Any
+    ref: FloatArray  # (rows, 3, n): q, q̇, q̈
+    ff: FloatArray  # (rows, n)
+    masses: FloatArray | None  # (rows, n, n), or None: per block
+    clean: bool  # every row and step (cyclic) within the supervisor's limits
+    model: Any
+    _cache: dict[int, FloatArray] = field(default_factory=dict)
+
+    def mass_at(self, row: int) -> FloatArray:
+        if self.masses is not None:
+            return self.masses[row]
+        m = self._cache.get(row)
+        if m is None:
+            m = self._cache[row] = np.asarray(self.model.mass_matrix(self.ref[row, 0]))
+        return m
 
 
 def control_tick(
@@ -529,14 +658,16 @@ def control_tick(
     """
     dt = k.dt_s
     t = dev.t_s
-    st, ref, sv = k.state, k.ref, k.supervisor
-    dev.q_rad.take(k.act_idx, out=st.q_rad)
-    dev.qd_rad_s.take(k.act_idx, out=st.qd_rad_s)
+    st, sv = k.state, k.supervisor
+    q_all, qd_all = dev.q_rad, dev.qd_rad_s
+    perm = k._perm
+    k._wq[...] = q_all[perm]  # st.q_rad, st.qd_rad_s are views of these rows
+    k._wqd[...] = qd_all[perm]
     st.t_s = t
     if k._set_model_state is not None:
-        k._set_model_state(dev.q_rad, dev.qd_rad_s)
+        k._set_model_state(q_all, qd_all)
     if k.trajectory is None:  # first tick: plan from the patient's current pose
-        k.trajectory = k._trajectory_factory(st.q_rad.copy(), st.qd_rad_s.copy())
+        k.trajectory = k._plan(st.q_rad, st.qd_rad_s)
     if dev.faults:  # a device reports each fault once (edge-triggered)
         for f in dev.faults:
             k.events.append(f)
@@ -552,9 +683,9 @@ def control_tick(
         k.estop_requested_at_s = t
         sv.estop(t, st.q_rad, st.qd_rad_s, category=k.estop_category)
     if k.has_undriven_joints:  # the whole state must be finite (mirror copies the healthy leg)
-        sv.check_state(t, st.q_rad, st.qd_rad_s, lateness_s, dev.q_rad, dev.qd_rad_s)
+        sv.check_state(t, st.q_rad, st.qd_rad_s, lateness_s, q_all, qd_all, stacked=k._w_flat)
     else:
-        sv.check_state(t, st.q_rad, st.qd_rad_s, lateness_s)
+        sv.check_state(t, st.q_rad, st.qd_rad_s, lateness_s, stacked=k._w_flat)
 
     # reference: the next row of the precomputed block
     traj = k.trajectory
@@ -562,15 +693,18 @@ def control_tick(
         k._fill_block(st.q_rad)
     i = k._bi
     k._bi = i + 1
-    ref.q_rad, ref.qd_rad_s, ref.qdd_rad_s2 = k._bq[i], k._bqd[i], k._bqdd[i]
-    tau_s = k.clock.tau_s  # trajectory time of this tick (advanced after it)
-    k.clock.advance(dt)
-    stride = traj.stride_index(tau_s)
-    if stride != k._stride:
-        k._stride = stride
-        k.mode.on_stride(stride)
-    if k.mode.makes_reference:
-        k.mode.update_reference(t, dev.q_rad, dev.qd_rad_s, ref, dt)
+    ref = k.ref = k._refs[i]
+    clock = k.clock
+    tau_s = clock.tau_s  # trajectory time of this tick (advanced after it)
+    clock.advance(dt)
+    if i == 0 or not k._one_stride:
+        stride = traj.stride_index(tau_s)
+        if stride != k._stride:
+            k._stride = stride
+            k.mode.on_stride(stride)
+    mode = k.mode
+    if mode.makes_reference:
+        mode.update_reference(t, q_all, qd_all, ref, dt)
         sv.limit_reference(t, ref.q_rad, ref.qd_rad_s, ref.qdd_rad_s2, dt, st.q_rad)
     elif k._bclean:
         sv.accept_reference(ref.q_rad)
@@ -578,45 +712,44 @@ def control_tick(
         sv.limit_reference(t, ref.q_rad, ref.qd_rad_s, ref.qdd_rad_s2, dt, st.q_rad)
 
     # torque
-    if k._crossfade is not None:
-        tau = k._crossfade.torque(st, ref, dt)
-        if k._crossfade.done:
+    cf = k._crossfade
+    if cf is not None:
+        tau = cf.torque(st, ref, dt)
+        if cf.done:
             k._crossfade = None
     else:
-        tau = k.mode.torque(st, ref, dt)
+        tau = mode.torque(st, ref, dt)
     cmd = sv.filter_torque(t, tau, st.q_rad, st.qd_rad_s, dt)
 
-    # record
-    sl = k._sl
+    # record (column index arrays made once: one assignment per group)
     row[0] = t
     row[1] = k.tick_index
     row[2] = lateness_s
-    row[3] = k.mode_code
+    row[3] = k._mode_code if sv.state == SupervisorState.RUNNING else k.mode_code
     row[4] = sv.fault_code
-    # (rows start as NaN: references of undriven joints and unknown torques stay NaN)
-    row[sl["q_rad"]] = dev.q_rad
-    row[sl["qd_rad_s"]] = dev.qd_rad_s
-    row[k._ref_cols] = ref.q_rad
-    row[k._refd_cols] = ref.qd_rad_s
-    tau_dev = k._tau_dev
-    tau_dev[k.act_idx] = cmd
-    row[sl["tau_device_nm"]] = tau_dev
-    if dev.tau_patient_nm is not None:
-        row[sl["tau_patient_nm"]] = dev.tau_patient_nm
+    row[k._c_q] = q_all
+    row[k._c_qd] = qd_all
+    row[k._c_ref] = ref.q_qd
+    row[k._c_tau] = cmd
+    if k.has_undriven_joints:
+        row[k._c_tau_undriven] = 0.0
+    tau_p = dev.tau_patient_nm
+    if tau_p is not None:
+        row[k._c_tau_p] = tau_p
     # Interaction torque (patient on device, per joint): a measured one (cuff force sensors)
     # when the device reports it; else, with the exo rigidly bound to the limb (the simulation),
     # everything the patient's muscles apply at a joint passes through the cuffs, so it is the
     # patient's own torque. A device with neither leaves the column NaN (unknown).
     interaction = getattr(dev, "tau_interaction_nm", None)
     if interaction is None:
-        interaction = dev.tau_patient_nm
+        interaction = tau_p
     if interaction is not None:
-        row[sl["tau_interaction_nm"]] = interaction
-    row[k._sl_plantar] = dev.plantar_n.reshape(-1)
-    row[k._sl_grf] = dev.grf_n
-    row[k._sl_cop] = dev.cop_m.reshape(-1)
+        row[k._c_tau_i] = interaction
+    row[k._c_plantar] = dev.plantar_n
+    row[k._c_grf] = dev.grf_n
+    row[k._c_cop] = dev.cop_m
     row[k._i_harness] = dev.harness_n
-    row[k._i_guidance] = k.mode.guidance_pct if sv.active else 0.0
+    row[k._i_guidance] = mode.guidance_pct if sv.state == SupervisorState.RUNNING else 0.0
     k.tick_index += 1
 
     # finished?
@@ -658,8 +791,10 @@ def build_kernel(
     actuated_joint_names: Sequence[str] | None = None,
     model: Any = None,
     exo_model: Any = None,
+    warm: bool = True,
 ) -> ControlKernel:
     """A kernel for ``spec`` on a `therapy.devices` profile (names default to the profile's).
+    ``warm``: `ControlKernel.warm_up` now, so that the first tick finds everything built.
 
     ``model`` (full dynamics: exo + patient limbs) and ``exo_model`` (exo alone, for
     transparency) default to `therapy.control.device_model` of the profile.
@@ -778,8 +913,13 @@ def build_kernel(
             traj.end_by(spec.duration_s)
         return traj
 
+    # the models read the measured state only for joints neither actuated nor coupled
     set_state = getattr(model, "set_state", None)
     exo_set = getattr(exo_model, "set_state", None)
+    if not getattr(model, "uses_measured_state", True):
+        set_state = None
+    if not getattr(exo_model, "uses_measured_state", True):
+        exo_set = None
 
     def set_states(q: FloatArray, qd: FloatArray) -> None:
         if set_state is not None:
@@ -787,7 +927,7 @@ def build_kernel(
         if exo_set is not None:
             exo_set(q, qd)
 
-    return ControlKernel(
+    kernel = ControlKernel(
         spec,
         joint_names=names,
         actuated_joint_names=act,
@@ -797,7 +937,12 @@ def build_kernel(
         model=model,
         set_model_state=set_states if (set_state or exo_set) else None,
         mode_factory=mode_for,
+        # a gait's cycle does not depend on the start pose (only its blend-in does)
+        trajectory_restartable=spec.trajectory == "gait",
     )
+    if warm:
+        kernel.warm_up()
+    return kernel
 
 
 _GAIN_KEYS: dict[str, frozenset[str]] = {
@@ -852,6 +997,11 @@ class RunResult:
         }
 
 
+#: A paced loop does its slack-time work only in a tick that took less than this.
+_SLACK_WORK_BEFORE_S = 0.0004
+#: Telemetry rows made ahead per slack (≈ 0.6 MB of NaN on full-7dof: ≈ 0.1 ms).
+_PREPARE_ROWS = 512
+
 RecordCallback = Callable[[FloatArray], None]
 BlockCallback = Callable[[tuple[str, ...], FloatArray, FloatArray], None]
 
@@ -889,6 +1039,7 @@ class LoopRunner:
         self.telemetry = Telemetry(kernel.columns)
         self.running = False
         self.last_t_s = 0.0
+        self.realtime_status: RealtimeStatus | None = None  # what a paced run obtained
 
     def send(self, command: str, **args: Any) -> None:
         """pause | resume | stop | estop(category=1) | reset | set(name=value) | mode(name=…)."""
@@ -919,6 +1070,12 @@ class LoopRunner:
                 return out
 
     def run(self, max_ticks: int | None = None) -> RunResult:
+        """Run to the end of the session (or ``max_ticks``).
+
+        Paced: the loop thread enters soft real time for the run (`therapy.realtime`: policy
+        from ``EXO_REALTIME``, default ``auto``), automatic garbage collection is off (young
+        objects are collected in slack time), and the next telemetry block is made in slack
+        time; each period sleeps to ``spin_s`` before its deadline and spins the rest."""
         k, dev = self.kernel, self.device
         dt = k.dt_s
         limit = max_ticks if max_ticks is not None else int(math.ceil(k.spec.duration_s / dt)) + 10
@@ -934,19 +1091,33 @@ class LoopRunner:
                 old_handlers[sig] = signal.signal(sig, self._on_signal)
         status = "completed"
         perf = time.perf_counter
+        sleep = time.sleep
         tel = self.telemetry
+        paced = self.paced
+        spin_s = self.spin_s
+        inbox = self._inbox
+        on_record, on_block = self.on_record, self.on_block
         self.running = True
         t_wall0 = perf()
+        k.warm_up()  # the device never waits for a first-tick plan or table
+        quiet: QuietGC | None = None
+        realtime = False
+        ticks = 0
         try:
+            if paced:
+                self.realtime_status = enter_realtime()
+                realtime = True
+                quiet = QuietGC().__enter__()
+                tel.prepare()
             dev.start()
             t0 = perf()
             i = 0
             for i in range(limit):  # noqa: B007 - i used after the loop
-                if self.paced:
+                if paced:
                     deadline = t0 + i * dt
                     now = perf()
-                    if deadline - now > self.spin_s:
-                        time.sleep(deadline - now - self.spin_s)
+                    if deadline - now > spin_s:
+                        sleep(deadline - now - spin_s)
                     while perf() < deadline:
                         pass
                     late = perf() - deadline
@@ -954,11 +1125,11 @@ class LoopRunner:
                         behind = int(late / dt)
                         t0 += behind * dt
                         missed += behind
+                    t_start = perf()
                 else:
                     late = 0.0
-                t_start = perf()
                 state = dev.read()
-                if not self._inbox.empty():
+                if not inbox.empty():
                     self._drain(state.t_s)
                 row = tel.next_row()
                 cmd, info = control_tick(k, state, late, row)
@@ -966,28 +1137,41 @@ class LoopRunner:
                 dev.advance()
                 lateness[i] = late
                 self.last_t_s = state.t_s
-                if self.on_record is not None:
-                    self.on_record(row)
-                if self.on_block is not None:
+                if on_record is not None:
+                    on_record(row)
+                if on_block is not None:
                     block[in_block] = row
                     wall[in_block] = time.time()
                     in_block += 1
                     if in_block == self.block_rows:
-                        self.on_block(k.columns, block.copy(), wall.copy())
+                        on_block(k.columns, block.copy(), wall.copy())
                         in_block = 0
-                if self.paced and perf() - t_start > dt:
-                    overruns += 1
                 if info.finished:
                     status = info.status
                     break
-            if self.on_block is not None and in_block:
-                self.on_block(k.columns, block[:in_block].copy(), wall[:in_block].copy())
+                if paced:
+                    used = perf() - t_start
+                    if used > dt:
+                        overruns += 1
+                    elif (  # slack: the work that must not fall in a tick, a part at a time
+                        used < _SLACK_WORK_BEFORE_S
+                        and tel.prepare(_PREPARE_ROWS)
+                        and quiet is not None
+                        and i % 64 == 0
+                    ):
+                        quiet.collect_young()
+            if on_block is not None and in_block:
+                on_block(k.columns, block[:in_block].copy(), wall[:in_block].copy())
             ticks = i + 1
         except BaseException:
             dev.estop()
             raise
         finally:
             self.running = False
+            if quiet is not None:
+                quiet.__exit__(None, None, None)
+            if realtime:
+                leave_realtime()
             for signum, handler in old_handlers.items():
                 signal.signal(signum, handler)
         if k.supervisor.state == SupervisorState.TORQUE_OFF:
@@ -1049,6 +1233,7 @@ class SessionLoop:
 
     def _ensure_started(self) -> None:
         if not self._started:
+            self.kernel.warm_up()
             self.device.start()
             self._started = True
 

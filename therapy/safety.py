@@ -34,8 +34,11 @@ from therapy.device import FaultEvent
 FloatArray = NDArray[np.float64]
 
 
-_land = np.logical_and.reduce
 _lor = np.logical_or.reduce
+try:  # the C function behind np.count_nonzero: skips its Python wrapper (≈ 0.25 µs a call)
+    from numpy._core.multiarray import count_nonzero as _count_nonzero
+except ImportError:  # pragma: no cover - older numpy
+    _count_nonzero = np.count_nonzero
 
 
 def _any(m: NDArray[np.bool_]) -> bool:
@@ -43,8 +46,8 @@ def _any(m: NDArray[np.bool_]) -> bool:
 
 
 def _finite(x: FloatArray) -> bool:
-    """All entries finite (no overflow warnings, unlike a sum; ufunc reduce: no wrapper)."""
-    return bool(_land(np.isfinite(x), axis=None))
+    """All entries finite (no overflow warnings, unlike a sum or a dot product)."""
+    return int(_count_nonzero(np.isfinite(x))) == x.size
 
 
 class SupervisorState(enum.IntEnum):
@@ -222,6 +225,19 @@ class SafetySupervisor:
         self._tmp2 = np.zeros(n)
         self._mask = np.zeros(n, dtype=bool)
         self._mask2 = np.zeros(n, dtype=bool)
+        self._nmask = np.zeros(n, dtype=bool)
+        # the usual tick's state check in three operations on [q, q_extra, q̇, q̇_extra]:
+        # |x − mid| ≤ half, i.e. inside the range (narrowed by 1e-9 rad: rounding of mid/half
+        # never admits a state the exact test refuses), below the speed fault, and finite (NaN
+        # compares False); extra entries (other device joints) need only be finite.
+        self._mid_q = 0.5 * (c.rom_lo_rad + c.rom_hi_rad)
+        self._half_q = np.maximum(0.5 * (c.rom_hi_rad - c.rom_lo_rad) - 1e-9, 0.0)
+        self._fast_size = -1
+        self._fast_mid = np.zeros(0)
+        self._fast_half = np.zeros(0)
+        self._fast_tmp = np.zeros(0)
+        self._fast_mask = np.zeros(0, dtype=bool)
+        self._own_stack = np.zeros(2 * n)
         self._last_t = -math.inf
         self._outside = True  # until a state was checked: apply the soft limits
         self._rate_dt = np.zeros(n)
@@ -333,6 +349,19 @@ class SafetySupervisor:
 
     # ---------------------------------------------------------------- per tick
 
+    def _fast_bounds(self, size: int) -> None:
+        n = self.n
+        extra = (size - 2 * n) // 2
+        if size < 2 * n or size != 2 * (n + extra):
+            raise ValueError(f"stacked state must have 2·({n} + extra) entries, got {size}")
+        big = np.full(extra, np.finfo(np.float64).max)
+        zero = np.zeros(extra)
+        self._fast_mid = np.concatenate([self._mid_q, zero, np.zeros(n), zero])
+        self._fast_half = np.concatenate([self._half_q, big, self._v_fault, big])
+        self._fast_tmp = np.zeros(size)
+        self._fast_mask = np.zeros(size, dtype=bool)
+        self._fast_size = size
+
     def check_state(
         self,
         t_s: float,
@@ -341,11 +370,16 @@ class SafetySupervisor:
         lateness_s: float = 0.0,
         q_all_rad: FloatArray | None = None,
         qd_all_rad_s: FloatArray | None = None,
+        *,
+        stacked: FloatArray | None = None,
     ) -> None:
         """Watchdog and hard limits on the measured state of the actuated joints.
 
         ``q_all_rad`` / ``qd_all_rad_s``: the whole device state (unactuated joints too, e.g.
         the healthy leg that mirror therapy copies); a non-finite value anywhere stops.
+        ``stacked``: optionally the same state laid out flat, ``[q_rad, q_extra, qd_rad_s,
+        qd_extra]``, the extra entries being the device joints beyond the actuated ones (all of
+        them that ``q_all_rad`` holds); the usual tick is then checked in three operations.
         """
         if self.state == SupervisorState.TORQUE_OFF:
             return
@@ -355,17 +389,26 @@ class SafetySupervisor:
             and lateness_s <= self.config.max_lateness_s
         ):
             # fast path, the usual tick: every joint inside its range and below its speed
-            # limit (comparisons with NaN are False, so a NaN takes the full path below)
-            m, m2 = self._mask, self._mask2
-            np.greater_equal(q_rad, self._lo, out=m)
-            np.less_equal(q_rad, self._hi, out=m2)
-            np.logical_and(m, m2, out=m)
-            np.abs(qd_rad_s, out=self._tmp)
-            np.less_equal(self._tmp, self._v_fault, out=m2)
-            np.logical_and(m, m2, out=m)
-            if bool(_land(m)) and (
-                q_all_rad is None or (_finite(q_all_rad) and _finite(qd_all_rad_s))  # type: ignore[arg-type]
-            ):
+            # limit, the whole state finite (comparisons with NaN are False, so a NaN takes
+            # the full path below)
+            if stacked is None:
+                w = self._own_stack
+                n = self.n
+                w[:n] = q_rad
+                w[n:] = qd_rad_s
+                others_ok = q_all_rad is None or (
+                    _finite(q_all_rad) and _finite(qd_all_rad_s)  # type: ignore[arg-type]
+                )
+            else:
+                w = stacked
+                others_ok = True
+            if w.size != self._fast_size:
+                self._fast_bounds(w.size)
+            tmp, ok = self._fast_tmp, self._fast_mask
+            np.subtract(w, self._fast_mid, out=tmp)
+            np.absolute(tmp, out=tmp)
+            np.less_equal(tmp, self._fast_half, out=ok)
+            if others_ok and _count_nonzero(ok) == w.size:
                 self._stale = 0
                 self._last_t = t_s
                 self._outside = False
@@ -475,13 +518,36 @@ class SafetySupervisor:
         qdd_ref: FloatArray,
         dt_s: float,
         q_rad: FloatArray,
+        *,
+        rows_within_limits: bool = False,
     ) -> bool:
         """True when a (T, n) block of references needs no limiting at all (all finite, in
         range, within the speed limit, steps within speed × dt). Then the loop may skip
-        `limit_reference` for those rows and call `accept_reference` instead."""
+        `limit_reference` for those rows and call `accept_reference` instead.
+
+        ``rows_within_limits``: the rows and the steps between them are already known to pass
+        (`references_within_limits` of the table they come from): only the step from the
+        last reference is checked."""
         prev = self._ref_prev
         if math.isnan(prev[0]):
             np.clip(np.nan_to_num(q_rad), self._lo, self._hi, out=prev)
+        step = self._vmax * dt_s
+        if not np.all(np.abs(q_ref[0] - prev) <= step):
+            return False
+        return rows_within_limits or self.references_within_limits(q_ref, qd_ref, qdd_ref, dt_s)
+
+    def references_within_limits(
+        self,
+        q_ref: FloatArray,
+        qd_ref: FloatArray,
+        qdd_ref: FloatArray,
+        dt_s: float,
+        *,
+        cyclic: bool = False,
+    ) -> bool:
+        """(T, n) references all finite, inside the range of motion, within the speed limit,
+        and steps between rows within speed × dt (``cyclic``: the last row to the first too).
+        No state is read or changed."""
         if not (_finite(q_ref) and _finite(qd_ref) and _finite(qdd_ref)):
             return False
         if np.any(q_ref < self._lo) or np.any(q_ref > self._hi):
@@ -489,13 +555,13 @@ class SafetySupervisor:
         if np.any(np.abs(qd_ref) > self._vmax):
             return False
         step = self._vmax * dt_s
-        if np.any(np.abs(q_ref[0] - prev) > step):
+        if np.any(np.abs(np.diff(q_ref, axis=0)) > step):
             return False
-        return not bool(np.any(np.abs(np.diff(q_ref, axis=0)) > step))
+        return not (cyclic and bool(np.any(np.abs(q_ref[0] - q_ref[-1]) > step)))
 
     def accept_reference(self, q_ref: FloatArray) -> None:
         """Record a reference already known to be within limits (`check_block`)."""
-        np.copyto(self._ref_prev, q_ref)
+        self._ref_prev[...] = q_ref
 
     def limit_reference(
         self,
@@ -541,15 +607,18 @@ class SafetySupervisor:
     ) -> FloatArray:
         """The torque to command (a view of an internal buffer)."""
         tau = self._tau
-        if self.state == SupervisorState.TORQUE_OFF:
-            tau.fill(0.0)
-            self._tau_prev.fill(0.0)
-            return tau
-        if self.state != SupervisorState.RUNNING:
-            self._stop_torque(t_s, q_rad, qd_rad_s, tau)
-            rate_scale = 4.0  # stopping may change torque faster
-        else:
-            if not _finite(tau_nm):
+        state = self.state
+        if state == SupervisorState.RUNNING:
+            fin = self._nmask
+            np.isfinite(tau_nm, out=fin)
+            if _count_nonzero(fin) == self.n:  # the usual tick
+                if self._outside:
+                    tau[...] = tau_nm
+                    self._soft_limits(q_rad, qd_rad_s, tau)
+                    np.minimum(tau, self._tau_max, out=tau)
+                else:
+                    np.minimum(tau_nm, self._tau_max, out=tau)
+            else:
                 j = int(np.argmax(~np.isfinite(tau_nm)))
                 self.estop(
                     t_s,
@@ -560,31 +629,30 @@ class SafetySupervisor:
                 )
                 self._stop_torque(t_s, q_rad, qd_rad_s, tau)
                 np.minimum(tau, self._tau_max, out=tau)
-            else:
-                if self._outside:
-                    np.copyto(tau, tau_nm)
-                    self._soft_limits(q_rad, qd_rad_s, tau)
-                    np.minimum(tau, self._tau_max, out=tau)
-                else:
-                    np.minimum(tau_nm, self._tau_max, out=tau)
-            rate_scale = 1.0
+            step = dt_s
+        elif state == SupervisorState.TORQUE_OFF:
+            tau.fill(0.0)
+            self._tau_prev.fill(0.0)
+            return tau
+        else:
+            self._stop_torque(t_s, q_rad, qd_rad_s, tau)
+            np.minimum(tau, self._tau_max, out=tau)
+            step = dt_s * 4.0  # stopping may change torque faster
         # saturate, then bound the torque rate (ufuncs with out=: no wrapper, no allocation).
         # Both the previous and the saturated new torque are within the limits, so is any
         # point between them: no second clip needed.
-        if rate_scale != 1.0:
-            np.minimum(tau, self._tau_max, out=tau)
         np.maximum(tau, self._tau_min, out=tau)
-        step = dt_s * rate_scale
         if step != self._rate_dt_for:
             np.multiply(self.config.tau_rate_nm_s, step, out=self._rate_dt)
             np.negative(self._rate_dt, out=self._neg_rate_dt)
             self._rate_dt_for = step
         d = self._dtau
-        np.subtract(tau, self._tau_prev, out=d)
+        prev = self._tau_prev
+        np.subtract(tau, prev, out=d)
         np.minimum(d, self._rate_dt, out=d)
         np.maximum(d, self._neg_rate_dt, out=d)
-        np.add(self._tau_prev, d, out=tau)
-        np.copyto(self._tau_prev, tau)
+        np.add(prev, d, out=tau)
+        prev[...] = tau
         return tau
 
     def _soft_limits(self, q_rad: FloatArray, qd_rad_s: FloatArray, tau: FloatArray) -> None:

@@ -13,6 +13,7 @@ vectorised numpy calls and no per-joint Python loop.
 
 from __future__ import annotations
 
+import copy
 import csv
 import math
 from collections.abc import Mapping, Sequence
@@ -704,6 +705,21 @@ class Blended(Trajectory):
         for _ in range(4):
             end = max(t_s - self.blend_out_needed_s(end), 0.0)
         self.request_end(end)
+
+    def restarted_from(self, q0_rad: FloatArray, qd0_rad_s: FloatArray | None = None) -> Blended:
+        """The same trajectory (inner part shared, same end and blends) blending in from another
+        start pose and velocity: what a plan built from that pose would be, when the inner
+        part does not depend on the start pose (a periodic gait)."""
+        out = copy.copy(self)
+        n = len(self.inner.joint_names)
+        out.q0 = np.array(q0_rad, dtype=np.float64).reshape(n)
+        v0 = np.zeros(n) if qd0_rad_s is None else np.array(qd0_rad_s, dtype=np.float64)
+        out.v0 = np.nan_to_num(v0.reshape(n), nan=0.0, posinf=0.0, neginf=0.0)
+        if not np.all(np.isfinite(out.q0)):
+            raise ValueError("q0_rad must be finite")
+        out.q_rest = self.q_rest.copy()
+        out._p, out._pd, out._tmp = np.empty(n), np.empty(n), np.empty(n)
+        return out
 
     def stride_index(self, t_s: float) -> int:
         return self.inner.stride_index(t_s)

@@ -19,28 +19,51 @@ FloatArray = NDArray[np.float64]
 
 @dataclass
 class ControlState:
-    """Measured state of the actuated joints (rad, rad/s), refreshed in place each tick."""
+    """Measured state of the actuated joints (rad, rad/s), refreshed in place each tick.
+
+    ``stacked``, when set, is a (2, n) array whose rows *are* ``q_rad`` and ``qd_rad_s`` (the
+    same memory), so that a controller computes both errors in one operation. `zeros` makes
+    such a state; whoever rebinds ``q_rad`` or ``qd_rad_s`` must set ``stacked`` to None.
+    """
 
     q_rad: FloatArray
     qd_rad_s: FloatArray
     t_s: float = 0.0
+    stacked: FloatArray | None = field(default=None, repr=False, compare=False)
 
     @classmethod
     def zeros(cls, n: int) -> ControlState:
-        return cls(np.zeros(n), np.zeros(n))
+        x = np.zeros((2, n))
+        return cls(x[0], x[1], stacked=x)
+
+    @classmethod
+    def on(cls, stacked: FloatArray) -> ControlState:
+        """A state whose rows are those of ``stacked`` (2, n) (a view: written in place)."""
+        return cls(stacked[0], stacked[1], stacked=stacked)
 
 
 @dataclass
 class Reference:
-    """Reference angle, velocity and acceleration of the actuated joints."""
+    """Reference angle, velocity and acceleration of the actuated joints.
+
+    ``stacked``, when set, is a (3, n) array whose rows *are* ``q_rad``, ``qd_rad_s`` and
+    ``qdd_rad_s2`` (``q_qd`` its first two rows), like `ControlState.stacked`.
+    """
 
     q_rad: FloatArray
     qd_rad_s: FloatArray
     qdd_rad_s2: FloatArray = field(default_factory=lambda: np.zeros(0))
+    stacked: FloatArray | None = field(default=None, repr=False, compare=False)
+    q_qd: FloatArray | None = field(default=None, repr=False, compare=False)
 
     @classmethod
     def zeros(cls, n: int) -> Reference:
-        return cls(np.zeros(n), np.zeros(n), np.zeros(n))
+        return cls.on(np.zeros((3, n)))
+
+    @classmethod
+    def on(cls, stacked: FloatArray) -> Reference:
+        """A reference whose rows are those of ``stacked`` (3, n) (a view: written in place)."""
+        return cls(stacked[0], stacked[1], stacked[2], stacked=stacked, q_qd=stacked[:2])
 
 
 @runtime_checkable
@@ -74,8 +97,9 @@ class Controller:
         self.tau_limit_nm = lim
         self._neg_limit = -lim
         self._tau = np.zeros(self.n)
-        self._e = np.zeros(self.n)
-        self._ed = np.zeros(self.n)
+        self._err = np.zeros((2, self.n))  # [e; ė], rows are _e and _ed
+        self._e = self._err[0]
+        self._ed = self._err[1]
         self.saturated = np.zeros(self.n, dtype=bool)
 
     def reset(self) -> None:
@@ -86,8 +110,12 @@ class Controller:
         raise NotImplementedError
 
     def _errors(self, state: ControlState, ref: Reference) -> None:
-        np.subtract(ref.q_rad, state.q_rad, out=self._e)
-        np.subtract(ref.qd_rad_s, state.qd_rad_s, out=self._ed)
+        x, r = state.stacked, ref.q_qd
+        if x is not None and r is not None:  # both errors in one operation
+            np.subtract(r, x, out=self._err)
+        else:
+            np.subtract(ref.q_rad, state.q_rad, out=self._e)
+            np.subtract(ref.qd_rad_s, state.qd_rad_s, out=self._ed)
 
     def _saturate(self) -> FloatArray:
         """Clip the output at the actuator limits (a NaN stays NaN: the supervisor stops)."""

@@ -114,7 +114,8 @@ class ComputedTorque(Controller):
     Fast path: when the loop knows the coming reference it calls `prepare_block`, and the
     model is evaluated *at the reference* for the whole block in one vectorised call:
     τ = τ_ff(q_ref, q̇_ref, q̈_ref) + M(q_ref,0)·(Kd ė + Kp e) — the same law linearised about
-    the reference (identical when tracking is exact), with M held over the block.
+    the reference (identical when tracking is exact), with M held over the block. The
+    feedback is one product, [M·Kp | M·Kd]·[e; ė].
     """
 
     name = "computed_torque"
@@ -139,12 +140,16 @@ class ComputedTorque(Controller):
         self._v = np.zeros(self.n)
         self._tmp = np.zeros(self.n)
         self._ff: FloatArray | None = None
+        self._ff_rows = 0
         self._m = np.eye(self.n)
+        self._mk = np.zeros((self.n, 2 * self.n))  # [M·Kp | M·Kd]
+        self._err_flat = self._err.reshape(-1)  # a view: [e, ė]
         self._row = 0
 
     def reset(self) -> None:
         super().reset()
         self._ff = None
+        self._ff_rows = 0
 
     @property
     def wants_block(self) -> bool:
@@ -156,15 +161,27 @@ class ComputedTorque(Controller):
         qd_ref: FloatArray,
         qdd_ref: FloatArray,
         ff_nm: FloatArray | None = None,
+        *,
+        mass_matrix: FloatArray | None = None,
     ) -> None:
-        """Feed-forward for the coming (T, n) references (``ff_nm`` if already known)."""
+        """Feed-forward for the coming (T, n) references (``ff_nm`` if already known) and
+        M(q_ref[0]) (``mass_matrix`` if already known)."""
         if ff_nm is None:
-            ff_nm = self.model.inverse_dynamics(q_ref, qd_ref, qdd_ref)
-            if self.friction_compensation:
-                ff_nm = ff_nm + self.model.friction_torque(qd_ref)
+            ff_nm = self.feedforward_block(q_ref, qd_ref, qdd_ref)
         self._ff = ff_nm
-        self._m = self.model.mass_matrix(q_ref[0])
+        self._ff_rows = int(ff_nm.shape[0])
+        m = self.model.mass_matrix(q_ref[0]) if mass_matrix is None else mass_matrix
+        self._m = m
+        np.multiply(m, self.kp, out=self._mk[:, : self.n])
+        np.multiply(m, self.kd, out=self._mk[:, self.n :])
         self._row = 0
+
+    def mass_matrices(self, q_ref: FloatArray) -> FloatArray:
+        """M at each of the (T, n) references: (T, n, n) (for a table of references)."""
+        m = np.asarray(self.model.mass_matrix(q_ref))
+        if m.ndim == 3:
+            return m
+        return np.stack([np.asarray(self.model.mass_matrix(q)) for q in q_ref])
 
     def feedforward_block(
         self, q_ref: FloatArray, qd_ref: FloatArray, qdd_ref: FloatArray
@@ -176,26 +193,28 @@ class ComputedTorque(Controller):
 
     def drop_block(self) -> None:
         self._ff = None
+        self._ff_rows = 0
 
     def compute(self, state: ControlState, ref: Reference, dt_s: float) -> FloatArray:
         self._errors(state, ref)
-        v = self._v
-        np.multiply(self.kp, self._e, out=v)
-        np.multiply(self.kd, self._ed, out=self._tmp)
-        v += self._tmp
-        ff = self._ff
-        if ff is not None and self._row < ff.shape[0]:
-            np.dot(self._m, v, out=self._tau)
-            self._tau += ff[self._row]
-            self._row += 1
+        tau = self._tau
+        row = self._row
+        if row < self._ff_rows:
+            np.dot(self._mk, self._err_flat, out=tau)  # M·(Kp e + Kd ė)
+            tau += self._ff[row]  # type: ignore[index]
+            self._row = row + 1
         else:
+            v = self._v
+            np.multiply(self.kp, self._e, out=v)
+            np.multiply(self.kd, self._ed, out=self._tmp)
+            v += self._tmp
             v += ref.qdd_rad_s2
-            self._tau[:] = self.model.inverse_dynamics(state.q_rad, state.qd_rad_s, v)
+            tau[:] = self.model.inverse_dynamics(state.q_rad, state.qd_rad_s, v)
             if self.friction_compensation:
-                self._tau += self.model.friction_torque(ref.qd_rad_s)
-        np.minimum(self._tau, self.tau_limit_nm, out=self._tau)
-        np.maximum(self._tau, self._neg_limit, out=self._tau)
-        return self._tau
+                tau += self.model.friction_torque(ref.qd_rad_s)
+        np.minimum(tau, self.tau_limit_nm, out=tau)
+        np.maximum(tau, self._neg_limit, out=tau)
+        return tau
 
 
 class SuperTwistingSMC(Controller):

@@ -108,6 +108,14 @@ class DeviceModel:
         self.friction = friction  # vectorised: joint speeds (n,) → friction torque (n,)
         self.q_full = np.zeros(len(self.joint_names))
         self.qd_full = np.zeros(len(self.joint_names))
+        #: some chain joint is neither actuated nor coupled: it takes the measured state
+        #: (`set_state`), which is otherwise never read
+        self.uses_measured_state = any(
+            set(range(leg.dev.size))
+            - set(leg.act_chain.tolist())
+            - {c.passive for c in leg.couplings}
+            for leg in self._legs
+        )
 
     @property
     def n(self) -> int:
@@ -163,8 +171,11 @@ class DeviceModel:
 
     def mass_matrix(self, q_rad: FloatArray) -> FloatArray:
         """Joint-space inertia of the actuated joints at q (n, n): Jᵀ M_leg J per leg, J the
-        Jacobian of the leg's joints w.r.t. the actuated ones (coupled joints: f'), + armature."""
+        Jacobian of the leg's joints w.r.t. the actuated ones (coupled joints: f'), + armature.
+        A block q (T, n) gives (T, n, n) (one vectorised call per leg)."""
         q = np.asarray(q_rad, dtype=np.float64)
+        if q.ndim == 2:
+            return self._mass_matrix_block(q)
         n = self._n
         m = np.diag(self.armature_kgm2.astype(np.float64))
         z = np.zeros(n)
@@ -180,6 +191,25 @@ class DeviceModel:
                 jac[c.passive] = c.derivatives(lq[c.driver : c.driver + 1])[1][0] * jac[c.driver]
             m += jac.T @ ml @ jac
         return np.asarray(0.5 * (m + m.T))
+
+    def _mass_matrix_block(self, q: FloatArray) -> FloatArray:
+        t_n, n = q.shape[0], self._n
+        m = np.zeros((t_n, n, n))
+        m[:, np.arange(n), np.arange(n)] = self.armature_kgm2
+        z = np.zeros_like(q)
+        for leg in self._legs:
+            lq, _, _ = self._leg_arrays(leg, q, z, z)
+            mc = getattr(leg.chain, "mass_matrix", None)
+            if mc is None:
+                raise ValueError("the chain has no mass_matrix")
+            ml = np.asarray(mc(lq), dtype=np.float64).reshape(t_n, leg.dev.size, leg.dev.size)
+            jac = np.zeros((t_n, leg.dev.size, n))
+            jac[:, leg.act_chain, leg.act_out] = 1.0
+            for c in leg.couplings:
+                fp = c.derivatives(lq[:, c.driver])[1]
+                jac[:, c.passive] = fp[:, None] * jac[:, c.driver]
+            m += np.swapaxes(jac, 1, 2) @ ml @ jac
+        return np.asarray(0.5 * (m + np.swapaxes(m, 1, 2)))
 
     def friction_torque(self, qd_rad_s: FloatArray) -> FloatArray:
         """Joint friction torque opposing q̇ (what the motor must add to overcome it)."""
