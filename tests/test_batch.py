@@ -192,3 +192,21 @@ def test_a_failing_case_is_a_row_with_its_error_and_exit_1(tmp_path: Path) -> No
     rows = pq.read_table(out / "summary.parquet").to_pylist()
     assert rows[0]["error"] == "" and rows[0]["simulated_s"] is not None
     assert "noise" in rows[1]["error"] and rows[1]["tracking_rms_deg"] is None
+
+
+def test_workers_run_numerical_libraries_single_threaded() -> None:
+    """One worker = one core: the fork server (and so every worker) starts with one thread
+    for OpenBLAS / OpenMP, so a 1-worker baseline cannot borrow the second core."""
+    import concurrent.futures as cf
+    import os
+
+    from backend.services import simulations as sims
+
+    names = sorted(sims.SINGLE_THREAD_ENV)
+    before = {k: os.environ.get(k) for k in names}
+    ctx = sims._pool_context()
+    assert {k: os.environ.get(k) for k in names} == before  # ours is left as it was
+    with cf.ProcessPoolExecutor(max_workers=1, mp_context=ctx) as pool:
+        env = pool.submit(sims._worker_environment, names).result(timeout=60)
+    for name in names:
+        assert env[name] == (before[name] or "1"), name

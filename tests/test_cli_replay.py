@@ -45,6 +45,29 @@ def test_fast_telemetry_reader_equals_the_store_reader(simulated: Path) -> None:
     assert fast["mode"].dtype == object and isinstance(fast["mode"][0], str)
 
 
+def test_lazy_columns_read_only_what_is_used_and_equal_the_store_reader(
+    simulated: Path,
+) -> None:
+    from backend.services.simulations import StoredColumns, load_recorded
+    from therapy.metrics import recompute_report
+
+    lazy = StoredColumns(simulated / "telemetry.parquet")
+    slow = store.read_columns(simulated)
+    assert list(lazy) == list(slow) and len(lazy) == len(slow) and lazy.loaded == ()
+    assert "q_rad.left_knee_flexion" in lazy and "nope" not in lazy
+    with pytest.raises(KeyError):
+        lazy["nope"]
+    rec = load_recorded(str(simulated))
+    cols = rec.columns()
+    assert isinstance(cols, StoredColumns)
+    # the report needs no reference velocities, no taxels (grf_n is there), no tick
+    assert rec.report is not None
+    assert recompute_report(cols, rec.report) == recompute_report(slow, rec.report)
+    assert not any(c.startswith(("qd_ref_rad_s.", "plantar_n.")) for c in cols.loaded)
+    assert "tick" not in cols.loaded
+    _assert_same_columns(dict(lazy), slow)  # every column, on access
+
+
 def _one_line_error(output: str) -> str:
     lines = [ln for ln in output.splitlines() if ln.strip()]
     assert len(lines) == 1, output

@@ -291,8 +291,12 @@ def replay(
     for key in carried:
         assert rec.report is not None
         report[key] = rec.report[key]
-    report = json.loads(dumps_report(report))
-    differences = report_differences(rec.report, report) if rec.report is not None else []
+    text = dumps_report(report)  # canonical JSON, encoded once (written as it is below)
+    report = json.loads(text)
+    # equal JSON values ⇔ no differences (report_differences walks them only to say where)
+    differences: list[str] = []
+    if rec.report is not None and rec.report != report:
+        differences = report_differences(rec.report, report)
     summary = {
         "source": rec.label,
         "samples": report["samples"],
@@ -306,7 +310,7 @@ def replay(
     }
     if out is not None:
         out.mkdir(parents=True, exist_ok=True)
-        (out / "report.json").write_text(dumps_report(report))
+        (out / "report.json").write_text(text)
         if plots:
             summary["plots"] = [p.name for p in session_plots(columns, report, out / "plots")]
         (out / "replay.json").write_text(json.dumps(summary, indent=1, sort_keys=True) + "\n")
@@ -336,6 +340,7 @@ def register(app: typer.Typer) -> None:
             raise _fail(f"--speed must be within 0..{MAX_SPEED:g} (exclusive 0), got {speed:g}")
         if out is not None and out.exists() and not out.is_dir():
             raise _fail(f"--out {out} exists and is not a folder")
+        sims.prefer_small_pages()  # gigabytes of columns: no synchronous THP compaction
         try:
             rec = sims.load_recorded(source)
             target = out

@@ -170,9 +170,12 @@ def resimulate(
         commands, dropped = sims.without_overridden(
             recorded, overridden_command_parameters(overrides)
         )
-    original_columns = rec.columns()
+    check = not overrides and not ignore_commands  # then it must reproduce the original
+    original_columns = rec.columns() if check or rec.report is None else None
     original_report = (
-        rec.report if rec.report is not None else recompute_report(original_columns, {})
+        rec.report
+        if rec.report is not None
+        else recompute_report(original_columns if original_columns is not None else {}, {})
     )
     t0 = time.perf_counter()
     columns, report, outcomes = sims.run_plan_with_commands(plan, commands)
@@ -181,12 +184,11 @@ def resimulate(
     out.mkdir(parents=True, exist_ok=True)
     (out / "plan.json").write_text(json.dumps(plan, indent=1, sort_keys=True) + "\n")
     (out / "report.json").write_text(dumps_report(report))
-    # Compare telemetry in its stored form (mode/fault as names, float32), as the original.
     tel_path = out / "telemetry.parquet"
-    sims.write_columns_parquet(tel_path, columns)
-    stored_new = sims.read_telemetry(out)
-    if not save_telemetry:
-        tel_path.unlink()
+    if save_telemetry:
+        sims.write_columns_parquet(tel_path, columns)
+    elif tel_path.exists():
+        tel_path.unlink()  # an earlier run's, not this one's
     rows = comparison_rows(original_report, report)
     (out / "comparison.csv").write_text(sims.rows_to_csv(rows), encoding="utf-8")
     summary: dict[str, Any] = {
@@ -204,8 +206,11 @@ def resimulate(
             "unplaced": unplaced,
         },
     }
-    if not overrides and not ignore_commands:
-        diffs = telemetry_differences(original_columns, stored_new)
+    if check:
+        assert original_columns is not None
+        # ``columns`` are already in their stored form (float32 values, mode/fault codes,
+        # which the comparison names), so there is no need to read the file back
+        diffs = telemetry_differences(original_columns, columns)
         summary["telemetry_identical"] = not diffs
         summary["telemetry_differences"] = diffs[:20]
     (out / "comparison.json").write_text(json.dumps(summary, indent=1, sort_keys=True) + "\n")
@@ -277,6 +282,7 @@ def register(app: typer.Typer) -> None:
         ):
             if value is not None:
                 overrides.append((key, value))
+        sims.prefer_small_pages()  # long sessions: no synchronous THP compaction
         try:
             for text in set_ or []:
                 overrides.append(parse_assignment(text))

@@ -43,7 +43,7 @@ import threading
 import time
 import tomllib
 import uuid
-from collections.abc import Callable, Iterable, Mapping, Sequence
+from collections.abc import Callable, Iterable, Iterator, Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -347,15 +347,52 @@ WORKER_PRELOAD: tuple[str, ...] = (
 )
 
 
+#: Thread pools of the numerical libraries, one thread per worker: a worker is one process
+#: per core, and a 1-worker baseline must not borrow the second core through BLAS threads.
+SINGLE_THREAD_ENV: dict[str, str] = {
+    "OMP_NUM_THREADS": "1",
+    "OPENBLAS_NUM_THREADS": "1",
+    "MKL_NUM_THREADS": "1",
+}
+
+
 def _pool_context() -> Any:
     """``forkserver`` where available: a clean server process (no threads of ours, no open
     database) imports the simulation once; each worker forks from it, so a pool starts in
-    milliseconds instead of re-importing MuJoCo per worker (``spawn`` elsewhere)."""
+    milliseconds instead of re-importing MuJoCo per worker (``spawn`` elsewhere). The server
+    is started with :data:`SINGLE_THREAD_ENV` (read by OpenBLAS / OpenMP when numpy loads)."""
     if "forkserver" in mp.get_all_start_methods():
         ctx = mp.get_context("forkserver")
         ctx.set_forkserver_preload(list(WORKER_PRELOAD))
+        _start_forkserver(SINGLE_THREAD_ENV)
         return ctx
     return mp.get_context("spawn")
+
+
+def _start_forkserver(env: Mapping[str, str]) -> None:
+    """Start this process's fork server (if not yet running) with ``env`` added to the
+    environment it inherits (names already set are left as the user set them); our own
+    environment is restored afterwards."""
+    from multiprocessing import forkserver
+
+    added = {k: v for k, v in env.items() if k not in os.environ}
+    os.environ.update(added)
+    try:
+        forkserver.ensure_running()
+    finally:
+        for k in added:
+            os.environ.pop(k, None)
+
+
+def _init_worker(niceness: int) -> None:
+    """Worker start: priority, one thread for Arrow's pools, no THP compaction stalls."""
+    _lower_priority(niceness)
+    with contextlib.suppress(ImportError, AttributeError):
+        import pyarrow as pa
+
+        pa.set_cpu_count(1)
+        pa.set_io_thread_count(1)
+    prefer_small_pages()
 
 
 def _lower_priority(niceness: int) -> None:
@@ -363,6 +400,11 @@ def _lower_priority(niceness: int) -> None:
     if niceness > 0:
         with contextlib.suppress(OSError, AttributeError):
             os.nice(niceness)
+
+
+def _worker_environment(names: Sequence[str]) -> dict[str, str | None]:
+    """(tests) The environment a pool worker sees."""
+    return {k: os.environ.get(k) for k in names}
 
 
 def _get(report: Mapping[str, Any], path: Sequence[str]) -> Any:
@@ -393,13 +435,14 @@ class CaseOutcome:
     report: dict[str, Any] | None
     error: str | None
     wall_s: float
+    cpu_s: float = 0.0  # CPU time of the worker process on this case (all its threads)
 
 
 def _run_case(
     index: int, plan: Mapping[str, Any], case_dir: str | None, save_telemetry: bool
 ) -> CaseOutcome:
     """Worker-process entry: one plan; files under ``case_dir`` when given."""
-    t0 = time.perf_counter()
+    t0, c0 = time.perf_counter(), time.process_time()
     try:
         columns, report = run_plan(plan)
         report_d = json.loads(json.dumps(report, allow_nan=False))
@@ -412,10 +455,12 @@ def _run_case(
             (d / "report.json").write_text(dumps_report(report_d))
             if save_telemetry:
                 write_columns_parquet(d / "telemetry.parquet", columns)
-        return CaseOutcome(index, report_d, None, time.perf_counter() - t0)
+        return CaseOutcome(
+            index, report_d, None, time.perf_counter() - t0, time.process_time() - c0
+        )
     except Exception as exc:  # one failed case must not sink the batch: it is a table row
         message = f"{type(exc).__name__}: {exc}".splitlines()[0][:500]
-        return CaseOutcome(index, None, message, time.perf_counter() - t0)
+        return CaseOutcome(index, None, message, time.perf_counter() - t0, time.process_time() - c0)
 
 
 def write_columns_parquet(path: Path, columns: Mapping[str, Any]) -> None:
@@ -449,12 +494,14 @@ def run_cases(
     with cf.ProcessPoolExecutor(
         max_workers=min(workers, max(n, 1)),
         mp_context=ctx,
-        initializer=_lower_priority,
+        initializer=_init_worker,
         initargs=(niceness,),
     ) as pool:
+        # longest cases first: the last case to start is a short one, so the workers finish
+        # together (results are put back in case order)
+        order = sorted(range(n), key=lambda i: -plan_duration_s(grid.cases[i]))
         pending = {
-            pool.submit(_run_case, i, grid.cases[i], case_dirs[i], save_telemetry): i
-            for i in range(n)
+            pool.submit(_run_case, i, grid.cases[i], case_dirs[i], save_telemetry): i for i in order
         }
         try:
             for fut in cf.as_completed(pending):
@@ -655,6 +702,7 @@ def run_batch(
         "cases": len(grid.cases),
         "simulated_s": grid.simulated_s,
         "case_wall_s": [o.wall_s for o in sorted(outcomes, key=lambda o: o.index)],
+        "case_cpu_s": [o.cpu_s for o in sorted(outcomes, key=lambda o: o.index)],
     }
     (out_dir / "timing.json").write_text(json.dumps(timing, indent=1) + "\n")
     files["timing"] = out_dir / "timing.json"
@@ -1186,51 +1234,112 @@ class Recorded:
     # command_schedule for how they become ticks
     live_events: list[dict[str, Any]] = field(default_factory=list)
 
-    def columns(self) -> dict[str, Any]:
+    def columns(self) -> Mapping[str, Any]:
         from backend.services import telemetry_store as store
 
         files = store.list_files(self.telemetry_dir)
         if not files.readable:
             raise SourceError(f"{self.label}: no telemetry in {self.telemetry_dir}")
+        if len(files.readable) == 1:  # one file (a finished session): read as needed
+            return StoredColumns(files.readable[0])
         return read_telemetry(self.telemetry_dir)
+
+
+def _column_values(col: Any) -> Any:
+    """One telemetry column (pyarrow) as ``telemetry_store.read_columns`` gives it: numbers
+    as float64, text as str objects (decoded through the dictionary, not row by row)."""
+    import numpy as np
+    import pyarrow as pa
+
+    if pa.types.is_dictionary(col.type) or pa.types.is_string(col.type):
+        parts = []
+        for chunk in col.chunks:
+            if pa.types.is_dictionary(chunk.type) and chunk.null_count == 0:
+                labels = np.asarray(chunk.dictionary.to_pylist() + [None], dtype=object)
+                parts.append(labels[chunk.indices.to_numpy(zero_copy_only=False)])
+            else:  # nulls or plain strings: the exact per-row conversion
+                parts.append(np.asarray(chunk.to_pylist(), dtype=object))
+        return np.concatenate(parts) if parts else np.zeros(0, dtype=object)
+    if col.null_count == 0 and (pa.types.is_floating(col.type) or pa.types.is_integer(col.type)):
+        # one pass per column: each chunk converted straight into the float64 result
+        arr = np.empty(len(col), dtype=np.float64)
+        offset = 0
+        for chunk in col.chunks:
+            k = len(chunk)
+            arr[offset : offset + k] = chunk.to_numpy(zero_copy_only=False)
+            offset += k
+        return arr
+    return col.to_numpy().astype(np.float64)
 
 
 def read_telemetry(directory: Path) -> dict[str, Any]:
     """``telemetry_store.read_columns``, value for value, without its per-row Python
     conversion of text columns (decoded through their dictionary instead): reading is most of
     a replay's time."""
-    import numpy as np
-    import pyarrow as pa
-
     from backend.services import telemetry_store as store
 
     table = store.read_table(Path(directory))
-    out: dict[str, Any] = {}
-    for name in table.column_names:
-        col = table.column(name)
-        if pa.types.is_dictionary(col.type) or pa.types.is_string(col.type):
-            parts = []
-            for chunk in col.chunks:
-                if pa.types.is_dictionary(chunk.type) and chunk.null_count == 0:
-                    labels = np.asarray(chunk.dictionary.to_pylist() + [None], dtype=object)
-                    parts.append(labels[chunk.indices.to_numpy(zero_copy_only=False)])
-                else:  # nulls or plain strings: the exact per-row conversion
-                    parts.append(np.asarray(chunk.to_pylist(), dtype=object))
-            out[name] = np.concatenate(parts) if parts else np.zeros(0, dtype=object)
-        elif col.null_count == 0 and (
-            pa.types.is_floating(col.type) or pa.types.is_integer(col.type)
-        ):
-            # one pass per column: each chunk converted straight into the float64 result
-            arr = np.empty(len(col), dtype=np.float64)
-            offset = 0
-            for chunk in col.chunks:
-                k = len(chunk)
-                arr[offset : offset + k] = chunk.to_numpy(zero_copy_only=False)
-                offset += k
-            out[name] = arr
-        else:
-            out[name] = col.to_numpy().astype(np.float64)
-    return out
+    return {name: _column_values(table.column(name)) for name in table.column_names}
+
+
+def prefer_small_pages() -> bool:
+    """Stop numpy asking the kernel for transparent huge pages (``madvise(MADV_HUGEPAGE)``)
+    for its large arrays, in this process; True if it did before.
+
+    With ``/sys/kernel/mm/transparent_hugepage/defrag`` = ``madvise`` (this machine's
+    setting) every fault in such an array may compact memory synchronously: allocating and
+    filling 1.5 GB of float64 columns took 3–4 s CPU and 6–9 s wall instead of 0.55 s CPU /
+    0.8–1.2 s wall (measured, 2 cores under load), and the arrays were no faster to use
+    afterwards. A replay of a 30-minute session allocates about that much. The effect is
+    the same as ``NUMPY_MADVISE_HUGEPAGE=0`` before numpy is imported."""
+    try:
+        from numpy._core import multiarray as ma
+    except ImportError:  # numpy < 2
+        from numpy.core import multiarray as ma  # type: ignore[no-redef]
+    setter = getattr(ma, "_set_madvise_hugepage", None)
+    if setter is None:
+        return False
+    return bool(setter(False))
+
+
+class StoredColumns(Mapping[str, Any]):
+    """The columns of one Parquet telemetry file, each read on first access (values as
+    :func:`read_telemetry` gives them). A replay reads only the columns the metrics use
+    (not ``qd_ref_rad_s.*``, the plantar taxels when ``grf_n`` is there, ``tick``), and
+    never holds the whole file and its float64 copy at once."""
+
+    def __init__(self, path: Path) -> None:
+        import pyarrow.parquet as pq
+
+        self.path = Path(path)
+        self._file = pq.ParquetFile(self.path)
+        self._names = tuple(self._file.schema_arrow.names)
+        self._known = frozenset(self._names)
+        self._cache: dict[str, Any] = {}
+
+    def __getitem__(self, name: str) -> Any:
+        try:
+            return self._cache[name]
+        except KeyError:
+            if name not in self._known:
+                raise
+        values = _column_values(self._file.read(columns=[name]).column(0))
+        self._cache[name] = values
+        return values
+
+    def __contains__(self, name: object) -> bool:
+        return name in self._known
+
+    def __iter__(self) -> Iterator[str]:
+        return iter(self._names)
+
+    def __len__(self) -> int:
+        return len(self._names)
+
+    @property
+    def loaded(self) -> tuple[str, ...]:
+        """Columns read so far."""
+        return tuple(n for n in self._names if n in self._cache)
 
 
 def _read_json(path: Path, what: str) -> dict[str, Any] | None:
