@@ -47,6 +47,19 @@ class Settings(BaseSettings):
     run_migrations: bool = Field(default=True, description="alembic upgrade head on start")
     start_runner: bool = Field(default=True, description="start the session runner on start")
     max_body_bytes: int = Field(default=1_048_576, ge=1024)
+    db_read_concurrency: int = Field(
+        default=4,
+        ge=1,
+        le=64,
+        description="worker threads the hot read routes use at once (FIFO queue beyond)",
+    )
+    principal_cache_s: float = Field(
+        default=2.0,
+        ge=0.0,
+        le=60.0,
+        description="how long a bearer token's user (role, active) is cached for read routes; "
+        "changes through this server apply at once, other processes' within this (0: off)",
+    )
 
     @model_validator(mode="before")
     @classmethod

@@ -17,6 +17,7 @@ from fastapi.middleware.cors import CORSMiddleware
 
 from backend.api.deps import API_PREFIX
 from backend.api.errors import install_error_handlers
+from backend.api.principal import PrincipalCache
 from backend.config import Settings, load_settings
 from backend.db import crud
 from backend.db.engine import Database
@@ -144,6 +145,7 @@ def create_app(
     app.state.db = database
     app.state.runner = None
     app.state.session_sink = DbSessionSink(database)
+    app.state.principals = PrincipalCache(settings.principal_cache_s)
     app.state.login_limiter = RateLimiter(settings.login_rate_limit_per_minute, 60.0)
 
     if settings.cors_origins:  # closed unless origins are configured

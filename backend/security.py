@@ -53,6 +53,13 @@ def create_access_token(
 
 def decode_access_token(token: str, *, secret: str, algorithm: str = "HS256") -> int:
     """The user id in a valid token; raises TokenError otherwise."""
+    return decode_access_token_claims(token, secret=secret, algorithm=algorithm)[0]
+
+
+def decode_access_token_claims(
+    token: str, *, secret: str, algorithm: str = "HS256"
+) -> tuple[int, float]:
+    """(user id, expiry as Unix seconds) of a valid token; raises TokenError otherwise."""
     try:
         claims = jwt.decode(
             token,
@@ -69,7 +76,7 @@ def decode_access_token(token: str, *, secret: str, algorithm: str = "HS256") ->
     sub = claims.get("sub")
     if not isinstance(sub, str) or not sub.isdigit() or len(sub) > 12:
         raise TokenError("invalid token subject")
-    return int(sub)
+    return int(sub), float(claims["exp"])
 
 
 class RateLimiter:

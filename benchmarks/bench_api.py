@@ -30,6 +30,8 @@ from datetime import date
 from pathlib import Path
 from typing import Any
 
+from starlette.requests import Request  # module level: FastAPI resolves the floor's annotation
+
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
@@ -41,24 +43,27 @@ N_PATIENTS = 50
 def serve(url: str, port: int, data_dir: str) -> None:
     """The server process: the product app plus the bare floor route."""
     import uvicorn
-    from sqlalchemy import select
+    from starlette.responses import Response
 
+    from backend.api.deps import run_read
+    from backend.api.principal import Principal
+    from backend.api.routes.patients import patient_page_json
     from backend.config import Settings
-    from backend.db.models import Patient
     from backend.main import create_app
 
     app = create_app(
         Settings(database_url=url, secret_key=SECRET, data_dir=Path(data_dir), start_runner=True)
     )
-    table = Patient.__table__
+    everyone = Principal(id=0, username="floor", role="admin")  # sees every patient
 
     @app.get("/bare/patients")
-    def bare_patients() -> list[dict[str, Any]]:
-        with app.state.db.session() as db:
-            rows = db.execute(
-                select(table).order_by(table.c.last_name, table.c.id).limit(N_PATIENTS)
-            ).mappings()
-            return [dict(r) for r in rows]
+    async def bare_patients(request: Request) -> Response:
+        # The same query, rows, validation and JSON as the product route, on the same
+        # threadpool; no token, no access filter, no audit row.
+        body, _ = await run_read(
+            request, patient_page_json, app.state.db, everyone, sort="last_name", limit=N_PATIENTS
+        )
+        return Response(content=body, media_type="application/json")
 
     uvicorn.run(app, host="127.0.0.1", port=port, log_level="warning", access_log=False)
 
@@ -126,35 +131,63 @@ def pg_drop(name: str) -> None:
 
 
 # ----------------------------------------------------------------------------- load
-async def load(
-    base: str, path: str, headers: dict[str, str], seconds: float, conns: int
-) -> dict[str, float]:
-    import httpx
+def _cpu_s(pid: int) -> float:
+    """User + system CPU seconds of process ``pid`` (all its threads), from /proc."""
+    fields = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
+    return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
 
-    lat: list[float] = []
+
+async def _one_connection(
+    host: str,
+    port: int,
+    request: bytes,
+    deadline: float,
+    lat: list[float],
+    statuses: dict[int, int],
+) -> int:
+    """Closed loop on one keep-alive connection: send, read the whole response, repeat."""
+    reader, writer = await asyncio.open_connection(host, port)
     errors = 0
+    try:
+        while time.perf_counter() < deadline:
+            t0 = time.perf_counter()
+            writer.write(request)
+            head = await reader.readuntil(b"\r\n\r\n")
+            status = int(head[9:12])
+            length = 0
+            for line in head.split(b"\r\n")[1:]:
+                if line[:15].lower() == b"content-length:":
+                    length = int(line[15:])
+                    break
+            await reader.readexactly(length)
+            dt = time.perf_counter() - t0
+            statuses[status] = statuses.get(status, 0) + 1
+            if status == 200:
+                lat.append(dt)
+            else:
+                errors += 1
+    finally:
+        writer.close()
+    return errors
+
+
+async def _load(
+    host: str, port: int, path: str, headers: dict[str, str], seconds: float, conns: int
+) -> dict[str, Any]:
+    head = f"GET {path} HTTP/1.1\r\nHost: {host}:{port}\r\n" + "".join(
+        f"{k}: {v}\r\n" for k, v in headers.items()
+    )
+    request = (head + "\r\n").encode()
+    lat: list[float] = []
     statuses: dict[int, int] = {}
-    limits = httpx.Limits(max_connections=conns, max_keepalive_connections=conns)
-    async with httpx.AsyncClient(base_url=base, headers=headers, limits=limits, timeout=30) as c:
-        deadline = time.perf_counter() + seconds
-
-        async def worker() -> None:
-            nonlocal errors
-            while time.perf_counter() < deadline:
-                t0 = time.perf_counter()
-                try:
-                    r = await c.get(path)
-                    statuses[r.status_code] = statuses.get(r.status_code, 0) + 1
-                    if r.status_code != 200:
-                        errors += 1
-                    else:
-                        lat.append(time.perf_counter() - t0)
-                except httpx.HTTPError:
-                    errors += 1
-
-        t_start = time.perf_counter()
-        await asyncio.gather(*(worker() for _ in range(conns)))
-        elapsed = time.perf_counter() - t_start
+    deadline = time.perf_counter() + seconds
+    t_start = time.perf_counter()
+    results = await asyncio.gather(
+        *(_one_connection(host, port, request, deadline, lat, statuses) for _ in range(conns)),
+        return_exceptions=True,
+    )
+    elapsed = time.perf_counter() - t_start
+    errors = sum(r if isinstance(r, int) else 1 for r in results)
     lat.sort()
 
     def pct(q: float) -> float:
@@ -164,9 +197,42 @@ async def load(
         "rps": len(lat) / elapsed,
         "p50_ms": pct(0.50),
         "p99_ms": pct(0.99),
+        "max_ms": lat[-1] * 1e3 if lat else float("nan"),
         "errors": float(errors),
         "n": float(len(lat)),
+        "statuses": statuses,
     }
+
+
+def load(
+    base: str,
+    path: str,
+    headers: dict[str, str],
+    seconds: float,
+    conns: int,
+    server_pid: int | None = None,
+) -> dict[str, Any]:
+    """``conns`` closed-loop keep-alive connections for ``seconds``; latency per response.
+
+    A raw asyncio HTTP/1.1 client (uvloop when installed), a pre-encoded request and a
+    Content-Length read: ~0.1 ms of client CPU per request, so on a 2-core host the
+    generator is not what saturates (its CPU per request is printed next to the server's).
+    """
+    try:
+        import uvloop
+
+        runner: Any = uvloop.run
+    except ImportError:
+        runner = asyncio.run
+    host, _, port = base.removeprefix("http://").partition(":")
+    c0 = time.process_time()
+    s0 = _cpu_s(server_pid) if server_pid else 0.0
+    out: dict[str, Any] = runner(_load(host, int(port), path, headers, seconds, conns))
+    n = max(out["n"] + out["errors"], 1.0)
+    out["client_cpu_ms_per_req"] = (time.process_time() - c0) / n * 1e3
+    if server_pid:
+        out["server_cpu_ms_per_req"] = (_cpu_s(server_pid) - s0) / n * 1e3
+    return out
 
 
 def session_lateness(
@@ -252,24 +318,29 @@ def main() -> int:
             except httpx.HTTPError:
                 time.sleep(0.1)
         auth = {"Authorization": f"Bearer {seeded['token']}"}
-        n = httpx.get(f"{base}/api/v1/patients?limit=50", headers=auth).json()["total"]
-        assert n == N_PATIENTS and len(httpx.get(f"{base}/bare/patients").json()) == N_PATIENTS
+        authed_page = httpx.get(f"{base}/api/v1/patients?limit=50", headers=auth).json()
+        floor_page = httpx.get(f"{base}/bare/patients").json()
+        # The floor serves exactly what the product route serves (minus auth and audit).
+        assert authed_page["total"] == N_PATIENTS and floor_page == authed_page
         conns, secs = args.connections, args.seconds
-        asyncio.run(load(base, "/bare/patients", {}, 1.5, conns))  # warm-up
-        asyncio.run(load(base, "/api/v1/patients?limit=50", auth, 1.5, conns))
+        load(base, "/bare/patients", {}, 1.5, conns)  # warm-up
+        load(base, "/api/v1/patients?limit=50", auth, 1.5, conns)
         floors, auths = [], []
         for _ in range(2):  # interleaved: machine drift hits both alike
-            floors.append(asyncio.run(load(base, "/bare/patients", {}, secs / 2, conns)))
-            auths.append(
-                asyncio.run(load(base, "/api/v1/patients?limit=50", auth, secs / 2, conns))
-            )
+            floors.append(load(base, "/bare/patients", {}, secs / 2, conns, server.pid))
+            auths.append(load(base, "/api/v1/patients?limit=50", auth, secs / 2, conns, server.pid))
 
-        def merge(runs: list[dict[str, float]]) -> dict[str, float]:
+        def merge(runs: list[dict[str, Any]]) -> dict[str, float]:
+            def mean(key: str) -> float:
+                return float(sum(r[key] for r in runs) / len(runs))
+
             return {
-                "rps": sum(r["rps"] for r in runs) / len(runs),
+                "rps": mean("rps"),
                 "p50_ms": max(r["p50_ms"] for r in runs),
                 "p99_ms": max(r["p99_ms"] for r in runs),
                 "errors": sum(r["errors"] for r in runs),
+                "server_cpu_ms": mean("server_cpu_ms_per_req"),
+                "client_cpu_ms": mean("client_cpu_ms_per_req"),
             }
 
         floor, authd = merge(floors), merge(auths)
@@ -278,8 +349,8 @@ def main() -> int:
                                "ratio": ratio}  # fmt: skip
         print(f"db={args.db} connections={conns} cores={os.cpu_count()} "
               f"load_avg={os.getloadavg()[0]:.1f}")  # fmt: skip
-        print(f"floor  GET /bare/patients        {floor['rps']:8.1f} req/s  p50 {floor['p50_ms']:6.1f} ms  p99 {floor['p99_ms']:6.1f} ms  errors {floor['errors']:.0f}")  # fmt: skip
-        print(f"auth   GET /api/v1/patients (50) {authd['rps']:8.1f} req/s  p50 {authd['p50_ms']:6.1f} ms  p99 {authd['p99_ms']:6.1f} ms  errors {authd['errors']:.0f}")  # fmt: skip
+        print(f"floor  GET /bare/patients        {floor['rps']:8.1f} req/s  p50 {floor['p50_ms']:6.1f} ms  p99 {floor['p99_ms']:6.1f} ms  errors {floor['errors']:.0f}  cpu/req server {floor['server_cpu_ms']:.2f} ms client {floor['client_cpu_ms']:.2f} ms")  # fmt: skip
+        print(f"auth   GET /api/v1/patients (50) {authd['rps']:8.1f} req/s  p50 {authd['p50_ms']:6.1f} ms  p99 {authd['p99_ms']:6.1f} ms  errors {authd['errors']:.0f}  cpu/req server {authd['server_cpu_ms']:.2f} ms client {authd['client_cpu_ms']:.2f} ms")  # fmt: skip
         print(f"auth/floor throughput {100 * ratio:.0f} %  (target >= 50 %);  auth p99 {authd['p99_ms']:.1f} ms (target <= 50 ms)")  # fmt: skip
 
         if not args.no_session:
@@ -287,7 +358,7 @@ def main() -> int:
             _print_session("no load ", quiet)
             loaded = session_lateness(
                 base, seeded["token"], seeded["patient_id"], secs + 4,
-                during=lambda: asyncio.run(load(base, "/api/v1/patients?limit=50", auth, secs, conns)),
+                during=lambda: load(base, "/api/v1/patients?limit=50", auth, secs, conns, server.pid),
             )  # fmt: skip
             _print_session("API load", loaded)
             lr = loaded["load"]

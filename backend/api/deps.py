@@ -10,19 +10,24 @@ Other parts' routes (exports, stream, simulations) use these too::
 
 from __future__ import annotations
 
+import functools
 from collections.abc import Callable, Iterator
 from typing import Annotated, Any, TypeVar
 
+import anyio
 from fastapi import Depends, HTTPException, Path, Request, status
 from fastapi.security import OAuth2PasswordBearer
+from sqlalchemy import select
 from sqlalchemy.orm import Session
 
+from backend.api.principal import USERS_EPOCH, Principal, PrincipalCache
 from backend.config import Settings
 from backend.db import crud
+from backend.db.audit_writer import AuditWriter, audit_values
 from backend.db.engine import Database
 from backend.db.models import Patient, TherapyPlan, TherapySession, User
 from backend.schemas.common import INT32_MAX
-from backend.security import TokenError, decode_access_token
+from backend.security import TokenError, decode_access_token, decode_access_token_claims
 
 _Row = TypeVar("_Row")
 
@@ -31,12 +36,13 @@ API_PREFIX = "/api/v1"
 oauth2_scheme = OAuth2PasswordBearer(tokenUrl=f"{API_PREFIX}/auth/token", auto_error=False)
 
 
-def get_settings(request: Request) -> Settings:
+async def get_settings(request: Request) -> Settings:
+    # async: FastAPI runs a sync dependency on the threadpool (a thread hop for nothing)
     settings: Settings = request.app.state.settings
     return settings
 
 
-def get_database(request: Request) -> Database:
+async def get_database(request: Request) -> Database:
     database: Database = request.app.state.db
     return database
 
@@ -90,6 +96,123 @@ def get_current_user(db: SessionDep, settings: SettingsDep, token: TokenDep) -> 
 
 
 CurrentUser = Annotated[User, Depends(get_current_user)]
+
+
+_R = TypeVar("_R")
+
+
+async def run_read(request: Request, fn: Callable[..., _R], *args: Any, **kwargs: Any) -> _R:
+    """``fn(*args, **kwargs)`` on a worker thread, at most ``db_read_concurrency`` at a time.
+
+    The cap is FIFO (waiters queue fairly on the event loop) and small: on a 2-core host more
+    threads in the GIL only make every request slower and the tail longer."""
+    state = request.app.state
+    limiter: anyio.CapacityLimiter | None = getattr(state, "read_limiter", None)
+    if limiter is None:  # made on the event loop that uses it
+        limiter = state.read_limiter = anyio.CapacityLimiter(state.settings.db_read_concurrency)
+    return await anyio.to_thread.run_sync(functools.partial(fn, *args, **kwargs), limiter=limiter)
+
+
+def load_principal(
+    database: Database,
+    token: str | None,
+    settings: Settings,
+    cache: PrincipalCache | None = None,
+) -> Principal:
+    """Decode ``token`` and read its user (id, username, role, active): a read-only
+    transaction, no ORM objects. HTTPException 401 as :func:`authenticate_token`."""
+    if not token:
+        raise _unauthorized("not authenticated: send Authorization: Bearer <token>")
+    if len(token) > 4096:
+        raise _unauthorized("invalid token")
+    try:
+        user_id, exp_unix_s = decode_access_token_claims(
+            token, secret=settings.secret, algorithm=settings.jwt_algorithm
+        )
+    except TokenError as exc:
+        raise _unauthorized(str(exc)) from exc
+    epoch = USERS_EPOCH.value  # read before the row: a change after this empties the entry
+    table = User.__table__
+    with database.read_session() as db:
+        row = db.execute(
+            select(table.c.id, table.c.username, table.c.role, table.c.is_active).where(
+                table.c.id == user_id
+            )
+        ).first()
+    if row is None or not row.is_active:
+        raise _unauthorized("user not found or inactive")
+    principal = Principal(id=row.id, username=row.username, role=row.role)
+    if cache is not None:
+        cache.put(token, principal, exp_unix_s, epoch)
+    return principal
+
+
+async def get_principal(request: Request, token: TokenDep) -> Principal:
+    """The caller of a read-only route: from the per-token cache, else the database (on the
+    threadpool; the event loop never waits for it)."""
+    cache: PrincipalCache | None = getattr(request.app.state, "principals", None)
+    if token and cache is not None:
+        hit = cache.get(token)
+        if hit is not None:
+            return hit
+    return await run_read(
+        request, load_principal, request.app.state.db, token, request.app.state.settings, cache
+    )
+
+
+PrincipalDep = Annotated[Principal, Depends(get_principal)]
+
+
+def read_audit_values(
+    request: Request,
+    principal: Principal,
+    action: str,
+    resource_type: str = "",
+    resource_id: int | str = "",
+    *,
+    detail: dict[str, Any] | None = None,
+) -> dict[str, Any]:
+    """The audit row of a read by ``principal`` (for :func:`write_read_audit`)."""
+    return audit_values(
+        action=action,
+        user_id=principal.id,
+        username=principal.username,
+        role=principal.role,
+        resource_type=resource_type,
+        resource_id=resource_id,
+        ip=client_ip(request),
+        detail=detail,
+    )
+
+
+def write_read_audit(writer: AuditWriter, values: dict[str, Any]) -> None:
+    """Audit a read outside the request's (read-only) transaction, group-committed by the
+    app's :class:`~backend.db.audit_writer.AuditWriter`; returns once the row is committed.
+    A failure is a 503: a read is never acknowledged without its row. Worker threads only."""
+    try:
+        writer.write(values)
+    except Exception as exc:
+        raise HTTPException(
+            status_code=status.HTTP_503_SERVICE_UNAVAILABLE,
+            detail="the audit log could not be written; try again",
+            headers={"Retry-After": "1"},
+        ) from exc
+
+
+async def audit_read(
+    request: Request,
+    principal: Principal,
+    action: str,
+    resource_type: str = "",
+    resource_id: int | str = "",
+    *,
+    detail: dict[str, Any] | None = None,
+) -> None:
+    """:func:`write_read_audit` from an async route (on a worker thread)."""
+    values = read_audit_values(
+        request, principal, action, resource_type, resource_id, detail=detail
+    )
+    await run_read(request, write_read_audit, request.app.state.db.audit_writer, values)
 
 
 def audit(

@@ -24,6 +24,7 @@ _DESCRIPTIONS: dict[int, str] = {
     412: "If-Match names a version that is no longer current",
     413: "request body too large",
     429: "too many attempts; see Retry-After",
+    503: "temporarily unavailable (e.g. the audit log could not be written); see Retry-After",
 }
 
 

@@ -9,9 +9,9 @@ from __future__ import annotations
 
 from collections.abc import Iterable, Mapping, Sequence
 from datetime import date, datetime
-from typing import Any
+from typing import Any, Protocol
 
-from sqlalchemy import Select, func, or_, select, update
+from sqlalchemy import Row, Select, String, cast, func, or_, select, update
 from sqlalchemy.orm import Session
 
 from backend.db.base import utcnow
@@ -143,7 +143,16 @@ PATIENT_SORT_FIELDS: dict[str, Any] = {
 DEIDENTIFIED_SORT_FIELDS: frozenset[str] = frozenset({"id", "created_at", "updated_at"})
 
 
-def visible_patients(user: User) -> Select[Any]:
+class UserLike(Protocol):
+    """What the access rules read of a user: an ORM ``User`` or an API ``Principal``."""
+
+    @property
+    def id(self) -> int: ...
+    @property
+    def role(self) -> str: ...
+
+
+def visible_patients(user: UserLike) -> Select[Any]:
     """Patients ``user`` may see: the care team's for a therapist, all for admin/researcher."""
     stmt = select(Patient)
     if user.role == "therapist":
@@ -186,17 +195,12 @@ def _page(
     return rows, int(total)
 
 
-def search_patients(
-    db: Session,
-    *,
-    user: User,
-    q: str | None = None,
-    sex: str | None = None,
-    affected_side: str | None = None,
-    sort: Sequence[str] = ("last_name",),
-    limit: int = 50,
-    offset: int = 0,
-) -> tuple[list[Patient], int]:
+def _patient_search(
+    user: UserLike,
+    q: str | None,
+    sex: str | None,
+    affected_side: str | None,
+) -> Select[Any]:
     stmt = visible_patients(user)
     if q:
         like = f"%{q.lower()}%"
@@ -215,7 +219,68 @@ def search_patients(
         stmt = stmt.where(Patient.sex == sex)
     if affected_side:
         stmt = stmt.where(Patient.affected_side == affected_side)
+    return stmt
+
+
+def search_patients(
+    db: Session,
+    *,
+    user: UserLike,
+    q: str | None = None,
+    sex: str | None = None,
+    affected_side: str | None = None,
+    sort: Sequence[str] = ("last_name",),
+    limit: int = 50,
+    offset: int = 0,
+) -> tuple[list[Patient], int]:
+    stmt = _patient_search(user, q, sex, affected_side)
     return _page(db, stmt, sort, PATIENT_SORT_FIELDS, limit, offset)
+
+
+def search_patient_rows(
+    db: Session,
+    *,
+    user: UserLike,
+    q: str | None = None,
+    sex: str | None = None,
+    affected_side: str | None = None,
+    sort: Sequence[str] = ("last_name",),
+    limit: int = 50,
+    offset: int = 0,
+    with_care_team: bool = True,
+) -> tuple[list[Row[Any]], int]:
+    """:func:`search_patients` as plain rows for list responses: no ORM objects.
+
+    Rows have the patients table's columns (attribute access like the ORM object) and, with
+    ``with_care_team``, ``care_team_ids``: the sorted user ids, aggregated in the same
+    statement. One statement for the page (``limit + 1`` rows: a page that is not full tells
+    the total), a COUNT only when there are more rows than the page holds."""
+    stmt = _patient_search(user, q, sex, affected_side)
+    columns: list[Any] = list(Patient.__table__.c)
+    if with_care_team:
+        columns.append(_care_team_column(db).label("care_team_csv"))
+    rows_stmt = _order(stmt.with_only_columns(*columns), sort, PATIENT_SORT_FIELDS)
+    rows = list(db.execute(rows_stmt.limit(limit + 1).offset(offset)).all())
+    if len(rows) <= limit and (rows or offset == 0):
+        return rows, offset + len(rows)
+    total = db.scalar(select(func.count()).select_from(stmt.subquery())) or 0
+    return rows[:limit], int(total)
+
+
+def _care_team_column(db: Session) -> Any:
+    """The patient's care-team user ids as one comma-separated string (a correlated
+    aggregate: the page and its teams in one statement)."""
+    uid: Any = care_team.c.user_id
+    if db.get_bind().dialect.name == "postgresql":
+        agg = func.string_agg(cast(uid, String), ",")
+    else:
+        agg = func.group_concat(uid, ",")
+    return select(agg).where(care_team.c.patient_id == Patient.id).scalar_subquery()
+
+
+def team_ids_of(csv: str | None) -> list[int]:
+    """``care_team_csv`` of :func:`search_patient_rows` → sorted ids."""
+    return sorted(int(x) for x in csv.split(",")) if csv else []
 
 
 def care_team_ids(db: Session, *, patient_ids: Sequence[int]) -> dict[int, list[int]]:

@@ -1,17 +1,28 @@
-"""Engine and sessions. SQLite: WAL, foreign keys on, writers take the lock up front."""
+"""Engine and sessions. SQLite: WAL, foreign keys on, writers take the lock up front.
+
+``Database.session()`` is a read-write transaction (on SQLite: ``BEGIN IMMEDIATE`` behind the
+in-process write gate). ``Database.read_session()`` is for reads: on a SQLite file it runs on
+its own pool of ``query_only`` connections in autocommit mode (each statement reads the last
+committed snapshot; WAL readers never wait for writers); on PostgreSQL it uses the same pool
+and always rolls back, so nothing done in it is ever committed.
+"""
 
 from __future__ import annotations
 
+import functools
 import threading
 from collections.abc import Iterator
 from contextlib import contextmanager
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 from sqlalchemy import Engine, create_engine, event
 from sqlalchemy.engine import make_url
 from sqlalchemy.orm import Session, sessionmaker
 from sqlalchemy.pool import StaticPool
+
+if TYPE_CHECKING:
+    from backend.db.audit_writer import AuditWriter
 
 
 def normalise_url(url: str) -> str:
@@ -62,6 +73,35 @@ class _WriteGate:
             self.lock.release()
 
 
+def _sqlite_read_only(dbapi_conn: Any, record: Any) -> None:
+    _sqlite_pragmas(dbapi_conn, record)
+    cur = dbapi_conn.cursor()
+    cur.execute("PRAGMA query_only=ON")  # a write on a read session is an error, not a lock
+    cur.close()
+
+
+def is_sqlite_file(url: str) -> bool:
+    parsed = make_url(normalise_url(url))
+    return parsed.get_backend_name() == "sqlite" and parsed.database not in (None, "", ":memory:")
+
+
+def make_read_engine(url: str, *, pool_size: int = 20, max_overflow: int = 40) -> Engine | None:
+    """SQLite file: a second engine of read-only connections (no write gate); else None."""
+    url = normalise_url(url)
+    if not is_sqlite_file(url):
+        return None
+    engine = create_engine(
+        url,
+        connect_args={"check_same_thread": False, "timeout": 30},
+        pool_size=pool_size,
+        max_overflow=max_overflow,
+    )
+    # No BEGIN: each statement is its own snapshot (pysqlite in autocommit mode), which is
+    # all a one-statement read needs and saves a BEGIN/ROLLBACK pair per request.
+    event.listen(engine, "connect", _sqlite_read_only)
+    return engine
+
+
 def make_engine(url: str, *, pool_size: int = 20, max_overflow: int = 40) -> Engine:
     """An engine for ``url`` (SQLite file or PostgreSQL through psycopg 3)."""
     url = normalise_url(url)
@@ -92,6 +132,11 @@ class Database:
         self.url = normalise_url(url)
         self.engine = make_engine(self.url)
         self.sessionmaker = sessionmaker(self.engine, expire_on_commit=False)
+        self.read_engine = make_read_engine(self.url)
+        self.read_sessionmaker = sessionmaker(
+            self.read_engine or self.engine, expire_on_commit=False, autoflush=False
+        )
+        self.is_postgresql = self.engine.dialect.name == "postgresql"
 
     @contextmanager
     def session(self) -> Iterator[Session]:
@@ -104,5 +149,31 @@ class Database:
                 db.rollback()
                 raise
 
+    @functools.cached_property
+    def audit_writer(self) -> AuditWriter:
+        """Group commit of the audit rows of reads (one per database)."""
+        from backend.db.audit_writer import AuditWriter
+
+        return AuditWriter(self)
+
+    @contextmanager
+    def read_session(self) -> Iterator[Session]:
+        """A session for reads, never committed (rolled back at the end).
+
+        SQLite file: its own ``query_only`` connections, autocommit per statement, no write
+        gate. PostgreSQL: the same pool, rolled back. SQLite in memory (one shared connection):
+        a plain :meth:`session`. Use one statement where the snapshot matters."""
+        if self.read_engine is None and not self.is_postgresql:
+            with self.session() as db:
+                yield db
+            return
+        with self.read_sessionmaker() as db:
+            try:
+                yield db
+            finally:
+                db.rollback()
+
     def dispose(self) -> None:
         self.engine.dispose()
+        if self.read_engine is not None:
+            self.read_engine.dispose()

@@ -2,21 +2,28 @@
 
 from __future__ import annotations
 
-from typing import Annotated, Literal
+from typing import Annotated, Any, Literal
 
 from fastapi import APIRouter, Header, Query, Request, Response, status
 from fastapi.exceptions import RequestValidationError
+from pydantic import TypeAdapter
 
 from backend.api.deps import (
     Clinician,
     CurrentUser,
     PatientIdPath,
+    PrincipalDep,
     SessionDep,
     audit,
     get_patient_for_user,
+    read_audit_values,
+    run_read,
+    write_read_audit,
 )
 from backend.api.errors import error_responses
 from backend.db import crud
+from backend.db.crud import UserLike
+from backend.db.engine import Database
 from backend.db.models import Patient, User
 from backend.schemas.common import INT32_MAX, Page, Sex, Side
 from backend.schemas.patients import (
@@ -88,16 +95,94 @@ def patient_view(p: Patient, user: User) -> PatientOut | PatientDeidentifiedOut:
     return patient_deidentified(p) if user.role == "researcher" else patient_out(p)
 
 
+_PATIENT_PAGE = TypeAdapter(Page[PatientOut])
+_DEIDENTIFIED_PAGE = TypeAdapter(Page[PatientDeidentifiedOut])
+
+
+def patient_page_json(
+    database: Database,
+    user: UserLike,
+    *,
+    q: str | None = None,
+    sex: str | None = None,
+    affected_side: str | None = None,
+    sort: str = "last_name",
+    limit: int = 50,
+    offset: int = 0,
+) -> tuple[bytes, int]:
+    """One page of the patients ``user`` may see, as the response's JSON, and its row count.
+
+    A read-only session, one statement for the page with its care teams (plain rows, no ORM
+    objects), one validation + serialisation of the whole page in pydantic-core. The benchmark's floor route
+    calls this too (with every patient visible and no audit)."""
+    with database.read_session() as db:
+        rows, total = crud.search_patient_rows(
+            db,
+            user=user,
+            q=q,
+            sex=sex,
+            affected_side=affected_side,
+            sort=(sort,),
+            limit=limit,
+            offset=offset,
+            with_care_team=user.role != "researcher",
+        )
+    if user.role == "researcher":
+        items: list[dict[str, Any]] = [patient_deidentified_dict(r) for r in rows]
+        adapter: TypeAdapter[Any] = _DEIDENTIFIED_PAGE
+    else:
+        items = [patient_dict(r, crud.team_ids_of(r.care_team_csv)) for r in rows]
+        adapter = _PATIENT_PAGE
+    page = adapter.validate_python(
+        {"items": items, "total": total, "limit": limit, "offset": offset}
+    )
+    return adapter.dump_json(page), len(rows)
+
+
+def patient_dict(r: Any, team_ids: list[int]) -> dict[str, Any]:
+    """A patients-table row as :class:`PatientOut`'s fields."""
+    return {
+        "id": r.id,
+        "mrn": r.mrn,
+        "first_name": r.first_name,
+        "last_name": r.last_name,
+        "birth_date": r.birth_date,
+        "sex": r.sex,
+        "height_m": r.height_m,
+        "mass_kg": r.mass_kg,
+        "affected_side": r.affected_side,
+        "diagnosis": r.diagnosis,
+        "notes": r.notes,
+        "rom_limits_rad": r.rom_limits_rad or {},
+        "care_team_ids": team_ids,
+        "created_at": r.created_at,
+        "updated_at": r.updated_at,
+        "version": r.version,
+    }
+
+
+def patient_deidentified_dict(r: Any) -> dict[str, Any]:
+    return {
+        "id": r.id,
+        "age_years": crud.age_years(r.birth_date),
+        "sex": r.sex,
+        "height_m": r.height_m,
+        "mass_kg": r.mass_kg,
+        "affected_side": r.affected_side,
+        "diagnosis": r.diagnosis,
+        "rom_limits_rad": r.rom_limits_rad or {},
+    }
+
+
 @router.get(
     "",
     response_model=Page[PatientOut] | Page[PatientDeidentifiedOut],
-    responses=error_responses(401),
+    responses=error_responses(401, 503),
     summary="Search patients (researchers get de-identified rows)",
 )
-def list_patients(
+async def list_patients(
     request: Request,
-    db: SessionDep,
-    user: CurrentUser,
+    user: PrincipalDep,
     q: Annotated[
         str | None,
         Query(max_length=100, pattern=r"^[^\x00]*$", description="name, MRN or diagnosis"),
@@ -111,6 +196,9 @@ def list_patients(
     limit: Annotated[int, Query(ge=1, le=200)] = 50,
     offset: Annotated[int, Query(ge=0, le=INT32_MAX)] = 0,
 ) -> Response:
+    # The hot read: async, the caller from the token cache; the query + serialisation (a read
+    # session: no write lock) and the group-committed audit row in one worker-thread call;
+    # answered only once the audit row is committed.
     if sort is None:
         sort = "id" if user.role == "researcher" else "last_name"
     if user.role == "researcher" and sort.lstrip("-") not in crud.DEIDENTIFIED_SORT_FIELDS:
@@ -124,32 +212,24 @@ def list_patients(
                 }
             ]
         )
-    rows, total = crud.search_patients(
-        db,
-        user=user,
-        q=q,
-        sex=sex,
-        affected_side=affected_side,
-        sort=(sort,),
-        limit=limit,
-        offset=offset,
-    )
-    audit(db, request, user, "list", "patient", "", detail={"count": len(rows)})
-    page: Page[PatientOut] | Page[PatientDeidentifiedOut]
-    if user.role == "researcher":
-        page = Page[PatientDeidentifiedOut](
-            items=[patient_deidentified(p) for p in rows], total=total, limit=limit, offset=offset
-        )
-    else:
-        teams = crud.care_team_ids(db, patient_ids=[p.id for p in rows])
-        page = Page[PatientOut](
-            items=[patient_out(p, teams[p.id]) for p in rows],
-            total=total,
+    state = request.app.state
+
+    def page_and_audit() -> bytes:  # one worker-thread call: the read, then its audit row
+        body, count = patient_page_json(
+            state.db,
+            user,
+            q=q,
+            sex=sex,
+            affected_side=affected_side,
+            sort=sort,
             limit=limit,
             offset=offset,
         )
-    # Already validated models: serialise once (FastAPI would validate the union again).
-    return Response(content=page.model_dump_json(), media_type="application/json")
+        values = read_audit_values(request, user, "list", "patient", "", detail={"count": count})
+        write_read_audit(state.db.audit_writer, values)
+        return body
+
+    return Response(content=await run_read(request, page_and_audit), media_type="application/json")
 
 
 @router.post(
