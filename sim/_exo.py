@@ -27,6 +27,9 @@ from therapy.devices import DeviceProfile, load_device
 
 Float = NDArray[np.float64]
 _BELT_WRAP_M = 20.0
+#: A treadmill's emergency stop brakes the belt to rest within this time (s) when the device
+#: itself is e-stopped; the control loop passes its configured stop time (`stop_belt`).
+ESTOP_BELT_STOP_S = 1.0
 _COP_MIN_FORCE_N = 5.0
 GAIT_PELVIC_TILT_RAD = math.radians(12.0)
 GAIT_ANKLE_OFFSET_RAD = math.radians(8.0)
@@ -141,6 +144,7 @@ class SimulatedExo(SafeContext):
         self.data = mujoco.MjData(self.model)
         self._index()
         self._belt_ramp_s = 0.0
+        self._belt_stop: tuple[float, float, float] | None = None
         if (
             self._belt_d >= 0
             and self.options.treadmill_speed_m_s is None
@@ -442,12 +446,37 @@ class SimulatedExo(SafeContext):
         return float(d.geom_xpos[geoms[int(np.argmin(z))], 0] - d.xpos[self._pelvis_body, 0])
 
     def belt_speed_m_s(self, t_s: float) -> float:
-        """Belt speed at time ``t_s`` (quintic ramp from 0 when synchronised to the gait)."""
+        """Belt speed at time ``t_s`` (quintic ramp from 0 when synchronised to the gait; once
+        `stop_belt` was called, a quintic ramp from the speed then to rest)."""
         v = self.spec.belt_speed_m_s
-        if self._belt_ramp_s <= 0.0 or t_s >= self._belt_ramp_s:
-            return v
-        x = max(t_s, 0.0) / self._belt_ramp_s
-        return v * x * x * x * (10.0 - 15.0 * x + 6.0 * x * x)
+        if self._belt_ramp_s > 0.0 and t_s < self._belt_ramp_s:
+            x = max(t_s, 0.0) / self._belt_ramp_s
+            v *= x * x * x * (10.0 - 15.0 * x + 6.0 * x * x)
+        stop = self._belt_stop
+        if stop is not None and t_s >= stop[0]:
+            t0, v0, dur = stop
+            x = min((t_s - t0) / dur, 1.0)
+            v = v0 * (1.0 - x * x * x * (10.0 - 15.0 * x + 6.0 * x * x))
+        return v
+
+    def stop_belt(self, stop_time_s: float = ESTOP_BELT_STOP_S) -> None:
+        """Brake the treadmill belt to rest within ``stop_time_s`` from now (quintic ramp
+        from its present speed; a treadmill's e-stop). Idempotent: an earlier or already
+        running stop is kept if it ends sooner. No belt: nothing to do."""
+        if self._belt_d < 0:
+            return
+        dur = float(stop_time_s)
+        if not math.isfinite(dur) or dur <= 0.0:
+            raise ValueError(f"stop_time_s must be > 0, got {stop_time_s!r}")
+        t = self._t
+        if self._belt_stop is not None and self._belt_stop[0] + self._belt_stop[2] <= t + dur:
+            return
+        self._belt_stop = (t, self.belt_speed_m_s(t), dur)
+
+    @property
+    def belt_stopping(self) -> bool:
+        """True once `stop_belt` (or `estop`) has been called since the last reset."""
+        return self._belt_stop is not None
 
     def initial_q(self) -> Float:
         return np.array([self.spec.init_q[n] for n in self.spec.joint_names])
@@ -518,6 +547,7 @@ class SimulatedExo(SafeContext):
         self._bad_seen = int(self._w_qpos.number + self._w_qvel.number + self._w_qacc.number)
         self._t = 0.0
         self._tick = 0
+        self._belt_stop = None
         self._harness_force_n = 0.0
 
     def _couple_q(self, data: mujoco.MjData | None = None) -> None:
@@ -697,7 +727,9 @@ class SimulatedExo(SafeContext):
             self._apply_patient_strength()
         if self._belt_d >= 0:
             self._qvel[self._belt_d] = -(
-                self.belt_speed_m_s(self._t) if self._belt_ramp_s else self.spec.belt_speed_m_s
+                self.belt_speed_m_s(self._t)
+                if self._belt_ramp_s or self._belt_stop is not None
+                else self.spec.belt_speed_m_s
             )
             if self._qpos[self._belt_q] < -_BELT_WRAP_M:
                 self._qpos[self._belt_q] += _BELT_WRAP_M  # the belt is uniform: wrap it
@@ -790,7 +822,7 @@ class SimulatedExo(SafeContext):
         if self._belt_d >= 0:
             if self._qpos[self._belt_q] < -_BELT_WRAP_M:
                 self._qpos[self._belt_q] += _BELT_WRAP_M  # the belt is uniform: wrap it
-            if self._belt_ramp_s:
+            if self._belt_ramp_s or self._belt_stop is not None:
                 v = [-self.belt_speed_m_s(t) for t in ts.tolist()]
             else:
                 v = [-self.spec.belt_speed_m_s] * n
@@ -826,7 +858,11 @@ class SimulatedExo(SafeContext):
             self._check_diverged()
 
     def estop(self) -> None:
+        """Motors off (held off until `start`) and the treadmill belt braked to rest within
+        `ESTOP_BELT_STOP_S` (or sooner if a stop is already running)."""
         self._estopped = True
+        if self._belt_d >= 0:
+            self.stop_belt(ESTOP_BELT_STOP_S)
         self._ctrl_cmd[:] = 0.0
         self.data.ctrl[self._dev_slice] = 0.0  # the motors; the patient's muscles stay theirs
 

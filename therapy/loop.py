@@ -815,7 +815,12 @@ def build_kernel(
     hold = int(prm.get("model_every_ticks", 10))
     # per-tick compensation at the measured pose: the gravity model every `hold` ticks
     fast_model = DecimatedModel(model, hold) if isinstance(model, DeviceModel) else model
-    fast_exo = DecimatedModel(exo_model, hold) if isinstance(exo_model, DeviceModel) else exo_model
+    # (half a period apart: the two never evaluate in the same tick)
+    fast_exo = (
+        DecimatedModel(exo_model, hold, phase=hold // 2)
+        if isinstance(exo_model, DeviceModel)
+        else exo_model
+    )
     overrides: dict[str, Any] = {}
     if prm.get("stop_time_s") is not None:
         overrides["stop_time_s"] = prm["stop_time_s"]

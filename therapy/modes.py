@@ -31,7 +31,10 @@ import numpy as np
 
 from therapy.control import Controller, ControlState, DynamicsModel, Reference
 from therapy.control._base import FloatArray
+from therapy.friction import StribeckFriction
 from therapy.trajectories import min_jerk
+
+_SQRT_2E = math.sqrt(2.0 * math.e)
 
 MODES: tuple[str, ...] = ("passive", "active", "active-assist", "active-resist", "mirror")
 
@@ -83,28 +86,115 @@ class Transparency:
         self._qd_prev = np.full(n, np.nan)
         self._acc = np.zeros(n)
         self._tau = np.zeros(n)
+        self._tmp = np.zeros(n)
+        self._inertia_gain = inertia_fraction * self.armature
+        self._filter_for_dt = -1.0
+        self._c_acc = np.zeros(n)  # c·acc, c = inertia_fraction · armature (fast path)
+        self._g_qd_prev = np.full(n, np.nan)  # c·(a/dt)·q̇ of the last tick
+        self._keep = 0.0  # 1 − a
+        self._a_per_dt = 0.0  # a / dt
+        owner = getattr(friction, "__self__", None)
+        self._stribeck = (
+            _StribeckInPlace(owner)
+            if isinstance(owner, StribeckFriction)
+            and getattr(friction, "__func__", None) is StribeckFriction.torque_nm
+            and owner.n == n
+            else None
+        )
 
     def reset(self) -> None:
         self._qd_prev.fill(np.nan)
         self._acc.fill(0.0)
+        self._g_qd_prev.fill(np.nan)
+        self._c_acc.fill(0.0)
 
     def compute(self, state: ControlState, dt_s: float) -> FloatArray:
         tau = self._tau
+        qd = state.qd_rad_s
+        fast = self._stribeck
         if self.exo_model is not None:
-            tau[:] = self.exo_model.gravity_torque(state.q_rad)
+            tau[...] = self.exo_model.gravity_torque(state.q_rad)
         else:
             tau.fill(0.0)
-        if self.friction is not None:
-            tau += self.friction(state.qd_rad_s)
+        if fast is not None and self.inertia_fraction:
+            if dt_s != self._filter_for_dt:
+                self._set_filter(dt_s)
+                fast.set_extra_row(self._inertia_gain * self._a_per_dt)
+            # friction, and c·(a/dt)·q̇ for the inertia filter, from one product
+            g_qd = fast.add_to(qd, tau)
+            # c·acc = (1 − a)·c·acc + c·(a/dt)·(q̇ − q̇_prev): the filter on c·acc directly
+            cacc, prev = self._c_acc, self._g_qd_prev
+            if math.isnan(prev[0]):
+                prev[...] = g_qd
+            cacc *= self._keep
+            cacc += g_qd
+            cacc -= prev
+            prev[...] = g_qd
+            tau += cacc
+            return tau
+        if fast is not None:
+            fast.add_to(qd, tau)
+        elif self.friction is not None:
+            tau += self.friction(qd)
         if self.inertia_fraction:
-            if math.isnan(self._qd_prev[0]):
-                self._qd_prev[:] = state.qd_rad_s
-            a = min(self._alpha_c * dt_s, 1.0)
-            raw = (state.qd_rad_s - self._qd_prev) / dt_s
-            self._acc += a * (raw - self._acc)
-            self._qd_prev[:] = state.qd_rad_s
-            tau += self.inertia_fraction * self.armature * self._acc
+            self._filtered_acc(qd, dt_s)
+            np.multiply(self._inertia_gain, self._acc, out=self._tmp)
+            tau += self._tmp
         return tau
+
+    def _set_filter(self, dt_s: float) -> None:
+        a = min(self._alpha_c * dt_s, 1.0)
+        self._keep, self._a_per_dt, self._filter_for_dt = 1.0 - a, a / dt_s, dt_s
+
+    def _filtered_acc(self, qd: FloatArray, dt_s: float) -> None:
+        """acc += a·((q̇ − q̇_prev)/dt − acc), i.e. acc = (1 − a)·acc + (a/dt)·(q̇ − q̇_prev)."""
+        prev = self._qd_prev
+        if math.isnan(prev[0]):
+            prev[...] = qd
+        if dt_s != self._filter_for_dt:
+            self._set_filter(dt_s)
+        d, acc = self._tmp, self._acc
+        np.subtract(qd, prev, out=d)
+        d *= self._a_per_dt
+        acc *= self._keep
+        acc += d
+        prev[...] = qd
+
+
+class _StribeckInPlace:
+    """`StribeckFriction.torque_nm` (paper 002 (56)–(58)) into preallocated buffers, with its
+    constants folded: A·e^(−x²)·x + T_C·tanh(ω/ω_Coul) + f·ω, x = ω/ω_St. One extra row of
+    the same product gives the caller ``extra ∘ ω``."""
+
+    def __init__(self, fr: StribeckFriction) -> None:
+        n = int(np.size(fr.t_brk))
+        one = np.ones(n)
+        # rows: x = ω/ω_St, y = ω/ω_Coul, f·ω, −x, extra·ω
+        self._scale = np.stack(
+            [one / fr.w_st, one / fr.w_coul, one * fr.f, -one / fr.w_st, np.zeros(n)]
+        )
+        self._gain = np.stack([_SQRT_2E * (fr.t_brk - fr.t_c) * one, fr.t_c * one])
+        self._terms = np.zeros((5, n))
+        self._x, self._y, self._v, self._nx, self._extra = (self._terms[i] for i in range(5))
+        self._xy = self._terms[:2]
+        self._e = np.zeros(n)
+
+    def set_extra_row(self, extra: FloatArray) -> None:
+        self._scale[4] = extra
+
+    def add_to(self, w: FloatArray, out: FloatArray) -> FloatArray:
+        """``out`` += friction torque at speeds ``w``; returns ``extra ∘ w`` (a view)."""
+        x, y, e = self._x, self._y, self._e
+        np.multiply(w, self._scale, out=self._terms)
+        np.multiply(x, self._nx, out=e)
+        np.exp(e, out=e)
+        x *= e
+        np.tanh(y, out=y)
+        self._xy *= self._gain
+        out += x
+        out += y
+        out += self._v
+        return self._extra
 
 
 class Mode:
@@ -209,6 +299,8 @@ class ActiveAssistMode(Mode):
         self.guidance_pct = guidance_pct
         self._ref = Reference.zeros(self.n)
         self._e = np.zeros(self.n)
+        self._e_in = np.zeros(self.n)
+        self._excess = np.zeros(self.n)
         self._stride_err2 = 0.0
         self._stride_ticks = 0
         self.stride_errors_rad: list[float] = []  # RMS error outside the band, per stride
@@ -249,21 +341,28 @@ class ActiveAssistMode(Mode):
         g = self._g.step(dt_s) / 100.0
         band = self._band.step(dt_s)
         self.guidance_pct = 100.0 * g
-        e = self._e
+        e, inside, excess = self._e, self._e_in, self._excess
         np.subtract(ref.q_rad, state.q_rad, out=e)
-        np.clip(e, -band, band, out=e)
-        # the controller sees only the error beyond the band
-        np.subtract(ref.q_rad, e, out=self._ref.q_rad)
-        self._ref.qd_rad_s[:] = ref.qd_rad_s
-        self._ref.qdd_rad_s2[:] = ref.qdd_rad_s2
-        excess = ref.q_rad - self._ref.q_rad - state.q_rad  # error outside the band
-        self._stride_err2 += float(np.mean(excess * excess))
+        np.minimum(e, band, out=inside)
+        np.maximum(inside, -band, out=inside)
+        # the controller sees only the error beyond the band: its reference is pulled to the
+        # band's edge (same velocity and acceleration)
+        mine = self._ref
+        np.subtract(ref.q_rad, inside, out=mine.q_rad)
+        if ref.stacked is not None and mine.stacked is not None:
+            mine.stacked[1:] = ref.stacked[1:]
+        else:
+            mine.qd_rad_s[...] = ref.qd_rad_s
+            mine.qdd_rad_s2[...] = ref.qdd_rad_s2
+        np.subtract(e, inside, out=excess)  # error outside the band
+        self._stride_err2 += float(excess.dot(excess)) / self.n
         self._stride_ticks += 1
-        tau_c = self.controller.compute(state, self._ref, dt_s)
+        tau_c = self.controller.compute(state, mine, dt_s)
         tau_t = self.transparency.compute(state, dt_s)
-        np.subtract(tau_c, tau_t, out=self.assist_tau_nm)
-        self.assist_tau_nm *= g
-        np.add(tau_t, self.assist_tau_nm, out=self._tau)
+        assist = self.assist_tau_nm
+        np.subtract(tau_c, tau_t, out=assist)
+        assist *= g
+        np.add(tau_t, assist, out=self._tau)
         return self._tau
 
 
@@ -304,9 +403,8 @@ class ActiveResistMode(Mode):
     def torque(self, state: ControlState, ref: Reference, dt_s: float) -> FloatArray:
         b, k = self._b.step(dt_s), self._k.step(dt_s)
         tau = self._tau
-        tau[:] = self.transparency.compute(state, dt_s)
-        np.multiply(state.qd_rad_s, b, out=self._tmp)
-        tau -= self._tmp
+        np.multiply(state.qd_rad_s, -b, out=tau)
+        tau += self.transparency.compute(state, dt_s)
         if k:
             np.subtract(state.q_rad, self.q_rest, out=self._tmp)
             self._tmp *= k

@@ -115,7 +115,13 @@ class TherapyLoop:
 
     def __init__(self, spec: Any, device: Any) -> None:
         from therapy.devices import load_device
-        from therapy.loop import FAULT_NAMES, MODE_NAMES, build_kernel, control_tick
+        from therapy.loop import (
+            FAULT_NAMES,
+            MODE_NAMES,
+            build_kernel,
+            connect_device_stop,
+            control_tick,
+        )
 
         self._tick = control_tick
         self._names = {"mode": MODE_NAMES, "fault": FAULT_NAMES}
@@ -127,6 +133,7 @@ class TherapyLoop:
             joint_names=device.joint_names,
             actuated_joint_names=device.actuated_joint_names,
         )
+        connect_device_stop(self.kernel, device)  # an e-stop also brakes a treadmill belt
         self.columns = tuple(self.kernel.columns)
         self.row = np.zeros(len(self.columns))
         self.finished = False

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+from typing import Any
 
 import mujoco
 import numpy as np
@@ -116,3 +117,111 @@ def test_walker_with_a_known_pace_starts_from_standing() -> None:
     plain = sim.SimulatedExo("treadmill-3dof", PATIENT, "treadmill").patient
     ref.sample_into(0.0, q, qd, qdd)
     assert np.allclose(plain.reference(0.0)[0], q, atol=2e-3)
+
+
+def _belt_speed(exo: sim.SimulatedExo) -> float:
+    return -float(exo.data.qvel[exo.model.joint("belt_x").dofadr[0]])
+
+
+def test_estop_brakes_the_belt_within_its_stop_time() -> None:
+    """A treadmill's e-stop stops the belt: `estop()` ramps it from its speed to rest within
+    `ESTOP_BELT_STOP_S` (quintic, monotone); `stop_belt(t)` brakes within ``t``; a later,
+    longer stop does not slow an earlier one down; `reset` runs the belt again."""
+    from sim._exo import ESTOP_BELT_STOP_S
+
+    exo = sim.SimulatedExo("treadmill-3dof", PATIENT, "treadmill", gait_period_s=1.3)
+    v = exo.spec.belt_speed_m_s
+    exo.start()
+    for _ in range(2500):  # past the 2 s ramp-up: full speed
+        exo.advance()
+    assert _belt_speed(exo) == pytest.approx(v, rel=1e-3)
+    exo.estop()
+    assert exo.belt_stopping
+    t_stop = exo.t_s
+    seen = []
+    while exo.t_s < t_stop + ESTOP_BELT_STOP_S + 0.2:
+        exo.advance()
+        seen.append((exo.t_s, _belt_speed(exo), exo.belt_speed_m_s(exo.t_s)))
+    measured = np.array([m for _, m, _ in seen])
+    commanded = np.array([c for _, _, c in seen])
+    assert np.all(np.diff(commanded) <= 0.0)  # braking only
+    assert np.abs(measured - commanded).max() < 2e-3  # the belt servo follows it
+    assert exo.belt_speed_m_s(t_stop + 0.5 * ESTOP_BELT_STOP_S) == pytest.approx(0.5 * v)
+    assert exo.belt_speed_m_s(t_stop + ESTOP_BELT_STOP_S) == 0.0  # at rest within the time
+    assert np.abs(measured[-100:]).max() < 1e-3
+    exo.reset()
+    assert not exo.belt_stopping and exo.belt_speed_m_s(10.0) == pytest.approx(v)
+    exo.start()
+    for _ in range(2500):
+        exo.advance()
+    exo.stop_belt(0.3)
+    exo.stop_belt(5.0)  # ends later: the 0.3 s stop is kept
+    t_stop = exo.t_s
+    for _ in range(350):
+        exo.advance()
+    assert abs(_belt_speed(exo)) < 1e-3 and exo.t_s > t_stop + 0.3
+    assert exo.belt_speed_m_s(t_stop + 0.3) == 0.0
+    with pytest.raises(ValueError, match="stop_time_s"):
+        exo.stop_belt(0.0)
+
+
+def _estop_session(device: str) -> tuple[Any, Any, Any]:
+    from backend.cli.simulate import normalise_plan, run_plan
+    from backend.services.device_factory import make_session_device
+
+    spec = normalise_plan(
+        {
+            "device": device,
+            "scenario": "treadmill",
+            "mode": "passive",
+            "trajectory": "gait",
+            "speed": "Free",
+            "duration_s": 20.0,
+            "patient": PATIENT,
+            "friction": True,
+            "seed": 0,
+            "parameters": {"estop_at_s": ESTOP_AT_S, "estop_category": 1, "stop_time_s": 1.0},
+        }
+    )
+    exo = make_session_device(spec)
+    cols, _report, res = run_plan(spec, device=exo)
+    return exo, cols, res
+
+
+ESTOP_AT_S = 3.0
+#: The simulated soles are soft contacts (taxel solref 40 ms): after the joints have stopped
+#: the standing leg's load settles over ≈ 1.5 s, so the slowest joint (full-7dof's ankle
+#: pronation) creeps above 0.01 rad/s until ≈ 2.5 s after the e-stop (measured 2.53 s).
+REST_WITHIN_S = 3.0
+
+
+def test_estop_on_a_moving_treadmill_stops_the_belt_and_reaches_rest(
+    monkeypatch: pytest.MonkeyPatch,
+) -> None:
+    """Category 1 e-stop mid-gait on the treadmill: the supervisor's stop reaches the device
+    (`therapy.loop.connect_device_stop`), the belt brakes within the stop time (1 s), every
+    joint comes to rest (< 0.01 rad/s) and stays there, and the session ends as ``estopped``
+    after its 3 s hold, long before ``duration_s``. Without the belt brake the stance foot is
+    dragged on and the session runs to ``duration_s``."""
+    exo, cols, res = _estop_session("full-7dof")
+    assert res.status == "estopped"
+    assert exo.belt_stopping and abs(_belt_speed(exo)) < 1e-3
+    assert exo.belt_speed_m_s(ESTOP_AT_S + 1.0 + 1e-3) == 0.0
+    t = cols["t_s"]
+    qd = np.stack([cols[c] for c in cols if c.startswith("qd_rad_s.")], axis=1)
+    speed = np.abs(qd).max(axis=1)
+    moving = np.flatnonzero((t >= ESTOP_AT_S) & (speed >= 0.01))
+    rest_at = float(t[moving[-1]]) if moving.size else ESTOP_AT_S
+    assert rest_at - ESTOP_AT_S < REST_WITHIN_S, rest_at
+    assert np.all(speed[t > rest_at] < 0.01)  # held
+    # ends after the kernel's hold (3 s at rest), not at duration_s
+    assert res.duration_s < ESTOP_AT_S + REST_WITHIN_S + 3.0 + 0.1
+    # the same e-stop without the belt brake: never at rest, runs to the end
+    import therapy.loop
+
+    monkeypatch.setattr(therapy.loop, "connect_device_stop", lambda kernel, device: None)
+    _exo, cols2, res2 = _estop_session("full-7dof")
+    assert res2.duration_s == pytest.approx(20.0, abs=2e-3)
+    late = cols2["t_s"] > ESTOP_AT_S + REST_WITHIN_S
+    qd2 = np.stack([cols2[c] for c in cols2 if c.startswith("qd_rad_s.")], axis=1)
+    assert np.abs(qd2[late]).max() > 0.01  # the dragged stance leg never comes to rest

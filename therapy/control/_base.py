@@ -101,6 +101,7 @@ class Controller:
         self._e = self._err[0]
         self._ed = self._err[1]
         self.saturated = np.zeros(self.n, dtype=bool)
+        self._abs = np.zeros(self.n)
 
     def reset(self) -> None:
         """Forget integrators and filters (call when the loop (re)starts or the mode changes)."""
@@ -120,7 +121,8 @@ class Controller:
     def _saturate(self) -> FloatArray:
         """Clip the output at the actuator limits (a NaN stays NaN: the supervisor stops)."""
         tau = self._tau
-        np.greater(np.abs(tau), self.tau_limit_nm, out=self.saturated)
+        np.absolute(tau, out=self._abs)
+        np.greater(self._abs, self.tau_limit_nm, out=self.saturated)
         np.minimum(tau, self.tau_limit_nm, out=tau)
         np.maximum(tau, self._neg_limit, out=tau)
         return tau

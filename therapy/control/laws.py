@@ -47,6 +47,12 @@ class PID(Controller):
         self._integral = np.zeros(n)  # ki · ∫e, in N·m
         self._tmp = np.zeros(n)
         self._mask = np.zeros(n, dtype=bool)
+        self._unsat = np.zeros(n, dtype=bool)
+        self._k2 = np.stack([self.kp, self.kd])
+        self._k2e = np.zeros((2, n))  # [Kp e; Kd ė]
+        self._ki_dt = np.zeros(n)
+        self._ki_dt_for = -1.0
+        self._neg_i_limit = -self.i_limit_nm
 
     def reset(self) -> None:
         super().reset()
@@ -55,21 +61,25 @@ class PID(Controller):
 
     def compute(self, state: ControlState, ref: Reference, dt_s: float) -> FloatArray:
         self._errors(state, ref)
-        e, tmp, mask = self._e, self._tmp, self._mask
+        e, tmp, mask, integral = self._e, self._tmp, self._mask, self._integral
+        if dt_s != self._ki_dt_for:
+            np.multiply(self.ki, dt_s, out=self._ki_dt)
+            self._neg_i_limit = -self.i_limit_nm
+            self._ki_dt_for = dt_s
         # integrate where unsaturated or where the error unwinds (sign(e) opposite to the push)
         np.multiply(e, self._tau, out=tmp)
         np.less(tmp, 0.0, out=mask)
-        np.logical_or(mask, ~self.saturated, out=mask)
-        np.multiply(self.ki, e, out=tmp)
-        tmp *= dt_s
+        np.logical_not(self.saturated, out=self._unsat)
+        np.logical_or(mask, self._unsat, out=mask)
+        np.multiply(self._ki_dt, e, out=tmp)
         tmp *= mask
-        self._integral += tmp
-        np.clip(self._integral, -self.i_limit_nm, self.i_limit_nm, out=self._integral)
-        tau = self._tau
-        np.multiply(self.kp, e, out=tau)
-        np.multiply(self.kd, self._ed, out=tmp)
-        tau += tmp
-        tau += self._integral
+        integral += tmp
+        np.minimum(integral, self.i_limit_nm, out=integral)
+        np.maximum(integral, self._neg_i_limit, out=integral)
+        tau, k2e = self._tau, self._k2e
+        np.multiply(self._k2, self._err, out=k2e)
+        np.add(k2e[0], k2e[1], out=tau)
+        tau += integral
         if self.model is not None:
             tau += self.model.gravity_torque(state.q_rad)
         return self._saturate()
@@ -91,14 +101,14 @@ class PDGravity(Controller):
         super().__init__(tau_limit_nm)
         self.kp, self.kd = as_gain(kp, self.n, "kp"), as_gain(kd, self.n, "kd")
         self.model = model
-        self._tmp = np.zeros(self.n)
+        self._k2 = np.stack([self.kp, self.kd])
+        self._k2e = np.zeros((2, self.n))  # [Kp e; Kd ė]
 
     def compute(self, state: ControlState, ref: Reference, dt_s: float) -> FloatArray:
         self._errors(state, ref)
-        tau = self._tau
-        np.multiply(self.kp, self._e, out=tau)
-        np.multiply(self.kd, self._ed, out=self._tmp)
-        tau += self._tmp
+        tau, k2e = self._tau, self._k2e
+        np.multiply(self._k2, self._err, out=k2e)
+        np.add(k2e[0], k2e[1], out=tau)
         tau += self.model.gravity_torque(state.q_rad)
         return self._saturate()
 

@@ -302,11 +302,17 @@ class DecimatedModel:
     rigid-body recursions. Inverse dynamics and the mass matrix pass straight through.
     """
 
-    def __init__(self, model: DeviceModel, every_ticks: int = 10) -> None:
+    def __init__(self, model: DeviceModel, every_ticks: int = 10, phase: int = 0) -> None:
+        """``phase``: the first interval is ``every_ticks − phase`` ticks (two models of one
+        loop with different phases never evaluate in the same tick)."""
         if every_ticks < 1:
             raise ValueError(f"every_ticks must be ≥ 1, got {every_ticks}")
+        if not 0 <= phase < every_ticks:
+            raise ValueError(f"phase must be within 0..{every_ticks - 1}, got {phase}")
         self.model = model
         self.every_ticks = every_ticks
+        self.phase = phase
+        self._next = every_ticks
         self._count = 0
         self._g0 = np.zeros(model.n)
         self._g1 = np.zeros(model.n)
@@ -328,12 +334,13 @@ class DecimatedModel:
         self._count = 0
 
     def gravity_torque(self, q_rad: FloatArray) -> FloatArray:
-        if self._have == 0 or self._count >= self.every_ticks:
+        if self._have == 0 or self._count >= self._next:
             self._g0[:] = self._g1
             self._g1[:] = self.model.gravity_torque(q_rad)
             if self._have:
                 np.subtract(self._g1, self._g0, out=self._slope)
                 self._slope /= self._count
+            self._next = self.every_ticks if self._have else self.every_ticks - self.phase
             self._have = min(self._have + 1, 2)
             self._count = 0
         np.multiply(self._slope, self._count, out=self._out)
