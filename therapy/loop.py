@@ -66,6 +66,7 @@ from therapy.trajectories import (
     PlaybackClock,
     build_trajectory,
 )
+from therapy.treadmill_gait import treadmill_trajectory, uses_treadmill_gait
 
 FloatArray = NDArray[np.float64]
 
@@ -420,6 +421,10 @@ class ControlKernel:
         self._one_stride = False  # the whole block lies in one stride (no per-tick lookup)
         self._table: _CycleTable | None = None
         self._trajectory_restartable = trajectory_restartable
+        # called once with the stop time when a stop or e-stop begins (e.g. the treadmill
+        # belt's brake, `connect_device_stop`)
+        self.stop_listeners: list[Callable[[float], None]] = []
+        self._stop_notified = False
         self._warm_trajectory: Blended | None = None
         self.warm = False
         self.blocks_filled = 0
@@ -687,6 +692,11 @@ def control_tick(
     else:
         sv.check_state(t, st.q_rad, st.qd_rad_s, lateness_s, stacked=k._w_flat)
 
+    if sv.state != SupervisorState.RUNNING and not k._stop_notified:
+        k._stop_notified = True
+        for listener in k.stop_listeners:
+            listener(float(sv.config.stop_time_s))
+
     # reference: the next row of the precomputed block
     traj = k.trajectory
     if k._bi >= k.block_ticks:
@@ -781,6 +791,15 @@ _TICK_ESTOPPED = TickInfo(True, "estopped")
 # --------------------------------------------------------------------------------------------
 # Building a kernel from a spec and a device profile
 # --------------------------------------------------------------------------------------------
+
+
+def connect_device_stop(kernel: ControlKernel, device: Any) -> None:
+    """A supervisor stop (category 1 or 0, fault or command) also stops the device's own
+    motion — a treadmill's e-stop brakes its belt within the configured stop time — when the
+    device has ``stop_belt(stop_time_s)`` (``sim.SimulatedExo``); else nothing."""
+    stop = getattr(device, "stop_belt", None)
+    if callable(stop):
+        kernel.stop_listeners.append(stop)
 
 
 def build_kernel(
@@ -897,23 +916,34 @@ def build_kernel(
 
     def trajectory_factory(q0: FloatArray, qd0: FloatArray) -> Blended:
         blend = float(prm.get("blend_s", 2.0))
-        traj = build_trajectory(
-            spec.trajectory,
-            act,
-            q0,
-            qd0,
-            duration_s=spec.duration_s,
-            speed=spec.speed,
-            period_s=prm.get("period_s"),
-            rom_rad=rom,
-            amplitude_scale=float(prm.get("amplitude_scale", 1.0)),
-            blend_s=min(blend, max(spec.duration_s / 4.0, 0.1)),
-            options=prm.get("trajectory_options"),
-            max_speed_rad_s=vmax,
-            offsets_rad={
-                k: math.radians(float(v)) for k, v in (prm.get("gait_offsets_deg") or {}).items()
-            },
-        )
+        offsets = {
+            k: math.radians(float(v)) for k, v in (prm.get("gait_offsets_deg") or {}).items()
+        }
+        traj_kw: dict[str, Any] = {
+            "duration_s": spec.duration_s,
+            "speed": spec.speed,
+            "period_s": prm.get("period_s"),
+            "rom_rad": rom,
+            "amplitude_scale": float(prm.get("amplitude_scale", 1.0)),
+            "blend_s": min(blend, max(spec.duration_s / 4.0, 0.1)),
+            "max_speed_rad_s": vmax,
+            "offsets_rad": offsets,
+        }
+        if uses_treadmill_gait(spec.trajectory, spec.scenario, prm.get("trajectory_options")):
+            # walking on the belt: stance solved so the foot moves at the belt's speed
+            traj = treadmill_trajectory(
+                profile,
+                patient,
+                act,
+                q0,
+                qd0,
+                belt_speed_m_s=(spec.sim or {}).get("treadmill_speed_m_s"),
+                **traj_kw,
+            )
+        else:
+            traj = build_trajectory(
+                spec.trajectory, act, q0, qd0, options=prm.get("trajectory_options"), **traj_kw
+            )
         if traj.duration_s > spec.duration_s:
             traj.end_by(spec.duration_s)
         return traj
@@ -1033,6 +1063,7 @@ class LoopRunner:
     ) -> None:
         self.kernel = kernel
         self.device = device
+        connect_device_stop(kernel, device)
         self.paced = paced
         self.on_record = on_record
         self.on_block = on_block
