@@ -48,13 +48,30 @@ def test_004_walking_hip_torque_magnitude(hip_004: dict[float, np.ndarray]) -> N
     assert 30.0 < tau.max() < 160.0
 
 
+#: Paper 004's 20 kg back load, "clearly larger" hip torque: the extension peak grows by at
+#: least this fraction and this much (N·m), the RMS by at least ``LOAD_RMS_GAIN``. Measured
+#: here (loadcarry-2dof, 1.75 m / 60 kg, 1 s cycle, frame-held pelvis): −151 → −183 N·m
+#: (+21 %, +32 N·m), RMS 71.7 → 77.3 N·m (+7.8 %); paper 004: −130…+60 → ±280 N·m.
+LOAD_PEAK_GAIN = 0.15
+LOAD_PEAK_GAIN_NM = 25.0
+LOAD_RMS_GAIN = 0.05
+
+
 def test_004_back_load_makes_the_hip_work_harder(hip_004: dict[float, np.ndarray]) -> None:
-    """Paper 004: ±280 N·m with 20 kg. Ours: the extension peak grows by ≈ 20 % and the RMS by
-    ≈ 8 % (the frame, not the hips, takes the load's pitching moment: see docs/notes/sim.md)."""
+    """Paper 004: ±280 N·m with 20 kg (−130…+60 without). Ours: clearly larger — the hip
+    extension peak by > 15 % and > 25 N·m, the RMS by > 5 % — but far from ±280: the load's
+    196 N go through the stance leg (its weight × the foot's lever about the hip), while its
+    pitching moment (196 N × 0.12 m behind the hip ≈ 24 N·m, plus its inertia) goes into the
+    frame that holds the pelvis upright. Letting the trunk pitch about the hips makes the
+    passive wearer fall (see docs/notes/sim-fix.md), so the frame stays."""
     free, loaded = hip_004[0.0], hip_004[sim.PAPER_004_BACK_LOAD_KG]
-    assert loaded.min() < 1.1 * free.min()  # more extension torque (negative), by > 10 %
+    # more extension torque (negative): by a fraction and by an amount
+    assert loaded.min() < (1.0 + LOAD_PEAK_GAIN) * free.min()
+    assert loaded.min() < free.min() - LOAD_PEAK_GAIN_NM
     rms = [float(np.sqrt(np.mean(t**2))) for t in (free, loaded)]
-    assert rms[1] > 1.04 * rms[0]
+    assert rms[1] > (1.0 + LOAD_RMS_GAIN) * rms[0]
+    # and the flexion side does not shrink (the load adds work, it does not shift it)
+    assert loaded.max() > 0.95 * free.max()
 
 
 def _sit_to_stand_knee_extension_peak(spring: bool) -> float:
