@@ -4,13 +4,20 @@
     python benchmarks/bench_replay.py --only replay   # replay | resim | batch
     python benchmarks/bench_replay.py --minutes 5     # a shorter synthetic session
 
-1. Headless metric recomputation (what ``exo replay`` does without plots) of a synthetic
-   30-minute 1 kHz ``full-7dof`` session: telemetry.parquet → columns → report. Target ≥ 200×
+1. Headless metric recomputation of a synthetic 30-minute 1 kHz ``full-7dof`` session, as
+   ``exo replay DIR --no-plots`` does it: in-process (``backend.cli.replay.replay``: read the
+   columns, recompute, compare with the stored report, write report.json / replay.json) and
+   as the command itself in a fresh process (start-up and imports included). Target ≥ 200×
    real time. Floor: reading the Parquet file alone (``pyarrow.parquet.read_table``).
-2. Re-simulation of ``full-7dof`` (passive gait, 20 s): ``run_plan`` as ``exo resimulate`` runs
-   it. Target ≥ 50× real time. Floor: bare ``mujoco.mj_step`` of the same model, same steps.
-3. ``exo batch`` with 2 workers vs 1 worker on the same grid. Target ≥ 1.7× throughput.
-   Floor: the machine's own parallelism, two processes burning CPU (2.0× on an idle 2-core box).
+2. Re-simulation of ``full-7dof`` (passive gait, 20 s) as ``exo resimulate`` runs it
+   (``backend.cli.resimulate.resimulate`` on a recorded folder: run, write, check the
+   telemetry). Target ≥ 50× real time. Floors: the bare loop (``LoopRunner(paced=False)``
+   on the same plan: what the re-simulation path adds is the difference) and bare
+   ``mujoco.mj_step`` of the same model, same steps.
+3. ``exo batch`` with 2 workers vs 1 worker on the same grid (the fork server warmed first,
+   so neither run pays its start). Target ≥ 1.7× throughput. Floor: the machine's own
+   parallelism right before each pair, two processes burning CPU (2.0× on an idle 2-core box).
+   Pairs are repeated; the 1-worker run's CPU/wall shows it used one core.
 
 CPU time is printed next to wall time: on a machine shared with other jobs the wall figures
 drop while the CPU figures do not.
@@ -91,43 +98,65 @@ def synthetic_session(minutes: float, seed: int = 0) -> dict[str, np.ndarray]:
     return cols
 
 
-def bench_replay(minutes: float) -> dict[str, Any]:
-    from backend.cli.simulate import write_parquet
-    from backend.services import telemetry_store as store
-    from backend.services.simulations import read_telemetry
-    from therapy.metrics import dumps_report, recompute_report, session_report
+def _child_cpu_s() -> float:
+    import resource
 
+    r = resource.getrusage(resource.RUSAGE_CHILDREN)
+    return r.ru_utime + r.ru_stime
+
+
+def _metrics_only(columns: Any, stored: Any) -> tuple[Any, float, float]:
+    from therapy.metrics import recompute_report
+
+    return _timed(lambda: recompute_report(columns, stored))
+
+
+def bench_replay(minutes: float) -> dict[str, Any]:
+    import subprocess
+
+    from backend.cli.replay import replay
+    from backend.cli.simulate import write_parquet
+    from backend.services import simulations as sims
+    from backend.services import telemetry_store as store
+    from therapy.metrics import dumps_report, session_report
+
+    sims.prefer_small_pages()  # as `exo replay` does (see its docstring for why)
     cols = synthetic_session(minutes)
     duration_s = minutes * 60.0
     with tempfile.TemporaryDirectory() as tmp:
-        d = Path(tmp)
+        d = Path(tmp) / "session"
+        d.mkdir()
         write_parquet(d / "telemetry.parquet", cols)
-        stored = json.loads(dumps_report(session_report(store.read_columns(d))))
         del cols
+        (d / "report.json").write_text(dumps_report(session_report(store.read_columns(d))))
         size_mb = (d / "telemetry.parquet").stat().st_size / 1e6
         import pyarrow.parquet as pq
 
         _, floor_w, floor_c = _timed(lambda: pq.read_table(d / "telemetry.parquet"))
-        _, store_w, _ = _timed(lambda: store.read_columns(d))
-
-        def replay() -> dict[str, Any]:
-            return recompute_report(read_telemetry(d), stored)
-
-        report, full_w, full_c = _timed(replay)
-        columns = read_telemetry(d)
-        _, comp_w, comp_c = _timed(lambda: recompute_report(columns, stored))
-    same = json.loads(dumps_report(report)) == stored
+        rec = sims.load_recorded(str(d))
+        (report, summary), full_w, full_c = _timed(
+            lambda: replay(rec, out=Path(tmp) / "replay", plots=False)
+        )
+        _, comp_w, comp_c = _metrics_only(sims.read_telemetry(d), rec.report or {})
+        exo = Path(sys.executable).with_name("exo")
+        cmd = [str(exo), "replay", str(d), "--no-plots", "--out", str(Path(tmp) / "cli")]
+        c0, w0 = _child_cpu_s(), time.perf_counter()
+        proc = subprocess.run(cmd, capture_output=True, text=True, check=False)
+        cli_w, cli_c = time.perf_counter() - w0, _child_cpu_s() - c0
     return {
         "session_s": duration_s,
         "parquet_mb": round(size_mb, 1),
         "floor_read_parquet_x_rt": duration_s / floor_w,
-        "telemetry_store_read_columns_x_rt": duration_s / store_w,
+        "floor_read_parquet_cpu_x_rt": duration_s / floor_c,
         "replay_x_rt": duration_s / full_w,
         "replay_cpu_x_rt": duration_s / full_c,
+        "exo_replay_process_x_rt": duration_s / cli_w,
+        "exo_replay_process_cpu_x_rt": duration_s / cli_c,
         "metrics_only_x_rt": duration_s / comp_w,
         "metrics_only_cpu_x_rt": duration_s / comp_c,
         "target_x_rt": 200.0,
-        "report_reproduced": same,
+        "report_reproduced": bool(summary["reproduced"]),
+        "exo_replay_exit_code": proc.returncode,
     }
 
 
@@ -137,15 +166,42 @@ def bench_replay(minutes: float) -> dict[str, Any]:
 def bench_resim(duration_s: float) -> dict[str, Any]:
     import mujoco
 
+    from backend.cli.resimulate import resimulate
     from backend.cli.simulate import make_device
     from backend.services import simulations as sims
-    from therapy.loop import SessionSpec
+    from therapy.devices import load_device
+    from therapy.loop import LoopRunner, SessionSpec, build_kernel
+    from therapy.metrics import dumps_report
 
     plan = sims.normalise_plan(
         {"device": "full-7dof", "mode": "passive", "duration_s": duration_s, "seed": 0}
     )
     sims.run_plan(sims.normalise_plan({**plan, "duration_s": 0.05}))  # warm imports/caches
-    (_, report), wall, cpu = _timed(lambda: sims.run_plan(plan))
+
+    def bare_loop() -> Any:
+        spec = SessionSpec.from_dict(plan)
+        exo = make_device(spec)
+        kernel = build_kernel(
+            spec,
+            load_device(spec.device),
+            joint_names=exo.joint_names,
+            actuated_joint_names=exo.actuated_joint_names,
+        )
+        try:
+            return LoopRunner(kernel, exo, paced=False, handle_signals=False).run()
+        finally:
+            exo.close()
+
+    loop_result, loop_w, loop_c = _timed(bare_loop)
+    with tempfile.TemporaryDirectory() as tmp:
+        src = Path(tmp) / "recorded"
+        src.mkdir()
+        (columns, report), plan_w, plan_c = _timed(lambda: sims.run_plan(plan))
+        sims.write_columns_parquet(src / "telemetry.parquet", columns)
+        (src / "plan.json").write_text(json.dumps(plan))
+        (src / "report.json").write_text(dumps_report(report))
+        rec = sims.load_recorded(str(src))
+        summary, resim_w, resim_c = _timed(lambda: resimulate(rec, [], Path(tmp) / "resim"))
     simulated = float(report["duration_s"])
     exo = make_device(SessionSpec.from_dict(plan))
     model, data = exo.model, exo.data
@@ -159,11 +215,17 @@ def bench_resim(duration_s: float) -> dict[str, Any]:
     exo.close()
     return {
         "simulated_s": simulated,
-        "resim_x_rt": simulated / wall,
-        "resim_cpu_x_rt": simulated / cpu,
+        "resimulate_x_rt": simulated / resim_w,
+        "resimulate_cpu_x_rt": simulated / resim_c,
+        "run_plan_x_rt": simulated / plan_w,
+        "run_plan_cpu_x_rt": simulated / plan_c,
+        "floor_bare_loop_x_rt": loop_result.duration_s / loop_w,
+        "floor_bare_loop_cpu_x_rt": loop_result.duration_s / loop_c,
+        "resimulate_cpu_over_bare_loop": resim_c / loop_c,
         "floor_mj_step_x_rt": simulated / raw_w,
         "floor_mj_step_cpu_x_rt": simulated / raw_c,
         "target_x_rt": 50.0,
+        "telemetry_identical": summary.get("telemetry_identical"),
     }
 
 
@@ -194,7 +256,7 @@ def _parallel_floor(seconds: float = 2.0) -> float:
     return 2.0 * one / two
 
 
-def bench_batch(cases: int, duration_s: float) -> dict[str, Any]:
+def bench_batch(cases: int, duration_s: float, pairs: int) -> dict[str, Any]:
     from backend.services import simulations as sims
 
     grid = sims.grid_from_mapping(
@@ -204,18 +266,44 @@ def bench_batch(cases: int, duration_s: float) -> dict[str, Any]:
             "grid": {"seed": list(range(cases))},
         }
     )  # fmt: skip
-    out: dict[str, Any] = {"cases": cases, "case_duration_s": duration_s}
+    warm = sims.grid_from_mapping({"base": {**grid.cases[0], "duration_s": 0.05}})
+    with tempfile.TemporaryDirectory() as tmp:  # start the fork server outside the timing
+        sims.run_batch(warm, Path(tmp), workers=2, plots=False)
+    out: dict[str, Any] = {"cases": cases, "case_duration_s": duration_s, "pairs": []}
     csv: dict[int, bytes] = {}
-    for workers in (1, 2):
-        with tempfile.TemporaryDirectory() as tmp:
-            result, wall, _ = _timed(
-                lambda w=workers, d=tmp: sims.run_batch(grid, Path(d), workers=w, plots=False)
-            )
-            csv[workers] = (Path(tmp) / "summary.csv").read_bytes()
-        out[f"throughput_{workers}w_sim_s_per_s"] = grid.simulated_s / wall
-        out[f"failed_{workers}w"] = result.failed
-    out["speedup_2w_over_1w"] = out["throughput_2w_sim_s_per_s"] / out["throughput_1w_sim_s_per_s"]
-    out["floor_cpu_parallelism_2_over_1"] = _parallel_floor()
+    for _ in range(pairs):
+        pair: dict[str, Any] = {"floor_cpu_parallelism_2_over_1": _parallel_floor()}
+        busiest: dict[int, float] = {}
+        total_cpu: dict[int, float] = {}
+        for workers in (1, 2):
+            with tempfile.TemporaryDirectory() as tmp:
+                result, wall, _ = _timed(
+                    lambda w=workers, d=tmp: sims.run_batch(grid, Path(d), workers=w, plots=False)
+                )
+                csv[workers] = (Path(tmp) / "summary.csv").read_bytes()
+                timing = json.loads((Path(tmp) / "timing.json").read_text())
+            pair[f"throughput_{workers}w_sim_s_per_s"] = grid.simulated_s / wall
+            pair[f"workers_cpu_over_wall_{workers}w"] = sum(timing["case_cpu_s"]) / wall
+            pair[f"failed_{workers}w"] = result.failed
+            per_worker: dict[int, float] = {}
+            for pid, cpu in zip(timing["case_worker_pid"], timing["case_cpu_s"], strict=True):
+                per_worker[pid] = per_worker.get(pid, 0.0) + cpu
+            busiest[workers] = max(per_worker.values())
+            total_cpu[workers] = sum(timing["case_cpu_s"])
+        # CPU seconds per case, 2 workers vs 1 (1.0: running side by side costs nothing extra)
+        pair["case_cpu_2w_over_1w"] = total_cpu[2] / total_cpu[1]
+        # what an idle 2-core machine would give: all the work / the busiest worker's share
+        # (a projection from CPU times, assuming wall = CPU when nothing else runs)
+        pair["projected_idle_speedup"] = total_cpu[1] / busiest[2]
+        pair["speedup_2w_over_1w"] = (
+            pair["throughput_2w_sim_s_per_s"] / pair["throughput_1w_sim_s_per_s"]
+        )
+        pair["load_1min"] = os.getloadavg()[0]
+        out["pairs"].append(pair)
+    out["best_speedup_2w_over_1w"] = max(p["speedup_2w_over_1w"] for p in out["pairs"])
+    out["best_floor_cpu_parallelism"] = max(
+        p["floor_cpu_parallelism_2_over_1"] for p in out["pairs"]
+    )
     out["target_speedup"] = 1.7
     out["same_summary_1w_2w"] = csv[1] == csv[2]
     return out
@@ -226,10 +314,11 @@ def main() -> None:
     ap.add_argument("--only", choices=("replay", "resim", "batch"))
     ap.add_argument("--minutes", type=float, default=30.0, help="synthetic session length")
     ap.add_argument("--resim-s", type=float, default=20.0, help="re-simulated seconds")
-    ap.add_argument("--cases", type=int, default=6)
-    ap.add_argument("--case-s", type=float, default=2.0)
+    ap.add_argument("--cases", type=int, default=8)
+    ap.add_argument("--case-s", type=float, default=4.0)
+    ap.add_argument("--pairs", type=int, default=2, help="1-worker/2-worker pairs to run")
     args = ap.parse_args()
-    print(f"cpus={os.cpu_count()} load={os.getloadavg()[0]:.1f}")
+    print(f"cpus={os.cpu_count()} load={os.getloadavg()[0]:.1f} (1-min average)")
     results: dict[str, Any] = {}
     if args.only in (None, "replay"):
         results["replay"] = bench_replay(args.minutes)
@@ -238,8 +327,9 @@ def main() -> None:
         results["resim"] = bench_resim(args.resim_s)
         print("resim", json.dumps(results["resim"], indent=1))
     if args.only in (None, "batch"):
-        results["batch"] = bench_batch(args.cases, args.case_s)
+        results["batch"] = bench_batch(args.cases, args.case_s, args.pairs)
         print("batch", json.dumps(results["batch"], indent=1))
+    print(f"load={os.getloadavg()[0]:.1f} at the end")
 
 
 if __name__ == "__main__":

@@ -436,6 +436,7 @@ class CaseOutcome:
     error: str | None
     wall_s: float
     cpu_s: float = 0.0  # CPU time of the worker process on this case (all its threads)
+    worker_pid: int = 0
 
 
 def _run_case(
@@ -456,7 +457,7 @@ def _run_case(
             if save_telemetry:
                 write_columns_parquet(d / "telemetry.parquet", columns)
         return CaseOutcome(
-            index, report_d, None, time.perf_counter() - t0, time.process_time() - c0
+            index, report_d, None, time.perf_counter() - t0, time.process_time() - c0, os.getpid()
         )
     except Exception as exc:  # one failed case must not sink the batch: it is a table row
         message = f"{type(exc).__name__}: {exc}".splitlines()[0][:500]
@@ -703,6 +704,7 @@ def run_batch(
         "simulated_s": grid.simulated_s,
         "case_wall_s": [o.wall_s for o in sorted(outcomes, key=lambda o: o.index)],
         "case_cpu_s": [o.cpu_s for o in sorted(outcomes, key=lambda o: o.index)],
+        "case_worker_pid": [o.worker_pid for o in sorted(outcomes, key=lambda o: o.index)],
     }
     (out_dir / "timing.json").write_text(json.dumps(timing, indent=1) + "\n")
     files["timing"] = out_dir / "timing.json"
