@@ -1,16 +1,25 @@
 """Simulated exoskeleton: per-tick cost of read()+command()+advance() against raw mj_step.
 
 Floor, measured in the same run: ``mujoco.mj_step`` on the same model and data, from the same
-walking state. Goals (issue 3): interface ≤ 2× the floor; the two-leg treadmill walker with
-contacts ≥ 100× real time headless at 1 kHz. Run: ``.venv/bin/python benchmarks/bench_sim.py``.
-Timing is noisy on a shared machine: each figure is the best of ``--repeats`` runs, in process
-CPU time (``time.process_time``), so other processes' load counts less.
+walking state (the patient's targets then held). Goals (issue 3): interface ≤ 2× the floor;
+the two-leg treadmill walker with contacts ≥ 100× real time headless at 1 kHz.
+
+Lines per device (visuals on, then headless):
+- ``read+cmd+adv``: the interface alone on the walking trajectory (the walk loop's own device
+  torques, recorded and replayed, so the states and contacts are the walk's);
+- ``walk loop``: the same plus the device PD on a tabulated gait, per tick in Python;
+- ``walker, transparent``: the patient walking on the belt with the device commanded zero once,
+  per tick (``read`` + ``command`` + ``advance``) and in C-stepped chunks
+  (``advance_many(10)`` then ``read``: the state every 10 ms).
+Each figure is the best of ``--repeats`` runs in process CPU time (``time.process_time``), so
+other processes' load counts less. Run: ``.venv/bin/python benchmarks/bench_sim.py``.
 """
 
 from __future__ import annotations
 
 import argparse
 import copy
+import os
 import time
 
 import mujoco
@@ -18,69 +27,60 @@ import numpy as np
 
 import sim
 
-# CPU time of this process: on a shared, loaded machine wall time mostly measures the queue
 _clock = time.process_time
+PATIENT = {"height_m": 1.70, "mass_kg": 70.0}
+WARM_TICKS = 2000  # into the periodic gait
+CHUNK_TICKS = 10
 
 
-def _walker(
-    device: str, visuals: bool
-) -> tuple[sim.SimulatedExo, object, np.ndarray, np.ndarray, list[int]]:
-    exo = sim.SimulatedExo(
-        device, {"height_m": 1.70, "mass_kg": 70.0}, "treadmill", visuals=visuals
-    )
-    gains = exo.profile.gains["pd"]
-    leg = [j.name for j in exo.profile.joints if j.actuated]
-    kp_leg, kd_leg = (
-        dict(zip(leg, gains["kp"], strict=True)),
-        dict(zip(leg, gains["kd"], strict=True)),
-    )
-    names = [n.split("_", 1)[1] for n in exo.actuated_joint_names]
-    kp = np.array([kp_leg[n] for n in names])
-    kd = np.array([kd_leg[n] for n in names])
-    act = [exo.joint_names.index(a) for a in exo.actuated_joint_names]
-    return exo, exo.gait_reference(), kp, kd, act
+class _Walker:
+    """A treadmill walker with the device in PD on the tabulated gait reference."""
+
+    def __init__(self, device: str, visuals: bool) -> None:
+        self.exo = exo = sim.SimulatedExo(device, PATIENT, "treadmill", visuals=visuals)
+        gains = exo.profile.gains["pd"]
+        leg = [j.name for j in exo.profile.joints if j.actuated]
+        kp_leg = dict(zip(leg, gains["kp"], strict=True))
+        kd_leg = dict(zip(leg, gains["kd"], strict=True))
+        names = [n.split("_", 1)[1] for n in exo.actuated_joint_names]
+        self.kp = np.array([kp_leg[n] for n in names])
+        self.kd = np.array([kd_leg[n] for n in names])
+        self.act = [exo.joint_names.index(a) for a in exo.actuated_joint_names]
+        # the gait reference sampled once per tick over one stride (the controller's own cost
+        # belongs to the control loop's benchmark, not the simulator's)
+        ref = exo.gait_reference()
+        rows = int(round(ref.period_s / exo.dt_s))  # type: ignore[operator]
+        n = len(exo.joint_names)
+        q, qd, qdd = np.zeros(n), np.zeros(n), np.zeros(n)
+        self.tq, self.tqd = np.empty((rows, len(self.act))), np.empty((rows, len(self.act)))
+        for i in range(rows):
+            ref.sample_into(i * exo.dt_s, q, qd, qdd)
+            self.tq[i], self.tqd[i] = q[self.act], qd[self.act]
+        exo.start()
+        self.walk(WARM_TICKS)
+
+    def walk(self, steps: int, record: np.ndarray | None = None) -> float:
+        exo, kp, kd, act, tq, tqd = self.exo, self.kp, self.kd, self.act, self.tq, self.tqd
+        rows = tq.shape[0]
+        t0 = _clock()
+        for k in range(steps):
+            s = exo.read()
+            i = int(round(s.t_s / exo.dt_s)) % rows
+            u = kp * (tq[i] - s.q_rad[act]) + kd * (tqd[i] - s.qd_rad_s[act])
+            exo.command(u)
+            exo.advance()
+            if record is not None:
+                record[k] = u
+        return (_clock() - t0) / steps
 
 
-def _table(exo: sim.SimulatedExo, ref: object, act: list[int]) -> tuple[np.ndarray, np.ndarray]:
-    """The gait reference sampled once per tick over one stride (the controller's own cost
-    belongs to the control loop's benchmark, not the simulator's)."""
-    rows = int(round(ref.period_s / exo.dt_s))  # type: ignore[attr-defined]
-    n = len(exo.joint_names)
-    q, qd, qdd = np.zeros(n), np.zeros(n), np.zeros(n)
-    tq, tqd = np.empty((rows, len(act))), np.empty((rows, len(act)))
-    for i in range(rows):
-        ref.sample_into(i * exo.dt_s, q, qd, qdd)  # type: ignore[attr-defined]
-        tq[i], tqd[i] = q[act], qd[act]
-    return tq, tqd
-
-
-def _walk(
-    exo: sim.SimulatedExo,
-    table: tuple[np.ndarray, np.ndarray],
-    kp: np.ndarray,
-    kd: np.ndarray,
-    act: list[int],
-    steps: int,
-) -> float:
-    tq, tqd = table
-    rows = tq.shape[0]
+def _replay(exo: sim.SimulatedExo, torques: np.ndarray) -> float:
     t0 = _clock()
-    for _ in range(steps):
-        s = exo.read()
-        i = int(round(s.t_s / exo.dt_s)) % rows
-        exo.command(kp * (tq[i] - s.q_rad[act]) + kd * (tqd[i] - s.qd_rad_s[act]))
-        exo.advance()
-    return (_clock() - t0) / steps
-
-
-def _interface_only(exo: sim.SimulatedExo, steps: int) -> float:
-    u = np.zeros(len(exo.actuated_joint_names))
-    t0 = _clock()
-    for _ in range(steps):
+    for u in torques:
         exo.read()
         exo.command(u)
         exo.advance()
-    return (_clock() - t0) / steps
+    return (_clock() - t0) / len(torques)
 
 
 def _raw(model: mujoco.MjModel, data: mujoco.MjData, steps: int) -> float:
@@ -90,31 +90,62 @@ def _raw(model: mujoco.MjModel, data: mujoco.MjData, steps: int) -> float:
     return (_clock() - t0) / steps
 
 
-def bench(device: str, steps: int, repeats: int, visuals: bool) -> dict[str, float]:
-    exo, ref, kp, kd, act = _walker(device, visuals)
-    table = _table(exo, ref, act)
-    _walk(exo, table, kp, kd, act, 2000)  # into the periodic gait
-    contacts = exo.data.ncon
-    raw, walk, iface = [], [], []
+def _transparent(device: str, visuals: bool, steps: int, fast: bool) -> float | None:
+    exo = sim.SimulatedExo(device, PATIENT, "treadmill", visuals=visuals)
+    exo.start()
+    zero = np.zeros(len(exo.actuated_joint_names))
+    exo.command(zero)
+    if fast:
+        if not hasattr(exo, "advance_many"):
+            return None
+        exo.advance_many(WARM_TICKS)
+        t0 = _clock()
+        for _ in range(steps // CHUNK_TICKS):
+            exo.advance_many(CHUNK_TICKS)
+            exo.read()
+        return (_clock() - t0) / (steps // CHUNK_TICKS * CHUNK_TICKS)
+    for _ in range(WARM_TICKS):
+        exo.advance()
+    t0 = _clock()
+    for _ in range(steps):
+        exo.read()
+        exo.command(zero)
+        exo.advance()
+    return (_clock() - t0) / steps
+
+
+def bench(device: str, steps: int, repeats: int, visuals: bool) -> dict[str, float | None]:
+    raw, walk, iface, tick, fast = [], [], [], [], []
+    contacts = 0
     for _ in range(repeats):
-        data = copy.copy(exo.data)  # same state, separate buffer for the floor
-        raw.append(_raw(exo.model, data, steps))
-        walk.append(_walk(exo, table, kp, kd, act, steps))
-    snapshot = copy.copy(exo.data)
-    for _ in range(repeats):
-        mujoco.mj_copyData(exo.data, exo.model, snapshot)
-        iface.append(_interface_only(exo, min(steps, 300)))  # short: the walker stops walking
-    best_raw, best_walk, best_iface = min(raw), min(walk), min(iface)
-    return {
-        "raw_us": best_raw * 1e6,
-        "walk_us": best_walk * 1e6,
-        "iface_us": best_iface * 1e6,
-        "ratio_walk": best_walk / best_raw,
-        "ratio_iface": best_iface / best_raw,
-        "rt_walk": exo.dt_s / best_walk,
-        "rt_raw": exo.dt_s / best_raw,
-        "contacts": float(contacts),
-    }
+        w = _Walker(device, visuals)  # deterministic: every instance walks the same way
+        data = copy.copy(w.exo.data)  # same state, separate buffer for the floor
+        contacts = data.ncon
+        raw.append(_raw(w.exo.model, data, steps))
+        torques = np.empty((steps, len(w.act)))
+        walk.append(w.walk(steps, torques))
+        replay = _Walker(device, visuals)
+        iface.append(_replay(replay.exo, torques))
+        tick.append(_transparent(device, visuals, steps, fast=False))
+        fast.append(_transparent(device, visuals, steps, fast=True))
+    dt = 0.001
+    best_raw = min(raw)
+    out: dict[str, float | None] = {"raw_us": best_raw * 1e6, "contacts": float(contacts)}
+    for key, vals in (("iface", iface), ("walk", walk), ("tick", tick), ("fast", fast)):
+        got = [v for v in vals if v is not None]
+        best = min(got) if got else None
+        out[f"{key}_us"] = None if best is None else best * 1e6
+        out[f"{key}_ratio"] = None if best is None else best / best_raw
+        out[f"{key}_rt"] = None if best is None else dt / best
+    out["raw_rt"] = dt / best_raw
+    return out
+
+
+def _fmt(us: float | None, ratio: float | None, rt: float | None = None) -> str:
+    if us is None or ratio is None:
+        return f"{'n/a':>20s}"
+    tail = f" {rt:4.0f}x" if rt is not None else ""
+    return f"{us:6.1f}us {ratio:4.2f}{tail}"
 
 
 def main() -> None:
@@ -124,18 +155,31 @@ def main() -> None:
     p.add_argument("--devices", default="treadmill-3dof,full-7dof")
     args = p.parse_args()
     print(
-        f"{'device':27s} {'raw mj_step':>12s} {'read+cmd+adv':>13s} {'ratio':>6s} "
-        f"{'walk loop':>10s} {'ratio':>6s} {'x real time (walk / raw)':>26s}"
+        f"load average {os.getloadavg()[0]:.2f} on {os.cpu_count()} cores; sim from {sim.__file__}"
+    )
+    print(
+        f"{'device':26s} {'raw mj_step':>16s} {'read+cmd+adv':>14s} {'walk loop (PD)':>20s} "
+        f"{'walker transparent: per tick':>29s} {'advance_many(10)':>20s}"
+    )
+    print(
+        f"{'':26s} {'(floor, x rt)':>16s} {'us, ratio':>14s} {'us, ratio, x rt':>20s} "
+        f"{'us, ratio, x rt':>29s} {'us, ratio, x rt':>20s}"
     )
     for device in args.devices.split(","):
         for visuals in (True, False):
             r = bench(device, args.steps, args.repeats, visuals)
             label = device + ("" if visuals else " (headless)")
             print(
-                f"{label:27s} {r['raw_us']:10.1f}us {r['iface_us']:11.1f}us {r['ratio_iface']:6.2f} "
-                f"{r['walk_us']:8.1f}us {r['ratio_walk']:6.2f} {r['rt_walk']:12.0f}x / {r['rt_raw']:.0f}x"
+                f"{label:26s} {r['raw_us']:6.1f}us {r['raw_rt']:4.0f}x   "
+                f"{_fmt(r['iface_us'], r['iface_ratio']):>14s} "
+                f"{_fmt(r['walk_us'], r['walk_ratio'], r['walk_rt']):>20s} "
+                f"{_fmt(r['tick_us'], r['tick_ratio'], r['tick_rt']):>29s} "
+                f"{_fmt(r['fast_us'], r['fast_ratio'], r['fast_rt']):>20s}"
             )
-    print("goals: ratio <= 2.0 against raw mj_step; treadmill walker >= 100x real time at 1 kHz")
+    print(
+        "goals: read+cmd+adv <= 2.0 x raw mj_step; treadmill walker >= 100x real time at 1 kHz "
+        "(ratios against the floor of the same line)"
+    )
 
 
 if __name__ == "__main__":

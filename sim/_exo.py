@@ -197,7 +197,8 @@ class SimulatedExo(SafeContext):
         act_map[self._pat_act, self._n + self._pat_pos] = 1.0
         self._act_map = act_map
         self._inv_gear = 1.0 / self._gear
-        self._inv_peak = 1.0 / np.maximum(self._peak, 1e-12)
+        self._peak_list = self._peak.tolist()
+        self._peak_min = min(self._peak_list, default=0.0)
         # (2K, 6): plantar (flattened) → [F_left, F_right, Mx_l, My_l, Mx_r, My_r]
         fm = np.zeros((2 * k, 6))
         for f, side in enumerate(SIDES):
@@ -513,12 +514,10 @@ class SimulatedExo(SafeContext):
         self._cmd_shape = self._ctrl_cmd.shape
         self._ctrl_dev = d.ctrl[self._dev_slice]  # views into MjData: written in place per tick
         self._ctrl_pat = d.ctrl[self._pat_slice]
-        k2 = 2 * self._k
         touch = self._touch
-        self._touch_flat = (
-            d.sensordata[touch] if isinstance(touch, slice) else None
-        )  # a view when the taxel sensors are contiguous (always, as generated)
-        self._touch_k2 = k2
+        # views of the taxel sensors when they are contiguous (always, as generated)
+        self._touch_flat = d.sensordata[touch] if isinstance(touch, slice) else None
+        self._touch_2d = None if self._touch_flat is None else self._touch_flat.reshape(2, self._k)
         self._noise_i = _NOISE_BLOCK_TICKS
         self._noise_q: Float | None = None
         self._noise_qd: Float | None = None
@@ -619,22 +618,28 @@ class SimulatedExo(SafeContext):
             if self._noise_f is not None:
                 noise_f = self._noise_f[i]
         flat = self._touch_flat
-        plantar = (self._sensordata[self._touch] if flat is None else flat.copy()).reshape(
-            2, self._k
-        )
-        if noise_f is not None:
-            plantar += noise_f
-            np.maximum(plantar, 0.0, out=plantar)
-        # one product gives both feet's vertical force and first moments: [Fl, Fr, Mxl, Myl, ...]
-        fm = plantar.reshape(-1).dot(self._force_moment)
-        fl, fr, mxl, myl, mxr, myr = fm.tolist()
-        grf = fm[:2]
-        cop = np.array(
-            (
-                (mxl / fl, myl / fl) if fl > _COP_MIN_FORCE_N else (0.0, 0.0),  # unloaded: 0
-                (mxr / fr, myr / fr) if fr > _COP_MIN_FORCE_N else (0.0, 0.0),
+        if flat is None or noise_f is not None:
+            plantar = self._sensordata[self._touch].reshape(2, self._k)
+            if noise_f is not None:
+                plantar += noise_f
+                np.maximum(plantar, 0.0, out=plantar)
+            flat = plantar.reshape(-1)
+        else:
+            plantar = self._touch_2d.copy()  # type: ignore[union-attr]
+        if noise_f is None and not self.data.ncon:
+            # no contact in the last step: every taxel reads 0 (touch sensors sum contacts)
+            grf, cop = np.zeros(2), np.zeros((2, 2))
+        else:
+            # one product gives both feet's vertical force and first moments: [Fl, Fr, Mxl, ...]
+            fm = flat.dot(self._force_moment)
+            fl, fr, mxl, myl, mxr, myr = fm.tolist()
+            grf = fm[:2]
+            cop = np.array(
+                (
+                    (mxl / fl, myl / fl) if fl > _COP_MIN_FORCE_N else (0.0, 0.0),  # unloaded: 0
+                    (mxr / fr, myr / fr) if fr > _COP_MIN_FORCE_N else (0.0, 0.0),
+                )
             )
-        )
         faults: tuple[FaultEvent, ...] = ()
         if self._faults:
             faults = tuple(self._faults)
@@ -679,12 +684,22 @@ class SimulatedExo(SafeContext):
                 f"torque_nm must have shape {self._cmd_shape} "
                 f"(one per actuated joint: {', '.join(self._act_names)}), got {tau.shape}"
             )
-        rel = (tau * self._inv_peak).tolist()  # per-joint fraction of the peak torque
-        if not math.isfinite(sum(rel)) and not np.all(np.isfinite(tau)):
+        values = tau.tolist()
+        if not math.isfinite(sum(values)) and not np.all(np.isfinite(tau)):
             raise ValueError("torque_nm must be finite")
         if self._estopped or self._closed:
             return  # the safe state holds until start()
-        if self._sat_any or (rel and max(map(abs, rel)) > 1.0):
+        saturated = self._sat_any
+        if (
+            not saturated
+            and values
+            and (max(values) > self._peak_min or min(values) < -self._peak_min)
+        ):  # beyond the smallest peak: check joint by joint
+            for v, peak in zip(values, self._peak_list, strict=True):
+                if v > peak or v < -peak:
+                    saturated = True
+                    break
+        if saturated:
             self._saturation(tau)
         np.multiply(tau, self._inv_gear, out=self._ctrl_dev)  # motor side; MuJoCo clamps
 
@@ -793,23 +808,32 @@ class SimulatedExo(SafeContext):
 
     def _advance_chunk(self, n: int) -> None:
         m, d = self.model, self.data
-        if getattr(self, "_fast", None) is None:
+        fast = self.__dict__.get("_fast")
+        if fast is None:
             nstate = mujoco.mj_stateSize(m, _FULLPHYSICS)
-            self._fast = (
+            views: dict[int, tuple[Float, Float]] = {}  # per chunk length: (control, ctrl)
+            fast = self._fast = (
                 mujoco.rollout.Rollout(nthread=0),
                 np.empty((1, nstate)),
                 np.empty((1, FAST_CHUNK_MAX_TICKS, m.nu)),
-                np.empty((1, FAST_CHUNK_MAX_TICKS, nstate)),
-                np.empty((1, FAST_CHUNK_MAX_TICKS, max(m.nsensordata, 1))),
                 np.full(FAST_CHUNK_MAX_TICKS, self._dt),
+                np.empty((1, m.nv)),
+                views,
+                d.ctrl,
+                d.qacc_warmstart,
+                m.actuator_gainprm,
+                m.actuator_biasprm,
             )
-        pool, state0, control, states, sensors, steps = self._fast
-        ctrl = control[0, :n]
+        pool, state0, control_all, steps, warm, views, d_ctrl, d_warm, gainprm, biasprm = fast
+        got = views.get(n)
+        if got is None:
+            got = views[n] = (control_all[:, :n], control_all[0, :n])
+        control, ctrl = got
         # tick times exactly as advance() accumulates them (sequential sums)
         steps[0] = self._t
         ts = np.add.accumulate(steps[:n])
         steps[0] = self._dt
-        ctrl[:] = d.ctrl  # the device motors hold the last command
+        ctrl[:] = d_ctrl  # the device motors hold the last command
         pat = self._pat_slice
         tab = self._pat_tab
         if tab is not None and ts[0] >= self._pat_from:
@@ -829,31 +853,30 @@ class SimulatedExo(SafeContext):
             ctrl[:, self._belt_act] = v
             self._qvel[self._belt_d] = v[0]
             kv = self._belt_kv
-            m.actuator_gainprm[self._belt_act, 0] = kv
-            m.actuator_biasprm[self._belt_act, 2] = -kv
+            gainprm[self._belt_act, 0] = kv
+            biasprm[self._belt_act, 2] = -kv
         if self._coupled:
             self._update_couplings()
         mujoco.mj_getState(m, d, state0[0], _FULLPHYSICS)
+        warm[0] = d_warm
         try:
+            # no per-step outputs: the state at the end is in self.data, as after advance()
             pool.rollout(
                 [m],
                 [d],
                 state0,
-                control[:, :n],
+                control,
                 control_spec=_CTRL_SPEC,
                 skip_checks=True,
                 nstep=n,
-                initial_warmstart=d.qacc_warmstart.reshape(1, -1).copy(),
-                state=states[:, :n],
-                sensordata=sensors[:, :n],
+                initial_warmstart=warm,
             )
         finally:
             if self._belt_d >= 0:
-                m.actuator_gainprm[self._belt_act, 0] = 0.0
-                m.actuator_biasprm[self._belt_act, 2] = 0.0
+                gainprm[self._belt_act, 0] = 0.0
+                biasprm[self._belt_act, 2] = 0.0
         self._t = float(ts[-1]) + self._dt
         self._tick += n
-        d.ctrl[:] = ctrl[-1]
         if d.time != self._t:
             self._check_diverged()
 

@@ -400,8 +400,9 @@ def build_model_spec(
         "geom",
         type="sphere",
         size=_f(TAXEL_RADIUS_M),
-        # on the belt, the taxels touch it through explicit pairs (scene.xml): no broad phase
-        contype="0" if scenario in BELT_SCENARIOS else "1",
+        # the taxels touch the belt or the floor through explicit pairs (scene.xml): no broad
+        # phase for them
+        contype="0",
         conaffinity="0",
         condim="3",
         friction=" ".join(repr(x) for x in BELT_FRICTION),
@@ -846,14 +847,15 @@ def _foot(
     )
 
 
-def _belt_pairs(root: ET.Element) -> None:
-    """Taxel–belt contacts as explicit pairs (the same parameters MuJoCo would mix for them):
-    the collision detection then skips its broad phase and every other geom pair."""
+def _taxel_pairs(root: ET.Element, ground: str) -> None:
+    """Taxel–ground (belt or floor) contacts as explicit pairs, with the parameters MuJoCo would
+    mix for them (both grounds keep MuJoCo's defaults): the collision detection then skips its
+    broad phase for the feet."""
     contact = _sub(root, "contact")
     params = belt_pair_params()
     for side in SIDES:
         for k in TAXEL_NAMES:
-            _sub(contact, "pair", geom1=f"{side}_{k}", geom2="belt", **params)
+            _sub(contact, "pair", geom1=f"{side}_{k}", geom2=ground, **params)
 
 
 def _scene_xml(name: str, scenario: str, l_thigh: float, pelvis_pos: Float, r_thigh: float) -> str:
@@ -938,10 +940,12 @@ def _scene_xml(name: str, scenario: str, l_thigh: float, pelvis_pos: Float, r_th
             conaffinity="0",
             rgba="0.7 0.7 0.7 1",
         )
-        _belt_pairs(root)
+        _taxel_pairs(root, "belt")
         # the belt's drive for SimulatedExo.advance_many (C-stepped chunks, where the belt
         # velocity cannot be set per tick): a velocity servo, gain 0 (off) in the model
         _sub(_sub(root, "actuator"), "velocity", name=BELT_DRIVE, joint="belt_x", kv="0")
+    else:
+        _taxel_pairs(root, "floor")
     if scenario in ("seated", "sit-to-stand"):
         top = float(pelvis_pos[2]) - r_thigh
         depth = 0.6 * l_thigh + 0.25

@@ -93,18 +93,29 @@ def test_mjcf_is_written_menagerie_style(tmp_path: Path) -> None:
     taxels = {m.geom(f"{side}_{k}").id for side in ("left", "right") for k in TAXEL_NAMES}
     assert pairs == {(t, belt) for t in taxels}
     assert all(m.geom_contype[i] == 0 and m.geom_conaffinity[i] == 0 for i in taxels)
-    # overground, the taxels collide with the floor by collision detection
-    og = sim.SimulatedExo("full-7dof", PATIENT, "overground").model
-    assert og.npair == 0
-    assert all(
-        og.geom_contype[og.geom(f"{s}_{k}").id] != 0 for s in ("left", "right") for k in TAXEL_NAMES
-    )
+    # elsewhere the same with the floor
+    for scenario in ("overground", "suspended", "seated"):
+        other = sim.SimulatedExo("full-7dof", PATIENT, scenario).model
+        floor = other.geom("floor").id
+        got = {
+            frozenset((int(a), int(b)))
+            for a, b in zip(other.pair_geom1, other.pair_geom2, strict=True)
+        }
+        assert got == {
+            frozenset((other.geom(f"{s}_{k}").id, floor))
+            for s in ("left", "right")
+            for k in TAXEL_NAMES
+        }
 
 
-def test_belt_pairs_match_what_collision_detection_finds() -> None:
-    """The explicit taxel–belt pairs carry exactly the parameters MuJoCo mixes for the same
+@pytest.mark.parametrize(
+    ("device", "scenario"),
+    [("treadmill-3dof", "treadmill"), ("full-7dof", "overground"), ("full-7dof", "sit-to-stand")],
+)
+def test_taxel_pairs_match_what_collision_detection_finds(device: str, scenario: str) -> None:
+    """The explicit taxel–ground pairs carry exactly the parameters MuJoCo mixes for the same
     geoms found dynamically, so the contact is the one the model had before (same step)."""
-    exo = sim.SimulatedExo("treadmill-3dof", PATIENT, "treadmill", visuals=False)
+    exo = sim.SimulatedExo(device, PATIENT, scenario, visuals=False)
     m = exo.model
     dyn = mujoco.MjModel.from_xml_string(
         exo.spec.scene_xml.replace("<contact>", "<!--").replace("</contact>", "-->"),
@@ -124,6 +135,7 @@ def test_belt_pairs_match_what_collision_detection_finds() -> None:
         model.actuator_gainprm[:] = m.actuator_gainprm
         model.actuator_biasprm[:] = m.actuator_biasprm
         model.actuator_forcerange[:] = m.actuator_forcerange
+        model.eq_data[:] = m.eq_data
         d.ctrl[:] = exo.data.ctrl
         for _ in range(500):
             mujoco.mj_step(model, d)
