@@ -69,16 +69,21 @@ def test_synchronised_belt_ramps_up_from_rest() -> None:
 
 @pytest.mark.xfail(
     strict=True,
-    reason="the normative stance foot (pelvis held) does not move at one speed (contact "
-    "point 0.9-1.3 m/s), so it slips on any constant-speed belt and the sliding friction "
-    "(mu 1) saturates the hip/knee drives: treadmill-3dof stops on a knee joint-speed fault at "
-    "1.0 s, full-7dof completes 20 s at 40 deg hip rms; with mu 0.3 the same PD tracks at "
-    "2-8 deg rms, with 95 % BWS at 2 deg. Needs a belt-adapted stance trajectory",
+    reason="measured 2026-12-13 (6 s, Free, 30 % BWS, relaxed patient): treadmill-3dof e-stops "
+    "on an ankle joint-speed fault at 1.1 s (its ankle drive's 1.87 rad/s cannot roll the foot "
+    "at this cadence); full-7dof completes at 6.0/3.0/9.4 deg rms (hip/knee/ankle), 27/12/31 "
+    "deg max. The belt-adapted gait (trajectory_options belt_adapted, therapy.treadmill_gait) "
+    "moves the stance foot at the belt speed (MuJoCo FK, tests/therapy/test_treadmill_gait.py) "
+    "but does not track yet: full-7dof 16.8/19.2/8.4 deg rms at its 0.42 m/s, treadmill-3dof "
+    "e-stops at 2.0 s (0.17 m/s); the blend-in from standing while the belt ramps up and the "
+    "closed stance chain against the frame are what remains (docs/notes/sim-fix.md)",
 )
-def test_passive_gait_on_the_treadmill_tracks() -> None:
-    """The issue's command, short: passive gait at the synchronised belt completes and tracks
-    the hip and knee within 5° rms (the suspended case tracks < 1°; the contact with the belt
-    and the body weight are what the controller must now carry)."""
+@pytest.mark.parametrize("adapted", [False, True])
+def test_passive_gait_on_the_treadmill_tracks(adapted: bool) -> None:
+    """The issue's command, short, on the device with a treadmill (treadmill-3dof, paper 000):
+    passive gait at the synchronised belt completes without a fault and tracks every driven
+    sagittal joint within 5° rms and 15° max (the suspended case tracks < 1°; the contact with
+    the belt and the body weight are what the controller must now carry)."""
     from backend.cli.simulate import run_plan
 
     plan = {
@@ -91,12 +96,24 @@ def test_passive_gait_on_the_treadmill_tracks() -> None:
         "patient": {"height_m": 1.70, "mass_kg": 70.0},
         "friction": True,
         "seed": 0,
+        "parameters": {"trajectory_options": {"belt_adapted": adapted}},
     }
-    _cols, report, _res = run_plan(plan)
+    if adapted:  # the belt at the speed the adapted stance is solved for
+        from therapy.devices import load_device
+        from therapy.treadmill_gait import stance_speed_m_s
+
+        v = stance_speed_m_s(load_device("treadmill-3dof"), plan["patient"], speed="Free")
+        plan["sim"] = {"treadmill_speed_m_s": v}
+    _cols, report, res = run_plan(plan)
     assert report["run"]["status"] == "completed", json.dumps(report["faults"])[:300]
+    assert not [e for e in res.events if e.code != "torque_limit"]
+    checked = 0
     for name, joint in report["joints"].items():
-        if name.endswith(("hip_flexion", "knee_flexion")):
+        if name.endswith(("hip_flexion", "knee_flexion", "ankle_dorsiflexion")):
             assert joint["tracking_rms_deg"] < 5.0, name
+            assert joint["tracking_max_deg"] < 15.0, name
+            checked += 1
+    assert checked == 6
 
 
 def test_walker_with_a_known_pace_starts_from_standing() -> None:
