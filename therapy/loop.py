@@ -426,6 +426,8 @@ class ControlKernel:
         self.stop_listeners: list[Callable[[float], None]] = []
         self._stop_notified = False
         self._warm_trajectory: Blended | None = None
+        self._segments: list[_Segment] = []
+        self.blocks_from_segments = 0
         self.warm = False
         self.blocks_filled = 0
         self.blocks_from_table = 0
@@ -466,6 +468,12 @@ class ControlKernel:
             ctrl.prepare_block(q, qd, qdd, table.ff[idx], mass_matrix=table.mass_at(int(idx[0])))
             self._bclean = sv.check_block(q, qd, qdd, dt, q_act, rows_within_limits=table.clean)
             self.blocks_from_table += 1
+        elif (seg := self._segment_for(ctrl, traj, taus[:b])) is not None and ctrl is not None:
+            rows = np.rint(taus[:b] / dt).astype(np.intp) - seg.row0
+            self._block[...] = seg.ref[rows]
+            ctrl.prepare_block(q, qd, qdd, seg.ff[rows])
+            self._bclean = sv.check_block(q, qd, qdd, dt, q_act)
+            self.blocks_from_segments += 1
         else:
             n = q.shape[1]
             qe = np.empty((b + 2, n))
@@ -553,11 +561,63 @@ class ControlKernel:
                 model.inverse_dynamics(q0[None, :], z[None, :], z[None, :])
                 model.mass_matrix(q0)
 
+    def plan(self, state: DeviceState) -> None:
+        """Plan the session from the measured pose now (else the first tick does), e.g. right
+        after ``device.start()`` and before the clock of a paced loop starts."""
+        if self.trajectory is None:
+            self.trajectory = self._plan(state.q_rad[self.act_idx], state.qd_rad_s[self.act_idx])
+
     def _plan(self, q: FloatArray, qd: FloatArray) -> Blended:
         warm, self._warm_trajectory = self._warm_trajectory, None
-        if warm is not None:
-            return warm.restarted_from(q, qd)
-        return self._trajectory_factory(q.copy(), qd.copy())
+        traj = warm.restarted_from(q, qd) if warm is not None else None
+        if traj is None:
+            traj = self._trajectory_factory(q.copy(), qd.copy())
+        self._plan_segments(traj)
+        return traj
+
+    def _plan_segments(self, traj: Blended) -> None:
+        """For a gait with a cycle table: the blend-in and blend-out stretches (the rest of the
+        plan that is not on the table) sampled and given their feed-forward now, in one
+        vectorised call each, so that no block of the session computes a feed-forward."""
+        self._segments = []
+        ctrl = self.mode.block_controller
+        table = self._table
+        if ctrl is None or table is None or table.ctrl is not ctrl or table.inner is not traj.inner:
+            return
+        dt, b = self.dt_s, self.block_ticks
+        last = int(math.ceil(self.spec.duration_s / dt)) + b + 2
+        spans = [(0, min(int(math.ceil(traj.blend_in_s / dt)) + b + 2, last))]
+        start_out = max(int(math.floor(traj.end_s / dt)) - b - 2, spans[0][1])
+        if start_out < last:
+            spans.append((start_out, last))
+        n = len(self.actuated_joint_names)
+        for row0, row1 in spans:
+            m = row1 - row0
+            t = (np.arange(row0 - 1, row1 + 1, dtype=np.float64)) * dt
+            qe = np.empty((m + 2, n))
+            traj.sample_block(t, qe, np.empty((m + 2, n)), np.empty((m + 2, n)))
+            ref = np.empty((m, 3, n))
+            ref[:, 0] = qe[1:-1]
+            ref[:, 1] = (qe[1:-1] - qe[:-2]) / dt
+            ref[:, 2] = (qe[2:] - 2.0 * qe[1:-1] + qe[:-2]) / (dt * dt)
+            ff = np.ascontiguousarray(ctrl.feedforward_block(ref[:, 0], ref[:, 1], ref[:, 2]))
+            self._segments.append(_Segment(row0, ref, ff, ctrl, traj, _plan_key(traj)))
+
+    def _segment_for(self, ctrl: Any, traj: Blended, taus: FloatArray) -> _Segment | None:
+        """The planned stretch this block lies in (steady clock, tick grid, plan unchanged)."""
+        if ctrl is None or not self._segments or not self.clock.steady:
+            return None
+        grid = taus / self.dt_s
+        rows = np.rint(grid)
+        if np.max(np.abs(grid - rows)) > 1e-6:
+            return None
+        r0, r1 = int(rows[0]), int(rows[-1])
+        for seg in self._segments:
+            if seg.row0 <= r0 and r1 < seg.row0 + seg.ref.shape[0]:
+                if seg.ctrl is ctrl and seg.traj is traj and seg.key == _plan_key(traj):
+                    return seg
+                return None
+        return None
 
     # -------------------------------------------------------------- commands (runner thread)
 
@@ -629,6 +689,24 @@ class ControlKernel:
 #: Up to this many ticks per cycle the table holds every row's mass matrix (10 s at 1 kHz ≈
 #: 16 MB on 14 joints); longer cycles compute it per block (cached by row).
 _FULL_MASS_TABLE_ROWS = 4096
+
+
+def _plan_key(traj: Blended) -> tuple[float, float, float]:
+    """What a stop command changes in a plan (its end and blends)."""
+    return (traj.blend_in_s, traj.end_s, traj.blend_out_s)
+
+
+@dataclass
+class _Segment:
+    """A stretch of the plan on the tick grid (rows ``row0``…): references and feed-forward,
+    made when the plan is (`ControlKernel._plan_segments`)."""
+
+    row0: int
+    ref: FloatArray  # (rows, 3, n)
+    ff: FloatArray  # (rows, n)
+    ctrl: Any
+    traj: Any
+    key: tuple[float, float, float]
 
 
 @dataclass
@@ -1032,10 +1110,22 @@ class RunResult:
         }
 
 
+def _huge_pages(enable: bool) -> bool:
+    """Whether numpy asks for transparent huge pages for its large arrays (≥ 4 MiB); returns
+    the previous setting. Off in a paced loop: with THP ``defrag=madvise`` a page fault in such
+    an array may compact memory synchronously, for milliseconds."""
+    try:
+        from numpy._core import multiarray as ma
+    except ImportError:  # pragma: no cover - numpy < 2
+        return False
+    setter = getattr(ma, "_set_madvise_hugepage", None)
+    return bool(setter(enable)) if setter is not None else False
+
+
 #: A paced loop does its slack-time work only in a tick that took less than this.
 _SLACK_WORK_BEFORE_S = 0.0004
-#: Telemetry rows made ahead per slack (≈ 0.6 MB of NaN on full-7dof: ≈ 0.1 ms).
-_PREPARE_ROWS = 512
+#: Telemetry rows made ahead per slack (≈ 150 kB of NaN on full-7dof: a few dozen page faults).
+_PREPARE_ROWS = 128
 
 RecordCallback = Callable[[FloatArray], None]
 BlockCallback = Callable[[tuple[str, ...], FloatArray, FloatArray], None]
@@ -1072,7 +1162,8 @@ class LoopRunner:
         self.handle_signals = handle_signals
         self._inbox: queue.SimpleQueue[tuple[str, dict[str, Any]]] = queue.SimpleQueue()
         self._errors: queue.SimpleQueue[str] = queue.SimpleQueue()
-        self.telemetry = Telemetry(kernel.columns)
+        # blocks under numpy's 4 MiB huge-page threshold (see `_huge_pages`)
+        self.telemetry = Telemetry(kernel.columns, block_rows=2048)
         self.running = False
         self.last_t_s = 0.0
         self.realtime_status: RealtimeStatus | None = None  # what a paced run obtained
@@ -1137,15 +1228,18 @@ class LoopRunner:
         t_wall0 = perf()
         k.warm_up()  # the device never waits for a first-tick plan or table
         quiet: QuietGC | None = None
-        realtime = False
+        realtime = huge_pages = False
         ticks = 0
         try:
             if paced:
                 self.realtime_status = enter_realtime()
                 realtime = True
+                huge_pages = _huge_pages(False)
                 quiet = QuietGC().__enter__()
                 tel.prepare()
+                lateness.fill(0.0)  # its pages now, not in a tick
             dev.start()
+            k.plan(dev.read())  # from the measured pose, before the clock starts
             t0 = perf()
             i = 0
             for i in range(limit):  # noqa: B007 - i used after the loop
@@ -1207,6 +1301,7 @@ class LoopRunner:
             if quiet is not None:
                 quiet.__exit__(None, None, None)
             if realtime:
+                _huge_pages(huge_pages)
                 leave_realtime()
             for signum, handler in old_handlers.items():
                 signal.signal(signum, handler)
