@@ -202,6 +202,26 @@ def test_overrides_and_assignments() -> None:
         parse_assignment("nonsense")
 
 
+def test_plot_envelope_keeps_every_runs_extremes_in_time_order() -> None:
+    from backend.cli.replay import envelope
+
+    rng = np.random.default_rng(0)
+    n, buckets = 100_003, 100
+    t = np.arange(n) * 1e-3
+    y = rng.standard_normal(n)
+    y[5000:7000] = np.nan  # a dropout spanning whole runs
+    te, ye = envelope(t, y, buckets)
+    assert te.size <= 2 * buckets + n // 1000 and np.all(np.diff(te) >= 0)
+    k = n // buckets
+    for r in (0, 17, 99):
+        run = y[r * k : (r + 1) * k]
+        assert {np.nanmin(run), np.nanmax(run)} <= set(ye[2 * r : 2 * r + 2])
+    assert np.isnan(ye[2 * 6 : 2 * 6 + 2]).all()  # run 6 = samples 6000..6999: all NaN
+    assert np.nanmax(ye) == np.nanmax(y) and np.nanmin(ye) == np.nanmin(y)
+    short_t, short_y = envelope(t[:300], y[:300], buckets)
+    assert np.array_equal(short_y, y[:300]) and np.array_equal(short_t, t[:300])
+
+
 def test_playback_clock_pause_seek_speed() -> None:
     clock = PlaybackClock(0.0, 10.0, speed=2.0)
     assert clock.now(100.0) == 0.0

@@ -33,6 +33,37 @@ def _fail(message: str) -> typer.Exit:
 # ---------------------------------------------------------------------------------------------
 # plots
 # ---------------------------------------------------------------------------------------------
+#: Points per plotted line: a 9-inch figure at 90 dpi is 810 pixels wide.
+PLOT_BUCKETS = 2000
+
+
+def envelope(t: Any, y: Any, buckets: int = PLOT_BUCKETS) -> tuple[np.ndarray, np.ndarray]:
+    """A long series reduced to the minimum and the maximum of each of ``buckets`` equal
+    runs of samples, in time order (short series unchanged).
+
+    A line of 1.8 million samples across 810 pixels draws, per pixel column, the band
+    between its extremes; so does this, with 4000 points instead of 1.8 million (plotting
+    a 30-minute session took 70 s of the CPU, the rest of its replay 6 s). Runs that are
+    all NaN stay NaN (the line breaks there, as it did)."""
+    t = np.asarray(t, dtype=np.float64)
+    y = np.asarray(y, dtype=np.float64)
+    n = y.size
+    if n <= 4 * buckets:
+        return t, y
+    k = n // buckets
+    m = n // k
+    runs = y[: m * k].reshape(m, k)
+    nan = np.isnan(runs)
+    lo = np.where(nan, np.inf, runs).argmin(axis=1)
+    hi = np.where(nan, -np.inf, runs).argmax(axis=1)
+    start = np.arange(m) * k
+    idx = np.empty(2 * m, dtype=np.intp)
+    idx[0::2] = start + np.minimum(lo, hi)
+    idx[1::2] = start + np.maximum(lo, hi)
+    idx = np.concatenate((idx, np.arange(m * k, n)))
+    return t[idx], y[idx]
+
+
 def session_plots(
     columns: Mapping[str, Any], report: Mapping[str, Any], out_dir: Path
 ) -> list[Path]:
@@ -53,9 +84,10 @@ def session_plots(
         fig, axes = plt.subplots(len(joints), 1, figsize=(9, 1.6 * len(joints) + 1), sharex=True)
         axes_list = np.atleast_1d(axes)
         for ax, j in zip(axes_list, joints, strict=True):
-            ax.plot(t, np.rad2deg(columns[f"q_rad.{j}"]), lw=0.8, label="measured")
+            ax.plot(*envelope(t, np.rad2deg(columns[f"q_rad.{j}"])), lw=0.8, label="measured")
             if f"q_ref_rad.{j}" in columns:
-                ax.plot(t, np.rad2deg(columns[f"q_ref_rad.{j}"]), lw=0.8, ls="--", label="ref")
+                ref = envelope(t, np.rad2deg(columns[f"q_ref_rad.{j}"]))
+                ax.plot(*ref, lw=0.8, ls="--", label="ref")
             ax.set_ylabel(f"{j}\n(deg)", fontsize=7)
         axes_list[0].legend(fontsize=7, loc="upper right")
         axes_list[-1].set_xlabel("t (s)")
@@ -90,9 +122,12 @@ def session_plots(
         fig, ax = plt.subplots(figsize=(9, 3.5))
         gait = report.get("gait") or {}
         for side, color in (("left", "tab:blue"), ("right", "tab:red")):
-            ax.plot(t, columns[f"grf_n.{side}"], lw=0.7, color=color, label=f"{side} GRF")
-            for ts in gait.get(f"heel_strike_s_{side}") or []:
-                ax.axvline(ts, color=color, lw=0.4, alpha=0.5)
+            grf = envelope(t, columns[f"grf_n.{side}"])
+            ax.plot(*grf, lw=0.7, color=color, label=f"{side} GRF")
+            strikes = gait.get(f"heel_strike_s_{side}") or []
+            if strikes:  # one collection, not one artist per stride
+                ax.vlines(strikes, 0, 1, transform=ax.get_xaxis_transform(), colors=color,
+                          lw=0.4, alpha=0.5)  # fmt: skip
         ax.set_xlabel("t (s)")
         ax.set_ylabel("vertical force (N)")
         ax.legend(fontsize=7)
@@ -105,7 +140,8 @@ def session_plots(
         fig, ax = plt.subplots(figsize=(9, 4))
         for j in joints:
             if f"tau_device_nm.{j}" in columns:
-                ax.plot(t, columns[f"tau_device_nm.{j}"], lw=0.6, label=f"device {j}")
+                tau = envelope(t, columns[f"tau_device_nm.{j}"])
+                ax.plot(*tau, lw=0.6, label=f"device {j}")
         ax.set_xlabel("t (s)")
         ax.set_ylabel("device torque (N·m)")
         ax.legend(fontsize=6, ncol=2)
@@ -386,6 +422,7 @@ def register(app: typer.Typer) -> None:
 
 __all__: Sequence[str] = (
     "PlaybackClock",
+    "envelope",
     "play_in_viewer",
     "register",
     "replay",
