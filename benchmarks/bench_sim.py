@@ -23,6 +23,7 @@ import os
 import time
 
 import mujoco
+import mujoco.rollout
 import numpy as np
 
 import sim
@@ -59,7 +60,11 @@ class _Walker:
         exo.start()
         self.walk(WARM_TICKS)
 
-    def walk(self, steps: int, record: np.ndarray | None = None) -> float:
+    def walk(
+        self, steps: int, record: np.ndarray | None = None, ctrl: np.ndarray | None = None
+    ) -> float:
+        """Per-tick cost; ``record``/``ctrl``: the device torques and MuJoCo's ctrl of each
+        tick (recording slows the loop: time a walk without them)."""
         exo, kp, kd, act, tq, tqd = self.exo, self.kp, self.kd, self.act, self.tq, self.tqd
         rows = tq.shape[0]
         t0 = _clock()
@@ -69,8 +74,9 @@ class _Walker:
             u = kp * (tq[i] - s.q_rad[act]) + kd * (tqd[i] - s.qd_rad_s[act])
             exo.command(u)
             exo.advance()
-            if record is not None:
+            if record is not None and ctrl is not None:
                 record[k] = u
+                ctrl[k] = exo.data.ctrl
         return (_clock() - t0) / steps
 
 
@@ -88,6 +94,27 @@ def _raw(model: mujoco.MjModel, data: mujoco.MjData, steps: int) -> float:
     for _ in range(steps):
         mujoco.mj_step(model, data)
     return (_clock() - t0) / steps
+
+
+def _rollout_floor(
+    model: mujoco.MjModel, data: mujoco.MjData, state0: np.ndarray, ctrl: np.ndarray
+) -> float:
+    """mj_step in C over the walk's own ctrl sequence from its start state (``mujoco.rollout``,
+    no outputs): the same trajectory's physics without any Python per tick (the belt is not
+    reset per tick here, it coasts on its 1000 kg)."""
+    pool = mujoco.rollout.Rollout(nthread=0)
+    t0 = _clock()
+    pool.rollout(
+        [model],
+        [data],
+        state0[None],
+        ctrl[None],
+        control_spec=int(mujoco.mjtState.mjSTATE_CTRL),
+        skip_checks=True,
+        nstep=ctrl.shape[0],
+        initial_warmstart=data.qacc_warmstart.reshape(1, -1).copy(),
+    )
+    return (_clock() - t0) / ctrl.shape[0]
 
 
 def _transparent(device: str, visuals: bool, steps: int, fast: bool) -> float | None:
@@ -115,22 +142,34 @@ def _transparent(device: str, visuals: bool, steps: int, fast: bool) -> float | 
 
 
 def bench(device: str, steps: int, repeats: int, visuals: bool) -> dict[str, float | None]:
-    raw, walk, iface, tick, fast = [], [], [], [], []
+    raw, traj, walk, iface, tick, fast = [], [], [], [], [], []
     contacts = 0
     for _ in range(repeats):
         w = _Walker(device, visuals)  # deterministic: every instance walks the same way
         data = copy.copy(w.exo.data)  # same state, separate buffer for the floor
         contacts = data.ncon
         raw.append(_raw(w.exo.model, data, steps))
-        torques = np.empty((steps, len(w.act)))
-        walk.append(w.walk(steps, torques))
+        walk.append(w.walk(steps))
+        rec = _Walker(device, visuals)
+        state0 = np.empty(mujoco.mj_stateSize(rec.exo.model, mujoco.mjtState.mjSTATE_FULLPHYSICS))
+        mujoco.mj_getState(rec.exo.model, rec.exo.data, state0, mujoco.mjtState.mjSTATE_FULLPHYSICS)
+        start = copy.copy(rec.exo.data)
+        torques = np.empty((steps, len(rec.act)))
+        ctrl = np.empty((steps, rec.exo.model.nu))
+        rec.walk(steps, torques, ctrl)
+        traj.append(_rollout_floor(rec.exo.model, start, state0, ctrl))
         replay = _Walker(device, visuals)
         iface.append(_replay(replay.exo, torques))
         tick.append(_transparent(device, visuals, steps, fast=False))
         fast.append(_transparent(device, visuals, steps, fast=True))
     dt = 0.001
     best_raw = min(raw)
-    out: dict[str, float | None] = {"raw_us": best_raw * 1e6, "contacts": float(contacts)}
+    out: dict[str, float | None] = {
+        "raw_us": best_raw * 1e6,
+        "contacts": float(contacts),
+        "traj_us": min(traj) * 1e6,
+        "iface_traj_ratio": min(iface) / min(traj),
+    }
     for key, vals in (("iface", iface), ("walk", walk), ("tick", tick), ("fast", fast)):
         got = [v for v in vals if v is not None]
         best = min(got) if got else None
@@ -159,11 +198,13 @@ def main() -> None:
     )
     print(
         f"{'device':26s} {'raw mj_step':>16s} {'read+cmd+adv':>14s} {'walk loop (PD)':>20s} "
-        f"{'walker transparent: per tick':>29s} {'advance_many(10)':>20s}"
+        f"{'walker transparent: per tick':>29s} {'advance_many(10)':>20s} "
+        f"{'C floor, walk trajectory':>25s}"
     )
     print(
         f"{'':26s} {'(floor, x rt)':>16s} {'us, ratio':>14s} {'us, ratio, x rt':>20s} "
-        f"{'us, ratio, x rt':>29s} {'us, ratio, x rt':>20s}"
+        f"{'us, ratio, x rt':>29s} {'us, ratio, x rt':>20s} "
+        f"{'us (read+cmd+adv ratio)':>25s}"
     )
     for device in args.devices.split(","):
         for visuals in (True, False):
@@ -174,7 +215,8 @@ def main() -> None:
                 f"{_fmt(r['iface_us'], r['iface_ratio']):>14s} "
                 f"{_fmt(r['walk_us'], r['walk_ratio'], r['walk_rt']):>20s} "
                 f"{_fmt(r['tick_us'], r['tick_ratio'], r['tick_rt']):>29s} "
-                f"{_fmt(r['fast_us'], r['fast_ratio'], r['fast_rt']):>20s}"
+                f"{_fmt(r['fast_us'], r['fast_ratio'], r['fast_rt']):>20s} "
+                f"{r['traj_us']:12.1f}us ({r['iface_traj_ratio']:.2f})"
             )
     print(
         "goals: read+cmd+adv <= 2.0 x raw mj_step; treadmill walker >= 100x real time at 1 kHz "

@@ -634,12 +634,9 @@ class SimulatedExo(SafeContext):
             fm = flat.dot(self._force_moment)
             fl, fr, mxl, myl, mxr, myr = fm.tolist()
             grf = fm[:2]
-            cop = np.array(
-                (
-                    (mxl / fl, myl / fl) if fl > _COP_MIN_FORCE_N else (0.0, 0.0),  # unloaded: 0
-                    (mxr / fr, myr / fr) if fr > _COP_MIN_FORCE_N else (0.0, 0.0),
-                )
-            )
+            il = 1.0 / fl if fl > _COP_MIN_FORCE_N else 0.0  # an unloaded foot: CoP 0
+            ir = 1.0 / fr if fr > _COP_MIN_FORCE_N else 0.0
+            cop = np.array((mxl * il, myl * il, mxr * ir, myr * ir)).reshape(2, 2)
         faults: tuple[FaultEvent, ...] = ()
         if self._faults:
             faults = tuple(self._faults)

@@ -34,10 +34,16 @@ def _pair(device: str, scenario: str, seconds: float, tau: float = 0.0, **kw: ob
     return out[0], out[1], len(exo.joint_names)
 
 
-def test_without_belt_or_couplings_it_is_the_per_tick_trajectory_exactly() -> None:
-    """Suspended treadmill-3dof, a held device torque, the patient holding its pose: nothing
-    differs between the paths, so the states at the chunk ends are bit-identical."""
-    tick, fast, _ = _pair("treadmill-3dof", "suspended", 0.5, tau=20.0)
+@pytest.mark.parametrize(
+    "kw",
+    [{}, {"intent_variability_rad": 0.05}, {"intent": "gait"}, {"intent": "none"}],
+    ids=["hold", "hold+variability", "gait", "none"],
+)
+def test_without_belt_or_couplings_it_is_the_per_tick_trajectory_exactly(kw: dict) -> None:
+    """Suspended treadmill-3dof, a held device torque, the patient holding its pose (with
+    seeded variability: the same draws in the same order), walking in the air or limp:
+    nothing differs between the paths, so the states at the chunk ends are bit-identical."""
+    tick, fast, _ = _pair("treadmill-3dof", "suspended", 0.5, tau=20.0, **kw)
     assert np.array_equal(tick, fast)
     assert np.ptp(tick[:, 1:4], axis=0).max() > 0.01  # it moved (20 N·m against the hold)
 
@@ -56,6 +62,15 @@ def test_walker_on_the_belt_follows_the_per_tick_path(pace: bool) -> None:
     grf_t, grf_f = tick[:, 1 + 2 * n : 3 + 2 * n], fast[:, 1 + 2 * n : 3 + 2 * n]
     assert grf_t.max() > 300.0 and grf_t[:, 0].min() < 20.0  # it walks: loads and unloads
     assert np.abs(grf_t[:50] - grf_f[:50]).max() < 10.0  # N, first 0.5 s
+
+
+def test_hemiplegic_walker_follows_the_per_tick_path() -> None:
+    """Measured 0.005° at 0.2 s, 0.27° at 1 s; this weak-legged walker is chaotic (a 1e-9 rad
+    nudge of the per-tick path moves it 0.4° by 0.2 s, 20° by 1 s)."""
+    tick, fast, n = _pair("hemiplegic-2dof", "hemiplegic", 1.0)
+    dq = np.degrees(np.abs(tick[:, 1 : 1 + n] - fast[:, 1 : 1 + n]))
+    assert dq[:20].max() < 0.05
+    assert dq.max() < 2.0
 
 
 def test_full_7dof_couplings_re_expanded_between_chunks() -> None:
