@@ -145,13 +145,11 @@ class SimulatedExo(SafeContext):
         self._index()
         self._belt_ramp_s = 0.0
         self._belt_stop: tuple[float, float, float] | None = None
-        if (
-            self._belt_d >= 0
-            and self.options.treadmill_speed_m_s is None
-            and self.options.gait_pace_known
-        ):
-            # Lokomat-style: the belt follows the gait pattern, ramping up with its blend-in
-            self.spec = replace(self.spec, belt_speed_m_s=self.gait_belt_speed_m_s())
+        if self._belt_d >= 0 and self.options.gait_pace_known:
+            # Lokomat-style: the belt follows the gait pattern (unless its speed is given) and
+            # ramps up from rest with the gait's blend-in (a standing patient is not dragged)
+            if self.options.treadmill_speed_m_s is None:
+                self.spec = replace(self.spec, belt_speed_m_s=self.gait_belt_speed_m_s())
             self._belt_ramp_s = self.options.gait_blend_in_s
         self.reset(seed)
 

@@ -74,9 +74,9 @@ def test_synchronised_belt_ramps_up_from_rest() -> None:
     "at this cadence); full-7dof completes at 6.0/3.0/9.4 deg rms (hip/knee/ankle), 27/12/31 "
     "deg max. The belt-adapted gait (trajectory_options belt_adapted, therapy.treadmill_gait) "
     "moves the stance foot at the belt speed (MuJoCo FK, tests/therapy/test_treadmill_gait.py) "
-    "but does not track yet: full-7dof 16.8/19.2/8.4 deg rms at its 0.42 m/s, treadmill-3dof "
-    "e-stops at 2.0 s (0.17 m/s); the blend-in from standing while the belt ramps up and the "
-    "closed stance chain against the frame are what remains (docs/notes/sim-fix.md)",
+    "but does not track yet: full-7dof 14.8/16.6/7.5 deg rms at its 0.42 m/s, treadmill-3dof "
+    "e-stops at 1.6 s (0.17 m/s): the body sinks to the frame's lower stop in the blend-in and "
+    "the crouched legs saturate hip/knee (docs/notes/sim-fix.md)",
 )
 @pytest.mark.parametrize("adapted", [False, True])
 def test_passive_gait_on_the_treadmill_tracks(adapted: bool) -> None:
