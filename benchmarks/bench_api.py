@@ -4,15 +4,22 @@
                                    [--no-session]
 
 One real uvicorn server on loopback (its own process) serves the ExoClinic app plus a bare
-route ``GET /bare/patients`` that returns the same 50 patient rows from the same database with
-nothing else (no auth, no audit, no validation): the floor. A load generator (this process,
-httpx async, N connections) alternates floor and ``GET /api/v1/patients?limit=50`` (bearer
-JWT, object-level authorization, an audit row per request, pydantic response). Targets:
-authenticated ≥ 50 % of the floor's throughput, p99 ≤ 50 ms at 32 connections.
+route ``GET /bare/patients``: the floor. It returns the same 50 rows from the same database
+through the same code (`patients.patient_page_json`: read session, one statement, pydantic
+validation and JSON of the page) on the same worker threads, minus everything that is auth:
+no token, no care-team filter, no audit row. The run checks that both bodies are identical.
+The load generator (this process) is a raw asyncio HTTP/1.1 client on N keep-alive
+connections (uvloop when installed): ~0.05 ms of CPU per request, printed next to the
+server's CPU per request (from /proc) so that it is visibly not what saturates a 2-core host.
+It alternates floor and ``GET /api/v1/patients?limit=50`` (bearer JWT, care-team filter, an
+audit row committed before the answer). Targets: authenticated ≥ 50 % of the floor's
+throughput, p99 ≤ 50 ms at 32 connections (closed loop: 32 requests always in flight, so by
+Little's law p99 ≥ 32 / throughput).
 
 With the session part (default): a 1 kHz passive session (simulated device, product loop in
 the runner's worker process) runs in the same server while the authenticated load runs; its
 p99 tick lateness is printed next to the same session run without load (target ≤ 1 ms).
+The worker's scheduling follows ``EXO_REALTIME`` (auto: SCHED_FIFO where allowed; off).
 """
 
 from __future__ import annotations
@@ -348,7 +355,7 @@ def main() -> int:
         out: dict[str, Any] = {"db": args.db, "connections": conns, "floor": floor, "auth": authd,
                                "ratio": ratio}  # fmt: skip
         print(f"db={args.db} connections={conns} cores={os.cpu_count()} "
-              f"load_avg={os.getloadavg()[0]:.1f}")  # fmt: skip
+              f"load_avg={os.getloadavg()[0]:.1f} EXO_REALTIME={os.environ.get('EXO_REALTIME', 'auto')}")  # fmt: skip
         print(f"floor  GET /bare/patients        {floor['rps']:8.1f} req/s  p50 {floor['p50_ms']:6.1f} ms  p99 {floor['p99_ms']:6.1f} ms  errors {floor['errors']:.0f}  cpu/req server {floor['server_cpu_ms']:.2f} ms client {floor['client_cpu_ms']:.2f} ms")  # fmt: skip
         print(f"auth   GET /api/v1/patients (50) {authd['rps']:8.1f} req/s  p50 {authd['p50_ms']:6.1f} ms  p99 {authd['p99_ms']:6.1f} ms  errors {authd['errors']:.0f}  cpu/req server {authd['server_cpu_ms']:.2f} ms client {authd['client_cpu_ms']:.2f} ms")  # fmt: skip
         print(f"auth/floor throughput {100 * ratio:.0f} %  (target >= 50 %);  auth p99 {authd['p99_ms']:.1f} ms (target <= 50 ms)")  # fmt: skip

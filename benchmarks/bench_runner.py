@@ -2,8 +2,9 @@
 
     .venv/bin/python benchmarks/bench_runner.py [--seconds 5]
 
-Floor: a spawned process, at the workers' priority, that does nothing but sleep to a 1 kHz
-schedule (the best this host can pace). Then the runner's worker with the runner-only test loop (runner overhead: pipe,
+Floor: a spawned process, at the workers' priority and scheduling class (``EXO_REALTIME``:
+auto → SCHED_FIFO where allowed, off → nice only), that does nothing but sleep to a 1 kHz
+schedule (the best this host can pace). Run it with EXO_REALTIME=auto and =off to compare. Then the runner's worker with the runner-only test loop (runner overhead: pipe,
 telemetry, stream) and with the product loop (MuJoCo + therapy.loop). Prints tick lateness
 p50/p99/max, the e-stop command → applied latency, and telemetry bytes vs raw float32.
 """
@@ -32,9 +33,11 @@ def _floor(seconds: float, out: Any) -> None:
     import os
 
     from backend.services.runner import WORKER_NICE
+    from therapy.realtime import enter_realtime
 
     with contextlib.suppress(OSError):  # the same priority the session workers get
         os.setpriority(os.PRIO_PROCESS, 0, WORKER_NICE)
+    enter_realtime()  # and the same scheduling class (EXO_REALTIME)
     dt = 0.001
     n = int(seconds / dt)
     late = np.zeros(n)
@@ -127,6 +130,11 @@ def main() -> None:
     proc.start()
     floor = recv.recv()
     proc.join()
+    import os
+
+    print(
+        f"EXO_REALTIME={os.environ.get('EXO_REALTIME', 'auto')}  load_avg={os.getloadavg()[0]:.1f}"
+    )
     print(f"floor (bare 1 kHz sleep loop, own process):   {_stats(floor)}")
     late, _, _ = _session("tests.backend.test_runner_support:make_loop", args.seconds, tmp, 1)
     print(f"runner worker, test loop (runner overhead):   {_stats(late)}")

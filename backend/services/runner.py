@@ -45,6 +45,7 @@ from numpy.typing import NDArray
 from backend.services import FinishStatus, SessionSink, SessionSpec
 from backend.services import telemetry_store as store
 from backend.services.device_factory import CONTROL_DT_S, check_backend, make_session_device
+from therapy.realtime import QuietGC, enter_realtime, leave_realtime
 
 log = logging.getLogger(__name__)
 
@@ -134,6 +135,11 @@ class TherapyLoop:
             actuated_joint_names=device.actuated_joint_names,
         )
         connect_device_stop(self.kernel, device)  # an e-stop also brakes a treadmill belt
+        # Before the device starts: plan from a nominal pose, build the gait-cycle table,
+        # first-call every model, so the first paced ticks find everything built.
+        warm_up = getattr(self.kernel, "warm_up", None)
+        if warm_up is not None:
+            warm_up()
         self.columns = tuple(self.kernel.columns)
         self.row = np.zeros(len(self.columns))
         self.finished = False
@@ -155,6 +161,13 @@ class TherapyLoop:
             if info.status == "estopped":
                 self.device.estop()
         return self.row
+
+    def prepare(self) -> None:
+        """The device is started, the clock not yet: plan from the measured pose now (kernels
+        that offer it), so that tick 0 does not."""
+        plan = getattr(self.kernel, "plan", None)
+        if plan is not None:
+            plan(self.device.read())
 
     def _command(self, command: str, **args: Any) -> None:
         self.kernel.apply_command(command, self._t_s, args)
@@ -235,10 +248,17 @@ def _resolve(path: str) -> LoopFactory:
 # Worker process
 # =============================================================================================
 class _Sender:
-    """Ships worker → server messages from a thread; the loop only appends to queues."""
+    """Ships worker → server messages from a thread; the loop only appends to queues.
 
-    def __init__(self, conn: Connection, max_batches: int = 50) -> None:
+    Events are also appended (and fsync'ed) to ``events.jsonl`` here, before they are sent:
+    the loop thread never waits for the disk, and the file keeps every event even when the
+    pipe to the server is gone (``broken``: sending stops, the file appends go on)."""
+
+    def __init__(
+        self, conn: Connection, max_batches: int = 50, events_dir: Path | None = None
+    ) -> None:
         self.conn = conn
+        self.events_dir = events_dir
         self.reliable: collections.deque[tuple[Any, ...]] = collections.deque()
         self.batches: collections.deque[tuple[Any, ...]] = collections.deque(maxlen=max_batches)
         self.cond = threading.Condition()
@@ -263,11 +283,16 @@ class _Sender:
                     msg = self.batches.popleft()
                 else:
                     return
+            if msg[0] == "event" and self.events_dir is not None:
+                with contextlib.suppress(OSError):
+                    _append_event(self.events_dir, msg[1], msg[2], msg[3], wall_s=msg[4])
+                msg = msg[:4]
+            if self.broken:
+                continue
             try:
                 self.conn.send(msg)
             except (OSError, EOFError, ValueError):
                 self.broken = True
-                return
 
     def close(self, timeout_s: float = 5.0) -> None:
         with self.cond:
@@ -276,8 +301,16 @@ class _Sender:
         self.thread.join(timeout_s)
 
 
-def _append_event(directory: Path, kind: str, t_s: float | None, data: Mapping[str, Any]) -> None:
-    line = json.dumps({"kind": kind, "t_s": t_s, "wall_s": time.time(), "data": data}, default=str)
+def _append_event(
+    directory: Path,
+    kind: str,
+    t_s: float | None,
+    data: Mapping[str, Any],
+    *,
+    wall_s: float | None = None,
+) -> None:
+    wall_s = time.time() if wall_s is None else wall_s
+    line = json.dumps({"kind": kind, "t_s": t_s, "wall_s": wall_s, "data": data}, default=str)
     with open(directory / EVENTS_NAME, "a", encoding="utf-8") as fh:
         fh.write(line + "\n")
         fh.flush()
@@ -359,12 +392,11 @@ def worker_main(
     directory = Path(spec["telemetry_dir"])
     directory.mkdir(parents=True, exist_ok=True)
     (directory / PID_NAME).write_text(str(os.getpid()))
-    sender = _Sender(conn)
+    sender = _Sender(conn, events_dir=directory)
 
     def event(kind: str, t_s: float | None, data: Mapping[str, Any]) -> None:
-        with contextlib.suppress(OSError):
-            _append_event(directory, kind, t_s, data)
-        sender.send(("event", kind, t_s, dict(data)))
+        # appended to events.jsonl (fsync) and sent by the sender thread, in order
+        sender.send(("event", kind, t_s, dict(data), time.time()))
 
     try:
         loop, device = _resolve(loop_factory_path)(spec, backend)
@@ -411,6 +443,80 @@ def worker_main(
 
 #: After the server is lost the loop keeps running its controlled stop for at most this long.
 PARENT_LOST_STOP_S = 5.0
+#: How far the whole schedule may fall behind the wall clock before the watchdog counts the
+#: drift itself as lateness (see :class:`Pacer`).
+MAX_DRIFT_S = 0.25
+#: A young-generation collection runs in a tick's slack only when at least this much is left
+#: before the next deadline, and at most every GC_EVERY_TICKS ticks.
+GC_SLACK_S = 0.0004
+GC_EVERY_TICKS = 50
+#: SCHED_FIFO priority of the worker's helper threads (sender, telemetry writer) below the
+#: loop's, so that a helper holding the GIL is never left waiting behind the web server.
+HELPER_PRIORITY_BELOW_LOOP = 10
+
+
+LATENESS_HIST_BINS = 10_000  # of 10 µs: 0 … 100 ms
+
+
+def _hist_quantile_ms(hist: NDArray[np.int64], q: float) -> float:
+    """The ``q`` quantile (upper bin edge, ms) of a lateness histogram of 10 µs bins."""
+    n = int(hist.sum())
+    if n == 0:
+        return 0.0
+    i = int(np.searchsorted(np.cumsum(hist), q * n, side="left"))
+    return (i + 1) * 0.01
+
+
+class Pacer:
+    """The 1 kHz schedule (tick k due at ``t0 + k·dt`` on CLOCK_MONOTONIC) and two lateness
+    figures per tick.
+
+    ``schedule`` is how late tick k starts against its slot: it goes to telemetry
+    (``lateness_s``; meta.json's formula holds) and to the summary. ``watchdog`` is what the
+    safety supervisor judges (its ``missed_ticks`` limit, 20 ms): the time the device went
+    without a fresh command beyond one period, i.e. the gap since the previous tick started
+    minus ``dt``. After a stall the loop catches up on its slots back to back: those ticks are
+    late on the schedule but not stalled, so a busy host's two 12 ms hiccups in a row no longer
+    add up to a fault, while one 25 ms stall still is one. Drift is bounded too: once the
+    schedule is more than ``max_drift_s`` behind, the watchdog sees the schedule lateness (a
+    loop that cannot keep 1 kHz at all is stopped)."""
+
+    def __init__(self, dt_s: float, t0_s: float, *, max_drift_s: float = MAX_DRIFT_S) -> None:
+        self.dt_s = dt_s
+        self.t0_s = t0_s
+        self.max_drift_s = max_drift_s
+        self._prev_start_s: float | None = None
+
+    def due_s(self, k: int) -> float:
+        return self.t0_s + k * self.dt_s
+
+    def reanchor(self, t0_s: float) -> None:
+        """A new clock origin (after tick 0): the next tick is judged against it alone."""
+        self.t0_s = t0_s
+        self._prev_start_s = None
+
+    def start_tick(self, k: int, now_s: float) -> tuple[float, float]:
+        """Tick k starts at ``now_s``: (schedule lateness, watchdog lateness), seconds ≥ 0."""
+        schedule = max(0.0, now_s - self.due_s(k))
+        prev, self._prev_start_s = self._prev_start_s, now_s
+        if prev is None or schedule > self.max_drift_s:
+            return schedule, schedule
+        return schedule, min(schedule, max(0.0, now_s - prev - self.dt_s))
+
+
+def _helpers_realtime(threads: list[threading.Thread], priority: int) -> list[str]:
+    """Put the worker's helper threads under SCHED_FIFO at ``priority`` (Linux thread ids)."""
+    done = []
+    for thread in threads:
+        tid = getattr(thread, "native_id", None)
+        if tid is None or not thread.is_alive():
+            continue
+        try:
+            os.sched_setscheduler(tid, os.SCHED_FIFO, os.sched_param(max(1, priority)))
+            done.append(thread.name)
+        except (AttributeError, OSError):
+            pass
+    return done
 
 
 def _run_loop(
@@ -430,7 +536,10 @@ def _run_loop(
     strings = [c for c in getattr(loop, "string_columns", ()) if c in index]
     channels = tuple(c for c in columns if c not in strings)
     channel_idx = np.array([index[c] for c in channels], dtype=np.intp)
-    lateness = np.zeros(STATUS_PERIOD_TICKS * 10)
+    lateness = np.zeros(STATUS_PERIOD_TICKS * 10)  # the last second, for the live status
+    # the whole session's lateness for the summary: 10 µs bins up to 100 ms, then overflow
+    late_hist = np.zeros(LATENESS_HIST_BINS + 1, np.int64)
+    late_max_s = 0.0
     batch_wall = np.zeros(BATCH_PERIOD_TICKS // STREAM_DECIMATION)
     batch_rows = np.zeros((batch_wall.size, len(channels)), np.float32)
     in_batch = 0
@@ -440,9 +549,6 @@ def _run_loop(
     faults: list[str] = []  # codes of the faults the loop reported, for the live status
     estop_at_s: float | None = None
     status_name = "running"
-    # The loop thread must get the GIL back within a fraction of a tick when the writer or
-    # sender thread holds it (default switch interval: 5 ms).
-    sys.setswitchinterval(1e-4)
     # (the device was started by ``with device:`` — ExoDevice.__enter__ starts it)
     # Tick k is due at t0 + k·dt on CLOCK_MONOTONIC (time.monotonic, the same clock in every
     # process, so the server's command timestamps compare with the ticks').
@@ -454,7 +560,30 @@ def _run_loop(
         metadata={k: spec.get(k) for k in ("session_id", "device", "mode", "trajectory")},
     )
     np.percentile(lateness[:4], 99)  # first-call costs outside the schedule
+    prepare = getattr(loop, "prepare", None)
+    if prepare is not None:
+        prepare()
+    lat_idx = index.get("lateness_s")
+    # Real time for this thread (EXO_REALTIME: auto → SCHED_FIFO if allowed, else nice),
+    # the helper threads just below it, no automatic GC while the loop runs.
+    rt = enter_realtime()
+    helpers = [sender.thread, getattr(writer, "_thread", None)]
+    helpers_rt = (
+        _helpers_realtime(
+            [t for t in helpers if isinstance(t, threading.Thread)],
+            rt.priority - HELPER_PRIORITY_BELOW_LOOP,
+        )
+        if rt.policy == "fifo"
+        else []
+    )
+    # The loop thread must get the GIL back within a fraction of a tick when the writer or
+    # sender thread holds it (default switch interval: 5 ms).
+    sys.setswitchinterval(1e-4)
+    quiet_gc = QuietGC()
+    quiet_gc.__enter__()
+    last_gc = 0
     t0 = time.monotonic()  # tick 0 is due now; the clock is re-anchored after it (below)
+    pacer = Pacer(dt_s, t0)
     sender.send(
         (
             "ready",
@@ -463,147 +592,164 @@ def _run_loop(
                 "channels": channels,
                 "dt_s": dt_s,
                 "pid": os.getpid(),
+                "realtime": {"policy": rt.policy, "priority": rt.priority,
+                             "memory_locked": rt.memory_locked, "detail": rt.detail,
+                             "helpers": helpers_rt},
             },
         )
-    )
+    )  # fmt: skip
     k = 0
-    while not loop.finished:
-        target = t0 + k * dt_s
-        now = time.monotonic()
-        if target > now:
-            time.sleep(target - now)
+    try:
+        while not loop.finished:
+            target = pacer.due_s(k)
             now = time.monotonic()
-        late_s = max(0.0, now - target)
-        # -- commands: everything that arrived since the last tick, before this tick's step
-        try:
-            while parent_lost_at is None and conn.poll():
-                _, seq, kind, payload, sent_mono = conn.recv()
-                error: str | None = None
-                try:
-                    if kind == "estop":
-                        loop.estop()
-                        applied = time.monotonic()
-                        if estop_at_s is None:
-                            estop_at_s = k * dt_s
-                        event(
-                            "estop_applied",
-                            k * dt_s,
-                            {
-                                "tick": k,
-                                "command_sent_monotonic_s": sent_mono,
-                                "applied_monotonic_s": applied,
-                                "latency_s": applied - sent_mono,
-                            },
-                        )
-                    elif kind == "pause":
-                        loop.pause()
-                        status_name = "paused"
-                    elif kind == "resume":
-                        loop.resume()
-                        status_name = "running"
-                    elif kind == "stop":
-                        loop.stop()
-                    elif kind == "interrupt":
-                        loop.stop()
-                        forced_outcome = "interrupted"
-                    elif kind == "set_parameters":
-                        loop.set_parameters(payload)
-                        event("parameter_change", k * dt_s, {"parameters": payload})
-                    else:
-                        error = f"unknown command {kind!r}"
-                except ValueError as exc:
-                    error = str(exc)
-                sender.send(("reply", seq, error))
-        except (EOFError, OSError):
-            parent_lost_at = k
-        if parent_lost_at is None and (
-            sender.broken or (k % PARENT_CHECK_TICKS == 0 and os.getppid() != parent_pid)
-        ):
-            parent_lost_at = k
-        if parent_lost_at == k:
-            # The server is gone: nobody supervises this session any more. Safe stop now,
-            # keep recording it, then leave.
-            loop.estop()
-            forced_outcome = "interrupted"
-            event("parent_lost", k * dt_s, {"tick": k, "action": "estop"})
-        if signals and signal_at is None:
-            # SIGTERM / SIGINT (Ctrl-C reaches the whole process group): safe stop, recorded.
-            signal_at = k
-            loop.estop()
-            forced_outcome = "interrupted"
-            event("signal", k * dt_s, {"tick": k, "signal": signals[0], "action": "estop"})
-        # -- one control tick; a fault in the loop → device safe, recorded, session stopped
-        try:
-            record = loop.step(late_s)
-        except Exception as exc:
-            with contextlib.suppress(Exception):
-                device.estop()
-            forced_outcome = "stopped"
-            event(
-                "fault",
-                k * dt_s,
-                {"code": "loop_error", "message": f"{type(exc).__name__}: {exc}", "tick": k},
-            )
-            break
-        try:
-            if isinstance(record, np.ndarray):
-                writer.append_row(record)
-            else:
-                if "lateness_s" in index:
-                    record = {**record, "lateness_s": late_s}
-                writer.append(record)
-        except store.TelemetryError as exc:
-            with contextlib.suppress(Exception):
+            if target > now:
+                time.sleep(target - now)
+                now = time.monotonic()
+            late_s, watchdog_s = pacer.start_tick(k, now)
+            # -- commands: everything that arrived since the last tick, before this tick's step
+            try:
+                while parent_lost_at is None and conn.poll():
+                    _, seq, kind, payload, sent_mono = conn.recv()
+                    error: str | None = None
+                    try:
+                        if kind == "estop":
+                            loop.estop()
+                            applied = time.monotonic()
+                            if estop_at_s is None:
+                                estop_at_s = k * dt_s
+                            event(
+                                "estop_applied",
+                                k * dt_s,
+                                {
+                                    "tick": k,
+                                    "command_sent_monotonic_s": sent_mono,
+                                    "applied_monotonic_s": applied,
+                                    "latency_s": applied - sent_mono,
+                                },
+                            )
+                        elif kind == "pause":
+                            loop.pause()
+                            status_name = "paused"
+                        elif kind == "resume":
+                            loop.resume()
+                            status_name = "running"
+                        elif kind == "stop":
+                            loop.stop()
+                        elif kind == "interrupt":
+                            loop.stop()
+                            forced_outcome = "interrupted"
+                        elif kind == "set_parameters":
+                            loop.set_parameters(payload)
+                            event("parameter_change", k * dt_s, {"parameters": payload})
+                        else:
+                            error = f"unknown command {kind!r}"
+                    except ValueError as exc:
+                        error = str(exc)
+                    sender.send(("reply", seq, error))
+            except (EOFError, OSError):
+                parent_lost_at = k
+            if parent_lost_at is None and (
+                sender.broken or (k % PARENT_CHECK_TICKS == 0 and os.getppid() != parent_pid)
+            ):
+                parent_lost_at = k
+            if parent_lost_at == k:
+                # The server is gone: nobody supervises this session any more. Safe stop now,
+                # keep recording it, then leave.
                 loop.estop()
-            forced_outcome = "stopped"
-            event("fault", k * dt_s, {"code": "telemetry_failed", "message": str(exc)})
-        lateness[k % lateness.size] = late_s
-        for kind_ev, t_ev, data in loop.pop_events():
-            event(kind_ev, t_ev, data)
-            if kind_ev in ("fault", "device_fault"):
-                faults.append(str(data.get("code")))
-        if k % STREAM_DECIMATION == 0:
-            batch_wall[in_batch] = time.time()
-            if isinstance(record, np.ndarray):
-                batch_rows[in_batch] = record[channel_idx]
-            else:
-                batch_rows[in_batch] = [float(record.get(c, np.nan)) for c in channels]
-            in_batch += 1
-            if in_batch == batch_wall.size:
-                sender.send(("batch", batch_wall.copy(), batch_rows.copy()), droppable=True)
-                in_batch = 0
-        if k % STATUS_PERIOD_TICKS == 0:
-            mapping = (
-                dict(zip(columns, record.tolist(), strict=True))
-                if isinstance(record, np.ndarray)
-                else record
-            )
-            window = lateness[: min(k + 1, lateness.size)]
-            live = _live(loop, mapping, window, status_name)
-            live["faults"] = faults[-10:]
-            sender.send(("status", live), droppable=True)
-        k += 1
-        if k == 1:
-            # The first tick carries one-off costs (planning from the current pose, first
-            # simulator step): start the 1 kHz clock after it, not before, so that it does
-            # not count as lateness. Tick k ≥ 1 is due at the new t0 + k·dt.
-            tick0 = t0 + late_s
-            t0 = time.monotonic() + 0.003 - dt_s
-            writer.update_meta(
-                t0_monotonic_s=t0,
-                t0_unix_s=time.time() + (t0 - time.monotonic()),
-                tick0_monotonic_s=tick0,
-            )
-        abort_at = parent_lost_at if parent_lost_at is not None else signal_at
-        if abort_at is not None and (k - abort_at) * dt_s >= PARENT_LOST_STOP_S:
-            break
+                forced_outcome = "interrupted"
+                event("parent_lost", k * dt_s, {"tick": k, "action": "estop"})
+            if signals and signal_at is None:
+                # SIGTERM / SIGINT (Ctrl-C reaches the whole process group): safe stop, recorded.
+                signal_at = k
+                loop.estop()
+                forced_outcome = "interrupted"
+                event("signal", k * dt_s, {"tick": k, "signal": signals[0], "action": "estop"})
+            # -- one control tick; a fault in the loop → device safe, recorded, session stopped
+            try:
+                record = loop.step(watchdog_s)  # the supervisor judges stalls (Pacer)
+            except Exception as exc:
+                with contextlib.suppress(Exception):
+                    device.estop()
+                forced_outcome = "stopped"
+                event(
+                    "fault",
+                    k * dt_s,
+                    {"code": "loop_error", "message": f"{type(exc).__name__}: {exc}", "tick": k},
+                )
+                break
+            try:
+                if isinstance(record, np.ndarray):
+                    if lat_idx is not None:
+                        record[lat_idx] = late_s  # telemetry: lateness against the schedule
+                    writer.append_row(record)
+                else:
+                    if "lateness_s" in index:
+                        record = {**record, "lateness_s": late_s}
+                    writer.append(record)
+            except store.TelemetryError as exc:
+                with contextlib.suppress(Exception):
+                    loop.estop()
+                forced_outcome = "stopped"
+                event("fault", k * dt_s, {"code": "telemetry_failed", "message": str(exc)})
+            lateness[k % lateness.size] = late_s
+            late_hist[min(int(late_s * 1e5), LATENESS_HIST_BINS)] += 1
+            if late_s > late_max_s:
+                late_max_s = late_s
+            for kind_ev, t_ev, data in loop.pop_events():
+                event(kind_ev, t_ev, data)
+                if kind_ev in ("fault", "device_fault"):
+                    faults.append(str(data.get("code")))
+            if k % STREAM_DECIMATION == 0:
+                batch_wall[in_batch] = time.time()
+                if isinstance(record, np.ndarray):
+                    batch_rows[in_batch] = record[channel_idx]
+                else:
+                    batch_rows[in_batch] = [float(record.get(c, np.nan)) for c in channels]
+                in_batch += 1
+                if in_batch == batch_wall.size:
+                    sender.send(("batch", batch_wall.copy(), batch_rows.copy()), droppable=True)
+                    in_batch = 0
+            if k % STATUS_PERIOD_TICKS == 0:
+                mapping = (
+                    dict(zip(columns, record.tolist(), strict=True))
+                    if isinstance(record, np.ndarray)
+                    else record
+                )
+                window = lateness[: min(k + 1, lateness.size)]
+                live = _live(loop, mapping, window, status_name)
+                live["faults"] = faults[-10:]
+                sender.send(("status", live), droppable=True)
+            k += 1
+            if k == 1:
+                # The first tick carries one-off costs (planning from the current pose, first
+                # simulator step): start the 1 kHz clock after it, not before, so that it does
+                # not count as lateness. Tick k ≥ 1 is due at the new t0 + k·dt.
+                tick0 = t0 + late_s
+                t0 = time.monotonic() + 0.003 - dt_s
+                pacer.reanchor(t0)
+                writer.update_meta(
+                    t0_monotonic_s=t0,
+                    t0_unix_s=time.time() + (t0 - time.monotonic()),
+                    tick0_monotonic_s=tick0,
+                )
+            abort_at = parent_lost_at if parent_lost_at is not None else signal_at
+            if abort_at is not None and (k - abort_at) * dt_s >= PARENT_LOST_STOP_S:
+                break
+            # Garbage collection only in slack time: the young generation when the next
+            # deadline is far enough away (automatic collection is off: QuietGC).
+            if k - last_gc >= GC_EVERY_TICKS and pacer.due_s(k) - time.monotonic() > GC_SLACK_S:
+                quiet_gc.collect_young()
+                last_gc = k
+    finally:
+        quiet_gc.__exit__(None, None, None)
+        leave_realtime()  # the slow part (flush, merge, report) is not real-time work
     if parent_lost_at is not None or signal_at is not None:
         with contextlib.suppress(Exception):
             device.estop()
     outcome = forced_outcome or str(loop.outcome)
     with contextlib.suppress(store.TelemetryError):
         writer.flush()
-    used = lateness[: min(k, lateness.size)]
     return {
         "writer": writer,
         "outcome": outcome,
@@ -612,8 +758,8 @@ def _run_loop(
         "summary": {
             "duration_s": k * dt_s,
             "ticks": k,
-            "lateness_p99_ms": float(np.percentile(used, 99) * 1e3) if used.size else 0.0,
-            "lateness_max_ms": float(used.max() * 1e3) if used.size else 0.0,
+            "lateness_p99_ms": _hist_quantile_ms(late_hist, 0.99),
+            "lateness_max_ms": late_max_s * 1e3,
         },
     }
 

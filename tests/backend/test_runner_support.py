@@ -173,3 +173,38 @@ class SineLoop:
 def make_loop(spec: Mapping[str, Any], backend: str) -> tuple[SineLoop, _NullDevice]:
     device = _NullDevice()
     return SineLoop(spec, device), device
+
+
+#: ``"<tick>:<seconds>[,<tick>:<seconds>...]"``: ticks at which :func:`make_stalling_loop`'s
+#: product loop sleeps inside its step (the worker inherits the environment).
+STALL_ENV = "EXO_TEST_STALLS"
+
+
+def make_stalling_loop(spec: Mapping[str, Any], backend: str) -> tuple[Any, Any]:
+    """The product loop (simulator + therapy.loop) whose step stalls at chosen ticks, as a
+    loop blocked by the host would: for the watchdog tests."""
+    import os
+    import time
+
+    from backend.services.runner import therapy_loop_factory
+
+    loop, device = therapy_loop_factory(spec, backend)
+    stalls = {
+        int(tick): float(seconds)
+        for tick, _, seconds in (
+            item.partition(":") for item in os.environ.get(STALL_ENV, "").split(",") if item
+        )
+    }
+    step = loop.step
+    count = [0]
+
+    def stalling_step(lateness_s: float) -> Any:
+        row = step(lateness_s)
+        pause = stalls.get(count[0])
+        count[0] += 1
+        if pause:
+            time.sleep(pause)
+        return row
+
+    loop.step = stalling_step  # type: ignore[method-assign]
+    return loop, device
