@@ -431,7 +431,12 @@ def test_replay_and_resimulate_a_database_session(
     from backend.db import crud
     from backend.db.engine import Database
     from backend.services.runner import compute_report
-    from backend.services.simulations import load_recorded, plan_from_db_session, read_telemetry
+    from backend.services.simulations import (
+        load_recorded,
+        plan_from_db_session,
+        read_telemetry,
+        start_parameters,
+    )
 
     url = _database(tmp_path)
     monkeypatch.setenv("EXO_DATABASE_URL", url)
@@ -453,15 +458,25 @@ def test_replay_and_resimulate_a_database_session(
         session_id = row.id
         snapshot, device = dict(row.plan_snapshot), row.device
     patient_spec = {"height_m": 1.66, "mass_kg": 64.0, "affected_side": "right"}
-    plan = plan_from_db_session(device, snapshot, patient_spec)
-    assert plan["seed"] == 3 and plan["patient"] == patient_spec and plan["parameters"] == {}
+    # changed while scheduled: the runner starts with it (a plan key, as the runner reads it)
+    before_start = {"kind": "parameter_change", "t_s": None,
+                    "data": {"parameters": {"scenario": "suspended"}}}  # fmt: skip
+    assert start_parameters(snapshot, [before_start, {"kind": "start"}]) == {
+        "seed": 3, "scenario": "suspended"
+    }  # fmt: skip
+    plan = plan_from_db_session(
+        device, snapshot, patient_spec, {"seed": 3, "scenario": "suspended"}
+    )
+    assert plan["seed"] == 3 and plan["scenario"] == "suspended" and plan["duration_s"] == 1.6
+    assert {k: plan["patient"][k] for k in patient_spec} == patient_spec
     directory = tmp_path / "sessions" / str(session_id)
-    events = _record_like_the_runner({**plan, "duration_s": 1.6}, CMD_SCRIPT[:4], directory)
+    events = [before_start, *_record_like_the_runner(plan, CMD_SCRIPT[:4], directory)]
     spec = {"session_id": session_id, "device": device, "patient": patient_spec}
     report = compute_report(store.read_columns(directory), spec)
     with db.session() as s:
-        crud.transition(s, session_id=session_id, action="start")
         for ev in events:
+            if ev["kind"] == "start":
+                crud.transition(s, session_id=session_id, action="start")
             crud.add_event(s, session_id=session_id, kind=ev["kind"], t_s=ev["t_s"],
                            data=ev["data"])  # fmt: skip
         crud.finish_session(s, session_id=session_id, status="completed", report=report, summary={})
@@ -502,3 +517,95 @@ def test_replay_drives_the_3d_viewer_to_the_end(simulated: Path) -> None:
     last = np.array([columns[k][-1] for k in numeric])
     assert viewer._latest is not None
     assert np.array_equal(viewer._latest, last, equal_nan=True)
+
+
+# ---------------------------------------------------------------------------------------------
+# a session the real session runner ran (paced at 1 kHz in its worker process)
+# ---------------------------------------------------------------------------------------------
+class _Sink:
+    def __init__(self) -> None:
+        self.events: list[dict[str, Any]] = []
+
+    def on_event(self, sid: int, kind: str, t_s: float | None, data: Any) -> None:
+        self.events.append({"kind": kind, "t_s": t_s, "data": dict(data)})
+
+    def on_finished(self, sid: int, status: str, report: Any, summary: Any) -> None:
+        pass
+
+
+def _run_on_the_real_runner(tmp_path: Path, *, pause: bool) -> Any:
+    """A 2 s clinic session on the product runner (worker process, 1 kHz on this machine's
+    clock, its real lateness): a live mode switch with a guidance at 0.4 s, optionally a
+    pause/resume, an e-stop at 1.5 s. Returns the session as `resimulate` loads it."""
+    from backend.services import simulations as sims
+    from backend.services.runner import ProcessSessionRunner
+
+    patient = {"height_m": 1.66, "mass_kg": 64.0, "affected_side": "right"}
+    params = {"seed": 3, "scenario": "suspended"}
+    spec: Any = {"session_id": 1, "device": "treadmill-3dof", "mode": "passive",
+                 "trajectory": "gait", "parameters": params, "duration_s": 2.0, "strides": None,
+                 "patient": {**patient, "rom_rad": {}}, "telemetry_dir": str(tmp_path / "s1")}  # fmt: skip
+    runner, sink = ProcessSessionRunner(), _Sink()
+    runner.start(spec, sink)
+    try:
+        sub = runner.subscribe(1)
+
+        def until(t_s: float) -> None:
+            while (b := sub.get(10.0)) is not None and b.values[-1, 0] < t_s:
+                pass
+
+        until(0.4)
+        runner.set_parameters(1, {"mode": "active-assist", "guidance_pct": 80.0})
+        if pause:
+            until(0.9)
+            runner.pause(1)
+            until(1.1)
+            runner.resume(1)
+        until(1.5)
+        runner.estop(1)
+        assert runner.wait(1, 60)
+    finally:
+        runner.shutdown(timeout_s=5)
+    # as the database has them: the API's records of the requests (no tick) + the worker's
+    requests = [{"kind": "start", "t_s": None, "data": {}},
+                {"kind": "parameter_change", "t_s": None, "data": {"parameters": {}}}]  # fmt: skip
+    if pause:
+        requests += [{"kind": "pause", "t_s": None, "data": {}},
+                     {"kind": "resume", "t_s": None, "data": {}}]  # fmt: skip
+    requests.append({"kind": "estop", "t_s": None, "data": {"reached_runner": True}})
+    snapshot = {"mode": "passive", "trajectory": "gait", "duration_s": 2.0}
+    plan = sims.plan_from_db_session("treadmill-3dof", snapshot, patient, params)
+    live = [*requests, *(e for e in sink.events if e["kind"] in sims.LIVE_EVENT_KINDS)]
+    return sims.Recorded("session 1", "db", tmp_path / "s1", None, plan, live_events=live)
+
+
+def test_resimulate_reproduces_a_session_the_real_runner_ran(tmp_path: Path) -> None:
+    """The product runner, paced on this (shared, loaded) machine: its worker's recorded
+    commands are re-applied at their ticks and each tick gets the lateness the worker's
+    supervisor judged (from the telemetry's ``lateness_s``), so even a session that a late
+    tick stopped is reproduced sample for sample."""
+    from backend.cli.resimulate import resimulate
+
+    rec = _run_on_the_real_runner(tmp_path, pause=False)
+    summary = resimulate(rec, [], tmp_path / "resim")
+    assert [c["kind"] for c in summary["commands"]["reapplied"]] == ["set_parameters", "estop"]
+    assert all(c["applied"] for c in summary["commands"]["reapplied"])
+    assert summary["commands"]["unplaced"] == []
+    assert summary["telemetry_identical"], summary["telemetry_differences"]
+    original, again = store.read_columns(rec.telemetry_dir), store.read_columns(tmp_path / "resim")
+    assert np.array_equal(original["lateness_s"], again["lateness_s"])  # recorded, replayed
+
+
+@pytest.mark.xfail(
+    strict=True,
+    reason="the session runner records no tick for pause/resume/stop (only the API's "
+    "untimed request): needs the worker to record them like parameter_change "
+    "(docs/notes/analysis.md, 'runner hook')",
+)
+def test_resimulate_reproduces_a_real_runner_session_with_a_pause(tmp_path: Path) -> None:
+    from backend.cli.resimulate import resimulate
+
+    rec = _run_on_the_real_runner(tmp_path, pause=True)
+    summary = resimulate(rec, [], tmp_path / "resim")
+    assert summary["commands"]["unplaced"] == []
+    assert summary["telemetry_identical"], summary["telemetry_differences"]

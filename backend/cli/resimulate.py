@@ -155,8 +155,12 @@ def resimulate(
     *,
     save_telemetry: bool = True,
     ignore_commands: bool = False,
+    ideal_timing: bool = False,
 ) -> dict[str, Any]:
-    """Run the changed plan (with the session's commands); write files; return the summary."""
+    """Run the changed plan (with the session's commands); write files; return the summary.
+
+    A session the runner recorded is re-run through the runner's own loop with the lateness
+    of each of its ticks (unless ``ideal_timing``): see ``sims.run_as_the_runner_did``."""
     from therapy.metrics import dumps_report, recompute_report
 
     if rec.plan is None:
@@ -170,7 +174,8 @@ def resimulate(
         commands, dropped = sims.without_overridden(
             recorded, overridden_command_parameters(overrides)
         )
-    check = not overrides and not ignore_commands  # then it must reproduce the original
+    # then it must reproduce the original
+    check = not overrides and not ignore_commands and not ideal_timing
     original_columns = rec.columns() if check or rec.report is None else None
     original_report = (
         rec.report
@@ -178,7 +183,14 @@ def resimulate(
         else recompute_report(original_columns if original_columns is not None else {}, {})
     )
     t0 = time.perf_counter()
-    columns, report, outcomes = sims.run_plan_with_commands(plan, commands)
+    if rec.recorded_by_runner:
+        lateness = None
+        if not ideal_timing:
+            source = original_columns if original_columns is not None else rec.columns()
+            lateness = source.get("lateness_s")
+        columns, report, outcomes = sims.run_as_the_runner_did(plan, commands, lateness)
+    else:
+        columns, report, outcomes = sims.run_plan_with_commands(plan, commands)
     wall_s = time.perf_counter() - t0
     report = json.loads(dumps_report(report))
     out.mkdir(parents=True, exist_ok=True)
@@ -197,6 +209,11 @@ def resimulate(
         "plan": plan,
         "simulated_s": report.get("duration_s"),
         "comparison": rows,
+        "loop": "runner (recorded lateness replayed)"
+        if rec.recorded_by_runner and not ideal_timing
+        else "runner (ideal timing)"
+        if rec.recorded_by_runner
+        else "exo simulate (LoopRunner, unpaced)",
         "commands": {
             "reapplied": outcomes,
             "dropped": dropped,
@@ -260,6 +277,14 @@ def register(app: typer.Typer) -> None:
                 help="run the plan alone, without the commands given during the session",
             ),
         ] = False,
+        ideal_timing: Annotated[
+            bool,
+            typer.Option(
+                "--ideal-timing",
+                help="a recorded clinic session: run every tick on time instead of with the "
+                "lateness recorded for it (a tick more than 20 ms late stops a session)",
+            ),
+        ] = False,
     ) -> None:
         """Re-run a session's plan (same patient and seed) with other parameters; compare.
 
@@ -268,7 +293,9 @@ def register(app: typer.Typer) -> None:
         give wins over the session's commands for that parameter: with --guidance 40 the
         guidance is 40 % throughout (recorded guidance changes are dropped; --mode drops
         recorded mode switches); everything else in those commands, and every other command,
-        is still re-applied. --ignore-commands runs the plan alone.
+        is still re-applied. --ignore-commands runs the plan alone. A clinic session is re-run
+        with the lateness each of its ticks had (a late tick is an input, as a command is);
+        --ideal-timing runs it on time.
         """
         overrides: list[tuple[str, Any]] = []
         for key, value in (
@@ -298,6 +325,7 @@ def register(app: typer.Typer) -> None:
                 target,
                 save_telemetry=telemetry,
                 ignore_commands=ignore_commands,
+                ideal_timing=ideal_timing,
             )
         except (sims.SourceError, sims.GridError, ValueError, OSError) as exc:
             raise _fail(str(exc).splitlines()[0] if str(exc) else type(exc).__name__) from None

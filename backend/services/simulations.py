@@ -189,6 +189,117 @@ def run_plan_with_commands(
     return columns, report, schedule.outcomes() if schedule is not None else []
 
 
+def watchdog_lateness(lateness_s: Any, dt_s: float) -> Any:
+    """What the runner's safety supervisor was given at each tick, from the telemetry's
+    ``lateness_s`` (each tick's lateness against the 1 kHz schedule): the runner's own
+    ``Pacer`` fed the tick start times that lateness implies (tick 0, then the clock
+    re-anchored, then ``t0 + k·dt + lateness[k]``). Runners without a Pacer gave the
+    supervisor the schedule lateness itself."""
+    import numpy as np
+
+    late = np.zeros(0) if lateness_s is None else np.asarray(lateness_s, dtype=np.float64)
+    late = np.where(np.isfinite(late), late, 0.0)
+    try:
+        from backend.services.runner import Pacer
+    except ImportError:
+        return late
+    out = np.empty_like(late)
+    pacer = Pacer(dt_s, 0.0)
+    for k in range(late.size):
+        if k == 1:
+            pacer.reanchor(0.0)  # the runner starts its clock after tick 0
+        out[k] = pacer.start_tick(k, k * dt_s + float(late[k]))[1]
+    return out
+
+
+def run_as_the_runner_did(
+    plan: Mapping[str, Any],
+    commands: Sequence[Command] = (),
+    lateness_s: Any = None,
+) -> tuple[dict[str, Any], dict[str, Any], list[dict[str, Any]]]:
+    """Re-run a session the session runner recorded, the way its worker ran it: the worker's
+    own loop (``backend.services.runner.TherapyLoop``) stepped tick by tick, each command
+    applied before its tick through the same calls the worker makes, and tick ``k`` given the
+    lateness the worker's supervisor judged for it (:func:`watchdog_lateness` of the recorded
+    ``lateness_s``: the supervisor stops a session whose tick was more than its limit late,
+    ``missed_ticks``, so a real session's timing is one of its inputs). Unpaced; returns
+    (columns as stored, report, command outcomes).
+
+    ``exo simulate`` runs go through :func:`run_plan_with_commands` (``LoopRunner``) instead:
+    this is for sessions whose telemetry the runner wrote."""
+    import types
+
+    import numpy as np
+
+    from backend.services.runner import TherapyLoop
+    from therapy.loop import FAULT_NAMES, MODE_NAMES, SessionSpec, Telemetry
+    from therapy.metrics import body_weight_from_mass, session_report
+
+    api = _plan_api()
+    spec = SessionSpec.from_dict(dict(plan))
+    loop = TherapyLoop(spec, api.make_device(spec))
+    sched = np.zeros(0) if lateness_s is None else np.asarray(lateness_s, dtype=np.float64)
+    late = watchdog_lateness(sched, spec.dt_s)
+    lat_col = loop.columns.index("lateness_s") if "lateness_s" in loop.columns else None
+    todo = sorted(commands, key=lambda c: c.tick)
+    outcomes: list[dict[str, Any]] = []
+    tel = Telemetry(loop.columns)
+    limit = int(math.ceil(spec.duration_s / spec.dt_s)) + 10
+    k = 0
+    loop.device.start()
+    try:
+        while not loop.finished and k < limit:
+            while todo and todo[0].tick <= k:
+                cmd = todo.pop(0)
+                result = cmd.as_dict()
+                try:
+                    if cmd.kind == "set_parameters":
+                        loop.set_parameters(dict(cmd.parameters))
+                    elif cmd.kind in ("pause", "resume", "stop", "estop"):
+                        getattr(loop, cmd.kind)()
+                    else:
+                        raise ValueError(f"unknown command {cmd.kind!r}")
+                    result["applied"] = True
+                except ValueError as exc:
+                    result["applied"] = False
+                    result["error"] = str(exc).splitlines()[0] if str(exc) else "ValueError"
+                outcomes.append(result)
+            row = tel.next_row()
+            row[:] = loop.step(float(late[k]) if k < late.size else 0.0)
+            if lat_col is not None and k < sched.size:
+                row[lat_col] = sched[k]  # as the worker records it: the schedule lateness
+            k += 1
+    finally:
+        loop.device.close()
+    outcomes += [
+        {**c.as_dict(), "applied": False, "error": "after the end of the session"} for c in todo
+    ]
+    columns = api.stored_columns(types.SimpleNamespace(telemetry=tel))
+    kernel = loop.kernel
+    estop_at = kernel.estop_requested_at_s
+    body_weight_n = body_weight_from_mass(float(spec.patient["mass_kg"]))
+    report = session_report(
+        columns,
+        mode_names=MODE_NAMES,
+        fault_names=FAULT_NAMES,
+        meta={
+            "plan": spec.to_dict(),
+            "report_args": {"estop_at_s": estop_at, "body_weight_n": body_weight_n},
+        },
+        estop_at_s=estop_at,
+        body_weight_n=body_weight_n,
+    )
+    report["run"] = {
+        "status": loop.outcome,
+        "ticks": k,
+        "duration_s": k * spec.dt_s,
+        "estop_requested_at_s": estop_at,
+        "mode_changes": [list(m) for m in kernel.mode_changes],
+        "replayed_lateness": bool(late.size and np.any(late > 0)),
+    }
+    return columns, report, outcomes
+
+
 def plan_duration_s(plan: Mapping[str, Any]) -> float:
     """Simulated seconds a (normalised) plan asks for."""
     value = plan.get("duration_s", plan.get("duration"))
@@ -1079,16 +1190,16 @@ def command_schedule(
     ``t_s``; ``estop_applied``; ``pause`` / ``resume`` / ``stop`` with ``t_s`` or a ``tick``).
     The API's own records of the requests (no ``t_s``) are duplicates of those; a request of a
     kind with fewer applied records than requests has no tick and is returned as unplaced.
-    Requests recorded before the session's ``start`` changed its plan, not the running session.
+    Requests recorded before the session's (last) ``start`` changed its plan, not the running
+    session (see :func:`start_parameters`).
     """
-    started = not any(e.get("kind") == "start" for e in events)
+    last_start = max((i for i, e in enumerate(events) if e.get("kind") == "start"), default=-1)
     placed: list[tuple[int, int, Command]] = []
     requests: dict[str, list[dict[str, Any]]] = {k: [] for k in COMMAND_KINDS}
     applied: dict[str, int] = dict.fromkeys(COMMAND_KINDS, 0)
     for order, ev in enumerate(events):
         kind = str(ev.get("kind"))
         if kind == "start":
-            started = True
             continue
         data = ev.get("data") or {}
         tick = _event_tick(ev, dt_s) if kind in _APPLIED_KIND else None
@@ -1100,7 +1211,7 @@ def command_schedule(
                 params = {k: v for k, v in dict(raw).items() if k != "tick"}
             placed.append((tick, order, Command(tick, name, params)))
             applied[name] += 1
-        elif kind in _REQUEST_KIND and started:
+        elif kind in _REQUEST_KIND and order > last_start:
             if (
                 kind == "estop"
                 and isinstance(data, Mapping)
@@ -1236,6 +1347,12 @@ class Recorded:
     # command_schedule for how they become ticks
     live_events: list[dict[str, Any]] = field(default_factory=list)
 
+    @property
+    def recorded_by_runner(self) -> bool:
+        """Telemetry the session runner wrote (its writer's ``meta.json`` is there), not an
+        ``exo simulate`` folder: re-simulated with :func:`run_as_the_runner_did`."""
+        return self.kind == "db" or (self.telemetry_dir / "meta.json").exists()
+
     def columns(self) -> Mapping[str, Any]:
         from backend.services import telemetry_store as store
 
@@ -1370,33 +1487,50 @@ def _folder_events(directory: Path) -> list[dict[str, Any]]:
     return out
 
 
-def plan_from_db_session(
-    device: str, snapshot: Mapping[str, Any], patient: Mapping[str, Any]
+def start_parameters(
+    snapshot: Mapping[str, Any], events: Sequence[Mapping[str, Any]]
 ) -> dict[str, Any]:
-    """The headless plan of a recorded clinic session: its prescription, patient and seed."""
+    """The session's parameters when it started: its prescription's, with the changes made
+    while it was still scheduled (``parameter_change`` requests before the last ``start``;
+    the API's ``row.parameters``, which the runner is given at start, is exactly that)."""
     params = dict(snapshot.get("parameters") or {})
-    plan: dict[str, Any] = {
+    starts = [i for i, e in enumerate(events) if e.get("kind") == "start"]
+    for ev in events[: starts[-1]] if starts else []:
+        data = ev.get("data") or {}
+        if ev.get("kind") == "parameter_change" and isinstance(data, Mapping):
+            change = data.get("parameters", data)
+            if isinstance(change, Mapping):
+                params.update(change)
+    return params
+
+
+def plan_from_db_session(
+    device: str,
+    snapshot: Mapping[str, Any],
+    patient: Mapping[str, Any],
+    parameters: Mapping[str, Any] | None = None,
+) -> dict[str, Any]:
+    """The headless plan of a recorded clinic session, as the session runner built it:
+    the runner's own ``loop_spec`` of the spec the API gave it (prescription, the parameters
+    at start — plan keys such as ``seed``, ``scenario``, ``speed`` among them — and the
+    patient's body). GridError if the runner would have refused it."""
+    from backend.services.runner import loop_spec
+
+    spec = {
         "device": device,
         "mode": snapshot.get("mode"),
         "trajectory": snapshot.get("trajectory"),
+        "duration_s": snapshot.get("duration_s"),
+        "parameters": dict(
+            parameters if parameters is not None else snapshot.get("parameters") or {}
+        ),
         "patient": dict(patient),
     }
-    if snapshot.get("duration_s") is not None:
-        plan["duration_s"] = snapshot["duration_s"]
-    if "seed" in params:
-        plan["seed"] = params.pop("seed")
-    options = dict(params.pop("device_options", None) or {})
-    if "scenario" in options:
-        plan["scenario"] = options.pop("scenario")
-    if "friction" in options:
-        plan["friction"] = options.pop("friction")
-    for key in ("speed", "controller"):
-        if key in params:
-            plan[key] = params.pop(key)
-    if options:
-        plan["sim"] = options
-    plan["parameters"] = params
-    return plan
+    try:
+        out: dict[str, Any] = json.loads(json.dumps(loop_spec(spec).to_dict()))
+    except (ValueError, TypeError, KeyError) as exc:
+        raise GridError(str(exc).strip("'\"")) from exc
+    return out
 
 
 def load_recorded(source: str, *, settings: Any = None) -> Recorded:
@@ -1447,7 +1581,6 @@ def load_recorded(source: str, *, settings: Any = None) -> Recorded:
             }
             if patient_row is not None and patient_row.rom_limits_rad:
                 patient["rom_rad"] = dict(patient_row.rom_limits_rad)
-            plan = plan_from_db_session(row.device, row.plan_snapshot or {}, patient)
             report = dict(report_row.content) if report_row is not None else None
             directory = row.telemetry_dir
             live = [
@@ -1457,7 +1590,11 @@ def load_recorded(source: str, *, settings: Any = None) -> Recorded:
                 .filter(SessionEvent.kind.in_(LIVE_EVENT_KINDS))
                 .order_by(SessionEvent.id)
             ]
-    except SourceError:
+            snapshot = row.plan_snapshot or {}
+            plan = plan_from_db_session(
+                row.device, snapshot, patient, start_parameters(snapshot, live)
+            )
+    except (SourceError, GridError):
         raise
     except Exception as exc:  # an unreachable or unmigrated database: one line, not a trace
         raise SourceError(f"session {session_id}: cannot read the database ({exc})") from exc
