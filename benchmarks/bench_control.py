@@ -1,6 +1,7 @@
 """Control-loop benchmarks: the tick, a headless session, and a paced 1 kHz run.
 
     python benchmarks/bench_control.py [--session-s 600] [--paced-s 10] [--ticks 20000]
+        [--paced-policies auto,off]
 
 1. Control tick (mode + controller + supervisor + telemetry record; physics excluded: the
    device state is replayed from a buffer) on full-7dof (14 driven joints), median and p99 per
@@ -8,7 +9,10 @@
    preallocated buffers (the least any tick can cost).
 2. A passive full-7dof session headless on the MuJoCo simulator: real-time factor, next to the
    floor of stepping the same simulator with zero torque (``read/command/advance`` only).
-3. Paced at 1 kHz (LoopRunner, soft real time): lateness p50 / p99 / max and overruns.
+3. Paced at 1 kHz (LoopRunner, soft real time): lateness p50 / p99 / max and overruns, once per
+   ``EXO_REALTIME`` policy asked for (``auto``: SCHED_FIFO when permitted; ``off``: none).
+Also the first tick after `build_kernel` (which warms the kernel: plan, gait-cycle table) next
+to the median tick of the same session, and what building took.
 Goals (issue 4): tick median ≤ 20 µs; 10-min session ≥ 50× real time; p99 lateness ≤ 0.5 ms,
 no tick > 2 ms.
 """
@@ -18,6 +22,7 @@ from __future__ import annotations
 import argparse
 import os
 import time
+from typing import Any
 
 import numpy as np
 
@@ -52,8 +57,12 @@ def bench_floor(ticks: int) -> np.ndarray:
     return out
 
 
-def bench_tick(mode: str, ticks: int, controller: str | None = None) -> np.ndarray:
-    """Tick time with the state replayed: the joints sit on the reference (steady gait)."""
+def bench_tick(
+    mode: str, ticks: int, controller: str | None = None, first: list[float] | None = None
+) -> np.ndarray:
+    """Tick time with the state replayed: the joints sit on the reference (steady gait).
+    ``first`` gets [build_kernel s, plan s, first tick s]: the plan from the measured pose is
+    what `LoopRunner` makes after ``device.start()``, before its clock starts."""
     profile = load_device("full-7dof")
     names = profile.device_joint_names()
     act = profile.actuated_joint_names()
@@ -66,12 +75,17 @@ def bench_tick(mode: str, ticks: int, controller: str | None = None) -> np.ndarr
         friction=True,
         scenario="suspended",  # the normative gait (the treadmill's belt-adapted one is slower to plan)
     )
+    t_build = time.perf_counter()
     k = build_kernel(spec, profile, joint_names=names, actuated_joint_names=act)
+    t_build = time.perf_counter() - t_build
     n = len(names)
     idx = k.act_idx
     q, qd = np.zeros(n), np.zeros(n)
     state = DeviceState(0.0, names, q, qd, np.zeros(n), tau_patient_nm=np.zeros(n))
     tel = Telemetry(k.columns, block_rows=ticks + 10)
+    t_plan = time.perf_counter()
+    k.plan(state)
+    t_plan = time.perf_counter() - t_plan
     warm = 3000  # past the blend-in: steady gait
     out = np.empty(ticks)
     perf = time.perf_counter
@@ -85,6 +99,8 @@ def bench_tick(mode: str, ticks: int, controller: str | None = None) -> np.ndarr
         qd[idx] = k.ref.qd_rad_s
         if i >= warm:
             out[i - warm] = dt
+        elif i == 0 and first is not None:
+            first[:] = [t_build, t_plan, dt]
     return out
 
 
@@ -120,9 +136,10 @@ def bench_session(session_s: float) -> tuple[float, float]:
     return res.duration_s / res.wall_s, floor_rtf
 
 
-def bench_paced(paced_s: float) -> dict[str, float]:
+def bench_paced(paced_s: float, policy: str) -> dict[str, Any]:
     import sim
 
+    os.environ["EXO_REALTIME"] = policy
     dev = sim.SimulatedExo(
         "full-7dof", patient=PATIENT, scenario="suspended", seed=0, intent="none"
     )
@@ -135,9 +152,12 @@ def bench_paced(paced_s: float) -> dict[str, float]:
         joint_names=dev.joint_names,
         actuated_joint_names=dev.actuated_joint_names,
     )
-    res = LoopRunner(k, dev, paced=True).run()
+    runner = LoopRunner(k, dev, paced=True)
+    res = runner.run()
     lat = res.telemetry.as_columns()["lateness_s"]
+    st = runner.realtime_status
     return {
+        "policy": f"{policy} → {st.policy if st else '?'}",
         "p50_ms": float(np.median(lat) * 1e3),
         "p99_ms": float(np.percentile(lat, 99) * 1e3),
         "max_ms": float(lat.max() * 1e3),
@@ -153,10 +173,18 @@ def main() -> None:
     ap.add_argument("--ticks", type=int, default=20000)
     ap.add_argument("--session-s", type=float, default=600.0, help="headless session length")
     ap.add_argument("--paced-s", type=float, default=10.0, help="paced run length (issue: 60)")
+    ap.add_argument("--paced-policies", default="auto", help="EXO_REALTIME values, e.g. auto,off")
     ap.add_argument("--skip-sim", action="store_true")
     a = ap.parse_args()
     print(f"load average {os.getloadavg()[0]:.2f} on {os.cpu_count()} CPUs")
     print(f"floor  bare numpy PD, 14 joints        {_pct(bench_floor(a.ticks))}")
+    first: list[float] = []
+    x = bench_tick("passive", a.ticks, None, first)
+    print(
+        f"first  passive tick                    {first[2] * 1e6:7.1f} µs"
+        f"   (median tick {np.median(x) * 1e6:.1f} µs; before it: build_kernel incl. warm-up"
+        f" {first[0] * 1e3:.0f} ms, plan from the pose {first[1] * 1e3:.1f} ms)"
+    )
     for mode, ctrl in (
         ("passive", "computed_torque"),
         ("passive", "pid"),
@@ -171,15 +199,18 @@ def main() -> None:
     rtf, floor_rtf = bench_session(a.session_s)
     print(
         f"session passive full-7dof {a.session_s:.0f} s headless: {rtf:6.1f}× real time"
-        f"   (floor: simulator alone {floor_rtf:6.1f}×; goal ≥ 50×)"
+        f"   (floor: simulator alone {floor_rtf:6.1f}×; goal ≥ 50×; control + loop"
+        f" {(1.0 / rtf - 1.0 / floor_rtf) * 1e3:.1f} µs/tick)"
     )
-    p = bench_paced(a.paced_s)
-    print(
-        f"paced  1 kHz {a.paced_s:.0f} s: lateness p50 {p['p50_ms']:.3f} ms, p99 {p['p99_ms']:.3f} ms,"
-        f" max {p['max_ms']:.3f} ms, ticks > 2 ms late {p['over_2ms']}, overruns {p['overruns']},"
-        f" missed periods {p['missed']}"
-        f"   (goal p99 ≤ 0.5 ms, none > 2 ms)"
-    )
+    for policy in a.paced_policies.split(","):
+        p = bench_paced(a.paced_s, policy.strip())
+        print(
+            f"paced  1 kHz {a.paced_s:.0f} s, EXO_REALTIME={p['policy']}:"
+            f" lateness p50 {p['p50_ms']:.3f} ms, p99 {p['p99_ms']:.3f} ms,"
+            f" max {p['max_ms']:.3f} ms, ticks > 2 ms late {p['over_2ms']},"
+            f" overruns {p['overruns']}, missed periods {p['missed']}"
+            f"   (goal p99 ≤ 0.5 ms, none > 2 ms; load {os.getloadavg()[0]:.2f})"
+        )
 
 
 if __name__ == "__main__":

@@ -554,6 +554,7 @@ class ControlKernel:
                 n_tab = int(round(period / self.dt_s))
                 if abs(n_tab * self.dt_s - period) <= 1e-9:
                     self._table = self._build_table(ctrl, traj.inner, n_tab)
+                    self._plan_segments(traj, blend_out_only=True)
         for model in (self.model, getattr(ctrl, "model", None)):
             if model is not None:  # first calls import and cache (numeric code, constants)
                 model.gravity_torque(q0)
@@ -575,10 +576,14 @@ class ControlKernel:
         self._plan_segments(traj)
         return traj
 
-    def _plan_segments(self, traj: Blended) -> None:
+    def _plan_segments(self, traj: Blended, *, blend_out_only: bool = False) -> None:
         """For a gait with a cycle table: the blend-in and blend-out stretches (the rest of the
         plan that is not on the table) sampled and given their feed-forward now, in one
-        vectorised call each, so that no block of the session computes a feed-forward."""
+        vectorised call each, so that no block of the session computes a feed-forward.
+
+        The blend-out does not depend on the start pose: `warm_up` makes it on its plan
+        (``blend_out_only``) and the restarted plan keeps it."""
+        kept = [s for s in self._segments if s.start_free and self._segment_still_fits(s, traj)]
         self._segments = []
         ctrl = self.mode.block_controller
         table = self._table
@@ -586,12 +591,16 @@ class ControlKernel:
             return
         dt, b = self.dt_s, self.block_ticks
         last = int(math.ceil(self.spec.duration_s / dt)) + b + 2
-        spans = [(0, min(int(math.ceil(traj.blend_in_s / dt)) + b + 2, last))]
-        start_out = max(int(math.floor(traj.end_s / dt)) - b - 2, spans[0][1])
-        if start_out < last:
-            spans.append((start_out, last))
+        blend_in_end = min(int(math.ceil(traj.blend_in_s / dt)) + b + 2, last)
+        start_out = max(int(math.floor(traj.end_s / dt)) - b - 2, blend_in_end)
+        spans = [] if blend_out_only else [(0, blend_in_end, False)]
+        for seg in kept:
+            seg.traj = traj
+            self._segments.append(seg)
+        if not kept and start_out < last:
+            spans.append((start_out, last, True))
         n = len(self.actuated_joint_names)
-        for row0, row1 in spans:
+        for row0, row1, start_free in spans:
             m = row1 - row0
             t = (np.arange(row0 - 1, row1 + 1, dtype=np.float64)) * dt
             qe = np.empty((m + 2, n))
@@ -601,7 +610,20 @@ class ControlKernel:
             ref[:, 1] = (qe[1:-1] - qe[:-2]) / dt
             ref[:, 2] = (qe[2:] - 2.0 * qe[1:-1] + qe[:-2]) / (dt * dt)
             ff = np.ascontiguousarray(ctrl.feedforward_block(ref[:, 0], ref[:, 1], ref[:, 2]))
-            self._segments.append(_Segment(row0, ref, ff, ctrl, traj, _plan_key(traj)))
+            self._segments.append(
+                _Segment(row0, ref, ff, ctrl, traj, _plan_key(traj), start_free, traj.q_rest.copy())
+            )
+
+    def _segment_still_fits(self, seg: _Segment, traj: Blended) -> bool:
+        """A blend-out made on another plan holds for ``traj``: same cycle, end, blends and
+        rest pose, and it starts after ``traj``'s blend-in."""
+        return (
+            seg.traj is not None
+            and seg.traj.inner is traj.inner
+            and seg.key == _plan_key(traj)
+            and np.array_equal(seg.q_rest, traj.q_rest)
+            and seg.row0 * self.dt_s >= traj.blend_in_s
+        )
 
     def _segment_for(self, ctrl: Any, traj: Blended, taus: FloatArray) -> _Segment | None:
         """The planned stretch this block lies in (steady clock, tick grid, plan unchanged)."""
@@ -707,6 +729,8 @@ class _Segment:
     ctrl: Any
     traj: Any
     key: tuple[float, float, float]
+    start_free: bool  # does not depend on the start pose (a blend-out after the blend-in)
+    q_rest: FloatArray
 
 
 @dataclass
