@@ -189,8 +189,12 @@ def resimulate(
             source = original_columns if original_columns is not None else rec.columns()
             lateness = source.get("lateness_s")
         columns, report, outcomes = sims.run_as_the_runner_did(plan, commands, lateness)
-    else:
-        columns, report, outcomes = sims.run_plan_with_commands(plan, commands)
+    else:  # an `exo simulate` folder: a plan and nothing else (no command was ever given)
+        columns, report = sims.run_plan(plan)
+        outcomes = [
+            {**c.as_dict(), "applied": False, "error": "not a session the runner recorded"}
+            for c in commands
+        ]
     wall_s = time.perf_counter() - t0
     report = json.loads(dumps_report(report))
     out.mkdir(parents=True, exist_ok=True)

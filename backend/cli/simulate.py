@@ -77,13 +77,10 @@ def run_plan(
     *,
     progress: Callable[[float], None] | None = None,
     device: Any = None,
-    on_kernel: Callable[[Any], Callable[[np.ndarray], None] | None] | None = None,
 ) -> tuple[dict[str, np.ndarray], dict[str, Any], RunResult]:
     """Run a plan headless: (columns as stored, report, run result).
 
-    The report holds no wall-clock figures (they are in ``result.wall_s``). ``on_kernel``
-    (re-simulation of in-session commands) is called with the built `ControlKernel` before
-    the first tick and may return an ``on_record(row)`` callback, called after every tick."""
+    The report holds no wall-clock figures (they are in ``result.wall_s``)."""
     from therapy.devices import load_device
     from therapy.metrics import body_weight_from_mass, session_report
 
@@ -102,12 +99,10 @@ def run_plan(
         if progress is not None and rows.size:
             progress(min(float(rows[-1, 0]) / total, 1.0))
 
-    on_record = on_kernel(kernel) if on_kernel is not None else None
     runner = LoopRunner(
         kernel,
         exo,
         paced=False,
-        on_record=on_record,
         on_block=on_block if progress else None,
         block_rows=500,
         handle_signals=False,

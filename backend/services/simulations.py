@@ -169,24 +169,12 @@ WALL_CLOCK_RUN_KEYS: tuple[str, ...] = ("wall_s", "real_time_factor")
 
 def run_plan(plan: Mapping[str, Any]) -> tuple[dict[str, Any], dict[str, Any]]:
     """Run one plan headless: (telemetry columns as stored, report without wall-clock data)."""
-    columns, report, _ = run_plan_with_commands(plan, ())
-    return columns, report
-
-
-def run_plan_with_commands(
-    plan: Mapping[str, Any], commands: Sequence[Command]
-) -> tuple[dict[str, Any], dict[str, Any], list[dict[str, Any]]]:
-    """`run_plan` with in-session commands re-applied at their recorded ticks, as the session
-    runner applied them: (columns, report, what became of each command)."""
-    schedule = CommandSchedule(commands) if commands else None
-    columns, report, _result = _plan_api().run_plan(
-        dict(plan), on_kernel=schedule.attach if schedule is not None else None
-    )
+    columns, report, _result = _plan_api().run_plan(dict(plan))
     run = report.get("run")
     if isinstance(run, dict):
         for key in WALL_CLOCK_RUN_KEYS:
             run.pop(key, None)
-    return columns, report, schedule.outcomes() if schedule is not None else []
+    return columns, report
 
 
 def watchdog_lateness(lateness_s: Any, dt_s: float) -> Any:
@@ -225,8 +213,8 @@ def run_as_the_runner_did(
     ``missed_ticks``, so a real session's timing is one of its inputs). Unpaced; returns
     (columns as stored, report, command outcomes).
 
-    ``exo simulate`` runs go through :func:`run_plan_with_commands` (``LoopRunner``) instead:
-    this is for sessions whose telemetry the runner wrote."""
+    ``exo simulate`` runs go through :func:`run_plan` (``LoopRunner``) instead: this is for
+    sessions whose telemetry the runner wrote."""
     import types
 
     import numpy as np
@@ -1248,85 +1236,6 @@ def without_overridden(
         if rest:
             kept.append(Command(cmd.tick, cmd.kind, rest))
     return kept, dropped
-
-
-class CommandSchedule:
-    """Applies commands to a `ControlKernel` at their ticks, exactly as the session runner's
-    worker does (``backend.services.runner.TherapyLoop``): before the tick's control step,
-    with the previous tick's time, a ``mode`` key switching the mode first, every parameter
-    of a change checked before any is applied; a command the loop refuses (ValueError) is
-    not applied and is reported."""
-
-    def __init__(self, commands: Sequence[Command]) -> None:
-        self.commands = sorted(commands, key=lambda c: c.tick)  # stable: recorded order kept
-        self._next = 0
-        self._kernel: Any = None
-        self._results: list[dict[str, Any]] = []
-
-    def attach(self, kernel: Any) -> Any:
-        """``run_plan``'s ``on_kernel``: commands due before tick 0 now; the rest after the
-        tick before theirs (``on_record``), which is the same moment as before theirs."""
-        self._kernel = kernel
-        self._apply_due(0, 0.0)
-        if self._next >= len(self.commands):
-            return None
-        next_tick = self.commands[self._next].tick
-
-        def on_record(row: Any) -> None:
-            nonlocal next_tick
-            tick = int(row[1]) + 1
-            if tick >= next_tick:
-                self._apply_due(tick, float(row[0]))
-                if self._next < len(self.commands):
-                    next_tick = self.commands[self._next].tick
-                else:
-                    next_tick = 1 << 62
-
-        return on_record
-
-    def _apply_due(self, tick: int, t_prev_s: float) -> None:
-        while self._next < len(self.commands) and self.commands[self._next].tick <= tick:
-            cmd = self.commands[self._next]
-            self._next += 1
-            result = cmd.as_dict()
-            try:
-                self._apply(cmd, t_prev_s)
-                result["applied"] = True
-            except ValueError as exc:
-                result["applied"] = False
-                result["error"] = str(exc).splitlines()[0] if str(exc) else "ValueError"
-            self._results.append(result)
-
-    def _apply(self, cmd: Command, t_s: float) -> None:
-        k = self._kernel
-        if cmd.kind == "estop":
-            k.apply_command(
-                "estop", t_s, {"category": int(k.spec.parameters.get("estop_category", 1))}
-            )
-        elif cmd.kind in ("pause", "resume", "stop"):
-            k.apply_command(cmd.kind, t_s, {})
-        elif cmd.kind == "set_parameters":
-            from therapy.modes import mode_parameters
-
-            params = dict(cmd.parameters)
-            mode = params.pop("mode", None)
-            target = k.mode_name if mode is None else str(mode)
-            mode_parameters(target, params)  # all valid, or none applied
-            if target != k.mode_name:
-                k.apply_command("mode", t_s, {"name": target})
-            if params:
-                k.apply_command("set", t_s, params)
-        else:
-            raise ValueError(f"unknown command {cmd.kind!r}")
-
-    def outcomes(self) -> list[dict[str, Any]]:
-        """Each command with ``applied`` (and the loop's ``error`` when refused); commands
-        after the end of the session are ``applied: false``, ``error: "after the end"``."""
-        rest = [
-            {**c.as_dict(), "applied": False, "error": "after the end of the session"}
-            for c in self.commands[self._next :]
-        ]
-        return [*self._results, *rest]
 
 
 class SourceError(ValueError):
