@@ -343,8 +343,9 @@ class DecimatedModel:
             self._next = self.every_ticks if self._have else self.every_ticks - self.phase
             self._have = min(self._have + 1, 2)
             self._count = 0
-        np.multiply(self._slope, self._count, out=self._out)
-        self._out += self._g1
+            self._out[...] = self._g1
+        else:  # G₁ + slope·count, one step at a time
+            self._out += self._slope
         self._count += 1
         return self._out
 
