@@ -10,8 +10,10 @@ Other parts' routes (exports, stream, simulations) use these too::
 
 from __future__ import annotations
 
+import asyncio
 import functools
 from collections.abc import Callable, Iterator
+from concurrent.futures import Future
 from typing import Annotated, Any, TypeVar
 
 import anyio
@@ -185,18 +187,35 @@ def read_audit_values(
     )
 
 
+_AUDIT_UNAVAILABLE = "the audit log could not be written; try again"
+
+
+def _audit_failed(exc: BaseException) -> HTTPException:
+    return HTTPException(
+        status_code=status.HTTP_503_SERVICE_UNAVAILABLE,
+        detail=_AUDIT_UNAVAILABLE,
+        headers={"Retry-After": "1"},
+    )
+
+
 def write_read_audit(writer: AuditWriter, values: dict[str, Any]) -> None:
     """Audit a read outside the request's (read-only) transaction, group-committed by the
-    app's :class:`~backend.db.audit_writer.AuditWriter`; returns once the row is committed.
-    A failure is a 503: a read is never acknowledged without its row. Worker threads only."""
+    database's :class:`~backend.db.audit_writer.AuditWriter`; returns once the row is
+    committed. A failure is a 503: a read is never acknowledged without its row. Worker
+    threads only."""
     try:
         writer.write(values)
     except Exception as exc:
-        raise HTTPException(
-            status_code=status.HTTP_503_SERVICE_UNAVAILABLE,
-            detail="the audit log could not be written; try again",
-            headers={"Retry-After": "1"},
-        ) from exc
+        raise _audit_failed(exc) from exc
+
+
+async def await_read_audit(pending: Future[None]) -> None:
+    """Wait (on the event loop, holding no worker thread) for a row submitted with
+    ``AuditWriter.submit``; a failure is a 503 as in :func:`write_read_audit`."""
+    try:
+        await asyncio.wrap_future(pending)
+    except Exception as exc:
+        raise _audit_failed(exc) from exc
 
 
 async def audit_read(
@@ -208,11 +227,12 @@ async def audit_read(
     *,
     detail: dict[str, Any] | None = None,
 ) -> None:
-    """:func:`write_read_audit` from an async route (on a worker thread)."""
+    """Audit a read from an async route; returns once the row is committed (503 if not)."""
     values = read_audit_values(
         request, principal, action, resource_type, resource_id, detail=detail
     )
-    await run_read(request, write_read_audit, request.app.state.db.audit_writer, values)
+    writer = request.app.state.db.audit_writer
+    await await_read_audit(await run_read(request, writer.submit, values))
 
 
 def audit(

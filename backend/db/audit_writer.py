@@ -76,8 +76,12 @@ class AuditWriter:
         self.batches = 0  # transactions committed (for tests and the benchmark)
         self.rows = 0
 
-    def write(self, values: dict[str, Any], timeout_s: float = 60.0) -> None:
-        """Queue one row and return once it is committed; raises what the commit raised."""
+    def submit(self, values: dict[str, Any]) -> Future[None]:
+        """Queue one row; the future is done once it is committed (or failed).
+
+        If no commit is under way, this caller leads: it commits now (its row and all that
+        queue up meanwhile) before returning, so its future is already done. Otherwise it
+        returns at once and the leader's next commit completes the future."""
         fut: Future[None] = Future()
         with self._lock:
             self._queue.append((values, fut))
@@ -85,7 +89,11 @@ class AuditWriter:
             self._leading = True
         if lead:
             self._lead()
-        fut.result(timeout_s)
+        return fut
+
+    def write(self, values: dict[str, Any], timeout_s: float = 60.0) -> None:
+        """Queue one row and return once it is committed; raises what the commit raised."""
+        self.submit(values).result(timeout_s)
 
     def _lead(self) -> None:
         while True:

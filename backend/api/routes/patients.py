@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+from concurrent.futures import Future
 from typing import Annotated, Any, Literal
 
 from fastapi import APIRouter, Header, Query, Request, Response, status
@@ -15,10 +16,10 @@ from backend.api.deps import (
     PrincipalDep,
     SessionDep,
     audit,
+    await_read_audit,
     get_patient_for_user,
     read_audit_values,
     run_read,
-    write_read_audit,
 )
 from backend.api.errors import error_responses
 from backend.db import crud
@@ -214,7 +215,9 @@ async def list_patients(
         )
     state = request.app.state
 
-    def page_and_audit() -> bytes:  # one worker-thread call: the read, then its audit row
+    def page_and_audit() -> tuple[bytes, Future[None]]:
+        # one worker-thread call: the read, then its audit row queued (or committed, when
+        # this request leads the group commit); the thread is free while others commit
         body, count = patient_page_json(
             state.db,
             user,
@@ -226,10 +229,11 @@ async def list_patients(
             offset=offset,
         )
         values = read_audit_values(request, user, "list", "patient", "", detail={"count": count})
-        write_read_audit(state.db.audit_writer, values)
-        return body
+        return body, state.db.audit_writer.submit(values)
 
-    return Response(content=await run_read(request, page_and_audit), media_type="application/json")
+    body, pending = await run_read(request, page_and_audit)
+    await await_read_audit(pending)  # answered only once its audit row is committed
+    return Response(content=body, media_type="application/json")
 
 
 @router.post(
