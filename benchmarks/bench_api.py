@@ -151,13 +151,23 @@ async def _one_connection(
     deadline: float,
     lat: list[float],
     statuses: dict[int, int],
+    interval_s: float = 0.0,
+    offset_s: float = 0.0,
 ) -> int:
-    """Closed loop on one keep-alive connection: send, read the whole response, repeat."""
+    """One keep-alive connection: send, read the whole response, repeat. Closed loop when
+    ``interval_s`` is 0; else one request every ``interval_s`` on a fixed schedule, latency
+    counted from the scheduled send (a late answer delays the next send and is charged for
+    it: no coordinated omission)."""
     reader, writer = await asyncio.open_connection(host, port)
     errors = 0
+    next_send = time.perf_counter() + offset_s
     try:
         while time.perf_counter() < deadline:
             t0 = time.perf_counter()
+            if interval_s > 0:
+                if next_send > t0:
+                    await asyncio.sleep(next_send - t0)
+                t0, next_send = next_send, next_send + interval_s
             writer.write(request)
             head = await reader.readuntil(b"\r\n\r\n")
             status = int(head[9:12])
@@ -179,7 +189,13 @@ async def _one_connection(
 
 
 async def _load(
-    host: str, port: int, path: str, headers: dict[str, str], seconds: float, conns: int
+    host: str,
+    port: int,
+    path: str,
+    headers: dict[str, str],
+    seconds: float,
+    conns: int,
+    rate: float = 0.0,
 ) -> dict[str, Any]:
     head = f"GET {path} HTTP/1.1\r\nHost: {host}:{port}\r\n" + "".join(
         f"{k}: {v}\r\n" for k, v in headers.items()
@@ -189,8 +205,14 @@ async def _load(
     statuses: dict[int, int] = {}
     deadline = time.perf_counter() + seconds
     t_start = time.perf_counter()
+    interval = conns / rate if rate > 0 else 0.0
     results = await asyncio.gather(
-        *(_one_connection(host, port, request, deadline, lat, statuses) for _ in range(conns)),
+        *(
+            _one_connection(
+                host, port, request, deadline, lat, statuses, interval, i * interval / conns
+            )
+            for i in range(conns)
+        ),
         return_exceptions=True,
     )
     elapsed = time.perf_counter() - t_start
@@ -218,8 +240,10 @@ def load(
     seconds: float,
     conns: int,
     server_pid: int | None = None,
+    rate: float = 0.0,
 ) -> dict[str, Any]:
-    """``conns`` closed-loop keep-alive connections for ``seconds``; latency per response.
+    """``conns`` keep-alive connections for ``seconds``, closed loop (or ``rate`` requests/s
+    offered in all, on a fixed schedule); latency per response.
 
     A raw asyncio HTTP/1.1 client (uvloop when installed), a pre-encoded request and a
     Content-Length read: ~0.1 ms of client CPU per request, so on a 2-core host the
@@ -234,7 +258,7 @@ def load(
     host, _, port = base.removeprefix("http://").partition(":")
     c0 = time.process_time()
     s0 = _cpu_s(server_pid) if server_pid else 0.0
-    out: dict[str, Any] = runner(_load(host, int(port), path, headers, seconds, conns))
+    out: dict[str, Any] = runner(_load(host, int(port), path, headers, seconds, conns, rate))
     n = max(out["n"] + out["errors"], 1.0)
     out["client_cpu_ms_per_req"] = (time.process_time() - c0) / n * 1e3
     if server_pid:
@@ -252,7 +276,7 @@ def session_lateness(
     with httpx.Client(base_url=base, headers=h, timeout=60) as c:
         sid = c.post(
             "/api/v1/sessions",
-            json={"patient_id": patient_id, "device": "treadmill-3dof", "mode": "passive",
+            json={"patient_id": patient_id, "device": "full-7dof", "mode": "passive",
                   "trajectory": "gait", "duration_s": seconds, "parameters": {"speed": "Free"}},
         ).json()["id"]  # fmt: skip
         assert c.post(f"/api/v1/sessions/{sid}/start").status_code == 200
@@ -359,6 +383,11 @@ def main() -> int:
         print(f"floor  GET /bare/patients        {floor['rps']:8.1f} req/s  p50 {floor['p50_ms']:6.1f} ms  p99 {floor['p99_ms']:6.1f} ms  errors {floor['errors']:.0f}  cpu/req server {floor['server_cpu_ms']:.2f} ms client {floor['client_cpu_ms']:.2f} ms")  # fmt: skip
         print(f"auth   GET /api/v1/patients (50) {authd['rps']:8.1f} req/s  p50 {authd['p50_ms']:6.1f} ms  p99 {authd['p99_ms']:6.1f} ms  errors {authd['errors']:.0f}  cpu/req server {authd['server_cpu_ms']:.2f} ms client {authd['client_cpu_ms']:.2f} ms")  # fmt: skip
         print(f"auth/floor throughput {100 * ratio:.0f} %  (target >= 50 %);  auth p99 {authd['p99_ms']:.1f} ms (target <= 50 ms)")  # fmt: skip
+        # Below saturation: the same 32 connections offered half the measured capacity.
+        rate = 0.5 * authd["rps"]
+        offered = load(base, "/api/v1/patients?limit=50", auth, secs / 2, conns, server.pid, rate)
+        out["auth_offered_half"] = offered
+        print(f"auth   at {rate:.0f} req/s offered over {conns} conns: {offered['rps']:.1f} req/s  p50 {offered['p50_ms']:.1f} ms  p99 {offered['p99_ms']:.1f} ms  (latency from the scheduled send)")  # fmt: skip
 
         if not args.no_session:
             quiet = session_lateness(base, seeded["token"], seeded["patient_id"], secs + 4)
