@@ -104,7 +104,9 @@ def bench_tick(
     return out
 
 
-def bench_session(session_s: float) -> tuple[float, float]:
+def bench_session(session_s: float) -> tuple[float, float, float, float]:
+    """Real-time factors (wall clock, and process CPU time: what an unshared core would give)
+    of the session and of the simulator floor."""
     import sim
 
     def exo() -> object:
@@ -116,12 +118,13 @@ def bench_session(session_s: float) -> tuple[float, float]:
     floor_dev.start()  # type: ignore[attr-defined]
     zero = np.zeros(14)
     n_floor = int(min(session_s, 20.0) * 1000)
-    t0 = time.perf_counter()
+    t0, c0 = time.perf_counter(), time.process_time()
     for _ in range(n_floor):
         floor_dev.read()  # type: ignore[attr-defined]
         floor_dev.command(zero)  # type: ignore[attr-defined]
         floor_dev.advance()  # type: ignore[attr-defined]
     floor_rtf = (n_floor / 1000.0) / (time.perf_counter() - t0)
+    floor_cpu_rtf = (n_floor / 1000.0) / (time.process_time() - c0)
     dev = exo()
     spec = SessionSpec(
         device="full-7dof", scenario="suspended", duration_s=session_s, patient=PATIENT
@@ -132,8 +135,10 @@ def bench_session(session_s: float) -> tuple[float, float]:
         joint_names=dev.joint_names,  # type: ignore[attr-defined]
         actuated_joint_names=dev.actuated_joint_names,  # type: ignore[attr-defined]
     )
+    c0 = time.process_time()
     res = LoopRunner(k, dev, paced=False, handle_signals=False).run()  # type: ignore[arg-type]
-    return res.duration_s / res.wall_s, floor_rtf
+    cpu_rtf = res.duration_s / (time.process_time() - c0)
+    return res.duration_s / res.wall_s, floor_rtf, cpu_rtf, floor_cpu_rtf
 
 
 def bench_paced(paced_s: float, policy: str) -> dict[str, Any]:
@@ -196,11 +201,16 @@ def main() -> None:
         print(f"tick   {mode:13s} {ctrl or 'default':16s} {_pct(x)}   (goal median ≤ 20 µs)")
     if a.skip_sim:
         return
-    rtf, floor_rtf = bench_session(a.session_s)
+    rtf, floor_rtf, cpu_rtf, floor_cpu_rtf = bench_session(a.session_s)
     print(
         f"session passive full-7dof {a.session_s:.0f} s headless: {rtf:6.1f}× real time"
         f"   (floor: simulator alone {floor_rtf:6.1f}×; goal ≥ 50×; control + loop"
         f" {(1.0 / rtf - 1.0 / floor_rtf) * 1e3:.1f} µs/tick)"
+    )
+    print(
+        f"session  by process CPU time:           {cpu_rtf:6.1f}× real time"
+        f"   (floor: simulator alone {floor_cpu_rtf:6.1f}×; control + loop"
+        f" {(1.0 / cpu_rtf - 1.0 / floor_cpu_rtf) * 1e3:.1f} µs/tick)"
     )
     for policy in a.paced_policies.split(","):
         p = bench_paced(a.paced_s, policy.strip())
