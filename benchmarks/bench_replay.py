@@ -290,10 +290,14 @@ def bench_batch(cases: int, duration_s: float, pairs: int) -> dict[str, Any]:
                 per_worker[pid] = per_worker.get(pid, 0.0) + cpu
             busiest[workers] = max(per_worker.values())
             total_cpu[workers] = sum(timing["case_cpu_s"])
-        # CPU seconds per case, 2 workers vs 1 (1.0: running side by side costs nothing extra)
+        # CPU seconds per case, 2 workers vs 1 (1.0: running side by side costs nothing extra;
+        # on a loaded machine both drift with cache contention from the other jobs)
         pair["case_cpu_2w_over_1w"] = total_cpu[2] / total_cpu[1]
-        # what an idle 2-core machine would give: all the work / the busiest worker's share
-        # (a projection from CPU times, assuming wall = CPU when nothing else runs)
+        # how evenly the 2 workers shared the work (2.0 = perfectly)
+        pair["balance_2w"] = total_cpu[2] / busiest[2]
+        # what an idle 2-core machine would give: the 1-worker work / the busiest worker's
+        # share (a projection from CPU times, assuming wall = CPU when nothing else runs;
+        # above 2.0 only through the noise in case_cpu_2w_over_1w)
         pair["projected_idle_speedup"] = total_cpu[1] / busiest[2]
         pair["speedup_2w_over_1w"] = (
             pair["throughput_2w_sim_s_per_s"] / pair["throughput_1w_sim_s_per_s"]
