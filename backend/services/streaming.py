@@ -191,6 +191,10 @@ class _SessionFeed:
     def stop(self) -> None:
         self._stop.set()
 
+    def join(self, timeout_s: float) -> None:
+        if self._thread.is_alive() and self._thread is not threading.current_thread():
+            self._thread.join(timeout_s)
+
 
 def _jsonable(v: Any) -> Any:
     if isinstance(v, float) and not np.isfinite(v):
@@ -221,16 +225,22 @@ class StreamHub:
         self.client_queue_frames = client_queue_frames
         self._feeds: dict[int, _SessionFeed] = {}
         self._lock = threading.Lock()
+        self._closed = False
+        self._threads: list[threading.Thread] = []  # every feed thread started (shutdown)
 
     def _open_feed(self, session_id: int) -> _SessionFeed:
         """The session's feed, subscribing on first use (blocking: call off the loop)."""
         with self._lock:
+            if self._closed:
+                raise KeyError(session_id)  # shutting down: as if not live
             feed = self._feeds.get(session_id)
             if feed is not None and not feed.ended:
                 return feed
             sub = self.source.subscribe(session_id, max_queue=64)  # KeyError: not live
             feed = _SessionFeed(self, session_id, sub)
             self._feeds[session_id] = feed
+            self._threads = [t for t in self._threads if t.is_alive()]
+            self._threads.append(feed._thread)
             feed.start()
             return feed
 
@@ -287,15 +297,28 @@ class StreamHub:
                 for sid, f in self._feeds.items()
             }
 
-    def close(self) -> None:
+    def close(self, timeout_s: float = 2.0) -> None:
+        """Server shutdown: end every client (their senders return, the sockets close), stop
+        every feed and wait for its thread (it unsubscribes from the runner on the way out).
+        Idempotent; the hub refuses new connections afterwards."""
         with self._lock:
+            self._closed = True
             feeds = list(self._feeds.values())
             self._feeds.clear()
         for f in feeds:
             f.stop()
-            for c in list(f.clients):
-                with contextlib.suppress(RuntimeError):
+            with self._lock:
+                clients = list(f.clients)
+            for c in clients:
+                with contextlib.suppress(RuntimeError):  # the event loop is already closed
                     self.loop.call_soon_threadsafe(c.end)
+        deadline = time.monotonic() + timeout_s
+        for f in feeds:
+            f.join(max(0.0, deadline - time.monotonic()))
+
+    def threads_alive(self) -> list[str]:
+        """Names of the feed threads still running (shutdown tests)."""
+        return [t.name for t in self._threads if t.is_alive()]
 
 
 async def pump(

@@ -735,6 +735,7 @@ class ViewerManager:
         self._ended_at: dict[int, float] = {}
         self._lock = threading.Lock()
         self._closed = False
+        self._threads: list[threading.Thread] = []  # feed threads and linger timers (shutdown)
 
     def get(self, session_id: int) -> SessionViewer | None:
         with self._lock:
@@ -776,9 +777,15 @@ class ViewerManager:
                 sub.close()
                 raise
             self._viewers[session_id] = viewer
-        threading.Thread(
-            target=self._feed, args=(session_id, viewer, sub), name="viewer-feed", daemon=True
-        ).start()
+            feed = threading.Thread(
+                target=self._feed,
+                args=(session_id, viewer, sub),
+                name=f"viewer-feed-{session_id}",
+                daemon=True,
+            )
+            self._threads = [t for t in self._threads if t.is_alive()]
+            self._threads += [feed, viewer._thread]
+        feed.start()
         return viewer
 
     def _feed(self, session_id: int, viewer: SessionViewer, sub: _Subscription) -> None:
@@ -794,9 +801,13 @@ class ViewerManager:
             with self._lock:
                 self._ended_at[session_id] = time.monotonic()
             # Keep the last pose on screen a while, then free the port and threads.
-            timer = threading.Timer(self.linger_s, self._reap)
-            timer.daemon = True
-            timer.start()
+            with self._lock:
+                if not self._closed:
+                    timer = threading.Timer(self.linger_s, self._reap)
+                    timer.name = f"viewer-linger-{session_id}"
+                    timer.daemon = True
+                    self._threads.append(timer)
+                    timer.start()
 
     def _reap(self) -> None:
         with self._lock:
@@ -811,10 +822,27 @@ class ViewerManager:
                 if viewer is not None:
                     viewer.close()
 
-    def close(self) -> None:
+    def close(self, timeout_s: float = 5.0) -> None:
+        """Server shutdown: stop every viewer (render thread, viser server), cancel the linger
+        timers and wait for the feed threads (they unsubscribe). Idempotent."""
         with self._lock:
             self._closed = True
             viewers = list(self._viewers.values())
             self._viewers.clear()
+            self._ended_at.clear()
+            threads = list(self._threads)
+        for t in threads:
+            if isinstance(t, threading.Timer):
+                t.cancel()
         for v in viewers:
             v.close()
+        deadline = time.monotonic() + timeout_s
+        for t in threads:
+            if t is not threading.current_thread():
+                t.join(max(0.0, deadline - time.monotonic()))
+
+    def threads_alive(self) -> list[str]:
+        """Names of the feed threads, render threads and timers still running (shutdown tests)."""
+        with self._lock:
+            threads = list(self._threads)
+        return [t.name for t in threads if t.is_alive()]

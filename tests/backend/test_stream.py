@@ -386,3 +386,83 @@ def test_viewer_through_the_authenticated_proxy(live: tuple[Api, FakeRunner, int
         runner.publish()
     wait_until(lambda: viewer.frames_rendered >= 1, "a rendered frame")
     api.app.state.viewer_manager.close()
+
+
+# -- server shutdown ---------------------------------------------------------------------------
+def test_server_shutdown_ends_streams_and_closes_viewers(make_settings: Any) -> None:
+    """Stopping the real server (uvicorn, the app's lifespan) with a browser stream and a 3D view
+    open: the stream is closed, the feed and viewer threads stop and unsubscribe from the runner,
+    the viser server's port is closed — all before the runner itself is shut down."""
+    import socket
+
+    import httpx
+    import uvicorn
+    from websockets.exceptions import ConnectionClosed
+    from websockets.sync.client import connect
+
+    from backend.main import create_app
+    from tests.backend.conftest import token_for, user_ids
+
+    runner = FakeRunner()
+    at_shutdown: list[int] = []
+    runner.shutdown = lambda: at_shutdown.append(len(runner.subs))  # type: ignore[method-assign]
+    app = create_app(
+        make_settings(start_runner=True),
+        runner_factory=lambda _: runner,  # type: ignore[arg-type,return-value]
+    )
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        port = s.getsockname()[1]
+    server = uvicorn.Server(uvicorn.Config(app, host="127.0.0.1", port=port, log_level="warning"))
+    thread = threading.Thread(target=server.run, name="test-uvicorn", daemon=True)
+    thread.start()
+    try:
+        wait_until(lambda: server.started, "uvicorn to start", timeout_s=20.0)
+        token = token_for(user_ids(app)["ther1"])
+        http = httpx.Client(
+            base_url=f"http://127.0.0.1:{port}/api/v1",
+            headers={"Authorization": f"Bearer {token}"},
+            timeout=10.0,
+        )
+        pid = http.post("/patients", json=patient_body()).json()["id"]
+        sid = http.post(
+            "/sessions",
+            json={
+                "patient_id": pid,
+                "device": "treadmill-3dof",
+                "mode": "passive",
+                "trajectory": "gait",
+                "duration_s": 60,
+            },
+        ).json()["id"]
+        assert http.post(f"/sessions/{sid}/start").status_code == 200
+        assert http.post(f"/sessions/{sid}/viewer").status_code == 200
+        manager = app.state.viewer_manager
+        viewer_port = manager.get(sid).port
+        ws = connect(f"ws://127.0.0.1:{port}/api/v1/sessions/{sid}/stream?token={token}")
+        assert json.loads(ws.recv(timeout=5))["type"] == "header"
+        runner.publish()
+        while not isinstance(ws.recv(timeout=5), bytes):
+            pass
+        hub = app.state.stream_hub
+        assert hub.threads_alive() and manager.threads_alive()
+        assert len(runner.subs) == 2  # the browser's feed and the 3D view's
+
+        server.should_exit = True  # Ctrl-C / SIGTERM: uvicorn's graceful shutdown
+        thread.join(20.0)
+        assert not thread.is_alive(), "the server did not shut down"
+        with pytest.raises(ConnectionClosed):
+            while True:
+                ws.recv(timeout=5)
+        assert hub.threads_alive() == []
+        assert manager.threads_alive() == []
+        assert at_shutdown == [0], "the dashboard still held subscriptions at runner shutdown"
+        with pytest.raises(OSError), socket.create_connection(("127.0.0.1", viewer_port), 1.0):
+            pass
+        with pytest.raises(KeyError):  # and nothing new starts
+            hub._open_feed(sid)
+        http.close()
+    finally:
+        runner.end_all()
+        server.should_exit = True
+        thread.join(20.0)

@@ -11,6 +11,7 @@ from __future__ import annotations
 import asyncio
 import contextlib
 import json
+from collections.abc import AsyncIterator
 from typing import Any
 
 from fastapi import APIRouter, HTTPException, WebSocket, WebSocketDisconnect
@@ -20,7 +21,21 @@ from backend.api.deps import authenticate_token, get_session_for_user
 from backend.schemas.common import INT32_MAX
 from backend.services.streaming import StreamHub, pump
 
-router = APIRouter(tags=["stream"])
+
+@contextlib.asynccontextmanager
+async def close_streams_on_shutdown(app: Any) -> AsyncIterator[None]:
+    """Part of the app's lifespan (FastAPI merges an included router's): at server shutdown
+    every browser's stream ends (close 1000), the feed threads stop and unsubscribe, before the
+    runner's own shutdown (the app's lifespan exits after this one)."""
+    try:
+        yield
+    finally:
+        hub: StreamHub | None = getattr(app.state, "stream_hub", None)
+        if hub is not None:
+            await asyncio.to_thread(hub.close)
+
+
+router = APIRouter(tags=["stream"], lifespan=close_streams_on_shutdown)
 
 FIRST_MESSAGE_TIMEOUT_S = 5.0
 CLOSE_UNAUTHENTICATED = 4401

@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import asyncio
 import contextlib
+from collections.abc import AsyncIterator
 from datetime import UTC, datetime, timedelta
 from typing import Any
 
@@ -34,7 +35,21 @@ from backend.api.errors import error_responses
 from backend.db.models import Patient
 from backend.services.viewer import ViewerManager
 
-router = APIRouter(tags=["viewer"])
+
+@contextlib.asynccontextmanager
+async def close_viewers_on_shutdown(app: Any) -> AsyncIterator[None]:
+    """Part of the app's lifespan (FastAPI merges an included router's): at server shutdown the
+    3D views stop — render and feed threads joined, viser servers closed — before the runner's
+    own shutdown (the app's lifespan exits after this one)."""
+    try:
+        yield
+    finally:
+        manager: ViewerManager | None = getattr(app.state, "viewer_manager", None)
+        if manager is not None:
+            await asyncio.to_thread(manager.close)
+
+
+router = APIRouter(tags=["viewer"], lifespan=close_viewers_on_shutdown)
 
 VIEWER_COOKIE = "exo_viewer"
 VIEWER_TOKEN_S = 600
