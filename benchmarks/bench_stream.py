@@ -20,6 +20,7 @@ import argparse
 import asyncio
 import io
 import json
+import os
 import sys
 import tempfile
 import time
@@ -39,6 +40,52 @@ from tests.browser.test_dashboard import CHROMIUM, CHROMIUM_ARGS  # noqa: E402
 
 def pct(a: list[float] | np.ndarray, q: float) -> float:
     return float(np.percentile(np.asarray(a, dtype=float), q)) if len(a) else float("nan")
+
+
+def descendants(root: int) -> list[int]:
+    """Every live process under ``root`` (from /proc; Linux)."""
+    children: dict[int, list[int]] = {}
+    for entry in Path("/proc").iterdir():
+        if not entry.name.isdigit():
+            continue
+        try:
+            stat = (entry / "stat").read_text()
+        except OSError:
+            continue
+        ppid = int(stat.rsplit(")", 1)[1].split()[1])
+        children.setdefault(ppid, []).append(int(entry.name))
+    out: list[int] = []
+    todo = [root]
+    while todo:
+        pid = todo.pop()
+        for c in children.get(pid, []):
+            out.append(c)
+            todo.append(c)
+    return out
+
+
+def is_chromium(pid: int) -> bool:
+    try:
+        return "chromium" in os.readlink(f"/proc/{pid}/exe")
+    except OSError:
+        return False
+
+
+def cpu_s(pids: list[int]) -> dict[int, float]:
+    """user + system CPU seconds of each process (its threads; not reaped children)."""
+    tick = os.sysconf("SC_CLK_TCK")
+    out = {}
+    for pid in pids:
+        try:
+            fields = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
+        except OSError:
+            continue
+        out[pid] = (int(fields[11]) + int(fields[12])) / tick
+    return out
+
+
+def cpu_used(before: dict[int, float], after: dict[int, float]) -> float:
+    return sum(v - before.get(pid, 0.0) for pid, v in after.items())
 
 
 async def ws_floor(url: str, token: str, seconds: float) -> list[float]:
@@ -184,15 +231,33 @@ def main() -> int:
                 page.goto(f"{server.url}/#/sessions/{sid}/live")
                 pages.append(page)
             for page in pages:
+                # The therapist watches the charts: scrolled into view (charts out of view are
+                # not redrawn, so a page showing none would measure nothing).
+                page.wait_for_selector("#live-charts .chart", timeout=60_000)
+                page.evaluate("document.getElementById('live-charts').scrollIntoView()")
                 page.wait_for_function("window.exoLive && window.exoLive.draws > 3", timeout=60_000)
                 page.evaluate("window.exoLive.latencyMs.length = 0")
+                page.evaluate(
+                    "for (const k of ['arriveMs', 'waitMs', 'drawCostMs'])"
+                    " window.exoLive[k].length = 0; window.exoLive.draws = 0"
+                )
+            assert server.proc is not None
+            server_pid = server.proc.pid
+            worker_pids = descendants(server_pid)
+            browser_pids = [p for p in descendants(os.getpid()) if is_chromium(p)]
+            cpu0 = cpu_s(browser_pids), cpu_s([server_pid]), cpu_s(worker_pids)
             b0 = time.time() - t_session0
             time.sleep(args.seconds)
             b1 = time.time() - t_session0
+            cpu1 = cpu_s(browser_pids), cpu_s([server_pid]), cpu_s(worker_pids)
+            cores = [cpu_used(a, b) / args.seconds for a, b in zip(cpu0, cpu1, strict=True)]
             lat: list[float] = []
+            parts: dict[str, list[float]] = {"arriveMs": [], "waitMs": [], "drawCostMs": []}
             draws = []
             for page in pages:
                 lat += page.evaluate("window.exoLive.latencyMs.slice()")
+                for key, values in parts.items():
+                    values += page.evaluate(f"window.exoLive.{key}.slice()")
                 draws.append(page.evaluate("window.exoLive.draws"))
             # First paint of the dashboard (fresh context, cold cache) and the browser's floor.
             ctx = browser.new_context()
@@ -226,15 +291,26 @@ def main() -> int:
         late_b = lateness_p99_ms(server, client, sid, b0, b1)
         client.close()
 
-    import os
-
     print(
         f"bench_stream ({args.browsers} browsers at nice {args.nice}, {args.seconds:.0f} s phases,"
         f" {args.device}, {os.cpu_count()} CPUs, load average {os.getloadavg()[0]:.1f})"
     )
     print(
         f"  tick → chart latency  p50 {pct(lat, 50):7.1f} ms  p95 {pct(lat, 95):7.1f} ms"
-        f"  (n={len(lat)}, redraws/page {min(draws)}–{max(draws)})   target p95 ≤ 100 ms"
+        f"  (n={len(lat)})   target p95 ≤ 100 ms"
+    )
+    rate = f"{min(draws) / args.seconds:.0f}–{max(draws) / args.seconds:.0f}"
+    print(
+        f"    = tick → frame in the page  p50 {pct(parts['arriveMs'], 50):6.1f}"
+        f"  p95 {pct(parts['arriveMs'], 95):6.1f} ms (per frame)\n"
+        f"    + frame → redraw starts     p50 {pct(parts['waitMs'], 50):6.1f}"
+        f"  p95 {pct(parts['waitMs'], 95):6.1f} ms (rAF and pacing; per redraw)\n"
+        f"    + the redraw (all charts)   p50 {pct(parts['drawCostMs'], 50):6.1f}"
+        f"  p95 {pct(parts['drawCostMs'], 95):6.1f} ms ({rate} redraws/s per page)"
+    )
+    print(
+        f"  CPU during the browser phase: browsers {cores[0]:.2f} cores, server"
+        f" {cores[1]:.2f}, session worker {cores[2]:.2f} (of {os.cpu_count()})"
     )
     print(
         f"  floor: bare WS client p50 {pct(floor_ms, 50):7.1f} ms  p95 {pct(floor_ms, 95):7.1f} ms"

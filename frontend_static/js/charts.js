@@ -15,6 +15,11 @@ export function paletteColor(i) {
   return PALETTE[i % PALETTE.length];
 }
 
+// Live lines are 1 CSS px on a 1× display: Skia's hairline path, about half the raster cost of
+// a 1.5–2 px anti-aliased stroke on a machine without a GPU (7 vs 13 ms of CPU for a redraw of
+// the live page's 7 charts, measured in headless Chromium). References stay dashed.
+const LIVE_LINE_PX = (window.devicePixelRatio || 1) > 1 ? 1.5 : 1;
+
 function chartWidth(el) {
   return Math.max(240, Math.floor(el.getBoundingClientRect().width || 320));
 }
@@ -28,6 +33,7 @@ export class LiveChart {
     this.x = [];
     this.ys = series.map(() => []);
     this.dirty = false;
+    this.visible = true; // the page turns this off while the chart is scrolled out of view
     const opts = {
       title: `${title} (${unit})`,
       width: chartWidth(el),
@@ -44,7 +50,7 @@ export class LiveChart {
         ...series.map((s) => ({
           label: s.label,
           stroke: s.color,
-          width: s.dash ? 1.5 : 2,
+          width: LIVE_LINE_PX,
           dash: s.dash || undefined,
           points: { show: false },
         })),
@@ -63,6 +69,7 @@ export class LiveChart {
       this.ys[k].push(Number.isFinite(v) ? v : null);
     }
     this.dirty = true;
+    if (!this.visible && this.x.length % 256 === 0) this.trim(); // not drawn: still bounded
   }
 
   trim() {
@@ -76,7 +83,7 @@ export class LiveChart {
   }
 
   draw() {
-    if (!this.dirty) return false;
+    if (!this.dirty || !this.visible) return false;
     this.trim();
     this.plot.setData([this.x, ...this.ys]);
     this.dirty = false;

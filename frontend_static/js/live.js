@@ -19,7 +19,10 @@ export const liveStats = {
   rows: 0,
   draws: 0,
   reconnects: 0,
-  latencyMs: [],
+  latencyMs: [], // tick → chart drawn (uPlot's canvas work done), per redraw
+  arriveMs: [], // tick → frame in onmessage, per frame
+  waitMs: [], // newest frame in onmessage → redraw starts, per redraw
+  drawCostMs: [], // the redraw itself (all charts + sole map), per redraw
   lastWallS: 0,
   sessionId: null,
   state: "idle",
@@ -76,7 +79,7 @@ function soleMap() {
 
 export async function renderLive(main, id, page) {
   let session = await api.get(`sessions/${id}`);
-  Object.assign(liveStats, { frames: 0, rows: 0, draws: 0, reconnects: 0, latencyMs: [], sessionId: id, state: "idle" });
+  Object.assign(liveStats, { frames: 0, rows: 0, draws: 0, reconnects: 0, latencyMs: [], arriveMs: [], waitMs: [], drawCostMs: [], sessionId: id, state: "idle" });
   const snap = session.plan_snapshot || {};
   const mode = snap.mode || "";
   let currentMode = session.parameters?.mode || mode;
@@ -337,6 +340,7 @@ export async function renderLive(main, id, page) {
     if (key === builtFor && charts.length) return;
     builtFor = key;
     for (const c of charts) c.destroy();
+    visibility.disconnect();
     charts = [];
     chartsEl.replaceChildren();
     const idx = new Map(channels.map((c, i) => [c, i]));
@@ -354,6 +358,7 @@ export async function renderLive(main, id, page) {
       chartsEl.append(box);
       const chart = new LiveChart(box, opts);
       charts.push(chart);
+      visibility.observe(box);
       return chart;
     };
     for (const j of joints) {
@@ -393,9 +398,13 @@ export async function renderLive(main, id, page) {
   }
 
   let pendingWall = 0;
+  let pendingArrive = 0;
   let rowCount = 0;
   let taxelIdx = null;
   let lastRow = null;
+  let drawTimer = 0;
+  let clockText = "";
+  const soleFill = { left: [], right: [] };
   function onFrame({ rows, cols, wall, values }) {
     liveStats.frames += 1;
     liveStats.rows += rows;
@@ -410,34 +419,74 @@ export async function renderLive(main, id, page) {
     if (rows) {
       lastRow = values.subarray((rows - 1) * cols, rows * cols);
       pendingWall = wall[rows - 1];
-      if (tIndex >= 0) clock.textContent = `t = ${values[(rows - 1) * cols + tIndex].toFixed(1)} s`;
+      pendingArrive = performance.now();
+      keep(liveStats.arriveMs, Date.now() - pendingWall * 1000);
     }
-    if (!raf) raf = requestAnimationFrame(draw);
+    scheduleDraw();
   }
 
-  function draw(now) {
-    raf = 0;
-    if (now - lastDraw < DRAW_PERIOD_MS) {
+  // One redraw per animation frame at most, and at most one every DRAW_PERIOD_MS: a frame that
+  // arrives sooner waits on a timer (not on a spinning requestAnimationFrame loop, whose empty
+  // frames still cost a compositor commit each). All DOM writes happen in draw().
+  function scheduleDraw() {
+    if (raf || drawTimer) return;
+    const wait = lastDraw + DRAW_PERIOD_MS - performance.now();
+    if (wait <= 1) {
       raf = requestAnimationFrame(draw);
-      return;
+    } else {
+      drawTimer = setTimeout(() => {
+        drawTimer = 0;
+        raf = requestAnimationFrame(draw);
+      }, wait);
     }
-    lastDraw = now;
+  }
+
+  function draw() {
+    raf = 0;
+    const start = performance.now();
+    lastDraw = start;
+    const wallDrawn = pendingWall;
+    const arrived = pendingArrive;
     let drew = false;
     for (const c of charts) drew = c.draw() || drew;
-    if (drew && lastRow && taxelIdx) {
+    if (lastRow && tIndex >= 0) {
+      const text = `t = ${lastRow[tIndex].toFixed(1)} s`;
+      if (text !== clockText) clock.textContent = clockText = text;
+    }
+    if (lastRow && taxelIdx) {
       for (const side of ["left", "right"]) {
         taxelIdx[side].forEach((i, k) => {
-          if (i >= 0) soles.cells[side][k].setAttribute("fill", pressureColor(lastRow[i]));
+          if (i < 0) return;
+          const fill = pressureColor(lastRow[i]);
+          if (fill !== soleFill[side][k]) soles.cells[side][k].setAttribute("fill", (soleFill[side][k] = fill));
         });
       }
     }
-    if (drew && pendingWall) {
-      // End-to-end latency: the tick's wall-clock time → its sample on screen.
-      liveStats.latencyMs.push(Date.now() - pendingWall * 1000);
-      if (liveStats.latencyMs.length > 20000) liveStats.latencyMs.splice(0, 10000);
-      liveStats.lastWallS = pendingWall;
-      liveStats.draws += 1;
+    if (drew && wallDrawn) {
+      // uPlot draws in a microtask queued by setData: this one runs after it.
+      queueMicrotask(() => {
+        // End-to-end latency: the tick's wall-clock time → its sample drawn on the canvas.
+        keep(liveStats.latencyMs, Date.now() - wallDrawn * 1000);
+        keep(liveStats.waitMs, start - arrived);
+        keep(liveStats.drawCostMs, performance.now() - start);
+        liveStats.lastWallS = wallDrawn;
+        liveStats.draws += 1;
+      });
     }
+  }
+
+  // Charts scrolled out of view keep their data but are not redrawn until they come back.
+  const visibility = new IntersectionObserver((entries) => {
+    for (const e of entries) {
+      const chart = charts.find((c) => c.el === e.target);
+      if (chart) chart.visible = e.isIntersecting;
+    }
+    scheduleDraw();
+  });
+
+  function keep(list, v) {
+    list.push(v);
+    if (list.length > 20000) list.splice(0, 10000);
   }
 
   function onResize() {
@@ -505,8 +554,11 @@ export async function renderLive(main, id, page) {
     openViewer();
     viewerTimer = setInterval(openViewer, VIEWER_REFRESH_MS);
   }
+  let polls = 0;
   pollTimer = setInterval(() => {
-    if (!ended) refresh();
+    // A live stream carries every status change: then polling is only the fallback (every 5 s),
+    // which keeps 5 open pages from costing the server (and the loop's host) 5 requests a second.
+    if (!ended && (liveStats.state !== "live" || ++polls % 5 === 0)) refresh();
   }, 1000);
 
   return () => {
@@ -514,6 +566,8 @@ export async function renderLive(main, id, page) {
     clearInterval(pollTimer);
     clearInterval(viewerTimer);
     cancelAnimationFrame(raf);
+    clearTimeout(drawTimer);
+    visibility.disconnect();
     document.removeEventListener("keydown", onKey);
     window.removeEventListener("resize", onResize);
     for (const c of charts) c.destroy();

@@ -150,8 +150,19 @@ def test_clinician_flow(
     frame = page.frame_locator("#viewer-frame")
     frame.locator("canvas").first.wait_for(state="visible", timeout=40_000)
     assert page.locator("#estop").is_visible()
-    wait_for(lambda: page.evaluate("window.exoLive.draws") >= 3, 30, "the live charts to draw")
+    wait_for(lambda: page.evaluate("window.exoLive.frames") >= 20, 30, "telemetry frames")
     shot(page, "04-live", full_page=False)
+    # Charts below the fold take frames but are not redrawn (CPU for the loop's host)...
+    below = page.evaluate(
+        "document.querySelector('#live-charts .chart').getBoundingClientRect().top"
+        " > window.innerHeight"
+    )
+    if below:
+        assert page.evaluate("window.exoLive.draws") == 0
+    # ...until the therapist scrolls to them: then they draw the history they kept.
+    page.evaluate("document.getElementById('live-charts').scrollIntoView()")
+    wait_for(lambda: page.evaluate("window.exoLive.draws") >= 3, 30, "the live charts to draw")
+    shot(page, "04b-live-charts", full_page=False)
     # The rest runs without the 3D view: on a CPU-only machine it costs the most (the toggle
     # unloads it; it is a control the therapist has too).
     page.get_by_role("button", name="Hide 3D view").click()
@@ -274,15 +285,19 @@ def test_guidance_slider_reaches_the_running_loop(
             [server.token()],
         )
         page.goto(f"{server.url}/#/sessions/{session_id}/live")
+        page.locator("#live-charts .chart").first.scroll_into_view_if_needed(timeout=30_000)
         wait_for(lambda: page.evaluate("window.exoLive.draws") >= 3, 30, "the live charts to draw")
         slider = page.get_by_label("Guidance")
         slider.focus()
         for _ in range(4):
             slider.press("ArrowLeft")  # 100 → 80 %, step 5
         state = page.locator("#slider-guidance_pct-state")
-        wait_for(
-            lambda: state.inner_text().startswith(("applied", "not applied")), 15, "the slider"
-        )
+        # On a loaded host the presses may come further apart than the 250 ms debounce: then
+        # 95 or 85 % is sent (and applied) first. What counts is that 80 % ends up applied.
+        try:
+            wait_for(lambda: slider.get_attribute("data-applied") == "80", 20, "80 % applied")
+        except AssertionError as exc:
+            raise AssertionError(f"{exc}; slider state: {state.inner_text()!r}") from None
         assert state.inner_text().startswith("applied"), state.inner_text()
         row = client.get(f"/sessions/{session_id}").json()
         assert row["parameters"]["guidance_pct"] == 80
