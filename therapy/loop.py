@@ -570,9 +570,21 @@ class ControlKernel:
 
     def _plan(self, q: FloatArray, qd: FloatArray) -> Blended:
         warm, self._warm_trajectory = self._warm_trajectory, None
-        traj = warm.restarted_from(q, qd) if warm is not None else None
-        if traj is None:
+        # a plain Blended, or a subclass that says how it restarts (overrides restarted_from)
+        restart = warm is not None and (
+            type(warm) is Blended or "restarted_from" in type(warm).__dict__
+        )
+        if warm is not None and restart:
+            traj = warm.restarted_from(q, qd)
+        else:
             traj = self._trajectory_factory(q.copy(), qd.copy())
+        ctrl = self.mode.block_controller
+        period = traj.period_s
+        tab = self._table
+        if ctrl is not None and period is not None and (tab is None or tab.inner is not traj.inner):
+            n_tab = int(round(period / self.dt_s))  # a new cycle: its table now, not in a tick
+            if abs(n_tab * self.dt_s - period) <= 1e-9:
+                self._table = self._build_table(ctrl, traj.inner, n_tab)
         self._plan_segments(traj)
         return traj
 
