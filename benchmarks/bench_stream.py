@@ -138,7 +138,11 @@ def viewer_rate(seconds: float = 4.0) -> tuple[float, float, float]:
 def lateness_p99_ms(
     server: LiveServer, client: httpx.Client, sid: int, t0: float, t1: float
 ) -> float:
-    r = client.get(f"/sessions/{sid}/export", params={"format": "parquet"}, timeout=60.0)
+    for _ in range(5):  # the worker may still be compacting its segments (a 500 meanwhile)
+        r = client.get(f"/sessions/{sid}/export", params={"format": "parquet"}, timeout=60.0)
+        if r.status_code < 500:
+            break
+        time.sleep(2.0)
     r.raise_for_status()
     table = pq.read_table(io.BytesIO(r.content), columns=["t_s", "lateness_s"])
     t = table.column("t_s").to_numpy()
@@ -152,6 +156,8 @@ def main() -> int:
     ap.add_argument("--seconds", type=float, default=15.0, help="length of each phase")
     ap.add_argument("--browsers", type=int, default=5)
     ap.add_argument("--device", default="treadmill-3dof")
+    ap.add_argument("--mode", default="passive")
+    ap.add_argument("--trajectory", default="gait")
     ap.add_argument(
         "--nice",
         type=int,
@@ -192,8 +198,8 @@ def main() -> int:
             json={
                 "patient_id": pid,
                 "device": args.device,
-                "mode": "passive",
-                "trajectory": "gait",
+                "mode": args.mode,
+                "trajectory": args.trajectory,
                 "duration_s": duration,
             },
         ).json()["id"]
@@ -209,7 +215,18 @@ def main() -> int:
         # Phase A: no browser (the floor of the lateness), and the bare-client latency floor.
         ws_url = server.url.replace("http", "ws") + f"/api/v1/sessions/{sid}/stream"
         a0 = time.time() - t_session0
-        floor_ms = asyncio.run(ws_floor(ws_url, token, args.seconds))
+        try:
+            floor_ms = asyncio.run(ws_floor(ws_url, token, args.seconds))
+        except Exception as exc:  # the stream ended: say why the session did
+            row = client.get(f"/sessions/{sid}").json()
+            events = client.get(f"/sessions/{sid}/events").json()
+            faults = [
+                (e["kind"], e.get("t_s"), e.get("data")) for e in events if "fault" in e["kind"]
+            ]
+            print(
+                f"stream ended ({exc}); session {row['status']}, faults {faults}", file=sys.stderr
+            )
+            return 1
         a1 = time.time() - t_session0
 
         # Phase B: N browsers on the live page.
@@ -239,7 +256,7 @@ def main() -> int:
                 page.evaluate("window.exoLive.latencyMs.length = 0")
                 page.evaluate(
                     "for (const k of ['arriveMs', 'waitMs', 'drawCostMs'])"
-                    " window.exoLive[k].length = 0; window.exoLive.draws = 0"
+                    " if (window.exoLive[k]) window.exoLive[k].length = 0; window.exoLive.draws = 0"
                 )
             assert server.proc is not None
             server_pid = server.proc.pid
@@ -257,7 +274,7 @@ def main() -> int:
             for page in pages:
                 lat += page.evaluate("window.exoLive.latencyMs.slice()")
                 for key, values in parts.items():
-                    values += page.evaluate(f"window.exoLive.{key}.slice()")
+                    values += page.evaluate(f"(window.exoLive.{key} || []).slice()")
                 draws.append(page.evaluate("window.exoLive.draws"))
             # First paint of the dashboard (fresh context, cold cache) and the browser's floor.
             ctx = browser.new_context()
@@ -293,7 +310,8 @@ def main() -> int:
 
     print(
         f"bench_stream ({args.browsers} browsers at nice {args.nice}, {args.seconds:.0f} s phases,"
-        f" {args.device}, {os.cpu_count()} CPUs, load average {os.getloadavg()[0]:.1f})"
+        f" {args.device} {args.mode} {args.trajectory}, EXO_REALTIME={os.environ.get('EXO_REALTIME', 'auto')},"
+        f" {os.cpu_count()} CPUs, load average {os.getloadavg()[0]:.1f})"
     )
     print(
         f"  tick → chart latency  p50 {pct(lat, 50):7.1f} ms  p95 {pct(lat, 95):7.1f} ms"

@@ -9,7 +9,12 @@ import { TelemetryStream } from "./stream.js";
 const SPEEDS = ["VerySlow", "Slow", "Free", "Fast", "VeryFast"];
 const TERMINAL = new Set(["completed", "stopped", "estopped", "interrupted"]);
 const RAD2DEG = 180 / Math.PI;
-const DRAW_PERIOD_MS = 33; // charts redraw at ≤ 30 Hz: enough for the eye, cheap for the CPU
+// Charts redraw at ≤ 30 Hz (enough for the eye). When a redraw takes longer (a busy host: the
+// page is descheduled mid-redraw), the page redraws less often, down to 10 Hz, so that it keeps
+// spending ≤ 1/4 of its time redrawing; frames are then handled on arrival, not behind redraws.
+const DRAW_PERIOD_MIN_MS = 33;
+const DRAW_PERIOD_MAX_MS = 100;
+const DRAW_BUSY_FRACTION = 0.25;
 const CHART_EVERY = 2;
 const VIEWER_REFRESH_MS = 4 * 60 * 1000; // the viewer cookie lives 10 min
 
@@ -23,6 +28,7 @@ export const liveStats = {
   arriveMs: [], // tick → frame in onmessage, per frame
   waitMs: [], // newest frame in onmessage → redraw starts, per redraw
   drawCostMs: [], // the redraw itself (all charts + sole map), per redraw
+  drawPeriodMs: 0, // the current redraw pacing (adapts to the redraw's cost)
   lastWallS: 0,
   sessionId: null,
   state: "idle",
@@ -403,6 +409,8 @@ export async function renderLive(main, id, page) {
   let taxelIdx = null;
   let lastRow = null;
   let drawTimer = 0;
+  let drawPeriod = DRAW_PERIOD_MIN_MS;
+  let drawCostAvg = 0;
   let clockText = "";
   const soleFill = { left: [], right: [] };
   function onFrame({ rows, cols, wall, values }) {
@@ -425,12 +433,12 @@ export async function renderLive(main, id, page) {
     scheduleDraw();
   }
 
-  // One redraw per animation frame at most, and at most one every DRAW_PERIOD_MS: a frame that
+  // One redraw per animation frame at most, and at most one every drawPeriod ms: a frame that
   // arrives sooner waits on a timer (not on a spinning requestAnimationFrame loop, whose empty
   // frames still cost a compositor commit each). All DOM writes happen in draw().
   function scheduleDraw() {
     if (raf || drawTimer) return;
-    const wait = lastDraw + DRAW_PERIOD_MS - performance.now();
+    const wait = lastDraw + drawPeriod - performance.now();
     if (wait <= 1) {
       raf = requestAnimationFrame(draw);
     } else {
@@ -468,7 +476,11 @@ export async function renderLive(main, id, page) {
         // End-to-end latency: the tick's wall-clock time → its sample drawn on the canvas.
         keep(liveStats.latencyMs, Date.now() - wallDrawn * 1000);
         keep(liveStats.waitMs, start - arrived);
-        keep(liveStats.drawCostMs, performance.now() - start);
+        const cost = performance.now() - start;
+        keep(liveStats.drawCostMs, cost);
+        drawCostAvg += 0.2 * (cost - drawCostAvg);
+        drawPeriod = Math.min(DRAW_PERIOD_MAX_MS, Math.max(DRAW_PERIOD_MIN_MS, drawCostAvg / DRAW_BUSY_FRACTION));
+        liveStats.drawPeriodMs = drawPeriod;
         liveStats.lastWallS = wallDrawn;
         liveStats.draws += 1;
       });
