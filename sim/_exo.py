@@ -833,7 +833,11 @@ class SimulatedExo(SafeContext):
         tab = self._pat_tab
         if tab is not None and ts[0] >= self._pat_from:
             period, rows = self._pat_period, self._pat_rows
-            idx = np.round((ts - self._pat_lag) % period / period * rows).astype(np.intp) % rows
+            x = (ts - self._pat_lag) % period  # the row ctrl_ref picks (round half to even)
+            x /= period
+            x *= rows
+            idx = np.rint(x, out=x).astype(np.intp)
+            idx %= rows
             ctrl[:, pat] = tab[idx]
         elif not self._pat_const:
             for i, t in enumerate(ts.tolist()):
