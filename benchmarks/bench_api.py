@@ -279,7 +279,8 @@ def session_lateness(
             json={"patient_id": patient_id, "device": "full-7dof", "mode": "passive",
                   "trajectory": "gait", "duration_s": seconds, "parameters": {"speed": "Free"}},
         ).json()["id"]  # fmt: skip
-        assert c.post(f"/api/v1/sessions/{sid}/start").status_code == 200
+        started = c.post(f"/api/v1/sessions/{sid}/start")
+        assert started.status_code == 200, f"start: {started.status_code} {started.text}"
         deadline = time.monotonic() + 120
         while time.monotonic() < deadline:  # wait for the worker's first ticks
             live = c.get(f"/api/v1/sessions/{sid}").json().get("live") or {}

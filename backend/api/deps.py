@@ -57,7 +57,10 @@ def get_db(request: Request) -> Iterator[Session]:
 
 
 SettingsDep = Annotated[Settings, Depends(get_settings)]
-SessionDep = Annotated[Session, Depends(get_db)]
+# scope="function": the transaction commits when the route returns, *before* the response is
+# sent (FastAPI's default for yield dependencies ends them after the response: a client could
+# hold a 201 for a write whose commit then failed, or read before it is committed).
+SessionDep = Annotated[Session, Depends(get_db, scope="function")]
 TokenDep = Annotated[str | None, Depends(oauth2_scheme)]
 
 

@@ -45,7 +45,7 @@ from numpy.typing import NDArray
 from backend.services import FinishStatus, SessionSink, SessionSpec
 from backend.services import telemetry_store as store
 from backend.services.device_factory import CONTROL_DT_S, check_backend, make_session_device
-from therapy.realtime import QuietGC, enter_realtime, leave_realtime
+from therapy.realtime import QuietGC, enter_realtime, leave_realtime, realtime_policy
 
 log = logging.getLogger(__name__)
 
@@ -399,8 +399,11 @@ def worker_main(
         sender.send(("event", kind, t_s, dict(data), time.time()))
 
     try:
+        if realtime_policy() == "required":  # refused before any device is built or started
+            enter_realtime()
+            leave_realtime()
         loop, device = _resolve(loop_factory_path)(spec, backend)
-    except Exception as exc:  # bad spec / device: report, never hang the server
+    except Exception as exc:  # bad spec / device / EXO_REALTIME: report, never hang the server
         message = f"{type(exc).__name__}: {exc}"
         event("fault", None, {"code": "start_failed", "message": message})
         failed = {"duration_s": 0.0, "ticks": 0, "telemetry_files": [], "error": message}

@@ -223,3 +223,24 @@ def test_read_sessions_cannot_write(api: Api) -> None:
     else:
         with pytest.raises(OperationalError), database.read_session() as db:
             db.execute(text("UPDATE users SET full_name = 'x' WHERE username = 'ther1'"))
+
+
+def test_a_write_is_acknowledged_only_after_its_commit(api: Api) -> None:
+    """The request's transaction commits before the response is sent: a commit that fails is
+    an error to the client, never a 201 for a record that does not exist."""
+    database: Database = api.app.state.db
+    fail = [True]
+
+    def refuse(_conn: Any) -> None:
+        if fail[0]:
+            fail[0] = False
+            raise OperationalError("COMMIT", {}, Exception("disk I/O error"))
+
+    event.listen(database.engine, "commit", refuse)
+    try:
+        r = api.post(f"{V1}/patients", "ther1", json=patient_body("MRN-LOST"))
+    finally:
+        event.remove(database.engine, "commit", refuse)
+    assert r.status_code >= 500, f"acknowledged ({r.status_code}) though the commit failed"
+    page = api.get(f"{V1}/patients?q=MRN-LOST", "ther1").json()
+    assert page["total"] == 0
