@@ -527,7 +527,8 @@ class SimulatedExo(SafeContext):
         if tab is not None:
             table, self._pat_period, self._pat_rows, self._pat_lag, self._pat_from = tab
             self._pat_tab = np.ascontiguousarray(table[:, self._pat_pos])
-        self._ctrl_pat[:] = self.patient.ctrl_ref(0.0)[self._pat_pos]
+        if self._pat_const:  # written once here; otherwise by every advance()
+            self._ctrl_pat[:] = self.patient.ctrl_ref(0.0)[self._pat_pos]
         self._coupled = bool(self._eq_ids.size)
         self._sat_any = False
         self._extra = np.zeros(self._n)
