@@ -144,6 +144,8 @@ class SimulatedExo(SafeContext):
         self.data = mujoco.MjData(self.model)
         self._index()
         self._belt_ramp_s = 0.0
+        self._belt_start_s = 0.0
+        self._belt_end_s: float | None = None
         self._belt_stop: tuple[float, float, float] | None = None
         if self._belt_d >= 0 and self.options.gait_pace_known:
             # Lokomat-style: the belt follows the gait pattern (unless its speed is given) and
@@ -151,6 +153,11 @@ class SimulatedExo(SafeContext):
             if self.options.treadmill_speed_m_s is None:
                 self.spec = replace(self.spec, belt_speed_m_s=self.gait_belt_speed_m_s())
             self._belt_ramp_s = self.options.gait_blend_in_s
+            self._belt_start_s = self.options.belt_start_s
+            self._belt_end_s = self.options.belt_stop_at_s
+        self._belt_timed = bool(
+            self._belt_ramp_s or self._belt_start_s or self._belt_end_s is not None
+        )
         self.reset(seed)
 
     # -- construction ------------------------------------------------------------------------
@@ -445,12 +452,21 @@ class SimulatedExo(SafeContext):
         return float(d.geom_xpos[geoms[int(np.argmin(z))], 0] - d.xpos[self._pelvis_body, 0])
 
     def belt_speed_m_s(self, t_s: float) -> float:
-        """Belt speed at time ``t_s`` (quintic ramp from 0 when synchronised to the gait; once
-        `stop_belt` was called, a quintic ramp from the speed then to rest)."""
+        """Belt speed at time ``t_s`` (with a known gait pace: at rest until ``belt_start_s``,
+        then a quintic ramp from 0 over ``gait_blend_in_s``, and back to rest on the same ramp
+        from ``belt_stop_at_s``; once `stop_belt` was called, a
+        quintic ramp from the speed then to rest)."""
         v = self.spec.belt_speed_m_s
-        if self._belt_ramp_s > 0.0 and t_s < self._belt_ramp_s:
-            x = max(t_s, 0.0) / self._belt_ramp_s
+        t_ramp = t_s - self._belt_start_s
+        if self._belt_timed and t_ramp < 0.0:
+            v = 0.0
+        elif self._belt_ramp_s > 0.0 and t_ramp < self._belt_ramp_s:
+            x = t_ramp / self._belt_ramp_s
             v *= x * x * x * (10.0 - 15.0 * x + 6.0 * x * x)
+        end = self._belt_end_s
+        if end is not None and t_s >= end:  # the planned stop at the session's end
+            y = min((t_s - end) / self._belt_ramp_s, 1.0) if self._belt_ramp_s > 0.0 else 1.0
+            v *= 1.0 - y * y * y * (10.0 - 15.0 * y + 6.0 * y * y)
         stop = self._belt_stop
         if stop is not None and t_s >= stop[0]:
             t0, v0, dur = stop
@@ -739,7 +755,7 @@ class SimulatedExo(SafeContext):
         if self._belt_d >= 0:
             self._qvel[self._belt_d] = -(
                 self.belt_speed_m_s(self._t)
-                if self._belt_ramp_s or self._belt_stop is not None
+                if self._belt_timed or self._belt_stop is not None
                 else self.spec.belt_speed_m_s
             )
             if self._qpos[self._belt_q] < -_BELT_WRAP_M:
@@ -846,7 +862,7 @@ class SimulatedExo(SafeContext):
         if self._belt_d >= 0:
             if self._qpos[self._belt_q] < -_BELT_WRAP_M:
                 self._qpos[self._belt_q] += _BELT_WRAP_M  # the belt is uniform: wrap it
-            if self._belt_ramp_s or self._belt_stop is not None:
+            if self._belt_timed or self._belt_stop is not None:
                 v = [-self.belt_speed_m_s(t) for t in ts.tolist()]
             else:
                 v = [-self.spec.belt_speed_m_s] * n

@@ -73,6 +73,12 @@ class SimOptions:
     # this time, and (treadmill/hemiplegic, no treadmill_speed_m_s) the belt, synchronised to
     # the gait, ramps up from 0 with it (the loop trajectory's blend-in is 2 s by default)
     gait_blend_in_s: float = 2.0
+    # with a known gait pace: the belt stays at rest this long before its ramp-up (a therapist
+    # moves the patient into the gait's start pose first; therapy.treadmill_gait.BeltStart)
+    belt_start_s: float = 0.0
+    # ... and brakes to rest from this time on the same ramp (the gait slows down with it
+    # before the patient is moved back to standing); None: runs until stopped
+    belt_stop_at_s: float | None = None
 
     @classmethod
     def from_kwargs(cls, kwargs: Mapping[str, Any]) -> SimOptions:
@@ -125,6 +131,9 @@ class SimOptions:
         if self.treadmill_speed_m_s is not None:
             _num("treadmill_speed_m_s", self.treadmill_speed_m_s, 0.0, 3.0)
         _num("gait_blend_in_s", self.gait_blend_in_s, 0.0, 60.0)
+        _num("belt_start_s", self.belt_start_s, 0.0, 60.0)
+        if self.belt_stop_at_s is not None:
+            _num("belt_stop_at_s", self.belt_stop_at_s, 0.0, 1e6)
         if self.knee_spring_k_nm_per_rad is not None:
             _num("knee_spring_k_nm_per_rad", self.knee_spring_k_nm_per_rad, 0.0, 500.0)
         if self.harness_stiffness_n_per_m is not None:

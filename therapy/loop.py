@@ -66,7 +66,7 @@ from therapy.trajectories import (
     PlaybackClock,
     build_trajectory,
 )
-from therapy.treadmill_gait import treadmill_trajectory, uses_treadmill_gait
+from therapy.treadmill_gait import belt_timing, treadmill_trajectory, uses_treadmill_gait
 
 FloatArray = NDArray[np.float64]
 
@@ -1045,13 +1045,20 @@ def build_kernel(
         }
         if uses_treadmill_gait(spec.trajectory, spec.scenario, prm.get("trajectory_options")):
             # walking on the belt: stance solved so the foot moves at the belt's speed
-            traj = treadmill_trajectory(
+            # the pose blends and the clock's ramps are the belt's rest, ramp-up and stop (sim
+            # options belt_start_s / gait_blend_in_s / belt_stop_at_s; device_factory sets
+            # them from the same numbers)
+            pose_s, ramp_s, stop_s = belt_timing(spec.sim, spec.duration_s, spec.period_s)
+            traj: Blended = treadmill_trajectory(
                 profile,
                 patient,
                 act,
                 q0,
                 qd0,
                 belt_speed_m_s=(spec.sim or {}).get("treadmill_speed_m_s"),
+                pose_s=pose_s,
+                ramp_s=ramp_s,
+                stop_s=stop_s,
                 **traj_kw,
             )
         else:

@@ -23,6 +23,7 @@ height (the frame's walking height). Units: SI, radians.
 
 from __future__ import annotations
 
+import copy
 import math
 from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass
@@ -65,22 +66,37 @@ DEFAULT_HIP_DROP_M = 0.02
 BLEND_OUT = (0.56, 0.70)  # stance → normative swing
 BLEND_IN = (0.84, 1.0)  # normative swing → belt-matched stance (the foot lands at belt speed)
 LANDING_CLEARANCE_M = 0.02
+#: The loaded sole (shoe, heel pad; the simulator's soft taxel contacts) compresses a few mm
+#: under the body's weight (measured ≈ 3.5 mm at 600 N on one foot): the loaded stance puts
+#: the contact points this far below the belt surface, so that the stance leg holds the pelvis
+#: at its planned height and the swing foot's clearance is what the plan says.
+SOLE_COMPRESSION_M = 0.004
+#: Lowest point of the swing foot above the belt at least this much in mid-swing (a half-sine
+#: from toe-off over ``SWING_LIFT_SPAN``; adults clear ≈ 1–2 cm, the exo's cuffed foot and
+#: the tracking error under load want more); the stance IK's landing takes over after it.
+SWING_CLEARANCE_M = 0.025
+SWING_LIFT_SPAN = (TOE_OFF_PHASE, 0.90)
 #: Mid-stance (foot flat, ankle under the hip); the pelvis height follows the stance leg with
 #: its normative knee angle (a harnessed pelvis still rises and falls a few cm).
 MID_STANCE_PHASE = 0.22
 PELVIS_RISE_M = 0.015
+DIP_STEPS = 11  # pelvis dips tried, 0 .. 2·PELVIS_RISE_M
 KNEE_MIN_RAD = math.radians(10.0)
 #: Feasibility (belt speed) is judged up to the other foot's heel strike; after it, in
 #: double support, the trailing foot's contact is kept as well as it can be.
 FEASIBLE_UNTIL_PHASE = 0.5
 FOOT_FLAT_PHASE = 0.12
-HEEL_OFF_PHASE = 0.30
+#: Heel-off late in single support: a heel lifted while the foot carries the body needs the
+#: plantarflexors' push-off moment (GRF at the toes ≈ 0.17 m ahead of the ankle: ≈ 90 N·m at
+#: 550 N), which a passive patient does not give and a 30 N·m exo ankle (paper 000) cannot;
+#: the heel rises as the other leg takes the weight (Lokomat-like flat-footed stance).
+HEEL_OFF_PHASE = 0.45
 MAX_HEEL_PITCH_RAD = math.radians(15.0)
 MAX_TOE_PITCH_RAD = math.radians(45.0)
 #: The stance ankle's peak rate stays within this fraction of its drive's maximum speed
 #: (`PeriodicGait`'s ``speed_fraction`` for the normative swing).
 SPEED_FRACTION = 0.8
-DEFAULT_HARMONICS = 24
+DEFAULT_HARMONICS = 48
 _SAMPLES = 480
 
 
@@ -262,21 +278,28 @@ class TreadmillGait(Trajectory):
         legs_norm = [
             (idx, sh, side, np.roll(q_norm[:, list(idx)], -sh, axis=0)) for idx, sh, side in legs
         ]
-        self.feasible_speed_m_s = min(
-            self._feasible_speed(ln, phase, side) for _, _, side, ln in legs_norm
-        )
+        self.pelvis_dip_m = 2.0 * PELVIS_RISE_M
+        # feasibility (speed, dip, knee off the straight leg) on the uncompressed geometry;
+        # the plan itself with the loaded sole's compression (`contact_height_m`)
+        self._compress = False
+        self.feasible_speed_m_s = self._feasible_speed(legs_norm, phase)
         v = self.feasible_speed_m_s if belt_speed_m_s is None else float(belt_speed_m_s)
         self.belt_speed_m_s = v
+        self.pelvis_dip_m = self._least_dip(legs_norm, phase, v)
         self.infeasibility = 0.0
         for idx, sh, side, leg_norm in legs_norm:
-            leg, bad = self._stance(leg_norm, phase, v, side)
-            self.infeasibility = max(self.infeasibility, bad)
+            self._compress = False
+            self.infeasibility = max(self.infeasibility, self._stance(leg_norm, phase, v, side)[1])
+            self._compress = True
+            leg, _ = self._stance(leg_norm, phase, v, side)
+            leg = self._lift_swing(self._swing_ankle(leg, phase), phase)
             q[:, list(idx)] = np.roll(leg, sh, axis=0)
         # within the patient's range (the IK's straight-knee end, the ankle at the ends of stance)
         for j, name in enumerate(self.joint_names):
             lo, hi = rom.get(name, (-math.inf, math.inf))
             if hi - lo > 2.0 * rom_margin_rad:
                 np.clip(q[:, j], lo + rom_margin_rad, hi - rom_margin_rad, out=q[:, j])
+        self._limit_rates(q, period)
         # fit back into a truncated Fourier series per joint (analytic derivatives)
         k = np.arange(1, self.harmonics + 1, dtype=np.float64)
         theta = 2.0 * np.pi * phase
@@ -306,24 +329,167 @@ class TreadmillGait(Trajectory):
 
     def _pelvis_height(self) -> Callable[[FloatArray], FloatArray]:
         """Pelvis height above the belt at leg phase ``s`` (half-cycle periodic: the same for
-        both legs at any instant): highest in mid-stance, lowest in double support, like a
-        harnessed walker's (``PELVIS_RISE_M`` about the frame's walking height)."""
-        mean = self.geometry.hip_height_m
+        both legs at any instant): highest in mid-stance (``PELVIS_RISE_M`` above the frame's
+        walking height), lowest in double support, ``pelvis_dip_m`` lower (`_least_dip`)."""
+        top = self.geometry.hip_height_m + PELVIS_RISE_M
+        dip = self.pelvis_dip_m
 
         def height(s: FloatArray) -> FloatArray:
-            return np.asarray(mean + PELVIS_RISE_M * np.cos(4.0 * np.pi * (s - MID_STANCE_PHASE)))
+            c = np.cos(4.0 * np.pi * (s - MID_STANCE_PHASE))
+            return np.asarray(top - 0.5 * dip * (1.0 - c))
 
         return height
 
-    def _feasible_speed(self, leg_norm: FloatArray, phase: FloatArray, side: str) -> float:
-        """The fastest belt the held pelvis's legs can follow: bisection on the speed until
-        the stance needs no straighter knee than ``KNEE_MIN_RAD`` (off the singular straight
-        leg), keeps hip and ankle inside their ranges and the ankle within its drive's speed."""
+    @staticmethod
+    def contact_height_m(s: FloatArray) -> FloatArray:
+        """Planned height (m) of the stance foot's contact point relative to the belt surface
+        at leg phase ``s`` (0 = heel strike): ``−SOLE_COMPRESSION_M`` while the foot carries
+        load (in over the loading response, out from the other heel strike to toe-off), 0 at
+        heel strike and toe-off; less where the leg's reach ends
+        (`_compression_within_reach`; the feasibility is judged uncompressed)."""
+        s = np.asarray(s, dtype=np.float64)
+        load = _ramp_v(s / FOOT_FLAT_PHASE) * (
+            1.0 - _ramp_v((s - FEASIBLE_UNTIL_PHASE) / (TOE_OFF_PHASE - FEASIBLE_UNTIL_PHASE))
+        )
+        return np.where((s >= 0.0) & (s <= TOE_OFF_PHASE), -SOLE_COMPRESSION_M * load, 0.0)
+
+    def _compression_within_reach(
+        self, ax: FloatArray, az: FloatArray, s: FloatArray
+    ) -> FloatArray:
+        """`contact_height_m` (≤ 0), less where the leg could not reach that much lower
+        without straightening the knee past ``KNEE_MIN_RAD / 2`` (at the ends of stance the
+        leg is near its full reach: there the sole is pressed less)."""
+        g = self.geometry
+        l1, l2 = g.thigh_m, g.shank_m
+        k = 0.5 * KNEE_MIN_RAD
+        r_max = math.sqrt(l1 * l1 + l2 * l2 + 2.0 * l1 * l2 * math.cos(k))
+        r = np.hypot(ax, az)
+        allow = np.maximum(r_max - r, 0.0) * r / np.maximum(np.abs(az), 1e-6)
+        return -np.minimum(-self.contact_height_m(s), allow)
+
+    def swing_clearance_m(self, leg: FloatArray, phase: FloatArray) -> FloatArray:
+        """Lowest point of the foot (heel, midfoot, met, hallux contact spheres) above the belt
+        for one leg's samples (columns hip, knee[, ankle]; right-leg phase)."""
+        g = self.geometry
+        hip, knee = leg[:, 0], leg[:, 1]
+        pitch = hip - knee + (leg[:, 2] if leg.shape[1] > 2 else 0.0)
+        low = np.full(phase.size, np.inf)
+        for frac in (HEEL_CONTACT_FRAC, 0.22, 0.5, TOE_CONTACT_FRAC):
+            _, z = g.contact_xz_v(hip, knee, pitch, np.full(phase.size, frac))
+            low = np.minimum(low, z)
+        return low + self._pelvis_height()(phase)
+
+    def _limit_rates(self, q: FloatArray, period: float) -> None:
+        """Within each drive's speed budget (``SPEED_FRACTION`` of its maximum speed) in swing:
+        where a joint's swing moves faster (the knee's extension after the lifted swing, the
+        blends), smooth it locally (circular 3-point average on a dilated mask of the excess,
+        repeated); elsewhere the samples are kept. In place, (samples, joints)."""
+        n_s = q.shape[0]
+        dt = period / n_s
+        w = max(int(round(0.02 * n_s)), 1)
+        phase = np.arange(n_s) / n_s
+        for j, name in enumerate(self.joint_names):
+            vmax = self._vmax.get(name)
+            if vmax is None:
+                continue
+            # swing only: the stance is the belt's (its ankle rate is `_stance`'s constraint)
+            lag = 0.5 if name.startswith("left_") else 0.0
+            swing = np.mod(phase - lag, 1.0) >= BLEND_OUT[0]
+            budget = SPEED_FRACTION * vmax
+            col = q[:, j]
+            for _ in range(400):
+                rate = np.abs(np.roll(col, -1) - np.roll(col, 1)) / (2.0 * dt)
+                over = (rate > budget) & swing
+                if not over.any():
+                    break
+                mask = np.zeros(n_s, dtype=bool)
+                for k in range(-w, w + 1):
+                    mask |= np.roll(over, k)
+                smooth = 0.25 * np.roll(col, 1) + 0.5 * col + 0.25 * np.roll(col, -1)
+                mask &= swing
+                col[mask] = smooth[mask]
+
+    @staticmethod
+    def _swing_ankle(leg: FloatArray, phase: FloatArray) -> FloatArray:
+        """In swing the ankle goes from its toe-off angle to its heel-strike angle on one
+        minimum-jerk move (as a Lokomat's foot lifter holds the foot up) instead of the
+        normative plantarflexion and back, which a passive foot does not need and a slow
+        ankle drive (paper 000: 1.87 rad/s) cannot follow; the foot's clearance is
+        `_lift_swing`'s. No ankle: unchanged."""
+        if leg.shape[1] < 3:
+            return leg
+        out = leg.copy()
+        i0 = int(round(TOE_OFF_PHASE * phase.size))
+        a0, a1 = float(leg[i0, 2]), float(leg[0, 2])
+        sw = phase >= TOE_OFF_PHASE
+        x = (phase[sw] - TOE_OFF_PHASE) / (1.0 - TOE_OFF_PHASE)
+        out[sw, 2] = a0 + (a1 - a0) * _ramp_v(x)
+        return out
+
+    def _lift_swing(self, leg: FloatArray, phase: FloatArray) -> FloatArray:
+        """Raise the swing foot where the normative swing (or its blend with the stance)
+        would pass lower than `SWING_CLEARANCE_M`'s half-sine over `SWING_LIFT_SPAN`: the
+        ankle goes up by the shortfall (dilated and smoothed over ±3 % of the cycle), hip and
+        knee by the leg's IK, the foot's pitch kept (the ankle angle follows)."""
+        a, b = SWING_LIFT_SPAN
+        x = np.clip((phase - a) / (b - a), 0.0, 1.0)
+        target = SWING_CLEARANCE_M * np.sin(np.pi * x)
+        need = np.maximum(target - self.swing_clearance_m(leg, phase), 0.0)
+        need[(phase < a) | (phase > b)] = 0.0
+        if not np.any(need > 1e-5):
+            return leg
+        w = max(int(round(0.03 * phase.size)), 1)
+        dil = np.max([np.roll(need, k) for k in range(-w, w + 1)], axis=0)
+        hann = np.hanning(2 * w + 3)[1:-1]
+        hann /= hann.sum()
+        lift = np.convolve(np.concatenate([dil[-w:], dil, dil[:w]]), hann, mode="valid")
+        g = self.geometry
+        out = leg.copy()
+        hip, knee = leg[:, 0], leg[:, 1]
+        pitch = hip - knee + (leg[:, 2] if leg.shape[1] > 2 else 0.0)
+        ax, az = np.empty(phase.size), np.empty(phase.size)
+        for i in range(phase.size):
+            ax[i], az[i] = g.ankle_xz(float(hip[i]), float(knee[i]))
+        h2, k2, _ = g.leg_ik_v(ax, az + lift)
+        on = lift > 1e-6
+        out[on, 0], out[on, 1] = h2[on], k2[on]
+        if leg.shape[1] > 2:
+            out[on, 2] = (pitch - h2 + k2)[on]
+        return out
+
+    def _least_dip(self, legs_norm: Sequence[Any], phase: FloatArray, v: float) -> float:
+        """The smallest double-support dip of the pelvis (m, one of `DIP_STEPS` up to
+        ``2·PELVIS_RISE_M``) with which the stance at belt speed ``v`` is feasible (`_stance`),
+        else the least infeasible one: the stance knees stay as straight as the reach allows.
+        Near the straight leg the knee angle grows fast with the hip's drop (2·acos(1 − d/L):
+        3.5 cm on an 0.8 m leg is 34°); a flexed knee under the body's weight costs the knee
+        drive ≈ F·(l₁l₂/L)·sin k, and a crouched leg tilts the shank over the flat foot into
+        the ankle's dorsiflexion limit. A higher pelvis also gives the swing foot clearance."""
+        best, best_bad = 0.0, math.inf
+        for dip in np.linspace(0.0, 2.0 * PELVIS_RISE_M, DIP_STEPS):
+            self.pelvis_dip_m = float(dip)
+            bad = max(self._stance(ln, phase, v, side)[1] for _, _, side, ln in legs_norm)
+            if bad <= 0.0:
+                return float(dip)
+            if bad < best_bad:
+                best, best_bad = float(dip), bad
+        self.pelvis_dip_m = best
+        return best
+
+    def _feasible_speed(self, legs_norm: Sequence[Any], phase: FloatArray) -> float:
+        """The fastest belt the held pelvis's legs can follow with some pelvis dip
+        (`_least_dip`): bisection on the speed until the stance needs no straighter knee
+        than ``KNEE_MIN_RAD`` (off the singular straight leg), keeps hip and ankle inside
+        their ranges and the ankle within its drive's speed."""
         lo, hi = 0.05, 2.5
-        for _ in range(20):
+
+        def bad(v: float) -> float:
+            self._least_dip(legs_norm, phase, v)
+            return max(self._stance(ln, phase, v, side)[1] for _, _, side, ln in legs_norm)
+
+        for _ in range(16):
             mid = 0.5 * (lo + hi)
-            _, bad = self._stance(leg_norm, phase, mid, side)
-            lo, hi = (lo, mid) if bad > 0.0 else (mid, hi)
+            lo, hi = (lo, mid) if bad(mid) > 0.0 else (mid, hi)
         return lo
 
     def _stance(
@@ -351,6 +517,8 @@ class TreadmillGait(Trajectory):
         lift_in = _ramp_v(s / (BLEND_IN[0] - 1.0))
         lift_out = _ramp_v((s - TOE_OFF_PHASE) / (BLEND_OUT[1] - TOE_OFF_PHASE))
         z = z + LANDING_CLEARANCE_M * np.where(s < 0.0, lift_in, lift_out)
+        if self._compress and not has_ankle:
+            z = z + self.contact_height_m(s)
         # before heel strike the foot comes up to the belt's speed from rest (relative to the
         # hip) at the start of the blend-in: x' = −v·(1 − s/s_in) for s in [s_in, 0]
         s_in = BLEND_IN[0] - 1.0
@@ -372,6 +540,8 @@ class TreadmillGait(Trajectory):
                 pitch_to * _ramp_v((s - HEEL_OFF_PHASE) / (TOE_OFF_PHASE - HEEL_OFF_PHASE)),
             )
             ax, az = g.ankle_from_contact(x, z, pitch, frac)
+            if self._compress:
+                az = az + self._compression_within_reach(ax, az, s)
             hip, knee, short = g.leg_ik_v(ax, az)
             ankle = pitch - hip + knee
             ik = np.stack([hip, knee, ankle], axis=1)
@@ -488,11 +658,20 @@ class TreadmillGait(Trajectory):
         )
         n = len(self.joint_names)
         self._offset = np.concatenate([self._a0, np.zeros(2 * n)])
+        self.time_shift_s = 0.0
+
+    def shifted(self, time_shift_s: float) -> TreadmillGait:
+        """The same gait started ``time_shift_s`` into its cycle: ``g'(t) = g(t + shift)``
+        (shares the fitted series)."""
+        out = copy.copy(self)
+        out.time_shift_s = float(time_shift_s)
+        return out
 
     # -- evaluation ---------------------------------------------------------------------------
     def sample_block(self, t_s: FloatArray, q: FloatArray, qd: FloatArray, qdd: FloatArray) -> None:
         n = q.shape[1]
-        ang = np.multiply.outer(np.asarray(t_s, dtype=np.float64) * self._omega, self._k)
+        t = np.asarray(t_s, dtype=np.float64) + self.time_shift_s
+        ang = np.multiply.outer(t * self._omega, self._k)
         out = np.hstack([np.cos(ang), np.sin(ang)]) @ self._w.T
         out += self._offset
         q[:] = out[:, :n]
@@ -500,7 +679,7 @@ class TreadmillGait(Trajectory):
         qdd[:] = out[:, 2 * n :]
 
     def sample_into(self, t_s: float, q: FloatArray, qd: FloatArray, qdd: FloatArray) -> None:
-        ang = self._k * (self._omega * t_s)
+        ang = self._k * (self._omega * (t_s + self.time_shift_s))
         out = self._w @ np.concatenate([np.cos(ang), np.sin(ang)]) + self._offset
         n = q.shape[0]
         q[:] = out[:n]
@@ -508,7 +687,7 @@ class TreadmillGait(Trajectory):
         qdd[:] = out[2 * n :]
 
     def stride_index(self, t_s: float) -> int:
-        return int(t_s // float(self.period_s or 1.0))
+        return int((t_s + self.time_shift_s) // float(self.period_s or 1.0))
 
     # -- checks -------------------------------------------------------------------------------
     def contact_speed_m_s(
@@ -533,6 +712,229 @@ class TreadmillGait(Trajectory):
         x = np.where(hz <= tz, hx, tx - span)
         z = np.minimum(hz, tz) + self._pelvis_height()(p)
         return -np.gradient(x, p * T), z
+
+
+#: The session starts the gait at the right leg's mid-stance: that leg stands on its foot flat
+#: under the hip (nearly the standing pose, so it need not move on the belt), the left one is
+#: in mid-swing (it lifts off the belt: nothing is dragged while the belt is at rest).
+START_PHASE = MID_STANCE_PHASE
+#: Standing → the start pose with the belt at rest (min-jerk); then the gait clock and the
+#: belt speed up together (`BeltStart`). The simulator's ``belt_start_s`` is this time.
+DEFAULT_POSE_BLEND_S = 1.0
+
+
+def _ramp_integral(x: FloatArray) -> FloatArray:
+    """∫₀ˣ of the quintic ramp (x ≥ 0): 2.5x⁴ − 3x⁵ + x⁶ up to 1, then ½ + (x − 1)."""
+    xc = np.clip(x, 0.0, 1.0)
+    return xc**4 * (2.5 - 3.0 * xc + xc * xc) + np.maximum(x - 1.0, 0.0)
+
+
+def belt_schedule(
+    duration_s: float,
+    period_s: float,
+    *,
+    pose_s: float = DEFAULT_POSE_BLEND_S,
+    ramp_s: float = 2.0,
+) -> float | None:
+    """When the gait clock and the belt start slowing down (s) so that the gait comes to rest
+    in a start-like pose (one leg in mid-stance, the other in mid-swing: the clock stops a
+    whole number of half cycles after it started) and the patient is back at standing, belt at
+    rest, by ``duration_s``: the latest ``pose_s + k·T/2`` with ``+ ramp_s + pose_s`` ≤
+    ``duration_s``, after the ramp-up. None: the session is too short for it (the belt then
+    runs until the device is stopped)."""
+    half = 0.5 * float(period_s)
+    k = math.floor((duration_s - 2.0 * pose_s - ramp_s) / half + 1e-9)
+    stop = pose_s + k * half
+    if k < 0 or stop < pose_s + ramp_s - 1e-9:
+        return None
+    return stop
+
+
+def belt_timing(
+    sim_options: Mapping[str, Any] | None, duration_s: float, period_s: float
+) -> tuple[float, float, float | None]:
+    """(pose_s, ramp_s, stop_s) of a belt-adapted session: the simulator's ``belt_start_s``
+    (default `DEFAULT_POSE_BLEND_S`), ``gait_blend_in_s`` (2 s) and ``belt_stop_at_s``
+    (default `belt_schedule`). The loop's trajectory and the session's device
+    (backend.services.device_factory) both take them from here, so belt and clock agree."""
+    o = dict(sim_options or {})
+    pose = float(o.get("belt_start_s", DEFAULT_POSE_BLEND_S))
+    ramp = float(o.get("gait_blend_in_s", 2.0))
+    if "belt_stop_at_s" in o:
+        stop = None if o["belt_stop_at_s"] is None else float(o["belt_stop_at_s"])
+    else:
+        stop = belt_schedule(duration_s, period_s, pose_s=pose, ramp_s=ramp)
+    return pose, ramp, stop
+
+
+class BeltStart(Blended):
+    """A belt-adapted session as a treadmill therapist runs it: the patient is moved from
+    standing into the gait's start pose (`START_PHASE`) with the belt at rest, then the gait
+    clock and the belt speed up together from rest; at the end they slow down together and
+    the patient is moved back to standing with the belt at rest.
+
+    - ``0 ≤ t < pose_s``: min-jerk from the measured pose (``Blended``'s settling start) to the
+      held start pose ``g(τ₀)``;
+    - ``pose_s ≤ t < pose_s + ramp_s``: gait time ``τ = τ₀ + ramp_s·P((t − pose_s)/ramp_s)``
+      with ``P`` the integral of the quintic ramp ``R``: the clock's rate is ``R``, the quintic
+      the simulator's belt speed follows (`sim` ``belt_start_s`` = ``pose_s``,
+      ``gait_blend_in_s`` = ``ramp_s``), so the stance foot, which moves at the belt speed
+      at rate 1, moves at ``R·v`` = the belt's speed all through the ramp;
+    - then the periodic gait, ``inner(t) = g(t + τ₀ − pose_s − ramp_s/2)`` (rate 1), on which
+      the kernel's cycle table holds;
+    - from ``stop_s`` (`belt_schedule`, the simulator's ``belt_stop_at_s``): rate ``1 − R``
+      over ``ramp_s`` (the belt brakes on the same ramp), the clock stopping a whole number
+      of half cycles after ``τ₀`` (a start-like pose), then `Blended`'s blend-out to
+      ``q_rest`` over ``pose_s``. ``stop_s`` None: blend-out from the running gait at
+      ``end_s`` (as `Blended`).
+
+    ``q̇ = g'(τ)·r``, ``q̈ = g''(τ)·r² + g'(τ)·ṙ`` (chain rule). A stop command
+    (`request_end`) blends out from wherever the plan is then (the belt brakes with the
+    supervisor's stop, `therapy.loop.connect_device_stop`).
+    """
+
+    def __init__(
+        self,
+        gait: TreadmillGait,
+        q0_rad: FloatArray,
+        qd0_rad_s: FloatArray | None = None,
+        *,
+        pose_s: float = DEFAULT_POSE_BLEND_S,
+        ramp_s: float = 2.0,
+        end_s: float,
+        blend_out_s: float = 2.0,
+        q_rest_rad: FloatArray | None = None,
+        start_phase: float = START_PHASE,
+        stop_s: float | None = None,
+    ) -> None:
+        if not (math.isfinite(pose_s) and pose_s > 0.0):
+            raise ValueError(f"pose_s must be > 0, got {pose_s!r}")
+        if not (math.isfinite(ramp_s) and ramp_s >= 0.0):
+            raise ValueError(f"ramp_s must be >= 0, got {ramp_s!r}")
+        if stop_s is not None and not stop_s >= pose_s + ramp_s - 1e-9:
+            raise ValueError(f"stop_s must be >= pose_s + ramp_s, got {stop_s!r}")
+        period = float(gait.period_s or 1.0)
+        self.gait = gait
+        self.pose_s = float(pose_s)
+        self.ramp_s = float(ramp_s)
+        self.tau0_s = float(start_phase) * period
+        self.stop_s = None if stop_s is None else float(stop_s)
+        inner = gait.shifted(self.tau0_s - self.pose_s - 0.5 * self.ramp_s)
+        if self.stop_s is not None:
+            end_s, blend_out_s = self.stop_s + self.ramp_s, self.pose_s
+        super().__init__(
+            inner,
+            q0_rad,
+            qd0_rad_s,
+            blend_in_s=self.pose_s + self.ramp_s,
+            end_s=max(float(end_s), self.pose_s + self.ramp_s),
+            blend_out_s=blend_out_s,
+            q_rest_rad=q_rest_rad,
+        )
+        self._planned_end_s = self.end_s
+
+    def _stopping(self) -> bool:
+        """The planned slow-down is still the plan (no earlier stop was requested)."""
+        return self.stop_s is not None and self.end_s >= self._planned_end_s - 1e-9
+
+    def clock(self, t_s: FloatArray) -> tuple[FloatArray, FloatArray, FloatArray]:
+        """Gait time τ(t) of the unshifted gait, its rate r and ṙ."""
+        t = np.asarray(t_s, dtype=np.float64)
+        ramp = self.ramp_s
+        if ramp <= 0.0:
+            on = (t >= self.pose_s).astype(np.float64)
+            tau = self.tau0_s + np.maximum(t - self.pose_s, 0.0)
+            if self._stopping():
+                assert self.stop_s is not None
+                on = on * (t < self.stop_s)
+                tau = np.minimum(tau, self.tau0_s + self.stop_s - self.pose_s)
+            return tau, on, np.zeros_like(t)
+        x = (t - self.pose_s) / ramp
+        xc = np.clip(x, 0.0, 1.0)
+        rate = xc**3 * (10.0 - 15.0 * xc + 6.0 * xc * xc)
+        rate_dot = 30.0 * xc * xc * (1.0 - 2.0 * xc + xc * xc) / ramp
+        tau = self.tau0_s + ramp * _ramp_integral(np.maximum(x, 0.0))
+        if self._stopping():
+            assert self.stop_s is not None
+            y = np.maximum((t - self.stop_s) / ramp, 0.0)
+            yc = np.minimum(y, 1.0)
+            tau = tau - ramp * _ramp_integral(y)
+            rate = rate - yc**3 * (10.0 - 15.0 * yc + 6.0 * yc * yc)
+            rate_dot = rate_dot - 30.0 * yc * yc * (1.0 - 2.0 * yc + yc * yc) / ramp
+        return tau, rate, rate_dot
+
+    def steady_between(self, t0_s: float, t1_s: float) -> bool:
+        if self._stopping():
+            assert self.stop_s is not None
+            return t0_s >= self.blend_in_s and t1_s < self.stop_s
+        return super().steady_between(t0_s, t1_s)
+
+    def _warped(self, t_s: float, t1_s: float | None = None) -> bool:
+        """Whether rows from ``t_s`` (to ``t1_s``) need the clock formula (exact for any t;
+        it equals ``inner`` between the ramps; a stop during the start blends out from it)."""
+        t1 = t_s if t1_s is None else t1_s
+        if t_s < self.blend_in_s or self.end_s < self.blend_in_s:
+            return True
+        return self._stopping() and self.stop_s is not None and t1 >= self.stop_s
+
+    def _clock_block(self, t: FloatArray, q: FloatArray, qd: FloatArray, qdd: FloatArray) -> None:
+        """The gait on the warped clock, blended in from the start pose (see the class)."""
+        tau, r, rd = self.clock(t)
+        g = self.gait
+        gq, gd, gdd = np.empty_like(q), np.empty_like(q), np.empty_like(q)
+        g.sample_block(tau, gq, gd, gdd)
+        r2 = r[:, None]
+        f = gq
+        fd = gd * r2
+        fdd = gdd * r2 * r2 + gd * rd[:, None]
+        x = np.clip(t / self.pose_s, 0.0, 1.0)[:, None]
+        s = x * x * x * (10.0 - 15.0 * x + 6.0 * x * x)
+        ds = 30.0 * x * x * (1.0 - 2.0 * x + x * x) / self.pose_s
+        dds = 60.0 * x * (1.0 - 3.0 * x + 2.0 * x * x) / self.pose_s**2
+        tau_s = self.settle_s
+        e = np.exp(-np.minimum(t, 50.0 * tau_s) / tau_s)[:, None]
+        p = self.q0 + self.v0 * tau_s * (1.0 - e)
+        pd = self.v0 * e
+        pdd = -self.v0 * e / tau_s
+        q[:] = (1.0 - s) * p + s * f
+        qd[:] = (1.0 - s) * pd + s * fd + ds * (f - p)
+        qdd[:] = (1.0 - s) * pdd + s * fdd + 2.0 * ds * (fd - pd) + dds * (f - p)
+
+    def sample_block(self, t_s: FloatArray, q: FloatArray, qd: FloatArray, qdd: FloatArray) -> None:
+        t = np.asarray(t_s, dtype=np.float64)
+        if t.size == 0 or not self._warped(float(t[0]), float(t[-1])):
+            super().sample_block(t, q, qd, qdd)
+            return
+        self._clock_block(t, q, qd, qdd)
+        self._blend_out_rows(t, q, qd, qdd)
+
+    def _blend_out_rows(
+        self, t: FloatArray, q: FloatArray, qd: FloatArray, qdd: FloatArray
+    ) -> None:
+        late = t > self.end_s
+        if not late.any():
+            return
+        x = np.clip((t - self.end_s) / self.blend_out_s, 0.0, 1.0)[:, None]
+        s = x * x * x * (10.0 - 15.0 * x + 6.0 * x * x)
+        ds = 30.0 * x * x * (1.0 - 2.0 * x + x * x) / self.blend_out_s
+        dds = 60.0 * x * (1.0 - 3.0 * x + 2.0 * x * x) / self.blend_out_s**2
+        d = self.q_rest - q
+        q_new = q + s * d
+        qd_new = (1.0 - s) * qd + ds * d
+        qdd_new = (1.0 - s) * qdd - 2.0 * ds * qd + dds * d
+        q[late], qd[late], qdd[late] = q_new[late], qd_new[late], qdd_new[late]
+        done = t >= self.end_s + self.blend_out_s
+        q[done], qd[done], qdd[done] = self.q_rest, 0.0, 0.0
+
+    def sample_into(self, t_s: float, q: FloatArray, qd: FloatArray, qdd: FloatArray) -> None:
+        if not self._warped(t_s):
+            super().sample_into(t_s, q, qd, qdd)
+            return
+        t = np.array([t_s])
+        bq, bd, bdd = np.empty((1, q.size)), np.empty((1, q.size)), np.empty((1, q.size))
+        self._clock_block(t, bq, bd, bdd)
+        self._blend_out_rows(t, bq, bd, bdd)
+        q[:], qd[:], qdd[:] = bq[0], bd[0], bdd[0]
 
 
 def _rom_both_legs(profile: Any, patient: Any) -> dict[str, tuple[float, float]]:
@@ -623,10 +1025,15 @@ def treadmill_trajectory(
     blend_s: float = 2.0,
     max_speed_rad_s: Mapping[str, float] | None = None,
     offsets_rad: Mapping[str, float] | None = None,
-) -> Blended:
-    """The session trajectory of a belt-adapted gait: `TreadmillGait` blended in from the
-    patient's pose and out to standing, like ``build_trajectory("gait", ...)``. The belt speed
-    defaults to `stance_speed_m_s` (what the simulator's synchronised belt runs at)."""
+    pose_s: float = DEFAULT_POSE_BLEND_S,
+    ramp_s: float | None = None,
+    stop_s: float | None = None,
+) -> BeltStart:
+    """The session trajectory of a belt-adapted gait: `BeltStart` (standing → start pose with
+    the belt at rest over ``pose_s``, then gait clock and belt up to speed together over
+    ``ramp_s``, default ``blend_s``); from ``stop_s`` (`belt_schedule`) the reverse, else a
+    blend-out to standing over ``blend_s`` from the running gait. The belt speed defaults to
+    `stance_speed_m_s` (what the simulator's synchronised belt runs at)."""
     if belt_speed_m_s is None:
         belt_speed_m_s = stance_speed_m_s(profile, patient, speed=speed, period_s=period_s)
     names = tuple(joint_names)
@@ -647,12 +1054,14 @@ def treadmill_trajectory(
     for j, name in enumerate(names):
         lo, hi = rom.get(name, (-math.inf, math.inf))
         q_rest[j] = min(max(0.0, lo + margin), hi - margin)
-    return Blended(
+    return BeltStart(
         inner,
         np.asarray(q0_rad, dtype=np.float64),
         qd0_rad_s,
-        blend_in_s=blend_s,
-        end_s=max(duration_s - blend_s, blend_s),
+        pose_s=pose_s,
+        ramp_s=blend_s if ramp_s is None else ramp_s,
+        end_s=duration_s - blend_s,
         blend_out_s=blend_s,
         q_rest_rad=q_rest,
+        stop_s=stop_s,
     )

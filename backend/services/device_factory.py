@@ -48,7 +48,27 @@ def session_device_args(spec: Any) -> tuple[dict[str, Any], dict[str, Any]]:
     if spec.trajectory == "gait":
         options.setdefault("gait_speed", spec.speed)
         options.setdefault("gait_period_s", spec.period_s)
+        _belt_adapted_options(spec, patient, options)
     return patient, options
+
+
+def _belt_adapted_options(spec: Any, patient: Mapping[str, Any], options: dict[str, Any]) -> None:
+    """A belt-adapted treadmill gait (``trajectory_options`` ``belt_adapted``): the belt runs at
+    the speed its stance is solved for, stays at rest while the patient is moved into the
+    gait's start pose and stops with the gait before the patient is moved back to standing
+    (``therapy.treadmill_gait.belt_timing``: the loop's trajectory uses the same numbers)."""
+    from therapy.treadmill_gait import belt_timing, stance_speed_m_s, uses_treadmill_gait
+
+    opts = (spec.parameters or {}).get("trajectory_options")
+    if not uses_treadmill_gait(spec.trajectory, str(options.get("scenario")), opts):
+        return
+    pose_s, _ramp_s, stop_s = belt_timing(spec.sim, spec.duration_s, spec.period_s)
+    options.setdefault("belt_start_s", pose_s)
+    options.setdefault("belt_stop_at_s", stop_s)
+    options.setdefault(
+        "treadmill_speed_m_s",
+        stance_speed_m_s(spec.device, patient, speed=spec.speed, period_s=spec.period_s),
+    )
 
 
 def make_session_device(spec: Any, backend: str = "sim") -> ExoDevice:

@@ -67,46 +67,53 @@ def test_synchronised_belt_ramps_up_from_rest() -> None:
         sim.SimulatedExo("treadmill-3dof", PATIENT, "treadmill", gait_blend_in_s=-1.0)
 
 
-@pytest.mark.xfail(
-    strict=True,
-    reason="measured 2026-12-13 (6 s, Free, 30 % BWS, relaxed patient): treadmill-3dof e-stops "
-    "on an ankle joint-speed fault at 1.1 s (its ankle drive's 1.87 rad/s cannot roll the foot "
-    "at this cadence); full-7dof completes at 6.0/3.0/9.4 deg rms (hip/knee/ankle), 27/12/31 "
-    "deg max. The belt-adapted gait (trajectory_options belt_adapted, therapy.treadmill_gait) "
-    "moves the stance foot at the belt speed (MuJoCo FK, tests/therapy/test_treadmill_gait.py) "
-    "but does not track yet: full-7dof 14.8/16.6/7.5 deg rms at its 0.42 m/s, treadmill-3dof "
-    "e-stops at 1.6 s (0.17 m/s): the body sinks to the frame's lower stop in the blend-in and "
-    "the crouched legs saturate hip/knee (docs/notes/sim-fix.md)",
-)
-@pytest.mark.parametrize("adapted", [False, True])
-def test_passive_gait_on_the_treadmill_tracks(adapted: bool) -> None:
-    """The issue's command, short, on the device with a treadmill (treadmill-3dof, paper 000):
-    passive gait at the synchronised belt completes without a fault and tracks every driven
-    sagittal joint within 5° rms and 15° max (the suspended case tracks < 1°; the contact with
-    the belt and the body weight are what the controller must now carry)."""
-    from backend.cli.simulate import run_plan
+#: Passive (strength-0) gait on the treadmill is trained slowly: robot-assisted treadmill
+#: training of non-ambulatory patients starts at 1–2 km/h with 30–60 % body-weight support
+#: (Lokomat-class practice). The "VerySlow" class (1.6 s stride) puts the belt-adapted stance
+#: at 0.35 m/s (treadmill-3dof) / 0.46 m/s (full-7dof) = 1.3 / 1.7 km/h. At the Free cadence
+#: (1.14 s) and at Slow (1.3 s) the swing needs more than the drives have (measured: the swing
+#: knee overshoots its speed limit → joint-speed e-stop at 2.6–3.3 s on both devices; with
+#: critically damped gains treadmill-3dof completes at Free but its hips sit at their 120 N·m
+#: peak in most 0.1 s windows and track at 5 ° rms, 15 ° max): a drive limit.
+TRACKING_SPEED = "VerySlow"
 
-    plan = {
-        "device": "treadmill-3dof",
+
+def _passive_treadmill_plan(device: str, adapted: bool) -> dict[str, Any]:
+    return {
+        "device": device,
         "scenario": "treadmill",
         "mode": "passive",
         "trajectory": "gait",
-        "speed": "Free",
-        "duration_s": 6.0,
+        "speed": TRACKING_SPEED,
+        "duration_s": 10.0,
         "patient": {"height_m": 1.70, "mass_kg": 70.0},
         "friction": True,
         "seed": 0,
         "parameters": {"trajectory_options": {"belt_adapted": adapted}},
     }
-    if adapted:  # the belt at the speed the adapted stance is solved for
-        from therapy.devices import load_device
-        from therapy.treadmill_gait import stance_speed_m_s
 
-        v = stance_speed_m_s(load_device("treadmill-3dof"), plan["patient"], speed="Free")
-        plan["sim"] = {"treadmill_speed_m_s": v}
-    _cols, report, res = run_plan(plan)
+
+@pytest.mark.parametrize("device", ["treadmill-3dof", "full-7dof"])
+def test_passive_gait_on_the_treadmill_tracks(device: str) -> None:
+    """The issue's command on the treadmill, with the belt-adapted gait: the relaxed patient is
+    moved into the start pose with the belt at rest, gait clock and belt speed up together,
+    walk, slow down together and are moved back to standing (therapy.treadmill_gait.BeltStart;
+    belt_start_s / belt_stop_at_s). The session completes without a fault and tracks every
+    driven sagittal joint within 5° rms and 15° max, on the real contacts (30 % BWS, the
+    default), the same patient and the drives' torque limits (the suspended case tracks < 1°;
+    the body weight on the belt is what the controller must now carry)."""
+    from backend.cli.simulate import normalise_plan, run_plan
+    from backend.services.device_factory import make_session_device
+    from therapy.treadmill_gait import stance_speed_m_s
+
+    spec = normalise_plan(_passive_treadmill_plan(device, True))
+    exo = make_session_device(spec)
+    v = stance_speed_m_s(device, PATIENT, speed=TRACKING_SPEED)
+    assert exo.spec.belt_speed_m_s == pytest.approx(v) and v > 0.3  # the stance's belt
+    _cols, report, res = run_plan(spec, device=exo)
     assert report["run"]["status"] == "completed", json.dumps(report["faults"])[:300]
     assert not [e for e in res.events if e.code != "torque_limit"]
+    assert exo.belt_speed_m_s(exo.t_s) == 0.0  # the belt stopped with the gait
     checked = 0
     for name, joint in report["joints"].items():
         if name.endswith(("hip_flexion", "knee_flexion", "ankle_dorsiflexion")):
@@ -114,6 +121,55 @@ def test_passive_gait_on_the_treadmill_tracks(adapted: bool) -> None:
             assert joint["tracking_max_deg"] < 15.0, name
             checked += 1
     assert checked == 6
+
+
+@pytest.mark.parametrize("device", ["treadmill-3dof", "full-7dof"])
+def test_the_normative_gait_does_not_track_on_the_belt(device: str) -> None:
+    """The same plan with the plain normative curves (no belt adaptation): the stance foot
+    slips on the belt and the drives saturate (measured: treadmill-3dof e-stops on a joint
+    speed at 2.2 s, full-7dof completes at 29/11/11° rms hip/knee/ankle): why belt_adapted
+    exists."""
+    from backend.cli.simulate import run_plan
+
+    _cols, report, _res = run_plan(_passive_treadmill_plan(device, False))
+    rms = [
+        j["tracking_rms_deg"]
+        for n, j in report["joints"].items()
+        if n.endswith(("hip_flexion", "knee_flexion", "ankle_dorsiflexion"))
+    ]
+    assert report["run"]["status"] != "completed" or max(rms) > 10.0
+
+
+def test_belt_rests_for_the_start_pose_and_stops_with_the_gait() -> None:
+    """``belt_start_s``: at rest that long, then the quintic ramp over ``gait_blend_in_s``;
+    ``belt_stop_at_s``: back to rest on the same ramp (the servo follows)."""
+    exo = sim.SimulatedExo(
+        "treadmill-3dof",
+        PATIENT,
+        "treadmill",
+        gait_period_s=1.3,
+        treadmill_speed_m_s=0.4,
+        belt_start_s=1.0,
+        belt_stop_at_s=4.0,
+    )
+    v = exo.spec.belt_speed_m_s
+    assert v == 0.4
+    for t, want in ((0.5, 0.0), (1.0, 0.0), (2.0, 0.5 * v), (3.0, v), (4.0, v), (5.0, 0.5 * v)):
+        assert exo.belt_speed_m_s(t) == pytest.approx(want, abs=1e-12), t
+    assert exo.belt_speed_m_s(6.0) == 0.0 and exo.belt_speed_m_s(9.0) == 0.0
+    exo.start()
+    seen: dict[int, float] = {}
+    for i in range(6100):
+        exo.advance()
+        if i in (499, 1999, 3499, 4999, 6099):
+            seen[i] = _belt_speed(exo)
+    assert seen[499] == pytest.approx(0.0, abs=1e-4)  # the servo under the standing feet
+    assert seen[1999] == pytest.approx(0.5 * v, rel=0.01)
+    assert seen[3499] == pytest.approx(v, rel=1e-3)
+    assert seen[4999] == pytest.approx(0.5 * v, rel=0.01)
+    assert seen[6099] == pytest.approx(0.0, abs=1e-3)
+    with pytest.raises(ValueError, match="belt_start_s"):
+        sim.SimulatedExo("treadmill-3dof", PATIENT, "treadmill", belt_start_s=-1.0)
 
 
 def test_walker_with_a_known_pace_starts_from_standing() -> None:

@@ -5,6 +5,7 @@ patient's range, and a treadmill plan can select it."""
 from __future__ import annotations
 
 import math
+from typing import Any
 
 import mujoco
 import numpy as np
@@ -146,3 +147,148 @@ def test_a_treadmill_plan_selects_it_only_when_asked() -> None:
         k = build_kernel(spec, prof)
         traj = k._trajectory_factory(np.zeros(n), np.zeros(n))
         assert isinstance(traj.inner, kind)
+
+
+def _session(device: str, duration_s: float = 10.0, speed: str = "VerySlow") -> tuple[Any, Any]:
+    """The belt-adapted session trajectory as the loop plans it, and the session's device."""
+    from backend.cli.simulate import normalise_plan
+    from backend.services.device_factory import make_session_device
+    from therapy.loop import build_kernel
+
+    spec = normalise_plan(
+        {
+            "device": device,
+            "scenario": "treadmill",
+            "mode": "passive",
+            "trajectory": "gait",
+            "speed": speed,
+            "duration_s": duration_s,
+            "patient": PATIENT,
+            "parameters": {"trajectory_options": {"belt_adapted": True}},
+        }
+    )
+    exo = make_session_device(spec)
+    kernel = build_kernel(
+        spec,
+        load_device(device),
+        joint_names=exo.joint_names,
+        actuated_joint_names=exo.actuated_joint_names,
+    )
+    n = len(exo.actuated_joint_names)
+    return kernel._trajectory_factory(np.zeros(n), np.zeros(n)), exo
+
+
+@pytest.mark.parametrize("device", ["treadmill-3dof", "full-7dof"])
+def test_the_stance_foot_moves_with_the_belt_through_start_and_stop(device: str) -> None:
+    """BeltStart: the start pose is reached with the belt at rest (the mid-stance foot stays
+    within 1 cm), then the stance foot's contact point moves back at the session device's own
+    belt speed all through the ramps (the clock's rate is the belt's quintic), and the plan
+    ends at standing when the belt is at rest again, the clock stopped in a start-like pose."""
+    from therapy.treadmill_gait import HEEL_CONTACT_FRAC, TOE_CONTACT_FRAC, BeltStart
+
+    traj, exo = _session(device)
+    assert isinstance(traj, BeltStart) and traj.stop_s is not None
+    g, T = traj.gait, float(traj.period_s or 1.0)
+    names = traj.joint_names
+    t = np.arange(0.0, traj.duration_s + 0.5, 0.002)
+    q, _, _ = traj.sample_many(t)
+    belt = np.array([exo.belt_speed_m_s(float(x)) for x in t])
+    tau, rate, _ = traj.clock(t)
+    geo = g.geometry
+    span = (TOE_CONTACT_FRAC - HEEL_CONTACT_FRAC) * geo.foot_m
+    checked = 0
+    for side, lag in (("right", 0.0), ("left", 0.5)):
+        hip = q[:, names.index(f"{side}_hip_flexion")]
+        knee = q[:, names.index(f"{side}_knee_flexion")]
+        ank = f"{side}_ankle_dorsiflexion"
+        pitch = hip - knee + (q[:, names.index(ank)] if ank in names else 0.0)
+        hx, hz = geo.contact_xz_v(hip, knee, pitch, np.full(t.size, HEEL_CONTACT_FRAC))
+        tx, tz = geo.contact_xz_v(hip, knee, pitch, np.full(t.size, TOE_CONTACT_FRAC))
+        x = np.where(hz <= tz, hx, tx - span)
+        v = -np.gradient(x, t)
+        ph = np.mod(tau / T - lag, 1.0)
+        stance = (ph > 0.04) & (ph < BLEND_OUT[0] - 0.02) & (rate > 0.05)
+        assert stance.sum() > 500
+        err = v[stance] - belt[stance]
+        assert abs(np.median(err)) < 0.02 * belt.max()
+        assert np.percentile(np.abs(err), 95) < 0.1 * belt.max(), side
+        if side == "right":  # mid-stance at the start: held while the pose blends in
+            pose = t <= traj.pose_s
+            assert np.all(belt[pose] == 0.0)
+            assert np.ptp(x[pose]) < 0.01
+        checked += 1
+    assert checked == 2
+    # at rest and standing at the end, belt stopped; the clock stopped half cycles on
+    end = t >= traj.duration_s
+    assert np.all(belt[end] == 0.0) and np.allclose(q[end], traj.q_rest)
+    half = 0.5 * T
+    stopped = float(tau[-1] - traj.tau0_s) / half
+    assert stopped == pytest.approx(round(stopped), abs=1e-9) and round(stopped) >= 4
+    assert float(rate[-1]) == pytest.approx(0.0, abs=1e-12)
+
+
+def test_the_session_trajectory_is_c2_and_consistent() -> None:
+    """Across the pose blends, the ramps and the periodic part: q̇ and q̈ are the derivatives
+    of q (C², no jump at any boundary), block sampling equals single samples, the steady part
+    is the periodic gait (the kernel's cycle table) and a restarted plan is the same plan."""
+    traj, _exo = _session("treadmill-3dof")
+    t = np.arange(0.0, traj.duration_s + 0.2, 5e-4)
+    q, qd, qdd = traj.sample_many(t)
+    dt = t[1] - t[0]
+    assert np.abs(np.gradient(q, dt, axis=0)[2:-2] - qd[2:-2]).max() < 2e-3 * np.abs(qd).max()
+    assert np.abs(np.gradient(qd, dt, axis=0)[2:-2] - qdd[2:-2]).max() < 1e-2 * np.abs(qdd).max()
+    bq, bd, bdd = (np.empty_like(q) for _ in range(3))
+    traj.sample_block(t, bq, bd, bdd)
+    assert np.allclose(bq, q, atol=1e-12) and np.allclose(bd, qd, atol=1e-9)
+    steady = (t >= traj.blend_in_s) & (t < (traj.stop_s or 0.0))
+    assert steady.sum() > 1000 and traj.steady_between(float(t[steady][0]), float(t[steady][-1]))
+    iq, _, _ = traj.inner.sample_many(t[steady])
+    assert np.allclose(iq, q[steady], atol=1e-12)
+    assert not traj.steady_between(traj.blend_in_s, float(traj.stop_s or 0.0) + 0.01)
+    again = traj.restarted_from(np.zeros(len(traj.joint_names)))
+    aq, _, _ = again.sample_many(t[::50])
+    assert np.allclose(aq, q[::50], atol=1e-12)
+
+
+def test_a_stop_request_blends_out_from_where_the_plan_is() -> None:
+    """A stop during the start or during the walk: continuous, at rest by the new end."""
+    for t_stop in (1.5, 5.0):
+        traj, _exo = _session("treadmill-3dof")
+        before, _, _ = traj.sample(t_stop)
+        traj.request_end(t_stop)
+        after, _, _ = traj.sample(t_stop)
+        assert np.allclose(before, after, atol=1e-9)
+        q, qd, _ = traj.sample(traj.duration_s + 1e-3)
+        assert np.allclose(q, traj.q_rest) and np.allclose(qd, 0.0)
+        t = np.arange(t_stop, traj.duration_s, 1e-3)
+        qs, _, _ = traj.sample_many(t)
+        assert np.abs(np.diff(qs, axis=0)).max() < 0.01  # no jump
+
+
+def test_the_session_device_gets_the_same_belt_timing() -> None:
+    from backend.cli.simulate import normalise_plan
+    from backend.services.device_factory import session_device_args
+    from therapy.treadmill_gait import belt_schedule, belt_timing
+
+    plan = {
+        "device": "full-7dof",
+        "scenario": "treadmill",
+        "mode": "passive",
+        "trajectory": "gait",
+        "speed": "Slow",
+        "duration_s": 12.0,
+        "patient": PATIENT,
+        "parameters": {"trajectory_options": {"belt_adapted": True}},
+    }
+    spec = normalise_plan(plan)
+    _patient, opts = session_device_args(spec)
+    pose, ramp, stop = belt_timing(spec.sim, 12.0, 1.3)
+    assert opts["belt_start_s"] == pose and opts["belt_stop_at_s"] == stop
+    assert stop == belt_schedule(12.0, 1.3) and stop + ramp + pose <= 12.0
+    assert opts["treadmill_speed_m_s"] == pytest.approx(
+        stance_speed_m_s("full-7dof", PATIENT, speed="Slow")
+    )
+    assert belt_schedule(5.0, 1.3) is None  # too short: the belt runs until stopped
+    spec.parameters["trajectory_options"] = {"belt_adapted": False}
+    _patient, plain = session_device_args(spec)
+    assert "belt_start_s" not in plain and "treadmill_speed_m_s" not in plain
