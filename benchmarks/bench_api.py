@@ -292,7 +292,10 @@ def session_lateness(
         deadline = time.monotonic() + seconds + 120
         while time.monotonic() < deadline:
             row = c.get(f"/api/v1/sessions/{sid}").json()
-            if any(e["kind"] == "finished" for e in row["events"]):
+            # PostgreSQL reads each statement of a request at READ COMMITTED: the events may
+            # show "finished" before the row's status does; wait for both
+            done = any(e["kind"] == "finished" for e in row["events"])
+            if done and row["status"] not in ("running", "paused"):
                 break
             time.sleep(0.2)
         faults = [e["data"].get("code") for e in row["events"] if e["kind"] == "fault"]

@@ -461,13 +461,14 @@ HELPER_PRIORITY_BELOW_LOOP = 10
 LATENESS_HIST_BINS = 10_000  # of 10 µs: 0 … 100 ms
 
 
-def _hist_quantile_ms(hist: NDArray[np.int64], q: float) -> float:
-    """The ``q`` quantile (upper bin edge, ms) of a lateness histogram of 10 µs bins."""
+def _hist_quantile_ms(hist: NDArray[np.int64], q: float, max_s: float) -> float:
+    """The ``q`` quantile (upper bin edge, ms) of a lateness histogram of 10 µs bins; in the
+    overflow bin (≥ 100 ms) the session's maximum (an upper bound)."""
     n = int(hist.sum())
     if n == 0:
         return 0.0
     i = int(np.searchsorted(np.cumsum(hist), q * n, side="left"))
-    return (i + 1) * 0.01
+    return max_s * 1e3 if i >= LATENESS_HIST_BINS else min((i + 1) * 0.01, max_s * 1e3)
 
 
 class Pacer:
@@ -761,7 +762,7 @@ def _run_loop(
         "summary": {
             "duration_s": k * dt_s,
             "ticks": k,
-            "lateness_p99_ms": _hist_quantile_ms(late_hist, 0.99),
+            "lateness_p99_ms": _hist_quantile_ms(late_hist, 0.99, late_max_s),
             "lateness_max_ms": late_max_s * 1e3,
         },
     }

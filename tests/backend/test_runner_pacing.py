@@ -97,12 +97,28 @@ def test_a_stalled_product_loop_is_still_stopped_missed_ticks(
         runner.shutdown(timeout_s=5)
     faults = [d.get("code") for sid, kind, _, d in sink.events if kind == "fault"]
     assert "missed_ticks" in faults, faults
-    missed = next(
+    # (on a loaded host a real stall may have e-stopped the loop before the injected one:
+    # then that one is the fault; the supervisor reports the first and stops)
+    missed = [
         d for _, kind, _, d in sink.events if kind == "fault" and d.get("code") == "missed_ticks"
-    )
-    assert missed["value"] >= 0.05 and missed["limit"] == pytest.approx(LIMIT_S)
+    ]
+    assert missed[0]["value"] > LIMIT_S and missed[0]["limit"] == pytest.approx(LIMIT_S)
     status, _, summary = sink.finished[1]
     assert status == "estopped"
     cols = store.read_columns(Path(s["telemetry_dir"]))
     assert cols["lateness_s"][301] >= 0.05  # the tick after the stall, against its slot
     assert summary["lateness_max_ms"] >= 50.0
+
+
+def test_the_session_lateness_quantile_comes_from_the_whole_session() -> None:
+    from backend.services.runner import LATENESS_HIST_BINS, _hist_quantile_ms
+
+    hist = np.zeros(LATENESS_HIST_BINS + 1, np.int64)
+    late = np.r_[np.full(980, 0.00005), np.full(20, 0.0031)]  # 2 % of ticks 3.1 ms late
+    for x in late:
+        hist[min(int(x * 1e5), LATENESS_HIST_BINS)] += 1
+    assert _hist_quantile_ms(hist, 0.99, late.max()) == pytest.approx(
+        np.percentile(late, 99) * 1e3, abs=0.011
+    )
+    hist[LATENESS_HIST_BINS] += 50  # ticks ≥ 100 ms late: the quantile is the maximum
+    assert _hist_quantile_ms(hist, 0.99, 0.4) == pytest.approx(400.0)
