@@ -3,7 +3,9 @@
 ``EXO_DATABASE_URL`` (default: SQLite file under ``EXO_DATA_DIR``), ``EXO_SECRET_KEY`` (required
 outside demo mode; refused when missing, short or a known default), ``EXO_DEVICE``,
 ``EXO_DATA_DIR``, ``EXO_DEMO``, ``EXO_ACCESS_TOKEN_EXPIRE_MINUTES``, ``EXO_CORS_ORIGINS`` (JSON
-list, empty = CORS closed), ``EXO_LOGIN_RATE_LIMIT_PER_MINUTE``.
+list, empty = CORS closed), ``EXO_LOGIN_RATE_LIMIT_PER_MINUTE``, ``EXO_PRINCIPAL_CACHE_S`` (how long a
+token's user is cached for the hot reads, default 2 s), ``EXO_DB_READ_CONCURRENCY`` (worker
+threads the hot reads use at once, default 4).
 """
 
 from __future__ import annotations
