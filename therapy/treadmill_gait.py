@@ -388,6 +388,7 @@ class TreadmillGait(Trajectory):
         dt = period / n_s
         w = max(int(round(0.02 * n_s)), 1)
         phase = np.arange(n_s) / n_s
+        box = np.ones(2 * w + 1)
         for j, name in enumerate(self.joint_names):
             vmax = self._vmax.get(name)
             if vmax is None:
@@ -397,14 +398,13 @@ class TreadmillGait(Trajectory):
             swing = np.mod(phase - lag, 1.0) >= BLEND_OUT[0]
             budget = SPEED_FRACTION * vmax
             col = q[:, j]
-            for _ in range(400):
+            for _ in range(3000):
                 rate = np.abs(np.roll(col, -1) - np.roll(col, 1)) / (2.0 * dt)
                 over = (rate > budget) & swing
                 if not over.any():
                     break
-                mask = np.zeros(n_s, dtype=bool)
-                for k in range(-w, w + 1):
-                    mask |= np.roll(over, k)
+                ext = np.concatenate([over[-w:], over, over[:w]]).astype(np.float64)
+                mask = np.convolve(ext, box, mode="valid") > 0.0
                 smooth = 0.25 * np.roll(col, 1) + 0.5 * col + 0.25 * np.roll(col, -1)
                 mask &= swing
                 col[mask] = smooth[mask]
