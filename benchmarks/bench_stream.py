@@ -296,6 +296,12 @@ def main() -> int:
             first_paint = fp.evaluate(
                 "performance.getEntriesByName('first-contentful-paint')[0]?.startTime ?? NaN"
             )
+            # Where the first paint's time goes: the page's HTML and its render-blocking CSS.
+            html_ms, css_ms = fp.evaluate(
+                "[performance.getEntriesByType('navigation')[0]?.responseEnd ?? NaN,"
+                " performance.getEntriesByType('resource').find((e) =>"
+                " e.name.endsWith('/static/styles.css'))?.responseEnd ?? NaN]"
+            )
             browser.close()
         time.sleep(1.0)
         client.post(f"/sessions/{sid}/stop")
@@ -344,7 +350,7 @@ def main() -> int:
     )
     print(
         f"  first paint of /       {first_paint:7.1f} ms  (floor: data: page {floor_paint:.1f} ms)"
-        f"   target ≤ 1000 ms"
+        f"   target ≤ 1000 ms\n    (HTML received at {html_ms:.0f} ms, styles.css at {css_ms:.0f} ms)"
     )
     return 0
 

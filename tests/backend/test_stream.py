@@ -466,3 +466,19 @@ def test_server_shutdown_ends_streams_and_closes_viewers(make_settings: Any) -> 
         runner.end_all()
         server.should_exit = True
         thread.join(20.0)
+
+
+def test_dashboard_index_inlines_its_stylesheet(make_api: ApiFactory) -> None:
+    """The first paint needs one request: ``/`` carries styles.css inline (the file itself is
+    still served, and the inlined text is the file's)."""
+    from backend.api.routes.dashboard import ROOT, STYLESHEET_LINK
+
+    api = make_api()
+    page = api.client.get("/")
+    assert page.status_code == 200 and page.headers["content-type"].startswith("text/html")
+    css = (ROOT / "styles.css").read_text(encoding="utf-8")
+    assert STYLESHEET_LINK in (ROOT / "index.html").read_text(encoding="utf-8")
+    assert STYLESHEET_LINK not in page.text
+    assert f"<style>\n{css}</style>" in page.text
+    assert '<script type="module" src="/static/js/app.js">' in page.text
+    assert api.client.get("/static/styles.css").text == css
