@@ -73,8 +73,8 @@ def test_synchronised_belt_ramps_up_from_rest() -> None:
 #: at 0.35 m/s (treadmill-3dof) / 0.46 m/s (full-7dof) = 1.3 / 1.7 km/h. At the Free cadence
 #: (1.14 s) and at Slow (1.3 s) the swing needs more than the drives have (measured: the swing
 #: knee overshoots its speed limit → joint-speed e-stop at 2.6–3.3 s on both devices; with
-#: critically damped gains treadmill-3dof completes at Free but its hips sit at their 120 N·m
-#: peak in most 0.1 s windows and track at 5 ° rms, 15 ° max): a drive limit.
+#: critically damped gains, kd = 45, treadmill-3dof at Free e-stops at 6.2 s after 6–7.5° rms,
+#: its hips at their 120 N·m peak in most 0.1 s windows): a drive limit.
 TRACKING_SPEED = "VerySlow"
 
 
