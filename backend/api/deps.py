@@ -112,10 +112,14 @@ async def run_read(request: Request, fn: Callable[..., _R], *args: Any, **kwargs
     The cap is FIFO (waiters queue fairly on the event loop) and small: on a 2-core host more
     threads in the GIL only make every request slower and the tail longer."""
     state = request.app.state
-    limiter: anyio.CapacityLimiter | None = getattr(state, "read_limiter", None)
-    if limiter is None:  # made on the event loop that uses it
-        limiter = state.read_limiter = anyio.CapacityLimiter(state.settings.db_read_concurrency)
-    return await anyio.to_thread.run_sync(functools.partial(fn, *args, **kwargs), limiter=limiter)
+    loop = asyncio.get_running_loop()
+    held: tuple[Any, anyio.CapacityLimiter] | None = getattr(state, "read_limiter", None)
+    if held is None or held[0] is not loop:  # one per event loop (a test client makes new ones)
+        held = state.read_limiter = (
+            loop,
+            anyio.CapacityLimiter(state.settings.db_read_concurrency),
+        )
+    return await anyio.to_thread.run_sync(functools.partial(fn, *args, **kwargs), limiter=held[1])
 
 
 def load_principal(
