@@ -596,12 +596,6 @@ def test_resimulate_reproduces_a_session_the_real_runner_ran(tmp_path: Path) -> 
     assert np.array_equal(original["lateness_s"], again["lateness_s"])  # recorded, replayed
 
 
-@pytest.mark.xfail(
-    strict=True,
-    reason="the session runner records no tick for pause/resume/stop (only the API's "
-    "untimed request): needs the worker to record them like parameter_change "
-    "(docs/notes/analysis.md, 'runner hook')",
-)
 def test_resimulate_reproduces_a_real_runner_session_with_a_pause(tmp_path: Path) -> None:
     from backend.cli.resimulate import resimulate
 

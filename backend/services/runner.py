@@ -635,14 +635,19 @@ def _run_loop(
                         elif kind == "pause":
                             loop.pause()
                             status_name = "paused"
+                            # the tick it took effect: re-simulation re-applies it there
+                            event("pause", k * dt_s, {"tick": k})
                         elif kind == "resume":
                             loop.resume()
                             status_name = "running"
+                            event("resume", k * dt_s, {"tick": k})
                         elif kind == "stop":
                             loop.stop()
+                            event("stop", k * dt_s, {"tick": k})
                         elif kind == "interrupt":
                             loop.stop()
                             forced_outcome = "interrupted"
+                            event("stop", k * dt_s, {"tick": k, "reason": "interrupt"})
                         elif kind == "set_parameters":
                             loop.set_parameters(payload)
                             event("parameter_change", k * dt_s, {"parameters": payload})
