@@ -177,10 +177,73 @@ def read_meta(directory: Path) -> dict[str, Any]:
     return data
 
 
+#: How often a reader re-lists the directory when a listed file vanished before it was opened
+#: (the writer merged it into a chunk or ``telemetry.parquet`` meanwhile) or the listing had a
+#: gap; each retry sees the newer, merged files.
+SNAPSHOT_ATTEMPTS = 20
+
+
+def _contiguous(parts: Sequence[Path]) -> bool:
+    """The parts cover consecutive segment numbers from 0 (a listing that raced with a merge
+    may miss a file; the writer itself never leaves a gap)."""
+    expected = 0
+    for p in parts:
+        if m := CHUNK_RE.match(p.name):
+            first, last = int(m.group(1)), int(m.group(2))
+        elif m := SEGMENT_RE.match(p.name):
+            first = last = int(m.group(1))
+        else:
+            return False
+        if first != expected:
+            return False
+        expected = last + 1
+    return True
+
+
+@contextlib.contextmanager
+def open_snapshot(directory: Path) -> Iterator[tuple[TelemetryFiles, list[pa.NativeFile]]]:
+    """The readable files of ``directory`` as one consistent set, all opened.
+
+    The writer merges segments into chunks during a session and everything into
+    ``telemetry.parquet`` at the end, deleting the parts after the merged file is in place. A
+    reader that lists and then opens file by file can meet a part that is gone. Here every
+    listed file is opened before any is read; if one has vanished, or the parts leave a gap,
+    the directory is listed again (the merged file that replaced them is there by then). An
+    open file stays readable after the writer unlinks it (POSIX), so the set read is the one
+    listed, complete up to the last segment written at that moment.
+    """
+    directory = Path(directory)
+    for attempt in range(SNAPSHOT_ATTEMPTS):
+        files = list_files(directory)
+        last = attempt == SNAPSHOT_ATTEMPTS - 1
+        if files.final is None and not last and not _contiguous(files.parts):
+            time.sleep(0.001 * (attempt + 1))
+            continue
+        handles: list[pa.NativeFile] = []
+        try:
+            for path in files.readable:
+                handles.append(pa.OSFile(str(path), "rb"))
+        except FileNotFoundError:
+            for h in handles:
+                h.close()
+            if last:
+                raise
+            time.sleep(0.001 * (attempt + 1))
+            continue
+        try:
+            yield files, handles
+        finally:
+            for h in handles:
+                h.close()
+        return
+    raise AssertionError("unreachable")  # pragma: no cover
+
+
 def read_table(directory: Path) -> pa.Table:
-    """All telemetry recorded so far, in tick order (works during and after a session)."""
-    files = list_files(Path(directory))
-    tables = [pq.read_table(p) for p in files.readable]
+    """All telemetry recorded so far, in tick order (works during and after a session, also
+    while the writer merges files: see :func:`open_snapshot`)."""
+    with open_snapshot(Path(directory)) as (_, handles):
+        tables = [pq.read_table(h) for h in handles]
     if not tables:
         meta = read_meta(Path(directory))
         columns = meta.get("columns", [])
@@ -208,10 +271,14 @@ def read_columns(directory: Path, *, as_stored: bool = False) -> dict[str, NDArr
 
 def iter_csv(directory: Path, *, batch_rows: int = 65_536) -> Iterator[bytes]:
     """The telemetry as CSV (header = column names), in pieces: constant memory, any length."""
-    files = list_files(Path(directory))
+    with open_snapshot(Path(directory)) as (_, handles):
+        yield from _csv_pieces(handles, batch_rows)
+
+
+def _csv_pieces(handles: Sequence[pa.NativeFile], batch_rows: int) -> Iterator[bytes]:
     first = True
-    for path in files.readable:
-        for batch in pq.ParquetFile(path).iter_batches(batch_size=batch_rows):
+    for handle in handles:
+        for batch in pq.ParquetFile(handle).iter_batches(batch_size=batch_rows):
             if any(pa.types.is_dictionary(f.type) for f in batch.schema):
                 batch = pa.RecordBatch.from_arrays(
                     [
@@ -228,7 +295,8 @@ def iter_csv(directory: Path, *, batch_rows: int = 65_536) -> Iterator[bytes]:
 
 def disk_bytes(directory: Path) -> int:
     """Bytes of the readable telemetry files (what a session costs on disk)."""
-    return sum(p.stat().st_size for p in list_files(Path(directory)).readable)
+    with open_snapshot(Path(directory)) as (_, handles):
+        return sum(h.size() for h in handles)
 
 
 @dataclass
