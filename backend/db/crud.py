@@ -665,10 +665,32 @@ def list_events(db: Session, *, session_id: int) -> list[SessionEvent]:
     )
 
 
+def lock_session(db: Session, *, session_id: int) -> TherapySession:
+    """The session row as committed now, locked for this transaction (PostgreSQL: ``FOR NO
+    KEY UPDATE``, so event rows that reference it can still be inserted; SQLite: the write
+    transaction already excludes other writers). Writes based on it cannot meet a stale
+    version: nobody else can bump it before this transaction ends."""
+    row = db.scalars(
+        select(TherapySession)
+        .where(TherapySession.id == session_id)
+        .with_for_update(key_share=True)
+        .execution_options(populate_existing=True)
+    ).one_or_none()
+    if row is None:
+        raise LookupError(f"session {session_id} not found")
+    return row
+
+
 def set_session_parameters(
-    db: Session, *, session: TherapySession, parameters: Mapping[str, Any]
+    db: Session,
+    *,
+    session: TherapySession,
+    parameters: Mapping[str, Any],
+    applied_live: bool = False,
 ) -> TherapySession:
-    if session.status in TERMINAL_STATUSES:
+    """Merge ``parameters`` into the session's. ``applied_live``: the runner already applied
+    them while the session ran, so they are recorded even if it has ended since."""
+    if session.status in TERMINAL_STATUSES and not applied_live:
         raise ConflictError(f"cannot change parameters of a session that is {session.status}")
     merged = dict(session.parameters or {})
     merged.update(parameters)

@@ -92,6 +92,12 @@ class SessionOut(BaseModel):
     ended_at: datetime | None
     summary: dict[str, Any]
     version: int
+    parameters_etag: str = Field(
+        default="",
+        description="tag of the current parameters (changes only when they do, not with the "
+        "status): send it as If-Match to PATCH /sessions/{id}/parameters to refuse a change "
+        "made on top of parameters someone else has changed meanwhile (412)",
+    )
     live: dict[str, Any] | None = Field(
         default=None, description="live figures from the runner while running or paused"
     )

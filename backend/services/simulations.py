@@ -1268,7 +1268,8 @@ class Recorded:
         files = store.list_files(self.telemetry_dir)
         if not files.readable:
             raise SourceError(f"{self.label}: no telemetry in {self.telemetry_dir}")
-        if len(files.readable) == 1:  # one file (a finished session): read as needed
+        if files.final is not None:  # a finished session's one file: read as needed
+            # (a lone segment or chunk may be merged away meanwhile: read it as a snapshot)
             return StoredColumns(files.readable[0])
         return read_telemetry(self.telemetry_dir)
 

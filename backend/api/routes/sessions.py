@@ -4,11 +4,16 @@ parameters), live status, events, report. The status machine is enforced in the 
 
 from __future__ import annotations
 
+import hashlib
+import json
 import logging
+import threading
+import weakref
+from collections.abc import Mapping
 from pathlib import Path
 from typing import Annotated, Any, Literal
 
-from fastapi import APIRouter, Query, Request, Response, status
+from fastapi import APIRouter, Header, Query, Request, Response, status
 
 from backend.api.deps import (
     Clinician,
@@ -51,9 +56,58 @@ def session_out(
     events: list[SessionEventOut] | None = None,
 ) -> SessionOut:
     out = SessionOut.model_validate(row)
+    out.parameters_etag = parameters_etag(row.parameters)
     out.live = live
     out.events = events
     return out
+
+
+def parameters_etag(parameters: Mapping[str, Any] | None) -> str:
+    """A strong entity tag of a session's parameters: their content, so the status, summary
+    or version of the row changing (start, pause, the runner's end) leaves it as it is."""
+    text = json.dumps(dict(parameters or {}), sort_keys=True, separators=(",", ":"), default=str)
+    return '"p-' + hashlib.sha256(text.encode()).hexdigest()[:20] + '"'
+
+
+def _tag_matches(if_match: str, current: str) -> bool:
+    """``If-Match`` (RFC 9110: ``*`` or a list of entity tags; strong comparison)."""
+    tags = [t.strip() for t in if_match.split(",")]
+    bare = current.strip('"')
+    return any(t == "*" or t in (current, bare) for t in tags)
+
+
+class _SessionLocks:
+    """One lock per session for parameter changes in this process (one server process per
+    database): the If-Match check, the runner's change and the row's merge happen as one step,
+    and the runner and the record see the changes in the same order."""
+
+    def __init__(self) -> None:
+        self._guard = threading.Lock()
+        self._locks: weakref.WeakValueDictionary[int, threading.Lock] = (
+            weakref.WeakValueDictionary()
+        )
+
+    def get(self, session_id: int) -> threading.Lock:
+        with self._guard:
+            lock = self._locks.get(session_id)
+            if lock is None:
+                lock = threading.Lock()
+                self._locks[session_id] = lock
+            return lock
+
+
+def _parameter_lock(request: Request, session_id: int) -> threading.Lock:
+    state = request.app.state
+    locks: _SessionLocks | None = getattr(state, "parameter_locks", None)
+    if locks is None:
+        with _LOCKS_GUARD:
+            locks = getattr(state, "parameter_locks", None)
+            if locks is None:
+                locks = state.parameter_locks = _SessionLocks()
+    return locks.get(session_id)
+
+
+_LOCKS_GUARD = threading.Lock()
 
 
 def _runner(request: Request) -> SessionRunner:
@@ -296,47 +350,83 @@ def estop_session(
     return session_out(_reload(db, row))
 
 
+IfMatchParameters = Annotated[
+    str | None,
+    Header(
+        alias="If-Match",
+        max_length=200,
+        description="the session's parameters_etag you read: the change is refused with 412 "
+        "if the parameters were changed since (the status changing does not count)",
+    ),
+]
+
+
 @router.patch(
     "/{session_id}/parameters",
     response_model=SessionOut,
-    responses=CONTROL_RESPONSES,
+    responses={
+        **CONTROL_RESPONSES,
+        **error_responses(412),
+    },
     summary="Change mode parameters, live while running or paused",
 )
 def change_parameters(
     session_id: SessionIdPath,
     body: ParameterChange,
     request: Request,
+    response: Response,
     db: SessionDep,
     user: Clinician,
+    if_match: IfMatchParameters = None,
 ) -> SessionOut:
+    """A live change is a command to the running loop: it is applied and recorded in the order
+    received and never refused because the session row changed meanwhile (status, summary,
+    version); only ``If-Match`` guards against a concurrent change of the parameters."""
     row = get_session_for_user(db, user, session_id, request)
-    if row.status in ("running", "paused"):
-        runner = _runner(request)
-        # End the transaction first: the runner's reader thread records the worker's events
-        # (sink → DB) before it reads the reply this call waits for.
-        db.commit()
-        try:
-            runner.set_parameters(row.id, body.parameters)  # ValueError → 422, nothing changed
-        except KeyError as exc:
-            raise crud.ConflictError("the session is not running in this server") from exc
-    crud.set_session_parameters(db, session=row, parameters=body.parameters)
-    crud.add_event(
-        db,
-        session_id=row.id,
-        kind="parameter_change",
-        user=user,
-        data={"parameters": dict(body.parameters)},
-    )
-    audit(
-        db,
-        request,
-        user,
-        "parameter_change",
-        "session",
-        row.id,
-        detail={"parameters": sorted(body.parameters)},
-    )
-    return session_out(row)
+    # Hold no database lock (SQLite: the write gate) while waiting for the session's lock:
+    # its holder needs the database to finish.
+    db.commit()
+    with _parameter_lock(request, row.id):
+        current = crud.lock_session(db, session_id=row.id)  # as committed now, not as read
+        if if_match is not None and not _tag_matches(if_match, parameters_etag(current.parameters)):
+            raise crud.PreconditionFailed(
+                "the session's parameters were changed since you read them"
+                f" (now {parameters_etag(current.parameters)}); re-read and retry"
+            )
+        live = current.status in ("running", "paused")
+        if live:
+            runner = _runner(request)
+            # End the transaction first: the runner's reader thread records the worker's
+            # events (sink → DB) before it reads the reply this call waits for.
+            db.commit()
+            try:
+                runner.set_parameters(row.id, body.parameters)  # ValueError → 422, no change
+            except KeyError as exc:
+                raise crud.ConflictError("the session is not running in this server") from exc
+            current = crud.lock_session(db, session_id=row.id)
+        crud.set_session_parameters(
+            db, session=current, parameters=body.parameters, applied_live=live
+        )
+        crud.add_event(
+            db,
+            session_id=row.id,
+            kind="parameter_change",
+            user=user,
+            data={"parameters": dict(body.parameters)},
+        )
+        audit(
+            db,
+            request,
+            user,
+            "parameter_change",
+            "session",
+            row.id,
+            detail={"parameters": sorted(body.parameters)},
+        )
+        db.commit()  # under the lock: the next change's If-Match check sees this one
+    out = session_out(current)
+    response.headers["ETag"] = out.parameters_etag
+    return out
 
 
 @router.get(
