@@ -164,6 +164,43 @@ class Trajectory:
         return 0
 
 
+def fourier_matrix(
+    a: FloatArray, b: FloatArray, k: FloatArray, period_s: float | None
+) -> tuple[float, FloatArray]:
+    """(ω, W) of a Fourier series ``q(t) = a0 + Σ a_k cos kωt + b_k sin kωt``: ``W`` maps
+    ``[cos kωt; sin kωt]`` to the stacked ``[q − a0; q̇; q̈]`` (analytic derivatives)."""
+    w = 2.0 * np.pi / float(period_s or 1.0)
+    kw = k * w
+    rows = np.vstack(
+        [
+            np.hstack([a, b]),
+            np.hstack([b * kw, -a * kw]),
+            np.hstack([-a * kw**2, -b * kw**2]),
+        ]
+    )
+    return w, rows
+
+
+def fourier_block(
+    t_s: FloatArray,
+    omega: float,
+    k: FloatArray,
+    w: FloatArray,
+    offset: FloatArray,
+    q: FloatArray,
+    qd: FloatArray,
+    qdd: FloatArray,
+) -> None:
+    """Evaluate a `fourier_matrix` series at the times ``t_s`` into rows of q, q̇, q̈."""
+    n = q.shape[1]
+    ang = np.multiply.outer(t_s * omega, k)
+    out = np.hstack([np.cos(ang), np.sin(ang)]) @ w.T
+    out += offset
+    q[:] = out[:, :n]
+    qd[:] = out[:, n : 2 * n]
+    qdd[:] = out[:, 2 * n :]
+
+
 class PeriodicGait(Trajectory):
     """Normative gait as a Fourier series per joint; both legs half a cycle apart.
 
@@ -243,17 +280,7 @@ class PeriodicGait(Trajectory):
         self._build_matrix()
 
     def _build_matrix(self) -> None:
-        w = 2.0 * np.pi / float(self.period_s or 1.0)
-        kw = self._k * w
-        a, b = self._a, self._b
-        self._omega = w
-        self._w = np.vstack(
-            [
-                np.hstack([a, b]),
-                np.hstack([b * kw, -a * kw]),
-                np.hstack([-a * kw**2, -b * kw**2]),
-            ]
-        )
+        self._omega, self._w = fourier_matrix(self._a, self._b, self._k, self.period_s)
 
     def set_period(self, period_s: float) -> None:
         """Change the cadence (between strides: the loop calls it at a stride boundary)."""
@@ -274,14 +301,16 @@ class PeriodicGait(Trajectory):
         qdd[:] = self._out[2 * n :]
 
     def sample_block(self, t_s: FloatArray, q: FloatArray, qd: FloatArray, qdd: FloatArray) -> None:
-        n = q.shape[1]
-        ang = np.multiply.outer(np.asarray(t_s, dtype=np.float64) * self._omega, self._k)
-        basis = np.hstack([np.cos(ang), np.sin(ang)])
-        out = basis @ self._w.T
-        out += self._offset
-        q[:] = out[:, :n]
-        qd[:] = out[:, n : 2 * n]
-        qdd[:] = out[:, 2 * n :]
+        fourier_block(
+            np.asarray(t_s, dtype=np.float64),
+            self._omega,
+            self._k,
+            self._w,
+            self._offset,
+            q,
+            qd,
+            qdd,
+        )
 
     def stride_index(self, t_s: float) -> int:
         return int(t_s // float(self.period_s or 1.0))

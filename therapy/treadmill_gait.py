@@ -41,6 +41,8 @@ from therapy.trajectories import (
     Blended,
     PeriodicGait,
     Trajectory,
+    fourier_block,
+    fourier_matrix,
     min_jerk,
 )
 
@@ -645,17 +647,7 @@ class TreadmillGait(Trajectory):
         return hip, knee, res
 
     def _build(self) -> None:
-        w = 2.0 * np.pi / float(self.period_s or 1.0)
-        kw = self._k * w
-        a, b = self._a, self._b
-        self._omega = w
-        self._w = np.vstack(
-            [
-                np.hstack([a, b]),
-                np.hstack([b * kw, -a * kw]),
-                np.hstack([-a * kw**2, -b * kw**2]),
-            ]
-        )
+        self._omega, self._w = fourier_matrix(self._a, self._b, self._k, self.period_s)
         n = len(self.joint_names)
         self._offset = np.concatenate([self._a0, np.zeros(2 * n)])
         self.time_shift_s = 0.0
@@ -669,14 +661,8 @@ class TreadmillGait(Trajectory):
 
     # -- evaluation ---------------------------------------------------------------------------
     def sample_block(self, t_s: FloatArray, q: FloatArray, qd: FloatArray, qdd: FloatArray) -> None:
-        n = q.shape[1]
         t = np.asarray(t_s, dtype=np.float64) + self.time_shift_s
-        ang = np.multiply.outer(t * self._omega, self._k)
-        out = np.hstack([np.cos(ang), np.sin(ang)]) @ self._w.T
-        out += self._offset
-        q[:] = out[:, :n]
-        qd[:] = out[:, n : 2 * n]
-        qdd[:] = out[:, 2 * n :]
+        fourier_block(t, self._omega, self._k, self._w, self._offset, q, qd, qdd)
 
     def sample_into(self, t_s: float, q: FloatArray, qd: FloatArray, qdd: FloatArray) -> None:
         ang = self._k * (self._omega * (t_s + self.time_shift_s))
