@@ -168,6 +168,13 @@ class SessionSpec:
         self.patient = p
         self.parameters = mode_parameters(self.mode, dict(self.parameters))
         prm = self.parameters
+        if "belt_adapted" in prm:  # flat form of trajectory_options.belt_adapted (API, form)
+            flag = prm.pop("belt_adapted")
+            if not isinstance(flag, bool):
+                raise ValueError(f"belt_adapted must be true or false, got {flag!r}")
+            prm["trajectory_options"] = dict(prm.get("trajectory_options") or {}) | {
+                "belt_adapted": flag
+            }
         for key, lo, hi in (
             ("estop_at_s", 0.0, 24 * 3600.0),
             ("stop_time_s", 0.05, 10.0),
@@ -916,6 +923,60 @@ def connect_device_stop(kernel: ControlKernel, device: Any) -> None:
         kernel.stop_listeners.append(stop)
 
 
+def session_trajectory(
+    spec: SessionSpec,
+    profile: Any,
+    act: Sequence[str],
+    cfg: SafetyConfig,
+    q0: FloatArray,
+    qd0: FloatArray,
+) -> Blended:
+    """The session's reference from the pose ``q0``/``qd0`` (what `build_kernel` plans and
+    `therapy.feasibility` checks): the plan's trajectory in the patient's range, shaped to the
+    drives' speeds, ending by ``spec.duration_s``."""
+    patient = dict(spec.patient)
+    prm = spec.parameters
+    rom = cfg.rom_mapping()
+    vmax = dict(zip(act, cfg.max_speed_rad_s.tolist(), strict=True))
+    blend = float(prm.get("blend_s", 2.0))
+    offsets = {k: math.radians(float(v)) for k, v in (prm.get("gait_offsets_deg") or {}).items()}
+    traj_kw: dict[str, Any] = {
+        "duration_s": spec.duration_s,
+        "speed": spec.speed,
+        "period_s": prm.get("period_s"),
+        "rom_rad": rom,
+        "amplitude_scale": float(prm.get("amplitude_scale", 1.0)),
+        "blend_s": min(blend, max(spec.duration_s / 4.0, 0.1)),
+        "max_speed_rad_s": vmax,
+        "offsets_rad": offsets,
+    }
+    if uses_treadmill_gait(spec.trajectory, spec.scenario, prm.get("trajectory_options")):
+        # walking on the belt: stance solved so the foot moves at the belt's speed
+        # the pose blends and the clock's ramps are the belt's rest, ramp-up and stop (sim
+        # options belt_start_s / gait_blend_in_s / belt_stop_at_s; device_factory sets
+        # them from the same numbers)
+        pose_s, ramp_s, stop_s = belt_timing(spec.sim, spec.duration_s, spec.period_s)
+        traj: Blended = treadmill_trajectory(
+            profile,
+            patient,
+            act,
+            q0,
+            qd0,
+            belt_speed_m_s=(spec.sim or {}).get("treadmill_speed_m_s"),
+            pose_s=pose_s,
+            ramp_s=ramp_s,
+            stop_s=stop_s,
+            **traj_kw,
+        )
+    else:
+        traj = build_trajectory(
+            spec.trajectory, act, q0, qd0, options=prm.get("trajectory_options"), **traj_kw
+        )
+    if traj.duration_s > spec.duration_s:
+        traj.end_by(spec.duration_s)
+    return traj
+
+
 def build_kernel(
     spec: SessionSpec,
     profile: Any,
@@ -925,9 +986,13 @@ def build_kernel(
     model: Any = None,
     exo_model: Any = None,
     warm: bool = True,
+    check_feasibility: bool = True,
 ) -> ControlKernel:
     """A kernel for ``spec`` on a `therapy.devices` profile (names default to the profile's).
     ``warm``: `ControlKernel.warm_up` now, so that the first tick finds everything built.
+    ``check_feasibility``: refuse (`therapy.feasibility.InfeasiblePlanError`, a ValueError) a
+    plan whose reference the device cannot follow without a fault (tests of the faults
+    themselves turn it off).
 
     ``model`` (full dynamics: exo + patient limbs) and ``exo_model`` (exo alone, for
     transparency) default to `therapy.control.device_model` of the profile.
@@ -959,6 +1024,10 @@ def build_kernel(
         overrides["stop_time_s"] = prm["stop_time_s"]
     rom_patient = {k: tuple(v) for k, v in profile.rom_rad(patient).items()}
     cfg = SafetyConfig.from_profile(profile, act, rom_patient, **overrides)
+    if check_feasibility:
+        from therapy.feasibility import require_feasible
+
+        require_feasible(spec, profile, actuated_joint_names=act, model=model)
     supervisor = SafetySupervisor(
         cfg, DecimatedModel(model, hold) if isinstance(model, DeviceModel) else model
     )
@@ -1025,49 +1094,8 @@ def build_kernel(
             )
         raise ValueError(f"mode must be one of {', '.join(MODES)}, got {name!r}")
 
-    rom = cfg.rom_mapping()
-    vmax = dict(zip(act, cfg.max_speed_rad_s.tolist(), strict=True))
-
     def trajectory_factory(q0: FloatArray, qd0: FloatArray) -> Blended:
-        blend = float(prm.get("blend_s", 2.0))
-        offsets = {
-            k: math.radians(float(v)) for k, v in (prm.get("gait_offsets_deg") or {}).items()
-        }
-        traj_kw: dict[str, Any] = {
-            "duration_s": spec.duration_s,
-            "speed": spec.speed,
-            "period_s": prm.get("period_s"),
-            "rom_rad": rom,
-            "amplitude_scale": float(prm.get("amplitude_scale", 1.0)),
-            "blend_s": min(blend, max(spec.duration_s / 4.0, 0.1)),
-            "max_speed_rad_s": vmax,
-            "offsets_rad": offsets,
-        }
-        if uses_treadmill_gait(spec.trajectory, spec.scenario, prm.get("trajectory_options")):
-            # walking on the belt: stance solved so the foot moves at the belt's speed
-            # the pose blends and the clock's ramps are the belt's rest, ramp-up and stop (sim
-            # options belt_start_s / gait_blend_in_s / belt_stop_at_s; device_factory sets
-            # them from the same numbers)
-            pose_s, ramp_s, stop_s = belt_timing(spec.sim, spec.duration_s, spec.period_s)
-            traj: Blended = treadmill_trajectory(
-                profile,
-                patient,
-                act,
-                q0,
-                qd0,
-                belt_speed_m_s=(spec.sim or {}).get("treadmill_speed_m_s"),
-                pose_s=pose_s,
-                ramp_s=ramp_s,
-                stop_s=stop_s,
-                **traj_kw,
-            )
-        else:
-            traj = build_trajectory(
-                spec.trajectory, act, q0, qd0, options=prm.get("trajectory_options"), **traj_kw
-            )
-        if traj.duration_s > spec.duration_s:
-            traj.end_by(spec.duration_s)
-        return traj
+        return session_trajectory(spec, profile, act, cfg, q0, qd0)
 
     # the models read the measured state only for joints neither actuated nor coupled
     set_state = getattr(model, "set_state", None)

@@ -48,4 +48,6 @@ def device_view(name: str) -> DeviceOut:
         segment_length_range_m={
             k: [float(v[0]), float(v[1])] for k, v in profile.segment_length_range_m.items()
         },
+        default_gait_speed=str(profile.features.get("default_gait_speed", "Free")),
+        default_belt_adapted=bool(profile.features.get("default_belt_adapted", False)),
     )

@@ -23,3 +23,7 @@ class DeviceOut(BaseModel):
     actuated_legs: str
     joints: list[JointOut]
     segment_length_range_m: dict[str, list[float]]
+    #: the passive gait a new session starts with (the fastest feasible speed class for the
+    #: reference patient; ``default_belt_adapted``: the belt-adapted treadmill gait)
+    default_gait_speed: str = "Free"
+    default_belt_adapted: bool = False

@@ -367,6 +367,15 @@ async function newSessionForm(patient) {
     resistance: field("Resistance (N·m·s/rad)", { name: "resistance", type: "number", min: "0", max: "200", step: "1", value: "0" }, { hint: "Active-resist mode: 0–200" }),
     duration_s: field("Duration (s)", { name: "duration_s", type: "number", min: "5", max: "7200", step: "1", value: "120", required: true }),
   };
+  // Each device's default gait: its fastest feasible speed class (and the belt-adapted gait
+  // where the device needs it); the server refuses (422) a plan the device cannot follow.
+  const deviceDefaults = (name) => devices.find((d) => d.name === name) || {};
+  const applyDeviceDefaults = () => {
+    const d = deviceDefaults(f.device.control.value);
+    if (d.default_gait_speed) f.speed.control.value = d.default_gait_speed;
+  };
+  f.device.control.addEventListener("change", applyDeviceDefaults);
+  applyDeviceDefaults();
   const status = h("p", { class: "form-status", role: "alert" });
   const form = h(
     "form",
@@ -397,6 +406,7 @@ async function newSessionForm(patient) {
     const parameters = {};
     if (v.mode === "active-assist") parameters.guidance_pct = g;
     if (v.trajectory === "gait") parameters.speed = v.speed;
+    if (v.trajectory === "gait" && deviceDefaults(v.device).default_belt_adapted) parameters.belt_adapted = true;
     if (v.mode === "active-resist") parameters.resistance = r;
     status.textContent = "Starting…";
     try {

@@ -53,7 +53,9 @@ def test_whole_flow_with_the_product_runner(product_api: Api) -> None:
             "device": DEVICE,
             "mode": "passive",
             "trajectory": "gait",
-            "parameters": {"speed": "Free"},
+            # the device's default passive gait (Free is refused: tests/backend/
+            # test_feasibility_api.py)
+            "parameters": {"speed": "VerySlow", "belt_adapted": True},
             "duration_s": 10,
         },
     )

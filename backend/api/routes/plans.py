@@ -2,7 +2,8 @@
 
 from __future__ import annotations
 
-from typing import Annotated, Literal
+from collections.abc import Mapping
+from typing import Annotated, Any, Literal
 
 from fastapi import APIRouter, Query, Request, Response, status
 
@@ -21,6 +22,65 @@ from backend.api.routes.patients import IfMatch, parse_if_match
 from backend.db import crud
 from backend.schemas.common import INT32_MAX, Page
 from backend.schemas.plans import PlanCreate, PlanOut, PlanUpdate
+
+
+def check_feasible(
+    patient: Any,
+    *,
+    device: str,
+    mode: str,
+    trajectory: str,
+    parameters: Mapping[str, Any] | None,
+    duration_s: float | None,
+) -> None:
+    """ValueError (→ 422) when the plan cannot run on the device for this patient: a bad field
+    (as the session runner would refuse it) or a reference the device cannot follow without a
+    fault (`therapy.feasibility`: the message names the joint, needed vs allowed, and the
+    fastest feasible speed class)."""
+    from backend.services.runner import loop_spec
+    from therapy.devices import load_device
+    from therapy.feasibility import require_feasible
+
+    rom = {k: [float(v[0]), float(v[1])] for k, v in (patient.rom_limits_rad or {}).items()}
+    spec = loop_spec(
+        {
+            "device": device,
+            "mode": mode,
+            "trajectory": trajectory,
+            "duration_s": duration_s,
+            "parameters": dict(parameters or {}),
+            "patient": {
+                "height_m": patient.height_m,
+                "mass_kg": patient.mass_kg,
+                "affected_side": patient.affected_side,
+                "rom_rad": rom,
+            },
+        }
+    )
+    require_feasible(spec, load_device(device))
+
+
+def check_session_feasible(db: Any, user: Any, request: Request, body: Any) -> None:
+    """`check_feasible` for a new session (ad hoc, or from a plan with the body's overrides)."""
+    if body.plan_id is not None:
+        plan = get_plan_for_user(db, user, body.plan_id, request)
+        params = dict(plan.parameters or {}) | dict(body.parameters or {})
+        fields: dict[str, Any] = {
+            "device": body.device or plan.device,
+            "mode": body.mode or plan.mode,
+            "trajectory": body.trajectory or plan.trajectory,
+            "duration_s": body.duration_s if body.duration_s is not None else plan.duration_s,
+        }
+        patient = get_patient_for_user(db, user, plan.patient_id, request)
+    else:
+        params = dict(body.parameters or {})
+        fields = {
+            "device": body.device, "mode": body.mode, "trajectory": body.trajectory,
+            "duration_s": body.duration_s,
+        }  # fmt: skip
+        patient = get_patient_for_user(db, user, body.patient_id, request)
+    check_feasible(patient, parameters=params, **fields)
+
 
 router = APIRouter(prefix="/plans", tags=["plans"], responses=error_responses(401, 403))
 
@@ -64,8 +124,12 @@ def list_plans(
     responses=error_responses(401, 403, 404),
 )
 def create_plan(body: PlanCreate, request: Request, db: SessionDep, user: Clinician) -> PlanOut:
-    get_patient_for_user(db, user, body.patient_id, request)
+    patient = get_patient_for_user(db, user, body.patient_id, request)
     check_device(body.device)
+    check_feasible(
+        patient, device=body.device, mode=body.mode, trajectory=body.trajectory,
+        parameters=body.parameters, duration_s=body.duration_s,
+    )  # fmt: skip
     plan = crud.create_plan(db, user=user, data=body.model_dump())
     audit(db, request, user, "create", "plan", plan.id, detail={"patient_id": plan.patient_id})
     return PlanOut.model_validate(plan)
@@ -93,6 +157,15 @@ def update_plan(
     changes = {k: v for k, v in body.model_dump(exclude_unset=True).items() if v is not None}
     if "device" in changes:
         check_device(changes["device"])
+    if changes.keys() & {"device", "mode", "trajectory", "parameters", "duration_s"}:
+        check_feasible(
+            get_patient_for_user(db, user, plan.patient_id, request),
+            device=changes.get("device", plan.device),
+            mode=changes.get("mode", plan.mode),
+            trajectory=changes.get("trajectory", plan.trajectory),
+            parameters=changes.get("parameters", plan.parameters),
+            duration_s=changes.get("duration_s", plan.duration_s),
+        )
     plan = crud.update_plan(db, plan=plan, changes=changes, if_match=parse_if_match(if_match))
     audit(db, request, user, "update", "plan", plan.id, detail={"fields": sorted(changes)})
     return PlanOut.model_validate(plan)

@@ -27,6 +27,7 @@ from backend.api.deps import (
 )
 from backend.api.devices import check_device
 from backend.api.errors import error_responses
+from backend.api.routes.plans import check_session_feasible
 from backend.config import Settings
 from backend.db import crud
 from backend.db.models import Patient, TherapySession, User
@@ -189,6 +190,7 @@ def create_session(
         get_plan_for_user(db, user, body.plan_id, request)
     if body.device is not None:
         check_device(body.device)
+    check_session_feasible(db, user, request, body)  # 422 for a plan known to fault
     row = crud.create_session(db, user=user, data=data)
     crud.add_event(db, session_id=row.id, kind="scheduled", user=user)
     audit(db, request, user, "create", "session", row.id, detail={"patient_id": row.patient_id})

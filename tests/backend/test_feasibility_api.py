@@ -1,0 +1,97 @@
+"""Plan-time feasibility through the API, and the dashboard's default passive gait on the
+simulated treadmill-3dof: a plan known to e-stop is refused with a 422 naming the joint and
+what would work; the form's default (the device's default gait) starts and runs without a
+fault."""
+
+from __future__ import annotations
+
+import time
+from typing import Any
+
+import pytest
+
+from tests.backend.conftest import TEST_PASSWORD, Api, patient_body
+
+V1 = "/api/v1"
+DEVICE = "treadmill-3dof"
+
+
+@pytest.fixture
+def product_api(make_api: Any, monkeypatch: pytest.MonkeyPatch) -> Api:
+    monkeypatch.delenv("EXO_RUNNER_LOOP", raising=False)  # the product loop, no test loop
+    api: Api = make_api(start_runner=True)
+    return api
+
+
+def _login(api: Api) -> dict[str, str]:
+    tok = api.client.post(
+        f"{V1}/auth/token", data={"username": "ther1", "password": TEST_PASSWORD}
+    ).json()["access_token"]
+    return {"Authorization": f"Bearer {tok}"}
+
+
+def test_infeasible_plan_and_session_are_refused_with_the_reason(api: Api) -> None:
+    h = _login(api)
+    pid = api.client.post(f"{V1}/patients", headers=h, json=patient_body("MRN-FZ1")).json()["id"]
+    plan = {
+        "patient_id": pid, "device": DEVICE, "mode": "passive", "trajectory": "gait",
+        "parameters": {"speed": "Free"}, "duration_s": 60,
+    }  # fmt: skip
+    for path, body in (("plans", plan | {"name": "too fast"}), ("sessions", plan)):
+        r = api.client.post(f"{V1}/{path}", headers=h, json=body)
+        assert r.status_code == 422, r.text
+        msg = r.json()["detail"][0]["msg"]
+        assert "ankle_dorsiflexion" in msg and "needs" in msg and "allowed" in msg, msg
+        assert "Fastest feasible speed class: VerySlow" in msg, msg
+    # the belt-adapted gait at Free: refused on the knee's speed, in rad/s
+    body = plan | {"parameters": {"speed": "Free", "belt_adapted": True}}
+    r = api.client.post(f"{V1}/sessions", headers=h, json=body)
+    assert r.status_code == 422 and "knee_flexion speed" in r.text and "rad/s" in r.text, r.text
+    # a feasible plan is accepted; editing it into an infeasible one is refused
+    ok = plan | {"name": "ok", "parameters": {"speed": "VerySlow", "belt_adapted": True}}
+    r = api.client.post(f"{V1}/plans", headers=h, json=ok)
+    assert r.status_code == 201, r.text
+    r = api.client.patch(
+        f"{V1}/plans/{r.json()['id']}", headers=h, json={"parameters": {"speed": "Free"}}
+    )
+    assert r.status_code == 422, r.text
+
+
+def test_dashboard_default_session_runs_without_a_fault(product_api: Api) -> None:
+    api = product_api
+    h = _login(api)
+    pid = api.client.post(f"{V1}/patients", headers=h, json=patient_body("MRN-FZ2")).json()["id"]
+    # what frontend_static/js/app.js's new-session form sends by default for this device:
+    # mode passive, trajectory gait, 120 s, the device's default gait
+    dev = api.client.get(f"{V1}/devices/{DEVICE}", headers=h).json()
+    assert dev["default_gait_speed"] == "VerySlow" and dev["default_belt_adapted"] is True
+    parameters: dict[str, Any] = {"speed": dev["default_gait_speed"]}
+    if dev["default_belt_adapted"]:
+        parameters["belt_adapted"] = True
+    r = api.client.post(
+        f"{V1}/sessions",
+        headers=h,
+        json={
+            "patient_id": pid, "device": DEVICE, "mode": "passive", "trajectory": "gait",
+            "duration_s": 120, "parameters": parameters,
+        },
+    )  # fmt: skip
+    assert r.status_code == 201, r.text
+    sid = r.json()["id"]
+    r = api.client.post(f"{V1}/sessions/{sid}/start", headers=h)
+    assert r.status_code == 200 and r.json()["status"] == "running", r.text
+    # 4 s of the session: start pose, belt ramp and the first strides (the old default
+    # e-stopped at t = 1 s)
+    deadline = time.monotonic() + 120
+    row: dict[str, Any] = {}
+    while time.monotonic() < deadline:
+        row = api.client.get(f"{V1}/sessions/{sid}", headers=h).json()
+        if row["status"] != "running" or (row["live"] or {}).get("t_s", 0) >= 4.0:
+            break
+        time.sleep(0.2)
+    assert row["status"] == "running", row
+    assert row["live"]["t_s"] >= 4.0, row["live"]
+    assert row["live"]["mode"] not in ("estop", "stopping"), row["live"]
+    assert not any(e["kind"] == "fault" for e in row["events"]), row["events"]
+    r = api.client.post(f"{V1}/sessions/{sid}/stop", headers=h)
+    assert r.status_code == 200, r.text
