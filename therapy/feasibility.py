@@ -62,6 +62,9 @@ UNKNOWN_OVERSHOOT = 1.5
 _STEP_S = 0.002
 _HEAD_S = 30.0  # the start: blend-in / belt ramp and the first strides
 _TAIL_S = 10.0  # the end: the last strides and the blend-out
+#: Sessions this long or longer have their full blends (2 s) and are checked with them; shorter
+#: ones (tests, demos) only on the gait's steady cycle.
+_FULL_CHECK_S = 8.0
 
 
 class InfeasiblePlanError(ValueError):
@@ -224,6 +227,17 @@ def _sample(traj: Any, n: int) -> tuple[FloatArray, FloatArray]:
     return q, qd
 
 
+def _sample_cycle(inner: Any, n: int) -> tuple[FloatArray, FloatArray]:
+    """(q, q̇) over two steady cycles of a gait (after a belt-adapted gait's start)."""
+    period = float(inner.period_s or 1.0)
+    t = np.arange(0.0, 2.0 * period, _STEP_S)
+    q = np.empty((t.size, n))
+    qd = np.empty_like(q)
+    qdd = np.empty_like(q)
+    inner.sample_block(t, q, qd, qdd)
+    return q, qd
+
+
 # --------------------------------------------------------------------------------------------
 # the check
 # --------------------------------------------------------------------------------------------
@@ -261,7 +275,10 @@ def assess_plan(
     # speed and range of motion of the reference the loop will play, from standing
     q0 = np.clip(np.zeros(len(act)), cfg.rom_lo_rad, cfg.rom_hi_rad)
     traj = session_trajectory(spec, profile, act, cfg, q0, np.zeros(len(act)))
-    q, qd = _sample(traj, len(act))
+    if spec.duration_s >= _FULL_CHECK_S or spec.trajectory != "gait":
+        q, qd = _sample(traj, len(act))
+    else:  # a short session squeezes its blends (duration / 4): the gait's own cycle only
+        q, qd = _sample_cycle(traj.inner, len(act))
     peak = np.max(np.abs(qd), axis=0)
     if model is None and (spec.controller or "") in ("pd_gravity", "pid"):
         model = device_model(profile, patient, friction=False)

@@ -77,8 +77,11 @@ def run_plan(
     *,
     progress: Callable[[float], None] | None = None,
     device: Any = None,
+    check_feasibility: bool = True,
 ) -> tuple[dict[str, np.ndarray], dict[str, Any], RunResult]:
     """Run a plan headless: (columns as stored, report, run result).
+    ``check_feasibility``: `therapy.feasibility` refuses a plan known to fault (ValueError);
+    off only to watch such a plan fault.
 
     The report holds no wall-clock figures (they are in ``result.wall_s``)."""
     from therapy.devices import load_device
@@ -92,6 +95,7 @@ def run_plan(
         profile,
         joint_names=exo.joint_names,
         actuated_joint_names=exo.actuated_joint_names,
+        check_feasibility=check_feasibility,
     )
     total = spec.duration_s
 
@@ -314,6 +318,10 @@ def register(app: typer.Typer) -> None:
                 _fail(f"--device must be one of {', '.join(list_devices())}, got {spec.device!r}")
             if backend not in ("sim", "canopen-emulated"):
                 _fail(f"--backend must be sim or canopen-emulated, got {backend!r}")
+            from therapy.devices import load_device
+            from therapy.feasibility import require_feasible
+
+            require_feasible(spec, load_device(spec.device))  # a plan known to fault: exit 2
             exo = make_device(spec, backend)
         except ValueError as exc:
             _fail(str(exc).splitlines()[0] if str(exc) else "invalid arguments")

@@ -131,7 +131,8 @@ def test_the_normative_gait_does_not_track_on_the_belt(device: str) -> None:
     exists."""
     from backend.cli.simulate import run_plan
 
-    _cols, report, _res = run_plan(_passive_treadmill_plan(device, False))
+    # refused at plan time (therapy.feasibility); run anyway to show why
+    _cols, report, _res = run_plan(_passive_treadmill_plan(device, False), check_feasibility=False)
     rms = [
         j["tracking_rms_deg"]
         for n, j in report["joints"].items()

@@ -245,7 +245,10 @@ def test_fuzz_parameters_and_references_never_break_the_limits(
     names = profile.device_joint_names()
     act = profile.actuated_joint_names()
     spec = SessionSpec(device="treadmill-3dof", mode=mode, duration_s=1.0, controller="pid")
-    k = build_kernel(spec, profile, joint_names=names, actuated_joint_names=act)
+    # the supervisor under test, not the plan: feasibility off (a 1 s gait blends in too fast)
+    k = build_kernel(
+        spec, profile, joint_names=names, actuated_joint_names=act, check_feasibility=False
+    )
     dev = _Frozen(names, act)
     cfg = k.supervisor.config
     tel = Telemetry(k.columns)
@@ -299,7 +302,13 @@ def test_mode_change_mid_session_is_smooth() -> None:
     the torque-rate limit, and the new mode takes over (crossfade of 1 s)."""
     exo = sim.SimulatedExo("treadmill-3dof", patient=PATIENT, scenario="suspended", intent="none")
     loop = build_session_loop(
-        {"device": "treadmill-3dof", "duration_s": 6.0, "patient": PATIENT}, exo
+        {
+            "device": "treadmill-3dof",
+            "duration_s": 6.0,
+            "patient": PATIENT,
+            "scenario": "suspended",
+        },
+        exo,
     )
     cols = loop.columns
     act = [cols.index(f"tau_device_nm.{j}") for j in exo.actuated_joint_names]
@@ -322,7 +331,13 @@ def test_mode_change_mid_session_is_smooth() -> None:
 def test_session_loop_steps_for_the_backend_worker(tmp_path: Path) -> None:
     exo = sim.SimulatedExo("treadmill-3dof", patient=PATIENT, scenario="suspended", intent="none")
     loop = build_session_loop(
-        {"device": "treadmill-3dof", "duration_s": 0.5, "patient": PATIENT}, exo
+        {
+            "device": "treadmill-3dof",
+            "duration_s": 0.5,
+            "patient": PATIENT,
+            "scenario": "suspended",
+        },
+        exo,
     )
     rec = loop.step()
     assert set(rec) == set(loop.columns) and rec["mode"] == "passive" and rec["fault"] == ""

@@ -144,7 +144,7 @@ def test_a_treadmill_plan_selects_it_only_when_asked() -> None:
                 "parameters": {"trajectory_options": {"belt_adapted": adapted}},
             }
         )
-        k = build_kernel(spec, prof)
+        k = build_kernel(spec, prof, check_feasibility=False)  # Free: refused (selection only)
         traj = k._trajectory_factory(np.zeros(n), np.zeros(n))
         assert isinstance(traj.inner, kind)
 
