@@ -181,7 +181,8 @@ def test_a_failing_case_is_a_row_with_its_error_and_exit_1(tmp_path: Path) -> No
     grid = tmp_path / "g.toml"
     # noise 5.0 passes the plan check but the simulator refuses it when the case starts
     grid.write_text(
-        '[base]\ndevice = "treadmill-3dof"\nduration_s = 0.05\n[grid]\n"sim.noise" = [0.0, 5.0]\n'
+        '[base]\ndevice = "treadmill-3dof"\nscenario = "suspended"\nduration_s = 0.05\n'
+        '[grid]\n"sim.noise" = [0.0, 5.0]\n'
     )
     out = tmp_path / "o"
     result = CliRunner().invoke(

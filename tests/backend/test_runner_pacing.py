@@ -89,7 +89,12 @@ def test_a_stalled_product_loop_is_still_stopped_missed_ticks(
     )
     sink = Sink()
     s: Any = spec(tmp_path, duration_s=2.0)
-    s.update(device="treadmill-3dof", trajectory="gait", parameters={"speed": "Free"})
+    # legs in the air: a passive normative gait on the loaded belt is refused at plan time
+    s.update(
+        device="treadmill-3dof",
+        trajectory="gait",
+        parameters={"speed": "Free", "scenario": "suspended"},
+    )
     runner.start(s, sink)
     try:
         assert runner.wait(1, 90)

@@ -8,7 +8,14 @@ from typing import Any
 from backend.services.simulations import JobLimits
 from tests.backend.conftest import Api, ApiFactory
 
-PLAN = {"device": "treadmill-3dof", "mode": "passive", "duration_s": 0.2, "seed": 5}
+# legs in the air (a passive normative gait on the loaded belt is refused at plan time)
+PLAN = {
+    "device": "treadmill-3dof",
+    "scenario": "suspended",
+    "mode": "passive",
+    "duration_s": 0.2,
+    "seed": 5,
+}
 LIMITS = JobLimits(
     max_cases_per_job=4,
     max_simulated_s_per_job=2.0,

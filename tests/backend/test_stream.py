@@ -153,6 +153,8 @@ def live(make_api: ApiFactory) -> Iterator[tuple[Api, FakeRunner, int]]:
             "mode": "passive",
             "trajectory": "gait",
             "duration_s": 60,
+            # the device's default gait (a passive Free normative gait is refused)
+            "parameters": {"speed": "VerySlow", "belt_adapted": True},
         },
     ).json()["id"]
     r = api.post(f"/api/v1/sessions/{sid}/start", "ther1")
@@ -433,6 +435,8 @@ def test_server_shutdown_ends_streams_and_closes_viewers(make_settings: Any) -> 
                 "mode": "passive",
                 "trajectory": "gait",
                 "duration_s": 60,
+                # the device's default gait (a passive Free normative gait is refused)
+                "parameters": {"speed": "VerySlow", "belt_adapted": True},
             },
         ).json()["id"]
         assert http.post(f"/sessions/{sid}/start").status_code == 200

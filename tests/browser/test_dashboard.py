@@ -272,6 +272,8 @@ def test_guidance_slider_reaches_the_running_loop(
             "mode": mode,
             "trajectory": "gait",
             "duration_s": 25,
+            # the device's default gait (a passive Free normative gait is refused)
+            "parameters": {"speed": "VerySlow", "belt_adapted": True},
         },
     ).json()["id"]
     assert client.post(f"/sessions/{session_id}/start").status_code == 200
