@@ -151,7 +151,9 @@ def test_export_right_after_the_end_is_complete_not_a_500(
         f"{V1}/sessions",
         "ther1",
         json={"patient_id": pid, "device": "treadmill-3dof", "mode": "passive",
-              "trajectory": "gait", "duration_s": 60},
+              "trajectory": "gait", "duration_s": 60,
+              # the device's default gait (a passive Free normative gait is refused, 422)
+              "parameters": {"speed": "VerySlow", "belt_adapted": True}},
     ).json()["id"]  # fmt: skip
     directory = api.app.state.settings.data_dir / "sessions" / str(sid)
     n = 900
