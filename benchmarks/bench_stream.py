@@ -193,7 +193,15 @@ def main() -> int:
             },
         ).json()["id"]
         duration = 3 * args.seconds + 20
-        sid = client.post(
+        # the dashboard form's defaults: the device's fastest feasible gait
+        devices = {d["name"]: d for d in client.get("/devices").json()}
+        parameters: dict[str, object] = {}
+        if args.trajectory == "gait":
+            dev = devices.get(args.device, {})
+            parameters["speed"] = dev.get("default_gait_speed") or "Free"
+            if dev.get("default_belt_adapted"):
+                parameters["belt_adapted"] = True
+        reply = client.post(
             "/sessions",
             json={
                 "patient_id": pid,
@@ -201,8 +209,13 @@ def main() -> int:
                 "mode": args.mode,
                 "trajectory": args.trajectory,
                 "duration_s": duration,
+                "parameters": parameters,
             },
-        ).json()["id"]
+        )
+        if reply.status_code != 201:
+            print(f"session refused: {reply.status_code} {reply.text}", file=sys.stderr)
+            return 2
+        sid = reply.json()["id"]
         client.post(f"/sessions/{sid}/start").raise_for_status()
         # wait for the first telemetry
         for _ in range(200):
