@@ -105,6 +105,8 @@ class Feasibility:
     fastest_feasible: str | None = None
     fastest_feasible_belt_adapted: bool = False
     min_period_s: float | None = None
+    #: no speed class fits the loaded feet, but the same plan is feasible with the legs free
+    suspended_feasible: bool = False
     #: normative gait: joint → (the speed the normative curve asks, rad/s; the fraction of its
     #: excursion the gait keeps to fit the drive's speed), where the drive shrinks it
     shaped: dict[str, tuple[float, float]] = field(default_factory=dict)
@@ -130,6 +132,8 @@ class Feasibility:
             )
         else:
             text += ". No speed class is feasible for this plan on this device"
+            if self.suspended_feasible:
+                text += " in this scenario, or run it with the legs free: scenario suspended"
         if self.min_period_s is not None:
             text += f"; or a cycle period of at least {self.min_period_s:.2f} s (period_s)"
         if worst.joint in self.shaped:
@@ -429,7 +433,22 @@ def _with_suggestions(
         fastest_feasible=best[0] if best else None,
         fastest_feasible_belt_adapted=bool(best and best[1]),
         min_period_s=min_period,
+        suspended_feasible=best is None and _feasible_suspended(spec, profile, act),
     )
+
+
+def _feasible_suspended(spec: Any, profile: Any, act: Sequence[str]) -> bool:
+    """The plan (on loaded feet) is feasible as it is with the legs free (scenario suspended):
+    how a device is checked before a patient stands."""
+    if spec.scenario not in LOADED_FEET_BWS_PCT or spec.trajectory != "gait":
+        return False
+    sim = {
+        k: v
+        for k, v in (spec.sim or {}).items()
+        if k not in ("body_weight_support_pct", "treadmill_speed_m_s")
+    }
+    cand = replace(spec, scenario="suspended", sim=sim)
+    return assess_plan(cand, profile, actuated_joint_names=act).feasible
 
 
 def require_feasible(

@@ -25,6 +25,17 @@ const TRAJECTORIES = [
   { value: "hold", label: "Hold pose" },
 ];
 export const SPEEDS = ["VerySlow", "Slow", "Free", "Fast", "VeryFast"];
+// The simulator's scenarios (sim.SCENARIOS), sent as parameters.scenario; the server refuses
+// (422) any other. Treadmill is the default.
+export const SCENARIOS = [
+  { value: "treadmill", label: "Treadmill (belt, body-weight support)", selected: true },
+  { value: "suspended", label: "Suspended (legs free: device check)" },
+  { value: "overground", label: "Overground walking" },
+  { value: "hemiplegic", label: "Hemiplegic (treadmill, one leg driven)" },
+  { value: "seated", label: "Seated (exercise)" },
+  { value: "supine", label: "Supine (lying, exercise)" },
+  { value: "sit-to-stand", label: "Sit to stand (chair)" },
+];
 
 function page(title, ...children) {
   document.title = `${title} · ExoClinic`;
@@ -362,6 +373,7 @@ async function newSessionForm(patient) {
     device: field("Device", { name: "device", required: true }, { options: devices.map((d) => ({ value: d.name, label: `${d.title || d.name}` })) }),
     mode: field("Mode", { name: "mode" }, { options: MODES }),
     trajectory: field("Trajectory", { name: "trajectory" }, { options: TRAJECTORIES }),
+    scenario: field("Setting", { name: "scenario" }, { options: SCENARIOS, hint: "Gait: treadmill, overground, hemiplegic or suspended; exercise: seated or supine; sit to stand: chair" }),
     speed: field("Walking speed", { name: "speed" }, { options: SPEEDS.map((s) => ({ value: s, label: s, selected: s === "Free" })) }),
     guidance_pct: field("Guidance (%)", { name: "guidance_pct", type: "number", min: "0", max: "100", step: "1", value: "100" }, { hint: "Active-assist mode: 0 = transparent, 100 = position control" }),
     resistance: field("Resistance (N·m·s/rad)", { name: "resistance", type: "number", min: "0", max: "200", step: "1", value: "0" }, { hint: "Active-resist mode: 0–200" }),
@@ -406,7 +418,8 @@ async function newSessionForm(patient) {
     const parameters = {};
     if (v.mode === "active-assist") parameters.guidance_pct = g;
     if (v.trajectory === "gait") parameters.speed = v.speed;
-    if (v.trajectory === "gait" && deviceDefaults(v.device).default_belt_adapted) parameters.belt_adapted = true;
+    if (v.trajectory === "gait" && v.scenario === "treadmill" && deviceDefaults(v.device).default_belt_adapted) parameters.belt_adapted = true;
+    parameters.scenario = v.scenario;
     if (v.mode === "active-resist") parameters.resistance = r;
     status.textContent = "Starting…";
     try {

@@ -95,3 +95,33 @@ def test_dashboard_default_session_runs_without_a_fault(product_api: Api) -> Non
     assert not any(e["kind"] == "fault" for e in row["events"]), row["events"]
     r = api.client.post(f"{V1}/sessions/{sid}/stop", headers=h)
     assert r.status_code == 200, r.text
+
+
+def test_scenario_is_validated_and_the_legs_free_are_offered(api: Api) -> None:
+    import sim
+    from backend.api.routes.plans import SIM_SCENARIOS
+
+    assert SIM_SCENARIOS == sim.SCENARIOS  # the API's copy (no MuJoCo import) agrees
+    h = _login(api)
+    pid = api.client.post(f"{V1}/patients", headers=h, json=patient_body("MRN-FZ3")).json()["id"]
+    body = {
+        "patient_id": pid, "device": "hiprot-4dof", "mode": "passive", "trajectory": "gait",
+        "duration_s": 20, "parameters": {"speed": "VerySlow"},
+    }  # fmt: skip
+    r = api.client.post(
+        f"{V1}/sessions", headers=h, json=body | {"parameters": {"scenario": "moon"}}
+    )
+    assert r.status_code == 422, r.text
+    msg = r.json()["detail"][0]["msg"]
+    assert "scenario must be one of suspended, treadmill" in msg and "'moon'" in msg, msg
+    # the loaded treadmill (the default scenario): no speed class fits the ankle push-off
+    r = api.client.post(f"{V1}/sessions", headers=h, json=body)
+    assert r.status_code == 422, r.text
+    assert "or run it with the legs free: scenario suspended" in r.text, r.text
+    # the same plan with the legs free is accepted, as a session and as a plan
+    free = body | {"parameters": {"speed": "VerySlow", "scenario": "suspended"}}
+    r = api.client.post(f"{V1}/sessions", headers=h, json=free)
+    assert r.status_code == 201, r.text
+    assert r.json()["parameters"]["scenario"] == "suspended", r.json()
+    r = api.client.post(f"{V1}/plans", headers=h, json=free | {"name": "legs free"})
+    assert r.status_code == 201, r.text

@@ -323,3 +323,68 @@ def test_guidance_slider_reaches_the_running_loop(
     finally:
         client.post(f"/sessions/{session_id}/stop")  # the server's shutdown need not wait
         context.close()
+
+
+def test_setting_suspended_runs_hiprot_passive_gait(
+    server: LiveServer, browser: object, client: httpx.Client
+) -> None:
+    """The new-session form's Setting (the simulator's scenario): hiprot-4dof's passive gait is
+    refused on the loaded treadmill (the message offers the legs free); with Setting =
+    suspended it is created, starts and runs without an e-stop."""
+    import sim
+
+    pid = client.post(
+        "/patients",
+        json={
+            "mrn": "BRW-SUSP", "first_name": "Ada", "last_name": "Lovelace",
+            "birth_date": "1955-12-10", "sex": "female", "height_m": 1.65, "mass_kg": 60,
+            "affected_side": "right",
+        },
+    ).json()["id"]  # fmt: skip
+    context = browser.new_context(viewport={"width": 1400, "height": 1000})  # type: ignore[attr-defined]
+    page = context.new_page()
+    errors: list[str] = []
+    page.on("pageerror", lambda e: errors.append(str(e)))
+    session_id = None
+    try:
+        page.goto(server.url + "/")
+        page.evaluate(
+            "([t]) => { sessionStorage.setItem('exoclinic.token', t);"
+            " sessionStorage.setItem('exoclinic.hide3d', '1'); }",
+            [server.token()],
+        )
+        page.goto(f"{server.url}/#/patients/{pid}")
+        page.get_by_role("heading", name="New session").wait_for()
+        setting = page.get_by_label("Setting")
+        options = setting.locator("option").evaluate_all("os => os.map(o => o.value)")
+        assert sorted(options) == sorted(sim.SCENARIOS), options
+        assert setting.input_value() == "treadmill"  # the default
+        page.get_by_label("Device").select_option("hiprot-4dof")
+        page.get_by_label("Mode").select_option("passive")
+        page.get_by_label("Trajectory").select_option("gait")
+        page.get_by_label("Duration (s)").fill("6")
+        page.get_by_role("button", name="Start session").click()
+        page.get_by_text("or run it with the legs free: scenario suspended").wait_for()
+        assert client.get("/sessions", params={"patient_id": pid}).json()["total"] == 0
+        setting.select_option("suspended")
+        page.get_by_role("button", name="Start session").click()
+        page.wait_for_url("**/#/sessions/*/live")
+        session_id = int(page.url.split("/sessions/")[1].split("/")[0])
+        row = client.get(f"/sessions/{session_id}").json()
+        assert row["parameters"].get("scenario") == "suspended", row["parameters"]
+
+        def ran() -> dict | None:  # type: ignore[type-arg]
+            r = client.get(f"/sessions/{session_id}").json()
+            done = r["status"] != "running" or (r["live"] or {}).get("t_s", 0) >= 3.0
+            return r if done else None
+
+        row = wait_for(ran, 90, "3 s of the session")  # type: ignore[assignment]
+        assert row["status"] in ("running", "completed"), row
+        assert (row["live"] or {}).get("mode") not in ("estop", "stopping"), row["live"]
+        assert not any(e["kind"] == "fault" for e in row["events"]), row["events"]
+        shot(page, "09-suspended-hiprot", full_page=False)
+        assert not errors, errors
+    finally:
+        if session_id is not None:
+            client.post(f"/sessions/{session_id}/stop")
+        context.close()

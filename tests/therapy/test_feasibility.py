@@ -100,3 +100,20 @@ def test_accepted_default_completes_in_simulation_without_a_fault() -> None:
         j = f"{side}_ankle_dorsiflexion"
         # the damped ankle stays below the supervisor's 2.34 rad/s stop
         assert np.max(np.abs(cols[f"qd_rad_s.{j}"])) < 1.87 * 1.25
+
+
+def test_refusal_on_the_loaded_treadmill_offers_the_legs_free_when_no_speed_class_fits() -> None:
+    hiprot = load_device("hiprot-4dof")
+    spec = SessionSpec(device="hiprot-4dof", speed="VerySlow", duration_s=20)
+    with pytest.raises(InfeasiblePlanError) as err:
+        build_kernel(spec, hiprot, warm=False)
+    msg = str(err.value)
+    assert "ankle moment" in msg and "No speed class is feasible" in msg, msg
+    assert "or run it with the legs free: scenario suspended" in msg, msg
+    # and it is true: the same plan with the legs free is accepted
+    free = SessionSpec(device="hiprot-4dof", speed="VerySlow", duration_s=20, scenario="suspended")
+    assert assess_plan(free, hiprot).feasible
+    # a refusal that has a feasible speed class does not offer it
+    tm3 = SessionSpec(device="treadmill-3dof", speed="Free", duration_s=20)
+    res = assess_plan(tm3, load_device("treadmill-3dof"), suggest=True)
+    assert res.fastest_feasible == "VerySlow" and "scenario suspended" not in res.message

@@ -23,6 +23,21 @@ from backend.db import crud
 from backend.schemas.common import INT32_MAX, Page
 from backend.schemas.plans import PlanCreate, PlanOut, PlanUpdate
 
+#: The simulator's scenarios (`sim.SCENARIOS`; kept here so that the API process does not
+#: import MuJoCo — tests/backend/test_feasibility_api.py checks the two agree).
+SIM_SCENARIOS: tuple[str, ...] = (
+    "suspended", "treadmill", "overground", "seated", "supine", "sit-to-stand", "hemiplegic",
+)  # fmt: skip
+
+
+def check_scenario(parameters: Mapping[str, Any] | None) -> None:
+    """ValueError (→ 422) for a ``parameters.scenario`` the simulator does not have."""
+    scenario = (parameters or {}).get("scenario")
+    if scenario is not None and scenario not in SIM_SCENARIOS:
+        raise ValueError(
+            f"parameters.scenario must be one of {', '.join(SIM_SCENARIOS)}, got {scenario!r}"
+        )
+
 
 def check_feasible(
     patient: Any,
@@ -41,6 +56,7 @@ def check_feasible(
     from therapy.devices import load_device
     from therapy.feasibility import require_feasible
 
+    check_scenario(parameters)
     rom = {k: [float(v[0]), float(v[1])] for k, v in (patient.rom_limits_rad or {}).items()}
     spec = loop_spec(
         {
