@@ -147,6 +147,8 @@ class SimulatedExo(SafeContext):
         self._belt_start_s = 0.0
         self._belt_end_s: float | None = None
         self._belt_stop: tuple[float, float, float] | None = None
+        # pause / resume (`set_belt_rate`): (t0, schedule time at t0, rate from, rate to, ramp)
+        self._belt_warp: tuple[float, float, float, float, float] | None = None
         if self._belt_d >= 0 and self.options.gait_pace_known:
             # Lokomat-style: the belt follows the gait pattern (unless its speed is given) and
             # ramps up from rest with the gait's blend-in (a standing patient is not dragged)
@@ -451,12 +453,40 @@ class SimulatedExo(SafeContext):
         z = d.geom_xpos[geoms, 2] - m.geom_size[geoms, 0]
         return float(d.geom_xpos[geoms[int(np.argmin(z))], 0] - d.xpos[self._pelvis_body, 0])
 
+    def _belt_clock(self, t_s: float) -> tuple[float, float]:
+        """The belt schedule's time at ``t_s`` and its rate (1 unless paused, `set_belt_rate`)."""
+        w = self._belt_warp
+        if w is None:
+            return t_s, 1.0
+        t0, tau0, r0, r1, dur = w
+        x = max((t_s - t0) / dur, 0.0)
+        xc = min(x, 1.0)
+        rate = r0 + (r1 - r0) * xc * xc * xc * (10.0 - 15.0 * xc + 6.0 * xc * xc)
+        ramp_integral = xc**4 * (2.5 - 3.0 * xc + xc * xc) + max(x - 1.0, 0.0)
+        return tau0 + dur * (r0 * x + (r1 - r0) * ramp_integral), rate
+
+    def set_belt_rate(self, rate: float, ramp_s: float) -> None:
+        """A treadmill's pause (``rate`` 0) and resume (1): from now the belt's schedule (its
+        start ramp, its planned stop) runs on a clock whose rate moves to ``rate`` along a
+        quintic ramp of ``ramp_s`` — the control loop's pause clock (`PlaybackClock`) — and the
+        belt speed is the schedule's speed × that rate, so a stance foot planned at belt speed
+        on the paused gait clock stays on the belt (`therapy.loop.connect_device_stop`)."""
+        if self._belt_d < 0:
+            return
+        dur = float(ramp_s)
+        if not math.isfinite(dur) or dur <= 0.0:
+            raise ValueError(f"ramp_s must be > 0, got {ramp_s!r}")
+        tau, r = self._belt_clock(self._t)
+        self._belt_warp = (self._t, tau, r, min(max(float(rate), 0.0), 1.0), dur)
+
     def belt_speed_m_s(self, t_s: float) -> float:
         """Belt speed at time ``t_s`` (with a known gait pace: at rest until ``belt_start_s``,
         then a quintic ramp from 0 over ``gait_blend_in_s``, and back to rest on the same ramp
-        from ``belt_stop_at_s``; once `stop_belt` was called, a
-        quintic ramp from the speed then to rest)."""
-        v = self.spec.belt_speed_m_s
+        from ``belt_stop_at_s``; that schedule on the pause clock of `set_belt_rate`; once
+        `stop_belt` was called, a quintic ramp from the speed then to rest)."""
+        t_dev = t_s
+        t_s, rate = self._belt_clock(t_s)
+        v = self.spec.belt_speed_m_s * rate
         t_ramp = t_s - self._belt_start_s
         if self._belt_timed and t_ramp < 0.0:
             v = 0.0
@@ -468,9 +498,9 @@ class SimulatedExo(SafeContext):
             y = min((t_s - end) / self._belt_ramp_s, 1.0) if self._belt_ramp_s > 0.0 else 1.0
             v *= 1.0 - y * y * y * (10.0 - 15.0 * y + 6.0 * y * y)
         stop = self._belt_stop
-        if stop is not None and t_s >= stop[0]:
+        if stop is not None and t_dev >= stop[0]:
             t0, v0, dur = stop
-            x = min((t_s - t0) / dur, 1.0)
+            x = min((t_dev - t0) / dur, 1.0)
             v = v0 * (1.0 - x * x * x * (10.0 - 15.0 * x + 6.0 * x * x))
         return v
 
@@ -562,6 +592,7 @@ class SimulatedExo(SafeContext):
         self._t = 0.0
         self._tick = 0
         self._belt_stop = None
+        self._belt_warp = None
         self._harness_force_n = 0.0
 
     def _couple_q(self, data: mujoco.MjData | None = None) -> None:
@@ -755,7 +786,7 @@ class SimulatedExo(SafeContext):
         if self._belt_d >= 0:
             self._qvel[self._belt_d] = -(
                 self.belt_speed_m_s(self._t)
-                if self._belt_timed or self._belt_stop is not None
+                if self._belt_timed or self._belt_stop is not None or self._belt_warp is not None
                 else self.spec.belt_speed_m_s
             )
             if self._qpos[self._belt_q] < -_BELT_WRAP_M:
@@ -862,7 +893,7 @@ class SimulatedExo(SafeContext):
         if self._belt_d >= 0:
             if self._qpos[self._belt_q] < -_BELT_WRAP_M:
                 self._qpos[self._belt_q] += _BELT_WRAP_M  # the belt is uniform: wrap it
-            if self._belt_timed or self._belt_stop is not None:
+            if self._belt_timed or self._belt_stop is not None or self._belt_warp is not None:
                 v = [-self.belt_speed_m_s(t) for t in ts.tolist()]
             else:
                 v = [-self.spec.belt_speed_m_s] * n

@@ -431,6 +431,9 @@ class ControlKernel:
         # called once with the stop time when a stop or e-stop begins (e.g. the treadmill
         # belt's brake, `connect_device_stop`)
         self.stop_listeners: list[Callable[[float], None]] = []
+        # called with (rate, ramp_s) when pause / resume / stop move the playback clock's rate
+        # (e.g. the treadmill belt's pause, `connect_device_stop`)
+        self.rate_listeners: list[Callable[[float, float], None]] = []
         self._stop_notified = False
         self._warm_trajectory: Blended | None = None
         self._segments: list[_Segment] = []
@@ -668,16 +671,16 @@ class ControlKernel:
         self.invalidate_block()
         if cmd == "pause":
             self.paused = True
-            self.clock.set_rate(0.0)
+            self._set_clock_rate(0.0)
         elif cmd == "resume":
             if sv.active:
                 self.paused = False
-                self.clock.set_rate(1.0)
+                self._set_clock_rate(1.0)
         elif cmd == "stop":
             self.stop_requested = True
             if self.trajectory is not None and self.mode_name in ("passive", "active-assist"):
                 self.trajectory.request_end(self.clock.tau_s)
-                self.clock.set_rate(1.0)
+                self._set_clock_rate(1.0)
             else:
                 sv.controlled_stop(t_s, self.state.q_rad, self.state.qd_rad_s)
         elif cmd == "estop":
@@ -696,6 +699,12 @@ class ControlKernel:
             self.change_mode(str(args["name"]), t_s)
         else:
             raise ValueError(f"unknown command {cmd!r}")
+
+    def _set_clock_rate(self, rate: float) -> None:
+        """Move the playback clock's rate (pause 0, resume 1) and tell `rate_listeners`."""
+        self.clock.set_rate(rate)
+        for listener in self.rate_listeners:
+            listener(rate, self.clock.ramp_s)
 
     def set_parameter(self, name: str, value: Any) -> None:
         checked = mode_parameters(self.mode_name, {name: value})[name]
@@ -917,10 +926,15 @@ _TICK_ESTOPPED = TickInfo(True, "estopped")
 def connect_device_stop(kernel: ControlKernel, device: Any) -> None:
     """A supervisor stop (category 1 or 0, fault or command) also stops the device's own
     motion — a treadmill's e-stop brakes its belt within the configured stop time — when the
-    device has ``stop_belt(stop_time_s)`` (``sim.SimulatedExo``); else nothing."""
+    device has ``stop_belt(stop_time_s)`` (``sim.SimulatedExo``); else nothing. Pause and
+    resume reach ``set_belt_rate(rate, ramp_s)`` likewise: the belt brakes to rest and ramps
+    back up with the playback clock, so a belt-adapted stance foot stays on the belt."""
     stop = getattr(device, "stop_belt", None)
     if callable(stop):
         kernel.stop_listeners.append(stop)
+    rate = getattr(device, "set_belt_rate", None)  # pause / resume also pause the belt
+    if callable(rate):
+        kernel.rate_listeners.append(rate)
 
 
 def session_trajectory(

@@ -299,3 +299,151 @@ def test_estop_on_a_moving_treadmill_stops_the_belt_and_reaches_rest(
     late = cols2["t_s"] > ESTOP_AT_S + REST_WITHIN_S
     qd2 = np.stack([cols2[c] for c in cols2 if c.startswith("qd_rad_s.")], axis=1)
     assert np.abs(qd2[late]).max() > 0.01  # the dragged stance leg never comes to rest
+
+
+PAUSE_AT_S, RESUME_AT_S = 5.0, 7.5
+
+
+def _paused_session(device: str, belt_pause: bool = True) -> tuple[Any, Any, dict[str, Any]]:
+    """The belt-adapted passive session, paused at `PAUSE_AT_S` and resumed at `RESUME_AT_S`;
+    per 10 ms: t, the belt's speed and travel, each foot's lowest taxel (x, height)."""
+    from backend.cli.simulate import normalise_plan
+    from backend.services.device_factory import make_session_device
+    from sim._exo import _BELT_WRAP_M
+    from therapy.devices import load_device
+    from therapy.loop import LoopRunner, build_kernel
+
+    plan = _passive_treadmill_plan(device, True)
+    plan["duration_s"] = 14.0
+    spec = normalise_plan(plan)
+    exo = make_session_device(spec)
+    kernel = build_kernel(
+        spec,
+        load_device(spec.device),
+        joint_names=exo.joint_names,
+        actuated_joint_names=exo.actuated_joint_names,
+    )
+    runner = LoopRunner(kernel, exo, paced=False, block_rows=10, handle_signals=False)
+    if not belt_pause:  # the belt as it was: pause reaches only the legs
+        runner.kernel.rate_listeners.clear()
+    belt_q = exo.model.joint("belt_x").qposadr[0]
+    keys = ("t", "v", "belt", "xl", "zl", "il", "xr", "zr", "ir")
+    seen: dict[str, list[float]] = {k: [] for k in keys}
+    sent: set[str] = set()
+
+    def taxel(side: str) -> tuple[float, float, int]:
+        m, d = exo.model, exo.data
+        ids = [mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_GEOM, f"{side}_{k}") for k in TAXEL_NAMES]
+        z = [d.geom_xpos[g, 2] - m.geom_size[g, 0] for g in ids]
+        i = int(np.argmin(z))
+        return float(d.geom_xpos[ids[i], 0]), float(z[i]), i
+
+    def on_block(_cols: tuple[str, ...], rows: np.ndarray, _wall: np.ndarray) -> None:
+        t = exo.t_s
+        if t >= PAUSE_AT_S and "pause" not in sent:
+            sent.add("pause")
+            runner.send("pause")
+        if t >= RESUME_AT_S and "resume" not in sent:
+            sent.add("resume")
+            runner.send("resume")
+        belt = -float(exo.data.qpos[belt_q])
+        if seen["belt"] and belt < seen["belt"][-1] - 0.5 * _BELT_WRAP_M:
+            belt += _BELT_WRAP_M * round((seen["belt"][-1] - belt) / _BELT_WRAP_M)
+        row = (t, _belt_speed(exo), belt, *taxel("left"), *taxel("right"))
+        for k, val in zip(seen, row, strict=True):
+            seen[k].append(val)
+
+    runner.on_block = on_block
+    try:
+        res = runner.run()
+    finally:
+        exo.close()
+    return exo, res, {k: np.array(v) for k, v in seen.items()}
+
+
+def _stance_slip_m(seen: dict[str, Any], t0: float, t1: float) -> float:
+    """How far the contact point slides on the belt surface between t0 and t1: summed over
+    10 ms steps, the change of the lower foot's lowest taxel x plus the belt's travel (zero
+    for a foot carried by the belt), over steps where the same taxel of the same foot is the
+    lowest one and touches (a heel strike or a roll onto the toes changes the contact point)."""
+    t = seen["t"]
+    i0, i1 = int(np.searchsorted(t, t0)), int(np.searchsorted(t, t1))
+    left = seen["zl"] < seen["zr"]
+    x = np.where(left, seen["xl"], seen["xr"]) + seen["belt"]
+    z = np.where(left, seen["zl"], seen["zr"])
+    taxel = np.where(left, seen["il"], seen["ir"] + 100)
+    dx = np.abs(np.diff(x[i0:i1]))
+    same = (np.diff(taxel[i0:i1]) == 0) & (z[i0 + 1 : i1] < 0.0)
+    return float(dx[same].sum())
+
+
+PAUSE_RAMP_S = 0.5  # the playback clock's ramp (therapy.trajectories.PlaybackClock)
+
+
+def test_pause_brakes_the_belt_with_the_gait_and_resume_walks_on() -> None:
+    """Pause mid-walk in a belt-adapted treadmill session (treadmill-3dof, VerySlow): the belt
+    brakes to rest within the pause's deceleration time (the playback clock's 0.5 s ramp; the
+    belt follows the same rate, `SimulatedExo.set_belt_rate`) and the stance foot's contact
+    point stays on the belt (measured: 1.3 cm slide while braking, 1.9 cm creep over the 2 s
+    held at rest as the loaded legs settle; walking slides 0.7–2 cm a second); resume ramps
+    both back up and the session walks on (1 cm slide in its first second) and completes
+    without a fault. Without the belt pause the
+    held stance foot is dragged on the running belt (measured 25 cm over the pause)."""
+    exo, res, seen = _paused_session("treadmill-3dof")
+    assert res.status == "completed", res.status
+    assert not [e for e in res.events if e.code != "torque_limit"], res.events[:3]
+    t, v = seen["t"], seen["v"]
+    v_walk = float(exo.spec.belt_speed_m_s)
+    assert v[(t > PAUSE_AT_S - 0.5) & (t < PAUSE_AT_S)].min() > 0.9 * v_walk  # walking
+    held = (t > PAUSE_AT_S + PAUSE_RAMP_S + 0.02) & (t < RESUME_AT_S)
+    assert np.abs(v[held]).max() < 0.01 * v_walk  # at rest within the ramp, and held
+    slip = _stance_slip_m(seen, PAUSE_AT_S, RESUME_AT_S)
+    assert slip < 0.05, slip
+    for side in ("l", "r"):  # the legs hold (nearly) still while paused
+        assert np.ptp(seen[f"x{side}"][held]) < 0.03, side
+    after = (t > RESUME_AT_S + PAUSE_RAMP_S + 0.05) & (t < RESUME_AT_S + 2.0)
+    assert v[after].min() > 0.9 * v_walk  # running again
+    assert _stance_slip_m(seen, RESUME_AT_S, RESUME_AT_S + 1.0) < 0.03
+    # (the session still ends at duration_s of device time: the 2.5 s paused are not added,
+    # so it ends mid slow-down, the belt still at 0.2 m/s: docs/notes/integrator.md 2c)
+    # the belt as it was (pause reaches the legs only): the stance foot is dragged
+    _exo2, _res2, seen2 = _paused_session("treadmill-3dof", belt_pause=False)
+    assert _stance_slip_m(seen2, PAUSE_AT_S, RESUME_AT_S) > 0.15
+
+
+def test_set_belt_rate_pauses_the_belt_schedule() -> None:
+    """`set_belt_rate(0, r)`: from the speed now to rest along the quintic over ``r`` (half at
+    r/2); `set_belt_rate(1, r)` back up; the schedule's planned stop comes later by the time
+    the belt's clock lost (here ½·r braking + the rest + ½·r ramping = the 1 s held + r)."""
+    exo = sim.SimulatedExo(
+        "treadmill-3dof",
+        PATIENT,
+        "treadmill",
+        gait_period_s=1.3,
+        treadmill_speed_m_s=0.4,
+        belt_start_s=0.0,
+        belt_stop_at_s=6.0,
+    )
+    v = exo.spec.belt_speed_m_s
+    exo.start()
+    for _ in range(3000):
+        exo.advance()
+    t0 = exo.t_s
+    exo.set_belt_rate(0.0, 0.5)
+    assert exo.belt_speed_m_s(t0) == pytest.approx(v)
+    assert exo.belt_speed_m_s(t0 + 0.25) == pytest.approx(0.5 * v)
+    assert exo.belt_speed_m_s(t0 + 0.5) == 0.0 and exo.belt_speed_m_s(t0 + 1.2) == 0.0
+    while exo.t_s < t0 + 1.5:
+        exo.advance()
+    assert abs(_belt_speed(exo)) < 1e-3  # the servo holds it at rest
+    t1 = exo.t_s
+    exo.set_belt_rate(1.0, 0.5)
+    assert exo.belt_speed_m_s(t1 + 0.25) == pytest.approx(0.5 * v)
+    assert exo.belt_speed_m_s(t1 + 0.5) == pytest.approx(v)
+    lost = t1 - t0  # the clock lost ½·0.5 braking, (t1 − t0 − 0.5) held, ½·0.5 ramping
+    assert exo.belt_speed_m_s(6.0 + lost - 1e-6) == pytest.approx(v)  # the stop, later
+    assert exo.belt_speed_m_s(6.0 + lost + 1.0) == pytest.approx(0.5 * v)  # its 2 s ramp
+    exo.reset()
+    assert exo.belt_speed_m_s(t0 + 1.0) == pytest.approx(v)  # reset: no pause
+    with pytest.raises(ValueError, match="ramp_s"):
+        exo.set_belt_rate(0.0, 0.0)
