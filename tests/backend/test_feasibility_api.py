@@ -91,8 +91,9 @@ def test_dashboard_default_session_runs_without_a_fault(product_api: Api) -> Non
         time.sleep(0.2)
     assert row["status"] == "running", row
     assert row["live"]["t_s"] >= 4.0, row["live"]
-    assert row["live"]["mode"] not in ("estop", "stopping"), row["live"]
-    assert not any(e["kind"] == "fault" for e in row["events"]), row["events"]
+    faults = [e for e in row["events"] if e["kind"] in ("fault", "device_fault")]
+    assert row["live"]["mode"] not in ("estop", "stopping"), (row["live"], faults)
+    assert not faults, faults
     r = api.client.post(f"{V1}/sessions/{sid}/stop", headers=h)
     assert r.status_code == 200, r.text
 
