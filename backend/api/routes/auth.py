@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-from typing import Annotated
+from typing import Annotated, Any
 
 from fastapi import APIRouter, Form, HTTPException, Request, status
 
@@ -70,15 +70,7 @@ def login(
             detail="incorrect username or password",
             headers={"WWW-Authenticate": "Bearer"},
         )
-    token, expires_in_s = create_access_token(
-        user_id=user.id,
-        role=user.role,
-        secret=settings.secret,
-        expire_minutes=settings.access_token_expire_minutes,
-        algorithm=settings.jwt_algorithm,
-    )
-    audit(db, request, user, "login", "user", user.id)
-    return Token(access_token=token, token_type="bearer", expires_in=expires_in_s)
+    return _issue_token(db, request, settings, user, "login")
 
 
 @router.post(
@@ -88,6 +80,11 @@ def login(
     summary="A fresh token for a valid one (a long session keeps its right to e-stop)",
 )
 def refresh(request: Request, db: SessionDep, settings: SettingsDep, user: CurrentUser) -> Token:
+    return _issue_token(db, request, settings, user, "token_refresh")
+
+
+def _issue_token(db: Any, request: Request, settings: Any, user: Any, action: str) -> Token:
+    """A bearer token for ``user``, audited as ``action`` (login or refresh)."""
     token, expires_in_s = create_access_token(
         user_id=user.id,
         role=user.role,
@@ -95,5 +92,5 @@ def refresh(request: Request, db: SessionDep, settings: SettingsDep, user: Curre
         expire_minutes=settings.access_token_expire_minutes,
         algorithm=settings.jwt_algorithm,
     )
-    audit(db, request, user, "token_refresh", "user", user.id)
+    audit(db, request, user, action, "user", user.id)
     return Token(access_token=token, token_type="bearer", expires_in=expires_in_s)
