@@ -665,6 +665,31 @@ def list_events(db: Session, *, session_id: int) -> list[SessionEvent]:
     )
 
 
+def session_with_events(
+    db: Session, row: TherapySession, *, attempts: int = 5
+) -> tuple[TherapySession, list[SessionEvent]]:
+    """The session row and its events as one consistent picture.
+
+    Under READ COMMITTED (PostgreSQL) two statements can straddle a commit: the row read
+    before the runner's ``finish_session`` and its ``finished`` event after it, i.e. an event
+    whose summary is not there yet. Read the events between two reads of the row's version and
+    retry while the version moved (a seqlock): the row's changes and the events of the same
+    transaction are then seen together."""
+    events: list[SessionEvent] = []
+    for _ in range(max(1, attempts)):
+        version = row.version
+        events = list_events(db, session_id=row.id)
+        fresh = db.scalars(
+            select(TherapySession)
+            .where(TherapySession.id == row.id)
+            .execution_options(populate_existing=True)
+        ).one()
+        row = fresh
+        if fresh.version == version:
+            break
+    return row, events
+
+
 def lock_session(db: Session, *, session_id: int) -> TherapySession:
     """The session row as committed now, locked for this transaction (PostgreSQL: ``FOR NO
     KEY UPDATE``, so event rows that reference it can still be inserted; SQLite: the write

@@ -122,3 +122,27 @@ def test_restart_interrupts_and_stores_what_was_recovered(make_api: Any) -> None
     assert r["summary"]["recovered"] is True and r["summary"]["ticks"] == 1234
     rep = first.get(f"{V1}/sessions/{sid}/report", "ther1").json()
     assert rep["report"] == {"samples": 1234} and rep["status"] == "interrupted"
+
+
+def test_a_read_never_sees_the_finished_event_without_its_summary(api: Api) -> None:
+    """The runner's end (summary + ``finished`` event, one transaction) can commit between a
+    reader's two statements; ``session_with_events`` must still give both or neither."""
+    from backend.db.models import TherapySession
+
+    sid = _running_session(api)
+    database = api.app.state.db
+    with database.session() as db:
+        crud.transition(db, session_id=sid, action="stop")
+    sink = DbSessionSink(database)
+    with database.read_session() as reader:
+        row = reader.get(TherapySession, sid)
+        assert row is not None and row.status == "stopped" and "ticks" not in (row.summary or {})
+        sink.on_finished(sid, "stopped", None, {"duration_s": 1.0, "ticks": 1001})
+        # the race itself: a second statement sees the event the first one's row predates
+        naive = [e.kind for e in crud.list_events(reader, session_id=sid)]
+        assert "finished" in naive and "ticks" not in (row.summary or {})
+        fresh, events = crud.session_with_events(reader, row)
+        assert "finished" in [e.kind for e in events]
+        assert fresh.summary["ticks"] == 1001
+    body = api.get(f"{V1}/sessions/{sid}", "ther1").json()
+    assert body["summary"]["ticks"] == 1001 and body["events"][-1]["kind"] == "finished"

@@ -45,7 +45,7 @@ IDENTIFIED_ROLES = frozenset({"therapist", "admin"})
 def session_info(db: Any, row: TherapySession) -> dict[str, Any]:
     """The session record as plain data (identified; ``exports.deidentify`` strips it)."""
     patient = db.get(Patient, row.patient_id)
-    events = crud.list_events(db, session_id=row.id)
+    row, events = crud.session_with_events(db, row)
     return {
         "session": {
             "id": row.id,

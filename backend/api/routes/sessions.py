@@ -204,7 +204,8 @@ def read_session(
     row = get_session_for_user(db, user, session_id, request)
     runner: SessionRunner | None = getattr(request.app.state, "runner", None)
     live = runner.live_status(row.id) if runner is not None else None
-    events = [SessionEventOut.model_validate(e) for e in crud.list_events(db, session_id=row.id)]
+    row, rows = crud.session_with_events(db, row)
+    events = [SessionEventOut.model_validate(e) for e in rows]
     audit(db, request, user, "read", "session", row.id)
     return session_out(row, live=live, events=events)
 
