@@ -385,6 +385,7 @@ class ControlKernel:
         self.estop_requested_at_s: float | None = None
         self.stop_requested = False
         self.paused = False
+        self.auto_stops: list[tuple[float, str]] = []  # (t_s, reason): stops the kernel made
         self.tick_index = 0
         self._stride = 0
         self._n_faults_seen = 0
@@ -901,13 +902,26 @@ def control_tick(
             info = _TICK_STOPPED if sv.fault_code == 0 else _TICK_ESTOPPED
     elif k.stop_requested and tau_s >= traj.duration_s:
         info = _TICK_STOPPED
-    if not info.finished and t + dt > k.spec.duration_s + 1e-9:
+    # the playback clock's lag behind device time is the time spent paused (and slowing)
+    paused_s = t - tau_s
+    if paused_s > 1e-6 and not info.finished:
+        if paused_s >= MAX_PAUSED_S and k.paused and not k.stop_requested:
+            k.apply_command("stop", t, {})  # ends on the trajectory's own slow-down
+            k.auto_stops.append((t, "pause_limit"))
+        end_s = k.spec.duration_s + min(paused_s, MAX_PAUSED_S)
+    else:
+        end_s = k.spec.duration_s
+    if not info.finished and t + dt > end_s + 1e-9:
         if sv.fault_code:
             info = _TICK_ESTOPPED
         else:
             info = _TICK_STOPPED if k.stop_requested else _TICK_COMPLETED
     return cmd, info
 
+
+#: A pause is not therapy time: the session's end moves by the time spent paused, up to this
+#: much; a pause longer than this ends the session the way the therapist's stop does.
+MAX_PAUSED_S = 600.0
 
 #: Device faults that are reported but need no stop (the supervisor already saturates).
 _INFO_FAULTS: frozenset[str] = frozenset({"torque_limit"})
@@ -1290,7 +1304,11 @@ class LoopRunner:
         time; each period sleeps to ``spin_s`` before its deadline and spins the rest."""
         k, dev = self.kernel, self.device
         dt = k.dt_s
-        limit = max_ticks if max_ticks is not None else int(math.ceil(k.spec.duration_s / dt)) + 10
+        limit = (
+            max_ticks
+            if max_ticks is not None
+            else int(math.ceil((k.spec.duration_s + MAX_PAUSED_S + 60.0) / dt)) + 10
+        )  # pauses extend a session (MAX_PAUSED_S), then its slow-down
         lateness = np.zeros(limit)
         wall = np.zeros(self.block_rows)
         block = np.zeros((self.block_rows, len(k.columns)))
@@ -1445,6 +1463,7 @@ class SessionLoop:
         self._n_sv_events = 0
         self._n_dev_events = 0
         self._n_mode_changes = 1
+        self._n_auto_stops = 0
         self._t_s = 0.0
 
     def _ensure_started(self) -> None:
@@ -1488,6 +1507,9 @@ class SessionLoop:
         for ev in sv.events[self._n_sv_events :]:
             self._events.append(("fault", ev.t_s, asdict(ev)))
         self._n_sv_events = len(sv.events)
+        for t_s, reason in self.kernel.auto_stops[self._n_auto_stops :]:
+            self._events.append(("stop", t_s, {"reason": reason}))
+        self._n_auto_stops = len(self.kernel.auto_stops)
         for t_s, name in self.kernel.mode_changes[self._n_mode_changes :]:
             self._events.append(("mode_change", t_s, {"mode": name}))
         self._n_mode_changes = len(self.kernel.mode_changes)
