@@ -923,6 +923,13 @@ def control_tick(
 #: much; a pause longer than this ends the session the way the therapist's stop does.
 MAX_PAUSED_S = 600.0
 
+
+def session_tick_limit(duration_s: float, dt_s: float) -> int:
+    """The most ticks a session of ``duration_s`` can take: its pauses (`MAX_PAUSED_S`) and
+    the slow-down after the last are added to it. Loops that step a session bound it so."""
+    return int(math.ceil((duration_s + MAX_PAUSED_S + 60.0) / dt_s)) + 10
+
+
 #: Device faults that are reported but need no stop (the supervisor already saturates).
 _INFO_FAULTS: frozenset[str] = frozenset({"torque_limit"})
 
@@ -1304,11 +1311,7 @@ class LoopRunner:
         time; each period sleeps to ``spin_s`` before its deadline and spins the rest."""
         k, dev = self.kernel, self.device
         dt = k.dt_s
-        limit = (
-            max_ticks
-            if max_ticks is not None
-            else int(math.ceil((k.spec.duration_s + MAX_PAUSED_S + 60.0) / dt)) + 10
-        )  # pauses extend a session (MAX_PAUSED_S), then its slow-down
+        limit = max_ticks if max_ticks is not None else session_tick_limit(k.spec.duration_s, dt)
         lateness = np.zeros(limit)
         wall = np.zeros(self.block_rows)
         block = np.zeros((self.block_rows, len(k.columns)))

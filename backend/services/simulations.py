@@ -220,7 +220,7 @@ def run_as_the_runner_did(
     import numpy as np
 
     from backend.services.runner import TherapyLoop
-    from therapy.loop import FAULT_NAMES, MODE_NAMES, SessionSpec, Telemetry
+    from therapy.loop import FAULT_NAMES, MODE_NAMES, SessionSpec, Telemetry, session_tick_limit
     from therapy.metrics import body_weight_from_mass, session_report
 
     api = _plan_api()
@@ -232,7 +232,7 @@ def run_as_the_runner_did(
     todo = sorted(commands, key=lambda c: c.tick)
     outcomes: list[dict[str, Any]] = []
     tel = Telemetry(loop.columns)
-    limit = int(math.ceil(spec.duration_s / spec.dt_s)) + 10
+    limit = session_tick_limit(spec.duration_s, spec.dt_s)
     k = 0
     loop.device.start()
     try:
