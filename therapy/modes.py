@@ -31,6 +31,7 @@ import numpy as np
 
 from therapy.control import Controller, ControlState, DynamicsModel, Reference
 from therapy.control._base import FloatArray
+from therapy.control.laws import PDGravity
 from therapy.friction import StribeckFriction
 from therapy.trajectories import min_jerk
 
@@ -182,6 +183,19 @@ class _StribeckInPlace:
     def set_extra_row(self, extra: FloatArray) -> None:
         self._scale[4] = extra
 
+    def gained_into(self, w: FloatArray, out2: FloatArray) -> tuple[FloatArray, FloatArray]:
+        """The two nonlinear terms at speeds ``w``, [A·e^(−x²)·x; T_C·tanh(y)], into the (2, n)
+        ``out2`` (any strides: the fused assist writes them between the PD rows); returns the
+        views (f ∘ w, extra ∘ w)."""
+        x, e = self._x, self._e
+        np.multiply(w, self._scale, out=self._terms)
+        np.multiply(x, self._nx, out=e)
+        np.exp(e, out=e)
+        x *= e
+        np.tanh(self._y, out=self._y)
+        np.multiply(self._xy, self._gain, out=out2)
+        return self._v, self._extra
+
     def add_to(self, w: FloatArray, out: FloatArray) -> FloatArray:
         """``out`` += friction torque at speeds ``w``; returns ``extra ∘ w`` (a view)."""
         x, y, e = self._x, self._y, self._e
@@ -304,12 +318,28 @@ class ActiveAssistMode(Mode):
         self._stride_err2 = 0.0
         self._stride_ticks = 0
         self.stride_errors_rad: list[float] = []  # RMS error outside the band, per stride
-        self.assist_tau_nm = np.zeros(self.n)
+        self._assist = np.zeros(self.n)
+        self._g_last = 0.0
+        # the band as ±vectors (a ufunc with an array operand costs less than with a scalar),
+        # refreshed only when the band moves
+        self._band_hi, self._band_lo = np.zeros(self.n), np.zeros(self.n)
+        self._band_for = math.nan
+        self._fused = _FusedAssist.for_pair(controller, transparency)
 
     def reset(self) -> None:
         super().reset()
         self.controller.reset()
         self.transparency.reset()
+        if self._fused is not None:
+            self._fused.reset()
+
+    @property
+    def assist_tau_nm(self) -> FloatArray:
+        """The last tick's assistance, g·(τ_controller − τ_transparent) (N·m, a copy)."""
+        f = self._fused
+        if f is not None and f.used:
+            return self._g_last * (f.tau_c - f.tau_t)
+        return self._assist.copy()
 
     def set_parameter(self, name: str, value: Any) -> None:
         if name == "guidance_pct":
@@ -341,6 +371,21 @@ class ActiveAssistMode(Mode):
         g = self._g.step(dt_s) / 100.0
         band = self._band.step(dt_s)
         self.guidance_pct = 100.0 * g
+        fused = self._fused
+        x, r = state.stacked, ref.q_qd
+        if fused is not None and x is not None and r is not None:
+            if band != self._band_for:
+                self._band_hi.fill(band)
+                self._band_lo.fill(-band)
+                self._band_for = band
+            err2 = fused.torques(x, r, state, dt_s, self._band_hi, self._band_lo)
+            self._stride_err2 += err2 / self.n
+            self._stride_ticks += 1
+            fused.blend(g, self._tau)
+            self._g_last = g
+            return self._tau
+        if fused is not None:
+            fused.used = False
         e, inside, excess = self._e, self._e_in, self._excess
         np.subtract(ref.q_rad, state.q_rad, out=e)
         np.minimum(e, band, out=inside)
@@ -359,11 +404,159 @@ class ActiveAssistMode(Mode):
         self._stride_ticks += 1
         tau_c = self.controller.compute(state, mine, dt_s)
         tau_t = self.transparency.compute(state, dt_s)
-        assist = self.assist_tau_nm
+        assist = self._assist
         np.subtract(tau_c, tau_t, out=assist)
         assist *= g
         np.add(tau_t, assist, out=self._tau)
         return self._tau
+
+
+class _FusedAssist:
+    """`ActiveAssistMode`'s tick for its usual pair — a `PDGravity` controller and a
+    `Transparency` on the in-place Stribeck friction with the inertia filter — on stacked rows:
+    the same law in ~25 ufunc calls instead of ~40 (each costs ~0.3 µs on 14 joints).
+
+    - One product gives all four gained terms: [e_out; ė; x·e^(−x²); tanh y] ∘ [Kp; Kd; A; T_C],
+      and one add of its row pairs both torques' first terms.
+    - The inertia filter runs on h = c·acc − c·(a/dt)·q̇ instead of c·acc: with
+      c·acc_k = (1 − a)·c·acc_{k−1} + c·(a/dt)·(q̇_k − q̇_{k−1}) this is
+      h_k = (1 − a)·h_{k−1} − a·c·(a/dt)·q̇_{k−1}, and f·q̇ + c·acc = (f + c·a/dt)·q̇ + h: both
+      speed terms come from the friction's product (the last tick's row is still there when
+      the next h is made), no previous speed is copied.
+    - The blend (1 − g)·τ_transparent + g·τ_controller is one product.
+
+    Differences from the plain path are rounding only (sums in another order; the PD error
+    beyond the band is (q_ref − q) − clip(q_ref − q), exactly 0 inside the band); the mode's
+    test checks both paths agree on random input.
+    """
+
+    @classmethod
+    def for_pair(cls, controller: Controller, transparency: Transparency) -> _FusedAssist | None:
+        tr = transparency
+        if (
+            type(controller) is PDGravity
+            and tr._stribeck is not None
+            and tr.inertia_fraction
+            and controller.n == tr.n
+        ):
+            return cls(controller, tr)
+        return None
+
+    def __init__(self, controller: PDGravity, transparency: Transparency) -> None:
+        n = controller.n
+        self.ctrl, self.tr = controller, transparency
+        fr = transparency._stribeck
+        assert fr is not None
+        # the friction's product, rows: x = ω/ω_St, y = ω/ω_Coul, −x, (f + c·a/dt)·ω,
+        # −a·c·(a/dt)·ω (the last two set with dt, `_set_dt`)
+        self._scale = np.zeros((5, n))
+        self._scale[:2] = fr._scale[:2]
+        self._scale[2] = fr._scale[3]
+        self._f = fr._scale[2].copy()
+        self._terms = np.zeros((5, n))
+        self._x, self._y, self._nx, self._w_lin, self._w_next = self._terms
+        self._expo = np.zeros(n)
+        # the gained terms: rows [e_out; ė; x·e^(−x²); tanh y] (rows 0–1 the PD errors, also
+        # the controller's own error buffer), gains [Kp; Kd; A; T_C]
+        self._b = np.zeros((4, n))
+        self._err = self._b[:2]
+        self._e = self._b[0]
+        self._xe, self._tanh = self._b[2], self._b[3]
+        self._gain = np.concatenate([controller._k2, fr._gain])
+        self._p = np.zeros((4, n))
+        self._p_even, self._p_odd = self._p[0::2], self._p[1::2]
+        self._t = np.zeros((2, n))  # [τ_controller; τ_transparent]
+        self.tau_c, self.tau_t = self._t[0], self._t[1]
+        self._h = np.zeros(n)
+        self._primed = False
+        self._dt_for = -1.0
+        self._keep = 0.0
+        self._coef = np.zeros(2)  # [g, 1 − g]
+        self._abs = np.zeros(n)
+        self.used = False  # the last tick took this path
+
+    def reset(self) -> None:
+        self._primed = False
+        self._h.fill(0.0)
+
+    def _set_dt(self, dt_s: float) -> None:
+        tr = self.tr
+        tr._set_filter(dt_s)
+        a_per_dt = tr._a_per_dt
+        self._keep = tr._keep
+        gain = tr._inertia_gain * a_per_dt  # c·(a/dt)
+        self._scale[3] = self._f + gain
+        self._scale[4] = -(1.0 - self._keep) * gain
+        self._dt_for = dt_s
+
+    def torques(
+        self,
+        x: FloatArray,
+        r: FloatArray,
+        state: ControlState,
+        dt_s: float,
+        band_hi: FloatArray,
+        band_lo: FloatArray,
+    ) -> float:
+        """``tau_c`` (the controller on the error beyond the band ``band_lo..band_hi``) and
+        ``tau_t`` (transparent) of this tick, from the stacked state ``x`` = [q; q̇] and
+        reference ``r`` = [q_ref; q̇_ref] (``state.stacked``, ``ref.q_qd``); returns the squared norm of the error beyond the
+        band (the stride statistic)."""
+        ctrl, tr = self.ctrl, self.tr
+        self.used = True
+        e, inside = self._e, self._abs
+        np.subtract(r, x, out=self._err)
+        np.minimum(e, band_hi, out=inside)
+        np.maximum(inside, band_lo, out=inside)
+        e -= inside  # the error beyond the band: the reference pulled to the band's edge
+        err2 = float(e.dot(e))
+        h = self._h
+        if dt_s != self._dt_for:
+            a_old = 1.0 - self._keep
+            self._set_dt(dt_s)
+            if self._primed:  # the last tick's −a·c·(a/dt)·q̇ with the new filter constant a
+                self._w_next *= (1.0 - self._keep) / a_old
+        if self._primed:  # h of this tick, from the last one's (row 4 still holds its speed)
+            h *= self._keep
+            h += self._w_next
+        # friction (paper 002 (56)–(58)): A·e^(−x²)·x + T_C·tanh(y) + f·ω
+        xs, expo = self._x, self._expo
+        qd = state.qd_rad_s
+        np.multiply(qd, self._scale, out=self._terms)
+        np.multiply(xs, self._nx, out=expo)
+        np.exp(expo, out=expo)
+        np.multiply(xs, expo, out=self._xe)
+        np.tanh(self._y, out=self._tanh)
+        p = self._p
+        np.multiply(self._b, self._gain, out=p)
+        t, tc, tt = self._t, self.tau_c, self.tau_t
+        np.add(self._p_even, self._p_odd, out=t)  # [Kp·e_out + Kd·ė; A·x·e^(−x²) + T_C·tanh y]
+        q = state.q_rad
+        tc += ctrl.model.gravity_torque(q)
+        exo = tr.exo_model
+        if exo is not None:
+            tt += exo.gravity_torque(q)
+        # the controller's saturation (Controller._saturate) on its row
+        lim = ctrl.tau_limit_nm
+        np.absolute(tc, out=inside)
+        np.greater(inside, lim, out=ctrl.saturated)
+        np.minimum(tc, lim, out=tc)
+        np.maximum(tc, ctrl._neg_limit, out=tc)
+        # f·ω + c·acc = (f + c·a/dt)·ω + h
+        if not self._primed:  # c·acc starts at 0 (Transparency: the first q̇_prev is q̇)
+            np.multiply(qd, self._scale[3] - self._f, out=h)
+            np.negative(h, out=h)
+            self._primed = True
+        tt += self._w_lin
+        tt += h
+        return err2
+
+    def blend(self, g: float, out: FloatArray) -> None:
+        """``out`` = g·τ_controller + (1 − g)·τ_transparent, one product."""
+        c = self._coef
+        c[0] = g
+        c[1] = 1.0 - g
+        np.dot(c, self._t, out=out)
 
 
 class ActiveResistMode(Mode):

@@ -158,3 +158,84 @@ def test_mode_parameters_are_validated_and_ramp() -> None:
         SessionSpec(mode="active-assist", parameters={"guidance_pct": 150})
     with pytest.raises(ValueError, match="resistance"):
         SessionSpec(mode="active-resist", parameters={"resistance": float("nan")})
+
+
+class _SineGravity:
+    """A cheap stand-in model: G(q) = 30·sin(q) (N·m); the fused path only needs gravity."""
+
+    n = 6
+
+    def gravity_torque(self, q: np.ndarray) -> np.ndarray:
+        return 30.0 * np.sin(q)
+
+
+def _assist_pair(fused: bool) -> ActiveAssistMode:
+    from therapy.control import PDGravity
+    from therapy.friction import FrictionParams, StribeckFriction
+    from therapy.modes import Transparency
+
+    n = 6
+    fr = StribeckFriction(
+        [FrictionParams(2.0 + i, 1.0 + 0.5 * i, 0.3 * i, 0.05 + 0.02 * i) for i in range(n)]
+    )
+    lim = np.array([40.0, 80.0, 20.0, 60.0, 10.0, 30.0])  # low: the controller saturates
+    ctrl = PDGravity(lim, _SineGravity(), kp=np.linspace(50, 600, n), kd=np.linspace(2, 40, n))  # type: ignore[arg-type]
+    tr = Transparency(
+        n,
+        _SineGravity(),
+        friction=fr.torque_nm,
+        armature_kgm2=np.linspace(0.05, 0.6, n),  # type: ignore[arg-type]
+    )
+    mode = ActiveAssistMode(ctrl, tr, guidance_pct=70.0, band_rad=0.05, step_pct=10.0)
+    assert (mode._fused is not None) is True
+    if not fused:
+        mode._fused = None
+    return mode
+
+
+def test_fused_active_assist_equals_the_plain_formulation() -> None:
+    """The stacked active-assist tick (`therapy.modes._FusedAssist`: one product for the PD
+    and friction terms, the inertia filter on c·acc − c·(a/dt)·q̇, the blend as one product)
+    gives the plain path's torque, assistance, saturation flags and stride errors on random
+    states, references, band and guidance changes, a reset and a change of dt."""
+    from therapy.control import ControlState, Reference
+
+    rng = np.random.default_rng(7)
+    fast, plain = _assist_pair(True), _assist_pair(False)
+    n = fast.n
+    sf, sp = ControlState.zeros(n), ControlState.zeros(n)
+    rf, rp = Reference.zeros(n), Reference.zeros(n)
+    dt = 1e-3
+    saturated_ticks = 0
+    for k in range(3000):
+        x = rng.normal(size=(2, n)) * np.array([[0.1], [2.0]])
+        r = x + rng.normal(size=(2, n)) * 0.08
+        for s in (sf, sp):
+            s.stacked[...] = x  # type: ignore[index]
+        for ref in (rf, rp):
+            ref.stacked[:2] = r  # type: ignore[index]
+            ref.stacked[2] = rng.normal(size=n)  # type: ignore[index]
+        if k % 400 == 0:
+            band_deg, guidance = rng.uniform(0.0, 8.0), rng.uniform(0.0, 100.0)
+            for m in (fast, plain):
+                m.set_parameter("band_deg", float(band_deg))
+                m.set_parameter("guidance_pct", float(guidance))
+        if k % 97 == 0:
+            for m in (fast, plain):
+                m.on_stride(k // 97)
+        if k == 1500:
+            fast.reset()
+            plain.reset()
+        if k == 2000:
+            dt = 2e-3
+        tf = fast.torque(sf, rf, dt).copy()
+        tp = plain.torque(sp, rp, dt).copy()
+        np.testing.assert_allclose(tf, tp, rtol=1e-12, atol=1e-9, err_msg=f"tick {k}")
+        np.testing.assert_allclose(fast.assist_tau_nm, plain.assist_tau_nm, rtol=1e-9, atol=1e-9)
+        assert np.array_equal(fast.controller.saturated, plain.controller.saturated)
+        saturated_ticks += bool(fast.controller.saturated.any())
+    assert fast._fused is not None and fast._fused.used
+    assert saturated_ticks > 100  # the saturation was exercised
+    assert len(fast.stride_errors_rad) > 20
+    np.testing.assert_allclose(fast.stride_errors_rad, plain.stride_errors_rad, rtol=1e-12)
+    assert fast.guidance_pct == plain.guidance_pct
