@@ -111,7 +111,12 @@ async def run_read(request: Request, fn: Callable[..., _R], *args: Any, **kwargs
 
     The cap is FIFO (waiters queue fairly on the event loop) and small: on a 2-core host more
     threads in the GIL only make every request slower and the tail longer."""
-    state = request.app.state
+    return await run_read_on(request.app.state, fn, *args, **kwargs)
+
+
+async def run_read_on(state: Any, fn: Callable[..., _R], *args: Any, **kwargs: Any) -> _R:
+    """:func:`run_read` given the app's ``state`` (for ASGI-level handlers without a
+    Request)."""
     loop = asyncio.get_running_loop()
     held: tuple[Any, anyio.CapacityLimiter] | None = getattr(state, "read_limiter", None)
     if held is None or held[0] is not loop:  # one per event loop (a test client makes new ones)
@@ -197,7 +202,7 @@ def read_audit_values(
 _AUDIT_UNAVAILABLE = "the audit log could not be written; try again"
 
 
-def _audit_failed(exc: BaseException) -> HTTPException:
+def audit_failed(exc: BaseException) -> HTTPException:
     return HTTPException(
         status_code=status.HTTP_503_SERVICE_UNAVAILABLE,
         detail=_AUDIT_UNAVAILABLE,
@@ -213,7 +218,7 @@ def write_read_audit(writer: AuditWriter, values: dict[str, Any]) -> None:
     try:
         writer.write(values)
     except Exception as exc:
-        raise _audit_failed(exc) from exc
+        raise audit_failed(exc) from exc
 
 
 async def await_read_audit(pending: Future[None]) -> None:
@@ -222,7 +227,7 @@ async def await_read_audit(pending: Future[None]) -> None:
     try:
         await asyncio.wrap_future(pending)
     except Exception as exc:
-        raise _audit_failed(exc) from exc
+        raise audit_failed(exc) from exc
 
 
 async def audit_read(

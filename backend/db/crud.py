@@ -14,6 +14,7 @@ from typing import Any, Protocol
 from sqlalchemy import Row, Select, String, cast, func, or_, select, update
 from sqlalchemy.orm import Session
 
+from backend.db import data_version  # noqa: F401  (registers data_versions on Base.metadata)
 from backend.db.base import utcnow
 from backend.db.models import (
     TERMINAL_STATUSES,

@@ -167,7 +167,8 @@ def test_a_failed_audit_write_is_a_503_not_an_unaudited_read(
     def broken(*_a: Any, **_k: Any) -> Any:
         raise OperationalError("INSERT", {}, Exception("disk full"))
 
-    monkeypatch.setattr(aw, "insert", broken)
+    monkeypatch.setattr(aw, "insert", broken)  # the threads' commit (SQLite, sync callers)
+    monkeypatch.setattr(aw, "pg_insert_sql", broken)  # PostgreSQL, rows from the event loop
     r = api.get(f"{V1}/patients", "ther1")
     assert r.status_code == 503 and r.headers.get("Retry-After") == "1"
     assert "MRN-H000" not in r.text

@@ -15,7 +15,7 @@ from backend.db.migrate import alembic_config, upgrade
 
 def test_migrated_schema_equals_the_orm_models(db_url: str) -> None:
     engine = make_engine(db_url)
-    assert upgrade(engine) == "0001"
+    assert upgrade(engine) == "0002"
     with engine.connect() as conn:
         ctx = MigrationContext.configure(conn, opts={"compare_type": True})
         diff = compare_metadata(ctx, Base.metadata)
@@ -47,6 +47,6 @@ def test_downgrade_to_base_and_upgrade_again(tmp_path: object) -> None:
         cfg.attributes["connection"] = conn
         command.downgrade(cfg, "base")
     assert set(inspect(engine).get_table_names()) <= {"alembic_version"}
-    assert upgrade(engine) == "0001"
+    assert upgrade(engine) == "0002"
     assert {"patients", "therapy_sessions", "audit_log"} <= set(inspect(engine).get_table_names())
     engine.dispose()

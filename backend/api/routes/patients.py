@@ -2,12 +2,16 @@
 
 from __future__ import annotations
 
+import functools
 from concurrent.futures import Future
-from typing import Annotated, Any, Literal
+from typing import Annotated, Any, Literal, get_args
+from urllib.parse import parse_qsl
 
 from fastapi import APIRouter, Header, Query, Request, Response, status
 from fastapi.exceptions import RequestValidationError
+from fastapi.routing import APIRoute
 from pydantic import TypeAdapter
+from starlette.types import Receive, Scope, Send
 
 from backend.api.deps import (
     Clinician,
@@ -16,13 +20,19 @@ from backend.api.deps import (
     PrincipalDep,
     SessionDep,
     audit,
+    audit_failed,
     await_read_audit,
     get_patient_for_user,
+    load_principal,
     read_audit_values,
     run_read,
+    run_read_on,
 )
 from backend.api.errors import error_responses
+from backend.api.page_cache import PageCache, page_and_version, version_source, view_scope
+from backend.api.principal import Principal, PrincipalCache
 from backend.db import crud
+from backend.db.audit_writer import audit_values
 from backend.db.crud import UserLike
 from backend.db.engine import Database
 from backend.db.models import Patient, User
@@ -175,12 +185,6 @@ def patient_deidentified_dict(r: Any) -> dict[str, Any]:
     }
 
 
-@router.get(
-    "",
-    response_model=Page[PatientOut] | Page[PatientDeidentifiedOut],
-    responses=error_responses(401, 503),
-    summary="Search patients (researchers get de-identified rows)",
-)
 async def list_patients(
     request: Request,
     user: PrincipalDep,
@@ -234,6 +238,167 @@ async def list_patients(
     body, pending = await run_read(request, page_and_audit)
     await await_read_audit(pending)  # answered only once its audit row is committed
     return Response(content=body, media_type="application/json")
+
+
+class HotListRoute(APIRoute):
+    """``GET /patients`` with a fast path in front of FastAPI's request handling.
+
+    The route is an ordinary APIRoute (OpenAPI, validation errors, 401s all as documented);
+    :func:`serve_list_fast` answers first when it can do so exactly as the full route would:
+    a bearer token (the principal from the cache, else read as ``get_principal`` reads it),
+    query parameters in their plain form (anything else, e.g. a repeated or non-canonical
+    value, goes the documented way), a known data version. It then serves
+    the cached page of that version (or builds and caches it) and awaits the audit row, with
+    no dependency resolution, no Request object and no thread hop on a hit."""
+
+    async def handle(self, scope: Scope, receive: Receive, send: Send) -> None:
+        if scope["method"] == "GET" and await serve_list_fast(scope, send):
+            return
+        await super().handle(scope, receive, send)
+
+
+_KNOWN_PARAMS = frozenset({"q", "sex", "affected_side", "sort", "limit", "offset"})
+_SEXES = frozenset(get_args(Sex))
+_SIDES = frozenset(get_args(Side))
+_SORTS = frozenset(get_args(PatientSort))
+_Q_MAX_CHARS = 100
+
+
+def _plain_int(text: str, low: int, high: int) -> int | None:
+    """A canonical decimal (no sign, space or leading zero) in [low, high]; else None (the
+    full route then validates it and answers exactly as documented)."""
+    if not text.isascii() or not text.isdigit() or len(text) > 10:
+        return None
+    if len(text) > 1 and text[0] == "0":
+        return None
+    value = int(text)
+    return value if low <= value <= high else None
+
+
+def fast_list_query(query_string: bytes) -> dict[str, Any] | None:
+    """The list's query parameters if every one given is plainly valid, else None.
+
+    Parsed as Starlette parses them (latin-1, ``parse_qsl`` keeping blanks); unknown keys
+    are ignored as FastAPI ignores them; a known key given twice is left to the full route."""
+    given: dict[str, str] = {}
+    for key, value in parse_qsl(query_string.decode("latin-1"), keep_blank_values=True):
+        if key in _KNOWN_PARAMS:
+            if key in given:
+                return None
+            given[key] = value
+    q = given.get("q")
+    if q is not None and (len(q) > _Q_MAX_CHARS or "\x00" in q):
+        return None
+    sex = given.get("sex")
+    side = given.get("affected_side")
+    sort = given.get("sort")
+    if (sex is not None and sex not in _SEXES) or (side is not None and side not in _SIDES):
+        return None
+    if sort is not None and sort not in _SORTS:
+        return None
+    limit = _plain_int(given["limit"], 1, 200) if "limit" in given else 50
+    offset = _plain_int(given["offset"], 0, INT32_MAX) if "offset" in given else 0
+    if limit is None or offset is None:
+        return None
+    return {
+        "q": q or None,  # "" filters nothing, as in the full route
+        "sex": sex,
+        "affected_side": side,
+        "sort": sort,
+        "limit": limit,
+        "offset": offset,
+    }
+
+
+def _bearer(scope: Scope) -> str | None:
+    """The bearer token as OAuth2PasswordBearer reads it (first Authorization header)."""
+    for name, value in scope["headers"]:
+        if name == b"authorization":
+            scheme, _, param = value.decode("latin-1").partition(" ")
+            return param.strip() if scheme.lower() == "bearer" else None
+    return None
+
+
+def patient_pages(state: Any) -> PageCache:
+    cache: PageCache | None = getattr(state, "patient_pages", None)
+    if cache is None:
+        cache = state.patient_pages = PageCache()
+    return cache
+
+
+async def serve_list_fast(scope: Scope, send: Send) -> bool:
+    """Answer ``GET /patients`` from the page cache; False (nothing sent, nothing written)
+    when the full route must answer instead."""
+    state = scope["app"].state
+    token = _bearer(scope)
+    principals: PrincipalCache | None = getattr(state, "principals", None)
+    if not token or principals is None:
+        return False
+    query = fast_list_query(scope.get("query_string", b""))
+    if query is None:
+        return False
+    user: Principal | None = principals.get(token)
+    if user is None:  # as get_principal: decode and read the user on a worker thread (401
+        # raised as the dependency raises it), cached again for the next requests
+        user = await run_read_on(state, load_principal, state.db, token, state.settings, principals)
+    if query["sort"] is None:
+        query["sort"] = "id" if user.role == "researcher" else "last_name"
+    elif (
+        user.role == "researcher" and query["sort"].lstrip("-") not in crud.DEIDENTIFIED_SORT_FIELDS
+    ):
+        return False  # the full route's 422
+    database: Database = state.db
+    source = version_source(database)
+    version = await source.current() if source is not None else None
+    if source is None or version is None:
+        return False
+    pages = patient_pages(state)
+    key = (view_scope(user.role, user.id), *query.values())
+    hit = pages.get(key, version)
+    if hit is not None:
+        body, count = hit
+    else:
+        build = functools.partial(patient_page_json, database, user, **query)
+        body, count, built = await run_read_on(state, page_and_version, build, source)
+        if built is not None:
+            pages.put(key, built, body, count)
+    client = scope.get("client")
+    values = audit_values(
+        action="list",
+        user_id=user.id,
+        username=user.username,
+        role=user.role,
+        resource_type="patient",
+        ip=client[0] if client else "",
+        detail={"count": count},
+    )
+    try:
+        await database.audit_writer.submit_async(values)  # answered only once committed
+    except Exception as exc:
+        raise audit_failed(exc) from exc
+    await send(
+        {
+            "type": "http.response.start",
+            "status": 200,
+            "headers": [
+                (b"content-length", str(len(body)).encode()),
+                (b"content-type", b"application/json"),
+            ],
+        }
+    )
+    await send({"type": "http.response.body", "body": body})
+    return True
+
+
+router.add_api_route(
+    "",
+    list_patients,
+    methods=["GET"],
+    response_model=Page[PatientOut] | Page[PatientDeidentifiedOut],
+    responses=error_responses(401, 503),
+    summary="Search patients (researchers get de-identified rows)",
+    route_class_override=HotListRoute,
+)
 
 
 @router.post(
