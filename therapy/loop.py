@@ -363,6 +363,9 @@ class ControlKernel:
         # gathers per tick; the controllers see the actuated columns, the supervisor checks
         # the whole of it in one go
         self._perm = np.array([*self.act_idx.tolist(), *undriven], dtype=np.intp)
+        # ... written as scatters through the inverse permutation (one fancy assignment each,
+        # no gathered temporary): _w[0, _inv_perm[i]] = q[i] ⇔ _w[0, j] = q[_perm[j]]
+        self._inv_perm = np.argsort(self._perm).astype(np.intp)
         self._w = np.zeros((2, n_dev))
         self._w_flat = self._w.reshape(-1)
         self._wq, self._wqd = self._w[0], self._w[1]
@@ -403,12 +406,20 @@ class ControlKernel:
             first = c[f"{group}.{self.joint_names[0]}"]
             return slice(first, first + n_dev)
 
+        def idx(sl: slice) -> NDArray[np.intp]:
+            # a fancy assignment into a row costs less than a slice assignment on small rows
+            return np.arange(sl.start, sl.stop, dtype=np.intp)
+
         act = self.actuated_joint_names
-        self._c_q, self._c_qd = span("q_rad"), span("qd_rad_s")
+        self._c_q, self._c_qd = idx(span("q_rad")), idx(span("qd_rad_s"))
         self._c_ref = np.stack([cols("q_ref_rad", act), cols("qd_ref_rad_s", act)])
         self._c_tau = cols("tau_device_nm", act)
         self._c_tau_undriven = cols("tau_device_nm", [self.joint_names[i] for i in undriven])
-        self._c_tau_p, self._c_tau_i = span("tau_patient_nm"), span("tau_interaction_nm")
+        self._c_tau_p = idx(span("tau_patient_nm"))
+        self._c_tau_i = idx(span("tau_interaction_nm"))
+        # both groups at once, for the usual interaction torque: the patient's own (one
+        # assignment broadcasting tau_patient_nm)
+        self._c_tau_pi = np.stack([self._c_tau_p, self._c_tau_i])
         self._c_plantar = np.array(
             [[c[f"plantar_n.{f}.{t}"] for t in TAXEL_NAMES] for f in FOOT_NAMES], dtype=np.intp
         )
@@ -792,18 +803,20 @@ def control_tick(
     Returns the torque for the actuated joints (a view of the supervisor's buffer) and whether
     the session is finished. ``row`` (one telemetry row) is filled in place.
     """
+    # (attributes are read once into locals: at ~25 µs a tick each lookup saved counts)
     dt = k.dt_s
     t = dev.t_s
     st, sv = k.state, k.supervisor
     q_all, qd_all = dev.q_rad, dev.qd_rad_s
-    perm = k._perm
-    k._wq[...] = q_all[perm]  # st.q_rad, st.qd_rad_s are views of these rows
-    k._wqd[...] = qd_all[perm]
+    inv = k._inv_perm
+    k._wq[inv] = q_all  # st.q_rad, st.qd_rad_s are views of these rows
+    k._wqd[inv] = qd_all
     st.t_s = t
     if k._set_model_state is not None:
         k._set_model_state(q_all, qd_all)
-    if k.trajectory is None:  # first tick: plan from the patient's current pose
-        k.trajectory = k._plan(st.q_rad, st.qd_rad_s)
+    traj = k.trajectory
+    if traj is None:  # first tick: plan from the patient's current pose
+        traj = k.trajectory = k._plan(st.q_rad, st.qd_rad_s)
     if dev.faults:  # a device reports each fault once (edge-triggered)
         for f in dev.faults:
             k.events.append(f)
@@ -823,13 +836,12 @@ def control_tick(
     else:
         sv.check_state(t, st.q_rad, st.qd_rad_s, lateness_s, stacked=k._w_flat)
 
-    if sv.state != SupervisorState.RUNNING and not k._stop_notified:
+    if sv.state != _RUNNING and not k._stop_notified:
         k._stop_notified = True
         for listener in k.stop_listeners:
             listener(float(sv.config.stop_time_s))
 
     # reference: the next row of the precomputed block
-    traj = k.trajectory
     if k._bi >= k.block_ticks:
         k._fill_block(st.q_rad)
     i = k._bi
@@ -838,12 +850,12 @@ def control_tick(
     clock = k.clock
     tau_s = clock.tau_s  # trajectory time of this tick (advanced after it)
     clock.advance(dt)
+    mode = k.mode
     if i == 0 or not k._one_stride:
         stride = traj.stride_index(tau_s)
         if stride != k._stride:
             k._stride = stride
-            k.mode.on_stride(stride)
-    mode = k.mode
+            mode.on_stride(stride)
     if mode.makes_reference:
         mode.update_reference(t, q_all, qd_all, ref, dt)
         sv.limit_reference(t, ref.q_rad, ref.qd_rad_s, ref.qdd_rad_s2, dt, st.q_rad)
@@ -863,10 +875,11 @@ def control_tick(
     cmd = sv.filter_torque(t, tau, st.q_rad, st.qd_rad_s, dt)
 
     # record (column index arrays made once: one assignment per group)
+    running = sv.state == _RUNNING
     row[0] = t
     row[1] = k.tick_index
     row[2] = lateness_s
-    row[3] = k._mode_code if sv.state == SupervisorState.RUNNING else k.mode_code
+    row[3] = k._mode_code if running else k.mode_code
     row[4] = sv.fault_code
     row[k._c_q] = q_all
     row[k._c_qd] = qd_all
@@ -875,33 +888,35 @@ def control_tick(
     if k.has_undriven_joints:
         row[k._c_tau_undriven] = 0.0
     tau_p = dev.tau_patient_nm
-    if tau_p is not None:
-        row[k._c_tau_p] = tau_p
     # Interaction torque (patient on device, per joint): a measured one (cuff force sensors)
     # when the device reports it; else, with the exo rigidly bound to the limb (the simulation),
     # everything the patient's muscles apply at a joint passes through the cuffs, so it is the
     # patient's own torque. A device with neither leaves the column NaN (unknown).
     interaction = getattr(dev, "tau_interaction_nm", None)
-    if interaction is None:
-        interaction = tau_p
-    if interaction is not None:
-        row[k._c_tau_i] = interaction
+    if interaction is None and tau_p is not None:
+        row[k._c_tau_pi] = tau_p  # both groups, one assignment
+    else:
+        if tau_p is not None:
+            row[k._c_tau_p] = tau_p
+        if interaction is not None:
+            row[k._c_tau_i] = interaction
     row[k._c_plantar] = dev.plantar_n
     row[k._c_grf] = dev.grf_n
     row[k._c_cop] = dev.cop_m
     row[k._i_harness] = dev.harness_n
-    row[k._i_guidance] = mode.guidance_pct if sv.state == SupervisorState.RUNNING else 0.0
+    row[k._i_guidance] = mode.guidance_pct if running else 0.0
     k.tick_index += 1
 
     # finished?
     info = _TICK_RUNNING
-    if sv.state == SupervisorState.TORQUE_OFF:
+    if running:
+        if k.stop_requested and tau_s >= traj.duration_s:
+            info = _TICK_STOPPED
+    elif sv.state == _TORQUE_OFF:
         info = _TICK_ESTOPPED
-    elif sv.state != SupervisorState.RUNNING:
+    else:
         if sv.at_rest_at_s is not None and t - sv.at_rest_at_s >= k.hold_after_stop_s:
             info = _TICK_STOPPED if sv.fault_code == 0 else _TICK_ESTOPPED
-    elif k.stop_requested and tau_s >= traj.duration_s:
-        info = _TICK_STOPPED
     # the playback clock's lag behind device time is the time spent paused (and slowing)
     paused_s = t - tau_s
     if paused_s > 1e-6 and not info.finished:
@@ -929,6 +944,9 @@ def session_tick_limit(duration_s: float, dt_s: float) -> int:
     the slow-down after the last are added to it. Loops that step a session bound it so."""
     return int(math.ceil((duration_s + MAX_PAUSED_S + 60.0) / dt_s)) + 10
 
+
+_RUNNING = SupervisorState.RUNNING
+_TORQUE_OFF = SupervisorState.TORQUE_OFF
 
 #: Device faults that are reported but need no stop (the supervisor already saturates).
 _INFO_FAULTS: frozenset[str] = frozenset({"torque_limit"})
