@@ -7,6 +7,7 @@ runner recovered of them; on shutdown it stops every session safely.
 
 from __future__ import annotations
 
+import gc
 import logging
 from collections.abc import AsyncIterator, Awaitable, Callable, MutableMapping
 from contextlib import asynccontextmanager
@@ -123,9 +124,15 @@ def create_app(
         runner = factory(settings) if settings.start_runner else None
         app.state.runner = runner
         recover_orphans(app.state.db, runner)
+        # Start-up objects (modules, models, routes: ~175k) live as long as the server: keep
+        # them out of the collector's full passes, which otherwise stall the event loop for
+        # 30-130 ms every few seconds under load (bench_api p99). Unfrozen at shutdown, so a
+        # process that builds many apps (tests) can still collect the old ones.
+        gc.freeze()
         try:
             yield
         finally:
+            gc.unfreeze()
             simulations = getattr(app.state, "simulations", None)
             if simulations is not None:  # analysis' job manager: stop batches with the server
                 simulations.close()
