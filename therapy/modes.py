@@ -378,12 +378,12 @@ class ActiveAssistMode(Mode):
                 self._band_hi.fill(band)
                 self._band_lo.fill(-band)
                 self._band_for = band
-            err2 = fused.torques(x, r, state, dt_s, self._band_hi, self._band_lo)
+            tau = self._tau
+            err2 = fused.torque(x, r, state, dt_s, g, self._band_hi, self._band_lo, tau)
             self._stride_err2 += err2 / self.n
             self._stride_ticks += 1
-            fused.blend(g, self._tau)
             self._g_last = g
-            return self._tau
+            return tau
         if fused is not None:
             fused.used = False
         e, inside, excess = self._e, self._e_in, self._excess
@@ -413,21 +413,23 @@ class ActiveAssistMode(Mode):
 
 class _FusedAssist:
     """`ActiveAssistMode`'s tick for its usual pair — a `PDGravity` controller and a
-    `Transparency` on the in-place Stribeck friction with the inertia filter — on stacked rows:
-    the same law in ~25 ufunc calls instead of ~40 (each costs ~0.3 µs on 14 joints).
+    `Transparency` on the in-place Stribeck friction with the inertia filter — on the rows of
+    one slab: the same law in ~23 ufunc calls instead of ~40 (each costs ~0.3 µs on 14 joints).
 
-    - One product gives all four gained terms: [e_out; ė; x·e^(−x²); tanh y] ∘ [Kp; Kd; A; T_C],
-      and one add of its row pairs both torques' first terms.
-    - The inertia filter runs on h = c·acc − c·(a/dt)·q̇ instead of c·acc: with
-      c·acc_k = (1 − a)·c·acc_{k−1} + c·(a/dt)·(q̇_k − q̇_{k−1}) this is
-      h_k = (1 − a)·h_{k−1} − a·c·(a/dt)·q̇_{k−1}, and f·q̇ + c·acc = (f + c·a/dt)·q̇ + h: both
-      speed terms come from the friction's product (the last tick's row is still there when
-      the next h is made), no previous speed is copied.
-    - The blend (1 − g)·τ_transparent + g·τ_controller is one product.
+    Slab rows (``_s``): 0 Kp·e_out, 1 Kd·ė (then τ_controller), 2 A·x·e^(−x²), 3 T_C·tanh y,
+    4 G_exo, 5 h, 6 (f + c·a/dt)·ω, then x, y, −x, −a·c·(a/dt)·ω (the friction's product):
+
+    - one product of [e_out; ė; x·e^(−x²); tanh y] with [Kp; Kd; A; T_C] gives rows 0–3;
+    - the inertia filter runs on h = c·acc − c·(a/dt)·ω instead of c·acc: with
+      c·acc_k = (1 − a)·c·acc_{k−1} + c·(a/dt)·(ω_k − ω_{k−1}) this is
+      h_k = (1 − a)·h_{k−1} − a·c·(a/dt)·ω_{k−1}, and f·ω + c·acc = (f + c·a/dt)·ω + h: both
+      speed terms come from the friction's product (the last tick's row is still there when the
+      next h is made), no previous speed is copied;
+    - τ = g·τ_controller + (1 − g)·(rows 2–6) is one product of [g, 1 − g, …] with rows 1–6.
 
     Differences from the plain path are rounding only (sums in another order; the PD error
     beyond the band is (q_ref − q) − clip(q_ref − q), exactly 0 inside the band); the mode's
-    test checks both paths agree on random input.
+    test checks that both paths agree on random input.
     """
 
     @classmethod
@@ -447,33 +449,42 @@ class _FusedAssist:
         self.ctrl, self.tr = controller, transparency
         fr = transparency._stribeck
         assert fr is not None
-        # the friction's product, rows: x = ω/ω_St, y = ω/ω_Coul, −x, (f + c·a/dt)·ω,
-        # −a·c·(a/dt)·ω (the last two set with dt, `_set_dt`)
+        s = self._s = np.zeros((11, n))
+        self._kp_e, self._tc, self._gx, self._h = s[0], s[1], s[4], s[5]
+        self._out_rows = s[1:7]  # [τ_controller, the five transparent terms]
+        self._tt_rows = s[2:7]
+        # the friction's product, rows: (f + c·a/dt)·ω, x = ω/ω_St, y = ω/ω_Coul, −x,
+        # −a·c·(a/dt)·ω (the dt-dependent rows set by `_set_dt`)
         self._scale = np.zeros((5, n))
-        self._scale[:2] = fr._scale[:2]
-        self._scale[2] = fr._scale[3]
+        self._scale[1:3] = fr._scale[:2]
+        self._scale[3] = fr._scale[3]
         self._f = fr._scale[2].copy()
-        self._terms = np.zeros((5, n))
-        self._x, self._y, self._nx, self._w_lin, self._w_next = self._terms
-        self._expo = np.zeros(n)
-        # the gained terms: rows [e_out; ė; x·e^(−x²); tanh y] (rows 0–1 the PD errors, also
-        # the controller's own error buffer), gains [Kp; Kd; A; T_C]
+        self._terms = s[6:11]
+        self._x, self._y, self._nx, self._w_next = s[7], s[8], s[9], s[10]
+        # [e_out; ė; x·e^(−x²); tanh y] and their gains [Kp; Kd; A; T_C]
         self._b = np.zeros((4, n))
-        self._err = self._b[:2]
-        self._e = self._b[0]
+        self._err, self._e = self._b[:2], self._b[0]
         self._xe, self._tanh = self._b[2], self._b[3]
         self._gain = np.concatenate([controller._k2, fr._gain])
-        self._p = np.zeros((4, n))
-        self._p_even, self._p_odd = self._p[0::2], self._p[1::2]
-        self._t = np.zeros((2, n))  # [τ_controller; τ_transparent]
-        self.tau_c, self.tau_t = self._t[0], self._t[1]
-        self._h = np.zeros(n)
+        self._gained = s[0:4]
+        self._expo = np.zeros(n)
+        self._abs = np.zeros(n)
+        self._keep = np.zeros(n)  # 1 − a, as a vector (cheaper in a ufunc than a scalar)
+        self._coef = np.zeros(6)  # [g, 1 − g, …]
+        self._coef_for = math.nan
         self._primed = False
         self._dt_for = -1.0
-        self._keep = 0.0
-        self._coef = np.zeros(2)  # [g, 1 − g]
-        self._abs = np.zeros(n)
         self.used = False  # the last tick took this path
+
+    @property
+    def tau_c(self) -> FloatArray:
+        """The controller's (saturated) torque of the last tick (a view)."""
+        return self._tc
+
+    @property
+    def tau_t(self) -> FloatArray:
+        """The transparent torque of the last tick (a new array)."""
+        return np.sum(self._tt_rows, axis=0)
 
     def reset(self) -> None:
         self._primed = False
@@ -481,28 +492,31 @@ class _FusedAssist:
 
     def _set_dt(self, dt_s: float) -> None:
         tr = self.tr
+        a_old = 1.0 - float(self._keep[0])
         tr._set_filter(dt_s)
-        a_per_dt = tr._a_per_dt
-        self._keep = tr._keep
-        gain = tr._inertia_gain * a_per_dt  # c·(a/dt)
-        self._scale[3] = self._f + gain
-        self._scale[4] = -(1.0 - self._keep) * gain
+        gain = tr._inertia_gain * tr._a_per_dt  # c·(a/dt)
+        self._keep.fill(tr._keep)
+        self._scale[0] = self._f + gain
+        self._scale[4] = -(1.0 - tr._keep) * gain
+        if self._primed:  # the last tick's −a·c·(a/dt)·ω with the new filter constant a
+            self._w_next *= (1.0 - tr._keep) / a_old
         self._dt_for = dt_s
 
-    def torques(
+    def torque(
         self,
         x: FloatArray,
         r: FloatArray,
         state: ControlState,
         dt_s: float,
+        g: float,
         band_hi: FloatArray,
         band_lo: FloatArray,
+        out: FloatArray,
     ) -> float:
-        """``tau_c`` (the controller on the error beyond the band ``band_lo..band_hi``) and
-        ``tau_t`` (transparent) of this tick, from the stacked state ``x`` = [q; q̇] and
-        reference ``r`` = [q_ref; q̇_ref] (``state.stacked``, ``ref.q_qd``); returns the squared norm of the error beyond the
+        """``out`` = g·τ_controller(error beyond ``band_lo..band_hi``) + (1 − g)·τ_transparent,
+        from the stacked state ``x`` = [q; q̇] and reference ``r`` = [q_ref; q̇_ref]
+        (``state.stacked``, ``ref.q_qd``); returns the squared norm of the error beyond the
         band (the stride statistic)."""
-        ctrl, tr = self.ctrl, self.tr
         self.used = True
         e, inside = self._e, self._abs
         np.subtract(r, x, out=self._err)
@@ -510,14 +524,11 @@ class _FusedAssist:
         np.maximum(inside, band_lo, out=inside)
         e -= inside  # the error beyond the band: the reference pulled to the band's edge
         err2 = float(e.dot(e))
-        h = self._h
         if dt_s != self._dt_for:
-            a_old = 1.0 - self._keep
             self._set_dt(dt_s)
-            if self._primed:  # the last tick's −a·c·(a/dt)·q̇ with the new filter constant a
-                self._w_next *= (1.0 - self._keep) / a_old
-        if self._primed:  # h of this tick, from the last one's (row 4 still holds its speed)
-            h *= self._keep
+        h = self._h
+        if self._primed:  # h of this tick, from the last one's (its ω row is still there)
+            np.multiply(h, self._keep, out=h)
             h += self._w_next
         # friction (paper 002 (56)–(58)): A·e^(−x²)·x + T_C·tanh(y) + f·ω
         xs, expo = self._x, self._expo
@@ -527,36 +538,32 @@ class _FusedAssist:
         np.exp(expo, out=expo)
         np.multiply(xs, expo, out=self._xe)
         np.tanh(self._y, out=self._tanh)
-        p = self._p
-        np.multiply(self._b, self._gain, out=p)
-        t, tc, tt = self._t, self.tau_c, self.tau_t
-        np.add(self._p_even, self._p_odd, out=t)  # [Kp·e_out + Kd·ė; A·x·e^(−x²) + T_C·tanh y]
+        np.multiply(self._b, self._gain, out=self._gained)
+        if not self._primed:  # c·acc starts at 0 (Transparency: the first ω_prev is ω)
+            np.multiply(qd, self._scale[0] - self._f, out=h)
+            np.negative(h, out=h)
+            self._primed = True
         q = state.q_rad
-        tc += ctrl.model.gravity_torque(q)
-        exo = tr.exo_model
+        tc = self._tc
+        np.add(self._kp_e, tc, out=tc)  # Kp·e_out + Kd·ė
+        tc += self.ctrl.model.gravity_torque(q)
+        exo = self.tr.exo_model
         if exo is not None:
-            tt += exo.gravity_torque(q)
-        # the controller's saturation (Controller._saturate) on its row
+            self._gx[...] = exo.gravity_torque(q)
+        # the controller's saturation (Controller._saturate)
+        ctrl = self.ctrl
         lim = ctrl.tau_limit_nm
         np.absolute(tc, out=inside)
         np.greater(inside, lim, out=ctrl.saturated)
         np.minimum(tc, lim, out=tc)
         np.maximum(tc, ctrl._neg_limit, out=tc)
-        # f·ω + c·acc = (f + c·a/dt)·ω + h
-        if not self._primed:  # c·acc starts at 0 (Transparency: the first q̇_prev is q̇)
-            np.multiply(qd, self._scale[3] - self._f, out=h)
-            np.negative(h, out=h)
-            self._primed = True
-        tt += self._w_lin
-        tt += h
-        return err2
-
-    def blend(self, g: float, out: FloatArray) -> None:
-        """``out`` = g·τ_controller + (1 − g)·τ_transparent, one product."""
         c = self._coef
-        c[0] = g
-        c[1] = 1.0 - g
-        np.dot(c, self._t, out=out)
+        if g != self._coef_for:
+            c[0] = g
+            c[1:] = 1.0 - g
+            self._coef_for = g
+        np.dot(c, self._out_rows, out=out)
+        return err2
 
 
 class ActiveResistMode(Mode):
