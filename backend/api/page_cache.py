@@ -121,12 +121,12 @@ class SqliteVersion(VersionSource):
                     )
                     conn.execute("PRAGMA query_only=ON")
                     self._conn = conn
-                row = self._conn.execute(READ_SQL).fetchone()
+                rows = self._conn.execute(READ_SQL).fetchall()  # to the end: no read left open
             except sqlite3.Error:
                 log.warning("data version: SQLite read failed; page cache bypassed", exc_info=True)
                 self._close_locked()
                 return None
-        return None if row is None else int(row[0])
+        return int(rows[0][0]) if rows else None
 
     async def current(self) -> int | None:
         return self._read()
