@@ -10,7 +10,8 @@ A cached page is served only if its version equals the version read *for this re
 it arrived: so a read never misses a write that committed before it was sent (any process).
 
 * SQLite file: the version is one indexed read on a dedicated read-only connection, on the
-  event loop itself (WAL readers take no lock; ~10 µs, no thread hop).
+  event loop itself (WAL readers take no lock; no thread hop), shared by the requests
+  handled in the same turn of the loop (made after all of them arrived).
 * PostgreSQL: one async connection per event loop; concurrent requests share a read, but
   only one that *started* after they arrived (the next one, if one is already in flight).
 
@@ -111,6 +112,8 @@ class SqliteVersion(VersionSource):
         self.path = path
         self._conn: sqlite3.Connection | None = None
         self._lock = threading.Lock()
+        self._waiting: dict[asyncio.AbstractEventLoop, list[asyncio.Future[int | None]]] = {}
+        self.reads = 0  # statements run for requests (for tests: shared under load)
 
     def _read(self) -> int | None:
         with self._lock:
@@ -129,7 +132,25 @@ class SqliteVersion(VersionSource):
         return int(rows[0][0]) if rows else None
 
     async def current(self) -> int | None:
-        return self._read()
+        # Requests handled in the same turn of the event loop share one read, made after
+        # all of them arrived (a callback queued behind them): under load one statement
+        # serves several requests; alone, a request still gets its own read.
+        loop = asyncio.get_running_loop()
+        fut: asyncio.Future[int | None] = loop.create_future()
+        waiting = self._waiting.get(loop)
+        if waiting is None:
+            waiting = self._waiting[loop] = []
+            loop.call_soon(self._read_for, loop)
+        waiting.append(fut)
+        return await fut
+
+    def _read_for(self, loop: asyncio.AbstractEventLoop) -> None:
+        waiting = self._waiting.pop(loop, [])
+        value = self._read()
+        self.reads += 1
+        for fut in waiting:
+            if not fut.done():
+                fut.set_result(value)
 
     def read_sync(self) -> int | None:
         return self._read()

@@ -366,3 +366,28 @@ def test_postgres_version_reads_never_reuse_one_sent_before_the_request() -> Non
         assert fake.reads == 2  # the five late requests shared one read
 
     asyncio.run(scenario())
+
+
+def test_sqlite_version_reads_are_shared_within_a_loop_turn_only(tmp_path: Any) -> None:
+    import sqlite3
+
+    from backend.api.page_cache import SqliteVersion
+
+    path = str(tmp_path / "v.db")
+    conn = sqlite3.connect(path, isolation_level=None)
+    conn.execute("PRAGMA journal_mode=WAL")
+    conn.execute("CREATE TABLE data_versions (name TEXT PRIMARY KEY, version INTEGER)")
+    conn.execute("INSERT INTO data_versions VALUES ('patients', 7)")
+    source = SqliteVersion(path)
+
+    async def scenario() -> None:
+        together = await asyncio.gather(*(source.current() for _ in range(5)))
+        assert together == [7] * 5 and source.reads == 1  # one read for one turn
+        conn.execute("UPDATE data_versions SET version = 8")  # committed (autocommit)
+        assert await source.current() == 8 and source.reads == 2
+
+    try:
+        asyncio.run(scenario())
+    finally:
+        source.close()
+        conn.close()
