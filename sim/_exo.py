@@ -10,6 +10,7 @@ from __future__ import annotations
 import math
 from collections.abc import Mapping
 from dataclasses import replace
+from operator import lt as _lt
 from pathlib import Path
 from typing import Any
 
@@ -52,6 +53,12 @@ BELT_SERVO_KV_SCALE = 0.05
 _FULLPHYSICS = int(mujoco.mjtState.mjSTATE_FULLPHYSICS)
 _CTRL_SPEC = int(mujoco.mjtState.mjSTATE_CTRL)
 _WARNINGS = tuple(range(int(mujoco.mjtWarning.mjNWARNING)))
+_F64 = np.dtype(np.float64)
+
+
+def _contiguous(adr: NDArray[np.intp]) -> bool:
+    """Addresses ``a, a+1, ...``: a slice gathers them."""
+    return bool(adr.size) and bool(np.all(np.diff(adr) == 1))
 
 
 def _profile(device: str | DeviceProfile) -> DeviceProfile:
@@ -204,6 +211,7 @@ class SimulatedExo(SafeContext):
         act_map[self._pat_act, self._n + self._pat_pos] = 1.0
         self._act_map = act_map
         self._inv_gear = 1.0 / self._gear
+        self._inv_gear_diag = np.diag(self._inv_gear)
         self._peak_list = self._peak.tolist()
         self._peak_min = min(self._peak_list, default=0.0)
         # (2K, 6): plantar (flattened) → [F_left, F_right, Mx_l, My_l, Mx_r, My_r]
@@ -306,7 +314,7 @@ class SimulatedExo(SafeContext):
         on full-7dof), so the displacement is the profile's curve as if re-expanded every tick."""
         qpos, xc = self._qpos, self._kd_xc
         for e, qa, k in self._kd_pairs:
-            x = qpos[qa]
+            x = qpos.item(qa)
             if abs(x - xc[k]) > COUPLING_REEXPAND_RAD:
                 self._eq_data[e, :5] = self._kd_c[:5] - self._kd_c5binom * (-x) ** self._kd_pow
                 xc[k] = x
@@ -478,6 +486,7 @@ class SimulatedExo(SafeContext):
             raise ValueError(f"ramp_s must be > 0, got {ramp_s!r}")
         tau, r = self._belt_clock(self._t)
         self._belt_warp = (self._t, tau, r, min(max(float(rate), 0.0), 1.0), dur)
+        self._belt_unsteady()
 
     def belt_speed_m_s(self, t_s: float) -> float:
         """Belt speed at time ``t_s`` (with a known gait pace: at rest until ``belt_start_s``,
@@ -504,6 +513,28 @@ class SimulatedExo(SafeContext):
             v = v0 * (1.0 - x * x * x * (10.0 - 15.0 * x + 6.0 * x * x))
         return v
 
+    def _belt_scheduled_v(self, t_s: float) -> float:
+        """The belt's velocity (−speed) at ``t_s`` from its schedule; once the schedule reaches
+        its constant part (started, ramped up, no pause or stop) until its planned stop,
+        ``advance`` uses ``_belt_v`` (the same value: −spec speed × rate 1.0) up to then."""
+        v = -self.belt_speed_m_s(t_s)
+        t_ramp = t_s - self._belt_start_s
+        if (
+            self._belt_stop is None
+            and self._belt_warp is None
+            and t_ramp >= 0.0
+            and t_ramp >= self._belt_ramp_s
+        ):
+            # t only grows, so t − start stays ≥ the ramp; `set_belt_rate`, `stop_belt` and
+            # `reset` end this
+            end = self._belt_end_s
+            self._belt_steady_until = math.inf if end is None else end
+        return v
+
+    def _belt_unsteady(self) -> None:
+        """The belt's speed follows its schedule from the next tick (see `_belt_scheduled_v`)."""
+        self._belt_steady_until = -math.inf
+
     def stop_belt(self, stop_time_s: float = ESTOP_BELT_STOP_S) -> None:
         """Brake the treadmill belt to rest within ``stop_time_s`` from now (quintic ramp
         from its present speed; a treadmill's e-stop). Idempotent: an earlier or already
@@ -517,6 +548,7 @@ class SimulatedExo(SafeContext):
         if self._belt_stop is not None and self._belt_stop[0] + self._belt_stop[2] <= t + dur:
             return
         self._belt_stop = (t, self.belt_speed_m_s(t), dur)
+        self._belt_unsteady()
 
     @property
     def belt_stopping(self) -> bool:
@@ -562,6 +594,17 @@ class SimulatedExo(SafeContext):
         # views of the taxel sensors when they are contiguous (always, as generated)
         self._touch_flat = d.sensordata[touch] if isinstance(touch, slice) else None
         self._touch_2d = None if self._touch_flat is None else self._touch_flat.reshape(2, self._k)
+        # contiguous joint addresses (always, as generated): q and qd are copies of views
+        qa, da = self._qadr, self._dadr
+        self._q_view = d.qpos[qa[0] : qa[-1] + 1] if _contiguous(qa) else None
+        self._qd_view = d.qvel[da[0] : da[-1] + 1] if _contiguous(da) else None
+        self._plain = (
+            self._q_view is not None
+            and self._qd_view is not None
+            and self._touch_flat is not None
+            and not self._q_res
+            and not self._noisy
+        )
         self._noise_i = _NOISE_BLOCK_TICKS
         self._noise_q: Float | None = None
         self._noise_qd: Float | None = None
@@ -573,6 +616,7 @@ class SimulatedExo(SafeContext):
         if tab is not None:
             table, self._pat_period, self._pat_rows, self._pat_lag, self._pat_from = tab
             self._pat_tab = np.ascontiguousarray(table[:, self._pat_pos])
+            self._pat_row = list(self._pat_tab)  # row views, made once
         if self._pat_const:  # written once here; otherwise by every advance()
             self._ctrl_pat[:] = self.patient.ctrl_ref(0.0)[self._pat_pos]
         self._coupled = bool(self._eq_ids.size)
@@ -583,7 +627,7 @@ class SimulatedExo(SafeContext):
         self._pat_extras = self.patient.has_extras
         self._pat_fatigue = self.patient.fatigue_per_min > 0.0
         self._faults: list[FaultEvent] = []
-        self._sat_prev = np.zeros(len(self._act_names), dtype=bool)
+        self._sat_prev = [False] * len(self._act_names)  # per actuated joint, last command
         self._estopped = False
         self._closed = False
         self._started = False
@@ -593,6 +637,9 @@ class SimulatedExo(SafeContext):
         self._tick = 0
         self._belt_stop = None
         self._belt_warp = None
+        self._belt_v = -self.spec.belt_speed_m_s
+        # untimed: the spec speed throughout; timed: the schedule until its constant part
+        self._belt_steady_until = -math.inf if self._belt_timed else math.inf
         self._harness_force_n = 0.0
 
     def _couple_q(self, data: mujoco.MjData | None = None) -> None:
@@ -645,44 +692,58 @@ class SimulatedExo(SafeContext):
 
     def read(self) -> DeviceState:
         # every array handed out is this read's own (consumers may keep states across ticks)
-        q = self._qpos[self._qadr]
-        qd = self._qvel[self._dadr]
-        if self._q_res:
-            np.round(q / self._q_res, out=q)
-            q *= self._q_res
         noise_f = None
-        if self._noisy:
-            i = self._noise_i
-            if i == _NOISE_BLOCK_TICKS:
-                self._draw_noise()
-                i = 0
-            self._noise_i = i + 1
-            if self._noise_q is not None:
-                q += self._noise_q[i]
-            if self._noise_qd is not None:
-                qd += self._noise_qd[i]
-            if self._noise_f is not None:
-                noise_f = self._noise_f[i]
-        flat = self._touch_flat
-        if flat is None or noise_f is not None:
-            plantar = self._sensordata[self._touch].reshape(2, self._k)
-            if noise_f is not None:
-                plantar += noise_f
-                np.maximum(plantar, 0.0, out=plantar)
-            flat = plantar.reshape(-1)
-        else:
+        if self._plain:
+            # as generated, without noise or quantisation: copies of preallocated MjData views
+            # (the same numpy call thrice; a tick's Python runs on caches mj_step just used)
+            q = self._q_view.copy()  # type: ignore[union-attr]
+            qd = self._qd_view.copy()  # type: ignore[union-attr]
             plantar = self._touch_2d.copy()  # type: ignore[union-attr]
+            flat = self._touch_flat
+        else:
+            q = self._qpos[self._qadr]
+            qd = self._qvel[self._dadr]
+            if self._q_res:
+                np.round(q / self._q_res, out=q)
+                q *= self._q_res
+            if self._noisy:
+                i = self._noise_i
+                if i == _NOISE_BLOCK_TICKS:
+                    self._draw_noise()
+                    i = 0
+                self._noise_i = i + 1
+                if self._noise_q is not None:
+                    q += self._noise_q[i]
+                if self._noise_qd is not None:
+                    qd += self._noise_qd[i]
+                if self._noise_f is not None:
+                    noise_f = self._noise_f[i]
+            flat = self._touch_flat
+            if flat is None or noise_f is not None:
+                plantar = self._sensordata[self._touch].reshape(2, self._k)
+                if noise_f is not None:
+                    plantar += noise_f
+                    np.maximum(plantar, 0.0, out=plantar)
+                flat = plantar.reshape(-1)
+            else:
+                plantar = self._touch_2d.copy()  # type: ignore[union-attr]
         if noise_f is None and not self.data.ncon:
             # no contact in the last step: every taxel reads 0 (touch sensors sum contacts)
             grf, cop = np.zeros(2), np.zeros((2, 2))
         else:
             # one product gives both feet's vertical force and first moments: [Fl, Fr, Mxl, ...]
-            fm = flat.dot(self._force_moment)
+            fm = flat.dot(self._force_moment)  # type: ignore[union-attr]
             fl, fr, mxl, myl, mxr, myr = fm.tolist()
-            grf = fm[:2]
             il = 1.0 / fl if fl > _COP_MIN_FORCE_N else 0.0  # an unloaded foot: CoP 0
             ir = 1.0 / fr if fr > _COP_MIN_FORCE_N else 0.0
-            cop = np.array((mxl * il, myl * il, mxr * ir, myr * ir)).reshape(2, 2)
+            # the moments become the CoP in place: fm = [Fl, Fr | CoP left (x, y), right]
+            # (scalar stores reuse code the tick runs anyway; np.array(tuple) would not)
+            fm[2] = mxl * il
+            fm[3] = myl * il
+            fm[4] = mxr * ir
+            fm[5] = myr * ir
+            grf = fm[:2]
+            cop = fm[2:].reshape(2, 2)
         faults: tuple[FaultEvent, ...] = ()
         if self._faults:
             faults = tuple(self._faults)
@@ -703,7 +764,7 @@ class SimulatedExo(SafeContext):
             plantar,
             grf,
             cop,
-            float(self._qfrc_passive[self._harness_dof])
+            self._qfrc_passive.item(self._harness_dof)
             if self._harness_dof >= 0
             else self._harness_force_n,
             tau_p,
@@ -721,7 +782,9 @@ class SimulatedExo(SafeContext):
             self._noise_f = rng.normal(0.0, o.noise_force_n, (b, 2, self._k))
 
     def command(self, torque_nm: Float) -> None:
-        tau = np.asarray(torque_nm, dtype=np.float64)
+        tau = torque_nm
+        if type(tau) is not np.ndarray or tau.dtype is not _F64:
+            tau = np.asarray(torque_nm, dtype=np.float64)
         if tau.shape != self._cmd_shape:
             raise ValueError(
                 f"torque_nm must have shape {self._cmd_shape} "
@@ -732,35 +795,35 @@ class SimulatedExo(SafeContext):
             raise ValueError("torque_nm must be finite")
         if self._estopped or self._closed:
             return  # the safe state holds until start()
-        saturated = self._sat_any
-        if (
-            not saturated
-            and values
-            and (max(values) > self._peak_min or min(values) < -self._peak_min)
-        ):  # beyond the smallest peak: check joint by joint
-            for v, peak in zip(values, self._peak_list, strict=True):
-                if v > peak or v < -peak:
-                    saturated = True
-                    break
-        if saturated:
-            self._saturation(tau)
-        np.multiply(tau, self._inv_gear, out=self._ctrl_dev)  # motor side; MuJoCo clamps
+        if values and (
+            self._sat_any or max(values) > self._peak_min or min(values) < -self._peak_min
+        ):
+            # beyond the smallest peak, or saturated last tick: joint by joint, on the floats
+            # (peak < |τ|, as np.abs(τ) > peak; a numpy mask costs ~6 numpy calls a tick)
+            sat = list(map(_lt, self._peak_list, map(abs, values)))
+            if sat != self._sat_prev:
+                self._saturation(sat, values)
+        # motor side (MuJoCo clamps): τ_i / gear_i, as a product with diag(1/gear) — exact
+        # (one nonzero term per output) and the product read() ran, where a ufunc would
+        # bring its own machinery into a tick's caches
+        tau.dot(self._inv_gear_diag, out=self._ctrl_dev)
 
-    def _saturation(self, tau: Float) -> None:
-        sat = np.abs(tau) > self._peak
-        for i in np.flatnonzero(sat & ~self._sat_prev):
-            self._faults.append(
-                FaultEvent(
-                    "torque_limit",
-                    f"{self._act_names[i]} saturates at its peak torque",
-                    self._t,
-                    self._act_names[i],
-                    float(tau[i]),
-                    float(self._peak[i]),
+    def _saturation(self, sat: list[bool], values: list[float]) -> None:
+        """A fault for each joint that saturates now and did not at the last command."""
+        for i, (now, before) in enumerate(zip(sat, self._sat_prev, strict=True)):
+            if now and not before:
+                self._faults.append(
+                    FaultEvent(
+                        "torque_limit",
+                        f"{self._act_names[i]} saturates at its peak torque",
+                        self._t,
+                        self._act_names[i],
+                        values[i],
+                        self._peak_list[i],
+                    )
                 )
-            )
         self._sat_prev = sat
-        self._sat_any = bool(sat.any())
+        self._sat_any = True in sat
 
     def advance(self) -> None:
         if self._closed:
@@ -771,7 +834,10 @@ class SimulatedExo(SafeContext):
         tab = self._pat_tab
         if tab is not None and t >= self._pat_from:
             period, rows = self._pat_period, self._pat_rows
-            self._ctrl_pat[:] = tab[int(round((t - self._pat_lag) % period / period * rows)) % rows]
+            # the row ctrl_ref picks (round half to even), a preallocated row view
+            self._ctrl_pat[:] = self._pat_row[
+                round((t - self._pat_lag) % period / period * rows) % rows
+            ]
         elif not self._pat_const:
             self._ctrl_pat[:] = patient.ctrl_ref(t)[self._pat_pos]
         if self._pat_extras:
@@ -784,12 +850,12 @@ class SimulatedExo(SafeContext):
             patient.fatigue_step(self._tmp_n)
             self._apply_patient_strength()
         if self._belt_d >= 0:
-            self._qvel[self._belt_d] = -(
-                self.belt_speed_m_s(self._t)
-                if self._belt_timed or self._belt_stop is not None or self._belt_warp is not None
-                else self.spec.belt_speed_m_s
-            )
-            if self._qpos[self._belt_q] < -_BELT_WRAP_M:
+            # the belt's velocity set before each step (the patient's feet slow it within one)
+            if t < self._belt_steady_until:  # the schedule's constant part: the spec speed
+                self._qvel[self._belt_d] = self._belt_v
+            else:
+                self._qvel[self._belt_d] = self._belt_scheduled_v(t)
+            if self._qpos.item(self._belt_q) < -_BELT_WRAP_M:
                 self._qpos[self._belt_q] += _BELT_WRAP_M  # the belt is uniform: wrap it
         if self._og_harness:
             z = self._qpos[self._free_q + 2]
@@ -803,7 +869,12 @@ class SimulatedExo(SafeContext):
             w = self._qvel[self._free_d + 3 : self._free_d + 6]
             d.xfrc_applied[self._pelvis_body, 3:] = -self._bal_kp * err - self._bal_kd * w
         if self._coupled:
-            self._update_couplings()
+            qpos, xc = self._qpos, self._kd_xc
+            for e, qa, k in self._kd_pairs:  # _update_couplings, inlined
+                x = qpos.item(qa)
+                if abs(x - xc[k]) > COUPLING_REEXPAND_RAD:
+                    self._eq_data[e, :5] = self._kd_c[:5] - self._kd_c5binom * (-x) ** self._kd_pow
+                    xc[k] = x
         mujoco.mj_step(self.model, d)
         self._t = t = t + self._dt
         self._tick += 1

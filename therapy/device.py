@@ -41,7 +41,7 @@ class FaultEvent:
     limit: float | None = None
 
 
-@dataclass
+@dataclass(slots=True)  # slots: built every control tick (a cheaper __init__), fixed fields
 class DeviceState:
     """One sample of everything the device measures. Arrays are float64."""
 

@@ -79,3 +79,158 @@ def test_patient_targets_follow_the_gait_table_every_tick() -> None:
         np.testing.assert_array_equal(
             exo.data.ctrl[exo._pat_slice], exo.patient.ctrl_ref(t)[exo._pat_pos]
         )
+
+
+def _state_rows(exo: sim.SimulatedExo, ticks: int, seed: int) -> list[tuple]:
+    """Every read of ``ticks`` ticks under random torques (some beyond the peaks), with
+    its faults; the same seed gives the same commands."""
+    rng = np.random.default_rng(seed)
+    peak = exo.peak_torque_nm
+    rows = []
+    exo.start()
+    for k in range(ticks):
+        s = exo.read()
+        rows.append((s.t_s, s.harness_n, s.faults, *(a.copy() for a in _fields(s))))
+        u = rng.uniform(-1.3, 1.3, peak.size) * peak  # ~1/4 of the joints beyond their peak
+        if k % 5 == 0:
+            u = u[::-1].copy()[::-1]  # a strided view of a copy: not the contiguous fast case
+        exo.command(u if k % 7 else u.tolist())
+        exo.advance()
+    return rows
+
+
+def _assert_same_rows(a: list[tuple], b: list[tuple]) -> None:
+    assert len(a) == len(b)
+    for ra, rb in zip(a, b, strict=True):
+        assert ra[:3] == rb[:3]
+        for x, y in zip(ra[3:], rb[3:], strict=True):
+            assert x.shape == y.shape and x.dtype == y.dtype
+            np.testing.assert_array_equal(x, y)
+
+
+@pytest.mark.parametrize(
+    ("device", "scenario"),
+    [("treadmill-3dof", "treadmill"), ("full-7dof", "treadmill"), ("full-7dof", "suspended")],
+)
+def test_the_plain_read_path_gives_the_general_paths_states_bit_for_bit(
+    device: str, scenario: str
+) -> None:
+    """Without noise or quantisation ``read`` copies preallocated views; forcing the general
+    path (gather by index arrays) on a twin with the same seed gives identical states and
+    faults over 600 ticks, and so identical physics."""
+    plain = sim.SimulatedExo(device, PATIENT, scenario, seed=5, visuals=False)
+    general = sim.SimulatedExo(device, PATIENT, scenario, seed=5, visuals=False)
+    assert plain._plain
+    general._plain = False
+    rows_plain, rows_general = _state_rows(plain, 600, 1), _state_rows(general, 600, 1)
+    _assert_same_rows(rows_plain, rows_general)
+    assert any(r[2] for r in rows_plain)  # torque_limit faults happened
+    np.testing.assert_array_equal(plain.data.qpos, general.data.qpos)
+
+
+def test_no_two_fields_of_one_state_share_memory() -> None:
+    exo = sim.SimulatedExo("full-7dof", PATIENT, "treadmill", visuals=False)
+    exo.start()
+    for _ in range(300):
+        exo.advance()
+    arrays = _fields(exo.read())
+    assert exo.data.ncon > 0
+    for i, a in enumerate(arrays):
+        for b in arrays[i + 1 :]:
+            assert not np.shares_memory(a, b)
+
+
+def test_command_writes_torque_over_gear_exactly_and_checks_it() -> None:
+    """The motor-side ctrl is τ · (1/gear) bit for bit (one exact product), from arrays,
+    strided views and lists; a non-finite torque is refused before anything is written."""
+    exo = sim.SimulatedExo("full-7dof", PATIENT, "suspended", visuals=False)
+    exo.start()
+    n = len(exo.actuated_joint_names)
+    inv_gear = 1.0 / exo._gear
+    rng = np.random.default_rng(2)
+    for scale in (1e-300, 1e-3, 1.0, 50.0, 1e6):
+        wide = rng.normal(0.0, scale, (n, 3))
+        for tau in (wide[:, 0].copy(), wide[:, 1], wide[:, 2].tolist(), -np.zeros(n)):
+            exo.command(tau)
+            np.testing.assert_array_equal(
+                exo.data.ctrl[:n], np.asarray(tau, dtype=float) * inv_gear
+            )
+    exo.command(np.full(n, 1e308))  # finite, though its sum overflows: checked element-wise
+    np.testing.assert_array_equal(exo.data.ctrl[:n], 1e308 * inv_gear)
+    before = exo.data.ctrl[:n].copy()
+    for bad in (np.nan, np.inf, -np.inf):
+        tau = np.ones(n)
+        tau[n // 2] = bad
+        with pytest.raises(ValueError, match="finite"):
+            exo.command(tau)
+    np.testing.assert_array_equal(exo.data.ctrl[:n], before)
+
+
+def test_saturation_is_checked_joint_by_joint_and_reported_on_each_onset() -> None:
+    """A torque above the smallest peak but within its own joint's is no fault; each joint's
+    fault comes when it starts saturating (value and limit as floats), not while it stays
+    there, and again after it came back within its peak."""
+    exo = sim.SimulatedExo("full-7dof", PATIENT, "suspended", visuals=False)
+    exo.start()
+    peak = exo.peak_torque_nm
+    names = exo.actuated_joint_names
+    big, small = int(np.argmax(peak)), int(np.argmin(peak))
+    assert peak[big] > peak[small]
+
+    def faults_after(tau: np.ndarray) -> list[tuple[str, float, float]]:
+        exo.command(tau)
+        exo.advance()
+        return [(f.joint, f.value, f.limit) for f in exo.read().faults]  # type: ignore[misc]
+
+    tau = np.zeros(peak.size)
+    tau[big] = 0.5 * (peak[big] + peak[small])  # above the smallest peak, within its own
+    assert faults_after(tau) == []
+    tau[big] = -1.5 * peak[big]
+    got = faults_after(tau)
+    assert got == [(names[big], -1.5 * peak[big], peak[big])]
+    assert all(type(x) is float for _, *vals in got for x in vals)
+    tau[small] = 2.0 * peak[small]
+    assert faults_after(tau) == [(names[small], 2.0 * peak[small], peak[small])]  # only new
+    assert faults_after(tau) == []  # held: no repeat
+    tau[big] = 0.0
+    assert faults_after(tau) == []  # one joint back within its peak
+    tau[big] = peak[big] * 1.01
+    assert faults_after(tau) == [(names[big], peak[big] * 1.01, peak[big])]  # a new onset
+    assert faults_after(np.zeros(peak.size)) == []
+    assert not exo._sat_any
+
+
+@pytest.mark.parametrize("event", ["pause", "estop", "planned stop"])
+def test_a_timed_belt_gets_its_scheduled_speed_every_tick(event: str) -> None:
+    """The belt's speed is cached over its schedule's constant part; a twin that evaluates
+    the schedule every tick walks identically through the start ramp, the plateau and, from
+    inside the plateau, a pause and resume (`set_belt_rate`), an e-stop (`stop_belt`) or the
+    planned stop."""
+    kw = {
+        "gait_speed": "Free",
+        "gait_blend_in_s": 0.3,
+        "belt_start_s": 0.1,
+        "belt_stop_at_s": 0.9 if event == "planned stop" else 3.0,
+        "seed": 4,
+    }
+    cached = sim.SimulatedExo("treadmill-3dof", PATIENT, "treadmill", visuals=False, **kw)
+    every = sim.SimulatedExo("treadmill-3dof", PATIENT, "treadmill", visuals=False, **kw)
+    assert cached._belt_timed
+    steady = 0
+    for k in range(1500):
+        for exo in (cached, every):
+            if event == "pause" and k == 900:
+                exo.set_belt_rate(0.0, 0.2)
+            if event == "pause" and k == 1200:
+                exo.set_belt_rate(1.0, 0.2)
+            if event == "estop" and k == 900:
+                exo.stop_belt(0.2)
+        steady += cached.t_s < cached._belt_steady_until
+        every._belt_unsteady()
+        cached.advance()
+        every.advance()
+        np.testing.assert_array_equal(cached.data.qpos, every.data.qpos)
+        np.testing.assert_array_equal(cached.data.qvel, every.data.qvel)
+    assert 450 < steady < 550  # the plateau from 0.4 s to the event at 0.9 s
+    v_end = cached.belt_speed_m_s(cached.t_s)
+    assert v_end == 0.0 if event != "pause" else v_end > 0.5 * cached.spec.belt_speed_m_s
