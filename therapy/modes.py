@@ -30,7 +30,7 @@ from typing import Any
 import numpy as np
 
 from therapy.control import Controller, ControlState, DynamicsModel, Reference
-from therapy.control._base import FloatArray
+from therapy.control._base import FloatArray, clip_into
 from therapy.control.laws import PDGravity
 from therapy.friction import StribeckFriction
 from therapy.trajectories import min_jerk
@@ -520,8 +520,7 @@ class _FusedAssist:
         self.used = True
         e, inside = self._e, self._abs
         np.subtract(r, x, out=self._err)
-        np.minimum(e, band_hi, out=inside)
-        np.maximum(inside, band_lo, out=inside)
+        clip_into(e, band_lo, band_hi, out=inside)
         e -= inside  # the error beyond the band: the reference pulled to the band's edge
         err2 = float(e.dot(e))
         if dt_s != self._dt_for:
@@ -555,8 +554,7 @@ class _FusedAssist:
         lim = ctrl.tau_limit_nm
         np.absolute(tc, out=inside)
         np.greater(inside, lim, out=ctrl.saturated)
-        np.minimum(tc, lim, out=tc)
-        np.maximum(tc, ctrl._neg_limit, out=tc)
+        clip_into(tc, ctrl._neg_limit, lim, out=tc)
         c = self._coef
         if g != self._coef_for:
             c[0] = g

@@ -29,6 +29,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from therapy.control._base import DynamicsModel
+from therapy.control._base import clip_into as _clip  # the clip ufunc: one call, not two
 from therapy.device import FaultEvent
 
 FloatArray = NDArray[np.float64]
@@ -227,14 +228,16 @@ class SafetySupervisor:
         self._mask2 = np.zeros(n, dtype=bool)
         self._nmask = np.zeros(n, dtype=bool)
         # the usual tick's state check in three operations on [q, q_extra, q̇, q̇_extra]:
-        # |x − mid| ≤ half, i.e. inside the range (narrowed by 1e-9 rad: rounding of mid/half
-        # never admits a state the exact test refuses), below the speed fault, and finite (NaN
-        # compares False); extra entries (other device joints) need only be finite.
-        self._mid_q = 0.5 * (c.rom_lo_rad + c.rom_hi_rad)
-        self._half_q = np.maximum(0.5 * (c.rom_hi_rad - c.rom_lo_rad) - 1e-9, 0.0)
+        # clip(x, lo, hi) == x, i.e. inside the range, below the speed fault, and finite (a
+        # NaN never equals, ±inf is clipped to ±max): exact comparisons, no rounding; extra
+        # entries (other device joints) need only be finite. A joint whose range is empty
+        # (lo > hi) gets NaN bounds: always the full path.
+        ok_range = c.rom_lo_rad <= c.rom_hi_rad
+        self._lo_q = np.where(ok_range, c.rom_lo_rad, np.nan)
+        self._hi_q = np.where(ok_range, c.rom_hi_rad, np.nan)
         self._fast_size = -1
-        self._fast_mid = np.zeros(0)
-        self._fast_half = np.zeros(0)
+        self._fast_lo = np.zeros(0)
+        self._fast_hi = np.zeros(0)
         self._fast_tmp = np.zeros(0)
         self._fast_mask = np.zeros(0, dtype=bool)
         self._own_stack = np.zeros(2 * n)
@@ -355,9 +358,8 @@ class SafetySupervisor:
         if size < 2 * n or size != 2 * (n + extra):
             raise ValueError(f"stacked state must have 2·({n} + extra) entries, got {size}")
         big = np.full(extra, np.finfo(np.float64).max)
-        zero = np.zeros(extra)
-        self._fast_mid = np.concatenate([self._mid_q, zero, np.zeros(n), zero])
-        self._fast_half = np.concatenate([self._half_q, big, self._v_fault, big])
+        self._fast_lo = np.concatenate([self._lo_q, -big, -self._v_fault, -big])
+        self._fast_hi = np.concatenate([self._hi_q, big, self._v_fault, big])
         self._fast_tmp = np.zeros(size)
         self._fast_mask = np.zeros(size, dtype=bool)
         self._fast_size = size
@@ -405,9 +407,8 @@ class SafetySupervisor:
             if w.size != self._fast_size:
                 self._fast_bounds(w.size)
             tmp, ok = self._fast_tmp, self._fast_mask
-            np.subtract(w, self._fast_mid, out=tmp)
-            np.absolute(tmp, out=tmp)
-            np.less_equal(tmp, self._fast_half, out=ok)
+            _clip(w, self._fast_lo, self._fast_hi, out=tmp)
+            np.equal(tmp, w, out=ok)
             if others_ok and _count_nonzero(ok) == w.size:
                 self._stale = 0
                 self._last_t = t_s
@@ -615,9 +616,9 @@ class SafetySupervisor:
                 if self._outside:
                     tau[...] = tau_nm
                     self._soft_limits(q_rad, qd_rad_s, tau)
-                    np.minimum(tau, self._tau_max, out=tau)
+                    _clip(tau, self._tau_min, self._tau_max, out=tau)
                 else:
-                    np.minimum(tau_nm, self._tau_max, out=tau)
+                    _clip(tau_nm, self._tau_min, self._tau_max, out=tau)
             else:
                 j = int(np.argmax(~np.isfinite(tau_nm)))
                 self.estop(
@@ -628,7 +629,7 @@ class SafetySupervisor:
                     message=f"non-finite torque for {self.config.joint_names[j]}",
                 )
                 self._stop_torque(t_s, q_rad, qd_rad_s, tau)
-                np.minimum(tau, self._tau_max, out=tau)
+                _clip(tau, self._tau_min, self._tau_max, out=tau)
             step = dt_s
         elif state == SupervisorState.TORQUE_OFF:
             tau.fill(0.0)
@@ -636,12 +637,11 @@ class SafetySupervisor:
             return tau
         else:
             self._stop_torque(t_s, q_rad, qd_rad_s, tau)
-            np.minimum(tau, self._tau_max, out=tau)
+            _clip(tau, self._tau_min, self._tau_max, out=tau)
             step = dt_s * 4.0  # stopping may change torque faster
-        # saturate, then bound the torque rate (ufuncs with out=: no wrapper, no allocation).
-        # Both the previous and the saturated new torque are within the limits, so is any
-        # point between them: no second clip needed.
-        np.maximum(tau, self._tau_min, out=tau)
+        # saturated (above), then bound the torque rate (ufuncs with out=: no wrapper, no
+        # allocation). Both the previous and the saturated new torque are within the limits,
+        # so is any point between them: no second clip needed.
         if step != self._rate_dt_for:
             np.multiply(self.config.tau_rate_nm_s, step, out=self._rate_dt)
             np.negative(self._rate_dt, out=self._neg_rate_dt)
@@ -649,8 +649,7 @@ class SafetySupervisor:
         d = self._dtau
         prev = self._tau_prev
         np.subtract(tau, prev, out=d)
-        np.minimum(d, self._rate_dt, out=d)
-        np.maximum(d, self._neg_rate_dt, out=d)
+        _clip(d, self._neg_rate_dt, self._rate_dt, out=d)
         np.add(prev, d, out=tau)
         prev[...] = tau
         return tau

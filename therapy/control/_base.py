@@ -16,6 +16,16 @@ from numpy.typing import NDArray
 
 FloatArray = NDArray[np.float64]
 
+try:
+    from numpy._core import umath as _umath
+except ImportError:  # pragma: no cover - numpy < 2
+    from numpy.core import umath as _umath  # type: ignore[no-redef]
+
+#: The clip ufunc itself, ``clip_into(x, lo, hi, out=...)``: one call where np.clip's Python
+#: wrapper costs ~1.5 µs, or np.minimum + np.maximum two (same result for lo ≤ hi:
+#: min(max(x, lo), hi); a NaN stays NaN).
+clip_into: np.ufunc = vars(_umath)["clip"]
+
 
 @dataclass
 class ControlState:
@@ -123,8 +133,7 @@ class Controller:
         tau = self._tau
         np.absolute(tau, out=self._abs)
         np.greater(self._abs, self.tau_limit_nm, out=self.saturated)
-        np.minimum(tau, self.tau_limit_nm, out=tau)
-        np.maximum(tau, self._neg_limit, out=tau)
+        clip_into(tau, self._neg_limit, self.tau_limit_nm, out=tau)
         return tau
 
 

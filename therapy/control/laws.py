@@ -14,6 +14,7 @@ from therapy.control._base import (
     FloatArray,
     Reference,
     as_gain,
+    clip_into,
 )
 
 
@@ -74,8 +75,7 @@ class PID(Controller):
         np.multiply(self._ki_dt, e, out=tmp)
         tmp *= mask
         integral += tmp
-        np.minimum(integral, self.i_limit_nm, out=integral)
-        np.maximum(integral, self._neg_i_limit, out=integral)
+        clip_into(integral, self._neg_i_limit, self.i_limit_nm, out=integral)
         tau, k2e = self._tau, self._k2e
         np.multiply(self._k2, self._err, out=k2e)
         np.add(k2e[0], k2e[1], out=tau)
@@ -222,8 +222,7 @@ class ComputedTorque(Controller):
             tau[:] = self.model.inverse_dynamics(state.q_rad, state.qd_rad_s, v)
             if self.friction_compensation:
                 tau += self.model.friction_torque(ref.qd_rad_s)
-        np.minimum(tau, self.tau_limit_nm, out=tau)
-        np.maximum(tau, self._neg_limit, out=tau)
+        clip_into(tau, self._neg_limit, self.tau_limit_nm, out=tau)
         return tau
 
 
