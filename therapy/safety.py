@@ -34,6 +34,13 @@ from therapy.device import FaultEvent
 
 FloatArray = NDArray[np.float64]
 
+#: Category 1: the joints decelerate on a minimum-jerk ramp over this fraction of the stop time;
+#: the rest of it is margin for the hold to settle (at rest < 0.01 rad/s within the stop time).
+STOP_DECEL_FRACTION = 0.4
+#: The hold's stiffness floor never raises its bandwidth (on the joint's own inertia) above this
+#: multiple of ``stop_bandwidth_rad_s`` (40 → 160 rad/s: 0.16 rad a 1 kHz tick, well damped).
+HOLD_MAX_BANDWIDTH_FACTOR = 4.0
+
 
 _lor = np.logical_or.reduce
 try:  # the C function behind np.count_nonzero: skips its Python wrapper (≈ 0.25 µs a call)
@@ -95,6 +102,9 @@ class SafetyConfig:
     speed_fault_factor: float = 1.25  # measured speed above factor × limit → stop
     stop_time_s: float = 1.0  # category 1: at rest (< 0.01 rad/s) within this
     stop_bandwidth_rad_s: float = 40.0  # stiffness of the stop/hold controller
+    # the hold's stiffness floor: a held joint yields at most this under its drive's peak torque
+    # (m_diag·wn² alone is ≈ 160 N·m/rad on a 0.1 kg·m² ankle: a loaded foot rolled it 2.5°)
+    hold_yield_rad: float = 0.02
     stale_ticks: int = 20  # same time stamp this many ticks → watchdog
     max_lateness_s: float = 0.02  # a tick later than this → stop
     missed_tick_budget: int = 5  # ... or this many ticks later than 2 periods in a row
@@ -127,6 +137,16 @@ class SafetyConfig:
                 raise ValueError(f"safety config {name} must be positive")
         if not 0.05 <= self.stop_time_s <= 10.0:
             raise ValueError(f"stop_time_s must be within 0.05..10 s, got {self.stop_time_s}")
+        if not 1e-4 <= self.hold_yield_rad <= 0.5:
+            raise ValueError(
+                f"hold_yield_rad must be within 1e-4..0.5 rad, got {self.hold_yield_rad}"
+            )
+
+    @property
+    def decel_time_s(self) -> float:
+        """Length of the category-1 deceleration ramp (then the hold): a device's own motion that
+        carries a leg (a treadmill belt) must stop on this ramp too, or it drags the held leg."""
+        return STOP_DECEL_FRACTION * self.stop_time_s
 
     @property
     def hard_lo_rad(self) -> FloatArray:
@@ -189,8 +209,9 @@ class _Stop:
     q0: FloatArray
     v0: FloatArray
     decel_s: float
-    m_diag: FloatArray  # joint-space inertia at the stop: gains scale with it
-    wn_rad_s: float
+    m_diag: FloatArray  # joint-space inertia at the stop: feed-forward and damping scale with it
+    kp_nm_rad: FloatArray  # hold stiffness: m_diag·wn², at least peak torque / hold_yield_rad
+    kd_nm_s_rad: FloatArray  # critically damped on m_diag
     q_final: FloatArray = field(default_factory=lambda: np.zeros(0))
 
 
@@ -315,15 +336,21 @@ class SafetySupervisor:
         c = self.config
         q0 = np.clip(q_rad, self._hard_lo, self._hard_hi)
         v0 = np.clip(qd_rad_s, -self._vmax, self._vmax)
-        decel = 0.4 * c.stop_time_s
-        # stop where a minimum-jerk velocity ramp-down takes us (half of v0·T), kept in range
+        decel = c.decel_time_s
+        # the ramp aims where a minimum-jerk velocity ramp-down takes us (half of v0·T), in range
         q_final = np.clip(q0 + 0.5 * v0 * decel, self._hard_lo, self._hard_hi)
         wn = c.stop_bandwidth_rad_s
         if self.model is not None:
             m_diag = np.clip(np.diag(self.model.mass_matrix(q0)).copy(), 1e-4, None)
         else:
             m_diag = np.full(self.n, 0.05)
-        self._stop = _Stop(float(t_s), q0, v0, decel, m_diag, wn, q_final)
+        # stiffness: the bandwidth on the joint's inertia, but at least the drive's peak torque
+        # at hold_yield_rad (a loaded small-inertia joint, e.g. a standing foot's pronation,
+        # must not roll with its load), capped at HOLD_MAX_BANDWIDTH_FACTOR × wn
+        kp = np.maximum(m_diag * wn * wn, c.tau_limit_nm / c.hold_yield_rad)
+        np.minimum(kp, m_diag * (HOLD_MAX_BANDWIDTH_FACTOR * wn) ** 2, out=kp)
+        kd = 2.0 * np.sqrt(kp * m_diag)
+        self._stop = _Stop(float(t_s), q0, v0, decel, m_diag, kp, kd, q_final)
         self.state = SupervisorState.STOPPING
 
     def controlled_stop(self, t_s: float, q_rad: FloatArray, qd_rad_s: FloatArray) -> None:
@@ -674,9 +701,14 @@ class SafetySupervisor:
             return
         x = (t_s - st.t0_s) / st.decel_s
         if x >= 1.0:
-            q_ref, qd_ref, qdd_ref = st.q_final, 0.0 * st.v0, 0.0 * st.v0
             if self.state == SupervisorState.STOPPING:
                 self.state = SupervisorState.HOLDING
+                # hold where the joints came to a standstill (a safe operating stop), not at the
+                # ramp's aim: a stance leg the ground kept short of it would otherwise push the
+                # foot into the belt at peak torque for good and settle over seconds through the
+                # soft contacts (measured 2.5 s on the treadmill, 0.5 s held where it stopped)
+                st.q_final = np.clip(q_rad, self._hard_lo, self._hard_hi)
+            q_ref, qd_ref, qdd_ref = st.q_final, 0.0 * st.v0, 0.0 * st.v0
         else:
             x = max(x, 0.0)
             x2 = x * x
@@ -687,9 +719,8 @@ class SafetySupervisor:
             np.minimum(np.maximum(q_ref, self._hard_lo), self._hard_hi, out=q_ref)
             qd_ref = st.v0 * (1.0 - s)
             qdd_ref = -st.v0 * ds
-        # critically damped PD at the stop bandwidth, scaled by inertia, + feed-forward, + G(q)
-        wn = st.wn_rad_s
-        acc = wn * wn * (q_ref - q_rad) + 2.0 * wn * (qd_ref - qd_rad_s) + qdd_ref
-        tau[:] = st.m_diag * acc
+        # critically damped PD (stiffness kp, damping on m_diag) + inertia feed-forward + G(q)
+        tau[:] = st.kp_nm_rad * (q_ref - q_rad) + st.kd_nm_s_rad * (qd_ref - qd_rad_s)
+        tau += st.m_diag * qdd_ref
         if self.model is not None:
             tau += self.model.gravity_torque(q_rad)

@@ -110,3 +110,68 @@ def test_joint_limits_hold_against_the_motor() -> None:
     hi_hip = exo.spec.joints["left_hip_flexion"].range[1]
     assert q[exo.joint_names.index("right_knee_flexion")] == pytest.approx(lo_knee, abs=2e-3)
     assert q[exo.joint_names.index("left_hip_flexion")] == pytest.approx(hi_hip, abs=2e-3)
+
+
+#: The load a standing foot put on its pronation in the treadmill e-stop (GRF on the lateral
+#: forefoot: −0.3 → −7.6 N·m while the hold kept it; tests/sim/test_belt.py).
+PRONATION_LOAD_NM = 10.0
+
+
+def test_category_1_hold_is_stiff_on_a_loaded_small_joint() -> None:
+    """After a category-1 stop (suspended full-7dof, passive gait, e-stop at 1 s) the hold is at
+    least as stiff as the drive's peak torque per ``hold_yield_rad`` (therapy.safety), not
+    only m_diag·wn² (weak on small-inertia joints): a 10 N·m torque about the left ankle pronation
+    axis, applied to the foot at 2 s, deflects it by ≤ 1.25 × 10 N·m × hold_yield / peak
+    (measured 0.29° = 10 N·m / 2000 N·m/rad; the inertia-scaled hold alone, m_diag·wn² ≈ 165
+    N·m/rad, gave 2.8°, still creeping at 0.027 rad/s half a second later) and
+    it is at rest (< 0.01 rad/s) again within 0.3 s."""
+    import mujoco
+
+    from backend.cli.simulate import normalise_plan
+    from backend.services.device_factory import make_session_device
+    from therapy.devices import load_device
+    from therapy.loop import LoopRunner, build_kernel
+
+    spec = normalise_plan(
+        {
+            "device": "full-7dof",
+            "scenario": "suspended",
+            "mode": "passive",
+            "trajectory": "gait",
+            "duration_s": 10.0,
+            "patient": {"height_m": 1.70, "mass_kg": 70.0},
+            "seed": 0,
+            "parameters": {"estop_at_s": 1.0, "stop_time_s": 1.0},
+        }
+    )
+    exo = make_session_device(spec)
+    kernel = build_kernel(
+        spec,
+        load_device(spec.device),
+        joint_names=exo.joint_names,
+        actuated_joint_names=exo.actuated_joint_names,
+    )
+    cfg = kernel.supervisor.config
+    act = cfg.joint_names.index("left_ankle_pronation")
+    j = exo.joint_names.index("left_ankle_pronation")
+    jid = mujoco.mj_name2id(exo.model, mujoco.mjtObj.mjOBJ_JOINT, "left_ankle_pronation")
+    foot = int(exo.model.jnt_bodyid[jid])
+    runner = LoopRunner(kernel, exo, paced=False, block_rows=10, handle_signals=False)
+    seen: list[tuple[float, float, float]] = []
+
+    def on_block(_cols: tuple[str, ...], _rows: np.ndarray, _wall: np.ndarray) -> None:
+        if exo.t_s >= 2.0:  # the load: a pure torque about the joint's axis, on the foot
+            exo.data.xfrc_applied[foot, 3:] = PRONATION_LOAD_NM * exo.data.xaxis[jid]
+        s = exo.read()
+        seen.append((exo.t_s, float(s.q_rad[j]), float(np.abs(s.qd_rad_s).max())))
+
+    runner.on_block = on_block
+    res = runner.run()
+    assert res.status == "estopped"
+    t, q, speed = (np.array(c) for c in zip(*seen, strict=True))
+    held = q[(t > 1.8) & (t < 2.0)]
+    assert np.ptp(held) < 1e-4  # at rest before the load
+    loaded = q[(t > 2.3) & (t < 2.6)]
+    yield_rad = 1.25 * PRONATION_LOAD_NM * cfg.hold_yield_rad / cfg.tau_limit_nm[act]
+    assert np.abs(loaded - held.mean()).max() < yield_rad
+    assert speed[t > 2.3].max() < 0.01
