@@ -243,6 +243,8 @@ class SimulatedExo(SafeContext):
         self._free_q = int(m.jnt_qposadr[free]) if free is not None else -1
         self._free_d = int(m.jnt_dofadr[free]) if free is not None else -1
         self._balance = free is not None and self.options.balance_assist
+        # a model that is mostly without contact: read() checks for none before its product
+        self._airborne = self.scenario == "suspended" or not self.options.contacts
         # overground body-weight support: an overhead spring-damper on the pelvis (a harness on
         # a trolley), applied as a vertical force; its preload carries bws % at standing height
         self._og_harness = free is not None and spec.harness_preload_n > 0.0
@@ -626,6 +628,9 @@ class SimulatedExo(SafeContext):
         self._act_force = d.actuator_force
         self._pat_extras = self.patient.has_extras
         self._pat_fatigue = self.patient.fatigue_per_min > 0.0
+        self._per_tick_extras = (
+            self._pat_extras or self._pat_fatigue or self._og_harness or self._balance
+        )
         self._faults: list[FaultEvent] = []
         self._sat_prev = [False] * len(self._act_names)  # per actuated joint, last command
         self._estopped = False
@@ -727,8 +732,9 @@ class SimulatedExo(SafeContext):
                 flat = plantar.reshape(-1)
             else:
                 plantar = self._touch_2d.copy()  # type: ignore[union-attr]
-        if noise_f is None and not self.data.ncon:
-            # no contact in the last step: every taxel reads 0 (touch sensors sum contacts)
+        if self._airborne and noise_f is None and not self.data.ncon:
+            # no contact in the last step: every taxel reads 0 (touch sensors sum contacts);
+            # only where that is the rule (elsewhere the product gives the same zeros)
             grf, cop = np.zeros(2), np.zeros((2, 2))
         else:
             # one product gives both feet's vertical force and first moments: [Fl, Fr, Mxl, ...]
@@ -828,18 +834,47 @@ class SimulatedExo(SafeContext):
     def advance(self) -> None:
         if self._closed:
             raise RuntimeError("device is closed")
-        d = self.data
-        patient = self.patient
         t = self._t
-        tab = self._pat_tab
-        if tab is not None and t >= self._pat_from:
+        if self._pat_tab is not None and t >= self._pat_from:
             period, rows = self._pat_period, self._pat_rows
             # the row ctrl_ref picks (round half to even), a preallocated row view
             self._ctrl_pat[:] = self._pat_row[
                 round((t - self._pat_lag) % period / period * rows) % rows
             ]
         elif not self._pat_const:
-            self._ctrl_pat[:] = patient.ctrl_ref(t)[self._pat_pos]
+            self._ctrl_pat[:] = self.patient.ctrl_ref(t)[self._pat_pos]
+        if self._belt_d >= 0:
+            # the belt's velocity set before each step (the patient's feet slow it within one)
+            if t < self._belt_steady_until:  # the schedule's constant part: the spec speed
+                self._qvel[self._belt_d] = self._belt_v
+            else:
+                self._qvel[self._belt_d] = self._belt_scheduled_v(t)
+            if self._qpos.item(self._belt_q) < -_BELT_WRAP_M:
+                self._qpos[self._belt_q] += _BELT_WRAP_M  # the belt is uniform: wrap it
+        if self._per_tick_extras:
+            self._extras_before_step()
+        if self._coupled:
+            qpos, xc = self._qpos, self._kd_xc
+            for e, qa, k in self._kd_pairs:  # _update_couplings, inlined
+                x = qpos.item(qa)
+                if abs(x - xc[k]) > COUPLING_REEXPAND_RAD:
+                    self._eq_data[e, :5] = self._kd_c[:5] - self._kd_c5binom * (-x) ** self._kd_pow
+                    xc[k] = x
+        d = self.data
+        mujoco.mj_step(self.model, d)
+        self._t = t = t + self._dt
+        self._tick += 1
+        # MuJoCo resets a diverged state (time back to 0); the warning counters say why. The
+        # clock is the cheap check; the first tick (time 0 → dt either way) checks the counters
+        if d.time != t or self._tick == 1:
+            self._check_diverged()
+
+    def _extras_before_step(self) -> None:
+        """The per-tick effects computed in Python (none on a plain walker): the patient's
+        spasticity / torque noise and fatigue, the overground harness, balance assist. They
+        write their own inputs (applied forces, servo gains), independent of the belt's."""
+        d = self.data
+        patient = self.patient
         if self._pat_extras:
             extra = patient.extra_torque_nm(self._qpos[self._qadr], self._qvel[self._dadr])
             self._extra[:] = extra
@@ -849,14 +884,6 @@ class SimulatedExo(SafeContext):
             self._tmp_n[self._pat_pos] = np.abs(self._act_force[self._pat_slice])
             patient.fatigue_step(self._tmp_n)
             self._apply_patient_strength()
-        if self._belt_d >= 0:
-            # the belt's velocity set before each step (the patient's feet slow it within one)
-            if t < self._belt_steady_until:  # the schedule's constant part: the spec speed
-                self._qvel[self._belt_d] = self._belt_v
-            else:
-                self._qvel[self._belt_d] = self._belt_scheduled_v(t)
-            if self._qpos.item(self._belt_q) < -_BELT_WRAP_M:
-                self._qpos[self._belt_q] += _BELT_WRAP_M  # the belt is uniform: wrap it
         if self._og_harness:
             z = self._qpos[self._free_q + 2]
             zd = self._qvel[self._free_d + 2]
@@ -868,20 +895,6 @@ class SimulatedExo(SafeContext):
             err = 2.0 * quat[1:] * (1.0 if quat[0] >= 0 else -1.0)  # small-angle rotation vector
             w = self._qvel[self._free_d + 3 : self._free_d + 6]
             d.xfrc_applied[self._pelvis_body, 3:] = -self._bal_kp * err - self._bal_kd * w
-        if self._coupled:
-            qpos, xc = self._qpos, self._kd_xc
-            for e, qa, k in self._kd_pairs:  # _update_couplings, inlined
-                x = qpos.item(qa)
-                if abs(x - xc[k]) > COUPLING_REEXPAND_RAD:
-                    self._eq_data[e, :5] = self._kd_c[:5] - self._kd_c5binom * (-x) ** self._kd_pow
-                    xc[k] = x
-        mujoco.mj_step(self.model, d)
-        self._t = t = t + self._dt
-        self._tick += 1
-        # MuJoCo resets a diverged state (time back to 0); the warning counters say why. The
-        # clock is the cheap check; the first tick (time 0 → dt either way) checks the counters
-        if d.time != t or self._tick == 1:
-            self._check_diverged()
 
     def _check_diverged(self) -> None:
         bad = self._w_qpos.number + self._w_qvel.number + self._w_qacc.number

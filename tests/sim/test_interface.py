@@ -67,6 +67,13 @@ def test_read_equals_mujoco_data_with_and_without_contact() -> None:
     assert up.data.ncon == 0
     assert s.plantar_n.shape == (2, 6) and s.grf_n.shape == (2,) and s.cop_m.shape == (2, 2)
     assert not s.plantar_n.any() and not s.grf_n.any() and not s.cop_m.any()
+    # the shortcut is taken where no contact is the rule; the product gives the same zeros
+    assert up._airborne and not exo._airborne
+    up._airborne = False
+    s2 = up.read()
+    for a, b in zip(_fields(s), _fields(s2), strict=True):
+        assert a.shape == b.shape
+        np.testing.assert_array_equal(a, b)
 
 
 def test_patient_targets_follow_the_gait_table_every_tick() -> None:
