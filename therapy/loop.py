@@ -412,6 +412,8 @@ class ControlKernel:
 
         act = self.actuated_joint_names
         self._c_q, self._c_qd = idx(span("q_rad")), idx(span("qd_rad_s"))
+        # the measured state's columns in the order of _w ([q; q̇] permuted): one assignment
+        self._c_w = np.stack([self._c_q[self._perm], self._c_qd[self._perm]])
         self._c_ref = np.stack([cols("q_ref_rad", act), cols("qd_ref_rad_s", act)])
         self._c_tau = cols("tau_device_nm", act)
         self._c_tau_undriven = cols("tau_device_nm", [self.joint_names[i] for i in undriven])
@@ -876,13 +878,10 @@ def control_tick(
 
     # record (column index arrays made once: one assignment per group)
     running = sv.state == _RUNNING
-    row[0] = t
-    row[1] = k.tick_index
-    row[2] = lateness_s
-    row[3] = k._mode_code if running else k.mode_code
-    row[4] = sv.fault_code
-    row[k._c_q] = q_all
-    row[k._c_qd] = qd_all
+    code = k._mode_code if running else k.mode_code
+    # t, tick, lateness, mode, fault: one assignment (less than five item assignments)
+    row[0:5] = (t, k.tick_index, lateness_s, code, sv.fault_code)
+    row[k._c_w] = k._w  # q_all and qd_all (the permuted copies): one assignment
     row[k._c_ref] = ref.q_qd
     row[k._c_tau] = cmd
     if k.has_undriven_joints:

@@ -414,18 +414,20 @@ class ActiveAssistMode(Mode):
 class _FusedAssist:
     """`ActiveAssistMode`'s tick for its usual pair — a `PDGravity` controller and a
     `Transparency` on the in-place Stribeck friction with the inertia filter — on the rows of
-    one slab: the same law in ~23 ufunc calls instead of ~40 (each costs ~0.3 µs on 14 joints).
+    one slab: the same law in ~20 ufunc calls instead of ~40 (each costs ~0.3 µs on 14 joints).
 
-    Slab rows (``_s``): 0 Kp·e_out, 1 Kd·ė (then τ_controller), 2 A·x·e^(−x²), 3 T_C·tanh y,
-    4 G_exo, 5 h, 6 (f + c·a/dt)·ω, then x, y, −x, −a·c·(a/dt)·ω (the friction's product):
-
-    - one product of [e_out; ė; x·e^(−x²); tanh y] with [Kp; Kd; A; T_C] gives rows 0–3;
-    - the inertia filter runs on h = c·acc − c·(a/dt)·ω instead of c·acc: with
+    - The inertia filter runs on h = c·acc − c·(a/dt)·ω instead of c·acc: with
       c·acc_k = (1 − a)·c·acc_{k−1} + c·(a/dt)·(ω_k − ω_{k−1}) this is
       h_k = (1 − a)·h_{k−1} − a·c·(a/dt)·ω_{k−1}, and f·ω + c·acc = (f + c·a/dt)·ω + h: both
-      speed terms come from the friction's product (the last tick's row is still there when the
-      next h is made), no previous speed is copied;
-    - τ = g·τ_controller + (1 − g)·(rows 2–6) is one product of [g, 1 − g, …] with rows 1–6.
+      speed terms come from the friction's product, and no previous speed is kept.
+    - One product of [h; e_out; ė; x·e^(−x²); tanh y] with [1 − a; Kp; Kd; A; T_C] gives every
+      gained term, (1 − a)·h for the next tick's filter included.
+    - τ = g·τ_controller + (1 − g)·(transparent terms) is one product of a coefficient vector
+      with a block of rows (the friction's intermediate rows in it weigh 0).
+
+    Slab rows (``_z``): 0 (1 − a)·h, 1 Kp·e_out, 2 Kd·ė then τ_controller, 3 A·x·e^(−x²),
+    4 T_C·tanh y, 5 G_exo, 6 (f + c·a/dt)·ω, 7 x = ω/ω_St, 8 y = ω/ω_Coul, 9 −x,
+    10 −a·c·(a/dt)·ω, 11 h, 12 e_out, 13 ė, 14 x·e^(−x²), 15 tanh y.
 
     Differences from the plain path are rounding only (sums in another order; the PD error
     beyond the band is (q_ref − q) − clip(q_ref − q), exactly 0 inside the band); the mode's
@@ -449,57 +451,74 @@ class _FusedAssist:
         self.ctrl, self.tr = controller, transparency
         fr = transparency._stribeck
         assert fr is not None
-        s = self._s = np.zeros((11, n))
-        self._kp_e, self._tc, self._gx, self._h = s[0], s[1], s[4], s[5]
-        self._out_rows = s[1:7]  # [τ_controller, the five transparent terms]
-        self._tt_rows = s[2:7]
-        # the friction's product, rows: (f + c·a/dt)·ω, x = ω/ω_St, y = ω/ω_Coul, −x,
-        # −a·c·(a/dt)·ω (the dt-dependent rows set by `_set_dt`)
+        z = self._z = np.zeros((16, n))
+        # the friction's product: ω times rows [(f + c·a/dt), 1/ω_St, 1/ω_Coul, −1/ω_St,
+        # −a·c·(a/dt)] (the dt-dependent ones set by `_set_dt`)
         self._scale = np.zeros((5, n))
         self._scale[1:3] = fr._scale[:2]
         self._scale[3] = fr._scale[3]
         self._f = fr._scale[2].copy()
-        self._terms = s[6:11]
-        self._x, self._y, self._nx, self._w_next = s[7], s[8], s[9], s[10]
-        # [e_out; ė; x·e^(−x²); tanh y] and their gains [Kp; Kd; A; T_C]
-        self._b = np.zeros((4, n))
-        self._err, self._e = self._b[:2], self._b[0]
-        self._xe, self._tanh = self._b[2], self._b[3]
-        self._gain = np.concatenate([controller._k2, fr._gain])
-        self._gained = s[0:4]
-        self._expo = np.zeros(n)
-        self._abs = np.zeros(n)
-        self._keep = np.zeros(n)  # 1 − a, as a vector (cheaper in a ufunc than a scalar)
-        self._coef = np.zeros(6)  # [g, 1 − g, …]
+        # gains of rows 11–15: [1 − a (set by `_set_dt`); Kp; Kd; A; T_C]
+        self._gain = np.concatenate([np.zeros((1, n)), controller._k2, fr._gain])
+        self._neg_cad = np.zeros(n)  # −c·(a/dt): h of the first tick is −c·(a/dt)·ω
+        self._coef = np.zeros(10)  # rows 2–11: [g, (1 − g) × 4, 0 × 4, 1 − g]
         self._coef_for = math.nan
         self._primed = False
         self._dt_for = -1.0
+        self._dt_changed = False  # `_set_dt` made this tick's h already
         self.used = False  # the last tick took this path
+        # views made once (unpacked per tick: one lookup instead of ~20)
+        self._views = (
+            z[12:14],  # [e; ė] ← r − x
+            z[12],  # e
+            np.zeros(n),  # scratch: the band-clipped error, |τ_c|
+            z[6:11],  # the friction's product
+            z[7],  # x
+            z[9],  # −x
+            np.zeros(n),  # −x², then e^(−x²)
+            z[14],  # x·e^(−x²)
+            z[8],  # y
+            z[15],  # tanh y
+            z[11:16],  # the gained product's input ...
+            z[0:5],  # ... and output
+            z[1],  # Kp·e_out
+            z[2],  # Kd·ė → τ_controller
+            z[5],  # G_exo
+            z[2:12],  # the blend's rows
+            z[0],  # (1 − a)·h
+            z[10],  # −a·c·(a/dt)·ω
+            z[11],  # h
+        )
 
     @property
     def tau_c(self) -> FloatArray:
         """The controller's (saturated) torque of the last tick (a view)."""
-        return self._tc
+        return self._z[2]
 
     @property
     def tau_t(self) -> FloatArray:
         """The transparent torque of the last tick (a new array)."""
-        return np.sum(self._tt_rows, axis=0)
+        z = self._z
+        return z[3] + z[4] + z[5] + z[6] + z[11]
 
     def reset(self) -> None:
         self._primed = False
-        self._h.fill(0.0)
+        self._dt_changed = False
 
     def _set_dt(self, dt_s: float) -> None:
         tr = self.tr
-        a_old = 1.0 - float(self._keep[0])
+        keep_old = float(self._gain[0, 0])
         tr._set_filter(dt_s)
-        gain = tr._inertia_gain * tr._a_per_dt  # c·(a/dt)
-        self._keep.fill(tr._keep)
-        self._scale[0] = self._f + gain
-        self._scale[4] = -(1.0 - tr._keep) * gain
-        if self._primed:  # the last tick's −a·c·(a/dt)·ω with the new filter constant a
-            self._w_next *= (1.0 - tr._keep) / a_old
+        cad = tr._inertia_gain * tr._a_per_dt  # c·(a/dt)
+        a = 1.0 - tr._keep
+        self._gain[0] = tr._keep
+        self._scale[0] = self._f + cad
+        self._scale[4] = -a * cad
+        np.negative(cad, out=self._neg_cad)
+        if self._primed:  # h of the coming tick from the last one's, with the new constant a
+            z = self._z
+            z[11] = tr._keep * z[11] + (a / (1.0 - keep_old)) * z[10]
+            self._dt_changed = True
         self._dt_for = dt_s
 
     def torque(
@@ -517,50 +536,51 @@ class _FusedAssist:
         from the stacked state ``x`` = [q; q̇] and reference ``r`` = [q_ref; q̇_ref]
         (``state.stacked``, ``ref.q_qd``); returns the squared norm of the error beyond the
         band (the stride statistic)."""
+        (
+            err, e, tmp, terms, xs, nx, expo, xe, ys, tanh_y,
+            b, gained, kp_e, tc, gx, blend, keep_h, w_next, h,
+        ) = self._views  # fmt: skip
         self.used = True
-        e, inside = self._e, self._abs
-        np.subtract(r, x, out=self._err)
-        clip_into(e, band_lo, band_hi, out=inside)
-        e -= inside  # the error beyond the band: the reference pulled to the band's edge
+        np.subtract(r, x, out=err)
+        clip_into(e, band_lo, band_hi, out=tmp)
+        e -= tmp  # the error beyond the band: the reference pulled to the band's edge
         err2 = float(e.dot(e))
+        qd = state.qd_rad_s
         if dt_s != self._dt_for:
             self._set_dt(dt_s)
-        h = self._h
-        if self._primed:  # h of this tick, from the last one's (its ω row is still there)
-            np.multiply(h, self._keep, out=h)
-            h += self._w_next
-        # friction (paper 002 (56)–(58)): A·e^(−x²)·x + T_C·tanh(y) + f·ω
-        xs, expo = self._x, self._expo
-        qd = state.qd_rad_s
-        np.multiply(qd, self._scale, out=self._terms)
-        np.multiply(xs, self._nx, out=expo)
-        np.exp(expo, out=expo)
-        np.multiply(xs, expo, out=self._xe)
-        np.tanh(self._y, out=self._tanh)
-        np.multiply(self._b, self._gain, out=self._gained)
         if not self._primed:  # c·acc starts at 0 (Transparency: the first ω_prev is ω)
-            np.multiply(qd, self._scale[0] - self._f, out=h)
-            np.negative(h, out=h)
+            np.multiply(qd, self._neg_cad, out=h)
             self._primed = True
+        elif self._dt_changed:
+            self._dt_changed = False
+        else:  # h of this tick from the last one's (rows 0 and 10 still hold them)
+            np.add(keep_h, w_next, out=h)
+        # friction (paper 002 (56)–(58)): A·e^(−x²)·x + T_C·tanh(y) + f·ω
+        np.multiply(qd, self._scale, out=terms)
+        np.multiply(xs, nx, out=expo)
+        np.exp(expo, out=expo)
+        np.multiply(xs, expo, out=xe)
+        np.tanh(ys, out=tanh_y)
+        np.multiply(b, self._gain, out=gained)
         q = state.q_rad
-        tc = self._tc
-        np.add(self._kp_e, tc, out=tc)  # Kp·e_out + Kd·ė
+        np.add(kp_e, tc, out=tc)  # Kp·e_out + Kd·ė
         tc += self.ctrl.model.gravity_torque(q)
         exo = self.tr.exo_model
         if exo is not None:
-            self._gx[...] = exo.gravity_torque(q)
+            gx[...] = exo.gravity_torque(q)
         # the controller's saturation (Controller._saturate)
         ctrl = self.ctrl
         lim = ctrl.tau_limit_nm
-        np.absolute(tc, out=inside)
-        np.greater(inside, lim, out=ctrl.saturated)
+        np.absolute(tc, out=tmp)
+        np.greater(tmp, lim, out=ctrl.saturated)
         clip_into(tc, ctrl._neg_limit, lim, out=tc)
         c = self._coef
         if g != self._coef_for:
+            c[:5] = 1.0 - g
             c[0] = g
-            c[1:] = 1.0 - g
+            c[9] = 1.0 - g
             self._coef_for = g
-        np.dot(c, self._out_rows, out=out)
+        np.dot(c, blend, out=out)
         return err2
 
 
