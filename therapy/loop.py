@@ -963,13 +963,20 @@ _TICK_ESTOPPED = TickInfo(True, "estopped")
 
 def connect_device_stop(kernel: ControlKernel, device: Any) -> None:
     """A supervisor stop (category 1 or 0, fault or command) also stops the device's own
-    motion — a treadmill's e-stop brakes its belt within the configured stop time — when the
+    motion — a treadmill's e-stop brakes its belt on the joints' deceleration ramp — when the
     device has ``stop_belt(stop_time_s)`` (``sim.SimulatedExo``); else nothing. Pause and
     resume reach ``set_belt_rate(rate, ramp_s)`` likewise: the belt brakes to rest and ramps
     back up with the playback clock, so a belt-adapted stance foot stays on the belt."""
     stop = getattr(device, "stop_belt", None)
     if callable(stop):
-        kernel.stop_listeners.append(stop)
+
+        def stop_with_the_joints(_stop_time_s: float) -> None:
+            # same quintic, same time as the legs' ramp: the stance foot stops with them (a belt
+            # braking over the whole stop time dragged the held stance leg, which then settled
+            # over seconds; measured 2.5 s → 0.5 s to rest on full-7dof, tests/sim/test_belt.py)
+            stop(kernel.supervisor.config.decel_time_s)
+
+        kernel.stop_listeners.append(stop_with_the_joints)
     rate = getattr(device, "set_belt_rate", None)  # pause / resume also pause the belt
     if callable(rate):
         kernel.rate_listeners.append(rate)

@@ -239,66 +239,98 @@ def test_estop_brakes_the_belt_within_its_stop_time() -> None:
         exo.stop_belt(0.0)
 
 
-def _estop_session(device: str) -> tuple[Any, Any, Any]:
+STOP_TIME_S = 1.0  # the plans' configured category-1 stop time
+#: Each device's e-stop case: full-7dof walks the plain normative gait at Free (it completes on
+#: the belt) and is stopped at 3 s mid-stride, double support into the left toe-off; treadmill-
+#: 3dof's normative gait e-stops itself on an ankle speed at ≈ 1.1 s, so it walks the
+#: belt-adapted VerySlow plan (belt at full speed from 3 s) and is stopped at 5 s.
+ESTOP_CASES: dict[str, tuple[float, dict[str, Any]]] = {
+    "full-7dof": (3.0, {"speed": "Free"}),
+    "treadmill-3dof": (
+        5.0,
+        {"speed": TRACKING_SPEED, "parameters": {"trajectory_options": {"belt_adapted": True}}},
+    ),
+}
+
+
+def _estop_session(device: str) -> tuple[Any, Any, Any, Any]:
     from backend.cli.simulate import normalise_plan, run_plan
     from backend.services.device_factory import make_session_device
 
-    spec = normalise_plan(
-        {
-            "device": device,
-            "scenario": "treadmill",
-            "mode": "passive",
-            "trajectory": "gait",
-            "speed": "Free",
-            "duration_s": 20.0,
-            "patient": PATIENT,
-            "friction": True,
-            "seed": 0,
-            "parameters": {"estop_at_s": ESTOP_AT_S, "estop_category": 1, "stop_time_s": 1.0},
-        }
-    )
+    estop_at, extra = ESTOP_CASES[device]
+    plan: dict[str, Any] = {
+        "device": device,
+        "scenario": "treadmill",
+        "mode": "passive",
+        "trajectory": "gait",
+        "duration_s": 20.0,
+        "patient": PATIENT,
+        "friction": True,
+        "seed": 0,
+        "speed": extra["speed"],
+        "parameters": {
+            "estop_at_s": estop_at,
+            "estop_category": 1,
+            "stop_time_s": STOP_TIME_S,
+            **extra.get("parameters", {}),
+        },
+    }
+    spec = normalise_plan(plan)
     exo = make_session_device(spec)
-    cols, _report, res = run_plan(spec, device=exo)
-    return exo, cols, res
+    cols, report, res = run_plan(spec, device=exo)
+    return exo, cols, report, res
 
 
-ESTOP_AT_S = 3.0
-#: The simulated soles are soft contacts (taxel solref 40 ms): after the joints have stopped
-#: the standing leg's load settles over ≈ 1.5 s, so the slowest joint (full-7dof's ankle
-#: pronation) creeps above 0.01 rad/s until ≈ 2.5 s after the e-stop (measured 2.53 s).
-REST_WITHIN_S = 3.0
+def _max_joint_speed(cols: Any) -> Any:
+    return np.abs(np.stack([cols[c] for c in cols if c.startswith("qd_rad_s.")], axis=1)).max(1)
 
 
+@pytest.mark.parametrize("device", list(ESTOP_CASES))
 def test_estop_on_a_moving_treadmill_stops_the_belt_and_reaches_rest(
-    monkeypatch: pytest.MonkeyPatch,
+    device: str, monkeypatch: pytest.MonkeyPatch
 ) -> None:
-    """Category 1 e-stop mid-gait on the treadmill: the supervisor's stop reaches the device
-    (`therapy.loop.connect_device_stop`), the belt brakes within the stop time (1 s), every
-    joint comes to rest (< 0.01 rad/s) and stays there, and the session ends as ``estopped``
-    after its 3 s hold, long before ``duration_s``. Without the belt brake the stance foot is
-    dragged on and the session runs to ``duration_s``."""
-    exo, cols, res = _estop_session("full-7dof")
-    assert res.status == "estopped"
+    """Issue 4: category 1 e-stop mid-gait on the treadmill, every joint slower than 0.01 rad/s
+    within the configured stop time and held there. The supervisor's stop reaches the device
+    (`therapy.loop.connect_device_stop`): the belt brakes on the joints' own deceleration ramp
+    (0.4 × stop time, the same quintic), so the stance foot stops with the legs; the hold keeps
+    the joints where they came to a standstill, at least as stiff as the drive's peak torque
+    per `hold_yield_rad` (therapy.safety). The session ends ``estopped`` after its 3 s hold.
+    Measured (rest after the e-stop): full-7dof 0.54 s, treadmill-3dof 0.51 s; before (belt
+    braking over the whole stop time, hold at the ramp's aim, m_diag·wn² stiffness) 2.53 s and
+    3.64 s: the belt dragged the held stance leg (hip at its 150 N·m peak), which then settled
+    over seconds through the soft sole contacts, the standing foot rolling on its weak
+    pronation hold. Without any belt brake the stance foot is dragged on for good."""
+    from therapy.safety import STOP_DECEL_FRACTION
+
+    estop_at, _ = ESTOP_CASES[device]
+    exo, cols, report, res = _estop_session(device)
+    assert res.status == "estopped" and [e.code for e in res.events] == ["estop"]
+    assert res.estop_requested_at_s == pytest.approx(estop_at, abs=2e-3)
+    # the belt: braked within the joints' deceleration time, and at rest since
+    decel = STOP_DECEL_FRACTION * STOP_TIME_S
     assert exo.belt_stopping and abs(_belt_speed(exo)) < 1e-3
-    assert exo.belt_speed_m_s(ESTOP_AT_S + 1.0 + 1e-3) == 0.0
-    t = cols["t_s"]
-    qd = np.stack([cols[c] for c in cols if c.startswith("qd_rad_s.")], axis=1)
-    speed = np.abs(qd).max(axis=1)
-    moving = np.flatnonzero((t >= ESTOP_AT_S) & (speed >= 0.01))
-    rest_at = float(t[moving[-1]]) if moving.size else ESTOP_AT_S
-    assert rest_at - ESTOP_AT_S < REST_WITHIN_S, rest_at
-    assert np.all(speed[t > rest_at] < 0.01)  # held
+    assert exo.belt_speed_m_s(estop_at + 0.5 * decel) > 0.0  # a ramp, not a jolt
+    assert exo.belt_speed_m_s(estop_at + decel + 2e-3) == 0.0
+    # every joint at rest within the stop time, and held to the end of the record
+    t, speed = cols["t_s"], _max_joint_speed(cols)
+    assert speed[(t > estop_at - 0.1) & (t < estop_at)].max() > 0.5  # it was walking
+    after = t >= estop_at + STOP_TIME_S + 1e-3  # (one tick: the e-stop tick's own time stamp)
+    assert t[-1] - (estop_at + STOP_TIME_S) > 2.5  # a record that shows the hold
+    assert speed[after].max() < 0.01, float(t[after][np.argmax(speed[after])])
+    stopped = report["estop_stop_time_s"]
+    assert stopped is not None and stopped <= STOP_TIME_S
     # ends after the kernel's hold (3 s at rest), not at duration_s
-    assert res.duration_s < ESTOP_AT_S + REST_WITHIN_S + 3.0 + 0.1
+    assert res.duration_s < estop_at + STOP_TIME_S + 3.0 + 0.1
+    if device != "full-7dof":
+        return
     # the same e-stop without the belt brake: never at rest, runs to the end
     import therapy.loop
 
     monkeypatch.setattr(therapy.loop, "connect_device_stop", lambda kernel, device: None)
-    _exo, cols2, res2 = _estop_session("full-7dof")
+    _exo, cols2, _rep2, res2 = _estop_session(device)
     assert res2.duration_s == pytest.approx(20.0, abs=2e-3)
-    late = cols2["t_s"] > ESTOP_AT_S + REST_WITHIN_S
-    qd2 = np.stack([cols2[c] for c in cols2 if c.startswith("qd_rad_s.")], axis=1)
-    assert np.abs(qd2[late]).max() > 0.01  # the dragged stance leg never comes to rest
+    late = cols2["t_s"] > estop_at + 3.0
+    assert _max_joint_speed(cols2)[late].max() > 0.01  # the dragged stance leg never rests
 
 
 PAUSE_AT_S, RESUME_AT_S = 5.0, 7.5
