@@ -1535,7 +1535,7 @@ class SessionLoop:
             self._events.append(("fault", ev.t_s, asdict(ev)))
         self._n_sv_events = len(sv.events)
         for t_s, reason in self.kernel.auto_stops[self._n_auto_stops :]:
-            self._events.append(("stop", t_s, {"reason": reason}))
+            self._events.append(("auto_stop", t_s, {"reason": reason}))
         self._n_auto_stops = len(self.kernel.auto_stops)
         for t_s, name in self.kernel.mode_changes[self._n_mode_changes :]:
             self._events.append(("mode_change", t_s, {"mode": name}))

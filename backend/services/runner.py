@@ -148,6 +148,7 @@ class TherapyLoop:
         self._n_sv_events = 0
         self._n_dev_events = 0
         self._n_modes = len(self.kernel.mode_changes)
+        self._n_auto_stops = 0
 
     def step(self, lateness_s: float) -> NDArray[np.float64]:
         state = self.device.read()
@@ -210,6 +211,12 @@ class TherapyLoop:
             ev = dev_events[self._n_dev_events]
             out.append(("device_fault", ev.t_s, _fault_dict(ev)))
             self._n_dev_events += 1
+        auto_stops = getattr(self.kernel, "auto_stops", ())  # e.g. a pause past its limit
+        while self._n_auto_stops < len(auto_stops):
+            t_s, reason = auto_stops[self._n_auto_stops]
+            # not a command: a re-simulation's kernel makes the same stop by itself
+            out.append(("auto_stop", t_s, {"reason": reason}))
+            self._n_auto_stops += 1
         modes = self.kernel.mode_changes
         while self._n_modes < len(modes):
             t_s, name = modes[self._n_modes]
