@@ -425,7 +425,8 @@ class _FusedAssist:
     - τ = g·τ_controller + (1 − g)·(transparent terms) is one product of a coefficient vector
       with a block of rows (the friction's intermediate rows in it weigh 0).
 
-    Slab rows (``_z``): 0 (1 − a)·h, 1 Kp·e_out, 2 Kd·ė then τ_controller, 3 A·x·e^(−x²),
+    Slab rows (``_z``): 0 (1 − a)·h, 1 Kp·e_out then the controller's torque before its clip,
+    2 Kd·ė then τ_controller, 3 A·x·e^(−x²),
     4 T_C·tanh y, 5 G_exo, 6 (f + c·a/dt)·ω, 7 x = ω/ω_St, 8 y = ω/ω_Coul, 9 −x,
     10 −a·c·(a/dt)·ω, 11 h, 12 e_out, 13 ė, 14 x·e^(−x²), 15 tanh y.
 
@@ -452,6 +453,7 @@ class _FusedAssist:
         fr = transparency._stribeck
         assert fr is not None
         z = self._z = np.zeros((16, n))
+        controller._unclipped = z[1]  # its saturation flags come from this path's torque
         # the friction's product: ω times rows [(f + c·a/dt), 1/ω_St, 1/ω_Coul, −1/ω_St,
         # −a·c·(a/dt)] (the dt-dependent ones set by `_set_dt`)
         self._scale = np.zeros((5, n))
@@ -481,7 +483,7 @@ class _FusedAssist:
             z[15],  # tanh y
             z[11:16],  # the gained product's input ...
             z[0:5],  # ... and output
-            z[1],  # Kp·e_out
+            z[1],  # Kp·e_out → the controller's torque before its clip
             z[2],  # Kd·ė → τ_controller
             z[5],  # G_exo
             z[2:12],  # the blend's rows
@@ -563,17 +565,14 @@ class _FusedAssist:
         np.tanh(ys, out=tanh_y)
         np.multiply(b, self._gain, out=gained)
         q = state.q_rad
-        np.add(kp_e, tc, out=tc)  # Kp·e_out + Kd·ė
-        tc += self.ctrl.model.gravity_torque(q)
+        ctrl = self.ctrl
+        np.add(kp_e, tc, out=kp_e)  # Kp·e_out + Kd·ė (row 1: the torque before the clip)
+        kp_e += ctrl.model.gravity_torque(q)
         exo = self.tr.exo_model
         if exo is not None:
             gx[...] = exo.gravity_torque(q)
-        # the controller's saturation (Controller._saturate)
-        ctrl = self.ctrl
-        lim = ctrl.tau_limit_nm
-        np.absolute(tc, out=tmp)
-        np.greater(tmp, lim, out=ctrl.saturated)
-        clip_into(tc, ctrl._neg_limit, lim, out=tc)
+        # the controller's saturation, into row 2 (row 1 gives ``ctrl.saturated`` on demand)
+        clip_into(kp_e, ctrl._neg_limit, ctrl.tau_limit_nm, out=tc)
         c = self._coef
         if g != self._coef_for:
             c[:5] = 1.0 - g

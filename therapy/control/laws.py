@@ -6,6 +6,7 @@ Per-joint arithmetic is vectorised; each ``compute`` writes into preallocated bu
 from __future__ import annotations
 
 import numpy as np
+from numpy.typing import NDArray
 
 from therapy.control._base import (
     Controller,
@@ -103,14 +104,29 @@ class PDGravity(Controller):
         self.model = model
         self._k2 = np.stack([self.kp, self.kd])
         self._k2e = np.zeros((2, self.n))  # [Kp e; Kd ė]
+        self._kp_e, self._kd_ed = self._k2e[0], self._k2e[1]
+        self._unclipped = np.zeros(self.n)  # the torque before the saturation
+
+    # PD + gravity never reads its own saturation flags: they are made when asked for, from
+    # the torque before the clip (the same flags as `Controller._saturate`, none of its cost)
+    @property
+    def saturated(self) -> NDArray[np.bool_]:
+        """Joints whose last torque was clipped at the actuator limit (|τ| > limit)."""
+        np.greater(np.absolute(self._unclipped), self.tau_limit_nm, out=self._saturated)
+        return self._saturated
+
+    @saturated.setter
+    def saturated(self, value: NDArray[np.bool_]) -> None:
+        self._saturated = value
 
     def compute(self, state: ControlState, ref: Reference, dt_s: float) -> FloatArray:
         self._errors(state, ref)
-        tau, k2e = self._tau, self._k2e
-        np.multiply(self._k2, self._err, out=k2e)
-        np.add(k2e[0], k2e[1], out=tau)
+        tau = self._unclipped
+        np.multiply(self._k2, self._err, out=self._k2e)
+        np.add(self._kp_e, self._kd_ed, out=tau)
         tau += self.model.gravity_torque(state.q_rad)
-        return self._saturate()
+        clip_into(tau, self._neg_limit, self.tau_limit_nm, out=self._tau)
+        return self._tau
 
 
 class ComputedTorque(Controller):
