@@ -28,7 +28,7 @@ import asyncio
 import logging
 import sqlite3
 import threading
-from collections.abc import Hashable
+from collections.abc import Awaitable, Callable, Hashable
 from datetime import date
 from typing import Any
 
@@ -79,6 +79,59 @@ class PageCache:
         with self._lock:
             self._entries.clear()
             self._version = None
+
+
+class SingleFlight:
+    """One build per ``(key, version)`` at a time on an event loop; the others wait for it.
+
+    After a write every request in flight misses at once; without this each would build the
+    same page (32 builds of ~3 ms on a loaded core: a 100-250 ms stall after every write).
+    Sharing is correct: a request that read version V (after it arrived) may be given the
+    page of a build begun by a request that also read V; that page is V's data or newer,
+    since no write committed between the two version reads (the counter did not move)."""
+
+    def __init__(self) -> None:
+        self._loop: asyncio.AbstractEventLoop | None = None
+        self._flights: dict[Hashable, asyncio.Future[Any]] = {}
+        self.shared = 0  # requests served by another's build (for tests)
+
+    async def run(self, key: Hashable, build: Callable[[], Awaitable[Any]]) -> Any:
+        loop = asyncio.get_running_loop()
+        if self._loop is not loop:  # a new event loop (test clients): nothing in flight
+            self._loop, self._flights = loop, {}
+        pending = self._flights.get(key)
+        if pending is not None:
+            try:
+                result = await asyncio.shield(pending)
+            except asyncio.CancelledError:
+                if not pending.cancelled():
+                    raise  # this request was cancelled, not the build
+            else:
+                self.shared += 1
+                return result
+            return await build()  # the leader was cancelled: build for ourselves
+        fut: asyncio.Future[Any] = loop.create_future()
+        fut.add_done_callback(_retrieve)
+        self._flights[key] = fut
+        try:
+            result = await build()
+        except Exception as exc:
+            fut.set_exception(exc)
+            raise
+        except BaseException:
+            fut.cancel()
+            raise
+        finally:
+            if self._flights.get(key) is fut:
+                del self._flights[key]
+        fut.set_result(result)
+        return result
+
+
+def _retrieve(fut: asyncio.Future[Any]) -> None:
+    """Mark a flight's exception as seen (its waiters, if any, raise it themselves)."""
+    if not fut.cancelled():
+        fut.exception()
 
 
 def view_scope(role: str, user_id: int, today: date | None = None) -> Hashable:

@@ -391,3 +391,47 @@ def test_sqlite_version_reads_are_shared_within_a_loop_turn_only(tmp_path: Any) 
     finally:
         source.close()
         conn.close()
+
+
+def test_single_flight_shares_one_build_per_page_and_version() -> None:
+    from backend.api.page_cache import SingleFlight
+
+    async def scenario() -> None:
+        flights = SingleFlight()
+        builds: list[str] = []
+        gate = asyncio.Event()
+
+        async def build(tag: str) -> str:
+            builds.append(tag)
+            await gate.wait()
+            return f"page-{tag}"
+
+        same = [asyncio.ensure_future(flights.run(("k", 1), lambda: build("a"))) for _ in range(5)]
+        newer = asyncio.ensure_future(flights.run(("k", 2), lambda: build("b")))
+        await asyncio.sleep(0)
+        gate.set()
+        assert [await f for f in same] == ["page-a"] * 5 and await newer == "page-b"
+        assert builds == ["a", "b"] and flights.shared == 4
+
+        async def broken() -> str:
+            await asyncio.sleep(0)
+            raise RuntimeError("db down")
+
+        failing = [asyncio.ensure_future(flights.run(("k", 3), broken)) for _ in range(3)]
+        results = await asyncio.gather(*failing, return_exceptions=True)
+        assert all(isinstance(r, RuntimeError) for r in results)  # none hangs, none succeeds
+
+        hold = asyncio.Event()
+
+        async def slow() -> str:
+            await hold.wait()
+            return "never"
+
+        leader = asyncio.ensure_future(flights.run(("k", 4), slow))
+        await asyncio.sleep(0)
+        follower = asyncio.ensure_future(flights.run(("k", 4), lambda: build("c")))
+        await asyncio.sleep(0)
+        leader.cancel()  # the leader's client went away: the follower builds for itself
+        assert await follower == "page-c"
+
+    asyncio.run(scenario())

@@ -29,7 +29,13 @@ from backend.api.deps import (
     run_read_on,
 )
 from backend.api.errors import error_responses
-from backend.api.page_cache import PageCache, page_and_version, version_source, view_scope
+from backend.api.page_cache import (
+    PageCache,
+    SingleFlight,
+    page_and_version,
+    version_source,
+    view_scope,
+)
 from backend.api.principal import Principal, PrincipalCache
 from backend.db import crud
 from backend.db.audit_writer import audit_values
@@ -326,6 +332,13 @@ def patient_pages(state: Any) -> PageCache:
     return cache
 
 
+def page_builds(state: Any) -> SingleFlight:
+    flights: SingleFlight | None = getattr(state, "patient_page_builds", None)
+    if flights is None:
+        flights = state.patient_page_builds = SingleFlight()
+    return flights
+
+
 async def serve_list_fast(scope: Scope, send: Send) -> bool:
     """Answer ``GET /patients`` from the page cache; False (nothing sent, nothing written)
     when the full route must answer instead."""
@@ -358,10 +371,16 @@ async def serve_list_fast(scope: Scope, send: Send) -> bool:
     if hit is not None:
         body, count = hit
     else:
-        build = functools.partial(patient_page_json, database, user, **query)
-        body, count, built = await run_read_on(state, page_and_version, build, source)
-        if built is not None:
-            pages.put(key, built, body, count)
+        page_json = functools.partial(patient_page_json, database, user, **query)
+
+        async def build() -> tuple[bytes, int]:
+            body, count, built = await run_read_on(state, page_and_version, page_json, source)
+            if built is not None:
+                pages.put(key, built, body, count)
+            return body, count
+
+        # the requests that missed on the same page and version share one build
+        body, count = await page_builds(state).run((key, version), build)
     client = scope.get("client")
     values = audit_values(
         action="list",
