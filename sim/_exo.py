@@ -210,6 +210,8 @@ class SimulatedExo(SafeContext):
         act_map[np.arange(n_dev), self._act_pos] = self._gear
         act_map[self._pat_act, self._n + self._pat_pos] = 1.0
         self._act_map = act_map
+        self._dev_map = np.ascontiguousarray(act_map[:, : self._n])
+        self._pat_every_joint = np.array_equal(self._pat_pos, np.arange(self._n))
         self._inv_gear = 1.0 / self._gear
         self._inv_gear_diag = np.diag(self._inv_gear)
         self._peak_list = self._peak.tolist()
@@ -626,6 +628,7 @@ class SimulatedExo(SafeContext):
         self._extra = np.zeros(self._n)
         self._tmp_n = np.zeros(self._n)
         self._act_force = d.actuator_force
+        self._pat_force = d.actuator_force[self._pat_slice]
         self._pat_extras = self.patient.has_extras
         self._pat_fatigue = self.patient.fatigue_per_min > 0.0
         self._per_tick_extras = (
@@ -754,11 +757,16 @@ class SimulatedExo(SafeContext):
         if self._faults:
             faults = tuple(self._faults)
             self._faults.clear()
-        # actuator forces → [device joint torques (force × gear, 0 where unactuated) | the
-        # patient's servo torques], one product
-        both = self._act_force.dot(self._act_map)
-        n = self._n
-        tau_p = both[n:]
+        if self._pat_every_joint:
+            # the patient's servos drive every joint, in joint order: their forces are its
+            # torques (one copy); the device's: motor force × gear (0 where unactuated)
+            tau = self._act_force.dot(self._dev_map)
+            tau_p = self._pat_force.copy()
+        else:
+            # actuator forces → [device joint torques | the patient's servo torques]
+            both = self._act_force.dot(self._act_map)
+            n = self._n
+            tau, tau_p = both[:n], both[n:]
         if self._pat_extras:
             tau_p += self._extra
         return DeviceState(
@@ -766,7 +774,7 @@ class SimulatedExo(SafeContext):
             self._names,
             q,
             qd,
-            both[:n],
+            tau,
             plantar,
             grf,
             cop,

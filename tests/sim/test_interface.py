@@ -122,13 +122,15 @@ def _assert_same_rows(a: list[tuple], b: list[tuple]) -> None:
 def test_the_plain_read_path_gives_the_general_paths_states_bit_for_bit(
     device: str, scenario: str
 ) -> None:
-    """Without noise or quantisation ``read`` copies preallocated views; forcing the general
-    path (gather by index arrays) on a twin with the same seed gives identical states and
-    faults over 600 ticks, and so identical physics."""
+    """Without noise or quantisation ``read`` copies preallocated views, and where the
+    patient drives every joint its torques are a copy of its servos' forces; forcing the
+    general paths (gather by index arrays, one product for both torques) on a twin with the
+    same seed gives identical states and faults over 600 ticks, and so identical physics."""
     plain = sim.SimulatedExo(device, PATIENT, scenario, seed=5, visuals=False)
     general = sim.SimulatedExo(device, PATIENT, scenario, seed=5, visuals=False)
     assert plain._plain
-    general._plain = False
+    assert plain._pat_every_joint == (device == "treadmill-3dof")
+    general._plain = general._pat_every_joint = False
     rows_plain, rows_general = _state_rows(plain, 600, 1), _state_rows(general, 600, 1)
     _assert_same_rows(rows_plain, rows_general)
     assert any(r[2] for r in rows_plain)  # torque_limit faults happened
