@@ -39,6 +39,16 @@ _SQRT_2E = math.sqrt(2.0 * math.e)
 
 MODES: tuple[str, ...] = ("passive", "active", "active-assist", "active-resist", "mirror")
 
+# the ufuncs of the fused assist tick, looked up once
+_add, _subtract, _multiply, _exp, _tanh, _dot = (
+    np.add,
+    np.subtract,
+    np.multiply,
+    np.exp,
+    np.tanh,
+    np.dot,
+)
+
 
 class _Ramp:
     """A scalar parameter that follows its target at a bounded rate (units per second)."""
@@ -542,44 +552,46 @@ class _FusedAssist:
             err, e, tmp, terms, xs, nx, expo, xe, ys, tanh_y,
             b, gained, kp_e, tc, gx, blend, keep_h, w_next, h,
         ) = self._views  # fmt: skip
+        # (outputs passed positionally and ufuncs bound to locals: ~30 ns a call less)
+        mul, add = _multiply, _add
         self.used = True
-        np.subtract(r, x, out=err)
-        clip_into(e, band_lo, band_hi, out=tmp)
+        _subtract(r, x, err)
+        clip_into(e, band_lo, band_hi, tmp)
         e -= tmp  # the error beyond the band: the reference pulled to the band's edge
         err2 = float(e.dot(e))
         qd = state.qd_rad_s
         if dt_s != self._dt_for:
             self._set_dt(dt_s)
         if not self._primed:  # c·acc starts at 0 (Transparency: the first ω_prev is ω)
-            np.multiply(qd, self._neg_cad, out=h)
+            mul(qd, self._neg_cad, h)
             self._primed = True
         elif self._dt_changed:
             self._dt_changed = False
         else:  # h of this tick from the last one's (rows 0 and 10 still hold them)
-            np.add(keep_h, w_next, out=h)
+            add(keep_h, w_next, h)
         # friction (paper 002 (56)–(58)): A·e^(−x²)·x + T_C·tanh(y) + f·ω
-        np.multiply(qd, self._scale, out=terms)
-        np.multiply(xs, nx, out=expo)
-        np.exp(expo, out=expo)
-        np.multiply(xs, expo, out=xe)
-        np.tanh(ys, out=tanh_y)
-        np.multiply(b, self._gain, out=gained)
+        mul(qd, self._scale, terms)
+        mul(xs, nx, expo)
+        _exp(expo, expo)
+        mul(xs, expo, xe)
+        _tanh(ys, tanh_y)
+        mul(b, self._gain, gained)
         q = state.q_rad
         ctrl = self.ctrl
-        np.add(kp_e, tc, out=kp_e)  # Kp·e_out + Kd·ė (row 1: the torque before the clip)
+        add(kp_e, tc, kp_e)  # Kp·e_out + Kd·ė (row 1: the torque before the clip)
         kp_e += ctrl.model.gravity_torque(q)
         exo = self.tr.exo_model
         if exo is not None:
             gx[...] = exo.gravity_torque(q)
         # the controller's saturation, into row 2 (row 1 gives ``ctrl.saturated`` on demand)
-        clip_into(kp_e, ctrl._neg_limit, ctrl.tau_limit_nm, out=tc)
+        clip_into(kp_e, ctrl._neg_limit, ctrl.tau_limit_nm, tc)
         c = self._coef
         if g != self._coef_for:
             c[:5] = 1.0 - g
             c[0] = g
             c[9] = 1.0 - g
             self._coef_for = g
-        np.dot(c, blend, out=out)
+        _dot(c, blend, out)
         return err2
 
 
