@@ -359,16 +359,18 @@ class ControlKernel:
         acted = set(self.act_idx.tolist())
         undriven = [i for i in range(n_dev) if i not in acted]
         self.has_undriven_joints = n_dev > n_act
-        # the measured state laid out [q_act, q_undriven; q̇_act, q̇_undriven]: filled by two
-        # gathers per tick; the controllers see the actuated columns, the supervisor checks
-        # the whole of it in one go
-        self._perm = np.array([*self.act_idx.tolist(), *undriven], dtype=np.intp)
-        # ... written as scatters through the inverse permutation (one fancy assignment each,
-        # no gathered temporary): _w[0, _inv_perm[i]] = q[i] ⇔ _w[0, j] = q[_perm[j]]
-        self._inv_perm = np.argsort(self._perm).astype(np.intp)
-        self._w = np.zeros((2, n_dev))
-        self._w_flat = self._w.reshape(-1)
-        self._wq, self._wqd = self._w[0], self._w[1]
+        # the measured state laid out flat [q_act, q̇_act, q_undriven, q̇_undriven]: filled by two
+        # scatters per tick (one fancy assignment each, no gathered temporary); the controllers
+        # see its first 2·n_act entries as one contiguous (2, n_act) block (a ufunc on it costs
+        # less than on a strided view), the supervisor checks the whole of it in one go
+        n_und = n_dev - n_act
+        slot_q = np.empty(n_dev, dtype=np.intp)  # where device joint i's q goes
+        slot_q[self.act_idx] = np.arange(n_act)
+        slot_q[undriven] = 2 * n_act + np.arange(n_und)
+        slot_qd = slot_q + n_act
+        slot_qd[undriven] = 2 * n_act + n_und + np.arange(n_und)
+        self._slot_q, self._slot_qd = slot_q, slot_qd
+        self._w_flat = np.zeros(2 * n_dev)
         self.mode = mode
         self.mode_name = spec.mode
         self._crossfade: ModeCrossfade | None = None
@@ -379,7 +381,7 @@ class ControlKernel:
         self._trajectory_factory = trajectory_factory
         self.trajectory: Blended | None = None
         self.clock = PlaybackClock()
-        self.state = ControlState.on(self._w[:, :n_act])
+        self.state = ControlState.on(self._w_flat[: 2 * n_act].reshape(2, n_act))
         self.ref = Reference.zeros(n_act)
         self.columns = telemetry_columns(self.joint_names)
         self.hold_after_stop_s = hold_after_stop_s
@@ -412,8 +414,10 @@ class ControlKernel:
 
         act = self.actuated_joint_names
         self._c_q, self._c_qd = idx(span("q_rad")), idx(span("qd_rad_s"))
-        # the measured state's columns in the order of _w ([q; q̇] permuted): one assignment
-        self._c_w = np.stack([self._c_q[self._perm], self._c_qd[self._perm]])
+        # the measured state's columns in the order of _w_flat: one assignment
+        self._c_w = np.empty(2 * n_dev, dtype=np.intp)
+        self._c_w[slot_q] = self._c_q
+        self._c_w[slot_qd] = self._c_qd
         self._c_ref = np.stack([cols("q_ref_rad", act), cols("qd_ref_rad_s", act)])
         self._c_tau = cols("tau_device_nm", act)
         self._c_tau_undriven = cols("tau_device_nm", [self.joint_names[i] for i in undriven])
@@ -810,9 +814,9 @@ def control_tick(
     t = dev.t_s
     st, sv = k.state, k.supervisor
     q_all, qd_all = dev.q_rad, dev.qd_rad_s
-    inv = k._inv_perm
-    k._wq[inv] = q_all  # st.q_rad, st.qd_rad_s are views of these rows
-    k._wqd[inv] = qd_all
+    w = k._w_flat  # st.q_rad, st.qd_rad_s are views of it
+    w[k._slot_q] = q_all
+    w[k._slot_qd] = qd_all
     st.t_s = t
     if k._set_model_state is not None:
         k._set_model_state(q_all, qd_all)
@@ -834,9 +838,11 @@ def control_tick(
         k.estop_requested_at_s = t
         sv.estop(t, st.q_rad, st.qd_rad_s, category=k.estop_category)
     if k.has_undriven_joints:  # the whole state must be finite (mirror copies the healthy leg)
-        sv.check_state(t, st.q_rad, st.qd_rad_s, lateness_s, q_all, qd_all, stacked=k._w_flat)
+        sv.check_state(
+            t, st.q_rad, st.qd_rad_s, lateness_s, q_all, qd_all, stacked=w, extra_last=True
+        )
     else:
-        sv.check_state(t, st.q_rad, st.qd_rad_s, lateness_s, stacked=k._w_flat)
+        sv.check_state(t, st.q_rad, st.qd_rad_s, lateness_s, stacked=w, extra_last=True)
 
     if sv.state != _RUNNING and not k._stop_notified:
         k._stop_notified = True
@@ -881,7 +887,7 @@ def control_tick(
     code = k._mode_code if running else k.mode_code
     # t, tick, lateness, mode, fault: one assignment (less than five item assignments)
     row[0:5] = (t, k.tick_index, lateness_s, code, sv.fault_code)
-    row[k._c_w] = k._w  # q_all and qd_all (the permuted copies): one assignment
+    row[k._c_w] = w  # q_all and qd_all (the kernel's copies): one assignment
     row[k._c_ref] = ref.q_qd
     row[k._c_tau] = cmd
     if k.has_undriven_joints:

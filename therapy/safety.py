@@ -257,6 +257,7 @@ class SafetySupervisor:
         self._lo_q = np.where(ok_range, c.rom_lo_rad, np.nan)
         self._hi_q = np.where(ok_range, c.rom_hi_rad, np.nan)
         self._fast_size = -1
+        self._fast_extra_last = False
         self._fast_lo = np.zeros(0)
         self._fast_hi = np.zeros(0)
         self._fast_tmp = np.zeros(0)
@@ -379,17 +380,22 @@ class SafetySupervisor:
 
     # ---------------------------------------------------------------- per tick
 
-    def _fast_bounds(self, size: int) -> None:
+    def _fast_bounds(self, size: int, extra_last: bool = False) -> None:
         n = self.n
         extra = (size - 2 * n) // 2
         if size < 2 * n or size != 2 * (n + extra):
             raise ValueError(f"stacked state must have 2·({n} + extra) entries, got {size}")
         big = np.full(extra, np.finfo(np.float64).max)
-        self._fast_lo = np.concatenate([self._lo_q, -big, -self._v_fault, -big])
-        self._fast_hi = np.concatenate([self._hi_q, big, self._v_fault, big])
+        if extra_last:  # [q, q̇, q_extra, q̇_extra]
+            self._fast_lo = np.concatenate([self._lo_q, -self._v_fault, -big, -big])
+            self._fast_hi = np.concatenate([self._hi_q, self._v_fault, big, big])
+        else:  # [q, q_extra, q̇, q̇_extra]
+            self._fast_lo = np.concatenate([self._lo_q, -big, -self._v_fault, -big])
+            self._fast_hi = np.concatenate([self._hi_q, big, self._v_fault, big])
         self._fast_tmp = np.zeros(size)
         self._fast_mask = np.zeros(size, dtype=bool)
         self._fast_size = size
+        self._fast_extra_last = extra_last
 
     def check_state(
         self,
@@ -401,6 +407,7 @@ class SafetySupervisor:
         qd_all_rad_s: FloatArray | None = None,
         *,
         stacked: FloatArray | None = None,
+        extra_last: bool = False,
     ) -> None:
         """Watchdog and hard limits on the measured state of the actuated joints.
 
@@ -409,6 +416,8 @@ class SafetySupervisor:
         ``stacked``: optionally the same state laid out flat, ``[q_rad, q_extra, qd_rad_s,
         qd_extra]``, the extra entries being the device joints beyond the actuated ones (all of
         them that ``q_all_rad`` holds); the usual tick is then checked in three operations.
+        ``extra_last``: ``stacked`` is ``[q_rad, qd_rad_s, q_extra, qd_extra]`` instead (its
+        first 2·n entries then are the actuated state as one contiguous (2, n) block).
         """
         if self.state == SupervisorState.TORQUE_OFF:
             return
@@ -431,8 +440,8 @@ class SafetySupervisor:
             else:
                 w = stacked
                 others_ok = True
-            if w.size != self._fast_size:
-                self._fast_bounds(w.size)
+            if w.size != self._fast_size or extra_last is not self._fast_extra_last:
+                self._fast_bounds(w.size, extra_last)
             tmp, ok = self._fast_tmp, self._fast_mask
             _clip(w, self._fast_lo, self._fast_hi, out=tmp)
             np.equal(tmp, w, out=ok)

@@ -103,6 +103,35 @@ def test_fused_state_check_on_the_stacked_layout_checks_the_extra_joints() -> No
         )
 
 
+def test_fused_state_check_with_the_extra_joints_last_agrees_with_the_default_layout() -> None:
+    """``extra_last`` ([q, q̇, q_extra, q̇_extra], the kernel's layout: its actuated part is one
+    contiguous (2, n) block) accepts and refuses exactly what the default layout does."""
+    rng = np.random.default_rng(5)
+    cfg = SafetyConfig.from_profile(PROFILE, ACT)
+    n = len(ACT)
+    v_fault = cfg.max_speed_rad_s * cfg.speed_fault_factor
+    for k in range(300):
+        q = rng.uniform(cfg.rom_lo_rad - 0.05, cfg.rom_hi_rad + 0.05)
+        qd = rng.uniform(-1.1, 1.1, n) * v_fault
+        extra = rng.normal(size=(2, 2))
+        if k % 7 == 0:
+            extra[rng.integers(2), rng.integers(2)] = rng.choice([math.nan, math.inf])
+        if k % 3 == 0:  # mostly inside: the fast path's accept
+            q = np.clip(q, cfg.rom_lo_rad, cfg.rom_hi_rad)
+            qd = np.clip(qd, -v_fault, v_fault)
+        default = np.concatenate([q, extra[0], qd, extra[1]])
+        last = np.concatenate([q, qd, extra[0], extra[1]])
+        a, b = SafetySupervisor(cfg), SafetySupervisor(cfg)
+        qa, qda = np.concatenate([q, extra[0]]), np.concatenate([qd, extra[1]])
+        a.check_state(0.001, q, qd, 0.0, qa, qda, stacked=default)
+        b.check_state(0.001, q, qd, 0.0, qa, qda, stacked=last, extra_last=True)
+        assert (a.state, a._outside, [e.code for e in a.events]) == (
+            b.state,
+            b._outside,
+            [e.code for e in b.events],
+        )
+
+
 def test_stacked_state_and_reference_errors_equal_the_separate_ones() -> None:
     rng = np.random.default_rng(3)
     m = device_model(load_device("full-7dof"), PATIENT)
