@@ -28,6 +28,7 @@ from therapy.devices import DeviceProfile, load_device
 
 Float = NDArray[np.float64]
 _BELT_WRAP_M = 20.0
+_BELT_UNWRAPPED_MIN_M = -_BELT_WRAP_M
 #: A treadmill's emergency stop brakes the belt to rest within this time (s) when the device
 #: itself is e-stopped; the control loop passes its configured stop time (`stop_belt`).
 ESTOP_BELT_STOP_S = 1.0
@@ -809,12 +810,17 @@ class SimulatedExo(SafeContext):
             raise ValueError("torque_nm must be finite")
         if self._estopped or self._closed:
             return  # the safe state holds until start()
+        peaks = self._peak_list
         if values and (
-            self._sat_any or max(values) > self._peak_min or min(values) < -self._peak_min
+            self._sat_any
+            or (
+                (max(values) > self._peak_min or min(values) < -self._peak_min)
+                and any(map(_lt, peaks, map(abs, values)))
+            )
         ):
-            # beyond the smallest peak, or saturated last tick: joint by joint, on the floats
-            # (peak < |τ|, as np.abs(τ) > peak; a numpy mask costs ~6 numpy calls a tick)
-            sat = list(map(_lt, self._peak_list, map(abs, values)))
+            # saturated now or at the last command: the joints' flags, on the floats (peak <
+            # |τ|, as np.abs(τ) > peak; a numpy mask costs ~6 numpy calls a tick)
+            sat = list(map(_lt, peaks, map(abs, values)))
             if sat != self._sat_prev:
                 self._saturation(sat, values)
         # motor side (MuJoCo clamps): τ_i / gear_i, as a product with diag(1/gear) — exact
@@ -857,7 +863,7 @@ class SimulatedExo(SafeContext):
                 self._qvel[self._belt_d] = self._belt_v
             else:
                 self._qvel[self._belt_d] = self._belt_scheduled_v(t)
-            if self._qpos.item(self._belt_q) < -_BELT_WRAP_M:
+            if self._qpos.item(self._belt_q) < _BELT_UNWRAPPED_MIN_M:
                 self._qpos[self._belt_q] += _BELT_WRAP_M  # the belt is uniform: wrap it
         if self._per_tick_extras:
             self._extras_before_step()
