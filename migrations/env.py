@@ -6,7 +6,7 @@ import os
 
 from alembic import context
 
-from backend.db import models  # noqa: F401  (registers the tables on Base.metadata)
+from backend.db import data_version, models  # noqa: F401  (register their tables on Base.metadata)
 from backend.db.base import Base
 from backend.db.engine import make_engine, normalise_url
 
