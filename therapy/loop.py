@@ -443,6 +443,9 @@ class ControlKernel:
         self._refs = [Reference.on(self._block[i]) for i in range(self.block_ticks)]
         self._bi = self.block_ticks
         self._bclean = False
+        # the last reference of a clean block not yet handed to the supervisor: a row of
+        # _block, intact until the next fill (which hands it over first)
+        self._ref_pending: FloatArray | None = None
         self._one_stride = False  # the whole block lies in one stride (no per-tick lookup)
         self._table: _CycleTable | None = None
         self._trajectory_restartable = trajectory_restartable
@@ -459,6 +462,15 @@ class ControlKernel:
         self.warm = False
         self.blocks_filled = 0
         self.blocks_from_table = 0
+
+    def flush_reference(self) -> None:
+        """Hand the supervisor the last reference of a clean block (`control_tick` defers
+        `SafetySupervisor.accept_reference` to just before the supervisor reads it: the next
+        block's check, a limited reference, a command)."""
+        q_ref = self._ref_pending
+        if q_ref is not None:
+            self._ref_pending = None
+            self.supervisor.accept_reference(q_ref)
 
     def invalidate_block(self) -> None:
         """Drop the precomputed references (a command changed what comes next)."""
@@ -686,6 +698,7 @@ class ControlKernel:
     def apply_command(self, cmd: str, t_s: float, args: Mapping[str, Any]) -> None:
         """pause | resume | stop | estop | reset | set (name=value...) | mode (name=...)."""
         sv = self.supervisor
+        self.flush_reference()
         self.invalidate_block()
         if cmd == "pause":
             self.paused = True
@@ -851,6 +864,7 @@ def control_tick(
 
     # reference: the next row of the precomputed block
     if k._bi >= k.block_ticks:
+        k.flush_reference()  # the block's check reads the last reference
         k._fill_block(st.q_rad)
     i = k._bi
     k._bi = i + 1
@@ -864,12 +878,12 @@ def control_tick(
         if stride != k._stride:
             k._stride = stride
             mode.on_stride(stride)
-    if mode.makes_reference:
-        mode.update_reference(t, q_all, qd_all, ref, dt)
-        sv.limit_reference(t, ref.q_rad, ref.qd_rad_s, ref.qdd_rad_s2, dt, st.q_rad)
-    elif k._bclean:
-        sv.accept_reference(ref.q_rad)
+    if k._bclean and not mode.makes_reference:
+        k._ref_pending = ref.q_rad  # within limits (the block's check): accepted when read
     else:
+        if mode.makes_reference:
+            mode.update_reference(t, q_all, qd_all, ref, dt)
+        k.flush_reference()
         sv.limit_reference(t, ref.q_rad, ref.qd_rad_s, ref.qdd_rad_s2, dt, st.q_rad)
 
     # torque

@@ -302,3 +302,39 @@ def test_telemetry_made_ahead_is_all_nan_and_keeps_every_row() -> None:
     assert (
         a.shape == (20, 2) and np.array_equal(a[:, 0], np.arange(20)) and np.all(np.isnan(a[:, 1]))
     )
+
+
+def test_deferred_reference_acceptance_hands_the_supervisor_every_last_reference() -> None:
+    """`control_tick` hands a clean block's reference to the supervisor only when it is read
+    (the next block's check, a limited reference, a command): at each of those points the
+    supervisor holds exactly the reference of the tick before, as with one call a tick."""
+    k, plant = _kernel("treadmill-3dof", duration_s=6.0)
+    sv = k.supervisor
+    tel = Telemetry(k.columns)
+    seen_fills = 0
+    fill = k._fill_block
+
+    def checked_fill(q: np.ndarray) -> None:
+        nonlocal seen_fills
+        if k.tick_index:  # the block's check reads the last tick's reference
+            assert np.array_equal(sv._ref_prev, last_ref)
+            seen_fills += 1
+        fill(q)
+
+    k._fill_block = checked_fill  # type: ignore[method-assign]
+    last_ref = np.full(len(k.actuated_joint_names), np.nan)
+    for i in range(1500):
+        if i == 700:  # a command reads it too (pause: the clock slows, blocks refill)
+            k.apply_command("pause", plant.read().t_s, {})
+            assert np.array_equal(sv._ref_prev, last_ref)
+        if i == 1100:
+            k.apply_command("resume", plant.read().t_s, {})
+            assert np.array_equal(sv._ref_prev, last_ref)
+        cmd, info = control_tick(k, plant.read(), 0.0, tel.next_row())
+        last_ref = k.ref.q_rad.copy()
+        plant.command(cmd)
+        plant.advance()
+        assert not info.finished
+    k.flush_reference()
+    assert np.array_equal(sv._ref_prev, last_ref)
+    assert seen_fills >= 5 and k.blocks_filled > 5
