@@ -378,8 +378,9 @@ class ActiveAssistMode(Mode):
         self._g.set(min(max(g, self.g_min), self.g_max))
 
     def torque(self, state: ControlState, ref: Reference, dt_s: float) -> FloatArray:
-        g = self._g.step(dt_s) / 100.0
-        band = self._band.step(dt_s)
+        gr, br = self._g, self._band  # (a settled ramp is read, not stepped: no call)
+        g = (gr.value if gr.value == gr.target else gr.step(dt_s)) / 100.0
+        band = br.value if br.value == br.target else br.step(dt_s)
         self.guidance_pct = 100.0 * g
         fused = self._fused
         x, r = state.stacked, ref.q_qd
