@@ -4,9 +4,10 @@ export const API = "/api/v1";
 const TOKEN_KEY = "exoclinic.token";
 
 export class ApiError extends Error {
-  constructor(status, message) {
+  constructor(status, message, detail = null) {
     super(message);
     this.status = status;
+    this.detail = detail; // the body's `detail` (a 422's list of {loc, msg}), for the forms
   }
 }
 
@@ -73,7 +74,7 @@ export async function request(method, path, { json, form, query, raw } = {}) {
     } catch {
       parsed = null;
     }
-    throw new ApiError(res.status, detailText(parsed, res.status));
+    throw new ApiError(res.status, detailText(parsed, res.status), parsed?.detail ?? null);
   }
   if (raw) return res;
   if (res.status === 204) return null;

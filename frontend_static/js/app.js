@@ -3,7 +3,7 @@
 
 import * as api from "./api.js";
 import { staticChart, paletteColor } from "./charts.js";
-import { clear, deg, field, fmt, h, humanise, setFieldError, toast } from "./dom.js";
+import { clear, deg, field, fmt, h, humanise, setFieldError, showServerErrors, toast } from "./dom.js";
 import { renderLive } from "./live.js";
 
 const main = document.getElementById("main");
@@ -174,8 +174,8 @@ function newPatientForm(onCreated) {
     last_name: field("Last name", { name: "last_name", required: true, maxlength: 100 }),
     birth_date: field("Birth date", { name: "birth_date", type: "date", required: true }),
     sex: field("Sex", { name: "sex" }, { options: ["female", "male", "other", "unknown"] }),
-    height_m: field("Height (m)", { name: "height_m", type: "number", step: "0.01", min: "0.5", max: "2.5", required: true }),
-    mass_kg: field("Mass (kg)", { name: "mass_kg", type: "number", step: "0.1", min: "10", max: "300", required: true }),
+    height_m: field("Height (m)", { name: "height_m", type: "number", step: "0.01", min: "0.51", max: "2.5", required: true }),
+    mass_kg: field("Mass (kg)", { name: "mass_kg", type: "number", step: "0.1", min: "10.1", max: "300", required: true }),
     affected_side: field("Affected side", { name: "affected_side" }, { options: ["left", "right", "none"] }),
     diagnosis: field("Diagnosis", { name: "diagnosis", maxlength: 500 }),
   };
@@ -195,10 +195,11 @@ function newPatientForm(onCreated) {
     if (!v.first_name) errors.first_name = "Enter the first name.";
     if (!v.last_name) errors.last_name = "Enter the last name.";
     if (!v.birth_date || new Date(v.birth_date) > new Date()) errors.birth_date = "Enter a birth date in the past.";
+    // The server's bounds are exclusive at 0.5 m and 10 kg (backend/schemas/patients.py).
     const hm = Number(v.height_m);
-    if (!(hm >= 0.5 && hm <= 2.5)) errors.height_m = "Height must be 0.5–2.5 m.";
+    if (!(hm > 0.5 && hm <= 2.5)) errors.height_m = "Height must be more than 0.5 m and at most 2.5 m.";
     const mk = Number(v.mass_kg);
-    if (!(mk >= 10 && mk <= 300)) errors.mass_kg = "Mass must be 10–300 kg.";
+    if (!(mk > 10 && mk <= 300)) errors.mass_kg = "Mass must be more than 10 kg and at most 300 kg.";
     for (const [k, x] of Object.entries(f)) setFieldError(x, errors[k]);
     if (Object.keys(errors).length) {
       status.textContent = "Please correct the marked fields.";
@@ -213,7 +214,8 @@ function newPatientForm(onCreated) {
       onCreated?.();
       location.hash = `#/patients/${p.id}`;
     } catch (err) {
-      status.textContent = err.message;
+      const rest = showServerErrors(f, err);
+      status.textContent = rest.length ? rest.join("; ") : "Please correct the marked fields.";
     }
   });
   return h(
@@ -387,6 +389,7 @@ async function newSessionForm(patient) {
     if (d.default_gait_speed) f.speed.control.value = d.default_gait_speed;
   };
   f.device.control.addEventListener("change", applyDeviceDefaults);
+  f.device.wrap.classList.add("span2"); // device titles are long: two columns
   applyDeviceDefaults();
   const status = h("p", { class: "form-status", role: "alert" });
   const form = h(

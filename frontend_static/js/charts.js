@@ -28,22 +28,27 @@ function chartWidth(el) {
 export class LiveChart {
   constructor(el, { title, unit, series, windowS = 8, height = 170, yRange = null }) {
     this.el = el;
-    this.series = series; // [{label, color, dash, index, scale}]
+    this.title = `${title} (${unit})`;
+    // [{label, color, dash, index, scale, gate, gateMin}]: a sample whose `gate` channel is
+    // below `gateMin` is a gap (no value), e.g. the CoP of an unloaded foot.
+    this.series = series;
     this.windowS = windowS;
     this.x = [];
     this.ys = series.map(() => []);
     this.dirty = false;
     this.visible = true; // the page turns this off while the chart is scrolled out of view
     const opts = {
-      title: `${title} (${unit})`,
+      title: this.title,
       width: chartWidth(el),
       height,
       legend: { live: false },
       cursor: { show: false },
       scales: { x: { time: false }, y: yRange ? { range: yRange } : { auto: true } },
+      // A compact time axis (uPlot's default takes 80 of the 170 px): the plot keeps ~115 px,
+      // room for 4–5 labelled y ticks instead of one.
       axes: [
-        { label: "time (s)", stroke: "#374151", grid: { stroke: "#e5e7eb" } },
-        { stroke: "#374151", grid: { stroke: "#e5e7eb" }, size: 48, space: 24 },
+        { label: "time (s)", stroke: "#374151", grid: { stroke: "#e5e7eb" }, size: 26, labelSize: 16, gap: 3, ticks: { size: 4 } },
+        { stroke: "#374151", grid: { stroke: "#e5e7eb" }, size: 48, space: 22, gap: 3, ticks: { size: 4 } },
       ],
       series: [
         {},
@@ -65,7 +70,8 @@ export class LiveChart {
     this.x.push(t);
     for (let k = 0; k < this.series.length; k++) {
       const s = this.series[k];
-      const v = s.index >= 0 ? row[r * cols + s.index] * (s.scale ?? 1) : null;
+      const gated = s.gate >= 0 && row[r * cols + s.gate] < s.gateMin;
+      const v = s.index >= 0 && !gated ? row[r * cols + s.index] * (s.scale ?? 1) : null;
       this.ys[k].push(Number.isFinite(v) ? v : null);
     }
     this.dirty = true;

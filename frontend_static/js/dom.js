@@ -72,3 +72,19 @@ export function setFieldError(f, message) {
   if (message) f.control.setAttribute("aria-invalid", "true");
   else f.control.removeAttribute("aria-invalid");
 }
+
+// A server's 422 under the form's own fields: each {loc: ["body", name], msg} whose name is a
+// field of `fields` goes to that field (pydantic's "Value error, " prefix dropped). Returns the
+// messages that belong to no field (for the form's status line).
+export function showServerErrors(fields, err) {
+  const rest = [];
+  const items = Array.isArray(err?.detail) ? err.detail : [];
+  for (const e of items) {
+    const name = (e.loc || []).filter((x) => x !== "body")[0];
+    const msg = String(e.msg || e).replace(/^Value error, /, "");
+    if (name in fields) setFieldError(fields[name], msg);
+    else rest.push(name ? `${name}: ${msg}` : msg);
+  }
+  if (!items.length) rest.push(err?.message || String(err));
+  return rest;
+}

@@ -17,6 +17,10 @@ const DRAW_PERIOD_MAX_MS = 100;
 const DRAW_BUSY_FRACTION = 0.25;
 const CHART_EVERY = 2;
 const VIEWER_REFRESH_MS = 4 * 60 * 1000; // the viewer cookie lives 10 min
+// A foot carrying less than this has no meaningful centre of pressure (the stream sends 0 m
+// then): its CoP is left out of the chart instead of drawn as a jump to the foot's origin.
+const COP_MIN_LOAD_N = 20;
+const MM_PER_M = 1000;
 
 // Numbers the benchmark and the browser tests read.
 export const liveStats = {
@@ -34,6 +38,9 @@ export const liveStats = {
   state: "idle",
 };
 window.exoLive = liveStats;
+// The live charts' titles, series labels and kept samples (browser tests read them).
+let liveCharts = [];
+window.exoCharts = () => liveCharts.map((c) => ({ title: c.title, labels: c.series.map((s) => s.label), ys: c.ys }));
 
 // Taxel positions on a 100×240 sole drawing, seen from above (left foot; the right one is
 // mirrored), in the order of therapy.device.TAXEL_NAMES. Medial is toward the other foot.
@@ -83,8 +90,40 @@ function soleMap() {
   return { root, cells };
 }
 
+// What made the device safe first: the therapist's e-stop, or a fault the device raised itself
+// (the runner records both as events of kind "fault"; the e-stop's code is "estop").
+export function stopCause(events) {
+  const first = (events || []).find((e) => e.kind === "fault");
+  if (!first) return null;
+  const d = first.data || {};
+  if (!d.code || d.code === "estop") return { kind: "estop" };
+  return { kind: "fault", text: `${humanise(d.code)}${d.message ? ` (${d.message})` : ""}` };
+}
+
+export function stopBannerText(status, cause) {
+  if (status === "estopped" && cause?.kind === "fault") {
+    return `Fault: ${cause.text} — the device stopped itself: the actuators are off. The session is over.`;
+  }
+  if (status === "estopped") return "Emergency stop: the actuators are off. The session is over.";
+  if (cause?.kind === "fault") return `Fault: ${cause.text} — the device made itself safe.`;
+  return "";
+}
+
+// The device profile's joints by name ({kind, actuated}); {} when the list cannot be read
+// (the charts then treat every joint as a revolute, actuated one).
+async function deviceJoints(name) {
+  try {
+    const devices = await api.get("devices");
+    const d = devices.find((x) => x.name === name);
+    return Object.fromEntries((d?.joints || []).map((j) => [j.name, j]));
+  } catch {
+    return {};
+  }
+}
+
 export async function renderLive(main, id, page) {
   let session = await api.get(`sessions/${id}`);
+  const jointInfo = await deviceJoints(session.device);
   Object.assign(liveStats, { frames: 0, rows: 0, draws: 0, reconnects: 0, latencyMs: [], arriveMs: [], waitMs: [], drawCostMs: [], sessionId: id, state: "idle" });
   const snap = session.plan_snapshot || {};
   const mode = snap.mode || "";
@@ -183,6 +222,9 @@ export async function renderLive(main, id, page) {
     applyViewerVisibility();
   });
   const chartsEl = h("div", { class: "charts-grid live-charts", id: "live-charts" });
+  // The live page keeps a right-hand gutter for the fixed E-STOP (styles.css): no control,
+  // chart or legend is ever hidden under it.
+  main.classList.add("live-page");
   page(
     `Session ${id} live`,
     estop, // first in the tab order; fixed in the corner so it is always in view
@@ -212,14 +254,25 @@ export async function renderLive(main, id, page) {
   let pollTimer = null;
   let viewerTimer = null;
 
+  // What stopped the device: a fault that ends in an e-stop is shown as that fault, not as if
+  // someone had pressed E-STOP (and a fault after the therapist's e-stop is not the cause).
+  // The session's events decide (`authoritative`); until they are read, the first cause seen.
+  let cause = null;
+  function noteCause(c, authoritative = false) {
+    if (!c) return;
+    // the event's "code (message)" refines the bare code the live status carried
+    const richer = cause?.kind === "fault" && c.kind === "fault" && c.text.startsWith(cause.text);
+    if (!cause || richer || authoritative) cause = c;
+  }
   function setStatus(status, live) {
     statusBadge.textContent = status;
     statusBadge.className = `badge badge-${status}`;
     pauseBtn.textContent = status === "paused" ? "Resume" : "Pause";
     const fault = live?.fault == null ? "" : String(live.fault);
     const noFault = ["", "none", "ok", "0", "0.0"].includes(fault);
-    if (status === "estopped") showBanner("Emergency stop: the actuators are off. The session is over.");
-    else if (!noFault) showBanner(`Fault: ${humanise(fault)} — the device made itself safe.`);
+    if (!noFault) noteCause(fault === "estop" ? { kind: "estop" } : { kind: "fault", text: humanise(fault) });
+    const text = stopBannerText(status, cause);
+    if (text) showBanner(text);
     if (TERMINAL.has(status) && !ended) finish(status);
   }
 
@@ -237,6 +290,11 @@ export async function renderLive(main, id, page) {
     stream?.close();
     liveStats.state = "ended";
     connState.textContent = "session over";
+    // An ended session has no live 3D view (its viser server is closed): say so instead of
+    // "Starting the 3D view…"; the clock shows the recorded duration when the stream never ran.
+    viewerNote.textContent = "The session is over: the live 3D view is closed (exo replay shows it again).";
+    const recorded = session.summary?.duration_s;
+    if (!clockText && Number.isFinite(recorded)) clock.textContent = `t = ${recorded.toFixed(1)} s`;
   }
 
   async function doEstop() {
@@ -244,13 +302,17 @@ export async function renderLive(main, id, page) {
     estop.dataset.sent = "1";
     try {
       session = await api.post(`sessions/${id}/estop`);
+      noteCause({ kind: "estop" });
       setStatus(session.status, session.live);
       toast("Emergency stop sent.", "error");
     } catch (err) {
       estop.dataset.sent = "";
-      // A session that is already over cannot be stopped again: say so, do not hide it.
-      toast(`E-stop: ${err.message}`, "error");
-      refresh();
+      // A session that is already over cannot be stopped again: say so, do not hide it — but
+      // do not make it read as a failed e-stop either (409: the device had stopped already).
+      await refresh();
+      if (err.status === 409 && TERMINAL.has(session.status)) {
+        toast(`The session had already ended (${session.status}): the actuators are off.`, "error");
+      } else toast(`E-stop: ${err.message}`, "error");
     }
   }
 
@@ -364,21 +426,27 @@ export async function renderLive(main, id, page) {
       chartsEl.append(box);
       const chart = new LiveChart(box, opts);
       charts.push(chart);
+      liveCharts = charts;
       visibility.observe(box);
       return chart;
     };
     for (const j of joints) {
+      // A prismatic joint's q is in metres (the channel keeps the q_rad name): charted in mm.
+      const prismatic = jointInfo[j]?.kind === "prismatic";
+      const scale = prismatic ? MM_PER_M : RAD2DEG;
       const series = [];
       for (const side of ["left", "right"]) {
         const color = COLORS[side];
         const q = idx.get(`q_rad.${side}_${j}`);
         const r = idx.get(`q_ref_rad.${side}_${j}`);
-        if (q !== undefined) series.push({ label: `${side}`, color, index: q, scale: RAD2DEG });
-        if (r !== undefined) series.push({ label: `${side} ref`, color, dash: [6, 4], index: r, scale: RAD2DEG });
+        if (q !== undefined) series.push({ label: `${side}`, color, index: q, scale });
+        if (r !== undefined) series.push({ label: `${side} ref`, color, dash: [6, 4], index: r, scale });
       }
-      add({ title: `${humanise(j)}: angle vs reference`, unit: "°", series });
+      add({ title: `${humanise(j)}: ${prismatic ? "position" : "angle"} vs reference`, unit: prismatic ? "mm" : "°", series });
     }
-    const tau = channels.filter((c) => c.startsWith("tau_device_nm."));
+    // Device torque of the driven joints only: a passive joint (no drive) has none to show.
+    const driven = (c) => jointInfo[c.split(".")[1].replace(/^(left|right)_/, "")]?.actuated !== false;
+    const tau = channels.filter((c) => c.startsWith("tau_device_nm.") && driven(c));
     for (const side of ["left", "right"]) {
       const mine = tau.filter((c) => c.startsWith(`tau_device_nm.${side}_`));
       if (!mine.length) continue;
@@ -397,8 +465,8 @@ export async function renderLive(main, id, page) {
       title: "Centre of pressure",
       unit: "cm",
       series: ["left", "right"].flatMap((side) => [
-        { label: `${side} AP`, color: COLORS[side], index: idx.get(`cop_m.${side}.x`) ?? -1, scale: 100 },
-        { label: `${side} ML`, color: COLORS[side], dash: [3, 3], index: idx.get(`cop_m.${side}.y`) ?? -1, scale: 100 },
+        { label: `${side} AP`, color: COLORS[side], index: idx.get(`cop_m.${side}.x`) ?? -1, scale: 100, gate: idx.get(`grf_n.${side}`) ?? -1, gateMin: COP_MIN_LOAD_N },
+        { label: `${side} ML`, color: COLORS[side], dash: [3, 3], index: idx.get(`cop_m.${side}.y`) ?? -1, scale: 100, gate: idx.get(`grf_n.${side}`) ?? -1, gateMin: COP_MIN_LOAD_N },
       ]),
     });
   }
@@ -536,12 +604,8 @@ export async function renderLive(main, id, page) {
   async function refresh() {
     try {
       session = await api.get(`sessions/${id}`);
+      noteCause(stopCause(session.events), true);
       setStatus(session.status, session.live);
-      const faults = (session.events || []).filter((e) => e.kind === "fault");
-      if (faults.length && session.status !== "estopped") {
-        const f = faults[faults.length - 1].data || {};
-        showBanner(`Fault: ${humanise(f.code || "fault")}${f.message ? ` (${f.message})` : ""} — the device made itself safe.`);
-      }
     } catch {
       /* keep the last state; the next poll retries */
     }
@@ -560,6 +624,7 @@ export async function renderLive(main, id, page) {
 
   applyViewerVisibility();
   if (TERMINAL.has(session.status)) {
+    noteCause(stopCause(session.events), true);
     setStatus(session.status, session.live);
   } else {
     startStream();
@@ -574,6 +639,7 @@ export async function renderLive(main, id, page) {
   }, 1000);
 
   return () => {
+    main.classList.remove("live-page");
     stream?.close();
     clearInterval(pollTimer);
     clearInterval(viewerTimer);

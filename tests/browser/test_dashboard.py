@@ -7,7 +7,10 @@ from __future__ import annotations
 
 import csv
 import io
+import json
 import os
+import re
+import struct
 import time
 from collections.abc import Iterator
 from pathlib import Path
@@ -114,7 +117,7 @@ def test_clinician_flow(
     page.get_by_label("Mass (kg)").fill("62")
     page.get_by_label("Affected side").select_option("left")
     page.get_by_role("button", name="Create patient").click()
-    page.get_by_text("Height must be 0.5–2.5 m.").wait_for()
+    page.get_by_text("Height must be more than 0.5 m and at most 2.5 m.").wait_for()
     assert client.get("/patients").json()["total"] == 0
     page.get_by_label("Height (m)").fill("1.68")
     page.get_by_role("button", name="Create patient").click()
@@ -387,4 +390,227 @@ def test_setting_suspended_runs_hiprot_passive_gait(
     finally:
         if session_id is not None:
             client.post(f"/sessions/{session_id}/stop")
+        context.close()
+
+
+# -- session 3 (end-to-end check): fixes found by a therapist's walk-through ---------------
+
+
+def _patient(client: httpx.Client, mrn: str) -> int:
+    r = client.post(
+        "/patients",
+        json={
+            "mrn": mrn, "first_name": "Edsger", "last_name": "Dijkstra",
+            "birth_date": "1930-05-11", "sex": "male", "height_m": 1.80, "mass_kg": 75,
+            "affected_side": "left",
+        },
+    )  # fmt: skip
+    r.raise_for_status()
+    return int(r.json()["id"])
+
+
+def _scheduled_session(client: httpx.Client, patient_id: int) -> int:
+    """A full-7dof session that is never started (no simulation): the page is fed by a
+    routed stream or a routed session row."""
+    r = client.post(
+        "/sessions",
+        json={
+            "patient_id": patient_id, "device": "full-7dof", "mode": "passive",
+            "trajectory": "gait", "duration_s": 30,
+            "parameters": {"speed": "Free", "scenario": "treadmill"},
+        },
+    )  # fmt: skip
+    r.raise_for_status()
+    return int(r.json()["id"])
+
+
+def _logged_in_page(server: LiveServer, browser: object) -> tuple[object, object, list[str]]:
+    context = browser.new_context(viewport={"width": 1400, "height": 1000})  # type: ignore[attr-defined]
+    page = context.new_page()
+    errors: list[str] = []
+    page.on("pageerror", lambda e: errors.append(str(e)))
+    page.goto(server.url + "/")
+    page.evaluate(
+        "([t]) => { sessionStorage.setItem('exoclinic.token', t);"
+        " sessionStorage.setItem('exoclinic.hide3d', '1'); }",
+        [server.token()],
+    )
+    return context, page, errors
+
+
+STREAM_CHANNELS = [
+    "t_s",
+    "q_rad.left_knee_flexion",
+    "q_ref_rad.left_knee_flexion",
+    "q_rad.left_knee_displacement",  # prismatic: metres under the q_rad name
+    "q_ref_rad.left_knee_displacement",
+    "tau_device_nm.left_knee_flexion",
+    "tau_device_nm.left_knee_displacement",  # a passive joint: no drive
+    "grf_n.left",
+    "grf_n.right",
+    "cop_m.left.x",
+    "cop_m.left.y",
+    "cop_m.right.x",
+    "cop_m.right.y",
+]
+
+
+def _frame(seq: int, rows: list[list[float]], t0_wall_s: float) -> bytes:
+    """One binary frame as backend/services/streaming.py encodes it."""
+    cols = len(rows[0])
+    wall = [t0_wall_s + 0.001 * r for r in range(len(rows))]
+    flat = [v for row in rows for v in row]
+    return (
+        struct.pack("<IHH", seq, len(rows), cols)
+        + struct.pack(f"<{len(rows)}d", *wall)
+        + struct.pack(f"<{len(flat)}f", *flat)
+    )
+
+
+def test_live_charts_show_each_joint_in_its_unit_and_no_cop_for_an_unloaded_foot(
+    server: LiveServer, browser: object, client: httpx.Client
+) -> None:
+    """full-7dof's knee_displacement is prismatic (metres): charted in mm as a position, not in
+    degrees; a passive joint has no device-torque line; a foot without load has no centre of
+    pressure (the stream sends 0 m), so the CoP chart has a gap there, not a jump to 0."""
+    session_id = _scheduled_session(client, _patient(client, "BRW-UNITS"))
+    rows = []
+    for r in range(10):
+        loaded = r % 4 < 2  # the left foot is loaded in rows 0, 1, 4, 5, 8, 9
+        rows.append(
+            [
+                0.001 * r,  # t_s
+                0.5, 0.6,  # knee flexion q, q_ref (rad)
+                0.004, 0.005,  # knee displacement q, q_ref (m)
+                10.0, 0.0,  # device torque: knee flexion, knee displacement
+                300.0 if loaded else 0.0, 300.0,  # grf left, right (N)
+                0.12 if loaded else 0.0, 0.01 if loaded else 0.0,  # left CoP x, y (m)
+                0.10, 0.02,  # right CoP x, y (m)
+            ]
+        )  # fmt: skip
+
+    def on_stream(ws: object) -> None:
+        def on_message(message: object) -> None:  # the first message is the token
+            ws.send(
+                json.dumps(
+                    {"type": "header", "session_id": session_id, "channels": STREAM_CHANNELS}
+                )
+            )  # type: ignore[attr-defined]
+            ws.send(_frame(1, rows, time.time()))  # type: ignore[attr-defined]
+
+        ws.on_message(on_message)  # type: ignore[attr-defined]
+
+    context, page, errors = _logged_in_page(server, browser)
+    try:
+        page.route_web_socket(re.compile(r".*/sessions/\d+/stream$"), on_stream)  # type: ignore[attr-defined]
+        page.goto(f"{server.url}/#/sessions/{session_id}/live")  # type: ignore[attr-defined]
+        page.locator("#live-charts").scroll_into_view_if_needed(timeout=30_000)  # type: ignore[attr-defined]
+        charts = wait_for(
+            lambda: (c := page.evaluate("window.exoCharts()")) and c[0]["ys"][0] and c,  # type: ignore[attr-defined]
+            20,
+            "the routed frame in the charts",
+        )
+        by_title = {c["title"]: c for c in charts}  # type: ignore[union-attr]
+        assert "Knee displacement: position vs reference (mm)" in by_title, list(by_title)
+        disp = by_title["Knee displacement: position vs reference (mm)"]
+        assert disp["labels"] == ["left", "left ref"]
+        assert disp["ys"][0][-1] == pytest.approx(4.0, abs=1e-4)  # 0.004 m
+        assert disp["ys"][1][-1] == pytest.approx(5.0, abs=1e-4)
+        flex = by_title["Knee flexion: angle vs reference (°)"]
+        assert flex["ys"][0][-1] == pytest.approx(28.648, abs=1e-2)  # 0.5 rad
+        torque = by_title["Device torque, left leg (N·m)"]
+        assert torque["labels"] == ["Knee flexion"]
+        cop = by_title["Centre of pressure (cm)"]
+        left_ap = cop["ys"][cop["labels"].index("left AP")]
+        assert None in left_ap, left_ap  # unloaded samples: gaps
+        assert [v for v in left_ap if v is not None] == pytest.approx(
+            [12.0] * (len(left_ap) - left_ap.count(None)), abs=1e-4
+        )
+        right_ap = cop["ys"][cop["labels"].index("right AP")]
+        assert None not in right_ap and right_ap[-1] == pytest.approx(10.0, abs=1e-4)
+        shot(page, "10-live-units", full_page=False)
+        assert not errors, errors
+    finally:
+        context.close()
+
+
+@pytest.mark.parametrize(
+    ("first_code", "banner"),
+    [
+        ("missed_ticks", "Fault: Missed ticks (tick 21.9 ms late) — the device stopped itself"),
+        ("estop", "Emergency stop: the actuators are off."),
+    ],
+)
+def test_estopped_session_names_what_stopped_it(
+    server: LiveServer, browser: object, client: httpx.Client, first_code: str, banner: str
+) -> None:
+    """A session that a fault ended in an e-stop says so (the fault and its message), not
+    "Emergency stop" as if the therapist had pressed it; a therapist's e-stop followed by a
+    fault is still shown as the e-stop. The session row is routed (no simulation)."""
+    session_id = _scheduled_session(client, _patient(client, f"BRW-STOP-{first_code}"))
+    messages = {"missed_ticks": "tick 21.9 ms late", "estop": "emergency stop requested"}
+    later = "estop" if first_code != "estop" else "missed_ticks"
+    events = [
+        {"id": 1, "kind": "start", "t_s": None, "data": {}},
+        {"id": 2, "kind": "fault", "t_s": 12.5, "data": {"code": first_code, "message": messages[first_code]}},
+        {"id": 3, "kind": "fault", "t_s": 12.7, "data": {"code": later, "message": messages[later]}},
+        {"id": 4, "kind": "finished", "t_s": None, "data": {"status": "estopped"}},
+    ]  # fmt: skip
+
+    def estopped_row(route: object) -> None:
+        real = route.fetch()  # type: ignore[attr-defined]
+        row = real.json()
+        row.update(status="estopped", live=None, events=events)
+        route.fulfill(response=real, json=row)  # type: ignore[attr-defined]
+
+    context, page, errors = _logged_in_page(server, browser)
+    try:
+        page.route(re.compile(rf".*/api/v1/sessions/{session_id}$"), estopped_row)  # type: ignore[attr-defined]
+        page.goto(f"{server.url}/#/sessions/{session_id}/live")  # type: ignore[attr-defined]
+        page.locator("#fault-banner").get_by_text(banner).wait_for(timeout=20_000)  # type: ignore[attr-defined]
+        assert page.locator("#report-link").is_visible()  # type: ignore[attr-defined]
+        if first_code != "estop":
+            assert "Emergency stop:" not in page.locator("#fault-banner").inner_text()  # type: ignore[attr-defined]
+        # E-STOP on an ended session: the server's 409 does not read as a failed e-stop.
+        page.locator("#estop").click()  # type: ignore[attr-defined]
+        page.locator("#toast").get_by_text(  # type: ignore[attr-defined]
+            "The session had already ended (estopped): the actuators are off."
+        ).wait_for(timeout=10_000)
+        assert "Starting the 3D view" not in page.locator("#viewer-note").inner_text()  # type: ignore[attr-defined]
+        shot(page, f"11-stopped-by-{first_code}", full_page=False)
+        assert not errors, errors
+    finally:
+        context.close()
+
+
+def test_patient_form_bounds_match_the_server_and_its_errors_go_under_the_fields(
+    server: LiveServer, browser: object, client: httpx.Client
+) -> None:
+    """10 kg is refused by the server (more than 10 kg): the form refuses it before sending; a
+    server 422 (NUL byte in a name) is shown under that field, without pydantic's prefix."""
+    context, page, errors = _logged_in_page(server, browser)
+    try:
+        page.goto(f"{server.url}/#/patients")  # type: ignore[attr-defined]
+        page.get_by_text("New patient").click()  # type: ignore[attr-defined]
+        page.get_by_label("MRN").fill("BRW-FORM")  # type: ignore[attr-defined]
+        page.get_by_label("First name").fill("Bar\u0000bara")  # type: ignore[attr-defined]
+        page.get_by_label("Last name").fill("Liskov")  # type: ignore[attr-defined]
+        page.get_by_label("Birth date").fill("1939-11-07")  # type: ignore[attr-defined]
+        page.get_by_label("Height (m)").fill("1.65")  # type: ignore[attr-defined]
+        page.get_by_label("Mass (kg)").fill("10")  # type: ignore[attr-defined]
+        page.get_by_role("button", name="Create patient").click()  # type: ignore[attr-defined]
+        page.locator("#f-mass_kg-error").get_by_text("Mass must be more than 10 kg").wait_for()  # type: ignore[attr-defined]
+        assert client.get("/patients", params={"q": "BRW-FORM"}).json()["total"] == 0
+        page.get_by_label("Mass (kg)").fill("58")  # type: ignore[attr-defined]
+        page.get_by_role("button", name="Create patient").click()  # type: ignore[attr-defined]
+        err = page.locator("#f-first_name-error")  # type: ignore[attr-defined]
+        err.get_by_text("must not contain NUL bytes").wait_for()
+        assert not err.inner_text().startswith("Value error"), err.inner_text()
+        assert page.get_by_label("First name").get_attribute("aria-invalid") == "true"  # type: ignore[attr-defined]
+        assert client.get("/patients", params={"q": "BRW-FORM"}).json()["total"] == 0
+        page.get_by_label("First name").fill("Barbara")  # type: ignore[attr-defined]
+        page.get_by_role("button", name="Create patient").click()  # type: ignore[attr-defined]
+        page.get_by_role("heading", name="Liskov, Barbara").wait_for()  # type: ignore[attr-defined]
+        assert not errors, errors
+    finally:
         context.close()
