@@ -643,7 +643,6 @@ class SimulatedExo(SafeContext):
         self._warn0 = np.array([d.warning[w].number for w in _WARNINGS])
         self._bad_seen = int(self._w_qpos.number + self._w_qvel.number + self._w_qacc.number)
         self._t = 0.0
-        self._tick = 0
         self._belt_stop = None
         self._belt_warp = None
         self._belt_v = -self.spec.belt_speed_m_s
@@ -808,7 +807,7 @@ class SimulatedExo(SafeContext):
         values = tau.tolist()
         if not math.isfinite(sum(values)) and not np.all(np.isfinite(tau)):
             raise ValueError("torque_nm must be finite")
-        if self._estopped or self._closed:
+        if self._estopped:  # closed implies e-stopped (close() e-stops first)
             return  # the safe state holds until start()
         peaks = self._peak_list
         if values and (
@@ -877,10 +876,10 @@ class SimulatedExo(SafeContext):
         d = self.data
         mujoco.mj_step(self.model, d)
         self._t = t = t + self._dt
-        self._tick += 1
         # MuJoCo resets a diverged state (time back to 0); the warning counters say why. The
-        # clock is the cheap check; the first tick (time 0 → dt either way) checks the counters
-        if d.time != t or self._tick == 1:
+        # clock is the cheap check; the first tick (time 0 → dt either way; t is dt only
+        # then) checks the counters
+        if d.time != t or t == self._dt:
             self._check_diverged()
 
     def _extras_before_step(self) -> None:
@@ -1021,7 +1020,6 @@ class SimulatedExo(SafeContext):
                 gainprm[self._belt_act, 0] = 0.0
                 biasprm[self._belt_act, 2] = 0.0
         self._t = float(ts[-1]) + self._dt
-        self._tick += n
         if d.time != self._t:
             self._check_diverged()
 
