@@ -4,7 +4,7 @@
 import * as api from "./api.js";
 import { staticChart, paletteColor } from "./charts.js";
 import { clear, deg, field, fmt, h, humanise, setFieldError, showServerErrors, toast } from "./dom.js";
-import { renderLive } from "./live.js";
+import { renderLive, stopCause } from "./live.js";
 
 const main = document.getElementById("main");
 let cleanup = null; // the current page's teardown (live page: stream, timers)
@@ -485,11 +485,28 @@ async function renderReport(id) {
   }
   if (!rep) return;
   s = await api.get(`sessions/${id}`);
+  let patient = null;
+  try {
+    patient = await api.get(`patients/${s.patient_id}`);
+  } catch {
+    patient = null; // the report stands without the name
+  }
   const r = rep.report || {};
   const sm = r.summary || {};
   const gait = r.gait || {};
+  const snap = s.plan_snapshot || {};
+  // The mode the session ended in, when the therapist changed it live (e.g. passive → active-assist).
+  const liveMode = s.parameters?.mode && s.parameters.mode !== snap.mode ? ` → ${s.parameters.mode}` : "";
+  const cause = stopCause(s.events);
+  const stoppedBy = s.status !== "estopped" ? null : cause?.kind === "fault" ? `Fault: ${cause.text}` : "Emergency stop (E-STOP pressed)";
   const kv = [
+    ["Patient", patient ? patientName(patient) : `#${s.patient_id}`],
+    ["Started", s.started_at ? new Date(s.started_at).toLocaleString() : "–"],
+    ["Device", s.device],
+    ["Mode", `${snap.mode ?? "–"}${liveMode}`],
+    ["Trajectory", [snap.trajectory, snap.parameters?.speed, snap.parameters?.scenario].filter(Boolean).join(" · ") || "–"],
     ["Status", s.status],
+    ...(stoppedBy ? [["Stopped by", stoppedBy]] : []),
     ["Duration", `${fmt(r.duration_s ?? s.summary?.duration_s, 1)} s`],
     ["Strides", sm.strides ?? "–"],
     ["Tracking error (RMS)", `${fmt(sm.tracking_rms_deg, 2)}°`],

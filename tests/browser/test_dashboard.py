@@ -577,6 +577,23 @@ def test_estopped_session_names_what_stopped_it(
             "The session had already ended (estopped): the actuators are off."
         ).wait_for(timeout=10_000)
         assert "Starting the 3D view" not in page.locator("#viewer-note").inner_text()  # type: ignore[attr-defined]
+        # The report names the patient and what stopped the session (its report routed too).
+        page.route(  # type: ignore[attr-defined]
+            re.compile(rf".*/api/v1/sessions/{session_id}/report$"),
+            lambda route: route.fulfill(
+                json={"session_id": session_id, "report": {"duration_s": 12.7}}
+            ),
+        )
+        page.goto(f"{server.url}/#/sessions/{session_id}/report")  # type: ignore[attr-defined]
+        page.get_by_role("heading", name="Summary").wait_for(timeout=20_000)  # type: ignore[attr-defined]
+        summary = page.locator("#report-body dl").inner_text()  # type: ignore[attr-defined]
+        assert "Dijkstra, Edsger" in summary, summary
+        stopped_by = (
+            "Fault: Missed ticks (tick 21.9 ms late)"
+            if first_code != "estop"
+            else "Emergency stop (E-STOP pressed)"
+        )
+        assert stopped_by in summary, summary
         shot(page, f"11-stopped-by-{first_code}", full_page=False)
         assert not errors, errors
     finally:
