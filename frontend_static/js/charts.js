@@ -41,7 +41,8 @@ export class LiveChart {
       title: this.title,
       width: chartWidth(el),
       height,
-      legend: { live: false },
+      // References are dashed: their legend marker too, or "left" and "left ref" look the same.
+      legend: { live: false, markers: { dash: (u, i) => (u.series[i].dash ? "dashed" : "solid") } },
       cursor: { show: false },
       scales: { x: { time: false }, y: yRange ? { range: yRange } : { auto: true } },
       // A compact time axis (uPlot's default takes 80 of the 170 px): the plot keeps ~115 px,

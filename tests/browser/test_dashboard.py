@@ -528,6 +528,12 @@ def test_live_charts_show_each_joint_in_its_unit_and_no_cop_for_an_unloaded_foot
         )
         right_ap = cop["ys"][cop["labels"].index("right AP")]
         assert None not in right_ap and right_ap[-1] == pytest.approx(10.0, abs=1e-4)
+        # a reference's legend marker is dashed like its line, the measured one solid
+        markers = page.evaluate(  # type: ignore[attr-defined]
+            "[...document.querySelectorAll('#live-charts .u-legend .u-series')]"
+            ".map(s => [s.innerText.trim(), s.querySelector('.u-marker')?.style.borderStyle])"
+        )
+        assert ["left ref", "dashed"] in markers and ["left", "solid"] in markers, markers
         shot(page, "10-live-units", full_page=False)
         assert not errors, errors
     finally:
