@@ -25,7 +25,10 @@ export function clear(el) {
 
 export function fmt(v, digits = 1) {
   if (v === null || v === undefined || Number.isNaN(v)) return "–";
-  if (typeof v === "number") return v.toFixed(digits);
+  if (typeof v === "number") {
+    const text = v.toFixed(digits);
+    return /^-0(\.0+)?$/.test(text) ? text.slice(1) : text; // "-0.0" (a tiny negative) reads as 0.0
+  }
   return String(v);
 }
 

@@ -534,6 +534,11 @@ def test_live_charts_show_each_joint_in_its_unit_and_no_cop_for_an_unloaded_foot
             ".map(s => [s.innerText.trim(), s.querySelector('.u-marker')?.style.borderStyle])"
         )
         assert ["left ref", "dashed"] in markers and ["left", "solid"] in markers, markers
+        # the tables' number format: a tiny negative is "0.0", not "-0.0"
+        fmts = page.evaluate(  # type: ignore[attr-defined]
+            "import('/static/js/dom.js').then(m => [m.fmt(-0.01, 1), m.fmt(-0.06, 1), m.fmt(2, 2)])"
+        )
+        assert fmts == ["0.0", "-0.1", "2.00"], fmts
         shot(page, "10-live-units", full_page=False)
         assert not errors, errors
     finally:
