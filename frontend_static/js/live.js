@@ -293,6 +293,11 @@ export async function renderLive(main, id, page) {
     // An ended session has no live 3D view (its viser server is closed): say so instead of
     // "Starting the 3D view…"; the clock shows the recorded duration when the stream never ran.
     viewerNote.textContent = "The session is over: the live 3D view is closed (exo replay shows it again).";
+    if (!viewerUrl) {
+      // never opened (the page was loaded after the end): no empty frame, no toggle
+      iframe.hidden = true;
+      viewerToggle.hidden = true;
+    }
     const recorded = session.summary?.duration_s;
     if (!clockText && Number.isFinite(recorded)) clock.textContent = `t = ${recorded.toFixed(1)} s`;
   }

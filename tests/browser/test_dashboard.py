@@ -588,6 +588,8 @@ def test_estopped_session_names_what_stopped_it(
             "The session had already ended (estopped): the actuators are off."
         ).wait_for(timeout=10_000)
         assert "Starting the 3D view" not in page.locator("#viewer-note").inner_text()  # type: ignore[attr-defined]
+        assert page.locator("#viewer-frame").is_hidden()  # type: ignore[attr-defined]
+        assert page.locator("#viewer-toggle").is_hidden()  # type: ignore[attr-defined]
         # The report names the patient and what stopped the session (its report routed too).
         page.route(  # type: ignore[attr-defined]
             re.compile(rf".*/api/v1/sessions/{session_id}/report$"),
