@@ -79,9 +79,14 @@ class EmulatedCanopenExo(SafeContext):
         specs = drive_specs(self.sim, self.profile)
         channel = f"exo-emulated-{os.getpid()}-{next(_channel_ids)}"
         # Emulation shares a host (and a GIL) with everything else: longer PDO waits and
-        # heartbeat periods than the real-hardware defaults, so a busy host is not a fault.
+        # heartbeat periods than the real-hardware defaults, so a busy host is not a fault; the
+        # start-up SDO waits too (a loaded CI host once left one unanswered for 0.5 s).
         base = config or CanopenConfig(
-            pdo_timeout_s=0.02, missed_cycles_fault=10, heartbeat_ms=200, master_heartbeat_ms=200
+            pdo_timeout_s=0.02,
+            missed_cycles_fault=10,
+            heartbeat_ms=200,
+            master_heartbeat_ms=200,
+            sdo_timeout_s=2.0,
         )
         self.config = CanopenConfig(**{**base.__dict__, "channel": channel, "interface": "virtual"})
         self.emulator = DriveEmulator(
