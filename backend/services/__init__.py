@@ -11,7 +11,8 @@ Flow of one session::
     POST /sessions/{id}/pause  → DB running→paused, then runner.pause(id)   (resume, stop alike)
     POST /sessions/{id}/estop  → runner.estop(id) FIRST (reaches the loop within one tick), then
                                  DB →estopped and an ``estop`` event row
-    PATCH /sessions/{id}/parameters → runner.set_parameters(id, params) (ValueError → 422)
+    PATCH /sessions/{id}/parameters → runner.set_parameters(id, params) (ValueError → 422;
+                                 SessionHalted, a loop stopped for safety → 409)
     GET /sessions/{id}         → runner.live_status(id) merged into the response as ``live``
     the loop ends by itself    → sink.on_finished(id, "completed", report, summary)
     a fault in the loop        → sink.on_event(id, "fault", t_s, {...}); the runner makes the
@@ -54,6 +55,11 @@ class SessionSpec(TypedDict):
     strides: int | None
     patient: PatientSpec
     telemetry_dir: str  # directory this session's telemetry files go to (created by the API)
+
+
+class SessionHalted(ValueError):
+    """The session's loop has stopped for safety (a fault, an e-stop): it takes no more pause,
+    resume or parameter change (the API answers 409)."""
 
 
 @runtime_checkable

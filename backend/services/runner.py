@@ -42,7 +42,7 @@ from typing import Any, Protocol
 import numpy as np
 from numpy.typing import NDArray
 
-from backend.services import FinishStatus, SessionSink, SessionSpec
+from backend.services import FinishStatus, SessionHalted, SessionSink, SessionSpec
 from backend.services import telemetry_store as store
 from backend.services.device_factory import CONTROL_DT_S, check_backend, make_session_device
 from therapy.realtime import QuietGC, enter_realtime, leave_realtime, realtime_policy
@@ -162,6 +162,14 @@ class TherapyLoop:
             if info.status == "estopped":
                 self.device.estop()
         return self.row
+
+    @property
+    def safety_stopped(self) -> bool:
+        """The supervisor has left RUNNING (a fault, an e-stop, a stop): nothing resumes it
+        (no restart after an e-stop without a reset, which sessions do not offer)."""
+        from therapy.safety import SupervisorState
+
+        return bool(self.kernel.supervisor.state != SupervisorState.RUNNING)
 
     def prepare(self) -> None:
         """The device is started, the clock not yet: plan from the measured pose now (kernels
@@ -453,6 +461,12 @@ def worker_main(
 
 #: After the server is lost the loop keeps running its controlled stop for at most this long.
 PARENT_LOST_STOP_S = 5.0
+#: Commands a session that stopped for safety refuses (an e-stop or a stop still go through).
+REFUSED_AFTER_SAFETY_STOP: frozenset[str] = frozenset({"pause", "resume", "set_parameters"})
+#: The prefix of the worker's reply that refuses a command after a safety stop.
+SAFETY_STOPPED = "safety_stopped"
+
+
 #: How far the whole schedule may fall behind the wall clock before the watchdog counts the
 #: drift itself as lateness (see :class:`Pacer`).
 MAX_DRIFT_S = 0.25
@@ -624,7 +638,16 @@ def _run_loop(
                     _, seq, kind, payload, sent_mono = conn.recv()
                     error: str | None = None
                     try:
-                        if kind == "estop":
+                        if kind in REFUSED_AFTER_SAFETY_STOP and getattr(
+                            loop, "safety_stopped", False
+                        ):
+                            cause = faults[-1] if faults else "stop"
+                            verb = "change parameters" if kind == "set_parameters" else kind
+                            error = (
+                                f"{SAFETY_STOPPED}: the session has stopped for safety"
+                                f" ({cause}); it cannot {verb}"
+                            )
+                        elif kind == "estop":
                             loop.estop()
                             applied = time.monotonic()
                             if estop_at_s is None:
@@ -999,13 +1022,17 @@ class ProcessSessionRunner:
         self._send(session_id, "pause")
 
     def resume(self, session_id: int) -> None:
-        self._send(session_id, "resume")
+        error = self._send(session_id, "resume", wait=True)
+        if error:
+            raise SessionHalted(error.removeprefix(f"{SAFETY_STOPPED}: "))
 
     def stop(self, session_id: int) -> None:
         self._send(session_id, "stop")
 
     def set_parameters(self, session_id: int, parameters: Mapping[str, Any]) -> None:
         error = self._send(session_id, "set_parameters", dict(parameters), wait=True)
+        if error and error.startswith(f"{SAFETY_STOPPED}: "):
+            raise SessionHalted(error.removeprefix(f"{SAFETY_STOPPED}: "))
         if error:
             raise ValueError(error)
 

@@ -40,7 +40,7 @@ from backend.schemas.sessions import (
     SessionOut,
     SessionStatus,
 )
-from backend.services import PatientSpec, SessionRunner, SessionSink, SessionSpec
+from backend.services import PatientSpec, SessionHalted, SessionRunner, SessionSink, SessionSpec
 
 log = logging.getLogger(__name__)
 
@@ -225,18 +225,41 @@ def _reload(db: SessionDep, row: TherapySession) -> TherapySession:
     return row
 
 
+#: Live modes of a loop that stopped for safety (`therapy.loop.MODE_CODES`).
+HALTED_MODES = frozenset({"estop", "stopping"})
+
+
+def _refuse_if_halted(runner: SessionRunner, session_id: int, what: str) -> None:
+    """409 when the session's loop has stopped for safety (a fault or an e-stop): it cannot be
+    paused, resumed or changed any more, whatever its row still says until the runner ends."""
+    live = runner.live_status(session_id) or {}
+    if live.get("mode") in HALTED_MODES:
+        cause = live.get("fault") or "e-stop"
+        raise crud.ConflictError(
+            f"the session has stopped for safety ({cause}) at t = {live.get('t_s', 0.0):.2f} s;"
+            f" it cannot {what}: it ends after its hold"
+        )
+
+
 def _control(
     action: str, session_id: int, request: Request, db: SessionDep, user: User
 ) -> TherapySession:
     """pause / resume / stop: DB transition first (atomic, 409 if illegal), then the runner."""
     row = get_session_for_user(db, user, session_id, request)
-    crud.transition(db, session_id=row.id, action=action)  # 409 first if illegal
     runner = _runner(request)
+    if action in ("pause", "resume"):
+        _refuse_if_halted(runner, row.id, action)
+    crud.transition(db, session_id=row.id, action=action)  # 409 first if illegal
     crud.add_event(db, session_id=row.id, kind=action, user=user)
     audit(db, request, user, action, "session", row.id)
     db.commit()  # committed before the runner acts: its sink writes from another thread
     try:
         getattr(runner, action)(row.id)
+    except SessionHalted as exc:  # stopped for safety after the check above: undo the resume
+        crud.transition(db, session_id=row.id, action="pause")
+        crud.add_event(db, session_id=row.id, kind="refused", data={"command": action})
+        db.commit()
+        raise crud.ConflictError(str(exc)) from exc
     except KeyError as exc:
         if action != "stop":
             crud.transition(db, session_id=row.id, action="interrupt")
@@ -399,11 +422,14 @@ def change_parameters(
         live = current.status in ("running", "paused")
         if live:
             runner = _runner(request)
+            _refuse_if_halted(runner, row.id, "change parameters")
             # End the transaction first: the runner's reader thread records the worker's
             # events (sink → DB) before it reads the reply this call waits for.
             db.commit()
             try:
                 runner.set_parameters(row.id, body.parameters)  # ValueError → 422, no change
+            except SessionHalted as exc:
+                raise crud.ConflictError(str(exc)) from exc
             except KeyError as exc:
                 raise crud.ConflictError("the session is not running in this server") from exc
             current = crud.lock_session(db, session_id=row.id)

@@ -1,0 +1,85 @@
+"""A session whose loop stopped for safety (here its plan's own e-stop, as a fault would) takes
+no more pause, resume or parameter change: 409 with the reason, and nothing is recorded as
+applied; the worker refuses them too when the API's check is bypassed."""
+
+from __future__ import annotations
+
+import time
+from typing import Any
+
+import pytest
+
+from backend.services import SessionHalted
+from tests.backend.conftest import TEST_PASSWORD, Api, patient_body
+
+V1 = "/api/v1"
+
+
+@pytest.fixture
+def product_api(make_api: Any, monkeypatch: pytest.MonkeyPatch) -> Api:
+    monkeypatch.delenv("EXO_RUNNER_LOOP", raising=False)  # the product loop, no test loop
+    api: Api = make_api(start_runner=True)
+    return api
+
+
+def _wait(api: Api, h: dict[str, str], sid: int, until: Any, timeout_s: float) -> dict[str, Any]:
+    deadline = time.monotonic() + timeout_s
+    row: dict[str, Any] = {}
+    while time.monotonic() < deadline:
+        row = api.client.get(f"{V1}/sessions/{sid}", headers=h).json()
+        if until(row):
+            return row
+        time.sleep(0.05)
+    raise AssertionError(f"timed out; last: {row}")
+
+
+def test_a_safety_stopped_session_cannot_be_resumed_or_changed(product_api: Api) -> None:
+    api = product_api
+    tok = api.client.post(
+        f"{V1}/auth/token", data={"username": "ther1", "password": TEST_PASSWORD}
+    ).json()["access_token"]
+    h = {"Authorization": f"Bearer {tok}"}
+    pid = api.client.post(f"{V1}/patients", headers=h, json=patient_body("MRN-HALT")).json()["id"]
+    r = api.client.post(
+        f"{V1}/sessions",
+        headers=h,
+        json={
+            "patient_id": pid, "device": "treadmill-3dof", "mode": "passive",
+            "trajectory": "gait", "duration_s": 30,
+            "parameters": {"scenario": "suspended", "speed": "Slow", "estop_at_s": 1.0},
+        },
+    )  # fmt: skip
+    assert r.status_code == 201, r.text
+    sid = r.json()["id"]
+    assert api.client.post(f"{V1}/sessions/{sid}/start", headers=h).status_code == 200
+    _wait(api, h, sid, lambda s: (s["live"] or {}).get("t_s", 0) >= 0.2, 60)
+    r = api.client.post(f"{V1}/sessions/{sid}/pause", headers=h)
+    assert r.status_code == 200, r.text
+    # the plan's e-stop at 1 s of device time comes while paused
+    row = _wait(
+        api, h, sid, lambda s: (s["live"] or {}).get("mode") == "estop" or s["live"] is None, 60
+    )
+    assert row["status"] == "paused" and row["live"]["mode"] == "estop", row
+    r = api.client.post(f"{V1}/sessions/{sid}/resume", headers=h)
+    assert r.status_code == 409, r.text
+    assert "stopped for safety" in r.json()["detail"], r.text
+    r = api.client.patch(
+        f"{V1}/sessions/{sid}/parameters",
+        headers=h,
+        json={"parameters": {"mode": "active-assist", "guidance_pct": 80.0}},
+    )
+    assert r.status_code == 409, r.text
+    # the worker refuses as well (a command that raced the API's check)
+    runner = api.app.state.runner
+    with pytest.raises(SessionHalted, match="stopped for safety"):
+        runner.set_parameters(sid, {"guidance_pct": 80.0})
+    with pytest.raises(SessionHalted, match="cannot resume"):
+        runner.resume(sid)
+    row = api.client.get(f"{V1}/sessions/{sid}", headers=h).json()
+    assert row["status"] == "paused"
+    kinds = [e["kind"] for e in row["events"]]
+    assert "resume" not in kinds and "parameter_change" not in kinds and "mode_change" not in kinds
+    assert row["parameters"].get("mode", "passive") == "passive"
+    # the runner ends it after its hold, e-stopped
+    row = _wait(api, h, sid, lambda s: any(e["kind"] == "finished" for e in s["events"]), 60)
+    assert row["status"] == "estopped", row["status"]
