@@ -246,10 +246,10 @@ def _control(
 ) -> TherapySession:
     """pause / resume / stop: DB transition first (atomic, 409 if illegal), then the runner."""
     row = get_session_for_user(db, user, session_id, request)
+    crud.transition(db, session_id=row.id, action=action)  # 409 first if illegal
     runner = _runner(request)
     if action in ("pause", "resume"):
-        _refuse_if_halted(runner, row.id, action)
-    crud.transition(db, session_id=row.id, action=action)  # 409 first if illegal
+        _refuse_if_halted(runner, row.id, action)  # rolled back with the transition
     crud.add_event(db, session_id=row.id, kind=action, user=user)
     audit(db, request, user, action, "session", row.id)
     db.commit()  # committed before the runner acts: its sink writes from another thread
