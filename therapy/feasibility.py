@@ -22,6 +22,10 @@ Checks (tracking modes: passive, active-assist):
   ``peak_torque_nm``. A passive patient does not push off, so the device must. The
   belt-adapted gait keeps the foot flat under load (heel-off as the other leg takes the weight)
   and is not held to it.
+- **loaded stance** (passive, the normative gait with the feet loaded): the normative curves
+  do not move the stance foot with the ground, so the hip must drag the loaded foot: sole
+  friction × the weight the feet carry × the leg's length, against the hip drive's
+  ``peak_torque_nm`` (`_stance_drag_problems`). The belt-adapted gait is not held to it.
 """
 
 from __future__ import annotations
@@ -56,6 +60,9 @@ __all__ = [
 TRACKING_MODES: tuple[str, ...] = ("passive", "active-assist")
 #: Scenarios in which the feet carry the body (mirrors sim's defaults for body-weight support).
 LOADED_FEET_BWS_PCT: dict[str, float] = {"treadmill": 30.0, "hemiplegic": 30.0, "overground": 0.0}
+#: Sole-to-ground sliding friction of the simulator's contacts (sim._mjcf.BELT_FRICTION[0]).
+SOLE_FRICTION = 1.0
+STANDARD_GRAVITY_M_S2 = 9.81
 #: Overshoot assumed for a controller whose damping is not computed here.
 UNKNOWN_OVERSHOOT = 1.5
 #: Sampling step of the reference (s) and how much of it is checked.
@@ -77,7 +84,7 @@ class InfeasiblePlanError(ValueError):
 
 @dataclass(frozen=True)
 class JointProblem:
-    kind: str  # "speed" | "range_of_motion" | "ankle_moment"
+    kind: str  # "speed" | "range_of_motion" | "ankle_moment" | "loaded_stance"
     joint: str
     required: float
     allowed: float
@@ -136,15 +143,24 @@ class Feasibility:
                 text += " in this scenario, or run it with the legs free: scenario suspended"
         if self.min_period_s is not None:
             text += f"; or a cycle period of at least {self.min_period_s:.2f} s (period_s)"
-        if worst.joint in self.shaped:
-            want, kept = self.shaped[worst.joint]
-            text += (
-                f". The normative {worst.joint} asks {want:.2f} rad/s at this cadence; to fit "
-                f"its drive the gait keeps only {kept:.0%} of its excursion"
-            )
-        others = [p.describe() for p in self.problems if p is not worst]
+        # one line per kind of problem and joint: the other leg's twin is not repeated
+        seen = {(worst.kind, worst.joint.partition("_")[2])}
+        others = []
+        for p in self.problems:
+            key = (p.kind, p.joint.partition("_")[2])
+            if p is not worst and key not in seen:
+                seen.add(key)
+                others.append(p)
         if others:
-            text += ". Also " + "; ".join(others[:2])
+            text += ". Also " + "; ".join(p.describe() for p in others[:2])
+        for p in (worst, *others):
+            if p.joint in self.shaped:
+                want, kept = self.shaped[p.joint]
+                text += (
+                    f". The normative {p.joint} asks {want:.2f} rad/s at this cadence; to fit "
+                    f"its drive the gait keeps only {kept:.0%} of its excursion"
+                )
+                break
         return text
 
 
@@ -347,6 +363,15 @@ def assess_plan(
                     )
                 )  # fmt: skip
 
+    # loaded stance: the normative curves do not follow the ground under the loaded foot
+    if (
+        spec.mode == "passive"
+        and spec.trajectory == "gait"
+        and not belt
+        and bws_default is not None
+    ):
+        problems.extend(_stance_drag_problems(spec, profile, act, cfg, patient, bws_default))
+
     shaped: dict[str, tuple[float, float]] = {}
     if spec.trajectory == "gait" and not belt and problems:
         # what the normative curves ask before the gait shrinks them to the drives' speed
@@ -376,6 +401,47 @@ def assess_plan(
     return result
 
 
+def _stance_drag_problems(
+    spec: Any,
+    profile: Any,
+    act: Sequence[str],
+    cfg: SafetyConfig,
+    patient: dict[str, Any],
+    bws_default: float,
+) -> list[JointProblem]:
+    """The hip moment the normative gait needs on loaded feet, against the hip drive's peak.
+
+    The normative curves are a free walker's joint angles: they do not move the stance foot
+    with the ground under it (a belt at its speed, a floor the pelvis is not carried over), so
+    a passive patient's loaded foot sticks and the hip must drag it: sole friction ``μ`` ×
+    the weight the feet carry × the leg's length (hip to sole). Why this estimate and not the
+    normative hip moment (Schwartz 2008, ~1 N·m/kg, ~50 N·m here): a walker's own stance
+    moves the body over a foot at rest; here the body is held and the foot must slide.
+    Measured (8 s, 1.75 m / 74 kg, every device and speed class, docs/notes/control.md
+    session 3): the normative gait never tracks on loaded feet (hip 30-46° rms, the hip drive
+    at its peak, or an e-stop); the belt-adapted gait moves the stance foot at the belt's
+    speed and is not held to it."""
+    bws = (spec.sim or {}).get("body_weight_support_pct")
+    bws_pct = float(bws_default if bws is None else bws)
+    carried_n = float(patient["mass_kg"]) * (1.0 - bws_pct / 100.0) * STANDARD_GRAVITY_M_S2
+    seg = profile.segment_lengths_m(patient)
+    leg_m = float(seg["thigh"] + seg["shank"] + seg.get("ankle_height", 0.0))
+    need = SOLE_FRICTION * carried_n * leg_m
+    out: list[JointProblem] = []
+    for j, name in enumerate(act):
+        if name.partition("_")[2] != "hip_flexion" or need <= cfg.tau_limit_nm[j]:
+            continue
+        out.append(
+            JointProblem(
+                "loaded_stance", name, need, float(cfg.tau_limit_nm[j]), "N·m",
+                f"the normative stance drags the loaded foot: friction {SOLE_FRICTION:g} × "
+                f"{carried_n:.0f} N carried ({bws_pct:g} % body-weight support) × {leg_m:.2f} m "
+                f"leg",
+            )
+        )  # fmt: skip
+    return out
+
+
 def _variant(spec: Any, speed: str, belt: bool | None, period_s: float | None = None) -> Any:
     prm = dict(spec.parameters)
     prm["period_s"] = period_s
@@ -391,7 +457,7 @@ def fastest_feasible_speed(
 ) -> tuple[str, bool] | None:
     """(speed class, belt-adapted) of the fastest feasible variant of ``spec`` no faster than
     its own class: the classes from its own down, the plan's own gait first, then (on the
-    treadmill, for a device with one) the belt-adapted gait; None if none is feasible.
+    treadmill) the belt-adapted gait; None if none is feasible.
     ``period_s`` is dropped (each class's own)."""
     from therapy.treadmill_gait import uses_treadmill_gait
 
@@ -399,7 +465,8 @@ def fastest_feasible_speed(
         return None
     own = uses_treadmill_gait("gait", spec.scenario, spec.parameters.get("trajectory_options"))
     variants = [own]
-    if spec.scenario == "treadmill" and not own and profile.features.get("treadmill"):
+    # the belt is the treadmill scenario's (the simulator's), so any device may walk on it
+    if spec.scenario == "treadmill" and not own:
         variants.append(True)
     classes = list(reversed(GAIT_SPEEDS[: GAIT_SPEEDS.index(spec.speed) + 1]))
     for belt in variants:

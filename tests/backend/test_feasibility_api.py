@@ -41,7 +41,9 @@ def test_infeasible_plan_and_session_are_refused_with_the_reason(api: Api) -> No
         r = api.client.post(f"{V1}/{path}", headers=h, json=body)
         assert r.status_code == 422, r.text
         msg = r.json()["detail"][0]["msg"]
-        assert "ankle_dorsiflexion" in msg and "needs" in msg and "allowed" in msg, msg
+        # the worst problem first (the hip dragging the loaded foot), then the ankle's
+        assert "hip_flexion loaded stance: needs" in msg and "N·m, allowed" in msg, msg
+        assert "ankle_dorsiflexion ankle moment: needs" in msg, msg
         assert "Fastest feasible speed class: VerySlow" in msg, msg
     # the belt-adapted gait at Free: refused on the knee's speed, in rad/s
     body = plan | {"parameters": {"speed": "Free", "belt_adapted": True}}
@@ -128,7 +130,8 @@ def test_scenario_is_validated_and_the_legs_free_are_offered(api: Api) -> None:
     assert r.status_code == 422, r.text
     msg = r.json()["detail"][0]["msg"]
     assert "scenario must be one of suspended, treadmill" in msg and "'moon'" in msg, msg
-    # the loaded treadmill (the default scenario): no speed class fits the ankle push-off
+    # the loaded treadmill (the default scenario): no speed class fits (the normative gait's
+    # loaded stance and ankle push-off, the belt-adapted gait's knee speed)
     r = api.client.post(f"{V1}/sessions", headers=h, json=body)
     assert r.status_code == 422, r.text
     assert "or run it with the legs free: scenario suspended" in r.text, r.text

@@ -277,7 +277,9 @@ def _estop_session(device: str) -> tuple[Any, Any, Any, Any]:
     }
     spec = normalise_plan(plan)
     exo = make_session_device(spec)
-    cols, report, res = run_plan(spec, device=exo)
+    # full-7dof's case walks the normative gait (refused at plan time since session 3: the
+    # loaded stance foot is dragged); what is tested here is the e-stop, not the tracking
+    cols, report, res = run_plan(spec, device=exo, check_feasibility=False)
     return exo, cols, report, res
 
 

@@ -117,3 +117,89 @@ def test_refusal_on_the_loaded_treadmill_offers_the_legs_free_when_no_speed_clas
     tm3 = SessionSpec(device="treadmill-3dof", speed="Free", duration_s=20)
     res = assess_plan(tm3, load_device("treadmill-3dof"), suggest=True)
     assert res.fastest_feasible == "VerySlow" and "scenario suspended" not in res.message
+
+
+def test_normative_gait_on_the_loaded_treadmill_is_refused_on_full_7dof() -> None:
+    """The dashboard's old default for full-7dof (passive normative gait, treadmill, Free):
+    it completes, but the loaded stance foot is dragged and the hip drive sits at its peak
+    (37° rms). Refused on the hip's loaded-stance moment, offering the belt-adapted gait."""
+    profile = load_device("full-7dof")
+    spec = SessionSpec(device="full-7dof", speed="Free", duration_s=20)
+    with pytest.raises(InfeasiblePlanError) as err:
+        build_kernel(spec, profile, warm=False)
+    msg = str(err.value)
+    assert "hip_flexion loaded stance" in msg and "allowed 150.00 N·m" in msg, msg
+    assert (
+        'Fastest feasible speed class: VerySlow with trajectory_options {"belt_adapted": true}'
+        in msg
+    )
+    # the estimate: sole friction × carried weight × leg length
+    res = err.value.result
+    p = next(p for p in res.problems if p.kind == "loaded_stance")
+    seg = profile.segment_lengths_m(spec.patient)
+    leg_m = seg["thigh"] + seg["shank"] + seg["ankle_height"]
+    carried_n = float(spec.patient["mass_kg"]) * 0.7 * 9.81
+    assert p.required == pytest.approx(carried_n * leg_m)
+    # the same plan with the legs free is not held to it
+    assert assess_plan(SessionSpec(device="full-7dof", speed="Free", scenario="suspended",
+                                   duration_s=20), profile).feasible  # fmt: skip
+
+
+def test_sole_friction_is_the_simulators() -> None:
+    pytest.importorskip("mujoco")
+    from sim._mjcf import BELT_FRICTION
+    from therapy.feasibility import SOLE_FRICTION
+
+    assert BELT_FRICTION[0] == SOLE_FRICTION
+
+
+#: (device, scenario, speed, belt-adapted): a representative set of what the check covers —
+#: each verdict kind (loaded stance, ankle moment, speed, accepted) on each scenario kind
+VERDICT_CASES = [
+    ("full-7dof", "treadmill", "Free", False),  # loaded stance (the old dashboard default)
+    ("full-7dof", "treadmill", "VerySlow", True),  # accepted: the new default
+    ("full-7dof", "treadmill", "Slow", True),  # knee speed
+    ("full-7dof", "suspended", "Free", False),  # accepted: the legs free
+    ("treadmill-3dof", "treadmill", "VerySlow", True),  # accepted: its default
+    ("hemiplegic-2dof", "treadmill", "Free", False),  # loaded stance, one driven leg
+    ("loadcarry-2dof", "overground", "VerySlow", False),  # loaded stance, no belt
+    ("hiprot-4dof", "suspended", "Fast", False),  # accepted
+]
+
+
+@pytest.mark.parametrize(("device", "scenario", "speed", "belt"), VERDICT_CASES)
+def test_verdict_agrees_with_a_short_headless_run(
+    device: str, scenario: str, speed: str, belt: bool
+) -> None:
+    """Accepted ⇔ the plan tracks in simulation: completes without a fault and every driven
+    sagittal joint within 5° rms and 15° max (tests/sim/test_belt.py's bar). 8 s runs: the
+    full blends the check samples (shorter sessions squeeze them)."""
+    pytest.importorskip("mujoco")
+    from backend.cli.simulate import normalise_plan, run_plan
+
+    plan = {
+        "device": device, "scenario": scenario, "mode": "passive", "trajectory": "gait",
+        "speed": speed, "duration_s": 8.0, "patient": {"height_m": 1.75, "mass_kg": 74.0},
+        "seed": 0, "parameters": {"trajectory_options": {"belt_adapted": belt}},
+    }  # fmt: skip
+    spec = normalise_plan(plan)
+    verdict = assess_plan(spec, load_device(device))
+    _cols, report, _res = run_plan(spec, check_feasibility=False)
+    sagittal = [
+        j
+        for n, j in report["joints"].items()
+        if n.endswith(("hip_flexion", "knee_flexion", "ankle_dorsiflexion"))
+        and j["tracking_rms_deg"] is not None  # an undriven leg has no reference
+    ]
+    assert sagittal
+    rms = max(j["tracking_rms_deg"] for j in sagittal)
+    worst = max(j["tracking_max_deg"] for j in sagittal)
+    tracks = (
+        report["run"]["status"] == "completed"
+        and not report["faults"]["events"]
+        and rms < 5.0
+        and worst < 15.0
+    )
+    assert verdict.feasible == tracks, (
+        verdict.message, report["run"]["status"], f"{rms:.1f}° rms, {worst:.1f}° max"
+    )  # fmt: skip
