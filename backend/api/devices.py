@@ -2,7 +2,9 @@
 
 from __future__ import annotations
 
+from collections.abc import Mapping
 from functools import cache
+from typing import Any
 
 from backend.schemas.devices import DeviceOut, JointOut
 
@@ -51,3 +53,31 @@ def device_view(name: str) -> DeviceOut:
         default_gait_speed=str(profile.features.get("default_gait_speed", "Free")),
         default_belt_adapted=bool(profile.features.get("default_belt_adapted", False)),
     )
+
+
+def with_gait_defaults(
+    device: str, mode: str, trajectory: str, parameters: Mapping[str, Any] | None
+) -> dict[str, Any]:
+    """A guided gait on the treadmill (the default setting) that names no speed gets the
+    device profile's own treadmill defaults (``default_gait_speed``, ``default_belt_adapted``:
+    what the dashboard's form fills in), so an API client's plan walks as the form's does
+    instead of being refused at the generic ``Free``. Explicit values are kept."""
+    from therapy.devices import load_device
+
+    prm = dict(parameters or {})
+    if (
+        trajectory != "gait"
+        or mode not in ("passive", "active-assist")
+        or prm.get("scenario", "treadmill") != "treadmill"
+        or "speed" in prm
+    ):
+        return prm
+    features = load_device(device).features
+    if "default_gait_speed" not in features:
+        return prm
+    prm["speed"] = str(features["default_gait_speed"])
+    options = prm.get("trajectory_options")
+    named = "belt_adapted" in prm or (isinstance(options, Mapping) and "belt_adapted" in options)
+    if features.get("default_belt_adapted") and not named:
+        prm["belt_adapted"] = True
+    return prm

@@ -206,7 +206,7 @@ def test_plan_progression_changes_parameters_session_by_session(api: Api) -> Non
             "device": device,
             "mode": "passive",
             "trajectory": "gait",
-            "parameters": {"speed": "Free"},
+            "parameters": {"speed": "Free", "scenario": "suspended"},
             "duration_s": 10,
             "progression": [{"parameter": "speed", "step_per_session": 1}],
         },

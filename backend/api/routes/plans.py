@@ -16,7 +16,7 @@ from backend.api.deps import (
     get_patient_for_user,
     get_plan_for_user,
 )
-from backend.api.devices import check_device
+from backend.api.devices import check_device, with_gait_defaults
 from backend.api.errors import error_responses
 from backend.api.routes.patients import IfMatch, parse_if_match
 from backend.db import crud
@@ -142,6 +142,7 @@ def list_plans(
 def create_plan(body: PlanCreate, request: Request, db: SessionDep, user: Clinician) -> PlanOut:
     patient = get_patient_for_user(db, user, body.patient_id, request)
     check_device(body.device)
+    body.parameters = with_gait_defaults(body.device, body.mode, body.trajectory, body.parameters)
     check_feasible(
         patient, device=body.device, mode=body.mode, trajectory=body.trajectory,
         parameters=body.parameters, duration_s=body.duration_s,

@@ -25,7 +25,7 @@ from backend.api.deps import (
     get_plan_for_user,
     get_session_for_user,
 )
-from backend.api.devices import check_device
+from backend.api.devices import check_device, with_gait_defaults
 from backend.api.errors import error_responses
 from backend.api.routes.plans import check_session_feasible
 from backend.config import Settings
@@ -182,7 +182,6 @@ def list_sessions(
 def create_session(
     body: SessionCreate, request: Request, db: SessionDep, user: Clinician
 ) -> SessionOut:
-    data = body.model_dump()
     if body.plan_id is None:
         assert body.patient_id is not None
         get_patient_for_user(db, user, body.patient_id, request)
@@ -190,6 +189,11 @@ def create_session(
         get_plan_for_user(db, user, body.plan_id, request)
     if body.device is not None:
         check_device(body.device)
+        if body.plan_id is None and body.mode is not None and body.trajectory is not None:
+            body.parameters = with_gait_defaults(
+                body.device, body.mode, body.trajectory, body.parameters
+            )
+    data = body.model_dump()
     check_session_feasible(db, user, request, body)  # 422 for a plan known to fault
     row = crud.create_session(db, user=user, data=data)
     crud.add_event(db, session_id=row.id, kind="scheduled", user=user)
