@@ -50,7 +50,11 @@ def _world(api: Api) -> World:
                 db,
                 user=user,
                 data={"patient_id": p.id, "name": "plan", "device": device, "mode": "passive",
-                      "trajectory": "gait", "parameters": {"speed": "Free"}, "duration_s": 10.0,
+                      # full-7dof's walking default (its normative gait on the treadmill is
+                      # refused at plan time)
+                      "trajectory": "gait",
+                      "parameters": {"speed": "VerySlow", "belt_adapted": True},
+                      "duration_s": 10.0,
                       "progression": []},
             )  # fmt: skip
             s = crud.create_session(db, user=user, data={"plan_id": plan.id})

@@ -280,7 +280,9 @@ def test_the_product_loop_runs_on_the_simulator_in_a_worker(tmp_path: Path) -> N
     runner = ProcessSessionRunner()  # EXO_DEVICE=sim, therapy.loop
     sink = Sink()
     s = spec(tmp_path, duration_s=1.0)
+    # full-7dof's walking default on the treadmill (its normative gait there is refused)
     s.update(device="full-7dof", trajectory="gait")
+    s["parameters"] = {"speed": "VerySlow", "belt_adapted": True}
     with pytest.raises(ValueError, match="mode"):
         bad: Any = {**s, "mode": "levitate"}
         runner.start(bad, sink)  # refused before any process starts

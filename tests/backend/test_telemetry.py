@@ -182,7 +182,8 @@ def test_a_simulated_session_takes_at_most_60_percent_of_raw_float32(tmp_path: P
         "mode": "passive",
         "trajectory": "gait",
         "duration_s": 3.0,
-        "parameters": {"scenario": "treadmill"},
+        # full-7dof's walking default on the treadmill (its normative gait there is refused)
+        "parameters": {"scenario": "treadmill", "speed": "VerySlow", "belt_adapted": True},
         "patient": {"height_m": 1.75, "mass_kg": 72.0, "affected_side": "right"},
         "telemetry_dir": str(tmp_path),
     }

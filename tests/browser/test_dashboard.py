@@ -417,7 +417,8 @@ def _scheduled_session(client: httpx.Client, patient_id: int) -> int:
         json={
             "patient_id": patient_id, "device": "full-7dof", "mode": "passive",
             "trajectory": "gait", "duration_s": 30,
-            "parameters": {"speed": "Free", "scenario": "treadmill"},
+            # full-7dof's walking default (its normative gait on the treadmill is refused)
+            "parameters": {"speed": "VerySlow", "belt_adapted": True, "scenario": "treadmill"},
         },
     )  # fmt: skip
     r.raise_for_status()
