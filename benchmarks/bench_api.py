@@ -277,7 +277,7 @@ def session_lateness(
         sid = c.post(
             "/api/v1/sessions",
             json={"patient_id": patient_id, "device": "full-7dof", "mode": "passive",
-                  "trajectory": "gait", "duration_s": seconds, "parameters": {"speed": "Free"}},
+                  "trajectory": "gait", "duration_s": seconds, "parameters": {"speed": "VerySlow", "belt_adapted": True}},
         ).json()["id"]  # fmt: skip
         started = c.post(f"/api/v1/sessions/{sid}/start")
         assert started.status_code == 200, f"start: {started.status_code} {started.text}"

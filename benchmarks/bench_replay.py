@@ -9,7 +9,7 @@
    columns, recompute, compare with the stored report, write report.json / replay.json) and
    as the command itself in a fresh process (start-up and imports included). Target ≥ 200×
    real time. Floor: reading the Parquet file alone (``pyarrow.parquet.read_table``).
-2. Re-simulation of ``full-7dof`` (passive gait, 20 s) as ``exo resimulate`` runs it
+2. Re-simulation of ``full-7dof`` (passive gait on the treadmill at its walking default, 20 s) as ``exo resimulate`` runs it
    (``backend.cli.resimulate.resimulate`` on a recorded folder: run, write, check the
    telemetry). Target ≥ 50× real time. Floors: the bare loop (``LoopRunner(paced=False)``
    on the same plan: what the re-simulation path adds is the difference) and bare
@@ -174,7 +174,15 @@ def bench_resim(duration_s: float) -> dict[str, Any]:
     from therapy.metrics import dumps_report
 
     plan = sims.normalise_plan(
-        {"device": "full-7dof", "mode": "passive", "duration_s": duration_s, "seed": 0}
+        {
+            "device": "full-7dof",
+            "mode": "passive",
+            "duration_s": duration_s,
+            "seed": 0,
+            # the device's treadmill walking default (the normative Free gait is refused there)
+            "speed": "VerySlow",
+            "parameters": {"belt_adapted": True},
+        }  # fmt: skip
     )
     sims.run_plan(sims.normalise_plan({**plan, "duration_s": 0.05}))  # warm imports/caches
 

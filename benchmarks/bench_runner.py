@@ -82,7 +82,7 @@ def _session(
         "device": "full-7dof",
         "mode": "passive",
         "trajectory": "gait",
-        "parameters": {},
+        "parameters": {"speed": "VerySlow", "belt_adapted": True},  # its treadmill default
         "duration_s": seconds,
         "strides": None,
         "patient": {"height_m": 1.75, "mass_kg": 72.0, "affected_side": "right", "rom_rad": {}},
