@@ -1085,9 +1085,11 @@ def build_kernel(
         else tuple(profile.actuated_joint_names(side if side != "none" else "right"))
     )
     if model is None:
-        model = device_model(profile, patient, friction=spec.friction)
+        model = device_model(profile, patient, friction=spec.friction, actuated_joint_names=act)
     if exo_model is None:
-        exo_model = device_model(profile, patient, with_patient=False, friction=spec.friction)
+        exo_model = device_model(
+            profile, patient, with_patient=False, friction=spec.friction, actuated_joint_names=act
+        )
     prm = spec.parameters
     hold = int(prm.get("model_every_ticks", 10))
     # per-tick compensation at the measured pose: the gravity model every `hold` ticks

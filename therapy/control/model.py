@@ -247,17 +247,24 @@ def device_model(
     with_patient: bool = True,
     friction: bool = True,
     coupling_fns: Mapping[str, Callable[[FloatArray], FloatArray]] | None = None,
+    actuated_joint_names: Sequence[str] | None = None,
 ) -> DeviceModel:
     """The model of a `therapy.devices` profile: exo + patient limbs, or the exo alone.
 
     ``coupling_fns`` (side → f(q_knee) in m) replaces the profile's knee-displacement curve, e.g.
-    with the one a simulator or a calibrated device really follows.
+    with the one a simulator or a calibrated device really follows. ``actuated_joint_names``:
+    the joints the device really drives when not the profile's own set (e.g. one leg of a
+    two-leg device in the hemiplegic setting); a leg it does not drive is left out.
     """
     legs = ("left", "right")
     leg_names = tuple(profile.leg_joint_names)
     joint_names = [f"{s}_{j}" for s in legs for j in leg_names]
     affected = _get(patient, "affected_side", "right") if patient is not None else "right"
-    actuated = list(profile.actuated_joint_names(affected if affected in legs else "right"))
+    actuated = (
+        list(actuated_joint_names)
+        if actuated_joint_names is not None
+        else list(profile.actuated_joint_names(affected if affected in legs else "right"))
+    )
     chains = {}
     couplings: dict[str, list[Coupling]] = {}
     for side in legs:
