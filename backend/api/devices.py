@@ -58,7 +58,7 @@ def device_view(name: str) -> DeviceOut:
 def with_gait_defaults(
     device: str, mode: str, trajectory: str, parameters: Mapping[str, Any] | None
 ) -> dict[str, Any]:
-    """A guided gait on the treadmill (the default setting) that names no speed gets the
+    """A passive gait on the treadmill (the default setting) that names no speed gets the
     device profile's own treadmill defaults (``default_gait_speed``, ``default_belt_adapted``:
     what the dashboard's form fills in), so an API client's plan walks as the form's does
     instead of being refused at the generic ``Free``. Explicit values are kept."""
@@ -67,7 +67,7 @@ def with_gait_defaults(
     prm = dict(parameters or {})
     if (
         trajectory != "gait"
-        or mode not in ("passive", "active-assist")
+        or mode != "passive"  # the defaults are the passive gait's (feasibility-checked)
         or prm.get("scenario", "treadmill") != "treadmill"
         or "speed" in prm
     ):
