@@ -266,6 +266,15 @@ def load(
     return out
 
 
+#: The session's setting (``--session-setting``): the treadmill at full-7dof's walking default,
+#: or the legs free (paper 002's setting, the normative Free gait).
+SESSION_PARAMETERS = {
+    "treadmill": {"speed": "VerySlow", "belt_adapted": True},
+    "suspended": {"speed": "Free", "scenario": "suspended"},
+}
+SESSION_SETTING = "treadmill"
+
+
 def session_lateness(
     base: str, token: str, patient_id: int, seconds: float, during: Any = None
 ) -> dict[str, Any]:
@@ -277,7 +286,7 @@ def session_lateness(
         sid = c.post(
             "/api/v1/sessions",
             json={"patient_id": patient_id, "device": "full-7dof", "mode": "passive",
-                  "trajectory": "gait", "duration_s": seconds, "parameters": {"speed": "VerySlow", "belt_adapted": True}},
+                  "trajectory": "gait", "duration_s": seconds, "parameters": SESSION_PARAMETERS[SESSION_SETTING]},
         ).json()["id"]  # fmt: skip
         started = c.post(f"/api/v1/sessions/{sid}/start")
         assert started.status_code == 200, f"start: {started.status_code} {started.text}"
@@ -321,8 +330,11 @@ def main() -> int:
     ap.add_argument("--seconds", type=float, default=8.0)
     ap.add_argument("--connections", type=int, default=32)
     ap.add_argument("--no-session", action="store_true")
+    ap.add_argument("--session-setting", choices=tuple(SESSION_PARAMETERS), default="treadmill")
     ap.add_argument("--serve", nargs=3, metavar=("URL", "PORT", "DATA_DIR"), help=argparse.SUPPRESS)
     args = ap.parse_args()
+    global SESSION_SETTING
+    SESSION_SETTING = args.session_setting
     if args.serve:
         serve(args.serve[0], int(args.serve[1]), args.serve[2])
         return 0
