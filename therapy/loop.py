@@ -644,7 +644,14 @@ class ControlKernel:
         dt, b = self.dt_s, self.block_ticks
         last = int(math.ceil(self.spec.duration_s / dt)) + b + 2
         blend_in_end = min(int(math.ceil(traj.blend_in_s / dt)) + b + 2, last)
-        start_out = max(int(math.floor(traj.end_s / dt)) - b - 2, blend_in_end)
+        # the plan's own end leaves the cycle table where it blends out, or earlier where it
+        # slows down by itself (the belt-adapted gait's stop): plan from there
+        steady_end_s = traj.end_s
+        stop_s = getattr(traj, "stop_s", None)
+        stopping = getattr(traj, "_stopping", None)
+        if stop_s is not None and stopping is not None and stopping():
+            steady_end_s = min(steady_end_s, float(stop_s))
+        start_out = max(int(math.floor(steady_end_s / dt)) - b - 2, blend_in_end)
         spans = [] if blend_out_only else [(0, blend_in_end, False)]
         for seg in kept:
             seg.traj = traj

@@ -338,3 +338,40 @@ def test_deferred_reference_acceptance_hands_the_supervisor_every_last_reference
     k.flush_reference()
     assert np.array_equal(sv._ref_prev, last_ref)
     assert seen_fills >= 5 and k.blocks_filled > 5
+
+
+def test_a_belt_adapted_session_plans_its_own_slow_down_ahead() -> None:
+    """The belt-adapted gait slows down by itself before its end: that stretch is planned in
+    `warm_up` like the blend-out (a live block of references + feed-forward costs ~3 ms on
+    full-7dof, i.e. late ticks at the end of every such session in the runner), with the
+    references a live sampling gives."""
+    from backend.services.device_factory import make_session_device
+    from backend.services.runner import TherapyLoop, loop_spec
+
+    spec = loop_spec(
+        {
+            "device": "full-7dof", "mode": "passive", "trajectory": "gait", "duration_s": 12,
+            "parameters": {"speed": "VerySlow", "belt_adapted": True},
+            "patient": {"height_m": 1.75, "mass_kg": 72.0, "affected_side": "right",
+                        "rom_rad": {}},
+        }
+    )  # fmt: skip
+    loop = TherapyLoop(spec, make_session_device(spec))
+    k = loop.kernel
+    loop.device.start()
+    loop.prepare()
+    refs = []
+    cols = [loop.columns.index(f"q_ref_rad.{j}") for j in k.actuated_joint_names]
+    while not loop.finished:
+        refs.append(loop.step(0.0)[cols].copy())
+    traj_stop_s = getattr(k.trajectory, "stop_s", None)
+    assert traj_stop_s is not None and traj_stop_s < spec.duration_s - 1.0  # it slows down
+    live = k.blocks_filled - k.blocks_from_table - k.blocks_from_segments
+    assert live == 0 and k.blocks_from_segments >= 10, (live, k.blocks_from_segments)
+    # the planned references are the trajectory's own samples
+    traj = k.trajectory
+    n = len(k.actuated_joint_names)
+    ticks = np.arange(int(traj_stop_s / 1e-3), len(refs) - 10)
+    q = np.empty((ticks.size, n))
+    traj.sample_block(ticks * 1e-3, q, np.empty_like(q), np.empty_like(q))
+    assert np.abs(np.array(refs)[ticks] - q).max() < 1e-9
