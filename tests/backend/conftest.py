@@ -199,6 +199,13 @@ def make_api(make_settings: SettingsFactory, db_url: str) -> Iterator[ApiFactory
 
 
 @pytest.fixture
+def product_api(make_api: ApiFactory, monkeypatch: pytest.MonkeyPatch) -> Api:
+    """An API whose runner runs the product loop (the real worker), not the test loop."""
+    monkeypatch.delenv("EXO_RUNNER_LOOP", raising=False)
+    return make_api(start_runner=True)
+
+
+@pytest.fixture
 def api(make_api: ApiFactory) -> Api:
     """An app without a session runner (records and authorization only)."""
     return make_api()

@@ -11,19 +11,11 @@ from typing import Any
 
 import c3d
 import pyarrow.parquet as pq
-import pytest
 
 from tests.backend.conftest import TEST_PASSWORD, Api, patient_body
 
 V1 = "/api/v1"
 DEVICE = "treadmill-3dof"
-
-
-@pytest.fixture
-def product_api(make_api: Any, monkeypatch: pytest.MonkeyPatch) -> Api:
-    monkeypatch.delenv("EXO_RUNNER_LOOP", raising=False)  # the product loop, no test loop
-    api: Api = make_api(start_runner=True)
-    return api
 
 
 def _wait(api: Api, h: dict[str, str], sid: int, until: Any, timeout_s: float) -> dict[str, Any]:

@@ -4,33 +4,13 @@ applied; the worker refuses them too when the API's check is bypassed."""
 
 from __future__ import annotations
 
-import time
-from typing import Any
-
 import pytest
 
 from backend.services import SessionHalted
 from tests.backend.conftest import TEST_PASSWORD, Api, patient_body
+from tests.backend.test_api_flow import _wait
 
 V1 = "/api/v1"
-
-
-@pytest.fixture
-def product_api(make_api: Any, monkeypatch: pytest.MonkeyPatch) -> Api:
-    monkeypatch.delenv("EXO_RUNNER_LOOP", raising=False)  # the product loop, no test loop
-    api: Api = make_api(start_runner=True)
-    return api
-
-
-def _wait(api: Api, h: dict[str, str], sid: int, until: Any, timeout_s: float) -> dict[str, Any]:
-    deadline = time.monotonic() + timeout_s
-    row: dict[str, Any] = {}
-    while time.monotonic() < deadline:
-        row = api.client.get(f"{V1}/sessions/{sid}", headers=h).json()
-        if until(row):
-            return row
-        time.sleep(0.05)
-    raise AssertionError(f"timed out; last: {row}")
 
 
 def test_a_safety_stopped_session_cannot_be_resumed_or_changed(product_api: Api) -> None:
