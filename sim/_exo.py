@@ -296,7 +296,7 @@ class SimulatedExo(SafeContext):
             self._kd_binom = np.array([1.0, 5.0, 10.0, 10.0, 5.0])
             self._kd_pow = np.arange(5, 0, -1, dtype=float)  # 5 − i for i = 0..4
             self._kd_c5binom = self._kd_c[5] * self._kd_binom
-            self._kd_xc = [0.0] * len(eqs)
+            self._kd_xc = np.zeros(len(eqs))  # an array: the compiled tick updates it too
             self._eq_data = m.eq_data
             self._set_couplings()
 
@@ -1021,6 +1021,112 @@ class SimulatedExo(SafeContext):
                 biasprm[self._belt_act, 2] = 0.0
         self._t = float(ts[-1]) + self._dt
         if d.time != self._t:
+            self._check_diverged()
+
+    def compiled_io(self) -> dict[str, Any] | None:
+        """What `therapy.compiled_tick` needs to run this device's read/command/advance in
+        compiled code: the MjData views and index arrays those methods use, or None where a
+        tick computes something in Python (sensor noise or quantisation, the patient's
+        spasticity, fatigue, harness or balance assist, a patient intent that is neither
+        constant nor a table). The views stay valid until `reset`."""
+        if not self._plain or self._per_tick_extras or self._closed:
+            return None
+        if self._pat_tab is None and not self._pat_const:
+            return None
+        n, n_act = self._n, len(self._act_names)
+        # the patient's torque per joint: one actuator each (or none), as _act_map has it
+        self._no_schedule = (np.zeros(0), np.zeros((0, self._ctrl_pat.size)))
+        pat_act = np.full(n, -1, dtype=np.intp)
+        pat_act[self._pat_pos] = self._pat_act
+        empty = np.zeros((0, 0))
+        return {
+            "model": self.model,
+            "data": self.data,
+            "qpos": self.data.qpos,
+            "qvel": self.data.qvel,
+            "act_force": self.data.actuator_force,
+            "qfrc_passive": self.data.qfrc_passive,
+            "eq_data": self.model.eq_data,
+            "qadr": self._qadr,
+            "dadr": self._dadr,
+            "touch": self._touch_flat,
+            "force_moment": self._force_moment,
+            "airborne": self._airborne,
+            "ctrl_dev": self._ctrl_dev,
+            "ctrl_pat": self._ctrl_pat,
+            "inv_gear": self._inv_gear,
+            "peak_nm": self._peak,
+            "pat_act": pat_act,
+            "pat_tab": self._pat_tab if self._pat_tab is not None else empty,
+            "pat_tab_from_s": self._pat_from if self._pat_tab is not None else math.inf,
+            "pat_period_s": self._pat_period if self._pat_tab is not None else 1.0,
+            "pat_rows": self._pat_rows if self._pat_tab is not None else 1,
+            "pat_lag_s": self._pat_lag if self._pat_tab is not None else 0.0,
+            "belt_d": self._belt_d,
+            "belt_q": self._belt_q,
+            "belt_wrap_m": _BELT_WRAP_M,
+            "kd_eq": self._eq_ids if self._coupled else np.zeros(0, dtype=np.intp),
+            "kd_qa": self._eq_knee_q if self._coupled else np.zeros(0, dtype=np.intp),
+            "kd_xc": self._kd_xc if self._coupled else np.zeros(0),
+            "kd_c": self._kd_c if self._coupled else np.zeros(6),
+            "kd_c5binom": self._kd_c5binom if self._coupled else np.zeros(5),
+            "kd_pow": self._kd_pow if self._coupled else np.zeros(5),
+            "kd_reexpand_rad": COUPLING_REEXPAND_RAD,
+            "harness_dof": self._harness_dof,
+            "cop_min_force_n": _COP_MIN_FORCE_N,
+            "n_dev": n,
+            "n_act": n_act,
+        }
+
+    def compiled_ready(self) -> bool:
+        """The device can take a compiled stretch now: started, not e-stopped, no fault or
+        saturation pending, the belt on its constant speed."""
+        return (
+            self._started
+            and not self._estopped
+            and not self._closed
+            and not self._faults
+            and not self._sat_any
+        )
+
+    def compiled_dynamic(self) -> tuple[float, float, float]:
+        """(device time, belt speed setting, the belt's constant speed holds until) for a
+        compiled stretch (`compiled_io`)."""
+        return self._t, self._belt_v, self._belt_steady_until
+
+    def compiled_schedule(self, n: int) -> tuple[Float, Float]:
+        """What advance() would compute in Python over the next ``n`` ticks (device times t,
+        t + dt, … summed as advance() sums them), for a compiled stretch: the belt's velocity
+        where it is off its constant speed (a ramp, a pause, a stop; else an empty array),
+        and the patient's servo targets before its table starts (else empty). Both are pure
+        functions of time here (`compiled_io` refuses a patient with variability)."""
+        t = self._t
+        belt_off = self._belt_d >= 0 and t + n * self._dt >= self._belt_steady_until
+        pat_off = self._pat_tab is not None and t < self._pat_from
+        if not (belt_off or pat_off):  # the usual stretch: nothing to compute here
+            return self._no_schedule
+        ts = [t]
+        for _ in range(n - 1):
+            t = t + self._dt
+            ts.append(t)
+        belt = np.zeros(0)
+        if self._belt_d >= 0 and ts[-1] >= self._belt_steady_until:
+            until, v_const = self._belt_steady_until, self._belt_v
+            belt = np.array([v_const if x < until else -self.belt_speed_m_s(x) for x in ts])
+        pat = np.zeros((0, self._ctrl_pat.size))
+        if self._pat_tab is not None and ts[0] < self._pat_from:
+            before = [x for x in ts if x < self._pat_from]
+            pat = np.array([self.patient.ctrl_ref(x)[self._pat_pos] for x in before])
+        return belt, pat
+
+    def compiled_done(self, t_s: float, diverged: bool, last_tick_t_s: float) -> None:
+        """After a compiled stretch whose last tick was at ``last_tick_t_s``: the device
+        clock, the belt's return to its constant speed (as advance() notes it), and the
+        divergence check advance() makes."""
+        self._t = t_s
+        if self._belt_d >= 0 and last_tick_t_s >= self._belt_steady_until:
+            self._belt_scheduled_v(last_tick_t_s)
+        if diverged:
             self._check_diverged()
 
     def estop(self) -> None:

@@ -294,6 +294,18 @@ class Telemetry:
         self.rows += 1
         return r
 
+    def reserve(self, n: int) -> FloatArray:
+        """Up to ``n`` next rows of the current block (a view; at least one row), written by
+        the caller and then counted with `commit`."""
+        if self._row == self.block_rows:
+            self._next_block()
+        return self._block[self._row : min(self.block_rows, self._row + n)]
+
+    def commit(self, n: int) -> None:
+        """Count ``n`` rows of the last `reserve` as written."""
+        self._row += n
+        self.rows += n
+
     def _next_block(self) -> None:
         self.prepare()
         assert self._spare is not None
@@ -545,7 +557,7 @@ class ControlKernel:
         if abs(n_tab * dt - period) > 1e-9 or not traj.steady_between(taus[0], taus[-1]):
             return None
         grid = taus / dt
-        if np.max(np.abs(grid - np.rint(grid))) > 1e-6:
+        if np.max(np.abs(grid - np.rint(grid))) > _GRID_TOL_TICKS:
             return None
         tab = self._table
         if tab is None or tab.ctrl is not ctrl or tab.inner is not traj.inner:
@@ -690,7 +702,7 @@ class ControlKernel:
             return None
         grid = taus / self.dt_s
         rows = np.rint(grid)
-        if np.max(np.abs(grid - rows)) > 1e-6:
+        if np.max(np.abs(grid - rows)) > _GRID_TOL_TICKS:
             return None
         r0, r1 = int(rows[0]), int(rows[-1])
         for seg in self._segments:
@@ -773,6 +785,12 @@ class ControlKernel:
             return self._mode_code
         return MODE_CODES["estop"] if sv.fault_code else MODE_CODES["stopping"]
 
+
+#: A block's trajectory times may be this far (in ticks) off the tick grid and still take the
+#: table's (or a planned segment's) rows: the playback clock sums ``dt`` each tick, and that
+#: sum drifts off the grid by ~1e-5 ticks in 10 minutes (2e-4 in 30). 1e-3 ticks is 1 µs of
+#: trajectory time, a reference error below 5e-6 rad at gait speeds.
+_GRID_TOL_TICKS = 1e-3
 
 #: Up to this many ticks per cycle the table holds every row's mass matrix (10 s at 1 kHz ≈
 #: 16 MB on 14 joints); longer cycles compute it per block (cached by row).
@@ -986,6 +1004,19 @@ _TICK_ESTOPPED = TickInfo(True, "estopped")
 # --------------------------------------------------------------------------------------------
 # Building a kernel from a spec and a device profile
 # --------------------------------------------------------------------------------------------
+
+
+def compiled_ticks_for(kernel: ControlKernel, device: Any) -> Any:
+    """The compiled tick for this session (`therapy.compiled_tick.CompiledTicks`, built and
+    compiled now), or None: every tick then runs `control_tick`."""
+    try:
+        from therapy.compiled_tick import CompiledTicks
+    except ImportError:  # numba missing
+        return None
+    fast = CompiledTicks.for_session(kernel, device)
+    if fast is not None:
+        fast.warm()
+    return fast
 
 
 def connect_device_stop(kernel: ControlKernel, device: Any) -> None:
@@ -1309,8 +1340,13 @@ class LoopRunner:
         block_rows: int = 20,
         spin_s: float = 0.0004,
         handle_signals: bool = True,
+        compiled: bool = True,
     ) -> None:
+        """``compiled``: run the ticks `therapy.compiled_tick` covers in compiled code (the
+        same ticks, rounding aside; False: every tick in Python)."""
         self.kernel = kernel
+        self.compiled = compiled
+        self.fast_path: Any = None  # the run's `CompiledTicks`, if any (its tick counts)
         self.device = device
         connect_device_stop(kernel, device)
         self.paced = paced
@@ -1399,9 +1435,11 @@ class LoopRunner:
                 lateness.fill(0.0)  # its pages now, not in a tick
             dev.start()
             k.plan(dev.read())  # from the measured pose, before the clock starts
+            fast = self.fast_path = compiled_ticks_for(k, dev) if self.compiled else None
+            late_buf = np.zeros(tel.block_rows)
             t0 = perf()
             i = 0
-            for i in range(limit):  # noqa: B007 - i used after the loop
+            while i < limit:
                 if paced:
                     deadline = t0 + i * dt
                     now = perf()
@@ -1417,27 +1455,57 @@ class LoopRunner:
                     t_start = perf()
                 else:
                     late = 0.0
-                state = dev.read()
-                if not inbox.empty():
-                    self._drain(state.t_s)
-                row = tel.next_row()
-                cmd, info = control_tick(k, state, late, row)
-                dev.command(cmd)
-                dev.advance()
-                lateness[i] = late
-                self.last_t_s = state.t_s
-                if on_record is not None:
-                    on_record(row)
-                if on_block is not None:
-                    block[in_block] = row
-                    wall[in_block] = time.time()
-                    in_block += 1
-                    if in_block == self.block_rows:
-                        on_block(k.columns, block.copy(), wall.copy())
-                        in_block = 0
-                if info.finished:
-                    status = info.status
-                    break
+                n_fast = 0
+                if fast is not None and inbox.empty():
+                    # compiled ticks: one per period paced, a stretch headless
+                    want = 1 if paced else limit - i
+                    if on_block is not None:
+                        want = min(want, self.block_rows - in_block)
+                    rows = tel.reserve(want)
+                    lat = late_buf[: rows.shape[0]]
+                    if paced:
+                        lat[0] = late
+                    n_fast = fast.run(rows, lat)
+                if n_fast:
+                    tel.commit(n_fast)
+                    lateness[i : i + n_fast] = lat[:n_fast]
+                    self.last_t_s = float(rows[n_fast - 1, 0])
+                    if on_record is not None:
+                        for r in rows[:n_fast]:
+                            on_record(r)
+                    if on_block is not None:
+                        block[in_block : in_block + n_fast] = rows[:n_fast]
+                        wall[in_block : in_block + n_fast] = time.time()
+                        in_block += n_fast
+                        if in_block == self.block_rows:
+                            on_block(k.columns, block.copy(), wall.copy())
+                            in_block = 0
+                    i += n_fast
+                    ticks = i
+                else:
+                    state = dev.read()
+                    if not inbox.empty():
+                        self._drain(state.t_s)
+                    row = tel.next_row()
+                    cmd, info = control_tick(k, state, late, row)
+                    dev.command(cmd)
+                    dev.advance()
+                    lateness[i] = late
+                    self.last_t_s = state.t_s
+                    if on_record is not None:
+                        on_record(row)
+                    if on_block is not None:
+                        block[in_block] = row
+                        wall[in_block] = time.time()
+                        in_block += 1
+                        if in_block == self.block_rows:
+                            on_block(k.columns, block.copy(), wall.copy())
+                            in_block = 0
+                    i += 1
+                    ticks = i
+                    if info.finished:
+                        status = info.status
+                        break
                 if paced:
                     used = perf() - t_start
                     if used > dt:
@@ -1451,7 +1519,6 @@ class LoopRunner:
                         quiet.collect_young()
             if on_block is not None and in_block:
                 on_block(k.columns, block[:in_block].copy(), wall[:in_block].copy())
-            ticks = i + 1
         except BaseException:
             dev.estop()
             raise
@@ -1515,6 +1582,9 @@ class SessionLoop:
         self.outcome = "running"
         self._started = False
         self._row = np.full(len(self.columns), np.nan)
+        self._row_2d = self._row.reshape(1, -1)
+        self._late_1 = np.zeros(1)
+        self._fast: Any = None
         self._events: list[tuple[str, float, dict[str, Any]]] = []
         self._n_sv_events = 0
         self._n_dev_events = 0
@@ -1525,6 +1595,7 @@ class SessionLoop:
     def _ensure_started(self) -> None:
         if not self._started:
             self.kernel.warm_up()
+            self._fast = compiled_ticks_for(self.kernel, self.device)
             self.device.start()
             self._started = True
 
@@ -1533,6 +1604,12 @@ class SessionLoop:
         if self.finished:
             raise RuntimeError("the session has finished")
         self._ensure_started()
+        fast = self._fast
+        if fast is not None:
+            self._late_1[0] = lateness_s
+            if fast.run(self._row_2d, self._late_1):
+                self._t_s = float(self._row[0])
+                return self._row
         state = self.device.read()
         self._t_s = state.t_s
         cmd, info = control_tick(self.kernel, state, lateness_s, self._row)

@@ -142,6 +142,13 @@ class TherapyLoop:
             warm_up()
         self.columns = tuple(self.kernel.columns)
         self.row = np.zeros(len(self.columns))
+        # the ticks therapy.compiled_tick covers run compiled (built and compiled now, before
+        # the clock starts); the others, and every tick where it is off, in control_tick
+        from therapy.loop import compiled_ticks_for
+
+        self._fast = compiled_ticks_for(self.kernel, device)
+        self._row_2d = self.row.reshape(1, -1)
+        self._late_1 = np.zeros(1)
         self.finished = False
         self.outcome = "completed"
         self._t_s = 0.0
@@ -151,6 +158,12 @@ class TherapyLoop:
         self._n_auto_stops = 0
 
     def step(self, lateness_s: float) -> NDArray[np.float64]:
+        fast = self._fast
+        if fast is not None:
+            self._late_1[0] = lateness_s
+            if fast.run(self._row_2d, self._late_1):
+                self._t_s = float(self.row[0])
+                return self.row
         state = self.device.read()
         self._t_s = state.t_s
         cmd, info = self._tick(self.kernel, state, lateness_s, self.row)
@@ -162,6 +175,23 @@ class TherapyLoop:
             if info.status == "estopped":
                 self.device.estop()
         return self.row
+
+    def step_many(self, rows: NDArray[np.float64], lateness_s: NDArray[np.float64]) -> int:
+        """Up to ``len(rows)`` ticks at once, each writing its row (``lateness_s`` per tick),
+        the same ticks as as many `step` calls: the compiled stretch, or one `step`. Returns
+        how many ran (≥ 1 unless finished)."""
+        if self.finished or not len(rows):
+            return 0
+        fast = self._fast
+        if fast is not None:
+            rows[:] = self.row  # what `step` leaves in the columns a tick does not write
+            done = fast.run(rows, lateness_s)
+            if done:
+                self._t_s = float(rows[done - 1, 0])
+                self.row[:] = rows[done - 1]
+                return done
+        rows[0] = self.step(float(lateness_s[0]))
+        return 1
 
     @property
     def safety_stopped(self) -> bool:

@@ -233,6 +233,7 @@ def run_as_the_runner_did(
     outcomes: list[dict[str, Any]] = []
     tel = Telemetry(loop.columns)
     limit = session_tick_limit(spec.duration_s, spec.dt_s)
+    zeros = np.zeros(tel.block_rows)
     k = 0
     loop.device.start()
     try:
@@ -252,11 +253,24 @@ def run_as_the_runner_did(
                     result["applied"] = False
                     result["error"] = str(exc).splitlines()[0] if str(exc) else "ValueError"
                 outcomes.append(result)
-            row = tel.next_row()
-            row[:] = loop.step(float(late[k]) if k < late.size else 0.0)
+            # up to the next command (or the recorded lateness' end): many ticks at once
+            n = limit - k
+            if todo:
+                n = min(n, todo[0].tick - k)
+            if k < late.size:
+                n = min(n, late.size - k)
+            rows = tel.reserve(max(n, 1))
+            lat = late[k : k + rows.shape[0]] if k < late.size else zeros[: rows.shape[0]]
+            if lat.shape[0] < rows.shape[0]:
+                rows = rows[: lat.shape[0]]
+            done = loop.step_many(rows, lat)
+            if done == 0:
+                break
             if lat_col is not None and k < sched.size:
-                row[lat_col] = sched[k]  # as the worker records it: the schedule lateness
-            k += 1
+                m = min(done, sched.size - k)
+                rows[:m, lat_col] = sched[k : k + m]  # as the worker records it
+            tel.commit(done)
+            k += done
     finally:
         loop.device.close()
     outcomes += [
