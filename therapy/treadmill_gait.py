@@ -289,7 +289,7 @@ class TreadmillGait(Trajectory):
         # the plan itself with the loaded sole's compression (`contact_height_m`)
         self._compress = False
         # the bisection is a pure function of the plan's inputs (~0.15 s): once per process
-        key = (
+        key: Any = (
             geometry,
             self.joint_names,
             speed,
