@@ -7,8 +7,10 @@
    device state is replayed from a buffer) on full-7dof (14 driven joints), median and p99 per
    mode, next to a floor measured in the same run: a bare numpy PD law on 14 joints with
    preallocated buffers (the least any tick can cost).
-2. A passive full-7dof session headless on the MuJoCo simulator: real-time factor, next to the
-   floor of stepping the same simulator with zero torque (``read/command/advance`` only).
+2. A passive full-7dof session headless on the MuJoCo simulator (paper 002's legs-free
+   setting): real-time factor with the usual ticks compiled (`therapy.compiled_tick`) and with
+   every tick in Python, next to the floors of the same simulator: raw ``mj_step`` and the
+   Python device interface with zero torque (``read/command/advance`` only).
 3. Paced at 1 kHz (LoopRunner, soft real time): lateness p50 / p99 / max and overruns, once per
    ``EXO_REALTIME`` policy asked for (``auto``: SCHED_FIFO when permitted; ``off``: none).
 Also the first tick after `build_kernel` (which warms the kernel: plan, gait-cycle table) next
@@ -104,9 +106,14 @@ def bench_tick(
     return out
 
 
-def bench_session(session_s: float) -> tuple[float, float, float, float]:
+def bench_session(session_s: float) -> dict[str, float]:
     """Real-time factors (wall clock, and process CPU time: what an unshared core would give)
-    of the session and of the simulator floor."""
+    of the session — its usual ticks compiled (`therapy.compiled_tick`), and every tick in
+    Python (``compiled=False``, shorter) — next to two floors of the same simulator: raw
+    ``mj_step`` (the least any session costs) and ``read/command/advance`` with zero torque
+    through the Python device interface."""
+    import mujoco
+
     import sim
 
     def exo() -> object:
@@ -114,31 +121,51 @@ def bench_session(session_s: float) -> tuple[float, float, float, float]:
             "full-7dof", patient=PATIENT, scenario="suspended", seed=0, intent="none"
         )
 
+    out: dict[str, float] = {}
+    n_floor = int(min(session_s, 20.0) * 1000)
+    raw_dev = exo()
+    model, data = raw_dev.model, raw_dev.data  # type: ignore[attr-defined]
+    t0, c0 = time.perf_counter(), time.process_time()
+    for _ in range(n_floor):
+        mujoco.mj_step(model, data)
+    out["raw_mj_step"] = (n_floor / 1000.0) / (time.perf_counter() - t0)
+    out["raw_mj_step_cpu"] = (n_floor / 1000.0) / (time.process_time() - c0)
     floor_dev = exo()
     floor_dev.start()  # type: ignore[attr-defined]
     zero = np.zeros(14)
-    n_floor = int(min(session_s, 20.0) * 1000)
     t0, c0 = time.perf_counter(), time.process_time()
     for _ in range(n_floor):
         floor_dev.read()  # type: ignore[attr-defined]
         floor_dev.command(zero)  # type: ignore[attr-defined]
         floor_dev.advance()  # type: ignore[attr-defined]
-    floor_rtf = (n_floor / 1000.0) / (time.perf_counter() - t0)
-    floor_cpu_rtf = (n_floor / 1000.0) / (time.process_time() - c0)
-    dev = exo()
-    spec = SessionSpec(
-        device="full-7dof", scenario="suspended", duration_s=session_s, patient=PATIENT
-    )
-    k = build_kernel(
-        spec,
-        load_device("full-7dof"),
-        joint_names=dev.joint_names,  # type: ignore[attr-defined]
-        actuated_joint_names=dev.actuated_joint_names,  # type: ignore[attr-defined]
-    )
-    c0 = time.process_time()
-    res = LoopRunner(k, dev, paced=False, handle_signals=False).run()  # type: ignore[arg-type]
-    cpu_rtf = res.duration_s / (time.process_time() - c0)
-    return res.duration_s / res.wall_s, floor_rtf, cpu_rtf, floor_cpu_rtf
+    out["interface"] = (n_floor / 1000.0) / (time.perf_counter() - t0)
+    out["interface_cpu"] = (n_floor / 1000.0) / (time.process_time() - c0)
+    for compiled, length_s, key in ((True, session_s, "session"), (False, 60.0, "python")):
+        dev = exo()
+        spec = SessionSpec(
+            device="full-7dof", scenario="suspended", duration_s=length_s, patient=PATIENT
+        )
+        k = build_kernel(
+            spec,
+            load_device("full-7dof"),
+            joint_names=dev.joint_names,  # type: ignore[attr-defined]
+            actuated_joint_names=dev.actuated_joint_names,  # type: ignore[attr-defined]
+        )
+        runner = LoopRunner(
+            k,
+            dev,  # type: ignore[arg-type]
+            paced=False,
+            handle_signals=False,
+            compiled=compiled,
+        )
+        c0 = time.process_time()
+        res = runner.run()
+        out[key] = res.duration_s / res.wall_s
+        out[key + "_cpu"] = res.duration_s / (time.process_time() - c0)
+        if compiled:
+            fast = runner.fast_path
+            out["compiled_share"] = (fast.ticks_compiled if fast else 0) / max(res.ticks, 1)
+    return out
 
 
 def bench_paced(paced_s: float, policy: str) -> dict[str, Any]:
@@ -201,16 +228,17 @@ def main() -> None:
         print(f"tick   {mode:13s} {ctrl or 'default':16s} {_pct(x)}   (goal median ≤ 20 µs)")
     if a.skip_sim:
         return
-    rtf, floor_rtf, cpu_rtf, floor_cpu_rtf = bench_session(a.session_s)
+    r = bench_session(a.session_s)
     print(
-        f"session passive full-7dof {a.session_s:.0f} s headless: {rtf:6.1f}× real time"
-        f"   (floor: simulator alone {floor_rtf:6.1f}×; goal ≥ 50×; control + loop"
-        f" {(1.0 / rtf - 1.0 / floor_rtf) * 1e3:.1f} µs/tick)"
+        f"session passive full-7dof {a.session_s:.0f} s headless: {r['session']:6.1f}× real time"
+        f" ({r['compiled_share'] * 100:.1f} % of ticks compiled; goal ≥ 50×)   floors: raw"
+        f" mj_step {r['raw_mj_step']:6.1f}×, Python device interface {r['interface']:6.1f}×;"
+        f" every tick in Python (60 s) {r['python']:6.1f}×"
     )
     print(
-        f"session  by process CPU time:           {cpu_rtf:6.1f}× real time"
-        f"   (floor: simulator alone {floor_cpu_rtf:6.1f}×; control + loop"
-        f" {(1.0 / cpu_rtf - 1.0 / floor_cpu_rtf) * 1e3:.1f} µs/tick)"
+        f"session  by process CPU time:           {r['session_cpu']:6.1f}× real time"
+        f"   (raw mj_step {r['raw_mj_step_cpu']:6.1f}×; beyond the step"
+        f" {(1.0 / r['session_cpu'] - 1.0 / r['raw_mj_step_cpu']) * 1e3:.1f} µs/tick)"
     )
     for policy in a.paced_policies.split(","):
         p = bench_paced(a.paced_s, policy.strip())

@@ -9,7 +9,9 @@
    columns, recompute, compare with the stored report, write report.json / replay.json) and
    as the command itself in a fresh process (start-up and imports included). Target ≥ 200×
    real time. Floor: reading the Parquet file alone (``pyarrow.parquet.read_table``).
-2. Re-simulation of ``full-7dof`` (passive gait on the treadmill at its walking default, 20 s) as ``exo resimulate`` runs it
+2. Re-simulation of ``full-7dof`` (20 s of passive gait: legs free, paper 002's setting; and on
+   the treadmill at its walking default, whose foot contacts make ``mj_step`` itself ~2×
+   dearer) as ``exo resimulate`` runs it
    (``backend.cli.resimulate.resimulate`` on a recorded folder: run, write, check the
    telemetry). Target ≥ 50× real time. Floors: the bare loop (``LoopRunner(paced=False)``
    on the same plan: what the re-simulation path adds is the difference) and bare
@@ -163,7 +165,7 @@ def bench_replay(minutes: float) -> dict[str, Any]:
 # ---------------------------------------------------------------------------------------------
 # 2. re-simulation
 # ---------------------------------------------------------------------------------------------
-def bench_resim(duration_s: float) -> dict[str, Any]:
+def bench_resim(duration_s: float, setting: str = "treadmill") -> dict[str, Any]:
     import mujoco
 
     from backend.cli.resimulate import resimulate
@@ -173,16 +175,13 @@ def bench_resim(duration_s: float) -> dict[str, Any]:
     from therapy.loop import LoopRunner, SessionSpec, build_kernel
     from therapy.metrics import dumps_report
 
+    if setting == "treadmill":
+        # the device's treadmill walking default (the normative Free gait is refused there)
+        which: dict[str, Any] = {"speed": "VerySlow", "parameters": {"belt_adapted": True}}
+    else:  # paper 002's setting: legs free, the normative gait
+        which = {"scenario": "suspended"}
     plan = sims.normalise_plan(
-        {
-            "device": "full-7dof",
-            "mode": "passive",
-            "duration_s": duration_s,
-            "seed": 0,
-            # the device's treadmill walking default (the normative Free gait is refused there)
-            "speed": "VerySlow",
-            "parameters": {"belt_adapted": True},
-        }  # fmt: skip
+        {"device": "full-7dof", "mode": "passive", "duration_s": duration_s, "seed": 0, **which}
     )
     sims.run_plan(sims.normalise_plan({**plan, "duration_s": 0.05}))  # warm imports/caches
 
@@ -222,6 +221,7 @@ def bench_resim(duration_s: float) -> dict[str, Any]:
     _, raw_w, raw_c = _timed(raw)
     exo.close()
     return {
+        "setting": setting,
         "simulated_s": simulated,
         "resimulate_x_rt": simulated / resim_w,
         "resimulate_cpu_x_rt": simulated / resim_c,
@@ -336,8 +336,9 @@ def main() -> None:
         results["replay"] = bench_replay(args.minutes)
         print("replay", json.dumps(results["replay"], indent=1))
     if args.only in (None, "resim"):
-        results["resim"] = bench_resim(args.resim_s)
-        print("resim", json.dumps(results["resim"], indent=1))
+        for setting in ("suspended", "treadmill"):
+            results[f"resim_{setting}"] = r = bench_resim(args.resim_s, setting)
+            print(f"resim ({setting})", json.dumps(r, indent=1))
     if args.only in (None, "batch"):
         results["batch"] = bench_batch(args.cases, args.case_s, args.pairs)
         print("batch", json.dumps(results["batch"], indent=1))

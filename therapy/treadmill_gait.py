@@ -102,8 +102,9 @@ DEFAULT_HARMONICS = 48
 _SAMPLES = 480
 
 
-#: `TreadmillGait`'s feasible belt speed per set of inputs (see its ``__init__``).
+#: `TreadmillGait`'s feasible belt speed, and whole plans, per set of inputs (its ``__init__``).
 _FEASIBLE_SPEED_CACHE: dict[Any, float] = {}
+_GAIT_CACHE: dict[Any, Any] = {}
 
 
 @dataclass(frozen=True)
@@ -233,6 +234,61 @@ class TreadmillGait(Trajectory):
         max_speed_rad_s: Mapping[str, float] | None = None,
         rom_margin_rad: float = math.radians(2.0),
         harmonics: int = DEFAULT_HARMONICS,
+    ) -> None:
+        # the whole plan is a pure function of its inputs (~0.1 s to make): made once per
+        # process, then shared the way `shifted` shares it (arrays are never written)
+        try:
+            whole_key: Any = (
+                tuple(joint_names),
+                geometry,
+                speed,
+                period_s,
+                belt_speed_m_s,
+                tuple(sorted((k, tuple(v)) for k, v in (rom_rad or {}).items())),
+                float(amplitude_scale),
+                None if offsets_rad is None else tuple(sorted(offsets_rad.items())),
+                None if max_speed_rad_s is None else tuple(sorted(max_speed_rad_s.items())),
+                float(rom_margin_rad),
+                int(harmonics),
+            )
+            made = _GAIT_CACHE.get(whole_key)
+        except (TypeError, ValueError):  # unhashable or odd input: made here (and checked)
+            whole_key, made = None, None
+        if made is not None:
+            self.__dict__.update(made.__dict__)
+            return
+        self._make(
+            joint_names,
+            geometry,
+            speed=speed,
+            period_s=period_s,
+            belt_speed_m_s=belt_speed_m_s,
+            rom_rad=rom_rad,
+            amplitude_scale=amplitude_scale,
+            offsets_rad=offsets_rad,
+            max_speed_rad_s=max_speed_rad_s,
+            rom_margin_rad=rom_margin_rad,
+            harmonics=harmonics,
+        )
+        if whole_key is not None:
+            if len(_GAIT_CACHE) >= 32:
+                _GAIT_CACHE.clear()
+            _GAIT_CACHE[whole_key] = copy.copy(self)
+
+    def _make(
+        self,
+        joint_names: Sequence[str],
+        geometry: LegGeometry,
+        *,
+        speed: str,
+        period_s: float | None,
+        belt_speed_m_s: float | None,
+        rom_rad: Mapping[str, tuple[float, float]] | None,
+        amplitude_scale: float,
+        offsets_rad: Mapping[str, float] | None,
+        max_speed_rad_s: Mapping[str, float] | None,
+        rom_margin_rad: float,
+        harmonics: int,
     ) -> None:
         if speed not in GAIT_SPEEDS:
             raise ValueError(f"speed must be one of {', '.join(GAIT_SPEEDS)}, got {speed!r}")
