@@ -29,7 +29,11 @@ import os
 from pathlib import Path
 from typing import Any
 
-import numba
+if "NUMBA_CACHE_DIR" not in os.environ and not os.access(Path(__file__).parent, os.W_OK):
+    # an installed, read-only package: keep the compiled build in the user's cache instead
+    os.environ["NUMBA_CACHE_DIR"] = str(Path.home() / ".cache" / "exoclinic" / "numba")
+
+import numba  # noqa: E402 - after the cache location is set
 import numpy as np
 from llvmlite import ir
 from numba.core import types
@@ -720,3 +724,34 @@ def _running() -> Any:
 
 
 _RUNNING = _running()
+
+
+def precompile() -> bool:
+    """Build the compiled tick now (its cache: the first session then loads it in ~0.5 s
+    instead of compiling for ~6 s): a short legs-free session on the simulator. True when
+    the tick ran compiled."""
+    import sim
+    from therapy.devices import load_device
+    from therapy.loop import LoopRunner, SessionSpec, build_kernel
+
+    patient = {"height_m": 1.70, "mass_kg": 70.0, "affected_side": "right"}
+    dev = sim.SimulatedExo("full-7dof", patient=patient, scenario="suspended", seed=0)
+    spec = SessionSpec(device="full-7dof", scenario="suspended", duration_s=1.0, patient=patient)
+    kernel = build_kernel(
+        spec,
+        load_device("full-7dof"),
+        joint_names=dev.joint_names,
+        actuated_joint_names=dev.actuated_joint_names,
+    )
+    runner = LoopRunner(kernel, dev, paced=False, handle_signals=False)
+    runner.run()
+    fast = runner.fast_path
+    return bool(fast is not None and fast.ticks_compiled > 0)
+
+
+if __name__ == "__main__":
+    import sys
+
+    ok = precompile()
+    print("compiled tick:", "ready" if ok else "not in use (every tick runs in Python)")
+    sys.exit(0)
