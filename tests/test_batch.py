@@ -92,6 +92,9 @@ def test_cli_bad_grids_give_one_line_errors_and_exit_2(tmp_path: Path) -> None:
         "broken.toml": "[base\nmode = 1",
         "badmode.toml": '[base]\ndevice = "treadmill-3dof"\nmode = "flying"\n',
         "notlist.toml": '[grid]\nmode = "passive"\n',
+        # names outside therapy.parameters' registry, refused before any case runs
+        "typo.toml": '[base]\ndevice = "treadmill-3dof"\n[grid]\n"parameters.guidence_pct" = [1]\n',
+        "simtypo.toml": '[base]\ndevice = "treadmill-3dof"\n[grid]\n"sim.spastisity" = [0.1]\n',
     }
     for name, text in cases.items():
         path = tmp_path / name
@@ -101,6 +104,8 @@ def test_cli_bad_grids_give_one_line_errors_and_exit_2(tmp_path: Path) -> None:
         assert result.exit_code == 2, (name, result.output)
         lines = [ln for ln in result.output.splitlines() if ln.strip()]
         assert len(lines) == 1 and lines[0].startswith("error: "), (name, result.output)
+        if "typo" in name:
+            assert "guidence_pct" in lines[0] or "spastisity" in lines[0], result.output
         assert "Traceback" not in result.output
     grid = tmp_path / "g.toml"
     grid.write_text(GRID_TOML)

@@ -123,3 +123,24 @@ def test_bad_arguments_give_one_line_and_exit_code_2(
 def test_out_is_required(tmp_path: Path) -> None:
     res = runner.invoke(app, ["simulate", "--duration", "1"])
     assert res.exit_code == 2 and "--out" in res.output
+
+
+@pytest.mark.parametrize(
+    ("plan", "needle"),
+    [
+        ({"mode": "active-assist", "parameters": {"guidence_pct": 40}}, "guidence_pct"),
+        ({"parameters": {"warp": 1}}, "unknown key 'warp'"),
+        ({"sim": {"body_weight_suport_pct": 30}}, "body_weight_suport_pct"),
+        ({"parameters": {"trajectory_options": {"reps": 2}}}, "'reps'"),
+    ],
+)
+def test_a_plan_file_with_an_unknown_parameter_gives_one_line_and_exit_code_2(
+    tmp_path: Path, plan: dict[str, object], needle: str
+) -> None:
+    path = tmp_path / "plan.json"
+    path.write_text(json.dumps({"device": "treadmill-3dof", "scenario": "suspended", **plan}))
+    res = runner.invoke(app, ["simulate", "--out", str(tmp_path / "x"), "--plan", str(path)])
+    assert res.exit_code == 2, res.output
+    lines = [ln for ln in res.output.splitlines() if ln.strip()]
+    assert len(lines) == 1 and lines[0].startswith("error: ") and needle in lines[0], res.output
+    assert "accepted: " in lines[0] and not (tmp_path / "x").exists()

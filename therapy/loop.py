@@ -56,6 +56,7 @@ from therapy.modes import (
     mirror_pairs,
     mode_parameters,
 )
+from therapy.parameters import PLAN_PARAMETERS, check_parameter_names, check_sim_options
 from therapy.realtime import QuietGC, RealtimeStatus, enter_realtime, leave_realtime
 from therapy.safety import FAULT_CODES, SafetyConfig, SafetySupervisor, SupervisorState
 from therapy.trajectories import (
@@ -166,6 +167,10 @@ class SessionSpec:
         if "strength_pct" in p and p["strength_pct"] is not None:
             p["strength_pct"] = _num("patient.strength_pct", p["strength_pct"], 0.0, 100.0)
         self.patient = p
+        if not isinstance(self.parameters, Mapping):
+            raise ValueError("parameters must be a mapping")
+        # a misspelt name would be ignored (the default used instead): refuse it, naming it
+        check_parameter_names(self.parameters, accepted=PLAN_PARAMETERS)
         self.parameters = mode_parameters(self.mode, dict(self.parameters))
         prm = self.parameters
         if "belt_adapted" in prm:  # flat form of trajectory_options.belt_adapted (API, form)
@@ -188,6 +193,7 @@ class SessionSpec:
             raise ValueError(f"estop_category must be 0 or 1, got {prm['estop_category']!r}")
         if not isinstance(self.sim, Mapping):
             raise ValueError("sim must be a mapping of simulator options")
+        check_sim_options(self.sim)
 
     @classmethod
     def from_dict(cls, data: Mapping[str, Any]) -> SessionSpec:

@@ -380,9 +380,12 @@ PLAN_SORT_FIELDS: dict[str, Any] = {
 
 
 def check_mode_parameters(mode: str, parameters: Mapping[str, Any]) -> None:
-    """The therapy domain's own check of a mode's parameters (ValueError naming the field)."""
+    """The therapy domain's own check of a mode's parameters (ValueError naming the field):
+    every name in ``therapy.parameters``' registry, each value in its range."""
     from therapy.modes import mode_parameters
+    from therapy.parameters import check_parameter_names
 
+    check_parameter_names(parameters)  # "parameters: unknown key ..."
     try:
         mode_parameters(mode, parameters)
     except ValueError as exc:

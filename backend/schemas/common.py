@@ -3,7 +3,7 @@ overflowing numbers are refused with 422 before anything reaches the database)."
 
 from __future__ import annotations
 
-from typing import Annotated, Generic, Literal, TypeVar
+from typing import Annotated, Any, Generic, Literal, TypeVar
 
 from pydantic import AfterValidator, BaseModel, ConfigDict, Field, StringConstraints
 
@@ -60,7 +60,32 @@ ParamValue = (
     | Annotated[float, Field(allow_inf_nan=False, ge=-1e9, le=1e9)]
     | Annotated[str, StringConstraints(max_length=64), AfterValidator(clean_text)]
 )
-Parameters = Annotated[dict[ParamName, ParamValue], Field(max_length=64)]
+
+
+def _registered(value: dict[str, Any]) -> dict[str, Any]:
+    """Only names in ``therapy.parameters``' registry (a typo is refused, not ignored)."""
+    from therapy.parameters import check_parameter_names
+
+    check_parameter_names(value)
+    return value
+
+
+def _registered_live(value: dict[str, Any]) -> dict[str, Any]:
+    from therapy.parameters import LIVE_PARAMETERS, check_parameter_names
+
+    check_parameter_names(value, accepted=LIVE_PARAMETERS)
+    return value
+
+
+#: A session's or plan's parameters (names: ``therapy.parameters.API_PARAMETERS``).
+Parameters = Annotated[
+    dict[ParamName, ParamValue], Field(max_length=64), AfterValidator(_registered)
+]
+#: A change of a session's parameters: also ``mode`` and the modes' live spellings (the route
+#: refuses those unless the session is running or paused).
+LiveParameters = Annotated[
+    dict[ParamName, ParamValue], Field(max_length=64), AfterValidator(_registered_live)
+]
 
 T = TypeVar("T")
 

@@ -7,7 +7,7 @@ from typing import Any, Literal
 
 from pydantic import BaseModel, ConfigDict, Field, model_validator
 
-from backend.schemas.common import Id, Identifier, Mode, Parameters, Strict
+from backend.schemas.common import Id, Identifier, LiveParameters, Mode, Parameters, Strict
 from backend.schemas.plans import Duration, Strides
 
 SessionStatus = Literal[
@@ -60,7 +60,7 @@ class SessionCreate(Strict):
 
 
 class ParameterChange(Strict):
-    parameters: Parameters
+    parameters: LiveParameters
 
     model_config = ConfigDict(
         extra="forbid", json_schema_extra={"examples": [{"parameters": {"guidance_pct": 60}}]}

@@ -45,6 +45,7 @@ from numpy.typing import NDArray
 from backend.services import FinishStatus, SessionHalted, SessionSink, SessionSpec
 from backend.services import telemetry_store as store
 from backend.services.device_factory import CONTROL_DT_S, check_backend, make_session_device
+from therapy.parameters import SPEC_KEYS_IN_PARAMETERS
 from therapy.realtime import QuietGC, enter_realtime, leave_realtime, realtime_policy
 
 log = logging.getLogger(__name__)
@@ -84,8 +85,9 @@ class LoopLike(Protocol):
 
 
 LoopFactory = Callable[[Mapping[str, Any], str], tuple[LoopLike, Any]]
-#: Keys a plan may carry in ``parameters`` that are top-level fields of therapy.loop's spec.
-_SPEC_KEYS_IN_PARAMETERS = ("speed", "controller", "seed", "scenario", "friction", "sim", "dt_s")
+#: Keys a plan may carry in ``parameters`` that are top-level fields of therapy.loop's spec
+#: (the registry of every accepted name: ``therapy.parameters``).
+_SPEC_KEYS_IN_PARAMETERS = SPEC_KEYS_IN_PARAMETERS
 
 
 def loop_spec(spec: Mapping[str, Any]) -> Any:
@@ -101,6 +103,9 @@ def loop_spec(spec: Mapping[str, Any]) -> Any:
     for key in _SPEC_KEYS_IN_PARAMETERS:
         if key in parameters:
             plan[key] = parameters.pop(key)
+    # a live mode change recorded in the session's parameters (the dashboard shows it): the
+    # session starts in its prescribed mode, as before the registry refused unknown keys
+    parameters.pop("mode", None)
     patient = dict(spec.get("patient") or {})
     if not patient.get("rom_rad"):
         patient.pop("rom_rad", None)

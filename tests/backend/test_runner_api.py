@@ -97,7 +97,7 @@ def test_estop_over_the_api_reaches_the_loop_within_one_tick(run_api: Api) -> No
 
 def test_a_finished_session_exports_every_format(run_api: Api) -> None:
     api = run_api
-    sid = _session(api, duration_s=1.5, amplitude_rad=0.4)
+    sid = _session(api, duration_s=1.5, amplitude_scale=0.4)
     assert api.app.state.runner.wait(sid, 20)
     row = api.get(f"{V1}/sessions/{sid}", "ther1").json()
     assert row["status"] == "completed"
@@ -142,7 +142,7 @@ def test_concurrent_sessions_through_the_api_keep_their_own_records(run_api: Api
     from backend.api.devices import device_names
 
     api = run_api
-    amplitudes = [0.2, 0.35, 0.5]
+    amplitudes = [0.3, 0.45, 0.6]  # amplitude_scale: the product's feasibility check reads it
     sids = []
     for i, amp in enumerate(amplitudes):
         pid = api.post(f"{V1}/patients", "ther1", json=patient_body(mrn=f"MRN-K{i}")).json()["id"]
@@ -155,7 +155,7 @@ def test_concurrent_sessions_through_the_api_keep_their_own_records(run_api: Api
                 "mode": "passive",
                 "trajectory": "gait",
                 "duration_s": 2.0 if i != 1 else 30.0,
-                "parameters": {"amplitude_rad": amp},
+                "parameters": {"amplitude_scale": amp},
             },
         ).json()["id"]
         sids.append(sid)

@@ -71,7 +71,8 @@ class SineLoop:
         self.device = device
         self.dt_s = 0.001
         self.duration_s = spec.get("duration_s")
-        self.amplitude_rad = float(params.get("amplitude_rad", 0.5))
+        # through the API: the registered amplitude_scale (× 1 rad), since unknown keys are refused
+        self.amplitude_rad = float(params.get("amplitude_rad", params.get("amplitude_scale", 0.5)))
         self.period_s = float(params.get("period_s", 1.0))
         self.columns = contract_columns()
         self.string_columns = ("mode", "fault")

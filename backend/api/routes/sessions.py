@@ -41,6 +41,7 @@ from backend.schemas.sessions import (
     SessionStatus,
 )
 from backend.services import PatientSpec, SessionHalted, SessionRunner, SessionSink, SessionSpec
+from therapy.parameters import check_parameter_names
 
 log = logging.getLogger(__name__)
 
@@ -424,6 +425,8 @@ def change_parameters(
                 f" (now {parameters_etag(current.parameters)}); re-read and retry"
             )
         live = current.status in ("running", "paused")
+        if not live:  # stored for the start, where a live-only name would be refused
+            check_parameter_names(body.parameters)
         if live:
             runner = _runner(request)
             _refuse_if_halted(runner, row.id, "change parameters")
