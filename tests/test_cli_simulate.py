@@ -67,6 +67,7 @@ def test_simulate_writes_telemetry_report_plan_and_plots(tmp_path: Path) -> None
             < 2.0
         )
     assert 0.0 < report["estop_stop_time_s"] <= 1.0
+    assert report["tracking_warnings"] == []  # a clean passive session: no warning
     modes = set(table.column("mode").to_pylist())
     assert modes == {"passive", "estop"}
     t = np.asarray(table.column("t_s"))
@@ -144,3 +145,46 @@ def test_a_plan_file_with_an_unknown_parameter_gives_one_line_and_exit_code_2(
     lines = [ln for ln in res.output.splitlines() if ln.strip()]
     assert len(lines) == 1 and lines[0].startswith("error: ") and needle in lines[0], res.output
     assert "accepted: " in lines[0] and not (tmp_path / "x").exists()
+
+
+def test_a_patient_holding_against_the_device_gives_one_tracking_warning_per_knee(
+    tmp_path: Path,
+) -> None:
+    """Passive knee bends (exercise, one repetition) with a patient holding the legs straight
+    at full strength: each knee is > 15° off its reference for seconds — one
+    ``tracking_warning`` per knee in report.json, at the samples where the error is over 15°,
+    none for the hips and ankles (a few degrees); the session is not stopped."""
+    plan = {
+        "device": "treadmill-3dof",
+        "mode": "passive",
+        "trajectory": "exercise",
+        "scenario": "suspended",
+        "duration_s": 8.0,
+        "seed": 0,
+        "patient": {"height_m": 1.7, "mass_kg": 70.0},
+        "sim": {"intent": "hold", "strength_pct": 100.0},
+        "parameters": {"trajectory_options": {"repetitions": 1}},
+    }
+    (tmp_path / "plan.json").write_text(json.dumps(plan))
+    out = tmp_path / "run"
+    res = runner.invoke(
+        app, ["simulate", "--plan", str(tmp_path / "plan.json"), "--out", str(out), "--no-plots"]
+    )
+    assert res.exit_code == 0, res.output
+    report = json.loads((out / "report.json").read_text())
+    assert report["run"]["status"] == "completed" and report["faults"]["count"] == 0
+    events = report["tracking_warnings"]
+    assert sorted(e["joint"] for e in events) == ["left_knee_flexion", "right_knee_flexion"]
+    table = pq.read_table(out / "telemetry.parquet")
+    t = np.asarray(table.column("t_s"))
+    for ev in events:
+        j = ev["joint"]
+        q = np.asarray(table.column(f"q_rad.{j}"), dtype=np.float64)
+        ref = np.asarray(table.column(f"q_ref_rad.{j}"), dtype=np.float64)
+        err_deg = np.rad2deg(np.abs(q - ref))
+        over = np.flatnonzero(err_deg > 15.0)
+        assert ev["t_s"] == t[over[0]] and ev["t_end_s"] == t[over[-1]]
+        assert ev["duration_s"] > 2.0
+        assert ev["error_max_deg"] == pytest.approx(err_deg.max(), rel=1e-9)
+        assert ev["threshold_deg"] == 15.0 and ev["hold_s"] == 1.0
+    assert report["summary"]["tracking_warnings"] == 2

@@ -8,7 +8,9 @@ give the same report, float for float. :func:`dumps_report` is the canonical JSO
 Definitions
 - tracking error ``e = q − q_ref`` over the *tracking samples*: reference and state finite, no
   fault active, before an e-stop. ``tracking_rms_deg`` = √mean(e²), ``tracking_max_deg`` =
-  max |e|, ``tracking_mean_deg`` = mean(e) (bias).
+  max |e|, ``tracking_mean_deg`` = mean(e) (bias). A sliding (prismatic) joint's figures are
+  in mm instead (``tracking_rms_mm``, ``q_min_mm``, ``rom_mm``, ``speed_max_mm_s``...), and the
+  summary's pooled tracking is over the angular joints only.
 - mechanical work of a torque on a joint ``W = ∫ τ·q̇ dt`` (trapezoid on the sample times);
   ``*_work_positive_j`` integrates only the positive power (energy delivered to the leg),
   ``*_work_negative_j`` only the negative (absorbed); they add up to ``*_work_j``.
@@ -24,7 +26,7 @@ Definitions
 from __future__ import annotations
 
 import json
-from collections.abc import Mapping, Sequence
+from collections.abc import Collection, Mapping, Sequence
 from dataclasses import dataclass
 from typing import Any
 
@@ -32,6 +34,7 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
 from therapy.gait import GaitDetectionConfig, gait_metrics, hysteresis
+from therapy.tracking_warning import TrackingWarningConfig, detect_tracking_warnings
 
 FloatArray = NDArray[np.float64]
 IntArray = NDArray[np.intp]
@@ -39,6 +42,9 @@ BoolArray = NDArray[np.bool_]
 
 REPORT_SCHEMA = "exoclinic.session_report/1"
 RAD_TO_DEG = 180.0 / np.pi
+M_TO_MM = 1000.0
+#: Joints with this name ending slide (metres): the report gives them in mm.
+LINEAR_JOINT_SUFFIX = "_displacement"
 GRAVITY_M_S2 = 9.81
 FEET: tuple[str, str] = ("left", "right")
 #: Values of the ``mode`` column that mean "stopped by the safety system".
@@ -329,6 +335,8 @@ def session_report(
     meta: Mapping[str, Any] | None = None,
     mode_names: Mapping[int, str] | None = None,
     fault_names: Mapping[int, str] | None = None,
+    linear_joints: Collection[str] | None = None,
+    tracking_warning: TrackingWarningConfig | Mapping[str, float] | None = None,
 ) -> dict[str, Any]:
     """The JSON-able report of one session (see the module docstring for the definitions).
 
@@ -336,6 +344,12 @@ def session_report(
     when present. ``meta`` (JSON-able: plan, patient, device...) is copied into the report.
     Numeric ``mode`` / ``fault`` codes are named with ``mode_names`` / ``fault_names`` (default:
     the therapy loop's tables); fault code 0 means no fault.
+    ``linear_joints``: the sliding (prismatic) joints, whose figures are in mm (``*_mm``,
+    ``speed_max_mm_s``) instead of degrees and which the summary's pooled tracking leaves out;
+    None: the joints named ``*_displacement`` (CONTRACTS.md's one sliding joint; callers that
+    know the device pass ``DeviceProfile.linear_joint_names()``).
+    ``tracking_warning``: also list the session's tracking warnings
+    (:mod:`therapy.tracking_warning`) under ``tracking_warnings``.
     Keys: ``schema, duration_s, samples, fs_hz, summary, joints, gait, strides,
     stride_source, modes, faults, timing, guidance_pct, harness_n, estop, estop_stop_time_s``.
     """
@@ -365,6 +379,15 @@ def session_report(
     dt_int = np.minimum(dt, 10.0 / fs_hz)
 
     joints = _joints(columns, n)
+    if linear_joints is None:
+        linear = {j.name for j in joints if j.name.endswith(LINEAR_JOINT_SUFFIX)}
+    else:
+        linear = set(linear_joints)
+    warn_cfg = (
+        TrackingWarningConfig.from_dict(tracking_warning)
+        if isinstance(tracking_warning, Mapping)
+        else tracking_warning
+    )
     if target_rom_rad:
         unknown = sorted(set(target_rom_rad) - {j.name for j in joints})
         if unknown:
@@ -450,6 +473,10 @@ def session_report(
     tracking_all = bool(tracking.all())
     for j in joints:
         res: dict[str, Any] = {}
+        # a sliding joint's figures in mm, an angular joint's in degrees
+        lin = j.name in linear
+        scale = M_TO_MM if lin else RAD_TO_DEG
+        u = "_mm" if lin else "_deg"
         q_ok = np.isfinite(j.q)
         q_all = bool(q_ok.all())
         q_vals = j.q if q_all else j.q[q_ok]  # fast path: no copy when all samples are finite
@@ -457,10 +484,10 @@ def session_report(
         if q_vals.size:
             q_lo_v, q_hi_v = float(np.min(q_vals)), float(np.max(q_vals))
             rom = q_hi_v - q_lo_v
-            res["q_min_deg"], res["q_max_deg"] = _f(q_lo_v * RAD_TO_DEG), _f(q_hi_v * RAD_TO_DEG)
+            res["q_min" + u], res["q_max" + u] = _f(q_lo_v * scale), _f(q_hi_v * scale)
         else:
-            res["q_min_deg"] = res["q_max_deg"] = None
-        res["rom_deg"] = _f(None if rom is None else rom * RAD_TO_DEG)
+            res["q_min" + u] = res["q_max" + u] = None
+        res["rom" + u] = _f(None if rom is None else rom * scale)
         target: float | None = None
         err: FloatArray | None = None
         mask: BoolArray | None = None  # None: every sample is a tracking sample
@@ -481,7 +508,7 @@ def session_report(
                 cnt_all = int(ref_vals.size)
             if target is None and ref_vals.size:
                 target = float(np.max(ref_vals) - np.min(ref_vals))
-        res["rom_target_deg"] = _f(None if target is None else target * RAD_TO_DEG)
+        res["rom_target" + u] = _f(None if target is None else target * scale)
         res["rom_ratio"] = _f(rom / target) if rom is not None and target else None
         sq = absmax = None
         if err is not None:
@@ -491,17 +518,18 @@ def session_report(
                 total_sq = float(np.sum(sq))
                 absmax = np.abs(err)
                 mx = float(np.max(absmax))
-                res["tracking_rms_deg"] = _f(np.sqrt(total_sq / cnt_all) * RAD_TO_DEG)
-                res["tracking_max_deg"] = _f(mx * RAD_TO_DEG)
-                res["tracking_mean_deg"] = _f(np.sum(err) / cnt_all * RAD_TO_DEG)
-                pooled_sq += total_sq
-                pooled_cnt += cnt_all
-                if mx >= pooled_max:
-                    pooled_max, max_joint = mx, j.name
-                have_tracking = True
+                res["tracking_rms" + u] = _f(np.sqrt(total_sq / cnt_all) * scale)
+                res["tracking_max" + u] = _f(mx * scale)
+                res["tracking_mean" + u] = _f(np.sum(err) / cnt_all * scale)
+                if not lin:  # the pooled figures are angles: metres are not pooled with them
+                    pooled_sq += total_sq
+                    pooled_cnt += cnt_all
+                    if mx >= pooled_max:
+                        pooled_max, max_joint = mx, j.name
+                    have_tracking = True
             else:
-                res["tracking_rms_deg"] = res["tracking_max_deg"] = None
-                res["tracking_mean_deg"] = None
+                res["tracking_rms" + u] = res["tracking_max" + u] = None
+                res["tracking_mean" + u] = None
 
         # cumulative work: (total, positive) per sample; negative = total - positive
         works: dict[str, tuple[FloatArray, FloatArray]] = {}
@@ -556,10 +584,8 @@ def session_report(
         if j.qd is not None:
             ok = np.isfinite(j.qd)
             good = j.qd if bool(ok.all()) else j.qd[ok]
-            res["speed_max_deg_s"] = (
-                _f(max(float(np.max(good)), -float(np.min(good))) * RAD_TO_DEG)
-                if good.size
-                else None
+            res["speed_max" + u + "_s"] = (
+                _f(max(float(np.max(good)), -float(np.min(good))) * scale) if good.size else None
             )
         joint_out[j.name] = res
 
@@ -580,16 +606,16 @@ def session_report(
             )
             s_max = _segments_reduce(np.maximum, absmax, a, b, np.nan)
             with np.errstate(invalid="ignore", divide="ignore"):
-                s_rms = np.sqrt(s_sq / s_cnt) * RAD_TO_DEG
-            s_max = np.where(s_cnt > 0, s_max * RAD_TO_DEG, np.nan)
+                s_rms = np.sqrt(s_sq / s_cnt) * scale
+            s_max = np.where(s_cnt > 0, s_max * scale, np.nan)
         q_hi = _segments_reduce(np.fmax, j.q, a, b, np.nan)
         q_lo = _segments_reduce(np.fmin, j.q, a, b, np.nan)
-        s_rom = (q_hi - q_lo) * RAD_TO_DEG
+        s_rom = (q_hi - q_lo) * scale
         s_work = {
             label: ((tot[b] - tot[a]).tolist(), (pos[b] - pos[a]).tolist())
             for label, (tot, pos) in works.items()
         }
-        k_rms, k_max, k_rom = pre + "tracking_rms_deg", pre + "tracking_max_deg", pre + "rom_deg"
+        k_rms, k_max, k_rom = pre + "tracking_rms" + u, pre + "tracking_max" + u, pre + "rom" + u
         rms_l = None if s_rms is None else s_rms.tolist()
         max_l = None if s_max is None else s_max.tolist()
         rom_l = s_rom.tolist()
@@ -726,6 +752,10 @@ def session_report(
         "estop": estop,
         "estop_stop_time_s": None if estop is None else estop["stop_time_s"],
     }
+    if warn_cfg is not None:
+        warnings = detect_tracking_warnings(columns, warn_cfg, linear_joints=linear)
+        report["tracking_warnings"] = warnings
+        summary["tracking_warnings"] = len(warnings)
     # The arguments, so that a stored report can be recomputed exactly (`recompute_report`).
     report["args"] = {
         "fs_hz": fs_hz_arg,
@@ -737,6 +767,11 @@ def session_report(
         "estop_speed_tol_rad_s": estop_speed_tol_rad_s,
         "include_events": include_events,
     }
+    # only when they matter, so that older stored reports still recompute to themselves
+    if linear:
+        report["args"]["linear_joints"] = sorted(linear)
+    if warn_cfg is not None:
+        report["args"]["tracking_warning"] = warn_cfg.as_dict()
     if meta is not None:
         report["meta"] = json.loads(json.dumps(meta, allow_nan=False, sort_keys=True))
     return report
@@ -750,6 +785,8 @@ def recompute_report(
     target = args.get("target_rom_rad")
     if target is not None:
         args["target_rom_rad"] = {k: (v[0], v[1]) for k, v in target.items()}
+    # a report stored before these arguments existed: every joint angular, no warnings
+    args.setdefault("linear_joints", ())
     args.update(kwargs)
     return session_report(columns, meta=stored.get("meta"), **args)
 

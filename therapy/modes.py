@@ -33,6 +33,7 @@ from therapy.control import Controller, ControlState, DynamicsModel, Reference
 from therapy.control._base import FloatArray, clip_into
 from therapy.control.laws import PDGravity
 from therapy.friction import StribeckFriction
+from therapy.tracking_warning import PARAMETER_RANGES as TRACKING_WARNING_RANGES
 from therapy.trajectories import min_jerk
 
 _SQRT_2E = math.sqrt(2.0 * math.e)
@@ -833,6 +834,8 @@ def mode_parameters(mode: str, params: Mapping[str, Any]) -> dict[str, Any]:
         "stiffness_nm_per_rad": (0.0, 1000.0),
         "phase_offset": (0.0, 1.0),
     }
+    # the tracking-warning settings (judged from the telemetry, therapy.tracking_warning)
+    spec.update(TRACKING_WARNING_RANGES)
     for key, value in params.items():
         if key in spec:
             lo, hi = spec[key]

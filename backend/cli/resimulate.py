@@ -113,6 +113,7 @@ COMPARED: tuple[tuple[str, tuple[str, ...]], ...] = (
     ("stance symmetry index (%)", ("gait", "stance_symmetry_index")),
     ("double support (%)", ("gait", "double_support_pct")),
     ("faults", ("faults", "count")),
+    ("tracking warnings", ("summary", "tracking_warnings")),
     ("e-stop stop time (s)", ("estop_stop_time_s",)),
 )
 
@@ -121,8 +122,12 @@ def comparison_rows(original: Mapping[str, Any], new: Mapping[str, Any]) -> list
     """Side by side: metric, original, re-simulated, difference."""
     rows = []
     entries: list[tuple[str, tuple[str, ...]]] = list(COMPARED)
-    for joint in new.get("joints") or {}:
-        entries.append((f"{joint} tracking RMS (deg)", ("joints", joint, "tracking_rms_deg")))
+    for joint, figures in (new.get("joints") or {}).items():
+        # a sliding joint's tracking is in mm (therapy.metrics), an angular one's in degrees
+        unit = "mm" if "rom_mm" in (figures or {}) else "deg"
+        entries.append(
+            (f"{joint} tracking RMS ({unit})", ("joints", joint, f"tracking_rms_{unit}"))
+        )
         entries.append(
             (f"{joint} patient work + (J)", ("joints", joint, "patient_work_positive_j"))
         )

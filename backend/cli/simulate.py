@@ -86,6 +86,7 @@ def run_plan(
     The report holds no wall-clock figures (they are in ``result.wall_s``)."""
     from therapy.devices import load_device
     from therapy.metrics import body_weight_from_mass, session_report
+    from therapy.tracking_warning import config_from_parameters
 
     spec = plan if isinstance(plan, SessionSpec) else normalise_plan(plan)
     profile = load_device(spec.device)
@@ -126,6 +127,8 @@ def run_plan(
         meta={"plan": spec.to_dict(), "report_args": report_args},
         estop_at_s=estop_at,
         body_weight_n=body_weight_n,
+        linear_joints=profile.linear_joint_names(),
+        tracking_warning=config_from_parameters(spec.parameters),
     )
     report["run"], _wall = split_wall_clock(result.summary())
     return columns, report, result

@@ -34,7 +34,7 @@ import signal
 import sys
 import threading
 import time
-from collections.abc import Callable, Mapping
+from collections.abc import Callable, Mapping, Sequence
 from multiprocessing.connection import Connection
 from pathlib import Path
 from typing import Any, Protocol
@@ -391,13 +391,68 @@ def compute_report(
 
     mass_kg = (spec.get("patient") or {}).get("mass_kg")
     meta = {k: spec.get(k) for k in ("session_id", "device", "mode", "trajectory") if k in spec}
+    linear_joints, warning = report_options(spec)
     return session_report(
         columns,
         fs_hz=1.0 / CONTROL_DT_S,
         body_weight_n=float(mass_kg) * 9.81 if mass_kg else None,
         estop_at_s=estop_at_s,
         meta=meta,
+        linear_joints=linear_joints,
+        tracking_warning=warning,
     )
+
+
+def report_options(spec: Mapping[str, Any]) -> tuple[tuple[str, ...] | None, Any]:
+    """(the device's sliding joints, the tracking-warning settings) of a seam spec; None for
+    the joints when the device has no profile (the report then goes by the joint names)."""
+    from therapy.devices import load_device
+    from therapy.tracking_warning import config_from_parameters
+
+    try:
+        linear: tuple[str, ...] | None = load_device(str(spec.get("device"))).linear_joint_names()
+    except (OSError, ValueError, KeyError):
+        linear = None
+    return linear, config_from_parameters(spec.get("parameters"))
+
+
+def live_tracking_warnings(
+    spec: Mapping[str, Any],
+    numeric_columns: Sequence[str],
+    event: Callable[[str, float | None, Mapping[str, Any]], None],
+) -> tuple[Callable[[NDArray[np.float64]], None] | None, Callable[[], None]]:
+    """(on_segment for the telemetry writer, finish) that send a ``tracking_warning`` event as
+    soon as an episode is over — from the writer thread, with the rows as they are stored, so
+    the events are those of the report computed afterwards (`compute_report`)."""
+    from therapy.metrics import LINEAR_JOINT_SUFFIX
+    from therapy.tracking_warning import EVENT_KIND, ColumnBlockDetector
+
+    linear, config = report_options(spec)
+    if config is None or not {"t_s", "mode", "fault"} <= set(numeric_columns):
+        return None, lambda: None
+    if linear is None:  # as the report does without a profile
+        prefix = "q_rad."
+        linear = tuple(
+            c[len(prefix) :]
+            for c in numeric_columns
+            if c.startswith(prefix) and c.endswith(LINEAR_JOINT_SUFFIX)
+        )
+    detector = ColumnBlockDetector(numeric_columns, config, linear)
+    lock = threading.Lock()
+
+    def send(events: list[dict[str, Any]]) -> None:
+        for ev in events:
+            event(EVENT_KIND, ev["t_s"], ev)
+
+    def on_segment(rows: NDArray[np.float64]) -> None:
+        with lock:
+            send(detector.feed_rows(rows))
+
+    def finish() -> None:
+        with lock:
+            send(detector.finish())
+
+    return on_segment, finish
 
 
 def _live(
@@ -481,6 +536,10 @@ def worker_main(
     except store.TelemetryError as exc:
         event("fault", None, {"code": "telemetry_failed", "message": str(exc)})
         summary["telemetry_files"] = []
+    try:  # the writer thread has stopped: the episodes still open at the end
+        result["finish_warnings"]()
+    except Exception:
+        log.exception("tracking warnings at the end of the session")
     if not result["parent_lost"]:
         report = None
         try:
@@ -612,12 +671,15 @@ def _run_loop(
     # (the device was started by ``with device:`` — ExoDevice.__enter__ starts it)
     # Tick k is due at t0 + k·dt on CLOCK_MONOTONIC (time.monotonic, the same clock in every
     # process, so the server's command timestamps compare with the ticks').
+    # tracking warnings from the telemetry as it is written (the writer thread, not this one)
+    on_segment, finish_warnings = live_tracking_warnings(spec, channels, event)
     writer = store.TelemetryWriter(
         directory,
         columns,
         string_columns=strings,
         dt_s=dt_s,
         metadata={k: spec.get(k) for k in ("session_id", "device", "mode", "trajectory")},
+        on_segment=on_segment,
     )
     np.percentile(lateness[:4], 99)  # first-call costs outside the schedule
     prepare = getattr(loop, "prepare", None)
@@ -826,6 +888,7 @@ def _run_loop(
         writer.flush()
     return {
         "writer": writer,
+        "finish_warnings": finish_warnings,
         "outcome": outcome,
         "parent_lost": parent_lost_at is not None,
         "estop_at_s": estop_at_s,

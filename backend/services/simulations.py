@@ -220,8 +220,10 @@ def run_as_the_runner_did(
     import numpy as np
 
     from backend.services.runner import TherapyLoop
+    from therapy.devices import load_device
     from therapy.loop import FAULT_NAMES, MODE_NAMES, SessionSpec, Telemetry, session_tick_limit
     from therapy.metrics import body_weight_from_mass, session_report
+    from therapy.tracking_warning import config_from_parameters
 
     api = _plan_api()
     spec = SessionSpec.from_dict(dict(plan))
@@ -290,6 +292,8 @@ def run_as_the_runner_did(
         },
         estop_at_s=estop_at,
         body_weight_n=body_weight_n,
+        linear_joints=load_device(spec.device).linear_joint_names(),
+        tracking_warning=config_from_parameters(spec.parameters),
     )
     report["run"] = {
         "status": loop.outcome,

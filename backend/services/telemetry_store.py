@@ -22,12 +22,13 @@ from __future__ import annotations
 import contextlib
 import io
 import json
+import logging
 import os
 import queue
 import re
 import threading
 import time
-from collections.abc import Iterable, Iterator, Mapping, Sequence
+from collections.abc import Callable, Iterable, Iterator, Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -37,6 +38,8 @@ import pyarrow as pa
 import pyarrow.csv as pacsv
 import pyarrow.parquet as pq
 from numpy.typing import NDArray
+
+log = logging.getLogger(__name__)
 
 FINAL_NAME = "telemetry.parquet"
 META_NAME = "meta.json"
@@ -411,6 +414,7 @@ class TelemetryWriter:
         segment_rows: int = 250,
         chunk_segments: int = 240,
         metadata: Mapping[str, Any] | None = None,
+        on_segment: Callable[[NDArray[np.float64]], None] | None = None,
     ) -> None:
         if segment_rows < 1:
             raise ValueError(f"segment_rows must be ≥ 1, got {segment_rows}")
@@ -429,6 +433,9 @@ class TelemetryWriter:
         self.segment_rows = segment_rows
         self.chunk_segments = chunk_segments
         self.dt_s = dt_s
+        # called by the writer thread with each segment's numeric rows once it is written
+        # (work on the telemetry that must stay out of the control loop's thread)
+        self.on_segment = on_segment
         meta: dict[str, Any] = dict(metadata or {})
         meta.update(
             columns=list(self.columns),
@@ -570,6 +577,11 @@ class TelemetryWriter:
                     self._pending_segments.append((seq, path))
                     if len(self._pending_segments) >= self.chunk_segments:
                         self._merge_chunk()
+                    if self.on_segment is not None:
+                        try:
+                            self.on_segment(numbers)
+                        except Exception:  # a reader's error is not a telemetry error
+                            log.exception("telemetry on_segment callback failed")
             except BaseException as exc:  # reported to the loop by the next append
                 self._error = exc
             finally:

@@ -515,25 +515,44 @@ async function renderReport(id) {
     ["Cadence", `${fmt(gait.cadence_steps_per_min, 1)} steps/min`],
     ["Stance symmetry index", fmt(gait.stance_symmetry_index, 3)],
     ["Mean guidance", `${fmt(r.guidance_pct?.mean, 0)} %`],
+    // listed by reports that watched the tracking (passive / active-assist sessions)
+    ...(r.tracking_warnings ? [["Tracking warnings", r.tracking_warnings.length]] : []),
   ];
   const joints = Object.entries(r.joints || {});
+  // A sliding joint (full-7dof's knee displacement) is reported in mm, an angular one in degrees.
+  const unitOf = (j) => ("rom_mm" in j ? ["mm", "_mm"] : ["°", "_deg"]);
   const jointTable = h(
     "table",
     { class: "table compact" },
-    h("thead", {}, h("tr", {}, ["Joint", "ROM (°)", "Min (°)", "Max (°)", "Tracking RMS (°)", "Tracking max (°)"].map((t) => h("th", { scope: "col" }, t)))),
+    h("thead", {}, h("tr", {}, ["Joint", "Unit", "ROM", "Min", "Max", "Tracking RMS", "Tracking max"].map((t) => h("th", { scope: "col" }, t)))),
     h(
       "tbody",
       {},
-      joints.map(([name, j]) =>
-        h("tr", {}, h("th", { scope: "row" }, humanise(name)), [j.rom_deg, j.q_min_deg, j.q_max_deg, j.tracking_rms_deg, j.tracking_max_deg].map((x) => h("td", {}, fmt(x, 1)))),
-      ),
+      joints.map(([name, j]) => {
+        const [unit, u] = unitOf(j);
+        const cells = ["rom", "q_min", "q_max", "tracking_rms", "tracking_max"].map((k) => h("td", {}, fmt(j[k + u], 1)));
+        return h("tr", {}, h("th", { scope: "row" }, humanise(name)), h("td", {}, unit), cells);
+      }),
     ),
   );
+  const warnings = r.tracking_warnings || [];
+  const warningList = warnings.length
+    ? h(
+        "ul",
+        { class: "warning-list" },
+        warnings.map((w) =>
+          h("li", {}, `${humanise(w.joint)}: ${fmt(w.error_max_deg, 1)}° off its reference at worst, for ${fmt(w.duration_s, 1)} s from ${fmt(w.t_s, 1)} s (warning above ${fmt(w.threshold_deg, 0)}° for more than ${fmt(w.hold_s, 1)} s)`),
+        ),
+      )
+    : null;
   const charts = h("div", { class: "charts-grid" });
   body.replaceChildren(
     h("section", { class: "card", "aria-labelledby": "summary-title" }, h("h2", { id: "summary-title" }, "Summary"), h("dl", { class: "details" }, kv.map(([k, v]) => [h("dt", {}, k), h("dd", {}, String(v))]))),
     h("section", { class: "card", "aria-labelledby": "charts-title" }, h("h2", { id: "charts-title" }, "Per stride"), charts),
     h("section", { class: "card", "aria-labelledby": "joints-title" }, h("h2", { id: "joints-title" }, "Joints"), jointTable),
+    ...(warningList
+      ? [h("section", { class: "card", "aria-labelledby": "warnings-title", id: "tracking-warnings" }, h("h2", { id: "warnings-title" }, "Tracking warnings"), warningList)]
+      : []),
   );
   renderStrideCharts(charts, r.strides || []);
 }

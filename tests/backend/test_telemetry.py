@@ -68,6 +68,30 @@ def test_round_trip_through_segments_and_chunks(tmp_path: Path) -> None:
     assert "BYTE_STREAM_SPLIT" in str(md.encodings) and md.compression == "ZSTD"
 
 
+def test_on_segment_gets_each_written_segment_in_the_writer_thread(tmp_path: Path) -> None:
+    """The hook for work on the telemetry outside the control loop (tracking warnings): every
+    row once, in order, from the writer thread; a failing hook does not fail the telemetry."""
+    import threading
+
+    seen: list[tuple[str, np.ndarray]] = []
+
+    def on_segment(rows: np.ndarray) -> None:
+        seen.append((threading.current_thread().name, rows[:, 1].copy()))
+        if len(seen) == 2:
+            raise RuntimeError("a reader's bug")
+
+    writer = store.TelemetryWriter(
+        tmp_path, COLUMNS, string_columns=("mode", "fault"), segment_rows=100,
+        on_segment=on_segment,
+    )  # fmt: skip
+    for k in range(450):
+        writer.append(_record(k))
+    writer.close()
+    assert {name for name, _ in seen} == {"telemetry-writer"}
+    np.testing.assert_array_equal(np.concatenate([r for _, r in seen]), np.arange(450))
+    np.testing.assert_array_equal(store.read_columns(tmp_path)["tick"], np.arange(450))
+
+
 def test_crash_between_merge_and_delete_leaves_no_duplicates(tmp_path: Path) -> None:
     writer = store.TelemetryWriter(
         tmp_path, COLUMNS, string_columns=("mode", "fault"), segment_rows=50, chunk_segments=1000

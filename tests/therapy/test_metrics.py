@@ -309,3 +309,46 @@ def test_recompute_from_a_stored_report_uses_its_arguments() -> None:
     other = json.loads(dumps_report(recompute_report(cols, stored, estop_at_s=3.0)))
     diffs = report_differences(stored, other)
     assert any(d.startswith("/args/estop_at_s") for d in diffs)
+
+
+def test_a_sliding_joint_is_reported_in_mm_and_left_out_of_the_pooled_angles() -> None:
+    """full-7dof's knee displacement slides (metres under the q_rad name): mm, not degrees."""
+    from therapy.devices import load_device
+
+    cols = synth_session(6.6, error_amp_rad=np.deg2rad(2.0))  # 6 whole error periods
+    t = cols["t_s"]
+    w = 2.0 * np.pi / 1.1
+    for side in ("left", "right"):
+        name = f"{side}_knee_displacement"
+        ref = 0.004 * (1.0 - np.cos(w * t))  # 0…8 mm
+        cols[f"q_ref_rad.{name}"] = ref
+        cols[f"q_rad.{name}"] = ref + 0.001 * np.sin(3.0 * w * t)  # ±1 mm error
+        cols[f"qd_rad_s.{name}"] = 0.004 * w * np.sin(w * t)
+    linear = load_device("full-7dof").linear_joint_names()
+    assert linear == ("left_knee_displacement", "right_knee_displacement")
+    rep = session_report(cols, linear_joints=linear)
+    disp = rep["joints"]["left_knee_displacement"]
+    assert not any(k.endswith(("_deg", "_deg_s")) for k in disp), sorted(disp)
+    assert disp["tracking_rms_mm"] == pytest.approx(1.0 / np.sqrt(2.0), rel=1e-3)
+    assert disp["tracking_max_mm"] == pytest.approx(1.0, rel=1e-4)
+    assert disp["rom_target_mm"] == pytest.approx(8.0, rel=1e-4)
+    assert disp["q_max_mm"] - disp["q_min_mm"] == pytest.approx(disp["rom_mm"])
+    assert disp["speed_max_mm_s"] == pytest.approx(4.0 * w, rel=1e-3)
+    knee = rep["joints"]["left_knee_flexion"]
+    assert "tracking_rms_deg" in knee and "tracking_rms_mm" not in knee
+    # the pooled figures are the angular joints' (as without the sliding joints)
+    angular = session_report({k: v for k, v in cols.items() if "displacement" not in k})
+    for key in ("tracking_rms_deg", "tracking_max_deg", "tracking_max_joint"):
+        assert rep["summary"][key] == angular["summary"][key]
+    strides = [r for r in rep["strides"] if r["side"] == "left"]
+    assert strides and "left_knee_displacement.tracking_rms_mm" in strides[0]
+    assert "left_knee_displacement.rom_deg" not in strides[0]
+    # the joints are named in the arguments: a stored report recomputes to itself
+    assert rep["args"]["linear_joints"] == list(linear)
+    assert recompute_report(cols, json.loads(dumps_report(rep))) == json.loads(dumps_report(rep))
+    # without a device profile the report goes by the name; a report stored before sliding
+    # joints were told apart (no linear_joints argument) recomputes in degrees, as stored
+    assert session_report(cols)["joints"] == rep["joints"]
+    old = session_report(cols, linear_joints=())
+    assert "tracking_rms_deg" in old["joints"]["left_knee_displacement"]
+    assert recompute_report(cols, old) == old

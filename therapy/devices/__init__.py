@@ -200,6 +200,12 @@ class DeviceProfile:
         """Left leg first, then right, each in chain order (``DeviceState.joint_names``)."""
         return tuple(f"{s}_{n}" for s in ("left", "right") for n in self.leg_joint_names)
 
+    def linear_joint_names(self) -> tuple[str, ...]:
+        """Device joints that slide (prismatic: metres, not radians), both legs."""
+        return tuple(
+            f"{s}_{j.name}" for s in ("left", "right") for j in self.joints if j.kind == "prismatic"
+        )
+
     def actuated_joint_names(self, affected_side: str = "right") -> tuple[str, ...]:
         """Driven joints of the device: both legs, or only the affected leg (paper 003)."""
         sides = self.actuated_sides(affected_side)
