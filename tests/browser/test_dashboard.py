@@ -634,6 +634,55 @@ def test_estopped_session_names_what_stopped_it(
         context.close()
 
 
+def test_report_gives_a_sliding_joint_in_mm_and_lists_the_tracking_warnings(
+    server: LiveServer, browser: object, client: httpx.Client
+) -> None:
+    """The report page (its report routed): full-7dof's knee displacement in mm beside the
+    angular joints in degrees, and the session's tracking warnings with joint, worst error,
+    duration and time."""
+    session_id = _scheduled_session(client, _patient(client, "BRW-REPORT-MM"))
+    warning = {"joint": "left_knee_flexion", "t_s": 1.752, "t_end_s": 4.0, "duration_s": 2.248,
+               "error_max_deg": 51.25, "t_max_s": 3.1, "threshold_deg": 15.0, "hold_s": 1.0,
+               "rearm_s": 0.5}  # fmt: skip
+    report = {
+        "duration_s": 4.0,
+        "summary": {"tracking_rms_deg": 12.0, "tracking_max_deg": 51.25, "tracking_warnings": 1},
+        "joints": {
+            "left_knee_flexion": {"rom_deg": 61.0, "q_min_deg": -0.5, "q_max_deg": 60.5,
+                                  "tracking_rms_deg": 20.0, "tracking_max_deg": 51.25},
+            "left_knee_displacement": {"rom_mm": 6.2, "q_min_mm": -0.1, "q_max_mm": 6.1,
+                                       "tracking_rms_mm": None, "tracking_max_mm": None},
+        },
+        "strides": [],
+        "tracking_warnings": [warning],
+    }  # fmt: skip
+    context, page, errors = _logged_in_page(server, browser)
+    try:
+        page.route(  # type: ignore[attr-defined]
+            re.compile(rf".*/api/v1/sessions/{session_id}/report$"),
+            lambda route: route.fulfill(json={"session_id": session_id, "report": report}),
+        )
+        page.goto(f"{server.url}/#/sessions/{session_id}/report")  # type: ignore[attr-defined]
+        page.get_by_role("heading", name="Joints").wait_for(timeout=20_000)  # type: ignore[attr-defined]
+        rows = page.evaluate(  # type: ignore[attr-defined]
+            "[...document.querySelectorAll('#report-body table tbody tr')]"
+            ".map(r => [...r.children].map(c => c.innerText.trim()))"
+        )
+        assert ["Left knee flexion", "°", "61.0", "-0.5", "60.5", "20.0", "51.3"] in rows, rows
+        assert ["Left knee displacement", "mm", "6.2", "-0.1", "6.1", "–", "–"] in rows, rows
+        summary = page.locator("#report-body dl").inner_text()  # type: ignore[attr-defined]
+        assert "Tracking warnings" in summary, summary
+        items = page.locator("#tracking-warnings li").all_inner_texts()  # type: ignore[attr-defined]
+        assert items == [
+            "Left knee flexion: 51.3° off its reference at worst, for 2.2 s from 1.8 s"
+            " (warning above 15° for more than 1.0 s)"
+        ], items
+        shot(page, "12-report-units-and-warnings")
+        assert not errors, errors
+    finally:
+        context.close()
+
+
 def test_patient_form_bounds_match_the_server_and_its_errors_go_under_the_fields(
     server: LiveServer, browser: object, client: httpx.Client
 ) -> None:
