@@ -603,3 +603,31 @@ def test_resimulate_reproduces_a_real_runner_session_with_a_pause(tmp_path: Path
     summary = resimulate(rec, [], tmp_path / "resim")
     assert summary["commands"]["unplaced"] == []
     assert summary["telemetry_identical"], summary["telemetry_differences"]
+
+
+def test_joint_plots_give_a_sliding_joint_in_mm(tmp_path: Path, monkeypatch: Any) -> None:
+    """full-7dof's knee displacement is metres under the q_rad name: plotted in mm."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.axes
+
+    from backend.cli.replay import session_plots
+    from therapy.metrics import session_report
+
+    t = np.arange(2000) / 1000.0
+    cols = {
+        "t_s": t,
+        "q_rad.left_knee_flexion": 0.5 * np.sin(t),
+        "q_rad.left_knee_displacement": 0.004 * np.sin(t),
+    }
+    labels: list[str] = []
+    original = matplotlib.axes.Axes.set_ylabel
+
+    def spy(self: Any, text: str, *args: Any, **kwargs: Any) -> Any:
+        labels.append(text)
+        return original(self, text, *args, **kwargs)
+
+    monkeypatch.setattr(matplotlib.axes.Axes, "set_ylabel", spy)
+    session_plots(cols, session_report(cols), tmp_path)
+    assert "left_knee_flexion\n(deg)" in labels and "left_knee_displacement\n(mm)" in labels

@@ -83,12 +83,18 @@ def session_plots(
     if joints:
         fig, axes = plt.subplots(len(joints), 1, figsize=(9, 1.6 * len(joints) + 1), sharex=True)
         axes_list = np.atleast_1d(axes)
+        from therapy.metrics import LINEAR_JOINT_SUFFIX
+
+        # a sliding joint (metres under the q_rad name) in mm, as its report figures
+        linear = set((report.get("args") or {}).get("linear_joints") or ())
+        linear |= {j for j in joints if j.endswith(LINEAR_JOINT_SUFFIX)}
         for ax, j in zip(axes_list, joints, strict=True):
-            ax.plot(*envelope(t, np.rad2deg(columns[f"q_rad.{j}"])), lw=0.8, label="measured")
+            scale, unit = (1000.0, "mm") if j in linear else (180.0 / np.pi, "deg")
+            ax.plot(*envelope(t, scale * columns[f"q_rad.{j}"]), lw=0.8, label="measured")
             if f"q_ref_rad.{j}" in columns:
-                ref = envelope(t, np.rad2deg(columns[f"q_ref_rad.{j}"]))
+                ref = envelope(t, scale * columns[f"q_ref_rad.{j}"])
                 ax.plot(*ref, lw=0.8, ls="--", label="ref")
-            ax.set_ylabel(f"{j}\n(deg)", fontsize=7)
+            ax.set_ylabel(f"{j}\n({unit})", fontsize=7)
         axes_list[0].legend(fontsize=7, loc="upper right")
         axes_list[-1].set_xlabel("t (s)")
         fig.tight_layout()
