@@ -10,7 +10,8 @@ Definitions
   fault active, before an e-stop. ``tracking_rms_deg`` = √mean(e²), ``tracking_max_deg`` =
   max |e|, ``tracking_mean_deg`` = mean(e) (bias). A sliding (prismatic) joint's figures are
   in mm instead (``tracking_rms_mm``, ``q_min_mm``, ``rom_mm``, ``speed_max_mm_s``...), and the
-  summary's pooled tracking is over the angular joints only.
+  summary's pooled tracking is over the angular joints only. Its torque figures are forces:
+  ``device_force_rms_n``, ``interaction_force_rms_n``... (not in the pooled torque either).
 - mechanical work of a torque on a joint ``W = ∫ τ·q̇ dt`` (trapezoid on the sample times);
   ``*_work_positive_j`` integrates only the positive power (energy delivered to the leg),
   ``*_work_negative_j`` only the negative (absorbed); they add up to ``*_work_j``.
@@ -345,7 +346,8 @@ def session_report(
     Numeric ``mode`` / ``fault`` codes are named with ``mode_names`` / ``fault_names`` (default:
     the therapy loop's tables); fault code 0 means no fault.
     ``linear_joints``: the sliding (prismatic) joints, whose figures are in mm (``*_mm``,
-    ``speed_max_mm_s``) instead of degrees and which the summary's pooled tracking leaves out;
+    ``speed_max_mm_s``) instead of degrees, forces in N (``*_force_*_n``) instead of torques,
+    and which the summary's pooled tracking and interaction torque leave out;
     None: the joints named ``*_displacement`` (CONTRACTS.md's one sliding joint; callers that
     know the device pass ``DeviceProfile.linear_joint_names()``).
     ``tracking_warning``: also list the session's tracking warnings
@@ -477,6 +479,8 @@ def session_report(
         lin = j.name in linear
         scale = M_TO_MM if lin else RAD_TO_DEG
         u = "_mm" if lin else "_deg"
+        tq = "_force" if lin else "_torque"  # its "torque" columns are forces (N)
+        tu = "_n" if lin else "_nm"
         q_ok = np.isfinite(j.q)
         q_all = bool(q_ok.all())
         q_vals = j.q if q_all else j.q[q_ok]  # fast path: no copy when all samples are finite
@@ -549,10 +553,10 @@ def session_report(
             res[f"{label}_work_positive_j"] = p
             res[f"{label}_work_negative_j"] = m
             good = tau if bool(finite.all()) else tau[np.isfinite(tau)]
-            res[f"{label}_torque_rms_nm"] = (
+            res[f"{label}{tq}_rms{tu}"] = (
                 _f(np.sqrt(np.sum(np.square(good)) / good.size)) if good.size else None
             )
-            res[f"{label}_torque_max_nm"] = (
+            res[f"{label}{tq}_max{tu}"] = (
                 _f(max(float(np.max(good)), -float(np.min(good)))) if good.size else None
             )
             if label == "device":
@@ -574,13 +578,12 @@ def session_report(
             good = ti if bool(ok.all()) else ti[ok]
             if good.size:
                 ssq = float(np.sum(np.square(good)))
-                res["interaction_torque_rms_nm"] = _f(np.sqrt(ssq / good.size))
-                res["interaction_torque_max_nm"] = _f(
-                    max(float(np.max(good)), -float(np.min(good)))
-                )
-                int_sq += ssq
-                int_cnt += good.size
-                have_int = True
+                res[f"interaction{tq}_rms{tu}"] = _f(np.sqrt(ssq / good.size))
+                res[f"interaction{tq}_max{tu}"] = _f(max(float(np.max(good)), -float(np.min(good))))
+                if not lin:  # the pooled figure is a torque: forces are not pooled with it
+                    int_sq += ssq
+                    int_cnt += good.size
+                    have_int = True
         if j.qd is not None:
             ok = np.isfinite(j.qd)
             good = j.qd if bool(ok.all()) else j.qd[ok]
@@ -640,7 +643,7 @@ def session_report(
                 key = f"_{label}_positive_j"
                 row[key] = row.get(key, 0.0) + wp[i]
             if int_l is not None:
-                row[pre + "interaction_torque_rms_nm"] = _f(int_l[i])
+                row[pre + f"interaction{tq}_rms{tu}"] = _f(int_l[i])
 
     for row in stride_rows:
         dev_p = row.pop("_device_positive_j", None)

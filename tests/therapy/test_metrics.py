@@ -334,15 +334,26 @@ def test_a_sliding_joint_is_reported_in_mm_and_left_out_of_the_pooled_angles() -
     assert disp["rom_target_mm"] == pytest.approx(8.0, rel=1e-4)
     assert disp["q_max_mm"] - disp["q_min_mm"] == pytest.approx(disp["rom_mm"])
     assert disp["speed_max_mm_s"] == pytest.approx(4.0 * w, rel=1e-3)
+    # its "torque" columns are forces: N, and not pooled with the joints' torques
+    cols["tau_interaction_nm.left_knee_displacement"] = np.full(t.size, 40.0)
+    cols["tau_device_nm.left_knee_displacement"] = np.full(t.size, -30.0)
+    rep = session_report(cols, linear_joints=linear)
+    disp = rep["joints"]["left_knee_displacement"]
+    assert not any(k.endswith("_nm") for k in disp), sorted(disp)
+    assert disp["interaction_force_rms_n"] == pytest.approx(40.0)
+    assert disp["device_force_max_n"] == pytest.approx(30.0)
     knee = rep["joints"]["left_knee_flexion"]
     assert "tracking_rms_deg" in knee and "tracking_rms_mm" not in knee
+    assert "interaction_torque_rms_nm" in knee
     # the pooled figures are the angular joints' (as without the sliding joints)
     angular = session_report({k: v for k, v in cols.items() if "displacement" not in k})
-    for key in ("tracking_rms_deg", "tracking_max_deg", "tracking_max_joint"):
+    for key in ("tracking_rms_deg", "tracking_max_deg", "tracking_max_joint",
+                "interaction_torque_rms_nm"):  # fmt: skip
         assert rep["summary"][key] == angular["summary"][key]
     strides = [r for r in rep["strides"] if r["side"] == "left"]
     assert strides and "left_knee_displacement.tracking_rms_mm" in strides[0]
     assert "left_knee_displacement.rom_deg" not in strides[0]
+    assert "left_knee_displacement.interaction_force_rms_n" in strides[0]
     # the joints are named in the arguments: a stored report recomputes to itself
     assert rep["args"]["linear_joints"] == list(linear)
     assert recompute_report(cols, json.loads(dumps_report(rep))) == json.loads(dumps_report(rep))
