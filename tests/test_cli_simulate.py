@@ -179,12 +179,13 @@ def test_a_patient_holding_against_the_device_gives_one_tracking_warning_per_kne
     t = np.asarray(table.column("t_s"))
     for ev in events:
         j = ev["joint"]
-        q = np.asarray(table.column(f"q_rad.{j}"), dtype=np.float64)
-        ref = np.asarray(table.column(f"q_ref_rad.{j}"), dtype=np.float64)
-        err_deg = np.rad2deg(np.abs(q - ref))
-        over = np.flatnonzero(err_deg > 15.0)
+        # the stored float32 columns, the error in float32 (the detector's definition)
+        q = np.asarray(table.column(f"q_rad.{j}"), dtype=np.float32)
+        ref = np.asarray(table.column(f"q_ref_rad.{j}"), dtype=np.float32)
+        err = np.abs(q - ref)
+        over = np.flatnonzero(err > np.float32(np.deg2rad(15.0)))
         assert ev["t_s"] == t[over[0]] and ev["t_end_s"] == t[over[-1]]
         assert ev["duration_s"] > 2.0
-        assert ev["error_max_deg"] == pytest.approx(err_deg.max(), rel=1e-9)
+        assert ev["error_max_deg"] == pytest.approx(np.rad2deg(float(err.max())), rel=1e-12)
         assert ev["threshold_deg"] == 15.0 and ev["hold_s"] == 1.0
     assert report["summary"]["tracking_warnings"] == 2

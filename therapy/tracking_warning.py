@@ -6,9 +6,9 @@ the stored columns) find the same warnings in the same telemetry.
 
 Definition (per joint with a reference, angular joints only):
 - a *warning sample* is a sample where the mode is passive or active-assist, no fault is
-  active, state and reference are finite, and ``|q − q_ref|`` > ``threshold_deg``. q and q_ref
-  go through float32 first, as the telemetry store keeps them: the live rows (float64) and the
-  stored columns give the same samples.
+  active, state and reference are finite, and ``|q − q_ref|`` > ``threshold_deg``, computed in
+  float32 as the telemetry store keeps q and q_ref: the live rows (float64) and the stored
+  columns give the same samples and the same errors.
 - an *episode* is a run of warning samples in which no two consecutive ones are more than
   ``rearm_s`` apart (the error must be back under the threshold, or out of tracking, for longer
   than ``rearm_s`` to end it: noise around the threshold does not chatter);
@@ -111,7 +111,7 @@ class TrackingWarningDetector:
         self.joints = tuple(joints)
         self.config = config
         self._open: dict[str, _Open | None] = dict.fromkeys(self.joints)
-        self._threshold_rad = np.float64(np.deg2rad(config.threshold_deg))
+        self._threshold_rad = np.float32(np.deg2rad(config.threshold_deg))
 
     def feed(
         self,
@@ -132,11 +132,13 @@ class TrackingWarningDetector:
             base &= _no_fault(np.asarray(fault))
         out: list[dict[str, Any]] = []
         for joint in self.joints:
-            q = np.asarray(q_rad[joint]).astype(np.float32).astype(np.float64)
-            ref = np.asarray(q_ref_rad[joint]).astype(np.float32).astype(np.float64)
-            with np.errstate(invalid="ignore"):
+            # in float32, as stored: the live rows and the stored columns give the same error
+            q = np.asarray(q_rad[joint], dtype=np.float32)
+            ref = np.asarray(q_ref_rad[joint], dtype=np.float32)
+            with np.errstate(invalid="ignore", over="ignore"):
                 err = np.abs(q - ref)
-                over = base & (err > self._threshold_rad)  # NaN compares False
+                over = err > self._threshold_rad  # NaN compares False
+            over &= base
             idx = np.flatnonzero(over)
             out += self._joint_block(joint, t, err, idx)
         out.sort(key=lambda e: (e["t_s"], e["joint"]))
@@ -144,7 +146,7 @@ class TrackingWarningDetector:
         return out + self._close_stale(float(t[-1]))
 
     def _joint_block(
-        self, joint: str, t: FloatArray, err: FloatArray, idx: NDArray[np.intp]
+        self, joint: str, t: FloatArray, err: NDArray[np.float32], idx: NDArray[np.intp]
     ) -> list[dict[str, Any]]:
         if idx.size == 0:
             return []
