@@ -120,7 +120,9 @@ def _call_get_state(typingctx: Any, fn: Any, m: Any, d: Any, out: Any, spec: Any
     return sig, codegen
 
 
-@numba.njit(cache=True, nogil=True)
+# The GIL is kept through the tick (~12 µs): released, the worker's writer and sender threads
+# could take it and the loop thread would wait for it back.
+@numba.njit(cache=True, nogil=False)
 def _run_ticks(  # noqa: PLR0913 - one flat signature: numba unboxes each array once
     mj_step: int,  # function addresses
     mj_get_state: int,
