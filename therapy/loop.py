@@ -529,7 +529,7 @@ class ControlKernel:
         elif (seg := self._segment_for(ctrl, traj, taus[:b])) is not None and ctrl is not None:
             rows = np.rint(taus[:b] / dt).astype(np.intp) - seg.row0
             self._block[...] = seg.ref[rows]
-            m0 = None if seg.masses is None else seg.masses[int(rows[0])]
+            m0 = seg.masses.get(int(rows[0]) + seg.row0)
             ctrl.prepare_block(q, qd, qdd, seg.ff[rows], mass_matrix=m0)
             self._bclean = sv.check_block(q, qd, qdd, dt, q_act)
             self.blocks_from_segments += 1
@@ -688,10 +688,14 @@ class ControlKernel:
             ref[:, 1] = (qe[1:-1] - qe[:-2]) / dt
             ref[:, 2] = (qe[2:] - 2.0 * qe[1:-1] + qe[:-2]) / (dt * dt)
             ff = np.ascontiguousarray(ctrl.feedforward_block(ref[:, 0], ref[:, 1], ref[:, 2]))
-            # the mass matrix a block starts with, for every row (a block may start at any):
-            # one vectorised call now instead of ~1.5 ms in the tick that starts each block
+            # the mass matrix each block starts with — at the rows where blocks start while
+            # the clock stays steady (every block_ticks from 0): one vectorised call now
+            # instead of ~1.3 ms in the tick that starts each block (other rows: computed then)
             mm = getattr(ctrl, "mass_matrices", None)
-            masses = mm(ref[:, 0]) if mm is not None and m <= _SEGMENT_MASS_ROWS else None
+            masses: dict[int, FloatArray] = {}
+            starts = np.arange(-(-row0 // b) * b, row1, b)
+            if mm is not None and starts.size:
+                masses = dict(zip(starts.tolist(), mm(ref[starts - row0, 0]), strict=True))
             self._segments.append(
                 _Segment(
                     row0,
@@ -813,9 +817,6 @@ class ControlKernel:
 #: trajectory time, a reference error below 5e-6 rad at gait speeds.
 _GRID_TOL_TICKS = 1e-3
 
-#: Planned segments up to this many rows hold every row's mass matrix (~22 MB on 14 joints).
-_SEGMENT_MASS_ROWS = 15000
-
 #: Up to this many ticks per cycle the table holds every row's mass matrix (10 s at 1 kHz ≈
 #: 16 MB on 14 joints); longer cycles compute it per block (cached by row).
 _FULL_MASS_TABLE_ROWS = 4096
@@ -839,7 +840,7 @@ class _Segment:
     key: tuple[float, float, float]
     start_free: bool  # does not depend on the start pose (a blend-out after the blend-in)
     q_rest: FloatArray
-    masses: FloatArray | None = None  # (rows, n, n): M at each row's reference, if made
+    masses: dict[int, FloatArray] = field(default_factory=dict)  # tick-grid row → M(q_ref)
 
 
 @dataclass
