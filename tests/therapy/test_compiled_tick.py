@@ -44,17 +44,21 @@ def _plan(device: str, params: dict[str, Any], duration_s: float = 6.0) -> Any:
     )
 
 
-def _run(
-    device: str, params: dict[str, Any], *, compiled: bool, duration_s: float = 6.0
-) -> tuple[RunResult, Any, Any]:
-    spec = _plan(device, params, duration_s)
+def _kernel_and_device(spec: Any) -> tuple[Any, Any]:
     dev = make_session_device(spec, "sim")
     k = build_kernel(
         spec,
-        load_device(device),
+        load_device(spec.device),
         joint_names=dev.joint_names,
         actuated_joint_names=dev.actuated_joint_names,
     )
+    return k, dev
+
+
+def _run(
+    device: str, params: dict[str, Any], *, compiled: bool, duration_s: float = 6.0
+) -> tuple[RunResult, Any, Any]:
+    k, dev = _kernel_and_device(_plan(device, params, duration_s))
     runner = LoopRunner(k, dev, paced=False, handle_signals=False, compiled=compiled)
     res = runner.run()
     return res, runner, k
@@ -120,14 +124,7 @@ def test_compiled_session_equals_the_python_tick_to_rounding(
 
 
 def test_compiled_off_by_environment(monkeypatch: pytest.MonkeyPatch) -> None:
-    spec = _plan("full-7dof", {"scenario": "suspended"})
-    dev = make_session_device(spec, "sim")
-    k = build_kernel(
-        spec,
-        load_device("full-7dof"),
-        joint_names=dev.joint_names,
-        actuated_joint_names=dev.actuated_joint_names,
-    )
+    k, dev = _kernel_and_device(_plan("full-7dof", {"scenario": "suspended"}))
     assert compiled_ticks_for(k, dev) is not None
     monkeypatch.setenv("EXO_COMPILED_TICK", "0")
     assert compiled_ticks_for(k, dev) is None
@@ -149,13 +146,7 @@ def test_uncovered_set_ups_run_in_python() -> None:
                 "parameters": dict(params),
             }
         )
-        dev = make_session_device(spec, "sim")
-        k = build_kernel(
-            spec,
-            load_device(device),
-            joint_names=dev.joint_names,
-            actuated_joint_names=dev.actuated_joint_names,
-        )
+        k, dev = _kernel_and_device(spec)
         assert compiled_ticks_for(k, dev) is None, (device, params, mode)
 
 
