@@ -329,8 +329,16 @@ class Telemetry:
         return np.concatenate(parts, axis=0) if parts else np.zeros((0, len(self.columns)))
 
     def as_columns(self) -> dict[str, FloatArray]:
-        a = self.array()
-        return {c: np.ascontiguousarray(a[:, i]) for i, c in enumerate(self.columns)}
+        """Each column contiguous: rows of one (columns, rows) array filled block by block (one
+        copy of the telemetry, where concatenating the blocks and then gathering each column
+        made two)."""
+        parts = [*self._blocks, self._block[: self._row]]
+        out = np.empty((len(self.columns), sum(p.shape[0] for p in parts)))
+        r = 0
+        for p in parts:
+            out[:, r : r + p.shape[0]] = p.T
+            r += p.shape[0]
+        return {c: out[i] for i, c in enumerate(self.columns)}
 
 
 # --------------------------------------------------------------------------------------------

@@ -375,3 +375,15 @@ def test_a_belt_adapted_session_plans_its_own_slow_down_ahead() -> None:
     q = np.empty((ticks.size, n))
     traj.sample_block(ticks * 1e-3, q, np.empty_like(q), np.empty_like(q))
     assert np.abs(np.array(refs)[ticks] - q).max() < 1e-9
+
+
+def test_telemetry_columns_equal_the_rows_across_blocks() -> None:
+    tel = Telemetry(("a", "b", "c"), block_rows=4)
+    for i in range(10):  # two full blocks and a part
+        tel.next_row()[:] = (i, -2.0 * i, np.nan if i == 5 else 3.0 * i)
+    cols, rows = tel.as_columns(), tel.array()
+    assert list(cols) == ["a", "b", "c"]
+    for j, name in enumerate(("a", "b", "c")):
+        assert cols[name].flags.c_contiguous and cols[name].shape == (10,)
+        assert np.array_equal(cols[name], rows[:, j], equal_nan=True)
+    assert Telemetry(("x",)).as_columns()["x"].shape == (0,)
