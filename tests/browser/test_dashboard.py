@@ -202,7 +202,16 @@ def test_clinician_flow(
         10,
         "status estopped",
     )
-    page.locator("#fault-banner").get_by_text("Emergency stop").wait_for()
+    events = client.get(f"/sessions/{session_id}").json()["events"]
+    first_fault = next(
+        (e for e in events if e["kind"] in ("fault", "device_fault", "estop_applied")), None
+    )
+    if first_fault is not None and (first_fault["data"] or {}).get("code") == "missed_ticks":
+        # the watchdog had already stopped the session for a host stall (browser + server +
+        # loop on 2 cores; docs/notes/runner.md): the banner must name that cause instead
+        page.locator("#fault-banner").get_by_text("Missed ticks").wait_for()
+    else:
+        page.locator("#fault-banner").get_by_text("Emergency stop").wait_for()
     shot(page, "05-estopped")
 
     # -- report and CSV export -----------------------------------------------------------
