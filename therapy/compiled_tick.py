@@ -40,20 +40,10 @@ from numba.core import types
 from numba.extending import intrinsic
 from numpy.typing import NDArray
 
-FloatArray = NDArray[np.float64]
+from therapy.loop import MAX_PAUSED_S
+from therapy.safety import SupervisorState
 
-#: Why a stretch ended (`CompiledTicks.last_reason`).
-REASONS = (
-    "ticks",  # asked-for ticks done
-    "estop_at",
-    "block_end",
-    "state_check",
-    "torque",
-    "finish",
-    "belt",
-    "patient",
-    "diverged",
-)
+FloatArray = NDArray[np.float64]
 
 _MJ: tuple[Any, Any] | None = None
 
@@ -234,6 +224,8 @@ def _run_ticks(  # noqa: PLR0913 - one flat signature: numba unboxes each array 
     s_outside = s[10]
     tstate = np.empty(1)
     done = 0
+    # why the stretch ended: 0 all ticks done, 1 e-stop due, 2 block end, 3 state check, 4 torque,
+    # 5 finishing tick, 6 belt schedule, 7 patient schedule, 8 MuJoCo reset a diverged state
     reason = 0
     for i in range(n):
         # ---- what would take this tick out of the compiled path (nothing done yet)
@@ -505,7 +497,6 @@ class CompiledTicks:
         if check[0] != data.time:
             raise RuntimeError("mj_getState does not read the bindings' MjData")
         self._s = np.zeros(11)
-        self._late0 = np.zeros(4096)
         dev_i = np.array(
             [int(io["airborne"]), io["belt_d"], io["belt_q"], io["harness_dof"], io["pat_rows"]],
             dtype=np.int64,
@@ -528,7 +519,7 @@ class CompiledTicks:
         c_plantar = kernel._c_plantar.reshape(-1)
         if c_cop.size != 4 or c_plantar.size != io["touch"].size:
             raise ValueError("plantar layout differs")
-        self._device_args = (
+        self._device_args: tuple[Any, ...] = (
             io["qpos"],
             io["qvel"],
             io["act_force"],
@@ -553,19 +544,54 @@ class CompiledTicks:
             dev_i,
             dev_f,
         )
-        self._kernel_static = (
-            w,
-            kernel._slot_q,
-            kernel._slot_qd,
-        )
         self._sv = sv
-        self._limits = np.ascontiguousarray(
+        limits = np.ascontiguousarray(
             np.stack([sv._lo, sv._hi, sv._hard_lo, sv._hard_hi, sv._v_fault, sv._k_soft]),
             dtype=np.float64,
         )
-        self._run = _run_ticks
+        # the kernel's buffers (written in place, never rebound) around the block's feed-forward
+        self._kernel_before_ff: tuple[Any, ...] = (
+            w,
+            kernel._slot_q,
+            kernel._slot_qd,
+            sv._fast_lo,
+            sv._fast_hi,
+            limits,
+            kernel._block,
+        )
+        self._kernel_after_ff: tuple[Any, ...] = (
+            ctrl._mk,
+            ctrl.tau_limit_nm,
+            ctrl._tau,
+            ctrl._err,
+            sv._tau_min,
+            sv._tau_max,
+            sv.config.tau_rate_nm_s,
+            sv._tau_prev,
+            sv._tau,
+            kernel._c_w,
+            kernel._c_ref,
+            kernel._c_tau,
+            kernel._c_tau_undriven,
+            kernel._c_tau_pi,
+            c_plantar,
+            kernel._c_grf,
+            c_cop,
+            self._k_f,
+            self._k_i,
+        )
+        self._no_ff = np.zeros((0, len(ctrl.tau_limit_nm)))
+        # the session's constants among the scalars (the rest are set per call)
+        kf = self._k_f
+        kf[0] = kernel.dt_s
+        kf[1] = sv.config.max_lateness_s
+        kf[3] = kernel.spec.duration_s
+        kf[5] = kernel.clock.ramp_s
+        kf[6] = MAX_PAUSED_S
+        dev_f[6] = getattr(device, "_harness_force_n", 0.0)  # constant without a harness
+        self._late_1 = np.zeros(1)
+        self._run: Any = _run_ticks
         self._no_sched = (np.zeros(0), np.zeros((0, max(1, io["ctrl_pat"].size))))
-        self.last_reason = "ticks"
         self.ticks_compiled = 0
 
     @classmethod
@@ -587,7 +613,7 @@ class CompiledTicks:
 
     def warm(self) -> None:
         """Compile (or load the cached build) now, not in the first tick: zero ticks."""
-        self.run(np.empty((0, len(self.kernel.columns))), self._late0[:0], force=True)
+        self.run(np.empty((0, len(self.kernel.columns))), self._late_1[:0], force=True)
 
     def _ready(self) -> bool:
         k = self.kernel
@@ -599,12 +625,17 @@ class CompiledTicks:
             and k._bclean
             and k._bi < k.block_ticks
             and not k.paused
-            and sv.state is _RUNNING
+            and sv.state is SupervisorState.RUNNING
             and self._ctrl._ff is not None
             and k.clock.steady
             and k.clock._from == 1.0
             and self.device.compiled_ready()
         )
+
+    def run_one(self, row_2d: FloatArray, lateness_s: float) -> bool:
+        """One tick into ``row_2d`` (a (1, columns) view of the caller's row): True if it ran."""
+        self._late_1[0] = lateness_s
+        return self.run(row_2d, self._late_1) > 0
 
     def run(self, rows: FloatArray, late: FloatArray, *, force: bool = False) -> int:
         """Up to ``len(rows)`` ticks (``late``: each tick's lateness, s), each writing its
@@ -629,25 +660,19 @@ class CompiledTicks:
         s[8] = belt_until
         kf = self._k_f
         traj = k.trajectory
-        kf[0] = k.dt_s
-        kf[1] = sv.config.max_lateness_s
         kf[2] = (
             math.inf if k.estop_at_s is None or k.estop_requested_at_s is not None else k.estop_at_s
         )
-        kf[3] = k.spec.duration_s
         kf[4] = traj.duration_s if traj is not None else math.inf
-        kf[5] = clock.ramp_s
-        kf[6] = _max_paused_s()
         kf[7] = k._mode_code
         kf[8] = sv.fault_code
         kf[9] = k.mode.guidance_pct
         kf[10] = 1.0 if k.stop_requested else 0.0
-        self._dev_f[6] = getattr(dev, "_harness_force_n", 0.0)
         n_sched = min(n, k.block_ticks - k._bi)
         belt_sched, pat_sched = dev.compiled_schedule(n_sched) if n_sched > 0 else self._no_sched
         if n_sched <= 0 and n > 0:
             return 0
-        ff = ctrl._ff if ctrl._ff is not None else np.zeros((0, len(ctrl.tau_limit_nm)))
+        ff = ctrl._ff if ctrl._ff is not None else self._no_ff
         self._k_i[1] = ctrl._ff_rows
         done, reason = self._run(
             self._step,
@@ -662,33 +687,10 @@ class CompiledTicks:
             belt_sched,
             pat_sched,
             *self._device_args[15:],
-            *self._kernel_static,
-            sv._fast_lo,
-            sv._fast_hi,
-            self._limits,
-            k._block,
+            *self._kernel_before_ff,
             ff,
-            ctrl._mk,
-            ctrl.tau_limit_nm,
-            ctrl._tau,
-            ctrl._err,
-            sv._tau_min,
-            sv._tau_max,
-            sv.config.tau_rate_nm_s,
-            sv._tau_prev,
-            sv._tau,
-            k._c_w,
-            k._c_ref,
-            k._c_tau,
-            k._c_tau_undriven,
-            k._c_tau_pi,
-            k._c_plantar.reshape(-1),
-            k._c_grf,
-            k._c_cop.reshape(-1),
-            kf,
-            self._k_i,
+            *self._kernel_after_ff,
         )
-        self.last_reason = REASONS[reason] if done < n or reason else "ticks"
         if done:
             self.ticks_compiled += done
             k.tick_index = int(s[2])
@@ -711,21 +713,6 @@ class CompiledTicks:
         if done or reason == 8:
             dev.compiled_done(float(s[0]), reason == 8, float(s[1]))
         return int(done)
-
-
-def _max_paused_s() -> float:
-    from therapy.loop import MAX_PAUSED_S
-
-    return MAX_PAUSED_S
-
-
-def _running() -> Any:
-    from therapy.safety import SupervisorState
-
-    return SupervisorState.RUNNING
-
-
-_RUNNING = _running()
 
 
 def precompile() -> bool:

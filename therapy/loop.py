@@ -1617,7 +1617,6 @@ class SessionLoop:
         self._started = False
         self._row = np.full(len(self.columns), np.nan)
         self._row_2d = self._row.reshape(1, -1)
-        self._late_1 = np.zeros(1)
         self._fast: Any = None
         self._events: list[tuple[str, float, dict[str, Any]]] = []
         self._n_sv_events = 0
@@ -1639,11 +1638,9 @@ class SessionLoop:
             raise RuntimeError("the session has finished")
         self._ensure_started()
         fast = self._fast
-        if fast is not None:
-            self._late_1[0] = lateness_s
-            if fast.run(self._row_2d, self._late_1):
-                self._t_s = float(self._row[0])
-                return self._row
+        if fast is not None and fast.run_one(self._row_2d, lateness_s):
+            self._t_s = float(self._row[0])
+            return self._row
         state = self.device.read()
         self._t_s = state.t_s
         cmd, info = control_tick(self.kernel, state, lateness_s, self._row)

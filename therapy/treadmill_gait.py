@@ -102,8 +102,7 @@ DEFAULT_HARMONICS = 48
 _SAMPLES = 480
 
 
-#: `TreadmillGait`'s feasible belt speed, and whole plans, per set of inputs (its ``__init__``).
-_FEASIBLE_SPEED_CACHE: dict[Any, float] = {}
+#: `TreadmillGait`'s whole plans, per set of inputs (its ``__init__``).
 _GAIT_CACHE: dict[Any, Any] = {}
 
 
@@ -344,29 +343,7 @@ class TreadmillGait(Trajectory):
         # feasibility (speed, dip, knee off the straight leg) on the uncompressed geometry;
         # the plan itself with the loaded sole's compression (`contact_height_m`)
         self._compress = False
-        # the bisection is a pure function of the plan's inputs (~0.15 s): once per process
-        key: Any = (
-            geometry,
-            self.joint_names,
-            speed,
-            period,
-            tuple(sorted((k, tuple(v)) for k, v in rom.items())),
-            float(amplitude_scale),
-            tuple(sorted(offsets.items())),
-            tuple(sorted(self._vmax.items())),
-            float(rom_margin_rad),
-        )
-        try:
-            known = _FEASIBLE_SPEED_CACHE.get(key)
-        except TypeError:  # an unhashable input: no cache
-            key, known = None, None
-        if known is None:
-            known = self._feasible_speed(legs_norm, phase)
-            if key is not None:
-                if len(_FEASIBLE_SPEED_CACHE) >= 64:
-                    _FEASIBLE_SPEED_CACHE.clear()
-                _FEASIBLE_SPEED_CACHE[key] = known
-        self.feasible_speed_m_s = known
+        self.feasible_speed_m_s = self._feasible_speed(legs_norm, phase)
         v = self.feasible_speed_m_s if belt_speed_m_s is None else float(belt_speed_m_s)
         self.belt_speed_m_s = v
         self.pelvis_dip_m = self._least_dip(legs_norm, phase, v)

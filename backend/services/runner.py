@@ -153,7 +153,6 @@ class TherapyLoop:
 
         self._fast = compiled_ticks_for(self.kernel, device)
         self._row_2d = self.row.reshape(1, -1)
-        self._late_1 = np.zeros(1)
         self.finished = False
         self.outcome = "completed"
         self._t_s = 0.0
@@ -164,11 +163,9 @@ class TherapyLoop:
 
     def step(self, lateness_s: float) -> NDArray[np.float64]:
         fast = self._fast
-        if fast is not None:
-            self._late_1[0] = lateness_s
-            if fast.run(self._row_2d, self._late_1):
-                self._t_s = float(self.row[0])
-                return self.row
+        if fast is not None and fast.run_one(self._row_2d, lateness_s):
+            self._t_s = float(self.row[0])
+            return self.row
         state = self.device.read()
         self._t_s = state.t_s
         cmd, info = self._tick(self.kernel, state, lateness_s, self.row)

@@ -7,7 +7,7 @@ from __future__ import annotations
 import pytest
 
 from backend.services import SessionHalted
-from tests.backend.conftest import TEST_PASSWORD, Api, patient_body
+from tests.backend.conftest import Api, patient_body
 from tests.backend.test_api_flow import _wait
 
 V1 = "/api/v1"
@@ -15,10 +15,7 @@ V1 = "/api/v1"
 
 def test_a_safety_stopped_session_cannot_be_resumed_or_changed(product_api: Api) -> None:
     api = product_api
-    tok = api.client.post(
-        f"{V1}/auth/token", data={"username": "ther1", "password": TEST_PASSWORD}
-    ).json()["access_token"]
-    h = {"Authorization": f"Bearer {tok}"}
+    h = api.h("ther1")
     pid = api.client.post(f"{V1}/patients", headers=h, json=patient_body("MRN-HALT")).json()["id"]
     r = api.client.post(
         f"{V1}/sessions",
