@@ -20,6 +20,9 @@ With the session part (default): a 1 kHz passive session (simulated device, prod
 the runner's worker process) runs in the same server while the authenticated load runs; its
 p99 tick lateness is printed next to the same session run without load (target ≤ 1 ms).
 The worker's scheduling follows ``EXO_REALTIME`` (auto: SCHED_FIFO where allowed; off).
+A session the watchdog stops (``missed_ticks``) prints the host witness's figure for the stall
+(backend/services/host_witness.py): how long the whole machine was paused meanwhile — on this
+VM the rare 25–95 ms stalls are the hypervisor's, seen by the witness as well.
 """
 
 from __future__ import annotations
@@ -308,10 +311,17 @@ def session_lateness(
                 break
             time.sleep(0.2)
         faults = [e["data"].get("code") for e in row["events"] if e["kind"] == "fault"]
+        # a missed-ticks stop names the host witness's verdict: did the whole computer pause?
+        host_pauses = [
+            e["data"].get("host_pause_ms")
+            for e in row["events"]
+            if e["kind"] == "fault" and e["data"].get("code") == "missed_ticks"
+        ]
         return {
             "summary": row["summary"],
             "status": row["status"],
             "faults": faults,
+            "host_pause_ms": host_pauses,
             "load": result,
         }
 
@@ -320,7 +330,9 @@ def _print_session(label: str, res: dict[str, Any]) -> None:
     s = res["summary"]
     print(f"1 kHz session, {label}: p99 tick lateness {s.get('lateness_p99_ms', float('nan')):.3f} ms, "
           f"max {s.get('lateness_max_ms', float('nan')):.3f} ms, ticks {s.get('ticks')}, "
-          f"status {res['status']}, faults {res['faults']}", flush=True)  # fmt: skip
+          f"status {res['status']}, faults {res['faults']}"
+          + (f"; host witness over the stall: machine paused {res['host_pause_ms']} ms" if res.get("host_pause_ms") else ""),
+          flush=True)  # fmt: skip
 
 
 # ----------------------------------------------------------------------------- main

@@ -45,6 +45,7 @@ from numpy.typing import NDArray
 from backend.services import FinishStatus, SessionHalted, SessionSink, SessionSpec
 from backend.services import telemetry_store as store
 from backend.services.device_factory import CONTROL_DT_S, check_backend, make_session_device
+from backend.services.host_witness import HostWitness, WitnessView, describe
 from therapy.parameters import SPEC_KEYS_IN_PARAMETERS
 from therapy.realtime import QuietGC, enter_realtime, leave_realtime, realtime_policy
 
@@ -302,10 +303,15 @@ class _Sender:
     pipe to the server is gone (``broken``: sending stops, the file appends go on)."""
 
     def __init__(
-        self, conn: Connection, max_batches: int = 50, events_dir: Path | None = None
+        self,
+        conn: Connection,
+        max_batches: int = 50,
+        events_dir: Path | None = None,
+        annotate: Callable[[str, dict[str, Any]], dict[str, Any]] | None = None,
     ) -> None:
         self.conn = conn
         self.events_dir = events_dir
+        self.annotate = annotate  # adds to an event here, off the loop thread (host witness)
         self.reliable: collections.deque[tuple[Any, ...]] = collections.deque()
         self.batches: collections.deque[tuple[Any, ...]] = collections.deque(maxlen=max_batches)
         self.cond = threading.Condition()
@@ -330,6 +336,11 @@ class _Sender:
                     msg = self.batches.popleft()
                 else:
                     return
+            if msg[0] == "event" and self.annotate is not None:
+                try:
+                    msg = (*msg[:3], self.annotate(msg[1], msg[3]), *msg[4:])
+                except Exception:  # a verdict is a nicety: never lose the event for it
+                    log.exception("annotating a %s event failed", msg[1])
             if msg[0] == "event" and self.events_dir is not None:
                 with contextlib.suppress(OSError):
                     _append_event(self.events_dir, msg[1], msg[2], msg[3], wall_s=msg[4])
@@ -483,18 +494,52 @@ def _live(
     }
 
 
+def host_verdict(view: WitnessView) -> Callable[[str, dict[str, Any]], dict[str, Any]]:
+    """Adds the host witness's verdict to a stalled-loop fault (one that carries the stall's
+    ``stall_monotonic_s`` interval): ``host_pause_ms`` and a sentence in its message."""
+
+    def annotate(kind: str, data: dict[str, Any]) -> dict[str, Any]:
+        window = data.get("stall_monotonic_s")
+        if kind != "fault" or not window:
+            return data
+        start_s, end_s = float(window[0]), float(window[1])
+        pause_s = view.host_pause_s(start_s, end_s)
+        text = describe(pause_s, end_s - start_s)
+        if pause_s is None or text is None:
+            return data
+        message = str(data.get("message") or "")
+        return {
+            **data,
+            "host_pause_ms": round(pause_s * 1e3, 1),
+            "message": f"{message}; {text}" if message else text,
+        }
+
+    return annotate
+
+
 def worker_main(
     spec: Mapping[str, Any],
     backend: str,
     conn: Connection,
     parent_pid: int,
     loop_factory_path: str,
+    witness_path: str | None = None,
 ) -> None:
     """Entry point of the worker process (spawned; everything it gets is picklable)."""
     directory = Path(spec["telemetry_dir"])
     directory.mkdir(parents=True, exist_ok=True)
     (directory / PID_NAME).write_text(str(os.getpid()))
-    sender = _Sender(conn, events_dir=directory)
+    view = None
+    if witness_path:
+        try:
+            view = WitnessView(witness_path)
+        except (OSError, ValueError):
+            log.warning(
+                "host witness %s is not readable; faults carry no host verdict", witness_path
+            )
+    sender = _Sender(
+        conn, events_dir=directory, annotate=None if view is None else host_verdict(view)
+    )
 
     def event(kind: str, t_s: float | None, data: Mapping[str, Any]) -> None:
         # appended to events.jsonl (fsync) and sent by the sender thread, in order
@@ -830,6 +875,9 @@ def _run_loop(
             if late_s > late_max_s:
                 late_max_s = late_s
             for kind_ev, t_ev, data in loop.pop_events():
+                if kind_ev == "fault" and data.get("code") == "missed_ticks":
+                    # the stall's interval, for the host witness's verdict (sender thread)
+                    data = {**data, "stall_monotonic_s": [now - watchdog_s - dt_s, now]}
                 event(kind_ev, t_ev, data)
                 if kind_ev in ("fault", "device_fault"):
                     faults.append(str(data.get("code")))
@@ -987,6 +1035,7 @@ class ProcessSessionRunner:
         self._ctx = mp.get_context("spawn")
         self._sessions: dict[int, _Session] = {}
         self._lock = threading.Lock()
+        self._witness = HostWitness(self._ctx)  # started with the first session
 
     # -- lifecycle -------------------------------------------------------------------------
     def start(self, spec: SessionSpec, sink: SessionSink) -> None:
@@ -1002,11 +1051,23 @@ class ProcessSessionRunner:
                 raise ValueError(f"session {sid} is already running")
             session = _Session(spec, sink)
             self._sessions[sid] = session
+            try:
+                witness_path = self._witness.start()
+            except OSError:
+                log.warning("the host witness could not start", exc_info=True)
+                witness_path = None
         parent_conn, child_conn = self._ctx.Pipe(duplex=True)
         session.conn = parent_conn
         process = self._ctx.Process(
             target=worker_main,
-            args=(dict(spec), self.device_backend, child_conn, os.getpid(), self.loop_factory),
+            args=(
+                dict(spec),
+                self.device_backend,
+                child_conn,
+                os.getpid(),
+                self.loop_factory,
+                witness_path,
+            ),
             name=f"exo-session-{sid}",
             daemon=True,
         )
@@ -1199,6 +1260,7 @@ class ProcessSessionRunner:
                 if not s.done.wait(PARENT_LOST_STOP_S + 2.0):
                     s.process.kill()
                     s.done.wait(2.0)
+        self._witness.close()
 
 
 def _wait_for_orphan(directory: Path, timeout_s: float = 5.0) -> None:

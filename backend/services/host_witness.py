@@ -1,0 +1,193 @@
+"""A witness of host pauses: tells a stalled session apart from a paused computer.
+
+The session worker's watchdog stops a session whose loop went more than 20 ms without a tick
+(``missed_ticks``). On a virtual machine the hypervisor can freeze every vCPU at once for tens
+of milliseconds; the loop then misses its ticks through no fault of its own, and so does every
+other program. This module runs one tiny process per server, at a real-time priority just above
+the control loops', that does nothing but sleep 2 ms at a time and record, in a shared file,
+each wake-up that came more than :data:`GAP_THRESHOLD_S` late. When a worker's watchdog fires it
+asks the witness whether the whole host paused over the same interval; the fault event then
+says so (``host_pause_ms``), for the therapist's banner and for the clinic's IT.
+
+The witness only runs where SCHED_FIFO is allowed: a normal-priority witness is delayed by any
+busy program and would blame the host for load. Without it the event carries no verdict.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import logging
+import mmap
+import multiprocessing as mp
+import os
+import struct
+import tempfile
+import time
+from pathlib import Path
+from typing import Any
+
+log = logging.getLogger(__name__)
+
+#: A wake-up this much later than asked is recorded as a gap (beyond the 2 ms it asks to sleep).
+GAP_THRESHOLD_S = 0.003
+SLEEP_S = 0.002  # a 20 ms watchdog needs no finer grain; ~1 % of a core
+SLOTS = 256
+#: Above the control loops (therapy.realtime.DEFAULT_FIFO_PRIORITY = 40): the witness must not
+#: be the one starved by a session; it runs ~20 µs every 2 ms.
+WITNESS_PRIORITY = 41
+#: The witness leaves when its server is gone (checked this often, in wake-ups).
+PARENT_CHECK_WAKES = 200
+# Layout (native doubles): heartbeat_s, gaps written (count), stop flag, then SLOTS × (start, end)
+_HEAD = 3
+_SIZE = 8 * (_HEAD + 2 * SLOTS)
+
+
+def _map(path: str, *, write: bool) -> mmap.mmap:
+    with open(path, "r+b" if write else "rb") as fh:
+        return mmap.mmap(
+            fh.fileno(), _SIZE, access=mmap.ACCESS_WRITE if write else mmap.ACCESS_READ
+        )
+
+
+def _witness_main(path: str, parent_pid: int, priority: int) -> None:
+    buf = _map(path, write=True)
+    try:
+        try:
+            os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(priority))
+        except (AttributeError, OSError):
+            return  # not a fair witness at normal priority (see module doc)
+        count = 0
+        wakes = 0
+        prev = time.monotonic()
+        struct.pack_into("d", buf, 0, prev)
+        while struct.unpack_from("d", buf, 16)[0] == 0.0:
+            time.sleep(SLEEP_S)
+            now = time.monotonic()
+            if now - prev > SLEEP_S + GAP_THRESHOLD_S:
+                slot = _HEAD + 2 * (count % SLOTS)
+                struct.pack_into("dd", buf, 8 * slot, prev, now)
+                count += 1
+                struct.pack_into("d", buf, 8, float(count))  # after the slot: readers see it whole
+            struct.pack_into("d", buf, 0, now)  # heartbeat: everything up to here is recorded
+            prev = now
+            wakes += 1
+            if wakes % PARENT_CHECK_WAKES == 0 and os.getppid() != parent_pid:
+                with contextlib.suppress(OSError):  # the server died without closing us
+                    os.unlink(path)
+                return
+    finally:
+        buf.close()
+
+
+class WitnessView:
+    """Read side, in a session worker (maps the witness's file read-only)."""
+
+    def __init__(self, path: str) -> None:
+        self._buf = _map(path, write=False)
+
+    def heartbeat_s(self) -> float:
+        return float(struct.unpack_from("d", self._buf, 0)[0])
+
+    def host_pause_s(self, start_s: float, end_s: float, *, wait_s: float = 0.05) -> float | None:
+        """How long (s) the witness itself was kept from running inside [start_s, end_s]
+        (CLOCK_MONOTONIC); None when it has not caught up to ``end_s`` within ``wait_s`` (it is
+        not running: no verdict)."""
+        deadline = time.monotonic() + wait_s
+        while self.heartbeat_s() < end_s:
+            if time.monotonic() > deadline:
+                return None
+            time.sleep(0.001)
+        buf = self._buf
+        count = int(struct.unpack_from("d", buf, 8)[0])
+        longest = 0.0
+        for i in range(max(0, count - SLOTS), count):
+            gap_start, gap_end = struct.unpack_from("dd", buf, 8 * (_HEAD + 2 * (i % SLOTS)))
+            overlap = min(gap_end, end_s) - max(gap_start, start_s)
+            longest = max(longest, overlap)
+        return longest
+
+    def close(self) -> None:
+        with contextlib.suppress(Exception):
+            self._buf.close()
+
+
+class HostWitness:
+    """Server side: owns the shared file (in /dev/shm where there is one) and the process."""
+
+    def __init__(self, ctx: Any = None, *, priority: int = WITNESS_PRIORITY) -> None:
+        self._ctx = ctx or mp.get_context("spawn")
+        self._priority = priority
+        self._path: str | None = None
+        self._buf: mmap.mmap | None = None
+        self._process: Any = None
+
+    @property
+    def path(self) -> str | None:
+        return self._path
+
+    def start(self) -> str | None:
+        """Start the witness (idempotent); the path of its shared file, or None where it
+        cannot run (no SCHED_FIFO)."""
+        if self._process is not None and self._process.is_alive():
+            return self._path
+        if not _fifo_allowed():
+            return None
+        if self._path is None:
+            shm_dir = "/dev/shm" if Path("/dev/shm").is_dir() else None
+            fd, self._path = tempfile.mkstemp(prefix="exo-host-witness-", dir=shm_dir)
+            with os.fdopen(fd, "wb") as fh:
+                fh.write(bytes(_SIZE))
+            self._buf = _map(self._path, write=True)
+        self._process = self._ctx.Process(
+            target=_witness_main,
+            args=(self._path, os.getpid(), self._priority),
+            name="exo-host-witness",
+            daemon=True,
+        )
+        self._process.start()
+        return self._path
+
+    def close(self) -> None:
+        if self._buf is not None:
+            struct.pack_into("d", self._buf, 16, 1.0)  # stop flag
+        if self._process is not None:
+            self._process.join(2.0)
+            if self._process.is_alive():
+                self._process.kill()
+                self._process.join(2.0)
+            self._process = None
+        if self._buf is not None:
+            self._buf.close()
+            self._buf = None
+        if self._path is not None:
+            with contextlib.suppress(OSError):
+                os.unlink(self._path)
+            self._path = None
+
+
+def _fifo_allowed() -> bool:
+    """Whether this process may use SCHED_FIFO (tried on a throw-away thread-free probe)."""
+    from therapy.realtime import realtime_policy
+
+    if realtime_policy() == "off" or not hasattr(os, "sched_setscheduler"):
+        return False
+    try:
+        old = os.sched_getscheduler(0)
+        param = os.sched_getparam(0)
+        os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(1))
+        os.sched_setscheduler(0, old, param)
+        return True
+    except OSError:
+        return False
+
+
+def describe(pause_s: float | None, stall_s: float) -> str | None:
+    """A sentence for the fault message: whether the host paused over the loop's stall."""
+    if pause_s is None:
+        return None
+    if pause_s >= 0.5 * stall_s:
+        return (
+            f"the whole computer paused for {pause_s * 1e3:.0f} ms (host witness): the host,"
+            " not the session, held the loop up"
+        )
+    return "the host was running meanwhile (host witness): the stall was this session's"

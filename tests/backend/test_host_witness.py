@@ -1,0 +1,174 @@
+"""The host witness: a missed-ticks e-stop says whether the whole computer paused or the
+session's loop alone stalled (backend/services/host_witness.py).
+
+A paused host is made for real: SIGSTOP of every process involved (the witness and the session
+worker) at once, as a hypervisor freezing the VM's vCPUs does to all of them; a stalled loop is
+the product loop sleeping inside its step while the host runs on."""
+
+from __future__ import annotations
+
+import os
+import signal
+import struct
+import time
+from pathlib import Path
+from typing import Any
+
+import pytest
+
+from backend.services.host_witness import (
+    GAP_THRESHOLD_S,
+    HostWitness,
+    WitnessView,
+    _fifo_allowed,
+    describe,
+)
+from backend.services.runner import ProcessSessionRunner
+from tests.backend.test_runner import Sink, spec
+from tests.backend.test_runner_support import STALL_ENV
+
+needs_fifo = pytest.mark.skipif(
+    not _fifo_allowed(), reason="the witness runs only where SCHED_FIFO is allowed"
+)
+
+
+def _wait_heartbeat(view: WitnessView, timeout_s: float = 20.0) -> None:
+    deadline = time.monotonic() + timeout_s
+    while view.heartbeat_s() < time.monotonic() - 0.01:
+        assert time.monotonic() < deadline, "the witness never started beating"
+        time.sleep(0.01)
+
+
+def _suspend(pids: list[int], seconds: float) -> tuple[float, float]:
+    t0 = time.monotonic()
+    for pid in pids:
+        os.kill(pid, signal.SIGSTOP)
+    time.sleep(seconds)
+    for pid in pids:
+        os.kill(pid, signal.SIGCONT)
+    return t0, time.monotonic()
+
+
+def test_the_verdict_reads_the_overlap_of_the_recorded_gaps(tmp_path: Path) -> None:
+    """The read side alone, on a file written by hand: overlaps are clipped to the window,
+    the longest one wins, a window the witness has not reached yet gets no verdict."""
+    from backend.services import host_witness as hw
+
+    path = tmp_path / "witness"
+    buf = bytearray(hw._SIZE)
+    gaps = [(10.0, 10.030), (20.0, 20.080), (30.0, 30.004)]
+    for i, (a, b) in enumerate(gaps):
+        struct.pack_into("dd", buf, 8 * (hw._HEAD + 2 * i), a, b)
+    struct.pack_into("d", buf, 8, float(len(gaps)))
+    struct.pack_into("d", buf, 0, 40.0)  # heartbeat
+    path.write_bytes(bytes(buf))
+    view = WitnessView(str(path))
+    try:
+        assert view.host_pause_s(20.010, 20.050) == pytest.approx(0.040)
+        assert view.host_pause_s(19.9, 20.2) == pytest.approx(0.080)
+        assert view.host_pause_s(9.0, 31.0) == pytest.approx(0.080)  # the longest
+        assert view.host_pause_s(11.0, 19.0) == 0.0  # nothing overlaps
+        assert view.host_pause_s(41.0, 42.0, wait_s=0.01) is None  # not caught up
+    finally:
+        view.close()
+    assert "whole computer paused for 80 ms" in str(describe(0.080, 0.085))
+    assert "this session's" in str(describe(0.0, 0.085))
+    assert describe(None, 0.085) is None
+
+
+@needs_fifo
+def test_the_witness_records_its_own_suspension_and_nothing_else() -> None:
+    witness = HostWitness()
+    path = witness.start()
+    assert path is not None and Path(path).exists()
+    view = WitnessView(path)
+    try:
+        _wait_heartbeat(view)
+        quiet_from = time.monotonic()
+        time.sleep(0.3)
+        quiet = view.host_pause_s(quiet_from, time.monotonic())
+        assert quiet is not None and quiet < GAP_THRESHOLD_S + 0.002
+        start, end = _suspend([witness._process.pid], 0.08)
+        pause = view.host_pause_s(start, end, wait_s=1.0)
+        assert pause is not None and 0.06 <= pause <= (end - start) + 0.002
+    finally:
+        view.close()
+        witness.close()
+    assert not Path(path).exists()  # the server removes its file
+
+
+def test_without_real_time_there_is_no_witness(monkeypatch: pytest.MonkeyPatch) -> None:
+    monkeypatch.setenv("EXO_REALTIME", "off")
+    witness = HostWitness()
+    assert witness.start() is None
+    witness.close()
+
+
+def _stalled_session(tmp_path: Path, monkeypatch: pytest.MonkeyPatch, stall: str) -> Any:
+    monkeypatch.setenv(STALL_ENV, stall)
+    runner = ProcessSessionRunner(
+        loop_factory="tests.backend.test_runner_support:make_stalling_loop"
+    )
+    sink = Sink()
+    s: Any = spec(tmp_path, duration_s=3.0)
+    s.update(
+        device="treadmill-3dof",
+        trajectory="gait",
+        parameters={"speed": "Free", "scenario": "suspended"},
+    )
+    runner.start(s, sink)
+    return runner, sink
+
+
+def _missed(sink: Sink) -> dict[str, Any]:
+    faults = [d for _, kind, _, d in sink.events if kind == "fault"]
+    missed = [d for d in faults if d.get("code") == "missed_ticks"]
+    assert missed, faults
+    return missed[0]
+
+
+@needs_fifo
+def test_a_loop_that_stalls_alone_is_told_the_host_ran_on(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    runner, sink = _stalled_session(tmp_path, monkeypatch, "500:0.06")
+    try:
+        assert runner.wait(1, 90)
+    finally:
+        runner.shutdown(timeout_s=5)
+    fault = _missed(sink)
+    stall_start, stall_end = fault["stall_monotonic_s"]
+    assert stall_end - stall_start >= 0.05
+    # (a real host pause may have come first on a busy VM: then the verdict says so)
+    if fault["host_pause_ms"] < 0.5 * (stall_end - stall_start) * 1e3:
+        assert fault["host_pause_ms"] < 10.0
+        assert "the stall was this session's" in fault["message"]
+    assert fault["message"].startswith("tick ")  # the supervisor's own words come first
+    # what the server got is what the worker's events file keeps
+    from backend.services.runner import read_events
+
+    on_disk = [e["data"] for e in read_events(Path(runner._sessions[1].spec["telemetry_dir"]))]
+    assert fault in on_disk
+
+
+@needs_fifo
+def test_a_paused_host_is_named_in_the_e_stop(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    runner, sink = _stalled_session(tmp_path, monkeypatch, "")
+    try:
+        sub = runner.subscribe(1)
+        assert sub.get(30.0) is not None  # the session is ticking
+        time.sleep(0.3)
+        info = runner.session_info(1)
+        pids = [runner._witness._process.pid, int(info["pid"])]
+        start, end = _suspend(pids, 0.08)
+        assert runner.wait(1, 90)
+    finally:
+        runner.shutdown(timeout_s=5)
+    fault = _missed(sink)
+    assert fault["host_pause_ms"] >= 60.0
+    assert "the whole computer paused for" in fault["message"]
+    stall_start, stall_end = fault["stall_monotonic_s"]
+    assert stall_start <= start + 0.005 and stall_end >= end - 0.005
+    assert sink.finished[1][0] == "estopped"
