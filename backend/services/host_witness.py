@@ -23,6 +23,7 @@ import os
 import struct
 import tempfile
 import time
+import weakref
 from pathlib import Path
 from typing import Any
 
@@ -120,6 +121,7 @@ class HostWitness:
         self._path: str | None = None
         self._buf: mmap.mmap | None = None
         self._process: Any = None
+        self._remove_file: Any = None
 
     @property
     def path(self) -> str | None:
@@ -137,6 +139,8 @@ class HostWitness:
             fd, self._path = tempfile.mkstemp(prefix="exo-host-witness-", dir=shm_dir)
             with os.fdopen(fd, "wb") as fh:
                 fh.write(bytes(_SIZE))
+            # removed at interpreter exit too, when nobody called close() (tests, Ctrl-C)
+            self._remove_file = weakref.finalize(self, _unlink, self._path)
             self._buf = _map(self._path, write=True)
         self._process = self._ctx.Process(
             target=_witness_main,
@@ -160,9 +164,13 @@ class HostWitness:
             self._buf.close()
             self._buf = None
         if self._path is not None:
-            with contextlib.suppress(OSError):
-                os.unlink(self._path)
+            self._remove_file()
             self._path = None
+
+
+def _unlink(path: str) -> None:
+    with contextlib.suppress(OSError):
+        os.unlink(path)
 
 
 def _fifo_allowed() -> bool:
