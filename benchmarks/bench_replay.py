@@ -180,6 +180,7 @@ def bench_resim(duration_s: float, setting: str = "treadmill") -> dict[str, Any]
         which: dict[str, Any] = {"speed": "VerySlow", "parameters": {"belt_adapted": True}}
     else:  # paper 002's setting: legs free, the normative gait
         which = {"scenario": "suspended"}
+    sims.prefer_small_pages()  # as `exo resimulate` does (floors measured with it too)
     plan = sims.normalise_plan(
         {"device": "full-7dof", "mode": "passive", "duration_s": duration_s, "seed": 0, **which}
     )

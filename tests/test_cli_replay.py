@@ -168,6 +168,68 @@ def test_resimulate_with_unchanged_parameters_reproduces_the_telemetry(
     assert json.loads((out / "run.json").read_text())["wall_s"] > 0
 
 
+def test_resimulate_checks_a_differently_written_original_column_by_column(
+    simulated: Path, tmp_path: Path
+) -> None:
+    """The same telemetry stored by another writer (pyarrow's defaults): not the same bytes,
+    so the check compares the columns, and still finds them identical; one altered sample
+    in such a file is found, named and fails the command (exit 1)."""
+    import pyarrow.parquet as pq
+
+    from backend.cli.resimulate import resimulate
+    from backend.services.simulations import load_recorded
+
+    src = tmp_path / "rewritten"
+    shutil.copytree(simulated, src)
+    table = pq.read_table(simulated / "telemetry.parquet")
+    pq.write_table(table, src / "telemetry.parquet", compression="zstd")
+    assert (src / "telemetry.parquet").read_bytes() != (
+        simulated / "telemetry.parquet"
+    ).read_bytes()
+    summary = resimulate(load_recorded(str(src)), [], tmp_path / "out")
+    assert summary["telemetry_check"].startswith("column by column")
+    assert summary["telemetry_identical"], summary["telemetry_differences"]
+    same = resimulate(load_recorded(str(simulated)), [], tmp_path / "out-same")
+    assert same["telemetry_check"].startswith("telemetry.parquet byte-identical")
+    assert same["telemetry_identical"]
+
+    name = next(n for n in table.column_names if n.startswith("q_rad."))
+    values = table.column(name).to_numpy().copy()
+    values[7] += 1e-3
+    i = table.column_names.index(name)
+    pq.write_table(table.set_column(i, name, [values]), src / "telemetry.parquet")
+    result = CliRunner().invoke(app, ["resimulate", str(src), "--out", str(tmp_path / "bad")])
+    assert result.exit_code == 1, result.output
+    assert f"{name}: first difference at sample 7" in result.output
+
+
+def test_resimulate_into_its_own_source_folder_checks_the_original_not_its_copy(
+    simulated: Path, tmp_path: Path
+) -> None:
+    """--out the source folder: the original is read before it is overwritten, so an
+    altered original is still found (the new file is not compared with itself)."""
+    import pyarrow.parquet as pq
+
+    from backend.cli.resimulate import resimulate
+    from backend.services.simulations import load_recorded
+
+    src = tmp_path / "here"
+    shutil.copytree(simulated, src)
+    table = pq.read_table(src / "telemetry.parquet")
+    name = next(n for n in table.column_names if n.startswith("tau_device_nm."))
+    values = table.column(name).to_numpy().copy()
+    values[3] = -values[3] - 1.0
+    i = table.column_names.index(name)
+    pq.write_table(table.set_column(i, name, [values]), src / "telemetry.parquet")
+    summary = resimulate(load_recorded(str(src)), [], src)
+    assert not summary["telemetry_identical"]
+    assert summary["telemetry_differences"][0].startswith(f"{name}: first difference at sample 3")
+    # and the folder now holds the re-simulation, which is the untouched original's twin
+    assert (src / "telemetry.parquet").read_bytes() == (
+        simulated / "telemetry.parquet"
+    ).read_bytes()
+
+
 def test_resimulate_with_other_guidance_reports_the_differences(
     simulated: Path, tmp_path: Path
 ) -> None:

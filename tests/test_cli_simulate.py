@@ -189,3 +189,48 @@ def test_a_patient_holding_against_the_device_gives_one_tracking_warning_per_kne
         assert ev["error_max_deg"] == pytest.approx(np.rad2deg(float(err.max())), rel=1e-12)
         assert ev["threshold_deg"] == 15.0 and ev["hold_s"] == 1.0
     assert report["summary"]["tracking_warnings"] == 2
+
+
+def test_mode_and_fault_names_are_written_as_the_row_by_row_names_would_be(
+    tmp_path: Path,
+) -> None:
+    """The label columns are built once per distinct code: the same names, the same
+    dictionary (first appearance order), the same file bytes as naming every row; unknown
+    mode codes keep their number, unknown faults and 0 are no fault."""
+    import pyarrow as pa
+
+    from backend.cli.simulate import FAULT_NAMES, MODE_NAMES, write_parquet
+
+    rng = np.random.default_rng(3)
+    mode = np.concatenate([[3.0, 3.0, 1.0, 99.0], rng.choice([1.0, 2.0, 20.0, 21.0], 500)])
+    fault = np.concatenate([[0.0, 7.0, 0.0, 42.0], rng.choice([0.0, 1.0, 7.0, 2.0], 500)])
+    t = np.arange(mode.size) * 1e-3
+    cols = {"t_s": t, "tick": np.arange(mode.size, dtype=np.float64), "mode": mode,
+            "fault": fault, "q_rad.knee": np.sin(t)}  # fmt: skip
+    write_parquet(tmp_path / "fast.parquet", cols)
+    row_by_row = pa.table(
+        {
+            "t_s": pa.array(t, type=pa.float64()),
+            "tick": pa.array(np.arange(mode.size, dtype=np.int64)),
+            "mode": pa.array([MODE_NAMES.get(int(v), str(v)) for v in mode]).dictionary_encode(),
+            "fault": pa.array(
+                [FAULT_NAMES.get(int(v), "") if v else "" for v in fault]
+            ).dictionary_encode(),
+            "q_rad.knee": pa.array(np.sin(t).astype(np.float32)),
+        }
+    )
+    pq.write_table(row_by_row, tmp_path / "slow.parquet", use_dictionary=["mode", "fault"])
+    assert (tmp_path / "fast.parquet").read_bytes() == (tmp_path / "slow.parquet").read_bytes()
+    back = pq.read_table(tmp_path / "fast.parquet")
+    assert back.column("mode").to_pylist()[:4] == [
+        "active-assist",
+        "active-assist",
+        "passive",
+        "99.0",
+    ]
+    assert back.column("fault").to_pylist()[:4] == ["", "missed_ticks", "", ""]
+    # numbers are plain-encoded (no dictionary tried for them), labels dictionary-encoded
+    meta = pq.ParquetFile(tmp_path / "fast.parquet").metadata.row_group(0)
+    encodings = {meta.column(i).path_in_schema: meta.column(i).encodings for i in range(5)}
+    assert any("DICTIONARY" in e for e in encodings["mode"])
+    assert not any("DICTIONARY" in e for e in encodings["q_rad.knee"])

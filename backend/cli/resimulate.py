@@ -74,6 +74,18 @@ def _labels(name: str, values: Any) -> Any:
     return name_codes(arr, modes if name == "mode" else {0: "", **faults})
 
 
+def _bitwise_equal(x: Any, y: Any) -> bool:
+    """Same shape, same numeric dtype, same bits (NaN payloads included): equal without the
+    float64 copies and NaN masks of the general comparison, which decides otherwise."""
+    if x.shape != y.shape or x.dtype != y.dtype or x.dtype.kind not in "fiu":
+        return False
+    as_int = np.dtype(f"u{x.dtype.itemsize}")
+    try:
+        return bool(np.array_equal(x.view(as_int), y.view(as_int)))
+    except ValueError:  # a layout that cannot be viewed so
+        return False
+
+
 def telemetry_differences(a: Mapping[str, Any], b: Mapping[str, Any]) -> list[str]:
     """Columns that differ between two telemetries (physical columns, exact comparison;
     ``mode`` / ``fault`` compared by name, whether stored as codes or text)."""
@@ -84,6 +96,8 @@ def telemetry_differences(a: Mapping[str, Any], b: Mapping[str, Any]) -> list[st
         out.append(f"{name}: only in {'original' if name in names_a else 're-simulation'}")
     for name in sorted(names_a & names_b):
         x, y = _labels(name, a[name]), _labels(name, b[name])
+        if _bitwise_equal(x, y):
+            continue
         if x.shape != y.shape:
             out.append(f"{name}: {x.shape[0]} vs {y.shape[0]} samples")
         elif x.dtype.kind in "fiu" and y.dtype.kind in "fiu":
@@ -153,6 +167,30 @@ def overridden_command_parameters(overrides: Sequence[tuple[str, Any]]) -> set[s
     return names
 
 
+def _original_file(columns: Any) -> Path | None:
+    """The one Parquet file the original telemetry is read from (None: several files, or
+    not read from a file)."""
+    return columns.path if isinstance(columns, sims.StoredColumns) else None
+
+
+def _same_path(a: Path, b: Path) -> bool:
+    try:
+        return a.resolve() == b.resolve()
+    except OSError:
+        return False
+
+
+def _same_bytes(a: Path, b: Path) -> bool:
+    """Two different files with the same content (a re-simulation written by the writer that
+    wrote the original: same plan and seed, same bytes)."""
+    try:
+        if _same_path(a, b) or a.stat().st_size != b.stat().st_size:
+            return False
+        return a.read_bytes() == b.read_bytes()
+    except OSError:
+        return False
+
+
 def resimulate(
     rec: sims.Recorded,
     overrides: Sequence[tuple[str, Any]],
@@ -202,10 +240,16 @@ def resimulate(
         ]
     wall_s = time.perf_counter() - t0
     report = json.loads(dumps_report(report))
+    tel_path = out / "telemetry.parquet"
+    original_file = _original_file(original_columns)
+    if check and original_file is not None and _same_path(original_file, tel_path):
+        # --out is the source folder: the original must be read before it is overwritten
+        assert isinstance(original_columns, sims.StoredColumns)
+        original_columns.load_all()
+        original_file = None
     out.mkdir(parents=True, exist_ok=True)
     (out / "plan.json").write_text(json.dumps(plan, indent=1, sort_keys=True) + "\n")
     (out / "report.json").write_text(dumps_report(report))
-    tel_path = out / "telemetry.parquet"
     if save_telemetry:
         sims.write_columns_parquet(tel_path, columns)
     elif tel_path.exists():
@@ -234,9 +278,17 @@ def resimulate(
     }
     if check:
         assert original_columns is not None
-        # ``columns`` are already in their stored form (float32 values, mode/fault codes,
-        # which the comparison names), so there is no need to read the file back
-        diffs = telemetry_differences(original_columns, columns)
+        if save_telemetry and original_file is not None and _same_bytes(original_file, tel_path):
+            # the file just written is the original file, byte for byte
+            summary["telemetry_check"] = "telemetry.parquet byte-identical to the original"
+            diffs = []
+        else:
+            # ``columns`` are in their stored form (float32 values, mode/fault codes, which
+            # the comparison names): what was written, without reading the file back
+            summary["telemetry_check"] = "column by column, sample by sample"
+            if isinstance(original_columns, sims.StoredColumns):
+                original_columns.load_all()  # every column is compared: one read
+            diffs = telemetry_differences(original_columns, columns)
         summary["telemetry_identical"] = not diffs
         summary["telemetry_differences"] = diffs[:20]
     (out / "comparison.json").write_text(json.dumps(summary, indent=1, sort_keys=True) + "\n")

@@ -61,14 +61,20 @@ def make_device(spec: SessionSpec, backend: str = "sim") -> Any:
 
 
 def stored_columns(result: RunResult) -> dict[str, np.ndarray]:
-    """The telemetry columns as stored: float32 round trip except t_s / tick."""
+    """The telemetry columns as stored: float32 round trip except t_s / tick.
+
+    The round trip is done in place, through one float32 buffer, in the columns
+    ``as_columns`` has just made for this call (two new arrays per column took ~45 % longer)."""
     cols = result.telemetry.as_columns()
     out: dict[str, np.ndarray] = {}
+    buffer: np.ndarray | None = None
     for name, values in cols.items():
-        if name in _FLOAT32_EXEMPT or name in ("mode", "fault"):
-            out[name] = values
-        else:
-            out[name] = values.astype(np.float32).astype(np.float64)
+        if name not in _FLOAT32_EXEMPT and name not in ("mode", "fault"):
+            if buffer is None or buffer.shape != values.shape:
+                buffer = np.empty(values.shape, dtype=np.float32)
+            np.copyto(buffer, values, casting="same_kind")
+            np.copyto(values, buffer)
+        out[name] = values
     return out
 
 
@@ -134,7 +140,44 @@ def run_plan(
     return columns, report, result
 
 
+#: Columns stored dictionary-encoded (names, a handful of distinct values). The numeric columns
+#: are not: with pyarrow's default (a dictionary tried for every column) almost every float
+#: column overflows its dictionary page and falls back to plain, and writing took ~2.7× as
+#: long for a ~1.4× larger file (full-7dof, 20 s: 61 ms / 6.4 MB vs 23 ms / 4.6 MB).
+DICTIONARY_COLUMNS: tuple[str, ...] = ("mode", "fault")
+
+
+def _label_array(values: np.ndarray, label_of: Callable[[Any], str]) -> Any:
+    """Codes → a dictionary array of their names, value for value the array
+    ``pa.array([label_of(v) for v in values]).dictionary_encode()`` (dictionary in order of
+    first appearance), with ``label_of`` called once per distinct code, not once per row."""
+    import pyarrow as pa
+
+    codes, first, inverse = np.unique(np.asarray(values), return_index=True, return_inverse=True)
+    labels = [label_of(v) for v in codes]
+    first_row: dict[str, int] = {}
+    for label, row in zip(labels, first.tolist(), strict=True):
+        first_row[label] = min(first_row.get(label, row), row)
+    dictionary = sorted(first_row, key=first_row.__getitem__)
+    index_of = {label: i for i, label in enumerate(dictionary)}
+    to_index = np.array([index_of[label] for label in labels], dtype=np.int32)
+    return pa.DictionaryArray.from_arrays(
+        pa.array(to_index[inverse.reshape(-1)], type=pa.int32()),
+        pa.array(dictionary, type=pa.string()),
+    )
+
+
+def _mode_label(code: Any) -> str:
+    return MODE_NAMES.get(int(code), str(code))
+
+
+def _fault_label(code: Any) -> str:
+    return FAULT_NAMES.get(int(code), "") if code else ""
+
+
 def write_parquet(path: Path, columns: Mapping[str, np.ndarray]) -> None:
+    """The columns → ``telemetry.parquet``: ``t_s`` float64, ``tick`` int64, ``mode`` /
+    ``fault`` as names (dictionary-encoded), the rest float32."""
     import pyarrow as pa
     import pyarrow.parquet as pq
 
@@ -145,14 +188,13 @@ def write_parquet(path: Path, columns: Mapping[str, np.ndarray]) -> None:
         elif name == "tick":
             arrays[name] = pa.array(values.astype(np.int64))
         elif name == "mode":
-            labels = [MODE_NAMES.get(int(v), str(v)) for v in values]
-            arrays[name] = pa.array(labels).dictionary_encode()
+            arrays[name] = _label_array(values, _mode_label)
         elif name == "fault":
-            labels = [FAULT_NAMES.get(int(v), "") if v else "" for v in values]
-            arrays[name] = pa.array(labels).dictionary_encode()
+            arrays[name] = _label_array(values, _fault_label)
         else:
             arrays[name] = pa.array(values.astype(np.float32))
-    pq.write_table(pa.table(arrays), path)
+    dictionary = [n for n in DICTIONARY_COLUMNS if n in arrays]
+    pq.write_table(pa.table(arrays), path, use_dictionary=dictionary)
 
 
 def write_plots(
