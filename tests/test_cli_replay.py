@@ -464,6 +464,43 @@ def test_an_override_wins_over_recorded_commands_that_set_the_same_parameter(
     assert g[1849] < g_rec[1849] - 5.0 and g[:100].tolist() == g_rec[:100].tolist()
 
 
+def test_watchdog_lateness_is_the_runners_pacer_tick_by_tick() -> None:
+    """The re-simulation's watchdog figures, computed for all ticks at once, are the bits the
+    runner's own Pacer gives when fed each recorded tick's start: on time, jittered, late
+    and caught up, a stall past the drift limit, NaN (no figure: on time)."""
+    from backend.services.runner import MAX_DRIFT_S, Pacer
+    from backend.services.simulations import watchdog_lateness
+
+    def pacer_loop(late: np.ndarray, dt_s: float) -> np.ndarray:
+        late = np.where(np.isfinite(late), late, 0.0)
+        out = np.empty_like(late)
+        pacer = Pacer(dt_s, 0.0)
+        for k in range(late.size):
+            if k == 1:
+                pacer.reanchor(0.0)
+            out[k] = pacer.start_tick(k, k * dt_s + float(late[k]))[1]
+        return out
+
+    rng = np.random.default_rng(11)
+    n = 5000
+    late = np.abs(rng.normal(0.0, 2e-4, n))
+    late[100:130] = np.linspace(0.012, 0.0, 30)  # a 12 ms hiccup, then caught up
+    late[400] = 0.025  # a 25 ms stall: the supervisor's fault
+    late[1000:1400] = np.linspace(0.0, 2.0 * MAX_DRIFT_S, 400)  # drifting away
+    late[2000] = np.nan
+    late[2001] = -1e-6
+    for dt_s in (0.001, 0.002):
+        for size in (0, 1, 2, 3, n):
+            want, got = pacer_loop(late[:size], dt_s), watchdog_lateness(late[:size], dt_s)
+            assert got.dtype == np.float64 and got.shape == want.shape
+            assert np.array_equal(got.view(np.uint64), want.view(np.uint64)), (dt_s, size)
+    judged = watchdog_lateness(late, 0.001)
+    assert judged[400] > 0.02  # the stall is seen as one
+    assert np.all(judged[101:130] < 1e-3)  # catching up back to back is not a stall
+    # past the drift limit the schedule lateness itself
+    assert np.allclose(judged[1300:1400], late[1300:1400], rtol=0.0, atol=1e-12)
+
+
 def test_commands_without_a_recorded_tick_are_reported_not_guessed() -> None:
     from backend.services.simulations import command_schedule
 

@@ -182,7 +182,12 @@ def watchdog_lateness(lateness_s: Any, dt_s: float) -> Any:
     ``lateness_s`` (each tick's lateness against the 1 kHz schedule): the runner's own
     ``Pacer`` fed the tick start times that lateness implies (tick 0, then the clock
     re-anchored, then ``t0 + k·dt + lateness[k]``). Runners without a Pacer gave the
-    supervisor the schedule lateness itself."""
+    supervisor the schedule lateness itself.
+
+    ``Pacer.start_tick``'s arithmetic for all ticks at once (it depends on the previous
+    tick's start, which the recording gives, not on its own results), operation for
+    operation, so the figures are the same bits as the per-tick calls (tested against
+    them); the per-tick calls cost ~2 µs a tick, a sixth of a full-7dof tick."""
     import numpy as np
 
     late = np.zeros(0) if lateness_s is None else np.asarray(lateness_s, dtype=np.float64)
@@ -191,12 +196,18 @@ def watchdog_lateness(lateness_s: Any, dt_s: float) -> Any:
         from backend.services.runner import Pacer
     except ImportError:
         return late
-    out = np.empty_like(late)
     pacer = Pacer(dt_s, 0.0)
-    for k in range(late.size):
-        if k == 1:
-            pacer.reanchor(0.0)  # the runner starts its clock after tick 0
-        out[k] = pacer.start_tick(k, k * dt_s + float(late[k]))[1]
+    due = pacer.t0_s + np.arange(late.size) * pacer.dt_s  # t0 = 0 before and after reanchor
+    now = np.arange(late.size) * dt_s + late  # when each tick started
+    gap = now - due
+    schedule = np.where(gap > 0.0, gap, 0.0)  # max(0.0, now - due)
+    out = schedule.copy()  # ticks 0 and 1 (after the re-anchor): no previous start
+    if late.size > 2:
+        since = now[2:] - now[1:-1] - pacer.dt_s
+        stalled = np.where(since > 0.0, since, 0.0)  # max(0.0, now - prev - dt)
+        sched = schedule[2:]
+        judged = np.where(stalled < sched, stalled, sched)  # min(schedule, stalled)
+        out[2:] = np.where(sched > pacer.max_drift_s, sched, judged)
     return out
 
 
