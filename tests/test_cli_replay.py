@@ -730,3 +730,20 @@ def test_joint_plots_give_a_sliding_joint_in_mm(tmp_path: Path, monkeypatch: Any
     monkeypatch.setattr(matplotlib.axes.Axes, "set_ylabel", spy)
     session_plots(cols, session_report(cols), tmp_path)
     assert "left_knee_flexion\n(deg)" in labels and "left_knee_displacement\n(mm)" in labels
+
+
+def test_the_exo_command_starts_without_the_simulation_or_the_service_stack() -> None:
+    """Every `exo` command imports every command module to register it; a headless replay
+    needs numpy, pyarrow and the metrics, not the loop and its devices, MuJoCo, pydantic or
+    rich (a fresh `exo replay` of 30 minutes has ~9 s to be 200× real time)."""
+    import subprocess
+    import sys
+
+    code = (
+        "import sys; from backend.cli import app; "
+        "print(' '.join(sorted(m for m in sys.modules if m.split('.')[0] in "
+        "('mujoco', 'numba', 'pydantic', 'rich', 'sqlalchemy', 'fastapi', 'sim')"
+        " or m == 'therapy.loop')))"
+    )
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
+    assert out.stdout.split() == []

@@ -2,10 +2,12 @@
 
 from __future__ import annotations
 
-from typing import NoReturn
+from typing import TYPE_CHECKING, NoReturn
 
 import typer
-from pydantic import ValidationError
+
+if TYPE_CHECKING:  # not imported at run time: every `exo` command loads this module
+    from pydantic import ValidationError
 
 
 def fail(command: str, message: str, code: int = 2) -> NoReturn:

@@ -12,15 +12,16 @@ import json
 import math
 import sys
 from pathlib import Path
-from typing import Annotated, Any
+from typing import TYPE_CHECKING, Annotated, Any
 
 import numpy as np
 import typer
-from rich.console import Console
-from rich.table import Table
 
 from therapy.devices import DeviceProfile, list_devices, load_device
 from therapy.kinematics import DHChain
+
+if TYPE_CHECKING:  # rich on use: every `exo` command imports this module
+    from rich.console import Console
 
 FloatArray = np.ndarray
 _GAIT_JOINTS = ("hip_flexion", "knee_flexion", "ankle_dorsiflexion")
@@ -215,6 +216,8 @@ def build_report(
 
 
 def _print(report: dict[str, Any], console: Console) -> None:
+    from rich.table import Table
+
     console.print(f"[bold]{report['device']}[/] — {report['title']} (paper {report['paper']})")
     p = report["patient"]
     console.print(
@@ -352,6 +355,8 @@ def model(
     if as_json:
         sys.stdout.write(json.dumps(report) + "\n")
     else:
+        from rich.console import Console
+
         _print(report, Console(width=120, soft_wrap=False))
 
 

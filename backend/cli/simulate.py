@@ -17,19 +17,28 @@ import json
 import math
 from collections.abc import Callable, Mapping
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 import typer
 
-from therapy.loop import (
-    FAULT_NAMES,
-    MODE_NAMES,
-    LoopRunner,
-    RunResult,
-    SessionSpec,
-    build_kernel,
-)
+if TYPE_CHECKING:
+    from therapy.loop import RunResult, SessionSpec
+
+#: Names this module gives from ``therapy.loop``, imported on first use: every ``exo``
+#: command imports this module to register ``exo simulate``, and ``therapy.loop`` (the
+#: devices, modes, trajectories, control laws behind it) is ~0.1 s that ``exo replay`` or
+#: ``exo db`` never use.
+_FROM_LOOP = ("FAULT_NAMES", "MODE_NAMES", "LoopRunner", "RunResult", "SessionSpec", "build_kernel")
+
+
+def __getattr__(name: str) -> Any:
+    if name in _FROM_LOOP:
+        import therapy.loop
+
+        return getattr(therapy.loop, name)
+    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
+
 
 FloatArray = np.ndarray
 
@@ -50,6 +59,8 @@ def split_wall_clock(summary: Mapping[str, Any]) -> tuple[dict[str, Any], dict[s
 
 def normalise_plan(plan: Mapping[str, Any]) -> SessionSpec:
     """Validate a plan dict (ValueError naming the field) → the resolved `SessionSpec`."""
+    from therapy.loop import SessionSpec
+
     return SessionSpec.from_dict(plan)
 
 
@@ -91,6 +102,7 @@ def run_plan(
 
     The report holds no wall-clock figures (they are in ``result.wall_s``)."""
     from therapy.devices import load_device
+    from therapy.loop import FAULT_NAMES, MODE_NAMES, LoopRunner, SessionSpec, build_kernel
     from therapy.metrics import body_weight_from_mass, session_report
     from therapy.tracking_warning import config_from_parameters
 
@@ -168,10 +180,14 @@ def _label_array(values: np.ndarray, label_of: Callable[[Any], str]) -> Any:
 
 
 def _mode_label(code: Any) -> str:
+    from therapy.loop import MODE_NAMES
+
     return MODE_NAMES.get(int(code), str(code))
 
 
 def _fault_label(code: Any) -> str:
+    from therapy.loop import FAULT_NAMES
+
     return FAULT_NAMES.get(int(code), "") if code else ""
 
 
@@ -251,6 +267,8 @@ def _float(name: str, value: str | None) -> float | None:
 
 
 def _plan_from_args(args: Mapping[str, str | None]) -> dict[str, Any]:
+    from therapy.loop import SessionSpec
+
     plan: dict[str, Any] = {}
     if args["plan"] is not None:
         spec = SessionSpec.from_json(args["plan"])
