@@ -195,7 +195,7 @@ def describe(pause_s: float | None, stall_s: float) -> str | None:
         return None
     if pause_s >= 0.5 * stall_s:
         return (
-            f"the whole computer paused for {pause_s * 1e3:.0f} ms (host witness): the host,"
-            " not the session, held the loop up"
+            f"the computer itself stalled for {pause_s * 1e3:.0f} ms (the host witness was held up"
+            " too): not this session's doing"
         )
     return "the host was running meanwhile (host witness): the stall was this session's"

@@ -90,6 +90,21 @@ function soleMap() {
   return { root, cells };
 }
 
+// Time (s, on the telemetry's t_s) a session spent paused before now, from its events:
+// closed pause → resume stretches, and when the session is paused now, the open pause's start.
+export function pausedBefore(events, status) {
+  let closed = 0;
+  let since = null;
+  for (const e of events || []) {
+    if (e.kind === "pause" && since === null && Number.isFinite(e.t_s)) since = e.t_s;
+    else if (e.kind === "resume" && since !== null && Number.isFinite(e.t_s)) {
+      closed += Math.max(0, e.t_s - since);
+      since = null;
+    }
+  }
+  return { closed, openSince: status === "paused" ? since : null };
+}
+
 // What made the device safe first: the therapist's e-stop, or a fault the device raised itself
 // (the runner records both as events of kind "fault"; the e-stop's code is "estop").
 export function stopCause(events) {
@@ -265,6 +280,12 @@ export async function renderLive(main, id, page) {
     if (!cause || richer || authoritative) cause = c;
   }
   function setStatus(status, live) {
+    // The stream and the API answer on different channels: a status computed before a newer
+    // one (its device time t_s is older) can arrive after it, and is not shown.
+    const tLive = Number.isFinite(live?.t_s) ? live.t_s : null;
+    if (tLive !== null && tLive < statusT && !TERMINAL.has(status)) return;
+    if (tLive !== null) statusT = tLive;
+    notePause(status, tLive);
     statusBadge.textContent = status;
     statusBadge.className = `badge badge-${status}`;
     pauseBtn.textContent = status === "paused" ? "Resume" : "Pause";
@@ -485,6 +506,26 @@ export async function renderLive(main, id, page) {
   let drawPeriod = DRAW_PERIOD_MIN_MS;
   let drawCostAvg = 0;
   let clockText = "";
+  // The session clock is therapy time: it stops while the session is paused (the loop keeps
+  // ticking, holding the limb, so the telemetry's t_s runs on). Paused stretches are measured
+  // on t_s: those before the page opened from the session's pause/resume events, later ones
+  // from the status changes the stream sends.
+  let statusT = -Infinity; // device time of the newest status shown
+  let pausedAt = null; // t_s when the current pause began
+  let pausedTotal = pausedBefore(session.events, session.status);
+  if (session.status === "paused") pausedAt = pausedTotal.openSince;
+  pausedTotal = pausedTotal.closed;
+  function latestT() {
+    return lastRow && tIndex >= 0 ? lastRow[tIndex] : null;
+  }
+  function notePause(status, tLive) {
+    const t = tLive ?? latestT();
+    if (status === "paused" && pausedAt === null) pausedAt = t;
+    else if (status !== "paused" && pausedAt !== null) {
+      if (t !== null) pausedTotal += Math.max(0, t - pausedAt);
+      pausedAt = null;
+    }
+  }
   const soleFill = { left: [], right: [] };
   function onFrame({ rows, cols, wall, values }) {
     liveStats.frames += 1;
@@ -531,7 +572,10 @@ export async function renderLive(main, id, page) {
     let drew = false;
     for (const c of charts) drew = c.draw() || drew;
     if (lastRow && tIndex >= 0) {
-      const text = `t = ${lastRow[tIndex].toFixed(1)} s`;
+      const t = lastRow[tIndex];
+      if (pausedAt === null && statusBadge.textContent === "paused") pausedAt = t; // paused before the first row
+      const shown = Math.max(0, (pausedAt ?? t) - pausedTotal);
+      const text = `t = ${shown.toFixed(1)} s${pausedAt !== null ? " · paused" : ""}`;
       if (text !== clockText) clock.textContent = clockText = text;
     }
     if (lastRow && taxelIdx) {

@@ -71,7 +71,7 @@ def test_the_verdict_reads_the_overlap_of_the_recorded_gaps(tmp_path: Path) -> N
         assert view.host_pause_s(41.0, 42.0, wait_s=0.01) is None  # not caught up
     finally:
         view.close()
-    assert "whole computer paused for 80 ms" in str(describe(0.080, 0.085))
+    assert "computer itself stalled for 80 ms" in str(describe(0.080, 0.085))
     assert "this session's" in str(describe(0.0, 0.085))
     assert describe(None, 0.085) is None
 
@@ -168,7 +168,7 @@ def test_a_paused_host_is_named_in_the_e_stop(
         runner.shutdown(timeout_s=5)
     fault = _missed(sink)
     assert fault["host_pause_ms"] >= 60.0
-    assert "the whole computer paused for" in fault["message"]
+    assert "the computer itself stalled for" in fault["message"]
     stall_start, stall_end = fault["stall_monotonic_s"]
     assert stall_start <= start + 0.005 and stall_end >= end - 0.005
     assert sink.finished[1][0] == "estopped"

@@ -723,3 +723,78 @@ def test_patient_form_bounds_match_the_server_and_its_errors_go_under_the_fields
         assert not errors, errors
     finally:
         context.close()
+
+
+def test_the_session_clock_stops_while_paused(
+    server: LiveServer, browser: object, client: httpx.Client
+) -> None:
+    """Pause holds the limb while the loop keeps ticking (the telemetry's t_s runs on), but
+    the therapist's session clock shows therapy time: it stops, says "paused", and after
+    Resume goes on from where it stopped instead of jumping by the pause."""
+    pid = client.post(
+        "/patients",
+        json={
+            "mrn": "BRW-clock",
+            "first_name": "Grace",
+            "last_name": "Hopper",
+            "birth_date": "1906-12-09",
+            "sex": "female",
+            "height_m": 1.68,
+            "mass_kg": 60,
+            "affected_side": "left",
+        },
+    ).json()["id"]
+    session_id = client.post(
+        "/sessions",
+        json={
+            "patient_id": pid,
+            "device": DEVICE,
+            "mode": "passive",
+            "trajectory": "gait",
+            "duration_s": 30,
+            "parameters": {"speed": "VerySlow", "belt_adapted": True},
+        },
+    ).json()["id"]
+    assert client.post(f"/sessions/{session_id}/start").status_code == 200
+    context = browser.new_context(viewport={"width": 1400, "height": 1000})  # type: ignore[attr-defined]
+    page = context.new_page()
+
+    def clock() -> tuple[float, str]:
+        text = page.locator("#session-clock").inner_text()
+        m = re.match(r"t = ([0-9.]+) s", text)
+        assert m, text
+        return float(m.group(1)), text
+
+    try:
+        page.goto(server.url + "/")
+        page.evaluate(
+            "([t]) => { sessionStorage.setItem('exoclinic.token', t);"
+            " sessionStorage.setItem('exoclinic.hide3d', '1'); }",
+            [server.token()],
+        )
+        page.goto(f"{server.url}/#/sessions/{session_id}/live")
+        wait_for(lambda: clock()[0] >= 1.0, 30, "the session clock to run")
+        page.locator("#pause").click()
+        wait_for(lambda: "paused" in clock()[1], 10, "the clock to say paused")
+        frozen, _ = clock()
+        time.sleep(2.0)
+        still, text = clock()
+        assert still == frozen, (frozen, text)
+        # the loop did tick on: the live status' device time moved while the clock stood
+        live = client.get(f"/sessions/{session_id}").json()["live"]
+        assert live["status"] == "paused" and live["t_s"] >= frozen + 1.5, live
+        # a page opened during the pause learns it from the session's pause event
+        page.reload()
+        wait_for(lambda: "paused" in clock()[1], 30, "the reloaded clock to say paused")
+        reloaded, text = clock()
+        assert abs(reloaded - frozen) < 0.5, (frozen, text)
+        page.locator("#pause").click()  # Resume
+        wait_for(lambda: "paused" not in clock()[1], 10, "the clock to run again")
+        wait_for(lambda: clock()[0] > frozen + 0.3, 10, "the clock to advance after resume")
+        after, text = clock()
+        # it went on from the paused value; the 2 s pause is not in it
+        assert after < frozen + 1.5, (frozen, after, text)
+        shot(page, "12-clock-after-pause")
+    finally:
+        client.post(f"/sessions/{session_id}/stop")
+        context.close()
