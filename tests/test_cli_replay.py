@@ -113,6 +113,26 @@ def test_replay_detects_a_report_that_does_not_match_its_telemetry(
     assert f"/joints/{joint}/tracking_rms_deg" in result.output
 
 
+def test_replay_compares_values_not_formatting(simulated: Path, tmp_path: Path) -> None:
+    """A stored report with the same values in other JSON formatting (one line, other key
+    order) is reproduced; the canonical file is too, by its text (same bytes written)."""
+    folder = tmp_path / "reformatted"
+    shutil.copytree(simulated, folder)
+    report = json.loads((folder / "report.json").read_text())
+    (folder / "report.json").write_text(json.dumps(dict(reversed(list(report.items())))))
+    result = CliRunner().invoke(
+        app, ["replay", str(folder), "--no-plots", "--out", str(tmp_path / "a")]
+    )
+    assert result.exit_code == 0, result.output
+    assert "report reproduced exactly" in result.output
+    result = CliRunner().invoke(
+        app, ["replay", str(simulated), "--no-plots", "--out", str(tmp_path / "b")]
+    )
+    assert result.exit_code == 0, result.output
+    assert (tmp_path / "b" / "report.json").read_bytes() == (simulated / "report.json").read_bytes()
+    assert (tmp_path / "a" / "report.json").read_bytes() == (simulated / "report.json").read_bytes()
+
+
 def test_unknown_sessions_and_bad_options_give_one_line_errors(
     tmp_path: Path, monkeypatch: pytest.MonkeyPatch
 ) -> None:

@@ -334,11 +334,15 @@ def replay(
         assert rec.report is not None
         report[key] = rec.report[key]
     text = dumps_report(report)  # canonical JSON, encoded once (written as it is below)
-    report = json.loads(text)
-    # equal JSON values ⇔ no differences (report_differences walks them only to say where)
     differences: list[str] = []
-    if rec.report is not None and rec.report != report:
-        differences = report_differences(rec.report, report)
+    if rec.report is not None and rec.report_text is not None and text == rec.report_text:
+        # the stored file is this text, byte for byte: its parsed report is the same value
+        report = rec.report
+    else:
+        report = json.loads(text)
+        # equal JSON values ⇔ no differences (report_differences walks them only to say where)
+        if rec.report is not None and rec.report != report:
+            differences = report_differences(rec.report, report)
     summary = {
         "source": rec.label,
         "samples": report["samples"],

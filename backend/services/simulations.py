@@ -1284,6 +1284,9 @@ class Recorded:
     # commands given while a clinic session ran (kind, t_s, data), in recorded order; see
     # command_schedule for how they become ticks
     live_events: list[dict[str, Any]] = field(default_factory=list)
+    # the stored report's JSON text as read (a folder's report.json), to compare a canonical
+    # re-encoding with it without parsing that again
+    report_text: str | None = None
 
     @property
     def recorded_by_runner(self) -> bool:
@@ -1411,15 +1414,21 @@ class StoredColumns(Mapping[str, Any]):
 
 
 def _read_json(path: Path, what: str) -> dict[str, Any] | None:
+    return _read_json_text(path, what)[0]
+
+
+def _read_json_text(path: Path, what: str) -> tuple[dict[str, Any] | None, str | None]:
+    """(the JSON object in ``path``, its text); (None, None) when there is no such file."""
     if not path.exists():
-        return None
+        return None, None
     try:
-        data = json.loads(path.read_text(encoding="utf-8"))
+        text = path.read_text(encoding="utf-8")
+        data = json.loads(text)
     except (OSError, UnicodeDecodeError, json.JSONDecodeError) as exc:
         raise SourceError(f"{path}: {what} is not readable JSON ({exc})") from exc
     if not isinstance(data, dict):
         raise SourceError(f"{path}: {what} must be a JSON object")
-    return data
+    return data, text
 
 
 def _folder_events(directory: Path) -> list[dict[str, Any]]:
@@ -1487,7 +1496,7 @@ def load_recorded(source: str, *, settings: Any = None) -> Recorded:
     session in the database of ``settings`` (default: the environment's ``EXO_*``)."""
     path = Path(source)
     if path.is_dir():
-        report = _read_json(path / "report.json", "report.json")
+        report, report_text = _read_json_text(path / "report.json", "report.json")
         plan = _read_json(path / "plan.json", "plan.json")
         if plan is None and report is not None:
             meta_plan = (report.get("meta") or {}).get("plan")
@@ -1496,7 +1505,15 @@ def load_recorded(source: str, *, settings: Any = None) -> Recorded:
 
         if not store.list_files(path).readable:
             raise SourceError(f"{path}: no telemetry here (expected telemetry.parquet)")
-        return Recorded(str(path), "dir", path, report, plan, live_events=_folder_events(path))
+        return Recorded(
+            str(path),
+            "dir",
+            path,
+            report,
+            plan,
+            live_events=_folder_events(path),
+            report_text=report_text,
+        )
     if not source.isdigit():
         raise SourceError(f"no such session or folder: {source}")
     session_id = int(source)
