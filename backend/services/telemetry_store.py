@@ -462,6 +462,15 @@ class TelemetryWriter:
         existing = list_files(self.directory)
         self._next_seq = self._max_seq(existing) + 1
         self._first_seq = self._next_seq
+        # Segment buffers are recycled: the writer thread hands each one back once it is
+        # written, so after the first few segments the loop thread never allocates (no mmap,
+        # no first-touch page faults: both take the process's mm lock, which a thread blocked
+        # on the disk can hold for tens of ms). A few are made, and touched, up front.
+        self._free: queue.SimpleQueue[NDArray[np.float64]] = queue.SimpleQueue()
+        for _ in range(SPARE_SEGMENT_BUFFERS):
+            spare = np.empty((segment_rows, len(self.numeric_columns)), np.float64)
+            spare.fill(0.0)  # touched now, not by the loop
+            self._free.put(spare)
         self._new_buffer()
         self.rows_written = 0  # rows handed to the writer thread
         self._error: BaseException | None = None
@@ -494,7 +503,10 @@ class TelemetryWriter:
         return max(seqs)
 
     def _new_buffer(self) -> None:
-        self._numbers = np.zeros((self.segment_rows, len(self.numeric_columns)), np.float64)
+        try:
+            self._numbers = self._free.get_nowait()  # zeroed by the writer thread
+        except queue.Empty:  # the writer is behind: one more buffer (it joins the pool)
+            self._numbers = np.zeros((self.segment_rows, len(self.numeric_columns)), np.float64)
         self._strings: list[list[str]] = [[] for _ in self.string_columns]
         self._rows = 0
 
@@ -591,6 +603,9 @@ class TelemetryWriter:
                             self.on_segment(numbers)
                         except Exception:  # a reader's error is not a telemetry error
                             log.exception("telemetry on_segment callback failed")
+                    if numbers.base is not None and numbers.base.shape[0] == self.segment_rows:
+                        numbers.base.fill(0.0)  # as a new buffer: append() may skip columns
+                        self._free.put(numbers.base)  # written and read: back to the loop
             except BaseException as exc:  # reported to the loop by the next append
                 self._error = exc
             finally:
@@ -604,6 +619,10 @@ class TelemetryWriter:
             with contextlib.suppress(FileNotFoundError):
                 p.unlink()
         self._pending_segments = []
+
+
+#: Segment buffers made (and touched) when a writer starts (see TelemetryWriter.__init__).
+SPARE_SEGMENT_BUFFERS = 4
 
 
 def raw_float32_bytes(rows: int, columns: int) -> int:

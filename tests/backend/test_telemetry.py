@@ -92,6 +92,31 @@ def test_on_segment_gets_each_written_segment_in_the_writer_thread(tmp_path: Pat
     np.testing.assert_array_equal(store.read_columns(tmp_path)["tick"], np.arange(450))
 
 
+def test_segment_buffers_are_recycled_and_come_back_zeroed(tmp_path: Path) -> None:
+    """The loop thread allocates no new segment buffer once the writer keeps up: the same few
+    buffers go round. A recycled buffer holds zeros, as a new one did: a record that omits a
+    column stores 0 there, never the value of a tick from an earlier segment."""
+    writer = store.TelemetryWriter(
+        tmp_path, COLUMNS, string_columns=("mode", "fault"), segment_rows=50
+    )
+    seen: set[int] = set()
+    n = 2000
+    for k in range(n):
+        rec = {**_record(k), "grf_n.left": 100.0 + k}  # never 0 while it is there
+        if k >= 1000:
+            del rec["grf_n.left"]  # the channel drops out half way
+        writer.append(rec)
+        seen.add(id(writer._numbers))
+        if k % 50 == 49:
+            writer.flush()  # the writer keeps up: each buffer is back before the next is taken
+    writer.close()
+    assert len(seen) <= store.SPARE_SEGMENT_BUFFERS + 1, len(seen)
+    cols = store.read_columns(tmp_path)
+    np.testing.assert_array_equal(cols["tick"], np.arange(n))
+    np.testing.assert_array_equal(cols["grf_n.left"][:1000], 100.0 + np.arange(1000))
+    assert np.all(cols["grf_n.left"][1000:] == 0.0)
+
+
 def test_crash_between_merge_and_delete_leaves_no_duplicates(tmp_path: Path) -> None:
     writer = store.TelemetryWriter(
         tmp_path, COLUMNS, string_columns=("mode", "fault"), segment_rows=50, chunk_segments=1000
