@@ -18,8 +18,11 @@
    ``mujoco.mj_step`` of the same model, same steps.
 3. ``exo batch`` with 2 workers vs 1 worker on the same grid (the fork server warmed first,
    so neither run pays its start). Target ≥ 1.7× throughput. Floor: the machine's own
-   parallelism right before each pair, two processes burning CPU (2.0× on an idle 2-core box).
-   Pairs are repeated; the 1-worker run's CPU/wall shows it used one core.
+   parallelism right before and right after each pair, two processes burning CPU (2.0× on an
+   idle 2-core box). Pairs are repeated, alternately 1 worker first and 2 workers first; a
+   pair is clean when both its floors are ≥ 1.8 (the machine gave both cores throughout:
+   on a box shared with other jobs the figures of the other pairs say more about the load
+   than about the batch). The 1-worker run's CPU/wall shows it used one core.
 
 CPU time is printed next to wall time: on a machine shared with other jobs the wall figures
 drop while the CPU figures do not.
@@ -249,6 +252,10 @@ def _burn(seconds: float) -> float:
     return x
 
 
+#: A floor (2 burners over 1) at which the machine gave both cores to the pair.
+CLEAN_FLOOR = 1.8
+
+
 def _parallel_floor(seconds: float = 2.0) -> float:
     """Speed-up of 2 processes over 1 on pure CPU work (what the machine can give now)."""
     ctx = mp.get_context("fork")
@@ -280,11 +287,15 @@ def bench_batch(cases: int, duration_s: float, pairs: int) -> dict[str, Any]:
         sims.run_batch(warm, Path(tmp), workers=2, plots=False)
     out: dict[str, Any] = {"cases": cases, "case_duration_s": duration_s, "pairs": []}
     csv: dict[int, bytes] = {}
-    for _ in range(pairs):
+    for k in range(pairs):
         pair: dict[str, Any] = {"floor_cpu_parallelism_2_over_1": _parallel_floor()}
         busiest: dict[int, float] = {}
         total_cpu: dict[int, float] = {}
-        for workers in (1, 2):
+        # alternate which run goes first: a load that rises or falls during a pair then
+        # favours neither
+        order = (1, 2) if k % 2 == 0 else (2, 1)
+        pair["order"] = f"{order[0]}w,{order[1]}w"
+        for workers in order:
             with tempfile.TemporaryDirectory() as tmp:
                 result, wall, _ = _timed(
                     lambda w=workers, d=tmp: sims.run_batch(grid, Path(d), workers=w, plots=False)
@@ -312,11 +323,21 @@ def bench_batch(cases: int, duration_s: float, pairs: int) -> dict[str, Any]:
             pair["throughput_2w_sim_s_per_s"] / pair["throughput_1w_sim_s_per_s"]
         )
         pair["load_1min"] = os.getloadavg()[0]
+        # the floor again right after the pair: a pair whose floors, before and after, both
+        # show the machine giving its two cores (>= CLEAN_FLOOR) is a clean measurement
+        pair["floor_after_cpu_parallelism_2_over_1"] = _parallel_floor()
+        pair["floor_min"] = min(
+            pair["floor_cpu_parallelism_2_over_1"], pair["floor_after_cpu_parallelism_2_over_1"]
+        )
+        pair["speedup_over_floor_min"] = pair["speedup_2w_over_1w"] / pair["floor_min"]
         out["pairs"].append(pair)
     out["best_speedup_2w_over_1w"] = max(p["speedup_2w_over_1w"] for p in out["pairs"])
     out["best_floor_cpu_parallelism"] = max(
         p["floor_cpu_parallelism_2_over_1"] for p in out["pairs"]
     )
+    clean = [p for p in out["pairs"] if p["floor_min"] >= CLEAN_FLOOR]
+    out["clean_pairs"] = len(clean)
+    out["best_speedup_clean_pairs"] = max(p["speedup_2w_over_1w"] for p in clean) if clean else None
     out["target_speedup"] = 1.7
     out["same_summary_1w_2w"] = csv[1] == csv[2]
     return out
@@ -329,7 +350,7 @@ def main() -> None:
     ap.add_argument("--resim-s", type=float, default=20.0, help="re-simulated seconds")
     ap.add_argument("--cases", type=int, default=8)
     ap.add_argument("--case-s", type=float, default=4.0)
-    ap.add_argument("--pairs", type=int, default=2, help="1-worker/2-worker pairs to run")
+    ap.add_argument("--pairs", type=int, default=4, help="1-worker/2-worker pairs to run")
     args = ap.parse_args()
     print(f"cpus={os.cpu_count()} load={os.getloadavg()[0]:.1f} (1-min average)")
     results: dict[str, Any] = {}

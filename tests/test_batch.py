@@ -216,3 +216,35 @@ def test_workers_run_numerical_libraries_single_threaded() -> None:
         env = pool.submit(sims._worker_environment, names).result(timeout=60)
     for name in names:
         assert env[name] == (before[name] or "1"), name
+
+
+def test_a_workers_first_case_finds_everything_loaded_in_the_fork_server() -> None:
+    """Workers fork from a server that imported what a case imports and loaded the compiled
+    tick: a fresh process that imports WORKER_PRELOAD imports nothing of ours (nor numba) for
+    its first cases, and runs a legs-free passive case compiled without compiling or loading
+    the tick again."""
+    import subprocess
+    import sys
+
+    code = """
+import importlib, sys
+from backend.services import simulations as sims
+for name in sims.WORKER_PRELOAD:
+    importlib.import_module(name)
+from therapy import compiled_tick
+loaded = len(compiled_tick._run_ticks.overloads)
+before = set(sys.modules)
+for extra in ({"device": "full-7dof", "mode": "passive", "scenario": "suspended"},
+              {"device": "treadmill-3dof", "mode": "active-assist", "scenario": "suspended"}):
+    grid = sims.grid_from_mapping({"base": {**extra, "duration_s": 0.3}})
+    outcome = sims._run_case(0, grid.cases[0], None, False)
+    assert outcome.error is None, outcome.error
+new = sorted(m for m in set(sys.modules) - before
+             if m.split(".")[0] in ("therapy", "sim", "backend", "hardware", "numba"))
+print(int(compiled_tick.enabled()), loaded, len(compiled_tick._run_ticks.overloads), *new)
+"""
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
+    enabled, loaded, after, *new = out.stdout.split()
+    assert new == []
+    if enabled == "1":  # EXO_COMPILED_TICK=0: every tick in Python, nothing to load
+        assert int(loaded) >= 1 and int(after) == int(loaded)

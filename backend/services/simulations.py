@@ -463,15 +463,24 @@ def load_grid(path: Path, **kwargs: Any) -> Grid:
 # =============================================================================================
 # Running cases
 # =============================================================================================
-#: Modules a worker needs, imported once in the fork server (workers fork from it warm).
+#: Modules a worker needs, imported once in the fork server (workers fork from it warm):
+#: all that a case imports on first use (a fresh worker's first case imported the compiled
+#: tick with numba, the feasibility check, the device factory: ~0.3 s), and last the warm-up
+#: that loads the compiled tick itself (``simulation_warmup``).
 WORKER_PRELOAD: tuple[str, ...] = (
     "numpy",
     "mujoco",
     "therapy.loop",
     "therapy.metrics",
+    "therapy.dynamics",
+    "therapy.feasibility",
+    "therapy.tracking_warning",
+    "therapy.compiled_tick",
     "sim",
+    "backend.services.device_factory",
     "backend.cli.simulate",
     "backend.services.simulations",
+    "backend.services.simulation_warmup",
 )
 
 
