@@ -16,6 +16,7 @@ app = typer.Typer(
 _COMMAND_MODULES: tuple[str, ...] = (
     "batch",
     "db",
+    "host",
     "model",
     "replay",
     "resimulate",

@@ -98,14 +98,19 @@ class WitnessView:
             if time.monotonic() > deadline:
                 return None
             time.sleep(0.001)
+        return max(self.gaps_s(start_s, end_s), default=0.0)
+
+    def gaps_s(self, start_s: float, end_s: float) -> list[float]:
+        """The witness's recorded gaps inside [start_s, end_s], each clipped to it (s)."""
         buf = self._buf
         count = int(struct.unpack_from("d", buf, 8)[0])
-        longest = 0.0
+        out = []
         for i in range(max(0, count - SLOTS), count):
             gap_start, gap_end = struct.unpack_from("dd", buf, 8 * (_HEAD + 2 * (i % SLOTS)))
             overlap = min(gap_end, end_s) - max(gap_start, start_s)
-            longest = max(longest, overlap)
-        return longest
+            if overlap > 0:
+                out.append(overlap)
+        return out
 
     def close(self) -> None:
         with contextlib.suppress(Exception):
@@ -199,3 +204,103 @@ def describe(pause_s: float | None, stall_s: float) -> str | None:
             " too): not this session's doing"
         )
     return "the host was running meanwhile (host witness): the stall was this session's"
+
+
+# ---------------------------------------------------------------------------------------------
+# `exo host-check`: is this machine fit to run 1 kHz sessions?
+# ---------------------------------------------------------------------------------------------
+#: The safety supervisor's watchdog limit (therapy.safety.SafetyConfig.max_lateness_s).
+WATCHDOG_LIMIT_S = 0.02
+#: A machine is fit when no tick would trip the watchdog and the 99th percentile of tick
+#: lateness stays within this (the records server's session target).
+FIT_P99_S = 0.001
+
+
+def verdict(
+    lateness_s: Any, gaps_s: Any, host_pauses_s: list[float] | None, seconds: float
+) -> dict[str, Any]:
+    """The figures and the verdict of a host check: ``lateness_s`` of each tick against its
+    1 kHz slot, ``gaps_s`` of each tick beyond one period since the previous one (what the
+    watchdog judges), ``host_pauses_s`` the witness's own gaps (None: no witness)."""
+    import numpy as np
+
+    late_ms = np.asarray(lateness_s, dtype=np.float64) * 1e3
+    gaps = np.asarray(gaps_s, dtype=np.float64)
+    over = int(np.count_nonzero(gaps > WATCHDOG_LIMIT_S))
+    p99 = float(np.percentile(late_ms, 99)) if late_ms.size else 0.0
+    reasons = []
+    if over:
+        reasons.append(
+            f"{over} stall(s) longer than the watchdog's {WATCHDOG_LIMIT_S * 1e3:.0f} ms"
+            f" (longest {gaps.max() * 1e3:.1f} ms): a session would have been e-stopped"
+        )
+    if p99 > FIT_P99_S * 1e3:
+        reasons.append(f"p99 tick lateness {p99:.2f} ms > {FIT_P99_S * 1e3:.0f} ms")
+    long_pauses = None
+    if host_pauses_s is not None:
+        long_pauses = [round(p * 1e3, 1) for p in host_pauses_s if p > WATCHDOG_LIMIT_S]
+        if long_pauses:
+            reasons.append(
+                f"the machine itself paused {len(long_pauses)} time(s) longer than"
+                f" {WATCHDOG_LIMIT_S * 1e3:.0f} ms (host witness): a virtual machine's host"
+                " or firmware (SMIs) — give the service a dedicated or real-time host"
+            )
+    return {
+        "seconds": seconds,
+        "ticks": int(late_ms.size),
+        "lateness_p50_ms": float(np.percentile(late_ms, 50)) if late_ms.size else 0.0,
+        "lateness_p99_ms": p99,
+        "lateness_max_ms": float(late_ms.max()) if late_ms.size else 0.0,
+        "stalls_over_watchdog": over,
+        "host_pauses_over_watchdog_ms": long_pauses,
+        "fit": not reasons,
+        "reasons": reasons,
+    }
+
+
+def check_host(seconds: float, *, dt_s: float = 0.001) -> dict[str, Any]:
+    """Pace a do-nothing 1 kHz loop for ``seconds`` at the session workers' scheduling
+    (``EXO_REALTIME``), next to the host witness, and judge the machine (:func:`verdict`)."""
+    import numpy as np
+
+    from therapy.realtime import enter_realtime, leave_realtime
+
+    witness = HostWitness()
+    path = witness.start()
+    view = WitnessView(path) if path else None
+    try:
+        if view is not None:  # the witness's first beat: it is running from here on
+            deadline = time.monotonic() + 20.0
+            while view.heartbeat_s() == 0.0 and time.monotonic() < deadline:
+                time.sleep(0.01)
+        n = max(1, int(round(seconds / dt_s)))
+        late = np.zeros(n)
+        gaps = np.zeros(n)
+        rt = enter_realtime()
+        try:
+            t0 = time.monotonic() + 0.01
+            prev = t0 - dt_s
+            for k in range(n):
+                due = t0 + k * dt_s
+                now = time.monotonic()
+                if due > now:
+                    time.sleep(due - now)
+                    now = time.monotonic()
+                late[k] = max(0.0, now - due)
+                gaps[k] = max(0.0, now - prev - dt_s)
+                prev = now
+            t_end = time.monotonic()
+        finally:
+            leave_realtime()
+        pauses = None
+        if view is not None:
+            view.host_pause_s(t0, t_end, wait_s=0.5)  # caught up to the end
+            pauses = view.gaps_s(t0, t_end)
+        out = verdict(late, gaps, pauses, seconds)
+        out["realtime"] = rt.policy
+        out["host_witness"] = view is not None
+        return out
+    finally:
+        if view is not None:
+            view.close()
+        witness.close()
