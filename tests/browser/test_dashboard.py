@@ -578,7 +578,12 @@ def test_live_charts_show_each_joint_in_its_unit_and_no_cop_for_an_unloaded_foot
 @pytest.mark.parametrize(
     ("first_code", "banner"),
     [
-        ("missed_ticks", "Fault: Missed ticks (tick 21.9 ms late) — the device stopped itself"),
+        (
+            "missed_ticks",
+            "Fault: Missed ticks (tick 21.9 ms late; the computer itself stalled for 21 ms"
+            " (the host witness was held up too): not this session's doing) — the device"
+            " stopped itself",
+        ),
         ("estop", "Emergency stop: the actuators are off."),
     ],
 )
@@ -589,7 +594,12 @@ def test_estopped_session_names_what_stopped_it(
     "Emergency stop" as if the therapist had pressed it; a therapist's e-stop followed by a
     fault is still shown as the e-stop. The session row is routed (no simulation)."""
     session_id = _scheduled_session(client, _patient(client, f"BRW-STOP-{first_code}"))
-    messages = {"missed_ticks": "tick 21.9 ms late", "estop": "emergency stop requested"}
+    # (the missed-ticks message as the runner writes it when the host witness saw the pause)
+    host = "the computer itself stalled for 21 ms (the host witness was held up too)"
+    messages = {
+        "missed_ticks": f"tick 21.9 ms late; {host}: not this session's doing",
+        "estop": "emergency stop requested",
+    }
     later = "estop" if first_code != "estop" else "missed_ticks"
     events = [
         {"id": 1, "kind": "start", "t_s": None, "data": {}},
@@ -632,7 +642,7 @@ def test_estopped_session_names_what_stopped_it(
         summary = page.locator("#report-body dl").inner_text()  # type: ignore[attr-defined]
         assert "Dijkstra, Edsger" in summary, summary
         stopped_by = (
-            "Fault: Missed ticks (tick 21.9 ms late)"
+            f"Fault: Missed ticks (tick 21.9 ms late; {host}"
             if first_code != "estop"
             else "Emergency stop (E-STOP pressed)"
         )
