@@ -126,6 +126,7 @@ def bench_replay(minutes: float) -> dict[str, Any]:
     from therapy.metrics import dumps_report, session_report
 
     sims.prefer_small_pages()  # as `exo replay` does (see its docstring for why)
+    sims.reuse_freed_memory()  # likewise
     cols = synthetic_session(minutes)
     duration_s = minutes * 60.0
     with tempfile.TemporaryDirectory() as tmp:
@@ -184,6 +185,7 @@ def bench_resim(duration_s: float, setting: str = "treadmill") -> dict[str, Any]
     else:  # paper 002's setting: legs free, the normative gait
         which = {"scenario": "suspended"}
     sims.prefer_small_pages()  # as `exo resimulate` does (floors measured with it too)
+    sims.reuse_freed_memory()
     plan = sims.normalise_plan(
         {"device": "full-7dof", "mode": "passive", "duration_s": duration_s, "seed": 0, **which}
     )

@@ -387,6 +387,7 @@ def register(app: typer.Typer) -> None:
         if out is not None and out.exists() and not out.is_dir():
             raise _fail(f"--out {out} exists and is not a folder")
         sims.prefer_small_pages()  # gigabytes of columns: no synchronous THP compaction
+        sims.reuse_freed_memory()  # and no page faults again for each column-sized temporary
         try:
             rec = sims.load_recorded(source)
             target = out

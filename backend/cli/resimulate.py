@@ -371,6 +371,7 @@ def register(app: typer.Typer) -> None:
             if value is not None:
                 overrides.append((key, value))
         sims.prefer_small_pages()  # long sessions: no synchronous THP compaction
+        sims.reuse_freed_memory()  # nor page faults again for each column-sized temporary
         try:
             for text in set_ or []:
                 overrides.append(parse_assignment(text))
