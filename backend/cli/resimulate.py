@@ -180,13 +180,22 @@ def _same_path(a: Path, b: Path) -> bool:
         return False
 
 
+_COMPARE_BYTES = 1 << 22
+
+
 def _same_bytes(a: Path, b: Path) -> bool:
     """Two different files with the same content (a re-simulation written by the writer that
     wrote the original: same plan and seed, same bytes)."""
     try:
         if _same_path(a, b) or a.stat().st_size != b.stat().st_size:
             return False
-        return a.read_bytes() == b.read_bytes()
+        with a.open("rb") as fa, b.open("rb") as fb:  # in pieces: a 30-min file is ~0.5 GB
+            while True:
+                piece = fa.read(_COMPARE_BYTES)
+                if piece != fb.read(_COMPARE_BYTES):
+                    return False
+                if not piece:
+                    return True
     except OSError:
         return False
 
