@@ -3,7 +3,7 @@ session's loop alone stalled (backend/services/host_witness.py).
 
 A paused host is made for real: SIGSTOP of every process involved (the witness and the session
 worker) at once, as a hypervisor freezing the VM's vCPUs does to all of them; a stalled loop is
-the product loop sleeping inside its step while the host runs on."""
+the product loop sleeping inside its step while the host runs on (test_runner_pacing)."""
 
 from __future__ import annotations
 
@@ -25,7 +25,6 @@ from backend.services.host_witness import (
 )
 from backend.services.runner import ProcessSessionRunner
 from tests.backend.test_runner import Sink, spec
-from tests.backend.test_runner_support import STALL_ENV
 
 needs_fifo = pytest.mark.skipif(
     not _fifo_allowed(), reason="the witness runs only where SCHED_FIFO is allowed"
@@ -104,22 +103,6 @@ def test_without_real_time_there_is_no_witness(monkeypatch: pytest.MonkeyPatch) 
     witness.close()
 
 
-def _stalled_session(tmp_path: Path, monkeypatch: pytest.MonkeyPatch, stall: str) -> Any:
-    monkeypatch.setenv(STALL_ENV, stall)
-    runner = ProcessSessionRunner(
-        loop_factory="tests.backend.test_runner_support:make_stalling_loop"
-    )
-    sink = Sink()
-    s: Any = spec(tmp_path, duration_s=3.0)
-    s.update(
-        device="treadmill-3dof",
-        trajectory="gait",
-        parameters={"speed": "Free", "scenario": "suspended"},
-    )
-    runner.start(s, sink)
-    return runner, sink
-
-
 def _missed(sink: Sink) -> dict[str, Any]:
     faults = [d for _, kind, _, d in sink.events if kind == "fault"]
     missed = [d for d in faults if d.get("code") == "missed_ticks"]
@@ -128,34 +111,19 @@ def _missed(sink: Sink) -> dict[str, Any]:
 
 
 @needs_fifo
-def test_a_loop_that_stalls_alone_is_told_the_host_ran_on(
-    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
-) -> None:
-    runner, sink = _stalled_session(tmp_path, monkeypatch, "500:0.06")
-    try:
-        assert runner.wait(1, 90)
-    finally:
-        runner.shutdown(timeout_s=5)
-    fault = _missed(sink)
-    stall_start, stall_end = fault["stall_monotonic_s"]
-    assert stall_end - stall_start >= 0.05
-    # (a real host pause may have come first on a busy VM: then the verdict says so)
-    if fault["host_pause_ms"] < 0.5 * (stall_end - stall_start) * 1e3:
-        assert fault["host_pause_ms"] < 10.0
-        assert "the stall was this session's" in fault["message"]
-    assert fault["message"].startswith("tick ")  # the supervisor's own words come first
-    # what the server got is what the worker's events file keeps
-    from backend.services.runner import read_events
-
-    on_disk = [e["data"] for e in read_events(Path(runner._sessions[1].spec["telemetry_dir"]))]
-    assert fault in on_disk
-
-
-@needs_fifo
-def test_a_paused_host_is_named_in_the_e_stop(
-    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
-) -> None:
-    runner, sink = _stalled_session(tmp_path, monkeypatch, "")
+def test_a_paused_host_is_named_in_the_e_stop(tmp_path: Path) -> None:
+    """The witness and the session's worker frozen together for 80 ms: the watchdog's e-stop
+    says the computer itself stalled, over the interval of the freeze. (The loop stalling
+    alone while the host runs on: test_runner_pacing's stalled product loop.)"""
+    runner = ProcessSessionRunner()
+    sink = Sink()
+    s: Any = spec(tmp_path, duration_s=3.0)
+    s.update(
+        device="treadmill-3dof",
+        trajectory="gait",
+        parameters={"speed": "Free", "scenario": "suspended"},
+    )
+    runner.start(s, sink)
     try:
         sub = runner.subscribe(1)
         assert sub.get(30.0) is not None  # the session is ticking

@@ -13,6 +13,7 @@ import numpy as np
 import pytest
 
 from backend.services import telemetry_store as store
+from backend.services.host_witness import _fifo_allowed
 from backend.services.runner import MAX_DRIFT_S, Pacer, ProcessSessionRunner
 from tests.backend.test_runner import Sink, spec
 from tests.backend.test_runner_support import STALL_ENV
@@ -108,6 +109,16 @@ def test_a_stalled_product_loop_is_still_stopped_missed_ticks(
         d for _, kind, _, d in sink.events if kind == "fault" and d.get("code") == "missed_ticks"
     ]
     assert missed[0]["value"] > LIMIT_S and missed[0]["limit"] == pytest.approx(LIMIT_S)
+    stall_start, stall_end = missed[0]["stall_monotonic_s"]
+    assert stall_end - stall_start > LIMIT_S
+    if _fifo_allowed():  # the host witness ran on meanwhile: the stall was the loop's own
+        # (unless a real host pause came first on a busy VM: then the verdict says so)
+        if missed[0]["host_pause_ms"] < 0.5 * (stall_end - stall_start) * 1e3:
+            assert "the stall was this session's" in missed[0]["message"], missed[0]
+        assert missed[0]["message"].startswith("tick ")  # the supervisor's words first
+    from backend.services.runner import read_events
+
+    assert missed[0] in [e["data"] for e in read_events(Path(s["telemetry_dir"]))]
     status, _, summary = sink.finished[1]
     assert status == "estopped"
     cols = store.read_columns(Path(s["telemetry_dir"]))

@@ -741,33 +741,16 @@ def test_the_session_clock_stops_while_paused(
     """Pause holds the limb while the loop keeps ticking (the telemetry's t_s runs on), but
     the therapist's session clock shows therapy time: it stops, says "paused", and after
     Resume goes on from where it stopped instead of jumping by the pause."""
-    pid = client.post(
-        "/patients",
-        json={
-            "mrn": "BRW-clock",
-            "first_name": "Grace",
-            "last_name": "Hopper",
-            "birth_date": "1906-12-09",
-            "sex": "female",
-            "height_m": 1.68,
-            "mass_kg": 60,
-            "affected_side": "left",
-        },
-    ).json()["id"]
+    pid = _patient(client, "BRW-clock")
     session_id = client.post(
         "/sessions",
         json={
-            "patient_id": pid,
-            "device": DEVICE,
-            "mode": "passive",
-            "trajectory": "gait",
-            "duration_s": 30,
-            "parameters": {"speed": "VerySlow", "belt_adapted": True},
+            "patient_id": pid, "device": DEVICE, "mode": "passive", "trajectory": "gait",
+            "duration_s": 30, "parameters": {"speed": "VerySlow", "belt_adapted": True},
         },
-    ).json()["id"]
+    ).json()["id"]  # fmt: skip
     assert client.post(f"/sessions/{session_id}/start").status_code == 200
-    context = browser.new_context(viewport={"width": 1400, "height": 1000})  # type: ignore[attr-defined]
-    page = context.new_page()
+    context, page, errors = _logged_in_page(server, browser)
 
     def clock() -> tuple[float, str]:
         text = page.locator("#session-clock").inner_text()
@@ -776,12 +759,6 @@ def test_the_session_clock_stops_while_paused(
         return float(m.group(1)), text
 
     try:
-        page.goto(server.url + "/")
-        page.evaluate(
-            "([t]) => { sessionStorage.setItem('exoclinic.token', t);"
-            " sessionStorage.setItem('exoclinic.hide3d', '1'); }",
-            [server.token()],
-        )
         page.goto(f"{server.url}/#/sessions/{session_id}/live")
         wait_for(lambda: clock()[0] >= 1.0, 30, "the session clock to run")
         page.locator("#pause").click()
@@ -805,6 +782,7 @@ def test_the_session_clock_stops_while_paused(
         # it went on from the paused value; the 2 s pause is not in it
         assert after < frozen + 1.5, (frozen, after, text)
         shot(page, "12-clock-after-pause")
+        assert not errors, errors
     finally:
         client.post(f"/sessions/{session_id}/stop")
         context.close()
