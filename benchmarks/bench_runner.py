@@ -15,7 +15,6 @@ import argparse
 import multiprocessing as mp
 import sys
 import tempfile
-import time
 from collections.abc import Mapping
 from pathlib import Path
 from typing import Any
@@ -32,23 +31,14 @@ def _floor(seconds: float, out: Any) -> None:
     import contextlib
     import os
 
+    from backend.services.host_witness import pace_idle
     from backend.services.runner import WORKER_NICE
     from therapy.realtime import enter_realtime
 
     with contextlib.suppress(OSError):  # the same priority the session workers get
         os.setpriority(os.PRIO_PROCESS, 0, WORKER_NICE)
     enter_realtime()  # and the same scheduling class (EXO_REALTIME)
-    dt = 0.001
-    n = int(seconds / dt)
-    late = np.zeros(n)
-    t0 = time.monotonic() + 0.01
-    for k in range(n):
-        target = t0 + k * dt
-        now = time.monotonic()
-        if target > now:
-            time.sleep(target - now)
-            now = time.monotonic()
-        late[k] = max(0.0, now - target)
+    late, _, _, _ = pace_idle(seconds)  # what `exo host-check` paces
     out.send(late)
 
 

@@ -258,10 +258,32 @@ def verdict(
     }
 
 
+def pace_idle(seconds: float, dt_s: float = 0.001) -> tuple[Any, Any, float, float]:
+    """A do-nothing loop paced to tick k at ``t0 + k·dt_s`` on this thread, at whatever
+    scheduling it has: (lateness of each tick against its slot, each tick's gap beyond one
+    period since the previous tick — what the watchdog judges —, t0, end), seconds."""
+    import numpy as np
+
+    n = max(1, int(round(seconds / dt_s)))
+    late = np.zeros(n)
+    gaps = np.zeros(n)
+    t0 = time.monotonic() + 0.01
+    prev = t0 - dt_s
+    for k in range(n):
+        due = t0 + k * dt_s
+        now = time.monotonic()
+        if due > now:
+            time.sleep(due - now)
+            now = time.monotonic()
+        late[k] = max(0.0, now - due)
+        gaps[k] = max(0.0, now - prev - dt_s)
+        prev = now
+    return late, gaps, t0, time.monotonic()
+
+
 def check_host(seconds: float, *, dt_s: float = 0.001) -> dict[str, Any]:
     """Pace a do-nothing 1 kHz loop for ``seconds`` at the session workers' scheduling
     (``EXO_REALTIME``), next to the host witness, and judge the machine (:func:`verdict`)."""
-    import numpy as np
 
     from therapy.realtime import enter_realtime, leave_realtime
 
@@ -273,23 +295,9 @@ def check_host(seconds: float, *, dt_s: float = 0.001) -> dict[str, Any]:
             deadline = time.monotonic() + 20.0
             while view.heartbeat_s() == 0.0 and time.monotonic() < deadline:
                 time.sleep(0.01)
-        n = max(1, int(round(seconds / dt_s)))
-        late = np.zeros(n)
-        gaps = np.zeros(n)
         rt = enter_realtime()
         try:
-            t0 = time.monotonic() + 0.01
-            prev = t0 - dt_s
-            for k in range(n):
-                due = t0 + k * dt_s
-                now = time.monotonic()
-                if due > now:
-                    time.sleep(due - now)
-                    now = time.monotonic()
-                late[k] = max(0.0, now - due)
-                gaps[k] = max(0.0, now - prev - dt_s)
-                prev = now
-            t_end = time.monotonic()
+            late, gaps, t0, t_end = pace_idle(seconds, dt_s)
         finally:
             leave_realtime()
         pauses = None
