@@ -24,7 +24,8 @@ from backend.services.host_witness import (
     describe,
 )
 from backend.services.runner import ProcessSessionRunner
-from tests.backend.test_runner import Sink, spec
+from tests.backend.test_runner import Sink
+from tests.backend.test_runner_pacing import suspended_gait_spec
 
 needs_fifo = pytest.mark.skipif(
     not _fifo_allowed(), reason="the witness runs only where SCHED_FIFO is allowed"
@@ -117,13 +118,7 @@ def test_a_paused_host_is_named_in_the_e_stop(tmp_path: Path) -> None:
     alone while the host runs on: test_runner_pacing's stalled product loop.)"""
     runner = ProcessSessionRunner()
     sink = Sink()
-    s: Any = spec(tmp_path, duration_s=3.0)
-    s.update(
-        device="treadmill-3dof",
-        trajectory="gait",
-        parameters={"speed": "Free", "scenario": "suspended"},
-    )
-    runner.start(s, sink)
+    runner.start(suspended_gait_spec(tmp_path, 3.0), sink)
     try:
         sub = runner.subscribe(1)
         assert sub.get(30.0) is not None  # the session is ticking

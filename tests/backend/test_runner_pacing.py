@@ -79,6 +79,18 @@ def test_reanchor_judges_the_next_tick_against_the_new_origin() -> None:
     assert sched == pytest.approx(0.0001) and watch == pytest.approx(0.0001)
 
 
+def suspended_gait_spec(tmp_path: Path, duration_s: float) -> Any:
+    """A product-loop session of treadmill-3dof's gait with the legs in the air (a passive
+    normative gait on the loaded belt is refused at plan time)."""
+    s: Any = spec(tmp_path, duration_s=duration_s)
+    s.update(
+        device="treadmill-3dof",
+        trajectory="gait",
+        parameters={"speed": "Free", "scenario": "suspended"},
+    )
+    return s
+
+
 def test_a_stalled_product_loop_is_still_stopped_missed_ticks(
     tmp_path: Path, monkeypatch: pytest.MonkeyPatch
 ) -> None:
@@ -89,13 +101,7 @@ def test_a_stalled_product_loop_is_still_stopped_missed_ticks(
         loop_factory="tests.backend.test_runner_support:make_stalling_loop"
     )
     sink = Sink()
-    s: Any = spec(tmp_path, duration_s=2.0)
-    # legs in the air: a passive normative gait on the loaded belt is refused at plan time
-    s.update(
-        device="treadmill-3dof",
-        trajectory="gait",
-        parameters={"speed": "Free", "scenario": "suspended"},
-    )
+    s = suspended_gait_spec(tmp_path, 2.0)
     runner.start(s, sink)
     try:
         assert runner.wait(1, 90)
