@@ -13,9 +13,13 @@
    the treadmill at its walking default, whose foot contacts make ``mj_step`` itself ~2×
    dearer) as ``exo resimulate`` runs it
    (``backend.cli.resimulate.resimulate`` on a recorded folder: run, write, check the
-   telemetry). Target ≥ 50× real time. Floors: the bare loop (``LoopRunner(paced=False)``
+   telemetry), in-process and as the command itself in a fresh process (``exo_resimulate_
+   process``: start-up, imports and the compiled tick's load from numba's cache included).
+   Target ≥ 50× real time. Floors: the bare loop (``LoopRunner(paced=False)``
    on the same plan: what the re-simulation path adds is the difference) and bare
-   ``mujoco.mj_step`` of the same model, same steps.
+   ``mujoco.mj_step`` of the same model, same steps. ``--resim-s 120``: the same for a
+   longer session, where the fixed costs of a run (model, plan, kernel: ~0.1 s in-process)
+   weigh less.
 3. ``exo batch`` with 2 workers vs 1 worker on the same grid (the fork server warmed first,
    so neither run pays its start). Target ≥ 1.7× throughput. Floor: the machine's own
    parallelism right before and right after each pair, two processes burning CPU (2.0× on an
@@ -215,6 +219,15 @@ def bench_resim(duration_s: float, setting: str = "treadmill") -> dict[str, Any]
         (src / "report.json").write_text(dumps_report(report))
         rec = sims.load_recorded(str(src))
         summary, resim_w, resim_c = _timed(lambda: resimulate(rec, [], Path(tmp) / "resim"))
+        # the command itself, in a fresh process: imports, the compiled tick's load from
+        # numba's cache, the MuJoCo model, the first plan (what one `exo resimulate` pays)
+        import subprocess
+
+        cmd = [str(Path(sys.executable).with_name("exo")), "resimulate", str(src), "--out",
+               str(Path(tmp) / "cli")]  # fmt: skip
+        c0, w0 = _child_cpu_s(), time.perf_counter()
+        proc = subprocess.run(cmd, capture_output=True, text=True, check=False)
+        cli_w, cli_c = time.perf_counter() - w0, _child_cpu_s() - c0
     simulated = float(report["duration_s"])
     exo = make_device(SessionSpec.from_dict(plan))
     model, data = exo.model, exo.data
@@ -236,6 +249,9 @@ def bench_resim(duration_s: float, setting: str = "treadmill") -> dict[str, Any]
         "floor_bare_loop_x_rt": loop_result.duration_s / loop_w,
         "floor_bare_loop_cpu_x_rt": loop_result.duration_s / loop_c,
         "resimulate_cpu_over_bare_loop": resim_c / loop_c,
+        "exo_resimulate_process_x_rt": simulated / cli_w,
+        "exo_resimulate_process_cpu_x_rt": simulated / cli_c,
+        "exo_resimulate_exit_code": proc.returncode,
         "floor_mj_step_x_rt": simulated / raw_w,
         "floor_mj_step_cpu_x_rt": simulated / raw_c,
         "target_x_rt": 50.0,
