@@ -30,6 +30,13 @@ services:
       - "127.0.0.1:8000:8000"
     volumes:
       - appdata:/var/lib/exoclinic
+    # SCHED_FIFO and locked memory for the 1 kHz session workers and the host witness (the
+    # unprivileged user gets them from these limits); without them sessions run at nice -5
+    # and a watchdog stop carries no host verdict. `exo host-check` inside the container
+    # tells whether the host keeps 1 kHz.
+    ulimits:
+      rtprio: 99
+      memlock: -1
 
 volumes:
   pgdata:
