@@ -111,8 +111,24 @@ class ErrorOut(BaseModel):
     model_config = ConfigDict(json_schema_extra={"examples": [{"detail": "patient not found"}]})
 
 
+class HostHealthOut(BaseModel):
+    """The machine's own pauses, from the session runner's host witness (a tiny real-time
+    process started with the first session; absent without SCHED_FIFO)."""
+
+    witness: bool = Field(description="the host witness is running")
+    window_s: float = Field(description="how far back the figures go (at most 1 h)")
+    pauses_over_watchdog: int = Field(
+        description="times the machine itself paused longer than the safety watchdog's 20 ms"
+        " (each would e-stop a running session)"
+    )
+    longest_pause_ms: float | None
+
+
 class HealthOut(BaseModel):
     status: Literal["ok"]
     version: str
     database: str
     runner: bool
+    host: HostHealthOut | None = Field(
+        default=None, description="present when the service runs sessions"
+    )

@@ -29,6 +29,8 @@ from typing import Any
 
 log = logging.getLogger(__name__)
 
+#: The safety supervisor's watchdog limit (therapy.safety.SafetyConfig.max_lateness_s).
+WATCHDOG_LIMIT_S = 0.02
 #: A wake-up this much later than asked is recorded as a gap (beyond the 2 ms it asks to sleep).
 GAP_THRESHOLD_S = 0.003
 SLEEP_S = 0.002  # a 20 ms watchdog needs no finer grain; ~1 % of a core
@@ -80,6 +82,18 @@ def _witness_main(path: str, parent_pid: int, priority: int) -> None:
         buf.close()
 
 
+def _read_gaps(buf: Any, start_s: float, end_s: float) -> list[float]:
+    """The recorded gaps (of the last SLOTS) inside [start_s, end_s], each clipped to it."""
+    count = int(struct.unpack_from("d", buf, 8)[0])
+    out = []
+    for i in range(max(0, count - SLOTS), count):
+        gap_start, gap_end = struct.unpack_from("dd", buf, 8 * (_HEAD + 2 * (i % SLOTS)))
+        overlap = min(gap_end, end_s) - max(gap_start, start_s)
+        if overlap > 0:
+            out.append(overlap)
+    return out
+
+
 class WitnessView:
     """Read side, in a session worker (maps the witness's file read-only)."""
 
@@ -102,15 +116,7 @@ class WitnessView:
 
     def gaps_s(self, start_s: float, end_s: float) -> list[float]:
         """The witness's recorded gaps inside [start_s, end_s], each clipped to it (s)."""
-        buf = self._buf
-        count = int(struct.unpack_from("d", buf, 8)[0])
-        out = []
-        for i in range(max(0, count - SLOTS), count):
-            gap_start, gap_end = struct.unpack_from("dd", buf, 8 * (_HEAD + 2 * (i % SLOTS)))
-            overlap = min(gap_end, end_s) - max(gap_start, start_s)
-            if overlap > 0:
-                out.append(overlap)
-        return out
+        return _read_gaps(self._buf, start_s, end_s)
 
     def close(self) -> None:
         with contextlib.suppress(Exception):
@@ -127,6 +133,7 @@ class HostWitness:
         self._buf: mmap.mmap | None = None
         self._process: Any = None
         self._remove_file: Any = None
+        self._started_s: float | None = None
 
     @property
     def path(self) -> str | None:
@@ -154,7 +161,25 @@ class HostWitness:
             daemon=True,
         )
         self._process.start()
+        self._started_s = time.monotonic()
         return self._path
+
+    def status(self, window_s: float = 3600.0) -> dict[str, Any]:
+        """For GET /health: whether the witness runs, and the machine's pauses past the
+        watchdog's limit it saw in the last ``window_s`` (of its last SLOTS recorded gaps)."""
+        running = self._process is not None and self._process.is_alive()
+        if not running or self._buf is None or self._started_s is None:
+            return {"witness": False, "window_s": 0.0, "pauses_over_watchdog": 0,
+                    "longest_pause_ms": None}  # fmt: skip
+        now = time.monotonic()
+        since = max(self._started_s, now - window_s)
+        long = [g for g in _read_gaps(self._buf, since, now) if g > WATCHDOG_LIMIT_S]
+        return {
+            "witness": True,
+            "window_s": round(now - since, 1),
+            "pauses_over_watchdog": len(long),
+            "longest_pause_ms": round(max(long) * 1e3, 1) if long else None,
+        }
 
     def close(self) -> None:
         if self._buf is not None:
@@ -209,8 +234,6 @@ def describe(pause_s: float | None, stall_s: float) -> str | None:
 # ---------------------------------------------------------------------------------------------
 # `exo host-check`: is this machine fit to run 1 kHz sessions?
 # ---------------------------------------------------------------------------------------------
-#: The safety supervisor's watchdog limit (therapy.safety.SafetyConfig.max_lateness_s).
-WATCHDOG_LIMIT_S = 0.02
 #: A machine is fit when no tick would trip the watchdog and the 99th percentile of tick
 #: lateness stays within this (the records server's session target).
 FIT_P99_S = 0.001

@@ -1247,6 +1247,10 @@ class ProcessSessionRunner:
         result["report"] = report
         return result
 
+    def host_status(self) -> dict[str, Any]:
+        """The host witness's figures for GET /health (backend/services/host_witness.py)."""
+        return self._witness.status()
+
     def shutdown(self, timeout_s: float = 10.0) -> None:
         with self._lock:
             sessions = [s for s in self._sessions.values() if not s.done.is_set()]

@@ -135,3 +135,34 @@ def test_a_paused_host_is_named_in_the_e_stop(tmp_path: Path) -> None:
     stall_start, stall_end = fault["stall_monotonic_s"]
     assert stall_start <= start + 0.005 and stall_end >= end - 0.005
     assert sink.finished[1][0] == "estopped"
+
+
+def test_health_without_a_runner_has_no_host_figures(api: Any) -> None:
+    r = api.client.get("/api/v1/health")
+    assert r.status_code == 200 and r.json()["host"] is None and r.json()["runner"] is False
+
+
+@needs_fifo
+def test_health_reports_the_machines_own_pauses(make_api: Any) -> None:
+    """GET /health for a clinic's monitoring: the witness's pauses past the 20 ms watchdog in
+    the last hour. Before the first session there is no witness; a SIGSTOP of it for 80 ms
+    (the machine pausing) is counted, a 10 ms one is not."""
+    api = make_api(start_runner=True)
+    host = api.client.get("/api/v1/health").json()["host"]
+    assert host == {"witness": False, "window_s": 0.0, "pauses_over_watchdog": 0,
+                    "longest_pause_ms": None}  # fmt: skip
+    witness = api.app.state.runner._witness
+    view = WitnessView(witness.start())  # what the first session does
+    try:
+        _wait_heartbeat(view)
+        start, end = _suspend([witness._process.pid], 0.010)
+        assert view.host_pause_s(start, end, wait_s=1.0) is not None
+        host = api.client.get("/api/v1/health").json()["host"]
+        assert host["witness"] is True and host["pauses_over_watchdog"] == 0, host
+        start, end = _suspend([witness._process.pid], 0.08)
+        view.host_pause_s(start, end, wait_s=1.0)  # the witness has caught up
+        host = api.client.get("/api/v1/health").json()["host"]
+    finally:
+        view.close()
+    assert host["pauses_over_watchdog"] == 1 and 60.0 <= host["longest_pause_ms"] <= 100.0, host
+    assert 0.0 < host["window_s"] <= 3600.0

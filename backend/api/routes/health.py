@@ -1,4 +1,4 @@
-"""GET /health: liveness and the database behind the service."""
+"""GET /health: liveness, the database behind the service, the machine's own pauses."""
 
 from __future__ import annotations
 
@@ -6,7 +6,7 @@ from fastapi import APIRouter, Request
 from sqlalchemy import text
 
 from backend.api.deps import SessionDep
-from backend.schemas.common import HealthOut
+from backend.schemas.common import HealthOut, HostHealthOut
 
 router = APIRouter(tags=["health"])
 
@@ -26,9 +26,12 @@ _pkg_version = _version()
 @router.get("/health", response_model=HealthOut)
 def health(request: Request, db: SessionDep) -> HealthOut:
     db.execute(text("SELECT 1"))
+    runner = getattr(request.app.state, "runner", None)
+    host_status = getattr(runner, "host_status", None)
     return HealthOut(
         status="ok",
         version=_pkg_version,
         database=db.get_bind().dialect.name,
-        runner=getattr(request.app.state, "runner", None) is not None,
+        runner=runner is not None,
+        host=HostHealthOut(**host_status()) if host_status is not None else None,
     )
