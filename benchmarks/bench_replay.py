@@ -9,7 +9,7 @@
    columns, recompute, compare with the stored report, write report.json / replay.json) and
    as the command itself in a fresh process (start-up and imports included). Target ≥ 200×
    real time. Floor: reading the Parquet file alone (``pyarrow.parquet.read_table``).
-2. Re-simulation of ``full-7dof`` (20 s of passive gait: legs free, paper 002's setting; and on
+2. Re-simulation of ``full-7dof`` (20 s and 5 min of passive gait: legs free, paper 002's setting; and on
    the treadmill at its walking default, whose foot contacts make ``mj_step`` itself ~2×
    dearer) as ``exo resimulate`` runs it
    (``backend.cli.resimulate.resimulate`` on a recorded folder: run, write, check the
@@ -17,9 +17,9 @@
    process``: start-up, imports and the compiled tick's load from numba's cache included).
    Target ≥ 50× real time. Floors: the bare loop (``LoopRunner(paced=False)``
    on the same plan: what the re-simulation path adds is the difference) and bare
-   ``mujoco.mj_step`` of the same model, same steps. ``--resim-s 120``: the same for a
-   longer session, where the fixed costs of a run (model, plan, kernel: ~0.1 s in-process)
-   weigh less.
+   ``mujoco.mj_step`` of the same model, same steps. Two lengths (``--resim-s 20,300``): a
+   run has fixed costs (model, plan, kernel, report: ~0.2 s in-process; the command's start
+   ~1.5 s more), which a 20 s session feels and a clinical session of minutes does not.
 3. ``exo batch`` with 2 workers vs 1 worker on the same grid (the fork server warmed first,
    so neither run pays its start). Target ≥ 1.7× throughput. Floor: the machine's own
    parallelism right before and right after each pair, two processes burning CPU (2.0× on an
@@ -365,7 +365,12 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--only", choices=("replay", "resim", "batch"))
     ap.add_argument("--minutes", type=float, default=30.0, help="synthetic session length")
-    ap.add_argument("--resim-s", type=float, default=20.0, help="re-simulated seconds")
+    ap.add_argument(
+        "--resim-s",
+        type=lambda text: [float(x) for x in text.split(",")],
+        default=[20.0, 300.0],
+        help="re-simulated session lengths, comma-separated (s)",
+    )
     ap.add_argument("--cases", type=int, default=8)
     ap.add_argument("--case-s", type=float, default=4.0)
     ap.add_argument("--pairs", type=int, default=4, help="1-worker/2-worker pairs to run")
@@ -376,9 +381,11 @@ def main() -> None:
         results["replay"] = bench_replay(args.minutes)
         print("replay", json.dumps(results["replay"], indent=1))
     if args.only in (None, "resim"):
-        for setting in ("suspended", "treadmill"):
-            results[f"resim_{setting}"] = r = bench_resim(args.resim_s, setting)
-            print(f"resim ({setting})", json.dumps(r, indent=1))
+        for seconds in args.resim_s:
+            for setting in ("suspended", "treadmill"):
+                key = f"resim_{setting}_{seconds:g}s"
+                results[key] = r = bench_resim(seconds, setting)
+                print(f"resim ({setting}, {seconds:g} s)", json.dumps(r, indent=1))
     if args.only in (None, "batch"):
         results["batch"] = bench_batch(args.cases, args.case_s, args.pairs)
         print("batch", json.dumps(results["batch"], indent=1))
