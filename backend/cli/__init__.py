@@ -2,7 +2,14 @@
 
 from __future__ import annotations
 
+import os
+
 import typer
+
+# Nothing of ExoClinic renders through MuJoCo's OpenGL (the 3D view is viser's, in the
+# browser): without this `import mujoco` loads GLFW, ~60 ms of every command's and every
+# session worker's start. A MUJOCO_GL set by the user is kept.
+os.environ.setdefault("MUJOCO_GL", "disable")
 
 app = typer.Typer(
     name="exo",
