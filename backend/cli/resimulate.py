@@ -248,7 +248,8 @@ def resimulate(
             for c in commands
         ]
     wall_s = time.perf_counter() - t0
-    report = json.loads(dumps_report(report))
+    report_text = dumps_report(report)  # canonical: re-encoding the parsed text gives it back
+    report = json.loads(report_text)
     tel_path = out / "telemetry.parquet"
     original_file = _original_file(original_columns)
     if check and original_file is not None and _same_path(original_file, tel_path):
@@ -258,7 +259,7 @@ def resimulate(
         original_file = None
     out.mkdir(parents=True, exist_ok=True)
     (out / "plan.json").write_text(json.dumps(plan, indent=1, sort_keys=True) + "\n")
-    (out / "report.json").write_text(dumps_report(report))
+    (out / "report.json").write_text(report_text)
     if save_telemetry:
         sims.write_columns_parquet(tel_path, columns)
     elif tel_path.exists():
