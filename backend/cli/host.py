@@ -30,7 +30,7 @@ def register(app: typer.Typer) -> None:
             fail(
                 "host-check", f"--seconds must be between 0.1 and {MAX_SECONDS:.0f}, got {seconds}"
             )
-        from backend.services.host_witness import check_host
+        from backend.services.host_witness import WATCHDOG_LIMIT_S, check_host
 
         try:
             result = check_host(seconds)
@@ -46,7 +46,8 @@ def register(app: typer.Typer) -> None:
                 f" (scheduling {result['realtime']}, host witness {witness})\n"
                 f"  tick lateness p50 {result['lateness_p50_ms']:.3f} ms,"
                 f" p99 {result['lateness_p99_ms']:.3f} ms, max {result['lateness_max_ms']:.2f} ms\n"
-                f"  stalls past the 20 ms watchdog: {result['stalls_over_watchdog']}"
+                f"  stalls past the {WATCHDOG_LIMIT_S * 1e3:.0f} ms watchdog:"
+                f" {result['stalls_over_watchdog']}"
                 + ("" if pauses is None else f"; machine pauses past it: {pauses or 'none'}")
             )
             if result["fit"]:

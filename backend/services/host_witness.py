@@ -29,7 +29,9 @@ from typing import Any
 
 log = logging.getLogger(__name__)
 
-#: The safety supervisor's watchdog limit (therapy.safety.SafetyConfig.max_lateness_s).
+#: The safety supervisor's watchdog limit (`therapy.safety.SafetyConfig.max_lateness_s`'s
+#: default; a test holds them equal). Not imported from there: the witness process imports
+#: nothing but this module and the standard library.
 WATCHDOG_LIMIT_S = 0.02
 #: A wake-up this much later than asked is recorded as a gap (beyond the 2 ms it asks to sleep).
 GAP_THRESHOLD_S = 0.003

@@ -505,7 +505,7 @@ def host_verdict(view: WitnessView) -> Callable[[str, dict[str, Any]], dict[str,
         start_s, end_s = float(window[0]), float(window[1])
         pause_s = view.host_pause_s(start_s, end_s)
         text = describe(pause_s, end_s - start_s)
-        if pause_s is None or text is None:
+        if pause_s is None or text is None:  # (describe gives None exactly when pause_s is)
             return data
         message = str(data.get("message") or "")
         return {

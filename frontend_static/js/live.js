@@ -511,10 +511,9 @@ export async function renderLive(main, id, page) {
   // on t_s: those before the page opened from the session's pause/resume events, later ones
   // from the status changes the stream sends.
   let statusT = -Infinity; // device time of the newest status shown
-  let pausedAt = null; // t_s when the current pause began
-  let pausedTotal = pausedBefore(session.events, session.status);
-  if (session.status === "paused") pausedAt = pausedTotal.openSince;
-  pausedTotal = pausedTotal.closed;
+  const before = pausedBefore(session.events, session.status);
+  let pausedAt = before.openSince; // t_s when the current pause began (null: not paused)
+  let pausedTotal = before.closed;
   function latestT() {
     return lastRow && tIndex >= 0 ? lastRow[tIndex] : null;
   }

@@ -29,6 +29,12 @@ def _env() -> dict[str, str]:
     return env
 
 
+def test_the_watchdog_limit_is_the_supervisors() -> None:
+    from therapy.safety import SafetyConfig
+
+    assert SafetyConfig.max_lateness_s == WATCHDOG_LIMIT_S
+
+
 def test_the_verdict_names_each_reason() -> None:
     calm = np.full(5000, 0.00005)
     ok = verdict(calm, calm, [], 5.0)
