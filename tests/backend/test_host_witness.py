@@ -84,10 +84,20 @@ def test_the_witness_records_its_own_suspension_and_nothing_else() -> None:
     view = WitnessView(path)
     try:
         _wait_heartbeat(view)
-        quiet_from = time.monotonic()
-        time.sleep(0.3)
-        quiet = view.host_pause_s(quiet_from, time.monotonic())
-        assert quiet is not None and quiet < GAP_THRESHOLD_S + 0.002
+        # Nothing suspended: the witness reports no pause longer than an independent observer
+        # (this thread, sleeping 1 ms at a time) saw in the same window — this VM itself has
+        # 5–10 ms hiccups now and then, which both then see.
+        quiet_from = prev = time.monotonic()
+        seen_gap_s = 0.0
+        while prev - quiet_from < 0.3:
+            time.sleep(0.001)
+            now = time.monotonic()
+            seen_gap_s, prev = max(seen_gap_s, now - prev), now
+        quiet = view.host_pause_s(quiet_from, prev)
+        assert quiet is not None and quiet < max(seen_gap_s, GAP_THRESHOLD_S) + 0.002, (
+            quiet,
+            seen_gap_s,
+        )
         start, end = _suspend([witness._process.pid], 0.08)
         pause = view.host_pause_s(start, end, wait_s=1.0)
         assert pause is not None and 0.06 <= pause <= (end - start) + 0.002
