@@ -29,7 +29,7 @@ COPY --from=web /web/node_modules ./frontend_static/node_modules
 # the compiled tick is built once here (numba's cache beside the installed module), not by the
 # first session of every container
 RUN pip install . \
-    && python -m therapy.compiled_tick \
+    && python -m sim.compiled_tick \
     && useradd --system --home-dir /var/lib/exoclinic --create-home exo
 USER exo
 EXPOSE 8000

@@ -8,7 +8,7 @@
    mode, next to a floor measured in the same run: a bare numpy PD law on 14 joints with
    preallocated buffers (the least any tick can cost).
 2. A passive full-7dof session headless on the MuJoCo simulator (paper 002's legs-free
-   setting): real-time factor with the usual ticks compiled (`therapy.compiled_tick`) and with
+   setting): real-time factor with the usual ticks compiled (`sim.compiled_tick`) and with
    every tick in Python, next to the floors of the same simulator: raw ``mj_step`` and the
    Python device interface with zero torque (``read/command/advance`` only).
 3. Paced at 1 kHz (LoopRunner, soft real time): lateness p50 / p99 / max and overruns, once per
@@ -108,7 +108,7 @@ def bench_tick(
 
 def bench_session(session_s: float) -> dict[str, float]:
     """Real-time factors (wall clock, and process CPU time: what an unshared core would give)
-    of the session — its usual ticks compiled (`therapy.compiled_tick`), and every tick in
+    of the session — its usual ticks compiled (`sim.compiled_tick`), and every tick in
     Python (``compiled=False``, shorter) — next to two floors of the same simulator: raw
     ``mj_step`` (the least any session costs) and ``read/command/advance`` with zero torque
     through the Python device interface."""

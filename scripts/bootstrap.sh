@@ -22,5 +22,5 @@ if [ -f frontend_static/package.json ] && command -v npm >/dev/null 2>&1; then
     echo "$lwant" > "$lockstamp"
   fi
 fi
-# The compiled control tick (therapy/compiled_tick.py): built now, not in the first session.
-.venv/bin/python -m therapy.compiled_tick
+# The compiled control tick (sim/compiled_tick.py): built now, not in the first session.
+.venv/bin/python -m sim.compiled_tick

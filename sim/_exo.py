@@ -1023,8 +1023,26 @@ class SimulatedExo(SafeContext):
         if d.time != self._t:
             self._check_diverged()
 
+    @property
+    def harness_force_n(self) -> float:
+        """The body-weight-support harness's upward force on the pelvis now, N."""
+        return self._harness_force_n
+
+    def compiled_ticks(self, kernel: Any) -> Any:
+        """The compiled stretch of ticks for ``kernel`` on this device
+        (`sim.compiled_tick.CompiledTicks`, built and compiled now), or None where it does
+        not cover the session or numba is missing: every tick then runs in Python."""
+        try:
+            from sim.compiled_tick import CompiledTicks
+        except ImportError:  # numba missing
+            return None
+        fast = CompiledTicks.for_session(kernel, self)
+        if fast is not None:
+            fast.warm()
+        return fast
+
     def compiled_io(self) -> dict[str, Any] | None:
-        """What `therapy.compiled_tick` needs to run this device's read/command/advance in
+        """What `sim.compiled_tick` needs to run this device's read/command/advance in
         compiled code: the MjData views and index arrays those methods use, or None where a
         tick computes something in Python (sensor noise or quantisation, the patient's
         spasticity, fatigue, harness or balance assist, a patient intent that is neither

@@ -231,7 +231,7 @@ import importlib, sys
 from backend.services import simulations as sims
 for name in sims.WORKER_PRELOAD:
     importlib.import_module(name)
-from therapy import compiled_tick
+from sim import compiled_tick
 loaded = len(compiled_tick._run_ticks.overloads)
 before = set(sys.modules)
 for extra in ({"device": "full-7dof", "mode": "passive", "scenario": "suspended"},

@@ -32,7 +32,7 @@ def test_the_image_copies_every_package_and_run_time_file() -> None:
     ]
     assert not missing, f"Dockerfile does not COPY {missing}"
     text = (ROOT / "Dockerfile").read_text()
-    assert "python -m therapy.compiled_tick" in text  # built in the image, not per container
+    assert "python -m sim.compiled_tick" in text  # built in the image, not per container
     assert re.search(r'CMD \["exo", "serve"', text)
 
 

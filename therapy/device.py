@@ -9,7 +9,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass, field
 from types import TracebackType
-from typing import Protocol, TypeVar, runtime_checkable
+from typing import Any, Protocol, TypeVar, runtime_checkable
 
 import numpy as np
 from numpy.typing import NDArray
@@ -56,6 +56,9 @@ class DeviceState:
     harness_n: float = 0.0
     tau_patient_nm: FloatArray | None = None  # the (simulated) patient's own torque, if known
     faults: tuple[FaultEvent, ...] = ()
+    #: patient-on-device torque per joint measured by cuff sensors; None where the device has
+    #: none (the engine then records the patient's own torque, or NaN when that is unknown)
+    tau_interaction_nm: FloatArray | None = None
 
 
 class SafeContext:
@@ -129,3 +132,68 @@ class ExoDevice(Protocol):
         exc: BaseException | None,
         tb: TracebackType | None,
     ) -> None: ...
+
+
+# ------------------------------------------------------------------------------------------
+# Optional capabilities: what some devices offer beyond ExoDevice. The engine checks them with
+# isinstance (runtime_checkable protocols), never by looking for private names.
+# ------------------------------------------------------------------------------------------
+
+
+@runtime_checkable
+class BeltDevice(Protocol):
+    """A device with a treadmill belt that the session's pause, resume and stops move."""
+
+    def stop_belt(self, stop_time_s: float) -> None:
+        """Brake the belt to rest over ``stop_time_s`` (the joints' deceleration ramp)."""
+        ...
+
+    def set_belt_rate(self, rate: float, ramp_s: float) -> None:
+        """Scale the belt's speed to ``rate`` (0 paused, 1 running) over ``ramp_s``."""
+        ...
+
+
+@runtime_checkable
+class HarnessDevice(Protocol):
+    """A device with a body-weight-support harness."""
+
+    @property
+    def harness_force_n(self) -> float:
+        """The harness's upward force on the pelvis now, N (0 without support)."""
+        ...
+
+
+@runtime_checkable
+class InteractionTorqueSensor(Protocol):
+    """A device that measures the patient-on-device torque (cuff force sensors): its
+    `DeviceState.tau_interaction_nm` is set every read."""
+
+    @property
+    def measures_interaction_torque(self) -> bool: ...
+
+
+class FastTicks(Protocol):
+    """A device's compiled stretch of ticks (`CompiledTickProvider`): the same ticks as the
+    engine's Python tick (tested equal), many at a time, where they are covered."""
+
+    ticks_compiled: int
+
+    def run(self, rows: FloatArray, lateness_s: FloatArray) -> int:
+        """Up to ``len(rows)`` ticks, each writing its telemetry row; how many ran (0: the
+        next tick is the Python tick's)."""
+        ...
+
+    def run_one(self, row_2d: FloatArray, lateness_s: float) -> bool:
+        """One tick into a (1, columns) row: whether it ran."""
+        ...
+
+
+@runtime_checkable
+class CompiledTickProvider(Protocol):
+    """A device that can run the control tick together with its own read/command/advance in
+    compiled code (the simulator: `sim.compiled_tick`)."""
+
+    def compiled_ticks(self, kernel: Any) -> FastTicks | None:
+        """The compiled stretch for this session's kernel (built and compiled now), or None
+        where it does not cover the session: every tick then runs in Python."""
+        ...

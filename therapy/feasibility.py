@@ -191,12 +191,12 @@ def _gain(values: Any, n: int) -> FloatArray:
 
 def _damping_ratios(spec: Any, profile: Any, act: Sequence[str], model: Any) -> FloatArray | None:
     """ζ per actuated joint of the passive controller's gains (None: not computed here)."""
-    from therapy.loop import _GAIN_ALIASES, DEFAULT_CONTROLLER
+    from therapy.plan import DEFAULT_CONTROLLER, GAIN_ALIASES
 
     name = spec.controller or DEFAULT_CONTROLLER[spec.mode]
     gains_all = getattr(profile, "gains", {}) or {}
     gains: dict[str, Any] = {}
-    for alias in _GAIN_ALIASES.get(name, (name,)):
+    for alias in GAIN_ALIASES.get(name, (name,)):
         if alias in gains_all:
             gains = dict(gains_all[alias])
             break
@@ -271,9 +271,9 @@ def assess_plan(
     model: Any = None,
     suggest: bool = False,
 ) -> Feasibility:
-    """Check a `therapy.loop.SessionSpec` on a `therapy.devices` profile (pure: no device)."""
+    """Check a `therapy.plan.SessionPlan` on a `therapy.devices` profile (pure: no device)."""
     from therapy.control import device_model
-    from therapy.loop import session_trajectory
+    from therapy.reference import session_trajectory
     from therapy.treadmill_gait import uses_treadmill_gait
 
     patient = dict(spec.patient)

@@ -1,48 +1,30 @@
-"""The therapy loop: a session spec, a pure control tick, and a runner that paces it.
+"""The control kernel and the pure tick: what one session's control is, tick by tick.
 
-- `SessionSpec`: what to run (device, mode, trajectory, speed, controller, parameters,
-  duration, patient, seed…), built alike by the CLI (``exo simulate``) and the backend from a
-  dict / JSON plan (`SessionSpec.from_dict`, ValueError naming the field).
-- `ControlKernel`: everything one tick needs, allocated once (mode, controller, supervisor,
-  trajectory, buffers). `control_tick` is the pure tick: device state in → torque command out,
-  one telemetry row written; no I/O, no sleeping, no allocation of arrays per tick beyond numpy
+- `build_kernel(plan, profile)`: compiles a `therapy.plan.SessionPlan` on a device profile
+  into a `ControlKernel`: everything one tick needs, allocated once (mode, controller,
+  supervisor, trajectory, reference tables, buffers).
+- `control_tick(kernel, state, lateness_s, row)`: device state in → torque command out, one
+  telemetry row written; no I/O, no sleeping, no allocation of arrays per tick beyond numpy
   temporaries inside the model.
-- `LoopRunner`: drives a kernel against any `therapy.device.ExoDevice`, paced at 1/dt (soft
-  real time: sleep, then spin to the deadline; lateness and overruns measured and recorded) or
-  headless as fast as it goes. Commands arrive while it runs through a thread-safe inbox
-  (`LoopRunner.send`: pause, resume, stop, estop, set); records are handed out one by one
-  (``on_record``) and/or in blocks (``on_block``). SIGINT/SIGTERM (when run in the main thread)
-  make a controlled stop.
 
-Telemetry columns are exactly those of docs/CONTRACTS.md (`telemetry_columns`).
+Sessions are driven through `therapy.engine.SessionEngine`, which owns a kernel and a device;
+nothing else calls `control_tick`. Telemetry columns are those of docs/CONTRACTS.md
+(`therapy.telemetry.telemetry_columns`).
 """
 
 from __future__ import annotations
 
-import json
 import math
-import queue
-import signal
-import threading
-import time
 from collections.abc import Callable, Mapping, Sequence
-from dataclasses import asdict, dataclass, field, fields
-from pathlib import Path
+from dataclasses import dataclass, field
 from typing import Any
 
 import numpy as np
 from numpy.typing import NDArray
 
-from therapy.control import (
-    CONTROLLERS,
-    ControlState,
-    DynamicsModel,
-    Reference,
-    device_model,
-    make_controller,
-)
+from therapy.control import ControlState, DynamicsModel, Reference, device_model, make_controller
 from therapy.control.model import DecimatedModel, DeviceModel
-from therapy.device import FOOT_NAMES, TAXEL_NAMES, DeviceState, ExoDevice, FaultEvent
+from therapy.device import FOOT_NAMES, TAXEL_NAMES, DeviceState, FaultEvent
 from therapy.modes import (
     MODES,
     ActiveAssistMode,
@@ -56,290 +38,13 @@ from therapy.modes import (
     mirror_pairs,
     mode_parameters,
 )
-from therapy.parameters import PLAN_PARAMETERS, check_parameter_names, check_sim_options
-from therapy.realtime import QuietGC, RealtimeStatus, enter_realtime, leave_realtime
-from therapy.safety import FAULT_CODES, SafetyConfig, SafetySupervisor, SupervisorState
-from therapy.trajectories import (
-    DEFAULT_STRIDE_PERIOD_S,
-    GAIT_SPEEDS,
-    TRAJECTORY_KINDS,
-    Blended,
-    PlaybackClock,
-    build_trajectory,
-)
-from therapy.treadmill_gait import belt_timing, treadmill_trajectory, uses_treadmill_gait
+from therapy.plan import DEFAULT_CONTROLLER, GAIN_ALIASES, MAX_PAUSED_S, SessionPlan
+from therapy.reference import session_trajectory
+from therapy.safety import SafetyConfig, SafetySupervisor, SupervisorState
+from therapy.telemetry import MODE_CODES, telemetry_columns
+from therapy.trajectories import Blended, PlaybackClock
 
 FloatArray = NDArray[np.float64]
-
-#: Numeric codes of the telemetry ``mode`` column.
-MODE_CODES: dict[str, int] = {m: i + 1 for i, m in enumerate(MODES)} | {
-    "estop": 20,
-    "stopping": 21,
-}
-MODE_NAMES: dict[int, str] = {v: k for k, v in MODE_CODES.items()}
-#: Default controller per mode (when the plan names none).
-DEFAULT_CONTROLLER: dict[str, str] = {
-    "passive": "computed_torque",
-    "active": "pd_gravity",
-    "active-assist": "pd_gravity",
-    "active-resist": "pd_gravity",
-    "mirror": "computed_torque",
-}
-#: Aliases of gain tables in the device profiles.
-_GAIN_ALIASES: dict[str, tuple[str, ...]] = {
-    "pd_gravity": ("pd_gravity", "pd"),
-    "pid": ("pid",),
-    "computed_torque": ("computed_torque", "ctc"),
-    "smc_super_twisting": ("smc_super_twisting", "smc"),
-    "double_pi": ("double_pi",),
-    "impedance": ("impedance",),
-}
-
-
-# --------------------------------------------------------------------------------------------
-# Session spec
-# --------------------------------------------------------------------------------------------
-
-
-def _num(name: str, value: Any, lo: float, hi: float) -> float:
-    if isinstance(value, bool):
-        raise ValueError(f"{name} must be a number, got {value!r}")
-    try:
-        v = float(value)
-    except (TypeError, ValueError):
-        raise ValueError(f"{name} must be a number, got {value!r}") from None
-    if not math.isfinite(v) or not lo <= v <= hi:
-        raise ValueError(f"{name} must be within {lo:g}..{hi:g}, got {value!r}")
-    return v
-
-
-@dataclass
-class SessionSpec:
-    """One therapy session as planned. Units: SI; ``parameters`` are the mode's (see modes)."""
-
-    device: str = "full-7dof"
-    mode: str = "passive"
-    trajectory: str = "gait"
-    speed: str = "Free"
-    controller: str | None = None
-    duration_s: float = 20.0
-    scenario: str = "treadmill"
-    friction: bool = True
-    seed: int = 0
-    dt_s: float = 0.001
-    patient: dict[str, Any] = field(
-        default_factory=lambda: {"height_m": 1.70, "mass_kg": 70.0, "affected_side": "right"}
-    )
-    parameters: dict[str, Any] = field(default_factory=dict)
-    sim: dict[str, Any] = field(default_factory=dict)  # extra simulator options
-
-    def __post_init__(self) -> None:
-        self.validate()
-
-    def validate(self) -> None:
-        if self.mode not in MODES:
-            raise ValueError(f"mode must be one of {', '.join(MODES)}, got {self.mode!r}")
-        if self.trajectory not in TRAJECTORY_KINDS:
-            raise ValueError(
-                f"trajectory must be one of {', '.join(TRAJECTORY_KINDS)}, got {self.trajectory!r}"
-            )
-        if self.speed not in GAIT_SPEEDS:
-            raise ValueError(f"speed must be one of {', '.join(GAIT_SPEEDS)}, got {self.speed!r}")
-        if self.controller is not None and self.controller not in CONTROLLERS:
-            raise ValueError(
-                f"controller must be one of {', '.join(CONTROLLERS)}, got {self.controller!r}"
-            )
-        self.duration_s = _num("duration_s", self.duration_s, 0.01, 24 * 3600.0)
-        self.dt_s = _num("dt_s", self.dt_s, 1e-4, 0.02)
-        if not isinstance(self.seed, int) or isinstance(self.seed, bool):
-            raise ValueError(f"seed must be an integer, got {self.seed!r}")
-        if not isinstance(self.friction, bool):
-            raise ValueError(f"friction must be true or false, got {self.friction!r}")
-        if not isinstance(self.patient, Mapping):
-            raise ValueError("patient must be a mapping")
-        p = dict(self.patient)
-        p["height_m"] = _num("patient.height_m", p.get("height_m", 1.70), 1.0, 2.3)
-        p["mass_kg"] = _num("patient.mass_kg", p.get("mass_kg", 70.0), 20.0, 250.0)
-        side = p.get("affected_side", "right")
-        if side not in ("left", "right", "none"):
-            raise ValueError(f"patient.affected_side must be left, right or none, got {side!r}")
-        p["affected_side"] = side
-        if "strength_pct" in p and p["strength_pct"] is not None:
-            p["strength_pct"] = _num("patient.strength_pct", p["strength_pct"], 0.0, 100.0)
-        self.patient = p
-        if not isinstance(self.parameters, Mapping):
-            raise ValueError("parameters must be a mapping")
-        # a misspelt name would be ignored (the default used instead): refuse it, naming it
-        check_parameter_names(self.parameters, accepted=PLAN_PARAMETERS)
-        self.parameters = mode_parameters(self.mode, dict(self.parameters))
-        prm = self.parameters
-        if "belt_adapted" in prm:  # flat form of trajectory_options.belt_adapted (API, form)
-            flag = prm.pop("belt_adapted")
-            if not isinstance(flag, bool):
-                raise ValueError(f"belt_adapted must be true or false, got {flag!r}")
-            prm["trajectory_options"] = dict(prm.get("trajectory_options") or {}) | {
-                "belt_adapted": flag
-            }
-        for key, lo, hi in (
-            ("estop_at_s", 0.0, 24 * 3600.0),
-            ("stop_time_s", 0.05, 10.0),
-            ("period_s", 0.3, 10.0),
-            ("amplitude_scale", 0.0, 1.5),
-            ("blend_s", 0.1, 10.0),
-        ):
-            if prm.get(key) is not None:
-                prm[key] = _num(key, prm[key], lo, hi)
-        if prm.get("estop_category", 1) not in (0, 1):
-            raise ValueError(f"estop_category must be 0 or 1, got {prm['estop_category']!r}")
-        if not isinstance(self.sim, Mapping):
-            raise ValueError("sim must be a mapping of simulator options")
-        check_sim_options(self.sim)
-
-    @classmethod
-    def from_dict(cls, data: Mapping[str, Any]) -> SessionSpec:
-        """From a plan (dict / parsed JSON). Unknown keys are refused, naming them.
-
-        Accepts the backend's seam spec as well (``session_id``, ``telemetry_dir`` and
-        ``strides`` are ignored here; ``duration_s`` None means the default).
-        """
-        if not isinstance(data, Mapping):
-            raise ValueError("plan must be a JSON object")
-        known = {f.name for f in fields(cls)}
-        ignored = {"session_id", "telemetry_dir", "strides"}
-        unknown = set(data) - known - ignored
-        if unknown:
-            raise ValueError(f"plan: unknown field(s) {sorted(unknown)}; known: {sorted(known)}")
-        kwargs = {k: v for k, v in data.items() if k in known and v is not None}
-        return cls(**kwargs)
-
-    @classmethod
-    def from_json(cls, path: str | Path) -> SessionSpec:
-        try:
-            data = json.loads(Path(path).read_text(encoding="utf-8"))
-        except OSError as exc:
-            raise ValueError(f"plan: cannot read {path}: {exc.strerror}") from None
-        except json.JSONDecodeError as exc:
-            raise ValueError(
-                f"plan: {path} is not valid JSON ({exc.msg}, line {exc.lineno})"
-            ) from None
-        return cls.from_dict(data)
-
-    def to_dict(self) -> dict[str, Any]:
-        return asdict(self)
-
-    @property
-    def controller_name(self) -> str:
-        return self.controller or DEFAULT_CONTROLLER[self.mode]
-
-    @property
-    def period_s(self) -> float:
-        p = self.parameters.get("period_s")
-        return float(p) if p is not None else DEFAULT_STRIDE_PERIOD_S[self.speed]
-
-
-# --------------------------------------------------------------------------------------------
-# Telemetry layout
-# --------------------------------------------------------------------------------------------
-
-_JOINT_GROUPS: tuple[str, ...] = (
-    "q_rad",
-    "qd_rad_s",
-    "q_ref_rad",
-    "qd_ref_rad_s",
-    "tau_device_nm",
-    "tau_patient_nm",
-    "tau_interaction_nm",
-)
-
-
-def telemetry_columns(joint_names: Sequence[str]) -> tuple[str, ...]:
-    """The telemetry column names of a device, in CONTRACTS.md order."""
-    cols = ["t_s", "tick", "lateness_s", "mode", "fault"]
-    for group in _JOINT_GROUPS:
-        cols += [f"{group}.{j}" for j in joint_names]
-    cols += [f"plantar_n.{f}.{t}" for f in FOOT_NAMES for t in TAXEL_NAMES]
-    cols += [f"grf_n.{f}" for f in FOOT_NAMES]
-    cols += [f"cop_m.{f}.{ax}" for f in FOOT_NAMES for ax in ("x", "y")]
-    cols += ["harness_n", "guidance_pct"]
-    return tuple(cols)
-
-
-class Telemetry:
-    """Column store of the records: fixed-size float64 blocks, filled row by row.
-
-    The next block is made ahead of need (`prepare`, which a paced loop calls in its slack
-    time, a part at a time), so that starting a block costs the tick nothing."""
-
-    def __init__(self, columns: Sequence[str], block_rows: int = 4096) -> None:
-        self.columns = tuple(columns)
-        self.block_rows = block_rows
-        self._blocks: list[FloatArray] = []
-        self._block = np.full((block_rows, len(self.columns)), np.nan)
-        self._row = 0
-        self.rows = 0
-        self._spare: FloatArray | None = None
-        self._spare_ready = 0  # rows of the spare block already set to NaN
-
-    def prepare(self, max_rows: int | None = None) -> bool:
-        """Make (``max_rows`` more rows of) the next block; True once it is complete."""
-        if self._spare is None:
-            self._spare = np.empty((self.block_rows, len(self.columns)))
-            self._spare_ready = 0
-        r0 = self._spare_ready
-        if r0 < self.block_rows:
-            r1 = self.block_rows if max_rows is None else min(self.block_rows, r0 + max_rows)
-            self._spare[r0:r1] = np.nan
-            self._spare_ready = r1
-        return self._spare_ready == self.block_rows
-
-    def next_row(self) -> FloatArray:
-        if self._row == self.block_rows:
-            self._next_block()
-        r = self._block[self._row]
-        self._row += 1
-        self.rows += 1
-        return r
-
-    def reserve(self, n: int) -> FloatArray:
-        """Up to ``n`` next rows of the current block (a view; at least one row), written by
-        the caller and then counted with `commit`."""
-        if self._row == self.block_rows:
-            self._next_block()
-        return self._block[self._row : min(self.block_rows, self._row + n)]
-
-    def commit(self, n: int) -> None:
-        """Count ``n`` rows of the last `reserve` as written."""
-        self._row += n
-        self.rows += n
-
-    def _next_block(self) -> None:
-        self.prepare()
-        assert self._spare is not None
-        self._blocks.append(self._block)
-        self._block, self._spare = self._spare, None
-        self._row = 0
-
-    def last_rows(self, k: int) -> FloatArray:
-        """The last ``k`` rows written (k ≤ rows in the current block), as a view."""
-        k = min(k, self._row)
-        return self._block[self._row - k : self._row]
-
-    def array(self) -> FloatArray:
-        parts = [*self._blocks, self._block[: self._row]]
-        return np.concatenate(parts, axis=0) if parts else np.zeros((0, len(self.columns)))
-
-    def as_columns(self) -> dict[str, FloatArray]:
-        """Each column contiguous: rows of one (columns, rows) array filled block by block (one
-        copy of the telemetry, where concatenating the blocks and then gathering each column
-        made two)."""
-        parts = [*self._blocks, self._block[: self._row]]
-        out = np.empty((len(self.columns), sum(p.shape[0] for p in parts)))
-        r = 0
-        for p in parts:
-            out[:, r : r + p.shape[0]] = p.T
-            r += p.shape[0]
-        return {c: out[i] for i, c in enumerate(self.columns)}
-
 
 # --------------------------------------------------------------------------------------------
 # The kernel and the pure tick
@@ -359,7 +64,7 @@ class ControlKernel:
 
     def __init__(
         self,
-        spec: SessionSpec,
+        spec: SessionPlan,
         *,
         joint_names: Sequence[str],
         actuated_joint_names: Sequence[str],
@@ -411,6 +116,8 @@ class ControlKernel:
         self.ref = Reference.zeros(n_act)
         self.columns = telemetry_columns(self.joint_names)
         self.hold_after_stop_s = hold_after_stop_s
+        #: the session's parameters as they are now (the plan's, then live changes)
+        self.parameters: dict[str, Any] = dict(spec.parameters)
         self.estop_at_s: float | None = spec.parameters.get("estop_at_s")
         self.estop_category = int(spec.parameters.get("estop_category", 1))
         self.estop_requested_at_s: float | None = None
@@ -794,7 +501,7 @@ class ControlKernel:
         if name == "guidance_pct" and not isinstance(self.mode, ActiveAssistMode):
             raise ValueError("guidance_pct applies to active-assist mode only")
         self.mode.set_parameter(name, checked)
-        self.spec.parameters[name] = checked
+        self.parameters[name] = checked
 
     def change_mode(self, name: str, t_s: float) -> None:
         if self._mode_factory is None:
@@ -1012,17 +719,6 @@ def control_tick(
     return cmd, info
 
 
-#: A pause is not therapy time: the session's end moves by the time spent paused, up to this
-#: much; a pause longer than this ends the session the way the therapist's stop does.
-MAX_PAUSED_S = 600.0
-
-
-def session_tick_limit(duration_s: float, dt_s: float) -> int:
-    """The most ticks a session of ``duration_s`` can take: its pauses (`MAX_PAUSED_S`) and
-    the slow-down after the last are added to it. Loops that step a session bound it so."""
-    return int(math.ceil((duration_s + MAX_PAUSED_S + 60.0) / dt_s)) + 10
-
-
 _RUNNING = SupervisorState.RUNNING
 _TORQUE_OFF = SupervisorState.TORQUE_OFF
 
@@ -1036,100 +732,12 @@ _TICK_ESTOPPED = TickInfo(True, "estopped")
 
 
 # --------------------------------------------------------------------------------------------
-# Building a kernel from a spec and a device profile
+# Building a kernel from a plan and a device profile
 # --------------------------------------------------------------------------------------------
 
 
-def compiled_ticks_for(kernel: ControlKernel, device: Any) -> Any:
-    """The compiled tick for this session (`therapy.compiled_tick.CompiledTicks`, built and
-    compiled now), or None: every tick then runs `control_tick`."""
-    try:
-        from therapy.compiled_tick import CompiledTicks
-    except ImportError:  # numba missing
-        return None
-    fast = CompiledTicks.for_session(kernel, device)
-    if fast is not None:
-        fast.warm()
-    return fast
-
-
-def connect_device_stop(kernel: ControlKernel, device: Any) -> None:
-    """A supervisor stop (category 1 or 0, fault or command) also stops the device's own
-    motion — a treadmill's e-stop brakes its belt on the joints' deceleration ramp — when the
-    device has ``stop_belt(stop_time_s)`` (``sim.SimulatedExo``); else nothing. Pause and
-    resume reach ``set_belt_rate(rate, ramp_s)`` likewise: the belt brakes to rest and ramps
-    back up with the playback clock, so a belt-adapted stance foot stays on the belt."""
-    stop = getattr(device, "stop_belt", None)
-    if callable(stop):
-
-        def stop_with_the_joints(_stop_time_s: float) -> None:
-            # same quintic, same time as the legs' ramp: the stance foot stops with them (a belt
-            # braking over the whole stop time dragged the held stance leg, which then settled
-            # over seconds; measured 2.5 s → 0.5 s to rest on full-7dof, tests/sim/test_belt.py)
-            stop(kernel.supervisor.config.decel_time_s)
-
-        kernel.stop_listeners.append(stop_with_the_joints)
-    rate = getattr(device, "set_belt_rate", None)  # pause / resume also pause the belt
-    if callable(rate):
-        kernel.rate_listeners.append(rate)
-
-
-def session_trajectory(
-    spec: SessionSpec,
-    profile: Any,
-    act: Sequence[str],
-    cfg: SafetyConfig,
-    q0: FloatArray,
-    qd0: FloatArray,
-) -> Blended:
-    """The session's reference from the pose ``q0``/``qd0`` (what `build_kernel` plans and
-    `therapy.feasibility` checks): the plan's trajectory in the patient's range, shaped to the
-    drives' speeds, ending by ``spec.duration_s``."""
-    patient = dict(spec.patient)
-    prm = spec.parameters
-    rom = cfg.rom_mapping()
-    vmax = dict(zip(act, cfg.max_speed_rad_s.tolist(), strict=True))
-    blend = float(prm.get("blend_s", 2.0))
-    offsets = {k: math.radians(float(v)) for k, v in (prm.get("gait_offsets_deg") or {}).items()}
-    traj_kw: dict[str, Any] = {
-        "duration_s": spec.duration_s,
-        "speed": spec.speed,
-        "period_s": prm.get("period_s"),
-        "rom_rad": rom,
-        "amplitude_scale": float(prm.get("amplitude_scale", 1.0)),
-        "blend_s": min(blend, max(spec.duration_s / 4.0, 0.1)),
-        "max_speed_rad_s": vmax,
-        "offsets_rad": offsets,
-    }
-    if uses_treadmill_gait(spec.trajectory, spec.scenario, prm.get("trajectory_options")):
-        # walking on the belt: stance solved so the foot moves at the belt's speed
-        # the pose blends and the clock's ramps are the belt's rest, ramp-up and stop (sim
-        # options belt_start_s / gait_blend_in_s / belt_stop_at_s; device_factory sets
-        # them from the same numbers)
-        pose_s, ramp_s, stop_s = belt_timing(spec.sim, spec.duration_s, spec.period_s)
-        traj: Blended = treadmill_trajectory(
-            profile,
-            patient,
-            act,
-            q0,
-            qd0,
-            belt_speed_m_s=(spec.sim or {}).get("treadmill_speed_m_s"),
-            pose_s=pose_s,
-            ramp_s=ramp_s,
-            stop_s=stop_s,
-            **traj_kw,
-        )
-    else:
-        traj = build_trajectory(
-            spec.trajectory, act, q0, qd0, options=prm.get("trajectory_options"), **traj_kw
-        )
-    if traj.duration_s > spec.duration_s:
-        traj.end_by(spec.duration_s)
-    return traj
-
-
 def build_kernel(
-    spec: SessionSpec,
+    spec: SessionPlan,
     profile: Any,
     *,
     joint_names: Sequence[str] | None = None,
@@ -1189,7 +797,7 @@ def build_kernel(
 
     def controller_for(name: str) -> Any:
         gains: dict[str, Any] = {}
-        for alias in _GAIN_ALIASES.get(name, (name,)):
+        for alias in GAIN_ALIASES.get(name, (name,)):
             if alias in gains_all:
                 gains = dict(gains_all[alias])
                 break
@@ -1298,433 +906,3 @@ def _filter_gains(name: str, gains: Mapping[str, Any]) -> dict[str, Any]:
 
 
 # --------------------------------------------------------------------------------------------
-# The runner
-# --------------------------------------------------------------------------------------------
-
-
-@dataclass
-class RunResult:
-    status: str
-    ticks: int
-    duration_s: float
-    wall_s: float
-    telemetry: Telemetry
-    events: list[FaultEvent]
-    lateness_p99_s: float
-    lateness_max_s: float
-    overruns: int
-    missed_ticks: int
-    estop_requested_at_s: float | None
-    mode_changes: list[tuple[float, str]]
-
-    def summary(self) -> dict[str, Any]:
-        return {
-            "status": self.status,
-            "ticks": self.ticks,
-            "duration_s": self.duration_s,
-            "wall_s": self.wall_s,
-            "real_time_factor": self.duration_s / self.wall_s if self.wall_s > 0 else None,
-            "lateness_p99_s": self.lateness_p99_s,
-            "lateness_max_s": self.lateness_max_s,
-            "overruns": self.overruns,
-            "missed_ticks": self.missed_ticks,
-            "estop_requested_at_s": self.estop_requested_at_s,
-            "faults": [asdict(e) for e in self.events],
-            "mode_changes": [list(m) for m in self.mode_changes],
-        }
-
-
-def _huge_pages(enable: bool) -> bool:
-    """Whether numpy asks for transparent huge pages for its large arrays (≥ 4 MiB); returns
-    the previous setting. Off in a paced loop: with THP ``defrag=madvise`` a page fault in such
-    an array may compact memory synchronously, for milliseconds."""
-    try:
-        from numpy._core import multiarray as ma
-    except ImportError:  # pragma: no cover - numpy < 2
-        return False
-    setter = getattr(ma, "_set_madvise_hugepage", None)
-    return bool(setter(enable)) if setter is not None else False
-
-
-#: A paced loop does its slack-time work only in a tick that took less than this.
-_SLACK_WORK_BEFORE_S = 0.0004
-#: Telemetry rows made ahead per slack (≈ 150 kB of NaN on full-7dof: a few dozen page faults).
-_PREPARE_ROWS = 128
-
-RecordCallback = Callable[[FloatArray], None]
-BlockCallback = Callable[[tuple[str, ...], FloatArray, FloatArray], None]
-
-
-class LoopRunner:
-    """Runs a `ControlKernel` against an `ExoDevice` (paced at 1/dt, or headless).
-
-    ``on_record(row)`` gets each row (a view: copy it to keep); ``on_block(columns, rows,
-    wall_s)`` gets blocks of ``block_rows`` rows (copies) with the wall-clock time of each tick.
-    `send` is thread-safe and may be called from any thread while `run` runs.
-    """
-
-    def __init__(
-        self,
-        kernel: ControlKernel,
-        device: ExoDevice,
-        *,
-        paced: bool = True,
-        on_record: RecordCallback | None = None,
-        on_block: BlockCallback | None = None,
-        block_rows: int = 20,
-        spin_s: float = 0.0004,
-        handle_signals: bool = True,
-        compiled: bool = True,
-    ) -> None:
-        """``compiled``: run the ticks `therapy.compiled_tick` covers in compiled code (the
-        same ticks, rounding aside; False: every tick in Python)."""
-        self.kernel = kernel
-        self.compiled = compiled
-        self.fast_path: Any = None  # the run's `CompiledTicks`, if any (its tick counts)
-        self.device = device
-        connect_device_stop(kernel, device)
-        self.paced = paced
-        self.on_record = on_record
-        self.on_block = on_block
-        self.block_rows = max(int(block_rows), 1)
-        self.spin_s = spin_s
-        self.handle_signals = handle_signals
-        self._inbox: queue.SimpleQueue[tuple[str, dict[str, Any]]] = queue.SimpleQueue()
-        self._errors: queue.SimpleQueue[str] = queue.SimpleQueue()
-        # blocks under numpy's 4 MiB huge-page threshold (see `_huge_pages`)
-        self.telemetry = Telemetry(kernel.columns, block_rows=2048)
-        self.running = False
-        self.last_t_s = 0.0
-        self.realtime_status: RealtimeStatus | None = None  # what a paced run obtained
-
-    def send(self, command: str, **args: Any) -> None:
-        """pause | resume | stop | estop(category=1) | reset | set(name=value) | mode(name=…)."""
-        if command not in ("pause", "resume", "stop", "estop", "reset", "set", "mode"):
-            raise ValueError(f"unknown command {command!r}")
-        if command == "set":  # validate here so the caller gets the ValueError
-            for name, value in args.items():
-                mode_parameters(self.kernel.mode_name, {name: value})
-        self._inbox.put((command, dict(args)))
-
-    def _drain(self, t_s: float) -> None:
-        while True:
-            try:
-                cmd, args = self._inbox.get_nowait()
-            except queue.Empty:
-                return
-            try:
-                self.kernel.apply_command(cmd, t_s, args)
-            except ValueError as exc:
-                self._errors.put(f"{cmd}: {exc}")
-
-    def command_errors(self) -> list[str]:
-        out = []
-        while True:
-            try:
-                out.append(self._errors.get_nowait())
-            except queue.Empty:
-                return out
-
-    def run(self, max_ticks: int | None = None) -> RunResult:
-        """Run to the end of the session (or ``max_ticks``).
-
-        Paced: the loop thread enters soft real time for the run (`therapy.realtime`: policy
-        from ``EXO_REALTIME``, default ``auto``), automatic garbage collection is off (young
-        objects are collected in slack time), and the next telemetry block is made in slack
-        time; each period sleeps to ``spin_s`` before its deadline and spins the rest."""
-        k, dev = self.kernel, self.device
-        dt = k.dt_s
-        limit = max_ticks if max_ticks is not None else session_tick_limit(k.spec.duration_s, dt)
-        lateness = np.zeros(limit)
-        wall = np.zeros(self.block_rows)
-        block = np.zeros((self.block_rows, len(k.columns)))
-        in_block = 0
-        overruns = 0
-        missed = 0
-        old_handlers: dict[int, Any] = {}
-        if self.handle_signals and threading.current_thread() is threading.main_thread():
-            for sig in (signal.SIGINT, signal.SIGTERM):
-                old_handlers[sig] = signal.signal(sig, self._on_signal)
-        status = "completed"
-        perf = time.perf_counter
-        sleep = time.sleep
-        tel = self.telemetry
-        paced = self.paced
-        spin_s = self.spin_s
-        inbox = self._inbox
-        on_record, on_block = self.on_record, self.on_block
-        self.running = True
-        t_wall0 = perf()
-        k.warm_up()  # the device never waits for a first-tick plan or table
-        quiet: QuietGC | None = None
-        realtime = huge_pages = False
-        ticks = 0
-        try:
-            if paced:
-                self.realtime_status = enter_realtime()
-                realtime = True
-                huge_pages = _huge_pages(False)
-                quiet = QuietGC().__enter__()
-                tel.prepare()
-                lateness.fill(0.0)  # its pages now, not in a tick
-            dev.start()
-            k.plan(dev.read())  # from the measured pose, before the clock starts
-            fast = self.fast_path = compiled_ticks_for(k, dev) if self.compiled else None
-            late_buf = np.zeros(tel.block_rows)
-            t0 = perf()
-            i = 0
-            while i < limit:
-                if paced:
-                    deadline = t0 + i * dt
-                    now = perf()
-                    if deadline - now > spin_s:
-                        sleep(deadline - now - spin_s)
-                    while perf() < deadline:
-                        pass
-                    late = perf() - deadline
-                    if late > dt:  # soft real time: resynchronise, do not pile up debt
-                        behind = int(late / dt)
-                        t0 += behind * dt
-                        missed += behind
-                    t_start = perf()
-                else:
-                    late = 0.0
-                n_fast = 0
-                if fast is not None and inbox.empty():
-                    # compiled ticks: one per period paced, a stretch headless
-                    want = 1 if paced else limit - i
-                    if on_block is not None:
-                        want = min(want, self.block_rows - in_block)
-                    rows = tel.reserve(want)
-                    lat = late_buf[: rows.shape[0]]
-                    if paced:
-                        lat[0] = late
-                    n_fast = fast.run(rows, lat)
-                if n_fast:
-                    tel.commit(n_fast)
-                    lateness[i : i + n_fast] = lat[:n_fast]
-                    self.last_t_s = float(rows[n_fast - 1, 0])
-                    if on_record is not None:
-                        for r in rows[:n_fast]:
-                            on_record(r)
-                    if on_block is not None:
-                        block[in_block : in_block + n_fast] = rows[:n_fast]
-                        wall[in_block : in_block + n_fast] = time.time()
-                        in_block += n_fast
-                        if in_block == self.block_rows:
-                            on_block(k.columns, block.copy(), wall.copy())
-                            in_block = 0
-                    i += n_fast
-                    ticks = i
-                else:
-                    state = dev.read()
-                    if not inbox.empty():
-                        self._drain(state.t_s)
-                    row = tel.next_row()
-                    cmd, info = control_tick(k, state, late, row)
-                    dev.command(cmd)
-                    dev.advance()
-                    lateness[i] = late
-                    self.last_t_s = state.t_s
-                    if on_record is not None:
-                        on_record(row)
-                    if on_block is not None:
-                        block[in_block] = row
-                        wall[in_block] = time.time()
-                        in_block += 1
-                        if in_block == self.block_rows:
-                            on_block(k.columns, block.copy(), wall.copy())
-                            in_block = 0
-                    i += 1
-                    ticks = i
-                    if info.finished:
-                        status = info.status
-                        break
-                if paced:
-                    used = perf() - t_start
-                    if used > dt:
-                        overruns += 1
-                    elif (  # slack: the work that must not fall in a tick, a part at a time
-                        used < _SLACK_WORK_BEFORE_S
-                        and tel.prepare(_PREPARE_ROWS)
-                        and quiet is not None
-                        and i % 64 == 0
-                    ):
-                        quiet.collect_young()
-            if on_block is not None and in_block:
-                on_block(k.columns, block[:in_block].copy(), wall[:in_block].copy())
-        except BaseException:
-            dev.estop()
-            raise
-        finally:
-            self.running = False
-            if quiet is not None:
-                quiet.__exit__(None, None, None)
-            if realtime:
-                _huge_pages(huge_pages)
-                leave_realtime()
-            for signum, handler in old_handlers.items():
-                signal.signal(signum, handler)
-        if k.supervisor.state == SupervisorState.TORQUE_OFF:
-            dev.estop()
-        wall_s = perf() - t_wall0
-        lat = lateness[:ticks]
-        k.events.extend(k.supervisor.events)
-        return RunResult(
-            status=status,
-            ticks=ticks,
-            duration_s=ticks * dt,
-            wall_s=wall_s,
-            telemetry=tel,
-            events=list(k.events),
-            lateness_p99_s=float(np.percentile(lat, 99)) if ticks else 0.0,
-            lateness_max_s=float(lat.max()) if ticks else 0.0,
-            overruns=overruns,
-            missed_ticks=missed,
-            estop_requested_at_s=k.estop_requested_at_s,
-            mode_changes=list(k.mode_changes),
-        )
-
-    def _on_signal(self, signum: int, frame: Any) -> None:
-        # a signal means "stop safely": a controlled (category 1) stop, then the loop ends
-        self._inbox.put(("estop", {"category": 1}))
-
-
-FAULT_NAMES: dict[int, str] = {v: k for k, v in FAULT_CODES.items()}
-
-
-# --------------------------------------------------------------------------------------------
-# One tick at a time (the backend's worker paces it itself)
-# --------------------------------------------------------------------------------------------
-
-
-class SessionLoop:
-    """A session stepped by its caller: ``step()`` = read → control → command → advance.
-
-    For the backend's worker process, which does the pacing and I/O itself. Commands
-    (`pause`, `resume`, `stop`, `estop`, `set_parameters`) are applied between two steps;
-    `estop` makes the device safe in the same call (category 0 → torque off via
-    ``device.estop()``; category 1 → the next steps decelerate and hold).
-    """
-
-    def __init__(self, kernel: ControlKernel, device: ExoDevice) -> None:
-        self.kernel = kernel
-        self.device = device
-        self.columns = kernel.columns
-        self.dt_s = kernel.dt_s
-        self.finished = False
-        self.outcome = "running"
-        self._started = False
-        self._row = np.full(len(self.columns), np.nan)
-        self._row_2d = self._row.reshape(1, -1)
-        self._fast: Any = None
-        self._events: list[tuple[str, float, dict[str, Any]]] = []
-        self._n_sv_events = 0
-        self._n_dev_events = 0
-        self._n_mode_changes = 1
-        self._n_auto_stops = 0
-        self._t_s = 0.0
-
-    def _ensure_started(self) -> None:
-        if not self._started:
-            self.kernel.warm_up()
-            self._fast = compiled_ticks_for(self.kernel, self.device)
-            self.device.start()
-            self._started = True
-
-    def step_row(self, lateness_s: float = 0.0) -> FloatArray:
-        """One tick; the telemetry row (a view, overwritten by the next step)."""
-        if self.finished:
-            raise RuntimeError("the session has finished")
-        self._ensure_started()
-        fast = self._fast
-        if fast is not None and fast.run_one(self._row_2d, lateness_s):
-            self._t_s = float(self._row[0])
-            return self._row
-        state = self.device.read()
-        self._t_s = state.t_s
-        cmd, info = control_tick(self.kernel, state, lateness_s, self._row)
-        if self.kernel.supervisor.state == SupervisorState.TORQUE_OFF:
-            self.device.estop()
-        else:
-            self.device.command(cmd)
-        self.device.advance()
-        self._collect_events()
-        if info.finished:
-            self.finished = True
-            self.outcome = info.status
-        return self._row
-
-    def step(self, lateness_s: float = 0.0) -> dict[str, float | str]:
-        """One tick; the record as a mapping (``mode``/``fault`` as names)."""
-        row = self.step_row(lateness_s)
-        rec: dict[str, float | str] = dict(zip(self.columns, row.tolist(), strict=True))
-        rec["mode"] = MODE_NAMES.get(int(row[3]), str(row[3]))
-        rec["fault"] = FAULT_NAMES.get(int(row[4]), "") if row[4] else ""
-        return rec
-
-    def _collect_events(self) -> None:
-        for ev in self.kernel.events[self._n_dev_events :]:
-            self._events.append(("device_fault", ev.t_s, asdict(ev)))
-        self._n_dev_events = len(self.kernel.events)
-        sv = self.kernel.supervisor
-        for ev in sv.events[self._n_sv_events :]:
-            self._events.append(("fault", ev.t_s, asdict(ev)))
-        self._n_sv_events = len(sv.events)
-        for t_s, reason in self.kernel.auto_stops[self._n_auto_stops :]:
-            self._events.append(("auto_stop", t_s, {"reason": reason}))
-        self._n_auto_stops = len(self.kernel.auto_stops)
-        for t_s, name in self.kernel.mode_changes[self._n_mode_changes :]:
-            self._events.append(("mode_change", t_s, {"mode": name}))
-        self._n_mode_changes = len(self.kernel.mode_changes)
-
-    def pop_events(self) -> list[tuple[str, float, dict[str, Any]]]:
-        out, self._events = self._events, []
-        return out
-
-    def _command(self, cmd: str, **args: Any) -> None:
-        self.kernel.apply_command(cmd, self._t_s, args)
-
-    def pause(self) -> None:
-        self._command("pause")
-
-    def resume(self) -> None:
-        self._command("resume")
-
-    def stop(self) -> None:
-        self._command("stop")
-
-    def estop(self, category: int = 1) -> None:
-        self._ensure_started()
-        self._command("estop", category=category)
-        if category == 0:
-            self.device.estop()
-        self._collect_events()
-
-    def set_parameters(self, parameters: Mapping[str, Any]) -> None:
-        for name, value in parameters.items():
-            if name == "mode":
-                self.kernel.change_mode(str(value), self._t_s)
-            else:
-                self.kernel.set_parameter(name, value)
-
-    def close(self) -> None:
-        self.device.close()
-
-
-def build_session_loop(
-    spec: SessionSpec | Mapping[str, Any], device: ExoDevice, profile: Any = None
-) -> SessionLoop:
-    """A `SessionLoop` for a spec (or the backend's spec mapping) on ``device``."""
-    s = spec if isinstance(spec, SessionSpec) else SessionSpec.from_dict(spec)
-    if profile is None:
-        from therapy.devices import load_device
-
-        profile = load_device(s.device)
-    kernel = build_kernel(
-        s,
-        profile,
-        joint_names=device.joint_names,
-        actuated_joint_names=device.actuated_joint_names,
-    )
-    return SessionLoop(kernel, device)

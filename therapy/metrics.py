@@ -34,6 +34,7 @@ from typing import Any
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
+from therapy.codes import MODE_NAMES
 from therapy.gait import GaitDetectionConfig, gait_metrics, hysteresis
 from therapy.tracking_warning import TrackingWarningConfig, detect_tracking_warnings
 
@@ -54,11 +55,8 @@ ESTOP_MODES: frozenset[str] = frozenset({"estop", "e-stop", "estopped", "safe_st
 
 def default_code_names() -> tuple[dict[int, str], dict[int, str]]:
     """Names of the numeric ``mode`` and ``fault`` codes the therapy loop records."""
-    try:
-        from therapy.loop import MODE_NAMES
-        from therapy.safety import FAULT_CODES
-    except ImportError:  # pragma: no cover - the loop is part of the product
-        return {}, {}
+    from therapy.safety import FAULT_CODES
+
     return dict(MODE_NAMES), {v: k for k, v in FAULT_CODES.items()}
 
 

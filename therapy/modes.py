@@ -29,6 +29,7 @@ from typing import Any
 
 import numpy as np
 
+from therapy.codes import MODES
 from therapy.control import Controller, ControlState, DynamicsModel, Reference
 from therapy.control._base import FloatArray, clip_into
 from therapy.control.laws import PDGravity
@@ -38,7 +39,6 @@ from therapy.trajectories import min_jerk
 
 _SQRT_2E = math.sqrt(2.0 * math.e)
 
-MODES: tuple[str, ...] = ("passive", "active", "active-assist", "active-resist", "mirror")
 
 # the ufuncs of the fused assist tick, looked up once
 _add, _subtract, _multiply, _exp, _tanh, _dot = (

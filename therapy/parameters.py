@@ -6,11 +6,11 @@ Who reads each name (keep in step with them; ``tests/therapy/test_parameters.py`
 ones that can be checked):
 
 - `MODE_PARAMETERS`: ``therapy.modes.mode_parameters`` (ranges) and ``therapy.loop.build_kernel``.
-- `SESSION_PARAMETERS`: ``therapy.loop.SessionSpec.validate``, ``session_trajectory``,
+- `SESSION_PARAMETERS`: ``therapy.plan.SessionPlan``, ``session_trajectory``,
   ``build_kernel``, ``ControlKernel`` (e-stop), ``therapy.feasibility``, the reports'
   tracking warnings (``therapy.tracking_warning.config_from_parameters``).
 - `SPEC_KEYS_IN_PARAMETERS`: plan fields that the backend carries in a session's parameters
-  (``backend.services.runner.loop_spec`` moves them to the `SessionSpec` fields).
+  (``therapy.plan.SessionPlan.from_record`` moves them to the plan's fields).
 - `LIVE_ONLY_PARAMETERS`: only in a live change of a running/paused session (``mode`` switches
   the mode; the rest are the modes' own spellings in ``Mode.set_parameter``).
 - `SIM_OPTIONS`: ``sim.SimOptions`` fields (+ its short spellings ``noise``, ``quantisation``).
@@ -112,7 +112,7 @@ TRAJECTORY_OPTIONS: frozenset[str] = frozenset(
     {"belt_adapted", "targets", "repetitions", "peaks", "leg"}
 )
 
-#: What a plan's (``SessionSpec``'s) ``parameters`` accept: the spec keys are its own fields.
+#: What a plan's (``SessionPlan``'s) ``parameters`` accept: the spec keys are its own fields.
 PLAN_PARAMETERS: frozenset[str] = MODE_PARAMETERS | SESSION_PARAMETERS
 #: What a session's or plan's ``parameters`` accept in the API (spec keys travel in them).
 API_PARAMETERS: frozenset[str] = PLAN_PARAMETERS | frozenset(SPEC_KEYS_IN_PARAMETERS)
@@ -153,7 +153,7 @@ def check_parameter_names(
 ) -> None:
     """UnknownParameterError naming each key of ``parameters`` (and of its ``sim`` and
     ``trajectory_options`` dicts) that is not in ``accepted``. Values are not checked here:
-    they keep their own checks (``mode_parameters``, ``SessionSpec``, ``SimOptions``)."""
+    they keep their own checks (``mode_parameters``, ``SessionPlan``, ``SimOptions``)."""
     prm = dict(parameters or {})
     unknown = set(prm) - accepted
     if unknown:

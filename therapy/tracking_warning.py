@@ -30,6 +30,8 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
+from therapy.codes import MODE_NAMES
+
 FloatArray = NDArray[np.float64]
 
 EVENT_KIND = "tracking_warning"
@@ -73,8 +75,6 @@ def config_from_parameters(parameters: Mapping[str, Any] | None) -> TrackingWarn
 
 
 def _mode_names() -> dict[int, str]:
-    from therapy.loop import MODE_NAMES
-
     return dict(MODE_NAMES)
 
 

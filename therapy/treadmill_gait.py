@@ -835,7 +835,7 @@ class BeltStart(Blended):
 
     ``q̇ = g'(τ)·r``, ``q̈ = g''(τ)·r² + g'(τ)·ṙ`` (chain rule). A stop command
     (`request_end`) blends out from wherever the plan is then (the belt brakes with the
-    supervisor's stop, `therapy.loop.connect_device_stop`).
+    supervisor's stop, `therapy.engine.connect_device`).
     """
 
     def __init__(

@@ -8,209 +8,42 @@ re-runs the same session), ``run.json`` (wall-clock figures of this run: ``wall_
 ``telemetry.parquet``, ``report.json`` and ``plan.json``; only ``run.json`` measures the machine.
 Bad arguments: one line on stderr, exit code 2.
 
-`run_plan` is the one headless entry point (also for ``exo batch`` / ``exo resimulate``).
+The run itself is `backend.services.headless.run_plan`, shared with ``exo batch`` and the
+simulations API.
 """
 
 from __future__ import annotations
 
 import json
 import math
-from collections.abc import Callable, Mapping
+from collections.abc import Mapping
 from pathlib import Path
-from typing import TYPE_CHECKING, Any
+from typing import Any
 
 import numpy as np
 import typer
 
-if TYPE_CHECKING:
-    from therapy.loop import RunResult, SessionSpec
-
-#: Names this module gives from ``therapy.loop``, imported on first use: every ``exo``
-#: command imports this module to register ``exo simulate``, and ``therapy.loop`` (the
-#: devices, modes, trajectories, control laws behind it) is ~0.1 s that ``exo replay`` or
-#: ``exo db`` never use.
-_FROM_LOOP = ("FAULT_NAMES", "MODE_NAMES", "LoopRunner", "RunResult", "SessionSpec", "build_kernel")
+#: Names this module gives from ``backend.services.headless``, imported on first use: every
+#: ``exo`` command imports this module to register ``exo simulate``, and the engine behind a
+#: headless run (devices, modes, trajectories, control laws) is ~0.1 s that ``exo replay``
+#: or ``exo db`` never use.
+_FROM_HEADLESS = (
+    "WALL_CLOCK_KEYS",
+    "make_device",
+    "normalise_plan",
+    "run_plan",
+    "split_wall_clock",
+    "stored_columns",
+    "write_parquet",
+)
 
 
 def __getattr__(name: str) -> Any:
-    if name in _FROM_LOOP:
-        import therapy.loop
+    if name in _FROM_HEADLESS:
+        import backend.services.headless
 
-        return getattr(therapy.loop, name)
+        return getattr(backend.services.headless, name)
     raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
-
-
-FloatArray = np.ndarray
-
-#: Plan fields that are simulator options rather than therapy (`SessionSpec.sim`).
-_FLOAT32_EXEMPT = ("t_s", "tick")
-
-#: Keys of `RunResult.summary()` that measure the machine, not the session: they go to
-#: ``run.json``, not into the report (same plan and seed → byte-identical report.json).
-WALL_CLOCK_KEYS: tuple[str, ...] = ("wall_s", "real_time_factor")
-
-
-def split_wall_clock(summary: Mapping[str, Any]) -> tuple[dict[str, Any], dict[str, Any]]:
-    """(the run summary without wall-clock figures, the wall-clock figures)."""
-    run = {k: v for k, v in summary.items() if k not in WALL_CLOCK_KEYS}
-    wall = {k: summary[k] for k in WALL_CLOCK_KEYS if k in summary}
-    return run, wall
-
-
-def normalise_plan(plan: Mapping[str, Any]) -> SessionSpec:
-    """Validate a plan dict (ValueError naming the field) → the resolved `SessionSpec`."""
-    from therapy.loop import SessionSpec
-
-    return SessionSpec.from_dict(plan)
-
-
-def make_device(spec: SessionSpec, backend: str = "sim") -> Any:
-    """The exoskeleton for a spec: simulated, or the CANopen driver against emulated drives."""
-    from backend.services.device_factory import make_session_device
-
-    return make_session_device(spec, backend)
-
-
-def stored_columns(result: RunResult) -> dict[str, np.ndarray]:
-    """The telemetry columns as stored: float32 round trip except t_s / tick.
-
-    The round trip is done in place, through one float32 buffer, in the columns
-    ``as_columns`` has just made for this call (two new arrays per column took ~45 % longer)."""
-    cols = result.telemetry.as_columns()
-    out: dict[str, np.ndarray] = {}
-    buffer: np.ndarray | None = None
-    for name, values in cols.items():
-        if name not in _FLOAT32_EXEMPT and name not in ("mode", "fault"):
-            if buffer is None or buffer.shape != values.shape:
-                buffer = np.empty(values.shape, dtype=np.float32)
-            np.copyto(buffer, values, casting="same_kind")
-            np.copyto(values, buffer)
-        out[name] = values
-    return out
-
-
-def run_plan(
-    plan: Mapping[str, Any] | SessionSpec,
-    *,
-    progress: Callable[[float], None] | None = None,
-    device: Any = None,
-    check_feasibility: bool = True,
-) -> tuple[dict[str, np.ndarray], dict[str, Any], RunResult]:
-    """Run a plan headless: (columns as stored, report, run result).
-    ``check_feasibility``: `therapy.feasibility` refuses a plan known to fault (ValueError);
-    off only to watch such a plan fault.
-
-    The report holds no wall-clock figures (they are in ``result.wall_s``)."""
-    from therapy.devices import load_device
-    from therapy.loop import FAULT_NAMES, MODE_NAMES, LoopRunner, SessionSpec, build_kernel
-    from therapy.metrics import body_weight_from_mass, session_report
-    from therapy.tracking_warning import config_from_parameters
-
-    spec = plan if isinstance(plan, SessionSpec) else normalise_plan(plan)
-    profile = load_device(spec.device)
-    exo = device if device is not None else make_device(spec)
-    kernel = build_kernel(
-        spec,
-        profile,
-        joint_names=exo.joint_names,
-        actuated_joint_names=exo.actuated_joint_names,
-        check_feasibility=check_feasibility,
-    )
-    total = spec.duration_s
-
-    def on_block(_cols: tuple[str, ...], rows: np.ndarray, _wall: np.ndarray) -> None:
-        if progress is not None and rows.size:
-            progress(min(float(rows[-1, 0]) / total, 1.0))
-
-    runner = LoopRunner(
-        kernel,
-        exo,
-        paced=False,
-        on_block=on_block if progress else None,
-        block_rows=500,
-        handle_signals=False,
-    )
-    try:
-        result = runner.run()
-    finally:
-        exo.close()
-    columns = stored_columns(result)
-    estop_at = result.estop_requested_at_s
-    body_weight_n = body_weight_from_mass(float(spec.patient["mass_kg"]))
-    report_args = {"estop_at_s": estop_at, "body_weight_n": body_weight_n}
-    report = session_report(
-        columns,
-        mode_names=MODE_NAMES,
-        fault_names=FAULT_NAMES,
-        meta={"plan": spec.to_dict(), "report_args": report_args},
-        estop_at_s=estop_at,
-        body_weight_n=body_weight_n,
-        linear_joints=profile.linear_joint_names(),
-        tracking_warning=config_from_parameters(spec.parameters),
-    )
-    report["run"], _wall = split_wall_clock(result.summary())
-    return columns, report, result
-
-
-#: Columns stored dictionary-encoded (names, a handful of distinct values). The numeric columns
-#: are not: with pyarrow's default (a dictionary tried for every column) almost every float
-#: column overflows its dictionary page and falls back to plain, and writing took ~2.7× as
-#: long for a ~1.4× larger file (full-7dof, 20 s: 61 ms / 6.4 MB vs 23 ms / 4.6 MB).
-DICTIONARY_COLUMNS: tuple[str, ...] = ("mode", "fault")
-
-
-def _label_array(values: np.ndarray, label_of: Callable[[Any], str]) -> Any:
-    """Codes → a dictionary array of their names, value for value the array
-    ``pa.array([label_of(v) for v in values]).dictionary_encode()`` (dictionary in order of
-    first appearance), with ``label_of`` called once per distinct code, not once per row."""
-    import pyarrow as pa
-
-    codes, first, inverse = np.unique(np.asarray(values), return_index=True, return_inverse=True)
-    labels = [label_of(v) for v in codes]
-    first_row: dict[str, int] = {}
-    for label, row in zip(labels, first.tolist(), strict=True):
-        first_row[label] = min(first_row.get(label, row), row)
-    dictionary = sorted(first_row, key=first_row.__getitem__)
-    index_of = {label: i for i, label in enumerate(dictionary)}
-    to_index = np.array([index_of[label] for label in labels], dtype=np.int32)
-    return pa.DictionaryArray.from_arrays(
-        pa.array(to_index[inverse.reshape(-1)], type=pa.int32()),
-        pa.array(dictionary, type=pa.string()),
-    )
-
-
-def _mode_label(code: Any) -> str:
-    from therapy.loop import MODE_NAMES
-
-    return MODE_NAMES.get(int(code), str(code))
-
-
-def _fault_label(code: Any) -> str:
-    from therapy.loop import FAULT_NAMES
-
-    return FAULT_NAMES.get(int(code), "") if code else ""
-
-
-def write_parquet(path: Path, columns: Mapping[str, np.ndarray]) -> None:
-    """The columns → ``telemetry.parquet``: ``t_s`` float64, ``tick`` int64, ``mode`` /
-    ``fault`` as names (dictionary-encoded), the rest float32."""
-    import pyarrow as pa
-    import pyarrow.parquet as pq
-
-    arrays: dict[str, Any] = {}
-    for name, values in columns.items():
-        if name == "t_s":
-            arrays[name] = pa.array(values, type=pa.float64())
-        elif name == "tick":
-            arrays[name] = pa.array(values.astype(np.int64))
-        elif name == "mode":
-            arrays[name] = _label_array(values, _mode_label)
-        elif name == "fault":
-            arrays[name] = _label_array(values, _fault_label)
-        else:
-            arrays[name] = pa.array(values.astype(np.float32))
-    dictionary = [n for n in DICTIONARY_COLUMNS if n in arrays]
-    pq.write_table(pa.table(arrays), path, use_dictionary=dictionary)
 
 
 def write_plots(
@@ -267,11 +100,11 @@ def _float(name: str, value: str | None) -> float | None:
 
 
 def _plan_from_args(args: Mapping[str, str | None]) -> dict[str, Any]:
-    from therapy.loop import SessionSpec
+    from therapy.plan import SessionPlan
 
     plan: dict[str, Any] = {}
     if args["plan"] is not None:
-        spec = SessionSpec.from_json(args["plan"])
+        spec = SessionPlan.from_json(args["plan"])
         plan = spec.to_dict()
     for key in ("device", "scenario", "mode", "trajectory", "speed", "controller"):
         if args[key] is not None:
@@ -373,6 +206,14 @@ def register(app: typer.Typer) -> None:
             "affected_side": affected_side,
             "plan": plan,
         }
+        from backend.services.headless import (
+            make_device,
+            normalise_plan,
+            run_plan,
+            split_wall_clock,
+            write_parquet,
+        )
+
         try:
             spec = normalise_plan(_plan_from_args(args))
             from therapy.devices import list_devices

@@ -46,8 +46,10 @@ from backend.services import FinishStatus, SessionHalted, SessionSink, SessionSp
 from backend.services import telemetry_store as store
 from backend.services.device_factory import CONTROL_DT_S, check_backend, make_session_device
 from backend.services.host_witness import HostWitness, WitnessView, describe
-from therapy.parameters import SPEC_KEYS_IN_PARAMETERS
+from therapy.engine import compile_session
+from therapy.plan import SessionPlan
 from therapy.realtime import QuietGC, enter_realtime, leave_realtime, realtime_policy
+from therapy.report import has_enough_rows, session_report_for
 
 log = logging.getLogger(__name__)
 
@@ -61,6 +63,16 @@ PID_NAME = "worker.pid"
 DEFAULT_LOOP_FACTORY = "backend.services.runner:therapy_loop_factory"
 READY_TIMEOUT_S = 30.0
 REPLY_TIMEOUT_S = 5.0
+#: What meta.json keeps of the session record (the plan a recovered session's report names).
+RECORD_KEYS: tuple[str, ...] = (
+    "session_id",
+    "device",
+    "mode",
+    "trajectory",
+    "duration_s",
+    "patient",
+    "parameters",
+)
 
 
 class LoopLike(Protocol):
@@ -86,204 +98,18 @@ class LoopLike(Protocol):
 
 
 LoopFactory = Callable[[Mapping[str, Any], str], tuple[LoopLike, Any]]
-#: Keys a plan may carry in ``parameters`` that are top-level fields of therapy.loop's spec
-#: (the registry of every accepted name: ``therapy.parameters``).
-_SPEC_KEYS_IN_PARAMETERS = SPEC_KEYS_IN_PARAMETERS
 
 
-def loop_spec(spec: Mapping[str, Any]) -> Any:
-    """``therapy.loop.SessionSpec`` of the backend's seam spec (ValueError naming the field)."""
-    from therapy.loop import SessionSpec as LoopSpec
-
-    parameters = dict(spec.get("parameters") or {})
-    plan: dict[str, Any] = {
-        k: spec[k]
-        for k in ("device", "mode", "trajectory", "duration_s")
-        if spec.get(k) is not None
-    }
-    for key in _SPEC_KEYS_IN_PARAMETERS:
-        if key in parameters:
-            plan[key] = parameters.pop(key)
-    # a live mode change recorded in the session's parameters (the dashboard shows it): the
-    # session starts in its prescribed mode, as before the registry refused unknown keys
-    parameters.pop("mode", None)
-    patient = dict(spec.get("patient") or {})
-    if not patient.get("rom_rad"):
-        patient.pop("rom_rad", None)
-    plan["patient"] = patient
-    plan["parameters"] = parameters
-    return LoopSpec.from_dict(plan)
-
-
-class TherapyLoop:
-    """``therapy.loop``'s ControlKernel + ``control_tick`` on an ExoDevice, one tick a step."""
-
-    string_columns: tuple[str, ...] = ()
-
-    def __init__(self, spec: Any, device: Any) -> None:
-        from therapy.devices import load_device
-        from therapy.loop import (
-            FAULT_NAMES,
-            MODE_NAMES,
-            build_kernel,
-            connect_device_stop,
-            control_tick,
-        )
-
-        self._tick = control_tick
-        self._names = {"mode": MODE_NAMES, "fault": FAULT_NAMES}
-        self.spec = spec
-        self.device = device
-        self.kernel = build_kernel(
-            spec,
-            load_device(spec.device),
-            joint_names=device.joint_names,
-            actuated_joint_names=device.actuated_joint_names,
-        )
-        connect_device_stop(self.kernel, device)  # an e-stop also brakes a treadmill belt
-        # Before the device starts: plan from a nominal pose, build the gait-cycle table,
-        # first-call every model, so the first paced ticks find everything built.
-        warm_up = getattr(self.kernel, "warm_up", None)
-        if warm_up is not None:
-            warm_up()
-        self.columns = tuple(self.kernel.columns)
-        self.row = np.zeros(len(self.columns))
-        # the ticks therapy.compiled_tick covers run compiled (built and compiled now, before
-        # the clock starts); the others, and every tick where it is off, in control_tick
-        from therapy.loop import compiled_ticks_for
-
-        self._fast = compiled_ticks_for(self.kernel, device)
-        self._row_2d = self.row.reshape(1, -1)
-        self.finished = False
-        self.outcome = "completed"
-        self._t_s = 0.0
-        self._n_sv_events = 0
-        self._n_dev_events = 0
-        self._n_modes = len(self.kernel.mode_changes)
-        self._n_auto_stops = 0
-
-    def step(self, lateness_s: float) -> NDArray[np.float64]:
-        fast = self._fast
-        if fast is not None and fast.run_one(self._row_2d, lateness_s):
-            self._t_s = float(self.row[0])
-            return self.row
-        state = self.device.read()
-        self._t_s = state.t_s
-        cmd, info = self._tick(self.kernel, state, lateness_s, self.row)
-        self.device.command(cmd)
-        self.device.advance()
-        if info.finished:
-            self.finished = True
-            self.outcome = info.status
-            if info.status == "estopped":
-                self.device.estop()
-        return self.row
-
-    def step_many(self, rows: NDArray[np.float64], lateness_s: NDArray[np.float64]) -> int:
-        """Up to ``len(rows)`` ticks at once, each writing its row (``lateness_s`` per tick),
-        the same ticks as as many `step` calls: the compiled stretch, or one `step`. Returns
-        how many ran (≥ 1 unless finished)."""
-        if self.finished or not len(rows):
-            return 0
-        fast = self._fast
-        if fast is not None:
-            rows[:] = self.row  # what `step` leaves in the columns a tick does not write
-            done = fast.run(rows, lateness_s)
-            if done:
-                self._t_s = float(rows[done - 1, 0])
-                self.row[:] = rows[done - 1]
-                return done
-        rows[0] = self.step(float(lateness_s[0]))
-        return 1
-
-    @property
-    def safety_stopped(self) -> bool:
-        """The supervisor has left RUNNING (a fault, an e-stop, a stop): nothing resumes it
-        (no restart after an e-stop without a reset, which sessions do not offer)."""
-        from therapy.safety import SupervisorState
-
-        return bool(self.kernel.supervisor.state != SupervisorState.RUNNING)
-
-    def prepare(self) -> None:
-        """The device is started, the clock not yet: plan from the measured pose now (kernels
-        that offer it), so that tick 0 does not."""
-        plan = getattr(self.kernel, "plan", None)
-        if plan is not None:
-            plan(self.device.read())
-
-    def _command(self, command: str, **args: Any) -> None:
-        self.kernel.apply_command(command, self._t_s, args)
-
-    def pause(self) -> None:
-        self._command("pause")
-
-    def resume(self) -> None:
-        self._command("resume")
-
-    def stop(self) -> None:
-        self._command("stop")
-
-    def estop(self) -> None:
-        self._command("estop", category=int(self.spec.parameters.get("estop_category", 1)))
-
-    def set_parameters(self, parameters: Mapping[str, Any]) -> None:
-        """Live parameter change; a ``"mode"`` key switches mode first (crossfaded), as when a
-        therapist lowers guidance in a passive session (→ active-assist, like Lokomat)."""
-        from therapy.modes import mode_parameters
-
-        params = dict(parameters)
-        mode = params.pop("mode", None)
-        target = self.kernel.mode_name if mode is None else str(mode)
-        mode_parameters(target, params)  # all valid, or none applied
-        if target != self.kernel.mode_name:
-            self._command("mode", name=target)
-        if params:
-            self._command("set", **params)
-
-    def pop_events(self) -> list[tuple[str, float | None, dict[str, Any]]]:
-        out: list[tuple[str, float | None, dict[str, Any]]] = []
-        sv_events = self.kernel.supervisor.events
-        while self._n_sv_events < len(sv_events):
-            ev = sv_events[self._n_sv_events]
-            out.append(("fault", ev.t_s, _fault_dict(ev)))
-            self._n_sv_events += 1
-        dev_events = self.kernel.events
-        while self._n_dev_events < len(dev_events):
-            ev = dev_events[self._n_dev_events]
-            out.append(("device_fault", ev.t_s, _fault_dict(ev)))
-            self._n_dev_events += 1
-        auto_stops = getattr(self.kernel, "auto_stops", ())  # e.g. a pause past its limit
-        while self._n_auto_stops < len(auto_stops):
-            t_s, reason = auto_stops[self._n_auto_stops]
-            # not a command: a re-simulation's kernel makes the same stop by itself
-            out.append(("auto_stop", t_s, {"reason": reason}))
-            self._n_auto_stops += 1
-        modes = self.kernel.mode_changes
-        while self._n_modes < len(modes):
-            t_s, name = modes[self._n_modes]
-            out.append(("mode_change", t_s, {"mode": name}))
-            self._n_modes += 1
-        return out
-
-    def label(self, column: str, value: Any) -> str:
-        names = self._names.get(column)
-        if names is None:
-            return str(value)
-        try:
-            return str(names.get(int(value), value))
-        except (TypeError, ValueError):
-            return str(value)
-
-
-def _fault_dict(ev: Any) -> dict[str, Any]:
-    return {k: getattr(ev, k, None) for k in ("code", "message", "joint", "value", "limit")}
+def session_plan(spec: Mapping[str, Any]) -> SessionPlan:
+    """The plan of a session record (ValueError naming the field): `SessionPlan.from_record`."""
+    return SessionPlan.from_record(spec)
 
 
 def therapy_loop_factory(spec: Mapping[str, Any], backend: str) -> tuple[LoopLike, Any]:
-    """The product's loop: the configured device (device_factory) driven by ``therapy.loop``."""
-    lspec = loop_spec(spec)
-    device = make_session_device(lspec, backend)
-    return TherapyLoop(lspec, device), device
+    """The product's loop: the one session engine on the configured device (device_factory)."""
+    plan = session_plan(spec)
+    device = make_session_device(plan, backend)
+    return compile_session(plan, device), device
 
 
 def _resolve(path: str) -> LoopFactory:
@@ -392,28 +218,25 @@ def compute_report(
     *,
     estop_at_s: float | None = None,
 ) -> Any:
-    """``therapy.metrics.session_report`` of the telemetry (None when there is too little)."""
-    if "t_s" not in columns or len(columns["t_s"]) < 10:
+    """The session's report (`therapy.report.session_report_for`, the one builder) of its
+    telemetry as stored; None when there is too little telemetry. ``spec``: the session
+    record (``session_id`` and the plan, `SessionPlan.from_record`)."""
+    if not has_enough_rows(columns):
         return None
-    from therapy.metrics import session_report
+    if not spec.get("device"):  # telemetry kept without its record: the figures alone
+        from therapy.metrics import session_report
 
-    mass_kg = (spec.get("patient") or {}).get("mass_kg")
-    meta = {k: spec.get(k) for k in ("session_id", "device", "mode", "trajectory") if k in spec}
-    linear_joints, warning = report_options(spec)
-    return session_report(
-        columns,
-        fs_hz=1.0 / CONTROL_DT_S,
-        body_weight_n=float(mass_kg) * 9.81 if mass_kg else None,
-        estop_at_s=estop_at_s,
-        meta=meta,
-        linear_joints=linear_joints,
-        tracking_warning=warning,
+        return session_report(columns, estop_at_s=estop_at_s)
+    plan = session_plan(spec)
+    sid = spec.get("session_id")
+    return session_report_for(
+        plan, columns, estop_at_s=estop_at_s, session_id=int(sid) if sid is not None else None
     )
 
 
 def report_options(spec: Mapping[str, Any]) -> tuple[tuple[str, ...] | None, Any]:
-    """(the device's sliding joints, the tracking-warning settings) of a seam spec; None for
-    the joints when the device has no profile (the report then goes by the joint names)."""
+    """(the device's sliding joints, the tracking-warning settings) of a session record; None
+    for the joints when the device has no profile (the report then goes by the joint names)."""
     from therapy.devices import load_device
     from therapy.tracking_warning import config_from_parameters
 
@@ -720,7 +543,11 @@ def _run_loop(
         columns,
         string_columns=strings,
         dt_s=dt_s,
-        metadata={k: spec.get(k) for k in ("session_id", "device", "mode", "trajectory")},
+        metadata={
+            **{k: spec.get(k) for k in ("session_id", "device", "mode", "trajectory")},
+            # the session record, so that a recovered session's report has its plan
+            "record": {k: spec.get(k) for k in RECORD_KEYS if k in spec},
+        },
         on_segment=on_segment,
     )
     np.percentile(lateness[:4], 99)  # first-call costs outside the schedule
@@ -1043,7 +870,7 @@ class ProcessSessionRunner:
             if key not in spec:
                 raise ValueError(f"session spec is missing {key!r}")
         if self.loop_factory == DEFAULT_LOOP_FACTORY:
-            loop_spec(spec)  # a bad plan is a ValueError here (422), not a failed worker
+            session_plan(spec)  # a bad plan is a ValueError here (422), not a failed worker
         sid = int(spec["session_id"])
         with self._lock:
             old = self._sessions.get(sid)
@@ -1240,7 +1067,10 @@ class ProcessSessionRunner:
         result = store.recover(directory).as_dict()
         result["events"] = read_events(directory)
         try:
-            report = compute_report(store.read_columns(directory), {}) if result["ticks"] else None
+            record = store.read_meta(directory).get("record") or {}
+            report = (
+                compute_report(store.read_columns(directory), record) if result["ticks"] else None
+            )
         except Exception as exc:
             report = None
             result["report_error"] = f"{type(exc).__name__}: {exc}"
@@ -1298,6 +1128,7 @@ __all__ = [
     "TelemetrySubscription",
     "make_runner",
     "read_events",
+    "session_plan",
     "therapy_loop_factory",
     "worker_main",
 ]

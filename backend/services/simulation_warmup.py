@@ -23,7 +23,7 @@ log = logging.getLogger(__name__)
 def warm_up() -> bool:
     """Load the compiled tick (a one-second legs-free session); True when it ran compiled."""
     try:
-        from therapy import compiled_tick
+        from sim import compiled_tick
 
         if not compiled_tick.enabled():
             return False

@@ -48,6 +48,8 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+from backend.services import headless
+
 PATIENT_AXES: tuple[str, ...] = ("height_m", "mass_kg", "strength_pct", "spasticity")
 #: Where a short axis name goes in the plan (see also PARAMETER_SHORTHANDS).
 AXIS_PATHS: dict[str, str] = {
@@ -142,20 +144,13 @@ class GridError(ValueError):
 # =============================================================================================
 # The plan runner: control's headless simulation
 # =============================================================================================
-PlanRunner = Callable[[Mapping[str, Any]], tuple[Mapping[str, Any], Mapping[str, Any]]]
-
-
-def _plan_api() -> Any:
-    """Control's headless entry points (``backend/cli/simulate.py``)."""
-    import importlib
-
-    return importlib.import_module("backend.cli.simulate")
+PlanRunner = Callable[[Mapping[str, Any], Any], tuple[Mapping[str, Any], Mapping[str, Any]]]
 
 
 def normalise_plan(plan: Mapping[str, Any]) -> dict[str, Any]:
     """The complete plan ``exo simulate --plan`` would run; GridError naming a bad field."""
     try:
-        spec = _plan_api().normalise_plan(dict(plan))
+        spec = headless.normalise_plan(dict(plan))
     except (ValueError, TypeError, KeyError) as exc:
         raise GridError(str(exc).strip("'\"")) from exc
     out: dict[str, Any] = json.loads(json.dumps(spec.to_dict()))
@@ -169,7 +164,7 @@ WALL_CLOCK_RUN_KEYS: tuple[str, ...] = ("wall_s", "real_time_factor")
 
 def run_plan(plan: Mapping[str, Any]) -> tuple[dict[str, Any], dict[str, Any]]:
     """Run one plan headless: (telemetry columns as stored, report without wall-clock data)."""
-    columns, report, _result = _plan_api().run_plan(dict(plan))
+    columns, report, _result = headless.run_plan(dict(plan))
     run = report.get("run")
     if isinstance(run, dict):
         for key in WALL_CLOCK_RUN_KEYS:
@@ -216,102 +211,39 @@ def run_as_the_runner_did(
     commands: Sequence[Command] = (),
     lateness_s: Any = None,
 ) -> tuple[dict[str, Any], dict[str, Any], list[dict[str, Any]]]:
-    """Re-run a session the session runner recorded, the way its worker ran it: the worker's
-    own loop (``backend.services.runner.TherapyLoop``) stepped tick by tick, each command
-    applied before its tick through the same calls the worker makes, and tick ``k`` given the
-    lateness the worker's supervisor judged for it (:func:`watchdog_lateness` of the recorded
-    ``lateness_s``: the supervisor stops a session whose tick was more than its limit late,
-    ``missed_ticks``, so a real session's timing is one of its inputs). Unpaced; returns
-    (columns as stored, report, command outcomes).
-
-    ``exo simulate`` runs go through :func:`run_plan` (``LoopRunner``) instead: this is for
-    sessions whose telemetry the runner wrote."""
-    import types
-
+    """Re-run a session the session runner recorded, the way its worker ran it: the one
+    session engine, each command applied before its tick through the same calls the worker
+    makes, and tick ``k`` given the lateness the worker's supervisor judged for it
+    (:func:`watchdog_lateness` of the recorded ``lateness_s``: the supervisor stops a session
+    whose tick was more than its limit late, ``missed_ticks``, so a real session's timing is
+    one of its inputs). Unpaced; returns (columns as stored, report, command outcomes)."""
     import numpy as np
 
-    from backend.services.runner import TherapyLoop
-    from therapy.devices import load_device
-    from therapy.loop import FAULT_NAMES, MODE_NAMES, SessionSpec, Telemetry, session_tick_limit
-    from therapy.metrics import body_weight_from_mass, session_report
-    from therapy.tracking_warning import config_from_parameters
+    from therapy.engine import compile_session, run_headless
+    from therapy.plan import SessionPlan
+    from therapy.report import session_report_for
 
-    api = _plan_api()
-    spec = SessionSpec.from_dict(dict(plan))
-    loop = TherapyLoop(spec, api.make_device(spec))
+    spec = SessionPlan.from_dict(dict(plan))
+    engine = compile_session(spec, headless.make_device(spec))
     sched = np.zeros(0) if lateness_s is None else np.asarray(lateness_s, dtype=np.float64)
     late = watchdog_lateness(sched, spec.dt_s)
-    lat_col = loop.columns.index("lateness_s") if "lateness_s" in loop.columns else None
-    todo = sorted(commands, key=lambda c: c.tick)
+    run = run_headless(engine, commands=commands, lateness_s=late, recorded_lateness_s=sched)
     outcomes: list[dict[str, Any]] = []
-    tel = Telemetry(loop.columns)
-    limit = session_tick_limit(spec.duration_s, spec.dt_s)
-    zeros = np.zeros(tel.block_rows)
-    k = 0
-    loop.device.start()
-    try:
-        while not loop.finished and k < limit:
-            while todo and todo[0].tick <= k:
-                cmd = todo.pop(0)
-                result = cmd.as_dict()
-                try:
-                    if cmd.kind == "set_parameters":
-                        loop.set_parameters(dict(cmd.parameters))
-                    elif cmd.kind in ("pause", "resume", "stop", "estop"):
-                        getattr(loop, cmd.kind)()
-                    else:
-                        raise ValueError(f"unknown command {cmd.kind!r}")
-                    result["applied"] = True
-                except ValueError as exc:
-                    result["applied"] = False
-                    result["error"] = str(exc).splitlines()[0] if str(exc) else "ValueError"
-                outcomes.append(result)
-            # up to the next command (or the recorded lateness' end): many ticks at once
-            n = limit - k
-            if todo:
-                n = min(n, todo[0].tick - k)
-            if k < late.size:
-                n = min(n, late.size - k)
-            rows = tel.reserve(max(n, 1))
-            lat = late[k : k + rows.shape[0]] if k < late.size else zeros[: rows.shape[0]]
-            if lat.shape[0] < rows.shape[0]:
-                rows = rows[: lat.shape[0]]
-            done = loop.step_many(rows, lat)
-            if done == 0:
-                break
-            if lat_col is not None and k < sched.size:
-                m = min(done, sched.size - k)
-                rows[:m, lat_col] = sched[k : k + m]  # as the worker records it
-            tel.commit(done)
-            k += done
-    finally:
-        loop.device.close()
-    outcomes += [
-        {**c.as_dict(), "applied": False, "error": "after the end of the session"} for c in todo
-    ]
-    columns = api.stored_columns(types.SimpleNamespace(telemetry=tel))
-    kernel = loop.kernel
-    estop_at = kernel.estop_requested_at_s
-    body_weight_n = body_weight_from_mass(float(spec.patient["mass_kg"]))
-    report = session_report(
-        columns,
-        mode_names=MODE_NAMES,
-        fault_names=FAULT_NAMES,
-        meta={
-            "plan": spec.to_dict(),
-            "report_args": {"estop_at_s": estop_at, "body_weight_n": body_weight_n},
-        },
-        estop_at_s=estop_at,
-        body_weight_n=body_weight_n,
-        linear_joints=load_device(spec.device).linear_joint_names(),
-        tracking_warning=config_from_parameters(spec.parameters),
-    )
+    for cmd, error in run.command_outcomes:
+        result = cmd.as_dict()
+        result["applied"] = error is None
+        if error is not None:
+            result["error"] = error
+        outcomes.append(result)
+    columns = headless.stored_columns(run.telemetry)
+    estop_at = run.estop_requested_at_s
+    report = session_report_for(spec, columns, estop_at_s=estop_at)
     report["run"] = {
-        "status": loop.outcome,
-        "ticks": k,
-        "duration_s": k * spec.dt_s,
+        "status": run.status,
+        "ticks": run.ticks,
+        "duration_s": run.duration_s,
         "estop_requested_at_s": estop_at,
-        "mode_changes": [list(m) for m in kernel.mode_changes],
+        "mode_changes": [list(m) for m in run.mode_changes],
         "replayed_lateness": bool(late.size and np.any(late > 0)),
     }
     return columns, report, outcomes
@@ -471,14 +403,15 @@ WORKER_PRELOAD: tuple[str, ...] = (
     "numpy",
     "mujoco",
     "therapy.loop",
+    "therapy.engine",
     "therapy.metrics",
     "therapy.dynamics",
     "therapy.feasibility",
     "therapy.tracking_warning",
-    "therapy.compiled_tick",
+    "sim.compiled_tick",
     "sim",
     "backend.services.device_factory",
-    "backend.cli.simulate",
+    "backend.services.headless",
     "backend.services.simulations",
     "backend.services.simulation_warmup",
 )
@@ -603,7 +536,7 @@ def _run_case(
 
 def write_columns_parquet(path: Path, columns: Mapping[str, Any]) -> None:
     """Telemetry columns → Parquet, exactly as ``exo simulate`` writes ``telemetry.parquet``."""
-    _plan_api().write_parquet(Path(path), columns)
+    headless.write_parquet(Path(path), columns)
 
 
 ProgressFn = Callable[[int, int, CaseOutcome], None]
@@ -1510,10 +1443,10 @@ def plan_from_db_session(
     parameters: Mapping[str, Any] | None = None,
 ) -> dict[str, Any]:
     """The headless plan of a recorded clinic session, as the session runner built it:
-    the runner's own ``loop_spec`` of the spec the API gave it (prescription, the parameters
+    `SessionPlan.from_record` of the record the API gave it (prescription, the parameters
     at start — plan keys such as ``seed``, ``scenario``, ``speed`` among them — and the
     patient's body). GridError if the runner would have refused it."""
-    from backend.services.runner import loop_spec
+    from therapy.plan import SessionPlan
 
     spec = {
         "device": device,
@@ -1526,7 +1459,7 @@ def plan_from_db_session(
         "patient": dict(patient),
     }
     try:
-        out: dict[str, Any] = json.loads(json.dumps(loop_spec(spec).to_dict()))
+        out: dict[str, Any] = json.loads(json.dumps(SessionPlan.from_record(spec).to_dict()))
     except (ValueError, TypeError, KeyError) as exc:
         raise GridError(str(exc).strip("'\"")) from exc
     return out

@@ -52,13 +52,13 @@ def check_feasible(
     (as the session runner would refuse it) or a reference the device cannot follow without a
     fault (`therapy.feasibility`: the message names the joint, needed vs allowed, and the
     fastest feasible speed class)."""
-    from backend.services.runner import loop_spec
     from therapy.devices import load_device
     from therapy.feasibility import require_feasible
+    from therapy.plan import SessionPlan
 
     check_scenario(parameters)
     rom = {k: [float(v[0]), float(v[1])] for k, v in (patient.rom_limits_rad or {}).items()}
-    spec = loop_spec(
+    spec = SessionPlan.from_record(
         {
             "device": device,
             "mode": mode,

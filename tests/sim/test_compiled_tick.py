@@ -1,4 +1,4 @@
-"""The compiled tick (`therapy.compiled_tick`) against the Python tick it stands in for.
+"""The compiled tick (`sim.compiled_tick`) against the Python tick it stands in for.
 
 Same sessions twice — every tick through `control_tick`, and with the compiled stretches —
 must agree to rounding (the computed-torque product sums in another order), take the same

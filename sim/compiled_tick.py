@@ -1,6 +1,6 @@
 """The usual tick of a passive computed-torque session on the simulated exoskeleton, compiled.
 
-`control_tick` with `SimulatedExo.read/command/advance` costs ~45 µs of Python per tick around
+`therapy.loop.control_tick` with `SimulatedExo.read/command/advance` costs ~45 µs of Python per tick around
 a ~9 µs ``mj_step``: a 10-minute session headless could not run 50× faster than real time.
 This module runs the same tick — read, the supervisor's state check, the block's reference,
 computed torque with the block's feed-forward, torque saturation and rate limit, the
@@ -13,9 +13,9 @@ a tick is handed back (before anything of it is done) when the supervisor's fast
 not pass (a limit, NaN, a late or stale tick), the torque is not finite or saturates an
 actuator, the reference block ends, an e-stop is scheduled, the session would finish, the
 belt leaves its constant speed or the patient's targets are not a table row. Which ticks run
-compiled depends only on the session's state, so every loop (`LoopRunner` paced or headless,
-the backend worker's `TherapyLoop`, re-simulation) makes the same choice tick by tick and
-gives the same telemetry; against the Python tick the torques differ by rounding (the
+compiled depends only on the session's state, so every caller of `therapy.engine.SessionEngine` (the worker's paced
+steps, headless runs, re-simulation) makes the same choice tick by tick and gives the same
+telemetry; against the Python tick the torques differ by rounding (the
 feedback product's summation order), tested to stay at that level.
 
 ``EXO_COMPILED_TICK=0`` turns it off (every tick in Python).
@@ -40,6 +40,7 @@ from numba.core import types
 from numba.extending import intrinsic
 from numpy.typing import NDArray
 
+from therapy.device import HarnessDevice, InteractionTorqueSensor
 from therapy.loop import MAX_PAUSED_S
 from therapy.safety import SupervisorState
 
@@ -473,7 +474,10 @@ class CompiledTicks:
             or not ctrl.wants_block
             or type(kernel.mode).on_stride is not Mode.on_stride
             or kernel._set_model_state is not None
-            or getattr(device, "tau_interaction_nm", None) is not None
+            or (
+                isinstance(device, InteractionTorqueSensor)
+                and device.measures_interaction_torque
+            )
         ):
             raise ValueError("not a set-up the compiled tick covers")
         self._ctrl = ctrl
@@ -588,7 +592,8 @@ class CompiledTicks:
         kf[3] = kernel.spec.duration_s
         kf[5] = kernel.clock.ramp_s
         kf[6] = MAX_PAUSED_S
-        dev_f[6] = getattr(device, "_harness_force_n", 0.0)  # constant without a harness
+        # constant without a harness
+        dev_f[6] = device.harness_force_n if isinstance(device, HarnessDevice) else 0.0
         self._late_1 = np.zeros(1)
         self._run: Any = _run_ticks
         self._no_sched = (np.zeros(0), np.zeros((0, max(1, io["ctrl_pat"].size))))
@@ -600,11 +605,8 @@ class CompiledTicks:
         or numba missing: every tick then runs `control_tick`)."""
         if not enabled():
             return None
-        io_of = getattr(device, "compiled_io", None)
-        if io_of is None:
-            return None
         try:
-            io = io_of()
+            io = device.compiled_io()
             if io is None:
                 return None
             return cls(kernel, device, io)
@@ -720,22 +722,14 @@ def precompile() -> bool:
     instead of compiling for ~6 s): a short legs-free session on the simulator. True when
     the tick ran compiled."""
     import sim
-    from therapy.devices import load_device
-    from therapy.loop import LoopRunner, SessionSpec, build_kernel
+    from therapy.engine import compile_session, run_headless
+    from therapy.plan import SessionPlan
 
     patient = {"height_m": 1.70, "mass_kg": 70.0, "affected_side": "right"}
     dev = sim.SimulatedExo("full-7dof", patient=patient, scenario="suspended", seed=0)
-    spec = SessionSpec(device="full-7dof", scenario="suspended", duration_s=1.0, patient=patient)
-    kernel = build_kernel(
-        spec,
-        load_device("full-7dof"),
-        joint_names=dev.joint_names,
-        actuated_joint_names=dev.actuated_joint_names,
-    )
-    runner = LoopRunner(kernel, dev, paced=False, handle_signals=False)
-    runner.run()
-    fast = runner.fast_path
-    return bool(fast is not None and fast.ticks_compiled > 0)
+    plan = SessionPlan(device="full-7dof", scenario="suspended", duration_s=1.0, patient=patient)
+    run = run_headless(compile_session(plan, dev))
+    return run.ticks_compiled > 0
 
 
 if __name__ == "__main__":
