@@ -15,7 +15,7 @@
    ``EXO_REALTIME`` policy asked for (``auto``: SCHED_FIFO when permitted; ``off``: none).
 Also the first tick after `build_kernel` (which warms the kernel: plan, gait-cycle table) next
 to the median tick of the same session, and what building took.
-Goals (issue 4): tick median ≤ 20 µs; 10-min session ≥ 50× real time; p99 lateness ≤ 0.5 ms,
+Goals: tick median ≤ 20 µs; 10-min session ≥ 50× real time; p99 lateness ≤ 0.5 ms,
 no tick > 2 ms.
 """
 

@@ -1,7 +1,7 @@
 """Simulated exoskeleton: per-tick cost of read()+command()+advance() against raw mj_step.
 
 Floor, measured in the same run: ``mujoco.mj_step`` on the same model and data, from the same
-walking state (the patient's targets then held). Goals (issue 3): interface ≤ 2× the floor;
+walking state (the patient's targets then held). Goals: interface ≤ 2× the floor;
 the two-leg treadmill walker with contacts ≥ 100× real time headless at 1 kHz.
 
 Lines per device (visuals on, then headless):

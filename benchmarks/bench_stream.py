@@ -10,7 +10,7 @@ SQLite, simulated device, one 1 kHz passive gait session):
 3. the dashboard's first paint (``first-contentful-paint`` of ``/``), next to the floor of a
    one-line page from a ``data:`` URL in the same browser.
 
-Targets (issue 6): p95 ≤ 100 ms with 5 browsers; Δ p99 lateness ≤ 0.2 ms; first paint ≤ 1 s.
+Targets: p95 ≤ 100 ms with 5 browsers; Δ p99 lateness ≤ 0.2 ms; first paint ≤ 1 s.
 Run: ``.venv/bin/python benchmarks/bench_stream.py [--seconds 15] [--browsers 5]``.
 """
 

@@ -362,8 +362,7 @@ def _record_like_the_runner(
     before its tick's step (as ``runner._run_loop`` drains its pipe), telemetry through the
     telemetry store's writer. Returns the events in the order the database gets them: the
     API's request record (no tick), then the worker's record of applying it (t_s = tick·dt;
-    ``estop_applied`` with the tick; pause/resume with the tick — see docs/notes/analysis.md
-    for that runner hook)."""
+    ``estop_applied`` with the tick; pause/resume with the tick)."""
     from backend.cli.simulate import make_device
     from backend.services.runner import TherapyLoop
     from therapy.loop import SessionSpec

@@ -417,8 +417,7 @@ def _stance_drag_problems(
     the weight the feet carry × the leg's length (hip to sole). Why this estimate and not the
     normative hip moment (Schwartz 2008, ~1 N·m/kg, ~50 N·m here): a walker's own stance
     moves the body over a foot at rest; here the body is held and the foot must slide.
-    Measured (8 s, 1.75 m / 74 kg, every device and speed class, docs/notes/control.md
-    session 3): the normative gait never tracks on loaded feet (hip 30-46° rms, the hip drive
+    Measured (8 s, 1.75 m / 74 kg, every device and speed class): the normative gait never tracks on loaded feet (hip 30-46° rms, the hip drive
     at its peak, or an e-stop); the belt-adapted gait moves the stance foot at the belt's
     speed and is not held to it."""
     bws = (spec.sim or {}).get("body_weight_support_pct")

@@ -2,7 +2,6 @@
 
 Revision ID: 0002
 Revises: 0001
-Create Date: 2026-12-13 08:30:00
 
 See ``backend/db/data_version.py``: the cached ``GET /patients`` pages are valid only while
 this counter is unchanged, in every process sharing the database.

@@ -75,8 +75,8 @@ def _run_default_session(api: Api, h: dict[str, str], mrn: str) -> tuple[dict[st
     sid = r.json()["id"]
     r = api.client.post(f"{V1}/sessions/{sid}/start", headers=h)
     assert r.status_code == 200 and r.json()["status"] == "running", r.text
-    # 4 s of the session: start pose, belt ramp and the first strides (the old default
-    # e-stopped at t = 1 s)
+    # 4 s of the session: start pose, belt ramp and the first strides (a normative gait on
+    # loaded feet e-stops at t = 1 s)
     deadline = time.monotonic() + 120
     row: dict[str, Any] = {}
     while time.monotonic() < deadline:

@@ -115,7 +115,7 @@ def test_a_live_change_succeeds_while_the_row_is_updated(make_settings: Settings
     with running_session(make_settings, runner) as (c, _, sid):
         before = c.get(f"{V1}/sessions/{sid}").json()
         r = c.patch(f"{V1}/sessions/{sid}/parameters", json={"parameters": {"guidance_pct": 40}})
-        assert r.status_code == 200, r.text  # was 412 "record changed while you edited it"
+        assert r.status_code == 200, r.text  # never 412 "record changed while you edited it"
         after = c.get(f"{V1}/sessions/{sid}").json()
         assert after["parameters"]["guidance_pct"] == 40
         assert after["version"] > before["version"] + 1  # the runner's bump and this change

@@ -1,8 +1,8 @@
 """The worker's pacing: what the safety supervisor is told about late ticks.
 
 The watchdog must still stop a loop that is really stalled (one gap of more than the
-supervisor's 20 ms, or a schedule that drifts past ``MAX_DRIFT_S``), and must no longer fault
-a session for a busy host's short hiccups that only add up on the schedule."""
+supervisor's 20 ms, or a schedule that drifts past ``MAX_DRIFT_S``), and must not fault a
+session for a busy host's short hiccups that only add up on the schedule."""
 
 from __future__ import annotations
 

@@ -208,7 +208,7 @@ def test_clinician_flow(
     )
     if first_fault is not None and (first_fault["data"] or {}).get("code") == "missed_ticks":
         # the watchdog had already stopped the session for a host stall (browser + server +
-        # loop on 2 cores; docs/notes/runner.md): the banner must name that cause instead
+        # loop on 2 cores): the banner must name that cause instead
         page.locator("#fault-banner").get_by_text("Missed ticks").wait_for()
     else:
         page.locator("#fault-banner").get_by_text("Emergency stop").wait_for()
@@ -422,7 +422,7 @@ def test_setting_suspended_runs_hiprot_passive_gait(
         context.close()
 
 
-# -- session 3 (end-to-end check): fixes found by a therapist's walk-through ---------------
+# -- a therapist's walk-through: report context, units, form limits, refusals ------------
 
 
 def _patient(client: httpx.Client, mrn: str) -> int:

@@ -95,7 +95,7 @@ def _passive_treadmill_plan(device: str, adapted: bool) -> dict[str, Any]:
 
 @pytest.mark.parametrize("device", ["treadmill-3dof", "full-7dof"])
 def test_passive_gait_on_the_treadmill_tracks(device: str) -> None:
-    """The issue's command on the treadmill, with the belt-adapted gait: the relaxed patient is
+    """Passive gait on the treadmill with the belt-adapted gait: the relaxed patient is
     moved into the start pose with the belt at rest, gait clock and belt speed up together,
     walk, slow down together and are moved back to standing (therapy.treadmill_gait.BeltStart;
     belt_start_s / belt_stop_at_s). The session completes without a fault and tracks every
@@ -277,8 +277,8 @@ def _estop_session(device: str) -> tuple[Any, Any, Any, Any]:
     }
     spec = normalise_plan(plan)
     exo = make_session_device(spec)
-    # full-7dof's case walks the normative gait (refused at plan time since session 3: the
-    # loaded stance foot is dragged); what is tested here is the e-stop, not the tracking
+    # full-7dof's case walks the normative gait (refused at plan time: the loaded stance
+    # foot is dragged); what is tested here is the e-stop, not the tracking
     cols, report, res = run_plan(spec, device=exo, check_feasibility=False)
     return exo, cols, report, res
 
@@ -291,7 +291,7 @@ def _max_joint_speed(cols: Any) -> Any:
 def test_estop_on_a_moving_treadmill_stops_the_belt_and_reaches_rest(
     device: str, monkeypatch: pytest.MonkeyPatch
 ) -> None:
-    """Issue 4: category 1 e-stop mid-gait on the treadmill, every joint slower than 0.01 rad/s
+    """A category 1 e-stop mid-gait on the treadmill, every joint slower than 0.01 rad/s
     within the configured stop time and held there. The supervisor's stop reaches the device
     (`therapy.loop.connect_device_stop`): the belt brakes on the joints' own deceleration ramp
     (0.4 × stop time, the same quintic), so the stance foot stops with the legs; the hold keeps
@@ -358,7 +358,7 @@ def _paused_session(device: str, belt_pause: bool = True) -> tuple[Any, Any, dic
         actuated_joint_names=exo.actuated_joint_names,
     )
     runner = LoopRunner(kernel, exo, paced=False, block_rows=10, handle_signals=False)
-    if not belt_pause:  # the belt as it was: pause reaches only the legs
+    if not belt_pause:  # without the belt hook: pause reaches only the legs
         runner.kernel.rate_listeners.clear()
     belt_q = exo.model.joint("belt_x").qposadr[0]
     keys = ("t", "v", "belt", "xl", "zl", "il", "xr", "zr", "ir")
@@ -438,9 +438,7 @@ def test_pause_brakes_the_belt_with_the_gait_and_resume_walks_on() -> None:
     after = (t > RESUME_AT_S + PAUSE_RAMP_S + 0.05) & (t < RESUME_AT_S + 2.0)
     assert v[after].min() > 0.9 * v_walk  # running again
     assert _stance_slip_m(seen, RESUME_AT_S, RESUME_AT_S + 1.0) < 0.03
-    # (the session still ends at duration_s of device time: the 2.5 s paused are not added,
-    # so it ends mid slow-down, the belt still at 0.2 m/s: docs/notes/integrator.md 2c)
-    # the belt as it was (pause reaches the legs only): the stance foot is dragged
+    # without the belt hook (pause reaches the legs only): the stance foot is dragged
     _exo2, _res2, seen2 = _paused_session("treadmill-3dof", belt_pause=False)
     assert _stance_slip_m(seen2, PAUSE_AT_S, RESUME_AT_S) > 0.15
 

@@ -63,7 +63,8 @@ def test_004_back_load_makes_the_hip_work_harder(hip_004: dict[float, np.ndarray
     196 N go through the stance leg (its weight × the foot's lever about the hip), while its
     pitching moment (196 N × 0.12 m behind the hip ≈ 24 N·m, plus its inertia) goes into the
     frame that holds the pelvis upright. Letting the trunk pitch about the hips makes the
-    passive wearer fall (see docs/notes/sim-fix.md), so the frame stays."""
+    passive wearer fall (the rigid-ankle 2-DOF leg cannot hold an inverted trunk up by
+    joint-space PD), so the frame stays."""
     free, loaded = hip_004[0.0], hip_004[sim.PAPER_004_BACK_LOAD_KG]
     # more extension torque (negative): by a fraction and by an amount
     assert loaded.min() < (1.0 + LOAD_PEAK_GAIN) * free.min()

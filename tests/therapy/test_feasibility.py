@@ -156,8 +156,8 @@ def test_sole_friction_is_the_simulators() -> None:
 #: (device, scenario, speed, belt-adapted): a representative set of what the check covers —
 #: each verdict kind (loaded stance, ankle moment, speed, accepted) on each scenario kind
 VERDICT_CASES = [
-    ("full-7dof", "treadmill", "Free", False),  # loaded stance (the old dashboard default)
-    ("full-7dof", "treadmill", "VerySlow", True),  # accepted: the new default
+    ("full-7dof", "treadmill", "Free", False),  # loaded stance
+    ("full-7dof", "treadmill", "VerySlow", True),  # accepted: the device's default
     ("full-7dof", "treadmill", "Slow", True),  # knee speed
     ("full-7dof", "suspended", "Free", False),  # accepted: the legs free
     ("treadmill-3dof", "treadmill", "VerySlow", True),  # accepted: its default

@@ -1,4 +1,4 @@
-"""Issue 4's mode claims on the MuJoCo patient (``sim.SimulatedExo``), not a rigid test plant:
+"""The modes' claims on the MuJoCo patient (``sim.SimulatedExo``), not a rigid test plant:
 the simulated patient walks (``intent="gait"``) in the suspended frame, ``therapy.loop`` runs
 the plan as ``exo simulate`` does (``backend.cli.simulate.run_plan``), and
 ``therapy.metrics.session_report`` gives the figures."""
