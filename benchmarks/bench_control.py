@@ -1,7 +1,6 @@
-"""Control-loop benchmarks: the tick, a headless session, and a paced 1 kHz run.
+"""Control-loop benchmarks: the tick and a headless session.
 
-    python benchmarks/bench_control.py [--session-s 600] [--paced-s 10] [--ticks 20000]
-        [--paced-policies auto,off]
+    python benchmarks/bench_control.py [--session-s 600] [--ticks 20000]
 
 1. Control tick (mode + controller + supervisor + telemetry record; physics excluded: the
    device state is replayed from a buffer) on full-7dof (14 driven joints), median and p99 per
@@ -11,12 +10,10 @@
    setting): real-time factor with the usual ticks compiled (`sim.compiled_tick`) and with
    every tick in Python, next to the floors of the same simulator: raw ``mj_step`` and the
    Python device interface with zero torque (``read/command/advance`` only).
-3. Paced at 1 kHz (LoopRunner, soft real time): lateness p50 / p99 / max and overruns, once per
-   ``EXO_REALTIME`` policy asked for (``auto``: SCHED_FIFO when permitted; ``off``: none).
+Pacing at 1 kHz lives only in the session worker: ``benchmarks/bench_runner.py`` times it.
 Also the first tick after `build_kernel` (which warms the kernel: plan, gait-cycle table) next
 to the median tick of the same session, and what building took.
-Goals: tick median ≤ 20 µs; 10-min session ≥ 50× real time; p99 lateness ≤ 0.5 ms,
-no tick > 2 ms.
+Goals: tick median ≤ 20 µs; 10-min session ≥ 50× real time.
 """
 
 from __future__ import annotations
@@ -24,13 +21,15 @@ from __future__ import annotations
 import argparse
 import os
 import time
-from typing import Any
 
 import numpy as np
 
 from therapy.device import DeviceState
 from therapy.devices import load_device
-from therapy.loop import LoopRunner, SessionSpec, Telemetry, build_kernel, control_tick
+from therapy.engine import SessionEngine, run_headless
+from therapy.loop import build_kernel, control_tick
+from therapy.plan import SessionPlan
+from therapy.telemetry import Telemetry
 
 PATIENT = {"height_m": 1.70, "mass_kg": 70.0, "affected_side": "right"}
 
@@ -64,11 +63,11 @@ def bench_tick(
 ) -> np.ndarray:
     """Tick time with the state replayed: the joints sit on the reference (steady gait).
     ``first`` gets [build_kernel s, plan s, first tick s]: the plan from the measured pose is
-    what `LoopRunner` makes after ``device.start()``, before its clock starts."""
+    what `SessionEngine.start` makes after ``device.start()``, before its clock starts."""
     profile = load_device("full-7dof")
     names = profile.device_joint_names()
     act = profile.actuated_joint_names()
-    spec = SessionSpec(
+    spec = SessionPlan(
         device="full-7dof",
         mode=mode,
         duration_s=ticks / 1000.0 + 10.0,
@@ -142,7 +141,7 @@ def bench_session(session_s: float) -> dict[str, float]:
     out["interface_cpu"] = (n_floor / 1000.0) / (time.process_time() - c0)
     for compiled, length_s, key in ((True, session_s, "session"), (False, 60.0, "python")):
         dev = exo()
-        spec = SessionSpec(
+        spec = SessionPlan(
             device="full-7dof", scenario="suspended", duration_s=length_s, patient=PATIENT
         )
         k = build_kernel(
@@ -151,61 +150,20 @@ def bench_session(session_s: float) -> dict[str, float]:
             joint_names=dev.joint_names,  # type: ignore[attr-defined]
             actuated_joint_names=dev.actuated_joint_names,  # type: ignore[attr-defined]
         )
-        runner = LoopRunner(
-            k,
-            dev,  # type: ignore[arg-type]
-            paced=False,
-            handle_signals=False,
-            compiled=compiled,
-        )
+        engine = SessionEngine(k, dev, compiled=compiled)  # type: ignore[arg-type]
         c0 = time.process_time()
-        res = runner.run()
+        res = run_headless(engine)
         out[key] = res.duration_s / res.wall_s
         out[key + "_cpu"] = res.duration_s / (time.process_time() - c0)
         if compiled:
-            fast = runner.fast_path
-            out["compiled_share"] = (fast.ticks_compiled if fast else 0) / max(res.ticks, 1)
+            out["compiled_share"] = res.ticks_compiled / max(res.ticks, 1)
     return out
-
-
-def bench_paced(paced_s: float, policy: str) -> dict[str, Any]:
-    import sim
-
-    os.environ["EXO_REALTIME"] = policy
-    dev = sim.SimulatedExo(
-        "full-7dof", patient=PATIENT, scenario="suspended", seed=0, intent="none"
-    )
-    spec = SessionSpec(
-        device="full-7dof", scenario="suspended", duration_s=paced_s, patient=PATIENT
-    )
-    k = build_kernel(
-        spec,
-        load_device("full-7dof"),
-        joint_names=dev.joint_names,
-        actuated_joint_names=dev.actuated_joint_names,
-    )
-    runner = LoopRunner(k, dev, paced=True)
-    res = runner.run()
-    lat = res.telemetry.as_columns()["lateness_s"]
-    st = runner.realtime_status
-    return {
-        "policy": f"{policy} → {st.policy if st else '?'}",
-        "p50_ms": float(np.median(lat) * 1e3),
-        "p99_ms": float(np.percentile(lat, 99) * 1e3),
-        "max_ms": float(lat.max() * 1e3),
-        "over_2ms": int(np.sum(lat > 2e-3)),
-        "overruns": res.overruns,
-        "missed": res.missed_ticks,
-        "ticks": res.ticks,
-    }
 
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--ticks", type=int, default=20000)
     ap.add_argument("--session-s", type=float, default=600.0, help="headless session length")
-    ap.add_argument("--paced-s", type=float, default=10.0, help="paced run length (issue: 60)")
-    ap.add_argument("--paced-policies", default="auto", help="EXO_REALTIME values, e.g. auto,off")
     ap.add_argument("--skip-sim", action="store_true")
     a = ap.parse_args()
     print(f"load average {os.getloadavg()[0]:.2f} on {os.cpu_count()} CPUs")
@@ -240,15 +198,6 @@ def main() -> None:
         f"   (raw mj_step {r['raw_mj_step_cpu']:6.1f}×; beyond the step"
         f" {(1.0 / r['session_cpu'] - 1.0 / r['raw_mj_step_cpu']) * 1e3:.1f} µs/tick)"
     )
-    for policy in a.paced_policies.split(","):
-        p = bench_paced(a.paced_s, policy.strip())
-        print(
-            f"paced  1 kHz {a.paced_s:.0f} s, EXO_REALTIME={p['policy']}:"
-            f" lateness p50 {p['p50_ms']:.3f} ms, p99 {p['p99_ms']:.3f} ms,"
-            f" max {p['max_ms']:.3f} ms, ticks > 2 ms late {p['over_2ms']},"
-            f" overruns {p['overruns']}, missed periods {p['missed']}"
-            f"   (goal p99 ≤ 0.5 ms, none > 2 ms; load {os.getloadavg()[0]:.2f})"
-        )
 
 
 if __name__ == "__main__":

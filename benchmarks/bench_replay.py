@@ -15,7 +15,7 @@
    (``backend.cli.resimulate.resimulate`` on a recorded folder: run, write, check the
    telemetry), in-process and as the command itself in a fresh process (``exo_resimulate_
    process``: start-up, imports and the compiled tick's load from numba's cache included).
-   Target ≥ 50× real time. Floors: the bare loop (``LoopRunner(paced=False)``
+   Target ≥ 50× real time. Floors: the bare loop (``run_headless`` of the engine
    on the same plan: what the re-simulation path adds is the difference) and bare
    ``mujoco.mj_step`` of the same model, same steps. Two lengths (``--resim-s 20,300``): a
    run has fixed costs (model, plan, kernel, report: ~0.2 s in-process; the command's start
@@ -63,7 +63,7 @@ def synthetic_session(minutes: float, seed: int = 0) -> dict[str, np.ndarray]:
     """A recorded-looking full-7dof session: gait references, tracking error, torques, feet."""
     from tests.therapy.test_gait import synth_walk
     from therapy.devices import load_device
-    from therapy.loop import telemetry_columns
+    from therapy.telemetry import telemetry_columns
 
     rng = np.random.default_rng(seed)
     fs = 1000.0
@@ -177,11 +177,11 @@ def bench_resim(duration_s: float, setting: str = "treadmill") -> dict[str, Any]
     import mujoco
 
     from backend.cli.resimulate import resimulate
-    from backend.cli.simulate import make_device
     from backend.services import simulations as sims
-    from therapy.devices import load_device
-    from therapy.loop import LoopRunner, SessionSpec, build_kernel
+    from backend.services.headless import make_device
+    from therapy.engine import compile_session, run_headless
     from therapy.metrics import dumps_report
+    from therapy.plan import SessionPlan
 
     if setting == "treadmill":
         # the device's treadmill walking default (the normative Free gait is refused there)
@@ -196,18 +196,8 @@ def bench_resim(duration_s: float, setting: str = "treadmill") -> dict[str, Any]
     sims.run_plan(sims.normalise_plan({**plan, "duration_s": 0.05}))  # warm imports/caches
 
     def bare_loop() -> Any:
-        spec = SessionSpec.from_dict(plan)
-        exo = make_device(spec)
-        kernel = build_kernel(
-            spec,
-            load_device(spec.device),
-            joint_names=exo.joint_names,
-            actuated_joint_names=exo.actuated_joint_names,
-        )
-        try:
-            return LoopRunner(kernel, exo, paced=False, handle_signals=False).run()
-        finally:
-            exo.close()
+        spec = SessionPlan.from_dict(plan)
+        return run_headless(compile_session(spec, make_device(spec)))
 
     loop_result, loop_w, loop_c = _timed(bare_loop)
     with tempfile.TemporaryDirectory() as tmp:
@@ -229,7 +219,7 @@ def bench_resim(duration_s: float, setting: str = "treadmill") -> dict[str, Any]
         proc = subprocess.run(cmd, capture_output=True, text=True, check=False)
         cli_w, cli_c = time.perf_counter() - w0, _child_cpu_s() - c0
     simulated = float(report["duration_s"])
-    exo = make_device(SessionSpec.from_dict(plan))
+    exo = make_device(SessionPlan.from_dict(plan))
     model, data = exo.model, exo.data
     steps = int(round(simulated / model.opt.timestep))
 

@@ -5,7 +5,7 @@
 Floor: a spawned process, at the workers' priority and scheduling class (``EXO_REALTIME``:
 auto → SCHED_FIFO where allowed, off → nice only), that does nothing but sleep to a 1 kHz
 schedule (the best this host can pace). Run it with EXO_REALTIME=auto and =off to compare. Then the runner's worker with the runner-only test loop (runner overhead: pipe,
-telemetry, stream) and with the product loop (MuJoCo + therapy.loop). Prints tick lateness
+telemetry, stream) and with the product loop (MuJoCo + the session engine). Prints tick lateness
 p50/p99/max, the e-stop command → applied latency, and telemetry bytes vs raw float32.
 """
 

@@ -358,22 +358,22 @@ def _record_like_the_runner(
     plan: dict[str, Any], script: list[tuple[int, str, dict[str, Any]]], directory: Path
 ) -> list[dict[str, Any]]:
     """A clinic session as the session runner's worker records it, without its 1 kHz pacing:
-    the worker's own loop (``runner.TherapyLoop``) stepped tick by tick, each command applied
+    the session engine the worker steps stepped tick by tick, each command applied
     before its tick's step (as ``runner._run_loop`` drains its pipe), telemetry through the
     telemetry store's writer. Returns the events in the order the database gets them: the
     API's request record (no tick), then the worker's record of applying it (t_s = tick·dt;
     ``estop_applied`` with the tick; pause/resume with the tick)."""
-    from backend.cli.simulate import make_device
-    from backend.services.runner import TherapyLoop
-    from therapy.loop import SessionSpec
+    from backend.services.headless import make_device
+    from therapy.engine import compile_session
+    from therapy.plan import SessionPlan
 
-    spec = SessionSpec.from_dict(plan)
-    loop = TherapyLoop(spec, make_device(spec))
+    spec = SessionPlan.from_dict(plan)
+    loop = compile_session(spec, make_device(spec))
     writer = store.TelemetryWriter(directory, loop.columns, dt_s=spec.dt_s)
     events: list[dict[str, Any]] = [{"kind": "start", "t_s": None, "data": {}}]
     todo = sorted(script, key=lambda c: c[0])
     k = 0
-    loop.device.start()
+    loop.start()
     while not loop.finished:
         while todo and todo[0][0] == k:
             _, kind, payload = todo.pop(0)

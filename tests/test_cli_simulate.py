@@ -200,7 +200,7 @@ def test_mode_and_fault_names_are_written_as_the_row_by_row_names_would_be(
     import pyarrow as pa
 
     from backend.cli.simulate import write_parquet
-    from therapy.loop import FAULT_NAMES, MODE_NAMES
+    from therapy.telemetry import FAULT_NAMES, MODE_NAMES
 
     rng = np.random.default_rng(3)
     mode = np.concatenate([[3.0, 3.0, 1.0, 99.0], rng.choice([1.0, 2.0, 20.0, 21.0], 500)])

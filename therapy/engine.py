@@ -27,6 +27,7 @@ from typing import Any, Protocol
 import numpy as np
 from numpy.typing import NDArray
 
+from therapy.commands import COMMANDS
 from therapy.device import (
     BeltDevice,
     CompiledTickProvider,
@@ -43,8 +44,6 @@ from therapy.telemetry import FAULT_NAMES, MODE_NAMES, Telemetry
 FloatArray = NDArray[np.float64]
 #: (kind, t_s, data) of what happened in a session: fault, device_fault, auto_stop, mode_change.
 Event = tuple[str, float | None, dict[str, Any]]
-#: The commands a session takes between two ticks.
-COMMANDS: tuple[str, ...] = ("pause", "resume", "stop", "estop", "set_parameters")
 
 
 def compile_session(

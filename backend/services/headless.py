@@ -12,9 +12,9 @@ from collections.abc import Callable, Mapping
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
-import numpy as np
-
 if TYPE_CHECKING:
+    import numpy as np
+
     from therapy.engine import HeadlessRun
     from therapy.plan import SessionPlan
     from therapy.telemetry import Telemetry
@@ -53,6 +53,8 @@ def stored_columns(telemetry: Telemetry) -> dict[str, np.ndarray]:
 
     The round trip is done in place, through one float32 buffer, in the columns
     ``as_columns`` has just made for this call (two new arrays per column took ~45 % longer)."""
+    import numpy as np
+
     cols = telemetry.as_columns()
     out: dict[str, np.ndarray] = {}
     buffer: np.ndarray | None = None
@@ -121,6 +123,7 @@ def _label_array(values: np.ndarray, label_of: Callable[[Any], str]) -> Any:
     """Codes → a dictionary array of their names, value for value the array
     ``pa.array([label_of(v) for v in values]).dictionary_encode()`` (dictionary in order of
     first appearance), with ``label_of`` called once per distinct code, not once per row."""
+    import numpy as np
     import pyarrow as pa
 
     codes, first, inverse = np.unique(np.asarray(values), return_index=True, return_inverse=True)
@@ -152,6 +155,7 @@ def _fault_label(code: Any) -> str:
 def write_parquet(path: Path, columns: Mapping[str, np.ndarray]) -> None:
     """The columns → ``telemetry.parquet``: ``t_s`` float64, ``tick`` int64, ``mode`` /
     ``fault`` as names (dictionary-encoded), the rest float32."""
+    import numpy as np
     import pyarrow as pa
     import pyarrow.parquet as pq
 

@@ -49,6 +49,7 @@ from pathlib import Path
 from typing import Any
 
 from backend.services import headless
+from therapy.commands import Command
 
 PATIENT_AXES: tuple[str, ...] = ("height_m", "mass_kg", "strength_pct", "spasticity")
 #: Where a short axis name goes in the plan (see also PARAMETER_SHORTHANDS).
@@ -1111,22 +1112,6 @@ _REQUEST_KIND = {
     "estop": "estop",
 }
 CONTROL_DT_S = 0.001
-
-
-@dataclass(frozen=True)
-class Command:
-    """One in-session command: applied before tick ``tick`` (as the session runner does: its
-    worker drains its command pipe at the start of every tick, before the control step)."""
-
-    tick: int
-    kind: str  # one of COMMAND_KINDS
-    parameters: Mapping[str, Any] = field(default_factory=dict)  # set_parameters only
-
-    def as_dict(self) -> dict[str, Any]:
-        out: dict[str, Any] = {"tick": self.tick, "kind": self.kind}
-        if self.kind == "set_parameters":
-            out["parameters"] = dict(self.parameters)
-        return out
 
 
 def _event_tick(event: Mapping[str, Any], dt_s: float) -> int | None:

@@ -274,10 +274,10 @@ def test_worker_makes_the_device_safe_when_its_server_dies(tmp_path: Path) -> No
 
 
 def test_the_product_loop_runs_on_the_simulator_in_a_worker(tmp_path: Path) -> None:
-    """Default factory: device_factory's SimulatedExo driven by therapy.loop, end to end."""
-    from therapy.loop import MODE_NAMES, telemetry_columns
+    """Default factory: device_factory's SimulatedExo driven by the session engine, end to end."""
+    from therapy.telemetry import MODE_NAMES, telemetry_columns
 
-    runner = ProcessSessionRunner()  # EXO_DEVICE=sim, therapy.loop
+    runner = ProcessSessionRunner()  # EXO_DEVICE=sim, the session engine
     sink = Sink()
     s = spec(tmp_path, duration_s=1.0)
     # full-7dof's walking default on the treadmill (its normative gait there is refused)

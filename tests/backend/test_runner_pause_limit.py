@@ -1,4 +1,4 @@
-"""The runner's loop (`backend.services.runner.TherapyLoop`, what the worker steps): a pause
+"""The session engine as the worker steps it (`therapy.engine.SessionEngine`): a pause
 past `therapy.loop.MAX_PAUSED_S` ends the session as a stop, recorded as an ``auto_stop`` event
 that re-simulation does not re-apply as a command (its kernel makes the same stop itself)."""
 
@@ -8,9 +8,9 @@ import pytest
 
 import therapy.loop
 from backend.services.device_factory import make_session_device
-from backend.services.runner import TherapyLoop
 from backend.services.simulations import command_schedule, run_as_the_runner_did
-from therapy.loop import SessionSpec
+from therapy.engine import compile_session
+from therapy.plan import SessionPlan
 
 PLAN = {
     "device": "treadmill-3dof", "scenario": "suspended", "mode": "passive",
@@ -24,9 +24,9 @@ def test_a_long_pause_stops_the_runner_session_and_is_recorded(
     monkeypatch: pytest.MonkeyPatch,
 ) -> None:
     monkeypatch.setattr(therapy.loop, "MAX_PAUSED_S", 1.0)
-    spec = SessionSpec.from_dict(dict(PLAN))
-    loop = TherapyLoop(spec, make_session_device(spec))
-    loop.device.start()
+    spec = SessionPlan.from_dict(dict(PLAN))
+    loop = compile_session(spec, make_session_device(spec))
+    loop.start()
     events: list[dict[str, object]] = [{"kind": "start", "t_s": None, "data": {}}]
     k = 0
     try:

@@ -1,10 +1,10 @@
 """The one place the golden tests call product code: how sessions run today, as small functions
 that a refactor of the session-running code can point at its new engine.
 
-- `simulate`: what ``exo simulate`` does with a plan (``backend.cli.simulate``).
-- `server_session`: what a server session does with a seam spec and in-session commands, unpaced
-  and with zero lateness: the worker's loop (``backend.services.runner.TherapyLoop``, stepped by
-  ``backend.services.simulations.run_as_the_runner_did``) and the server's report
+- `simulate`: what ``exo simulate`` does with a plan (``backend.services.headless``).
+- `server_session`: what a server session does with a session record and in-session commands,
+  unpaced and with zero lateness: the session engine with the worker's commands
+  (``backend.services.simulations.run_as_the_runner_did``) and the server's report
   (``backend.services.runner.compute_report``).
 
 Both return the telemetry columns as stored (float32 round trip except ``t_s`` / ``tick``) and
@@ -34,7 +34,7 @@ def canonical(report: Mapping[str, Any] | None) -> Any:
 
 def resolve_plan(plan: Mapping[str, Any]) -> dict[str, Any]:
     """The resolved plan (what ``exo simulate`` writes to plan.json)."""
-    from backend.cli.simulate import normalise_plan
+    from backend.services.headless import normalise_plan
 
     out: dict[str, Any] = json.loads(json.dumps(normalise_plan(dict(plan)).to_dict()))
     return out
@@ -44,7 +44,7 @@ def simulate(plan: Mapping[str, Any]) -> tuple[dict[str, np.ndarray], dict[str, 
     """``exo simulate --plan`` of ``plan`` (sim backend): (columns, report as in report.json,
     without the wall-clock figures that go to run.json). ValueError: the refusal ``exo
     simulate`` prints (a bad field, or a plan `therapy.feasibility` knows would fault)."""
-    from backend.cli.simulate import make_device, normalise_plan, run_plan
+    from backend.services.headless import make_device, normalise_plan, run_plan
     from therapy.devices import load_device
     from therapy.feasibility import require_feasible
 
@@ -57,10 +57,10 @@ def simulate(plan: Mapping[str, Any]) -> tuple[dict[str, np.ndarray], dict[str, 
 
 
 def seam_plan(seam_spec: Mapping[str, Any]) -> dict[str, Any]:
-    """The loop plan the runner builds from a seam spec (``runner.loop_spec``)."""
-    from backend.services.runner import loop_spec
+    """The plan the runner builds from a session record (``SessionPlan.from_record``)."""
+    from therapy.plan import SessionPlan
 
-    out: dict[str, Any] = json.loads(json.dumps(loop_spec(seam_spec).to_dict()))
+    out: dict[str, Any] = json.loads(json.dumps(SessionPlan.from_record(seam_spec).to_dict()))
     return out
 
 

@@ -21,7 +21,9 @@ from therapy.control import (
     make_controller,
 )
 from therapy.devices import list_devices, load_device
-from therapy.loop import LoopRunner, SessionSpec, build_kernel
+from therapy.engine import SessionEngine, run_headless
+from therapy.loop import build_kernel
+from therapy.plan import SessionPlan
 
 sim = pytest.importorskip("sim")
 
@@ -33,7 +35,7 @@ def _passive_gait(
     device: str, friction: bool, duration_s: float = 5.0, speed: str = "Free"
 ) -> dict[str, float]:
     """Max tracking error (deg) per actuated joint: suspended, relaxed patient, 002's CTC."""
-    spec = SessionSpec(
+    spec = SessionPlan(
         device=device,
         scenario="suspended",
         duration_s=duration_s,
@@ -58,7 +60,7 @@ def _passive_gait(
         actuated_joint_names=exo.actuated_joint_names,
         **kw,
     )
-    result = LoopRunner(kernel, exo, paced=False).run()
+    result = run_headless(SessionEngine(kernel, exo))
     assert result.status == "completed", result.events
     cols = result.telemetry.as_columns()
     return {

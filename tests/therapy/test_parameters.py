@@ -11,7 +11,7 @@ from typing import Any
 import pytest
 
 from therapy import parameters as reg
-from therapy.loop import SessionSpec
+from therapy.plan import SessionPlan
 
 ROOT = Path(__file__).resolve().parents[2]
 
@@ -83,25 +83,39 @@ def test_sim_options_are_exactly_the_simulators() -> None:
     assert {f.name for f in fields(SimOptions)} | {"noise", "quantisation"} == reg.SIM_OPTIONS
 
 
-def test_the_runner_moves_exactly_the_registrys_spec_keys() -> None:
-    from backend.services import runner
-
-    assert runner._SPEC_KEYS_IN_PARAMETERS == reg.SPEC_KEYS_IN_PARAMETERS
-    spec_fields = {f.name for f in fields(SessionSpec)}
+def test_the_plan_moves_exactly_the_registrys_spec_keys() -> None:
+    """A record's parameters carry the plan fields of `SPEC_KEYS_IN_PARAMETERS`: each is a
+    plan field, and `SessionPlan.from_record` moves each one (and only those) out of them."""
+    spec_fields = {f.name for f in fields(SessionPlan)}
     assert set(reg.SPEC_KEYS_IN_PARAMETERS) <= spec_fields
+    values = {
+        "speed": "Slow",
+        "controller": "pid",
+        "seed": 4,
+        "scenario": "suspended",
+        "friction": False,
+        "sim": {"noise_q_rad": 1e-4},
+        "dt_s": 0.002,
+    }
+    assert set(values) == set(reg.SPEC_KEYS_IN_PARAMETERS)
+    plan = SessionPlan.from_record(
+        {"device": "full-7dof", "mode": "passive", "parameters": {**values, "guidance_pct": 60.0}}
+    )
+    for key, value in values.items():
+        assert getattr(plan, key) == value, key
+        assert key not in plan.parameters, key
+    assert plan.parameters["guidance_pct"] == 60.0
 
 
 def test_every_registered_plan_parameter_is_accepted() -> None:
     assert set(PLAN_EXAMPLE) == reg.PLAN_PARAMETERS
     for mode in ("passive", "active-assist", "active-resist", "mirror"):
-        spec = SessionSpec(mode=mode, scenario="suspended", parameters=dict(PLAN_EXAMPLE))
+        spec = SessionPlan(mode=mode, scenario="suspended", parameters=dict(PLAN_EXAMPLE))
         assert spec.parameters["guidance_pct"] == 60.0
-    SessionSpec(sim={"noise_q_rad": 1e-4, "spasticity": 0.2})
+    SessionPlan(sim={"noise_q_rad": 1e-4, "spasticity": 0.2})
 
 
 def test_every_api_parameter_reaches_the_spec() -> None:
-    from backend.services.runner import loop_spec
-
     api = {
         **PLAN_EXAMPLE,
         "speed": "Slow",
@@ -114,7 +128,7 @@ def test_every_api_parameter_reaches_the_spec() -> None:
         "mode": "active-assist",  # a live mode change recorded in a session's parameters
     }
     assert set(api) == reg.API_PARAMETERS | {"mode"}
-    spec = loop_spec({"device": "full-7dof", "mode": "passive", "parameters": api})
+    spec = SessionPlan.from_record({"device": "full-7dof", "mode": "passive", "parameters": api})
     assert (spec.speed, spec.controller, spec.seed, spec.dt_s) == ("Slow", "pid", 4, 0.002)
     assert spec.mode == "passive" and "mode" not in spec.parameters
 
@@ -139,7 +153,7 @@ def test_every_api_parameter_reaches_the_spec() -> None:
 )
 def test_an_unknown_name_is_refused_naming_it(kwargs: dict[str, Any], needles: list[str]) -> None:
     with pytest.raises(reg.UnknownParameterError) as err:
-        SessionSpec(**kwargs)
+        SessionPlan(**kwargs)
     message = str(err.value)
     assert "\n" not in message and reg.DOCS in message
     for needle in needles:
@@ -148,7 +162,7 @@ def test_an_unknown_name_is_refused_naming_it(kwargs: dict[str, Any], needles: l
 
 def test_a_plan_file_with_a_typo_is_refused() -> None:
     with pytest.raises(ValueError, match="guidence_pct"):
-        SessionSpec.from_dict({"mode": "active-assist", "parameters": {"guidence_pct": 40}})
+        SessionPlan.from_dict({"mode": "active-assist", "parameters": {"guidence_pct": 40}})
 
 
 def test_api_names_and_nested_sim_are_checked() -> None:

@@ -10,7 +10,10 @@ import pytest
 
 import therapy.loop
 from therapy.devices import load_device
-from therapy.loop import LoopRunner, SessionSpec, build_kernel
+from therapy.commands import Command
+from therapy.engine import SessionEngine, run_headless
+from therapy.loop import build_kernel
+from therapy.plan import SessionPlan
 
 sim = pytest.importorskip("sim")
 PATIENT = {"height_m": 1.70, "mass_kg": 70.0, "affected_side": "right"}
@@ -19,7 +22,7 @@ DURATION_S, PAUSE_AT_S, RESUME_AT_S = 8.0, 3.0, 5.5
 
 def _run(pause_at_s: float | None, resume_at_s: float | None) -> tuple[Any, dict[str, Any]]:
     device = "treadmill-3dof"
-    spec = SessionSpec(
+    spec = SessionPlan(
         device=device, scenario="suspended", patient=PATIENT, duration_s=DURATION_S,
         mode="passive", trajectory="gait", speed="Slow",
     )  # fmt: skip
@@ -30,17 +33,14 @@ def _run(pause_at_s: float | None, resume_at_s: float | None) -> tuple[Any, dict
         joint_names=exo.joint_names,
         actuated_joint_names=exo.actuated_joint_names,
     )
-    runner = LoopRunner(k, exo, paced=False, block_rows=10, handle_signals=False)
-
-    def on_block(cols: tuple[str, ...], rows: np.ndarray, wall: np.ndarray) -> None:
-        t = rows[-1, 0]
-        if pause_at_s is not None and abs(t - pause_at_s) < 0.005:
-            runner.send("pause")
-        if resume_at_s is not None and abs(t - resume_at_s) < 0.005:
-            runner.send("resume")
-
-    runner.on_block = on_block
-    res = runner.run()
+    # the pause and the resume apply before the tick at their time (1 ms ticks from t = 0)
+    commands = [
+        Command(round(t_s / spec.dt_s), kind)
+        for t_s, kind in ((pause_at_s, "pause"), (resume_at_s, "resume"))
+        if t_s is not None
+    ]
+    res = run_headless(SessionEngine(k, exo), commands=commands)
+    assert all(err is None for _cmd, err in res.command_outcomes), res.command_outcomes
     return res, res.telemetry.as_columns()
 
 

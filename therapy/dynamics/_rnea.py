@@ -15,12 +15,13 @@ import cmath
 import math
 import weakref
 from collections.abc import Callable
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
-from therapy.kinematics import DHChain
+if TYPE_CHECKING:  # the algorithms take the model; kinematics' chain calls them
+    from therapy.kinematics import DHChain
 
 Float = NDArray[np.float64]
 Arr = NDArray[Any]
