@@ -34,6 +34,7 @@ from therapy.control import Controller, ControlState, DynamicsModel, Reference
 from therapy.control._base import FloatArray, clip_into
 from therapy.control.laws import PDGravity
 from therapy.friction import StribeckFriction
+from therapy.parameters import retired_spelling_error
 from therapy.tracking_warning import PARAMETER_RANGES as TRACKING_WARNING_RANGES
 from therapy.trajectories import min_jerk
 
@@ -355,8 +356,6 @@ class ActiveAssistMode(Mode):
     def set_parameter(self, name: str, value: Any) -> None:
         if name == "guidance_pct":
             self._g.set(value)
-        elif name in ("band_rad", "tolerance_rad"):
-            self._band.set(value)
         elif name == "band_deg":
             self._band.set(math.radians(float(value)))
         elif name == "adaptive":
@@ -624,9 +623,9 @@ class ActiveResistMode(Mode):
         self.transparency.reset()
 
     def set_parameter(self, name: str, value: Any) -> None:
-        if name in ("resistance", "viscous_nm_s_per_rad"):
+        if name == "resistance":
             self._b.set(value)
-        elif name in ("stiffness", "stiffness_nm_per_rad"):
+        elif name == "stiffness_nm_per_rad":
             self._k.set(value)
         else:
             super().set_parameter(name, value)
@@ -837,6 +836,9 @@ def mode_parameters(mode: str, params: Mapping[str, Any]) -> dict[str, Any]:
     # the tracking-warning settings (judged from the telemetry, therapy.tracking_warning)
     spec.update(TRACKING_WARNING_RANGES)
     for key, value in params.items():
+        retired = retired_spelling_error(key)
+        if retired is not None:
+            raise ValueError(retired)
         if key in spec:
             lo, hi = spec[key]
             try:

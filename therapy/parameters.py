@@ -24,6 +24,7 @@ No imports of ``sim`` here: the API process must not load MuJoCo to check a name
 from __future__ import annotations
 
 import difflib
+import math
 from collections.abc import Iterable, Mapping
 from typing import Any
 
@@ -71,9 +72,18 @@ SPEC_KEYS_IN_PARAMETERS: tuple[str, ...] = (
     "dt_s",
 )
 
-LIVE_ONLY_PARAMETERS: frozenset[str] = frozenset(
-    {"mode", "band_rad", "tolerance_rad", "viscous_nm_s_per_rad", "stiffness"}
-)
+LIVE_ONLY_PARAMETERS: frozenset[str] = frozenset({"mode"})
+
+#: Spellings no longer accepted → the one name each parameter has, and the factor from the old
+#: value's unit to the kept one's. Refused in plans and live changes with a message naming
+#: the kept name; sessions recorded with them are rewritten (`upgrade_spellings`: the
+#: database by its migration, a recording's events when they are replayed).
+RETIRED_SPELLINGS: dict[str, tuple[str, float]] = {
+    "band_rad": ("band_deg", 180.0 / math.pi),
+    "tolerance_rad": ("band_deg", 180.0 / math.pi),
+    "viscous_nm_s_per_rad": ("resistance", 1.0),
+    "stiffness": ("stiffness_nm_per_rad", 1.0),
+}
 
 SIM_OPTIONS: frozenset[str] = frozenset(
     {
@@ -124,7 +134,35 @@ class UnknownParameterError(ValueError):
     """A name the session does not know; the message names it and the accepted ones."""
 
 
+def retired_spelling_error(key: str) -> str | None:
+    """The refusal of a retired spelling, naming the kept name (None if ``key`` is not one)."""
+    kept = RETIRED_SPELLINGS.get(key)
+    if kept is None:
+        return None
+    return f"parameter {key!r} is no longer accepted: use {kept[0]!r} ({DOCS})"
+
+
+def upgrade_spellings(parameters: Mapping[str, Any]) -> dict[str, Any]:
+    """``parameters`` with each retired spelling replaced by its kept name, the value
+    converted to the kept name's unit (a recorded session's, so that it replays)."""
+    out: dict[str, Any] = {}
+    for key, value in parameters.items():
+        kept = RETIRED_SPELLINGS.get(key)
+        if kept is None:
+            out[key] = value
+        elif kept[0] not in parameters:
+            try:
+                out[kept[0]] = float(value) * kept[1]
+            except (TypeError, ValueError):
+                out[kept[0]] = value
+    return out
+
+
 def _refusal(where: str, unknown: Iterable[str], accepted: frozenset[str], hint: str) -> str:
+    for key in sorted(unknown):
+        retired = retired_spelling_error(key)
+        if retired is not None:
+            return f"{where}: {retired}"
     parts = []
     for key in sorted(unknown):
         close = difflib.get_close_matches(key, sorted(accepted), n=1, cutoff=0.75)

@@ -50,6 +50,7 @@ from typing import Any
 
 from backend.services import headless
 from therapy.commands import Command
+from therapy.parameters import upgrade_spellings
 
 PATIENT_AXES: tuple[str, ...] = ("height_m", "mass_kg", "strength_pct", "spasticity")
 #: Where a short axis name goes in the plan (see also PARAMETER_SHORTHANDS).
@@ -1152,7 +1153,8 @@ def command_schedule(
             params: dict[str, Any] = {}
             if name == "set_parameters":
                 raw = data.get("parameters", data) if isinstance(data, Mapping) else {}
-                params = {k: v for k, v in dict(raw).items() if k != "tick"}
+                # a recording may hold a spelling since retired: replayed under its kept name
+                params = upgrade_spellings({k: v for k, v in dict(raw).items() if k != "tick"})
             placed.append((tick, order, Command(tick, name, params)))
             applied[name] += 1
         elif kind in _REQUEST_KIND and order > last_start:
