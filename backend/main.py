@@ -1,17 +1,21 @@
 """The FastAPI application: ``create_app(settings)`` builds one with every router.
 
-On creation it applies the Alembic migrations; on start-up (lifespan) it builds the session
-runner, marks sessions a previous process left running as ``interrupted`` and stores what the
-runner recovered of them; on shutdown it stops every session safely.
+On creation it applies the Alembic migrations; on start-up (lifespan) it builds the server's
+services — the session runner, the stream hub (live charts), the viewer manager (3D views) and
+the simulation job manager — marks sessions a previous process left running as ``interrupted``
+and stores what the runner recovered of them; on shutdown it ends the streams and views, stops
+the simulation jobs and then every session safely. Routes reach the services only through the
+dependencies of ``backend.api.deps``.
 """
 
 from __future__ import annotations
 
+import asyncio
 import gc
 import logging
 from collections.abc import AsyncIterator, Awaitable, Callable, MutableMapping
 from contextlib import asynccontextmanager
-from typing import Any
+from typing import Any, cast
 
 from fastapi import FastAPI
 from fastapi.middleware.cors import CORSMiddleware
@@ -26,6 +30,9 @@ from backend.db.migrate import upgrade
 from backend.db.session_sink import DbSessionSink
 from backend.security import RateLimiter
 from backend.services import SessionRunner
+from backend.services.simulations import JobLimits, JobManager
+from backend.services.streaming import StreamHub, TelemetrySource
+from backend.services.viewer import ViewerManager
 
 log = logging.getLogger("backend")
 
@@ -79,6 +86,28 @@ def default_runner(settings: Settings) -> SessionRunner:
     return runner
 
 
+def default_jobs(
+    settings: Settings, *, limits: JobLimits | None = None, execute: bool | None = None
+) -> JobManager:
+    """The simulation job manager (state under ``data_dir/simulations``). A server started
+    without a runner (``start_runner=False``) runs no simulations either unless ``execute``."""
+    return JobManager(
+        settings.data_dir / "simulations",
+        limits=limits,
+        execute=settings.start_runner if execute is None else execute,
+    )
+
+
+class NoLiveSessions:
+    """The stream hub's source in a server without a runner: no session is live."""
+
+    def subscribe(self, session_id: int, *, max_queue: int = 64) -> Any:
+        raise KeyError(session_id)
+
+    def live_status(self, session_id: int) -> dict[str, Any] | None:
+        return None
+
+
 def recover_orphans(database: Database, runner: SessionRunner | None) -> list[int]:
     """Sessions left running/paused by a previous process → ``interrupted`` + what was saved."""
     with database.session() as db:
@@ -111,18 +140,31 @@ def create_app(
     settings: Settings | None = None,
     *,
     runner_factory: Callable[[Settings], SessionRunner] | None = None,
+    jobs_factory: Callable[[Settings], JobManager] | None = None,
 ) -> FastAPI:
-    """The ExoClinic API. ``settings`` default to the environment (``EXO_*``)."""
+    """The ExoClinic API. ``settings`` default to the environment (``EXO_*``); the factories
+    build the session runner (when ``settings.start_runner``) and the simulation job manager
+    (tests pass fakes here, or override the dependencies of ``backend.api.deps``)."""
     settings = settings or load_settings()
     database = Database(settings.resolved_database_url)
     if settings.run_migrations:
         upgrade(database.engine)
-    factory = runner_factory or default_runner
+    make_runner = runner_factory or default_runner
+    make_jobs = jobs_factory or default_jobs
 
     @asynccontextmanager
     async def lifespan(app: FastAPI) -> AsyncIterator[None]:
-        runner = factory(settings) if settings.start_runner else None
+        runner = make_runner(settings) if settings.start_runner else None
         app.state.runner = runner
+        # the hub and the views read the runner's telemetry on their own threads and post
+        # to this (the server's) event loop
+        source = NoLiveSessions() if runner is None else cast(TelemetrySource, runner)
+        hub = StreamHub(source, asyncio.get_running_loop())
+        viewers = ViewerManager()
+        jobs = make_jobs(settings)
+        app.state.stream_hub = hub
+        app.state.viewer_manager = viewers
+        app.state.simulations = jobs
         recover_orphans(app.state.db, runner)
         # Start-up objects (modules, models, routes: ~175k) live as long as the server: keep
         # them out of the collector's full passes, which otherwise stall the event loop for
@@ -133,9 +175,11 @@ def create_app(
             yield
         finally:
             gc.unfreeze()
-            simulations = getattr(app.state, "simulations", None)
-            if simulations is not None:  # analysis' job manager: stop batches with the server
-                simulations.close()
+            # Browsers' streams end (close 1000) and the 3D views stop — their threads joined,
+            # unsubscribed — before the runner itself shuts down; batches stop with the server.
+            await asyncio.to_thread(hub.close)
+            await asyncio.to_thread(viewers.close)
+            jobs.close()
             if runner is not None:
                 runner.shutdown()
             app.state.runner = None

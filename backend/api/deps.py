@@ -1,4 +1,10 @@
-"""Dependencies every route uses: the DB session, the current user, role checks, audit.
+"""Dependencies every route uses: the DB session, the current user, role checks, audit, and
+the server's services (session runner, stream hub, 3D viewers, simulation jobs).
+
+The services are built once in the app's lifespan (``backend.main``); a route reaches them only
+through the ``Annotated`` dependencies below (``RunnerDep``, ``StreamHubDep``, ``ViewerDep``,
+``JobsDep``...), so a test swaps one with ``app.dependency_overrides[get_runner] = ...`` or
+builds the app with its own factories (``create_app(runner_factory=..., jobs_factory=...)``).
 
 Other parts' routes (exports, stream, simulations) use these too::
 
@@ -21,6 +27,7 @@ from fastapi import Depends, HTTPException, Path, Request, status
 from fastapi.security import OAuth2PasswordBearer
 from sqlalchemy import select
 from sqlalchemy.orm import Session
+from starlette.requests import HTTPConnection
 
 from backend.api.principal import USERS_EPOCH, Principal, PrincipalCache
 from backend.config import Settings
@@ -29,7 +36,16 @@ from backend.db.audit_writer import AuditWriter, audit_values
 from backend.db.engine import Database
 from backend.db.models import Patient, TherapyPlan, TherapySession, User
 from backend.schemas.common import INT32_MAX
-from backend.security import TokenError, decode_access_token, decode_access_token_claims
+from backend.security import (
+    RateLimiter,
+    TokenError,
+    decode_access_token,
+    decode_access_token_claims,
+)
+from backend.services import SessionRunner, SessionSink
+from backend.services.simulations import JobManager
+from backend.services.streaming import StreamHub
+from backend.services.viewer import ViewerManager
 
 _Row = TypeVar("_Row")
 
@@ -38,14 +54,14 @@ API_PREFIX = "/api/v1"
 oauth2_scheme = OAuth2PasswordBearer(tokenUrl=f"{API_PREFIX}/auth/token", auto_error=False)
 
 
-async def get_settings(request: Request) -> Settings:
+async def get_settings(conn: HTTPConnection) -> Settings:
     # async: FastAPI runs a sync dependency on the threadpool (a thread hop for nothing)
-    settings: Settings = request.app.state.settings
+    settings: Settings = conn.app.state.settings
     return settings
 
 
-async def get_database(request: Request) -> Database:
-    database: Database = request.app.state.db
+async def get_database(conn: HTTPConnection) -> Database:
+    database: Database = conn.app.state.db
     return database
 
 
@@ -57,11 +73,64 @@ def get_db(request: Request) -> Iterator[Session]:
 
 
 SettingsDep = Annotated[Settings, Depends(get_settings)]
+DatabaseDep = Annotated[Database, Depends(get_database)]
 # scope="function": the transaction commits when the route returns, *before* the response is
 # sent (FastAPI's default for yield dependencies ends them after the response: a client could
 # hold a 201 for a write whose commit then failed, or read before it is committed).
 SessionDep = Annotated[Session, Depends(get_db, scope="function")]
 TokenDep = Annotated[str | None, Depends(oauth2_scheme)]
+
+
+# -- the server's services (built in the app's lifespan, ``backend.main``) --------------------
+# Every getter is async and works for HTTP and WebSocket routes alike (an HTTPConnection).
+
+
+async def get_optional_runner(conn: HTTPConnection) -> SessionRunner | None:
+    """The session runner, or None in a server started without one (``start_runner=False``)."""
+    runner: SessionRunner | None = getattr(conn.app.state, "runner", None)
+    return runner
+
+
+async def get_runner(conn: HTTPConnection) -> SessionRunner:
+    """The session runner; 409 in a server started without one."""
+    runner = await get_optional_runner(conn)
+    if runner is None:
+        raise crud.ConflictError("no session runner in this server (started without one)")
+    return runner
+
+
+async def get_session_sink(conn: HTTPConnection) -> SessionSink:
+    sink: SessionSink = conn.app.state.session_sink
+    return sink
+
+
+async def get_stream_hub(conn: HTTPConnection) -> StreamHub:
+    hub: StreamHub = conn.app.state.stream_hub
+    return hub
+
+
+async def get_viewers(conn: HTTPConnection) -> ViewerManager:
+    manager: ViewerManager = conn.app.state.viewer_manager
+    return manager
+
+
+async def get_jobs(conn: HTTPConnection) -> JobManager:
+    jobs: JobManager = conn.app.state.simulations
+    return jobs
+
+
+async def get_login_limiter(conn: HTTPConnection) -> RateLimiter:
+    limiter: RateLimiter = conn.app.state.login_limiter
+    return limiter
+
+
+OptionalRunnerDep = Annotated[SessionRunner | None, Depends(get_optional_runner)]
+RunnerDep = Annotated[SessionRunner, Depends(get_runner)]
+SessionSinkDep = Annotated[SessionSink, Depends(get_session_sink)]
+StreamHubDep = Annotated[StreamHub, Depends(get_stream_hub)]
+ViewerDep = Annotated[ViewerManager, Depends(get_viewers)]
+JobsDep = Annotated[JobManager, Depends(get_jobs)]
+LoginLimiterDep = Annotated[RateLimiter, Depends(get_login_limiter)]
 
 
 def client_ip(request: Request) -> str:

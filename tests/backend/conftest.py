@@ -181,11 +181,19 @@ def token_for(user_id: int) -> str:
 
 @pytest.fixture
 def make_api(make_settings: SettingsFactory, db_url: str) -> Iterator[ApiFactory]:
-    """Build an app on the test database: ``make_api(start_runner=False, **settings)``."""
+    """Build an app on the test database: ``make_api(start_runner=False, **settings)``;
+    ``runner_factory`` / ``jobs_factory`` build its services (``create_app``'s factories)."""
     opened: list[TestClient] = []
 
-    def build(**overrides: Any) -> Api:
-        app = create_app(make_settings(**overrides))
+    def build(
+        *,
+        runner_factory: Callable[[Settings], Any] | None = None,
+        jobs_factory: Callable[[Settings], Any] | None = None,
+        **overrides: Any,
+    ) -> Api:
+        app = create_app(
+            make_settings(**overrides), runner_factory=runner_factory, jobs_factory=jobs_factory
+        )
         client = TestClient(app)
         client.__enter__()
         opened.append(client)

@@ -11,6 +11,7 @@ from pathlib import Path
 from typing import Any
 
 from backend.api.devices import device_names, with_gait_defaults
+from backend.main import default_jobs
 from tests.backend.conftest import Api, ApiFactory, patient_body
 from therapy import parameters as reg
 
@@ -87,9 +88,8 @@ def test_values_keep_their_own_checks(api: Api) -> None:
 
 
 def _simulations(make_api: ApiFactory) -> Api:
-    api = make_api()
-    api.app.state.simulation_execute = False  # accepted or refused, nothing runs
-    return api
+    # accepted or refused, nothing runs
+    return make_api(jobs_factory=lambda s: default_jobs(s, execute=False))
 
 
 def test_simulations_refuse_unknown_and_nested_sim_keys(make_api: ApiFactory) -> None:

@@ -5,6 +5,7 @@ from __future__ import annotations
 import time
 from typing import Any
 
+from backend.main import default_jobs
 from backend.services.simulations import JobLimits
 from tests.backend.conftest import Api, ApiFactory
 
@@ -25,10 +26,7 @@ LIMITS = JobLimits(
 
 
 def _api(make_api: ApiFactory, *, execute: bool) -> Api:
-    api = make_api()
-    api.app.state.simulation_limits = LIMITS
-    api.app.state.simulation_execute = execute
-    return api
+    return make_api(jobs_factory=lambda s: default_jobs(s, limits=LIMITS, execute=execute))
 
 
 def _wait(api: Api, job_id: str, who: str, timeout_s: float = 90.0) -> dict[str, Any]:

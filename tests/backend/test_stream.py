@@ -140,9 +140,8 @@ def db_url(tmp_path_factory: pytest.TempPathFactory) -> Iterator[str]:
 @pytest.fixture
 def live(make_api: ApiFactory) -> Iterator[tuple[Api, FakeRunner, int]]:
     """An app whose runner is a FakeRunner, with one running session of ther1's patient."""
-    api = make_api()
     runner = FakeRunner()
-    api.app.state.runner = runner
+    api = make_api(start_runner=True, runner_factory=lambda _: runner)
     pid = api.post("/api/v1/patients", "ther1", json=patient_body()).json()["id"]
     sid = api.post(
         "/api/v1/sessions",

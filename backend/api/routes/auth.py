@@ -6,12 +6,19 @@ from typing import Annotated, Any
 
 from fastapi import APIRouter, Form, HTTPException, Request, status
 
-from backend.api.deps import CurrentUser, SessionDep, SettingsDep, audit, client_ip
+from backend.api.deps import (
+    CurrentUser,
+    LoginLimiterDep,
+    SessionDep,
+    SettingsDep,
+    audit,
+    client_ip,
+)
 from backend.api.errors import error_responses
 from backend.db import crud
 from backend.schemas.common import clean_text
 from backend.schemas.users import Token
-from backend.security import RateLimiter, create_access_token, verify_password
+from backend.security import create_access_token, verify_password
 
 router = APIRouter(prefix="/auth", tags=["auth"])
 
@@ -28,6 +35,7 @@ def login(
     request: Request,
     db: SessionDep,
     settings: SettingsDep,
+    limiter: LoginLimiterDep,
     username: Annotated[str, Form(min_length=1, max_length=64, pattern=r"^[^\x00]*$")],
     password: FormText,
     grant_type: Annotated[str | None, Form(pattern=r"^password$")] = None,
@@ -38,7 +46,6 @@ def login(
         clean_text(password)
     except ValueError as exc:
         raise ValueError(f"username/password: {exc}") from exc
-    limiter: RateLimiter = request.app.state.login_limiter
     keys = (f"user:{username.lower()}", f"ip:{client_ip(request)}")
     wait_s = max(limiter.retry_after_s(k) for k in keys)
     if wait_s > 0:

@@ -2,10 +2,10 @@
 
 from __future__ import annotations
 
-from fastapi import APIRouter, Request
+from fastapi import APIRouter
 from sqlalchemy import text
 
-from backend.api.deps import SessionDep
+from backend.api.deps import OptionalRunnerDep, SessionDep
 from backend.schemas.common import HealthOut, HostHealthOut
 
 router = APIRouter(tags=["health"])
@@ -24,9 +24,8 @@ _pkg_version = _version()
 
 
 @router.get("/health", response_model=HealthOut)
-def health(request: Request, db: SessionDep) -> HealthOut:
+def health(db: SessionDep, runner: OptionalRunnerDep) -> HealthOut:
     db.execute(text("SELECT 1"))
-    runner = getattr(request.app.state, "runner", None)
     host_status = getattr(runner, "host_status", None)
     return HealthOut(
         status="ok",

@@ -13,14 +13,13 @@ user (jobs queued or running) 429. Another user's job is 404, never 403.
 
 from __future__ import annotations
 
-import threading
 from typing import Annotated, Any, Literal
 
 from fastapi import APIRouter, Depends, HTTPException, Path, Request, status
 from fastapi.responses import FileResponse
 from pydantic import BaseModel, ConfigDict, Field, model_validator
 
-from backend.api.deps import SessionDep, SettingsDep, audit, require_roles
+from backend.api.deps import JobsDep, SessionDep, audit, require_roles
 from backend.api.errors import error_responses
 from backend.db.models import User
 from backend.services import simulations as sims
@@ -79,31 +78,6 @@ class SimulationResultsOut(BaseModel):
     id: str
     rows: list[dict[str, Any]]
     reports: list[dict[str, Any] | None]
-
-
-_CREATE_LOCK = threading.Lock()
-
-
-def get_jobs(request: Request, settings: SettingsDep) -> sims.JobManager:
-    """The app's job manager, created on first use (state under data_dir/simulations)."""
-    state = request.app.state
-    with _CREATE_LOCK:
-        return _jobs_locked(state, settings)
-
-
-def _jobs_locked(state: Any, settings: Any) -> sims.JobManager:
-    manager: sims.JobManager | None = getattr(state, "simulations", None)
-    if manager is None:
-        limits = getattr(state, "simulation_limits", None) or sims.JobLimits()
-        # A server started without a runner (start_runner=False) runs no simulations either,
-        # unless app.state.simulation_execute says otherwise.
-        execute = bool(getattr(state, "simulation_execute", settings.start_runner))
-        manager = sims.JobManager(settings.data_dir / "simulations", limits=limits, execute=execute)
-        state.simulations = manager
-    return manager
-
-
-JobsDep = Annotated[sims.JobManager, Depends(get_jobs)]
 
 
 def _out(job: sims.Job) -> SimulationJobOut:

@@ -11,31 +11,23 @@ from __future__ import annotations
 import asyncio
 import contextlib
 import json
-from collections.abc import AsyncIterator
-from typing import Any
 
 from fastapi import APIRouter, HTTPException, WebSocket, WebSocketDisconnect
 from starlette.concurrency import run_in_threadpool
 
-from backend.api.deps import authenticate_token, get_session_for_user
+from backend.api.deps import (
+    DatabaseDep,
+    SettingsDep,
+    StreamHubDep,
+    authenticate_token,
+    get_session_for_user,
+)
+from backend.config import Settings
+from backend.db.engine import Database
 from backend.schemas.common import INT32_MAX
-from backend.services.streaming import StreamHub, pump
+from backend.services.streaming import pump
 
-
-@contextlib.asynccontextmanager
-async def close_streams_on_shutdown(app: Any) -> AsyncIterator[None]:
-    """Part of the app's lifespan (FastAPI merges an included router's): at server shutdown
-    every browser's stream ends (close 1000), the feed threads stop and unsubscribe, before the
-    runner's own shutdown (the app's lifespan exits after this one)."""
-    try:
-        yield
-    finally:
-        hub: StreamHub | None = getattr(app.state, "stream_hub", None)
-        if hub is not None:
-            await asyncio.to_thread(hub.close)
-
-
-router = APIRouter(tags=["stream"], lifespan=close_streams_on_shutdown)
+router = APIRouter(tags=["stream"])
 
 FIRST_MESSAGE_TIMEOUT_S = 5.0
 CLOSE_UNAUTHENTICATED = 4401
@@ -45,21 +37,13 @@ CLOSE_NOT_LIVE = 4410
 STREAM_ROLES = ("therapist", "admin", "researcher")
 
 
-def get_hub(websocket: WebSocket) -> StreamHub:
-    """The app's stream hub, made on first use (needs the running event loop)."""
-    state = websocket.app.state
-    hub: StreamHub | None = getattr(state, "stream_hub", None)
-    if hub is None:
-        hub = StreamHub(state.runner, asyncio.get_running_loop())
-        state.stream_hub = hub
-    return hub
-
-
-def check_access(app: Any, token: str | None, session_id: int) -> int | None:
+def check_access(
+    database: Database, settings: Settings, token: str | None, session_id: int
+) -> int | None:
     """None when the token's user may watch the session, else the close code."""
-    with app.state.db.session() as db:
+    with database.session() as db:
         try:
-            user = authenticate_token(db, token, app.state.settings)
+            user = authenticate_token(db, token, settings)
         except HTTPException:
             return CLOSE_UNAUTHENTICATED
         if user.role not in STREAM_ROLES:
@@ -87,14 +71,21 @@ async def _first_message_token(websocket: WebSocket) -> str | None:
 
 
 @router.websocket("/sessions/{session_id}/stream")
-async def stream(websocket: WebSocket, session_id: int, token: str | None = None) -> None:
+async def stream(
+    websocket: WebSocket,
+    session_id: int,
+    database: DatabaseDep,
+    settings: SettingsDep,
+    hub: StreamHubDep,
+    token: str | None = None,
+) -> None:
     await websocket.accept()
     if not 1 <= session_id <= INT32_MAX:
         await websocket.close(CLOSE_NOT_FOUND, "no such session")
         return
     if token is None:
         token = await _first_message_token(websocket)
-    code = await run_in_threadpool(check_access, websocket.app, token, session_id)
+    code = await run_in_threadpool(check_access, database, settings, token, session_id)
     if code is not None:
         reason = {
             CLOSE_UNAUTHENTICATED: "not authenticated: pass ?token=<bearer token>",
@@ -103,7 +94,6 @@ async def stream(websocket: WebSocket, session_id: int, token: str | None = None
         }[code]
         await websocket.close(code, reason)
         return
-    hub = get_hub(websocket)
     try:
         client, header = await hub.connect(session_id)
     except KeyError:

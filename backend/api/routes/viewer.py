@@ -12,9 +12,7 @@ from __future__ import annotations
 
 import asyncio
 import contextlib
-from collections.abc import AsyncIterator
 from datetime import UTC, datetime, timedelta
-from typing import Any
 
 import httpx
 import jwt
@@ -26,8 +24,11 @@ from starlette.concurrency import run_in_threadpool
 from backend.api.deps import (
     API_PREFIX,
     CurrentUser,
+    OptionalRunnerDep,
     SessionDep,
     SessionIdPath,
+    SettingsDep,
+    ViewerDep,
     audit,
     get_session_for_user,
 )
@@ -35,21 +36,7 @@ from backend.api.errors import error_responses
 from backend.db.models import Patient
 from backend.services.viewer import ViewerManager
 
-
-@contextlib.asynccontextmanager
-async def close_viewers_on_shutdown(app: Any) -> AsyncIterator[None]:
-    """Part of the app's lifespan (FastAPI merges an included router's): at server shutdown the
-    3D views stop — render and feed threads joined, viser servers closed — before the runner's
-    own shutdown (the app's lifespan exits after this one)."""
-    try:
-        yield
-    finally:
-        manager: ViewerManager | None = getattr(app.state, "viewer_manager", None)
-        if manager is not None:
-            await asyncio.to_thread(manager.close)
-
-
-router = APIRouter(tags=["viewer"], lifespan=close_viewers_on_shutdown)
+router = APIRouter(tags=["viewer"])
 
 VIEWER_COOKIE = "exo_viewer"
 VIEWER_TOKEN_S = 600
@@ -64,14 +51,6 @@ class ViewerOut(BaseModel):
 
 def viewer_path(session_id: int) -> str:
     return f"{API_PREFIX}/sessions/{session_id}/viewer"
-
-
-def get_manager(app: Any) -> ViewerManager:
-    manager: ViewerManager | None = getattr(app.state, "viewer_manager", None)
-    if manager is None:
-        manager = ViewerManager()
-        app.state.viewer_manager = manager
-    return manager
 
 
 def make_viewer_token(*, user_id: int, session_id: int, secret: str, ttl_s: int) -> str:
@@ -110,18 +89,20 @@ def open_viewer(
     response: Response,
     db: SessionDep,
     user: CurrentUser,
+    settings: SettingsDep,
+    runner: OptionalRunnerDep,
+    viewers: ViewerDep,
 ) -> ViewerOut:
     """Start (or reuse) the session's 3D view and authorise this browser to load it."""
     row = get_session_for_user(db, user, session_id, request)
-    runner = getattr(request.app.state, "runner", None)
     if runner is None or row.status not in ("running", "paused"):
         raise HTTPException(409, f"session {session_id} is not live (status {row.status})")
     patient = db.get(Patient, row.patient_id)
     height_m = float(patient.height_m) if patient is not None else 1.70
     try:
-        get_manager(request.app).ensure(
+        viewers.ensure(
             session_id,
-            lambda: runner.subscribe(session_id, max_queue=8),
+            lambda: runner.subscribe(session_id, max_queue=8),  # type: ignore[attr-defined]
             device=row.device,
             height_m=min(max(height_m, 0.5), 2.5),
             mass_kg=float(patient.mass_kg) if patient is not None else 70.0,
@@ -135,7 +116,7 @@ def open_viewer(
     token = make_viewer_token(
         user_id=user.id,
         session_id=session_id,
-        secret=request.app.state.settings.secret,
+        secret=settings.secret,
         ttl_s=VIEWER_TOKEN_S,
     )
     response.set_cookie(
@@ -151,8 +132,8 @@ def open_viewer(
     return ViewerOut(url=viewer_path(session_id) + "/", expires_in_s=VIEWER_TOKEN_S)
 
 
-def _upstream_port(app: Any, session_id: int) -> int | None:
-    viewer = get_manager(app).get(session_id)
+def _upstream_port(viewers: ViewerManager, session_id: int) -> int | None:
+    viewer = viewers.get(session_id)
     return None if viewer is None else viewer.port
 
 
@@ -160,13 +141,14 @@ _HOP_HEADERS = {"content-length", "transfer-encoding", "connection", "content-en
 
 
 @router.get("/sessions/{session_id}/viewer/{path:path}", include_in_schema=False)
-async def proxy_http(session_id: int, path: str, request: Request) -> Response:
-    secret = request.app.state.settings.secret
+async def proxy_http(
+    session_id: int, path: str, request: Request, settings: SettingsDep, viewers: ViewerDep
+) -> Response:
     if not check_viewer_token(
-        request.cookies.get(VIEWER_COOKIE), session_id=session_id, secret=secret
+        request.cookies.get(VIEWER_COOKIE), session_id=session_id, secret=settings.secret
     ):
         raise HTTPException(401, "not authorised for this 3D view: open it from the dashboard")
-    port = _upstream_port(request.app, session_id)
+    port = _upstream_port(viewers, session_id)
     if port is None:
         raise HTTPException(404, "no live 3D view for this session")
     async with httpx.AsyncClient(timeout=10.0) as client:
@@ -181,14 +163,15 @@ async def proxy_http(session_id: int, path: str, request: Request) -> Response:
 
 
 @router.websocket("/sessions/{session_id}/viewer")
-async def proxy_ws(websocket: WebSocket, session_id: int) -> None:
-    secret = websocket.app.state.settings.secret
+async def proxy_ws(
+    websocket: WebSocket, session_id: int, settings: SettingsDep, viewers: ViewerDep
+) -> None:
     if not check_viewer_token(
-        websocket.cookies.get(VIEWER_COOKIE), session_id=session_id, secret=secret
+        websocket.cookies.get(VIEWER_COOKIE), session_id=session_id, secret=settings.secret
     ):
         await websocket.close(CLOSE_UNAUTHENTICATED, "not authorised for this 3D view")
         return
-    port = await run_in_threadpool(_upstream_port, websocket.app, session_id)
+    port = await run_in_threadpool(_upstream_port, viewers, session_id)
     if port is None:
         await websocket.close(4404, "no live 3D view for this session")
         return
