@@ -43,6 +43,7 @@ from backend.security import (
     decode_access_token_claims,
 )
 from backend.services import SessionRunner, SessionSink
+from backend.services.sessions import SessionLocks
 from backend.services.simulations import JobManager
 from backend.services.streaming import StreamHub
 from backend.services.viewer import ViewerManager
@@ -119,6 +120,12 @@ async def get_jobs(conn: HTTPConnection) -> JobManager:
     return jobs
 
 
+async def get_parameter_locks(conn: HTTPConnection) -> SessionLocks:
+    """One lock per session for its parameter changes (``backend.services.sessions``)."""
+    locks: SessionLocks = conn.app.state.parameter_locks
+    return locks
+
+
 async def get_login_limiter(conn: HTTPConnection) -> RateLimiter:
     limiter: RateLimiter = conn.app.state.login_limiter
     return limiter
@@ -130,6 +137,7 @@ SessionSinkDep = Annotated[SessionSink, Depends(get_session_sink)]
 StreamHubDep = Annotated[StreamHub, Depends(get_stream_hub)]
 ViewerDep = Annotated[ViewerManager, Depends(get_viewers)]
 JobsDep = Annotated[JobManager, Depends(get_jobs)]
+ParameterLocksDep = Annotated[SessionLocks, Depends(get_parameter_locks)]
 LoginLimiterDep = Annotated[RateLimiter, Depends(get_login_limiter)]
 
 

@@ -106,7 +106,7 @@ def test_dashboard_default_session_runs_without_a_fault(product_api: Api) -> Non
 
 def test_scenario_is_validated_and_the_legs_free_are_offered(api: Api) -> None:
     import sim
-    from backend.api.routes.plans import SIM_SCENARIOS
+    from backend.services.sessions import SIM_SCENARIOS
 
     assert SIM_SCENARIOS == sim.SCENARIOS  # the API's copy (no MuJoCo import) agrees
     h = _login(api)

@@ -16,6 +16,7 @@ from starlette.types import Receive, Scope, Send
 from backend.api.deps import (
     Clinician,
     CurrentUser,
+    DatabaseDep,
     PatientIdPath,
     PrincipalDep,
     SessionDep,
@@ -194,6 +195,7 @@ def patient_deidentified_dict(r: Any) -> dict[str, Any]:
 async def list_patients(
     request: Request,
     user: PrincipalDep,
+    database: DatabaseDep,
     q: Annotated[
         str | None,
         Query(max_length=100, pattern=r"^[^\x00]*$", description="name, MRN or diagnosis"),
@@ -223,13 +225,12 @@ async def list_patients(
                 }
             ]
         )
-    state = request.app.state
 
     def page_and_audit() -> tuple[bytes, Future[None]]:
         # one worker-thread call: the read, then its audit row queued (or committed, when
         # this request leads the group commit); the thread is free while others commit
         body, count = patient_page_json(
-            state.db,
+            database,
             user,
             q=q,
             sex=sex,
@@ -239,7 +240,7 @@ async def list_patients(
             offset=offset,
         )
         values = read_audit_values(request, user, "list", "patient", "", detail={"count": count})
-        return body, state.db.audit_writer.submit(values)
+        return body, database.audit_writer.submit(values)
 
     body, pending = await run_read(request, page_and_audit)
     await await_read_audit(pending)  # answered only once its audit row is committed

@@ -2,8 +2,7 @@
 
 from __future__ import annotations
 
-from collections.abc import Mapping
-from typing import Annotated, Any, Literal
+from typing import Annotated, Literal
 
 from fastapi import APIRouter, Query, Request, Response, status
 
@@ -16,87 +15,12 @@ from backend.api.deps import (
     get_patient_for_user,
     get_plan_for_user,
 )
-from backend.api.devices import check_device, with_gait_defaults
 from backend.api.errors import error_responses
 from backend.api.routes.patients import IfMatch, parse_if_match
 from backend.db import crud
 from backend.schemas.common import INT32_MAX, Page
 from backend.schemas.plans import PlanCreate, PlanOut, PlanUpdate
-
-#: The simulator's scenarios (`sim.SCENARIOS`; kept here so that the API process does not
-#: import MuJoCo — tests/backend/test_feasibility_api.py checks the two agree).
-SIM_SCENARIOS: tuple[str, ...] = (
-    "suspended", "treadmill", "overground", "seated", "supine", "sit-to-stand", "hemiplegic",
-)  # fmt: skip
-
-
-def check_scenario(parameters: Mapping[str, Any] | None) -> None:
-    """ValueError (→ 422) for a ``parameters.scenario`` the simulator does not have."""
-    scenario = (parameters or {}).get("scenario")
-    if scenario is not None and scenario not in SIM_SCENARIOS:
-        raise ValueError(
-            f"parameters.scenario must be one of {', '.join(SIM_SCENARIOS)}, got {scenario!r}"
-        )
-
-
-def check_feasible(
-    patient: Any,
-    *,
-    device: str,
-    mode: str,
-    trajectory: str,
-    parameters: Mapping[str, Any] | None,
-    duration_s: float | None,
-) -> None:
-    """ValueError (→ 422) when the plan cannot run on the device for this patient: a bad field
-    (as the session runner would refuse it) or a reference the device cannot follow without a
-    fault (`therapy.feasibility`: the message names the joint, needed vs allowed, and the
-    fastest feasible speed class)."""
-    from backend.services.runner import loop_spec
-    from therapy.devices import load_device
-    from therapy.feasibility import require_feasible
-
-    check_scenario(parameters)
-    rom = {k: [float(v[0]), float(v[1])] for k, v in (patient.rom_limits_rad or {}).items()}
-    spec = loop_spec(
-        {
-            "device": device,
-            "mode": mode,
-            "trajectory": trajectory,
-            "duration_s": duration_s,
-            "parameters": dict(parameters or {}),
-            "patient": {
-                "height_m": patient.height_m,
-                "mass_kg": patient.mass_kg,
-                "affected_side": patient.affected_side,
-                "rom_rad": rom,
-            },
-        }
-    )
-    require_feasible(spec, load_device(device))
-
-
-def check_session_feasible(db: Any, user: Any, request: Request, body: Any) -> None:
-    """`check_feasible` for a new session (ad hoc, or from a plan with the body's overrides)."""
-    if body.plan_id is not None:
-        plan = get_plan_for_user(db, user, body.plan_id, request)
-        params = dict(plan.parameters or {}) | dict(body.parameters or {})
-        fields: dict[str, Any] = {
-            "device": body.device or plan.device,
-            "mode": body.mode or plan.mode,
-            "trajectory": body.trajectory or plan.trajectory,
-            "duration_s": body.duration_s if body.duration_s is not None else plan.duration_s,
-        }
-        patient = get_patient_for_user(db, user, plan.patient_id, request)
-    else:
-        params = dict(body.parameters or {})
-        fields = {
-            "device": body.device, "mode": body.mode, "trajectory": body.trajectory,
-            "duration_s": body.duration_s,
-        }  # fmt: skip
-        patient = get_patient_for_user(db, user, body.patient_id, request)
-    check_feasible(patient, parameters=params, **fields)
-
+from backend.services import sessions
 
 router = APIRouter(prefix="/plans", tags=["plans"], responses=error_responses(401, 403))
 
@@ -141,9 +65,11 @@ def list_plans(
 )
 def create_plan(body: PlanCreate, request: Request, db: SessionDep, user: Clinician) -> PlanOut:
     patient = get_patient_for_user(db, user, body.patient_id, request)
-    check_device(body.device)
-    body.parameters = with_gait_defaults(body.device, body.mode, body.trajectory, body.parameters)
-    check_feasible(
+    sessions.check_device(body.device)
+    body.parameters = sessions.with_gait_defaults(
+        body.device, body.mode, body.trajectory, body.parameters
+    )
+    sessions.validate_plan(
         patient, device=body.device, mode=body.mode, trajectory=body.trajectory,
         parameters=body.parameters, duration_s=body.duration_s,
     )  # fmt: skip
@@ -173,9 +99,9 @@ def update_plan(
     plan = get_plan_for_user(db, user, plan_id, request)
     changes = {k: v for k, v in body.model_dump(exclude_unset=True).items() if v is not None}
     if "device" in changes:
-        check_device(changes["device"])
+        sessions.check_device(changes["device"])
     if changes.keys() & {"device", "mode", "trajectory", "parameters", "duration_s"}:
-        check_feasible(
+        sessions.validate_plan(
             get_patient_for_user(db, user, plan.patient_id, request),
             device=changes.get("device", plan.device),
             mode=changes.get("mode", plan.mode),
