@@ -24,12 +24,11 @@ from backend.api.deps import API_PREFIX
 from backend.api.errors import install_error_handlers
 from backend.api.principal import PrincipalCache
 from backend.config import Settings, load_settings
-from backend.db import crud
 from backend.db.engine import Database
 from backend.db.migrate import upgrade
 from backend.db.session_sink import DbSessionSink
 from backend.security import RateLimiter
-from backend.services import SessionRunner
+from backend.services import SessionRunner, sessions
 from backend.services.simulations import JobLimits, JobManager
 from backend.services.streaming import StreamHub, TelemetrySource
 from backend.services.viewer import ViewerManager
@@ -108,34 +107,6 @@ class NoLiveSessions:
         return None
 
 
-def recover_orphans(database: Database, runner: SessionRunner | None) -> list[int]:
-    """Sessions left running/paused by a previous process → ``interrupted`` + what was saved."""
-    with database.session() as db:
-        rows = crud.interrupt_orphans(db)
-        orphans = [(r.id, r.telemetry_dir) for r in rows]
-    for session_id, directory in orphans:
-        if runner is None or not directory:
-            continue
-        try:
-            recovered = runner.recover(session_id, directory)
-        except Exception as exc:
-            log.exception("session %s: recovery failed", session_id)
-            recovered = {"recovery_error": f"{type(exc).__name__}: {exc}"}
-        from backend.db.session_sink import _jsonable
-
-        clean = _jsonable(recovered)
-        report = clean.pop("report", None)
-        with database.session() as db:
-            crud.finish_session(
-                db,
-                session_id=session_id,
-                status="interrupted",
-                report=report if isinstance(report, dict) else None,
-                summary={"recovered": True, **clean},
-            )
-    return [sid for sid, _ in orphans]
-
-
 def create_app(
     settings: Settings | None = None,
     *,
@@ -165,7 +136,7 @@ def create_app(
         app.state.stream_hub = hub
         app.state.viewer_manager = viewers
         app.state.simulations = jobs
-        recover_orphans(app.state.db, runner)
+        sessions.recover_orphans(app.state.db, runner)
         # Start-up objects (modules, models, routes: ~175k) live as long as the server: keep
         # them out of the collector's full passes, which otherwise stall the event loop for
         # 30-130 ms every few seconds under load (bench_api p99). Unfrozen at shutdown, so a
@@ -196,6 +167,7 @@ def create_app(
     app.state.db = database
     app.state.runner = None
     app.state.session_sink = DbSessionSink(database)
+    app.state.parameter_locks = sessions.SessionLocks()
     app.state.principals = PrincipalCache(settings.principal_cache_s)
     app.state.login_limiter = RateLimiter(settings.login_rate_limit_per_minute, 60.0)
 
@@ -215,23 +187,24 @@ def create_app(
 
 def _include_routers(app: FastAPI) -> None:
     """Every router. Other parts add their ``include_router`` line here."""
-    from backend.api.routes import auth, devices, health, patients, plans, sessions, users
+    from backend.api.routes import auth, devices, health, patients, plans, sessions, therapy, users
 
     app.include_router(health.router, prefix=API_PREFIX)
     app.include_router(auth.router, prefix=API_PREFIX)
     app.include_router(users.router, prefix=API_PREFIX)
     app.include_router(devices.router, prefix=API_PREFIX)
+    app.include_router(therapy.router, prefix=API_PREFIX)
     app.include_router(patients.router, prefix=API_PREFIX)
     app.include_router(plans.router, prefix=API_PREFIX)
     app.include_router(sessions.router, prefix=API_PREFIX)
-    from backend.api.routes import exports  # issue 5 (runner): session exports
+    from backend.api.routes import exports  # session exports
 
     app.include_router(exports.router, prefix=API_PREFIX)
-    from backend.api.routes import dashboard, stream, viewer  # issue 6: dashboard, live views
+    from backend.api.routes import dashboard, stream, viewer  # the dashboard, live views
 
     app.include_router(stream.router, prefix=API_PREFIX)
     app.include_router(viewer.router, prefix=API_PREFIX)
     app.include_router(dashboard.router)
-    from backend.api.routes import simulations  # issue 7: simulation jobs for researchers
+    from backend.api.routes import simulations  # simulation jobs for researchers
 
     app.include_router(simulations.router, prefix=API_PREFIX)

@@ -34,11 +34,43 @@ from therapy.control._base import FloatArray, clip_into
 from therapy.control.laws import PDGravity
 from therapy.friction import StribeckFriction
 from therapy.tracking_warning import PARAMETER_RANGES as TRACKING_WARNING_RANGES
+from therapy.tracking_warning import WATCHED_MODES
 from therapy.trajectories import min_jerk
 
 _SQRT_2E = math.sqrt(2.0 * math.e)
 
 MODES: tuple[str, ...] = ("passive", "active", "active-assist", "active-resist", "mirror")
+
+#: The numeric parameters of the modes and their accepted ranges (``mode_parameters``), with
+#: the tracking-warning settings (judged from the telemetry, ``therapy.tracking_warning``).
+PARAMETER_RANGES: dict[str, tuple[float, float]] = {
+    "guidance_pct": (0.0, 100.0),
+    "band_deg": (0.0, 30.0),
+    "resistance": (0.0, 200.0),
+    "stiffness_nm_per_rad": (0.0, 1000.0),
+    "phase_offset": (0.0, 1.0),
+    **TRACKING_WARNING_RANGES,
+}
+#: The unit of each of `PARAMETER_RANGES` (as the dashboard shows it).
+PARAMETER_UNITS: dict[str, str] = {
+    "guidance_pct": "%",
+    "band_deg": "°",
+    "resistance": "N·m·s/rad",
+    "stiffness_nm_per_rad": "N·m/rad",
+    "phase_offset": "cycles",
+    "tracking_warning_deg": "°",
+    "tracking_warning_hold_s": "s",
+}
+#: The modes each of `PARAMETER_RANGES` acts in (the tracking warnings: the watched modes).
+PARAMETER_MODES: dict[str, tuple[str, ...]] = {
+    "guidance_pct": ("active-assist",),
+    "band_deg": ("active-assist",),
+    "resistance": ("active-resist",),
+    "stiffness_nm_per_rad": ("active-resist",),
+    "phase_offset": ("mirror",),
+    "tracking_warning_deg": tuple(m for m in MODES if m in WATCHED_MODES),
+    "tracking_warning_hold_s": tuple(m for m in MODES if m in WATCHED_MODES),
+}
 
 # the ufuncs of the fused assist tick, looked up once
 _add, _subtract, _multiply, _exp, _tanh, _dot = (
@@ -827,18 +859,9 @@ def mode_parameters(mode: str, params: Mapping[str, Any]) -> dict[str, Any]:
     if mode not in MODES:
         raise ValueError(f"mode must be one of {', '.join(MODES)}, got {mode!r}")
     out: dict[str, Any] = {}
-    spec: dict[str, tuple[float, float]] = {
-        "guidance_pct": (0.0, 100.0),
-        "band_deg": (0.0, 30.0),
-        "resistance": (0.0, 200.0),
-        "stiffness_nm_per_rad": (0.0, 1000.0),
-        "phase_offset": (0.0, 1.0),
-    }
-    # the tracking-warning settings (judged from the telemetry, therapy.tracking_warning)
-    spec.update(TRACKING_WARNING_RANGES)
     for key, value in params.items():
-        if key in spec:
-            lo, hi = spec[key]
+        if key in PARAMETER_RANGES:
+            lo, hi = PARAMETER_RANGES[key]
             try:
                 v = float(value)
             except (TypeError, ValueError):

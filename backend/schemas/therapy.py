@@ -1,0 +1,44 @@
+"""The therapy's shared lists as the API shows them (GET /therapy/options): the modes,
+trajectories, gait speeds, simulator scenarios, gait joints and the numeric parameters with
+their ranges and units. The dashboard builds its selects, sliders and labels from them."""
+
+from __future__ import annotations
+
+from pydantic import BaseModel
+
+
+class Choice(BaseModel):
+    name: str
+    label: str
+
+
+class TrajectoryChoice(Choice):
+    #: the trajectory walks: it takes a gait speed (``parameters.speed``)
+    uses_speed: bool = False
+
+
+class ParameterRange(BaseModel):
+    name: str
+    label: str
+    min: float
+    max: float
+    unit: str
+    #: the modes the parameter acts in
+    modes: list[str]
+    #: the value the parameter starts at when a plan names none
+    default: float
+    #: a live change of it in the key's mode switches the loop to the value's mode
+    #: (guidance below 100 % in a passive session is assist-as-needed)
+    switches_mode: dict[str, str] = {}
+
+
+class TherapyOptionsOut(BaseModel):
+    modes: list[Choice]
+    trajectories: list[TrajectoryChoice]
+    gait_speeds: list[str]
+    default_gait_speed: str
+    scenarios: list[Choice]
+    default_scenario: str
+    #: the sagittal joints of the gait (reports' range-of-motion charts)
+    gait_joints: list[str]
+    parameters: list[ParameterRange]
