@@ -12,6 +12,11 @@ class Choice(BaseModel):
     label: str
 
 
+class ModeChoice(Choice):
+    #: the mode follows the healthy leg: the patient needs an affected side (left or right)
+    needs_affected_side: bool = False
+
+
 class TrajectoryChoice(Choice):
     #: the trajectory walks: it takes a gait speed (``parameters.speed``)
     uses_speed: bool = False
@@ -33,7 +38,7 @@ class ParameterRange(BaseModel):
 
 
 class TherapyOptionsOut(BaseModel):
-    modes: list[Choice]
+    modes: list[ModeChoice]
     trajectories: list[TrajectoryChoice]
     gait_speeds: list[str]
     default_gait_speed: str

@@ -101,6 +101,19 @@ export const get = (path, query) => request("GET", path, { query });
 export const post = (path, json) => request("POST", path, { json });
 export const patch = (path, json) => request("PATCH", path, { json });
 
+// The therapy's shared lists (modes, trajectories, gait speeds, scenarios, gait joints,
+// parameter ranges with units): GET /therapy/options, fetched once per page load.
+let therapyOptionsPromise = null;
+export function therapyOptions() {
+  if (!therapyOptionsPromise) {
+    therapyOptionsPromise = get("therapy/options").catch((err) => {
+      therapyOptionsPromise = null; // a failed fetch is tried again next time
+      throw err;
+    });
+  }
+  return therapyOptionsPromise;
+}
+
 export async function login(username, password) {
   const tok = await request("POST", "auth/token", {
     form: { username, password, grant_type: "password" },

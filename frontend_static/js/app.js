@@ -10,32 +10,12 @@ const main = document.getElementById("main");
 let cleanup = null; // the current page's teardown (live page: stream, timers)
 let me = null;
 
-const MODES = [
-  { value: "passive", label: "Passive (device leads)" },
-  { value: "active-assist", label: "Active-assist (assist as needed)" },
-  { value: "active", label: "Active (transparent)" },
-  { value: "active-resist", label: "Active-resist" },
-  { value: "mirror", label: "Mirror (healthy leg leads)" },
-];
-const TRAJECTORIES = [
-  { value: "gait", label: "Gait (treadmill walking)" },
-  { value: "exercise", label: "Joint exercise" },
-  { value: "sit_to_stand", label: "Sit to stand" },
-  { value: "step_up", label: "Step up" },
-  { value: "hold", label: "Hold pose" },
-];
-export const SPEEDS = ["VerySlow", "Slow", "Free", "Fast", "VeryFast"];
-// The simulator's scenarios (sim.SCENARIOS), sent as parameters.scenario; the server refuses
-// (422) any other. Treadmill is the default.
-export const SCENARIOS = [
-  { value: "treadmill", label: "Treadmill (belt, body-weight support)", selected: true },
-  { value: "suspended", label: "Suspended (legs free: device check)" },
-  { value: "overground", label: "Overground walking" },
-  { value: "hemiplegic", label: "Hemiplegic (treadmill, one leg driven)" },
-  { value: "seated", label: "Seated (exercise)" },
-  { value: "supine", label: "Supine (lying, exercise)" },
-  { value: "sit-to-stand", label: "Sit to stand (chair)" },
-];
+// Modes, trajectories, gait speeds, scenarios, gait joints and parameter ranges come from the
+// API (GET /therapy/options: therapy's own lists); nothing here repeats them.
+const choices = (list, selected) => list.map((c) => ({ value: c.name, label: c.label, selected: c.name === selected }));
+const paramOf = (opts, name) => opts.parameters.find((p) => p.name === name);
+// A regular expression matching any of the gait joints' names.
+const jointsPattern = (joints) => joints.map((j) => j.replace(/[^a-z0-9_]/gi, "")).join("|");
 
 function page(title, ...children) {
   document.title = `${title} · ExoClinic`;
@@ -315,20 +295,22 @@ async function renderPatient(id) {
     history.append(h("tr", {}, h("td", { colspan: 6 }, err.message)));
   }
   try {
-    renderProgress(progress, await api.get(`patients/${id}/progress`));
+    const [prog, opts] = await Promise.all([api.get(`patients/${id}/progress`), api.therapyOptions()]);
+    renderProgress(progress, prog, opts.gait_joints);
   } catch (err) {
     progress.append(errorBox(err));
   }
 }
 
 // Pick the progress metrics by name (the report's dotted keys) and chart them per session.
-export function progressSeries(prog) {
+export function progressSeries(prog, gaitJoints) {
   const sessions = prog.sessions || [];
   const keys = new Set(sessions.flatMap((s) => Object.keys(s.metrics || {})));
   const pick = (re) => [...keys].filter((k) => re.test(k)).sort();
   const val = (k, scale = 1) => sessions.map((s) => (k in (s.metrics || {}) ? s.metrics[k] * scale : null));
   const charts = [];
-  const rom = pick(/^joints\.[a-z_]+\.rom_deg$/).filter((k) => /hip_flexion|knee_flexion|ankle_dorsiflexion/.test(k));
+  const gait = new RegExp(`^joints\\.[a-z_]*(${jointsPattern(gaitJoints)})\\.rom_deg$`);
+  const rom = pick(/^joints\.[a-z_]+\.rom_deg$/).filter((k) => gait.test(k));
   charts.push({ title: "Range of motion achieved", unit: "°", series: rom.map((k) => ({ label: humanise(k.split(".")[1]), values: val(k) })) });
   const assist = pick(/assistance_fraction$/).slice(0, 1);
   const guid = pick(/^guidance_pct\.mean$/);
@@ -347,8 +329,8 @@ export function progressSeries(prog) {
   return { xs: sessions.map((_, i) => i + 1), charts };
 }
 
-function renderProgress(el, prog) {
-  const { xs, charts } = progressSeries(prog);
+function renderProgress(el, prog, gaitJoints) {
+  const { xs, charts } = progressSeries(prog, gaitJoints);
   if (!xs.length) {
     el.append(h("p", { class: "muted" }, "No finished sessions yet: progress appears after the first one."));
     return;
@@ -371,14 +353,20 @@ async function newSessionForm(patient) {
   } catch {
     devices = [];
   }
+  const opts = await api.therapyOptions();
+  const guidance = paramOf(opts, "guidance_pct");
+  const resistance = paramOf(opts, "resistance");
+  const number = (p) => ({ type: "number", min: String(p.min), max: String(p.max), step: "1", value: String(p.default) });
+  const inModes = (p) => p.modes.map((m) => opts.modes.find((x) => x.name === m)?.label.split(" (")[0] || m).join(", ");
+  const scenarioWords = (names) => names.map((n) => opts.scenarios.find((x) => x.name === n)?.label.split(" (")[0].toLowerCase() || n);
   const f = {
     device: field("Device", { name: "device", required: true }, { options: devices.map((d) => ({ value: d.name, label: `${d.title || d.name}` })) }),
-    mode: field("Mode", { name: "mode" }, { options: MODES }),
-    trajectory: field("Trajectory", { name: "trajectory" }, { options: TRAJECTORIES }),
-    scenario: field("Setting", { name: "scenario" }, { options: SCENARIOS, hint: "Gait: treadmill, overground, hemiplegic or suspended; exercise: seated or supine; sit to stand: chair" }),
-    speed: field("Walking speed", { name: "speed" }, { options: SPEEDS.map((s) => ({ value: s, label: s, selected: s === "Free" })) }),
-    guidance_pct: field("Guidance (%)", { name: "guidance_pct", type: "number", min: "0", max: "100", step: "1", value: "100" }, { hint: "Active-assist mode: 0 = transparent, 100 = position control" }),
-    resistance: field("Resistance (N·m·s/rad)", { name: "resistance", type: "number", min: "0", max: "200", step: "1", value: "0" }, { hint: "Active-resist mode: 0–200" }),
+    mode: field("Mode", { name: "mode" }, { options: choices(opts.modes) }),
+    trajectory: field("Trajectory", { name: "trajectory" }, { options: choices(opts.trajectories) }),
+    scenario: field("Setting", { name: "scenario" }, { options: choices(opts.scenarios, opts.default_scenario), hint: `One of: ${scenarioWords(opts.scenarios.map((x) => x.name)).join(", ")}` }),
+    speed: field("Walking speed", { name: "speed" }, { options: opts.gait_speeds.map((s) => ({ value: s, label: s, selected: s === opts.default_gait_speed })) }),
+    guidance_pct: field(`${guidance.label} (${guidance.unit})`, { name: "guidance_pct", ...number(guidance) }, { hint: `${inModes(guidance)} mode: ${guidance.min} = transparent, ${guidance.max} = position control` }),
+    resistance: field(`${resistance.label} (${resistance.unit})`, { name: "resistance", ...number(resistance) }, { hint: `${inModes(resistance)} mode: ${resistance.min}–${resistance.max}` }),
     duration_s: field("Duration (s)", { name: "duration_s", type: "number", min: "5", max: "7200", step: "1", value: "120", required: true }),
   };
   // Each device's default gait: its fastest feasible speed class (and the belt-adapted gait
@@ -404,13 +392,15 @@ async function newSessionForm(patient) {
     const v = Object.fromEntries(Object.entries(f).map(([k, x]) => [k, x.control.value]));
     const errors = {};
     if (!v.device) errors.device = "Choose a device.";
+    const within = (p, raw) => raw !== "" && Number(raw) >= p.min && Number(raw) <= p.max;
     const g = Number(v.guidance_pct);
-    if (v.guidance_pct === "" || !(g >= 0 && g <= 100)) errors.guidance_pct = "Guidance must be 0–100 %.";
+    if (!within(guidance, v.guidance_pct)) errors.guidance_pct = `${guidance.label} must be ${guidance.min}–${guidance.max} ${guidance.unit}.`;
     const r = Number(v.resistance);
-    if (v.resistance === "" || !(r >= 0 && r <= 200)) errors.resistance = "Resistance must be 0–200.";
+    if (!within(resistance, v.resistance)) errors.resistance = `${resistance.label} must be ${resistance.min}–${resistance.max}.`;
     const d = Number(v.duration_s);
     if (!(Number.isInteger(d) && d >= 5 && d <= 7200)) errors.duration_s = "Duration must be a whole number of seconds, 5–7200.";
-    if (v.mode === "mirror" && patient.affected_side === "none") errors.mode = "Mirror mode needs an affected side.";
+    const chosen = opts.modes.find((m) => m.name === v.mode);
+    if (chosen?.needs_affected_side && patient.affected_side === "none") errors.mode = `${chosen.label.split(" (")[0]} mode needs an affected side.`;
     for (const [k, x] of Object.entries(f)) setFieldError(x, errors[k]);
     if (Object.keys(errors).length) {
       status.textContent = "Please correct the marked fields.";
@@ -419,11 +409,12 @@ async function newSessionForm(patient) {
     }
     // Only the parameters the chosen mode has (passive is 100 % guidance by definition).
     const parameters = {};
-    if (v.mode === "active-assist") parameters.guidance_pct = g;
-    if (v.trajectory === "gait") parameters.speed = v.speed;
-    if (v.trajectory === "gait" && v.scenario === "treadmill" && deviceDefaults(v.device).default_belt_adapted) parameters.belt_adapted = true;
+    if (guidance.modes.includes(v.mode)) parameters.guidance_pct = g;
+    const walks = opts.trajectories.find((t) => t.name === v.trajectory)?.uses_speed;
+    if (walks) parameters.speed = v.speed;
+    if (walks && v.scenario === opts.default_scenario && deviceDefaults(v.device).default_belt_adapted) parameters.belt_adapted = true;
     parameters.scenario = v.scenario;
-    if (v.mode === "active-resist") parameters.resistance = r;
+    if (resistance.modes.includes(v.mode)) parameters.resistance = r;
     status.textContent = "Starting…";
     try {
       const s = await api.post("sessions", {
@@ -491,6 +482,7 @@ async function renderReport(id) {
   } catch {
     patient = null; // the report stands without the name
   }
+  const opts = await api.therapyOptions();
   const r = rep.report || {};
   const sm = r.summary || {};
   const gait = r.gait || {};
@@ -554,10 +546,10 @@ async function renderReport(id) {
       ? [h("section", { class: "card", "aria-labelledby": "warnings-title", id: "tracking-warnings" }, h("h2", { id: "warnings-title" }, "Tracking warnings"), warningList)]
       : []),
   );
-  renderStrideCharts(charts, r.strides || []);
+  renderStrideCharts(charts, r.strides || [], opts.gait_joints);
 }
 
-function renderStrideCharts(el, strides) {
+function renderStrideCharts(el, strides, gaitJoints) {
   if (!strides.length) {
     el.append(h("p", { class: "muted" }, "No complete strides in this session."));
     return;
@@ -566,7 +558,8 @@ function renderStrideCharts(el, strides) {
     const rows = strides.filter((x) => x.side === side);
     if (!rows.length) continue;
     const xs = rows.map((x) => x.index + 1);
-    const romKeys = Object.keys(rows[0]).filter((k) => /(hip_flexion|knee_flexion|ankle_dorsiflexion)\.rom_deg$/.test(k));
+    const gait = new RegExp(`(${jointsPattern(gaitJoints)})\\.rom_deg$`);
+    const romKeys = Object.keys(rows[0]).filter((k) => gait.test(k));
     const box = h("div", { class: "chart" });
     el.append(box);
     staticChart(box, {

@@ -6,7 +6,6 @@ import { COLORS, LiveChart, paletteColor } from "./charts.js";
 import { h, humanise, toast } from "./dom.js";
 import { TelemetryStream } from "./stream.js";
 
-const SPEEDS = ["VerySlow", "Slow", "Free", "Fast", "VeryFast"];
 const TERMINAL = new Set(["completed", "stopped", "estopped", "interrupted"]);
 const RAD2DEG = 180 / Math.PI;
 // Charts redraw at ≤ 30 Hz (enough for the eye). When a redraw takes longer (a busy host: the
@@ -143,6 +142,15 @@ export async function renderLive(main, id, page) {
   const snap = session.plan_snapshot || {};
   const mode = snap.mode || "";
   let currentMode = session.parameters?.mode || mode;
+  // Gait speeds, parameter ranges, units and the modes they act in: GET /therapy/options.
+  const opts = await api.therapyOptions();
+  const SPEEDS = opts.gait_speeds;
+  const guidance = opts.parameters.find((p) => p.name === "guidance_pct");
+  const resistance = opts.parameters.find((p) => p.name === "resistance");
+  const modeLabel = (m) => opts.modes.find((x) => x.name === m)?.label.split(" (")[0].toLowerCase() || m;
+  const walks = Boolean(opts.trajectories.find((t) => t.name === snap.trajectory)?.uses_speed);
+  const walkingNames = opts.trajectories.filter((t) => t.uses_speed).map((t) => t.label.split(" (")[0].toLowerCase());
+  const walkingHint = `used by ${walkingNames.join(", ")} trajectories`;
 
   // ---- layout ----
   const statusBadge = h("span", { class: `badge badge-${session.status}`, id: "session-status", "aria-live": "polite" }, session.status);
@@ -179,23 +187,30 @@ export async function renderLive(main, id, page) {
     return h("div", { class: "slider" }, h("label", { for: id }, label), h("div", { class: "slider-row" }, input, out), state);
   }
   const params = { ...(snap.parameters || {}), ...(session.parameters || {}) };
-  const speedIdx = Math.max(0, SPEEDS.indexOf(params.speed ?? "Free"));
+  const speedIdx = Math.max(0, SPEEDS.indexOf(params.speed ?? opts.default_gait_speed));
+  // A change of guidance in some modes switches the loop's mode (passive → assist-as-needed).
+  const guidanceSwitch = guidance.switches_mode || {};
+  const guidanceHint = (m) =>
+    guidanceSwitch[m]
+      ? `${modeLabel(m)} = ${guidance.max} ${guidance.unit}; lowering it switches to ${modeLabel(guidanceSwitch[m])}`
+      : `${guidance.max} ${guidance.unit} = position control`;
+  const resistanceHint = `used in ${resistance.modes.map(modeLabel).join(", ")} mode`;
   const controls = h(
     "section",
     { class: "card controls", "aria-labelledby": "controls-title" },
     h("h2", { id: "controls-title" }, "Controls"),
     h("div", { class: "button-row" }, pauseBtn, stopBtn),
     solesBox,
-    slider("guidance_pct", "Guidance", {
-      min: 0,
-      max: 100,
+    slider("guidance_pct", guidance.label, {
+      min: guidance.min,
+      max: guidance.max,
       step: 5,
-      value: params.guidance_pct ?? 100,
-      format: (v) => `${v} %`,
-      hint: mode === "passive" ? "passive = 100 %; lowering it switches to active-assist" : "100 % = position control",
+      value: params.guidance_pct ?? guidance.default,
+      format: (v) => `${v} ${guidance.unit}`,
+      hint: guidanceHint(mode),
     }),
-    slider("resistance", "Resistance", { min: 0, max: 200, step: 5, value: params.resistance ?? 0, format: (v) => `${v} N·m·s/rad`, hint: mode === "active-resist" ? "" : "used in active-resist mode" }),
-    slider("speed", "Walking speed", { min: 0, max: SPEEDS.length - 1, step: 1, value: speedIdx, format: (v) => SPEEDS[v], hint: snap.trajectory === "gait" ? "" : "used by gait trajectories" }),
+    slider("resistance", resistance.label, { min: resistance.min, max: resistance.max, step: 5, value: params.resistance ?? resistance.default, format: (v) => `${v} ${resistance.unit}`, hint: resistance.modes.includes(mode) ? "" : resistanceHint }),
+    slider("speed", "Walking speed", { min: 0, max: SPEEDS.length - 1, step: 1, value: speedIdx, format: (v) => SPEEDS[v], hint: walks ? "" : walkingHint }),
     h(
       "p",
       { class: "kbd-help" },
@@ -392,7 +407,8 @@ export async function renderLive(main, id, page) {
       const value = key === "speed" ? SPEEDS[raw] : raw;
       const change = { [key]: value };
       // Lokomat practice: guidance below 100 % in a passive session is assist-as-needed.
-      if (key === "guidance_pct" && currentMode === "passive") change.mode = "active-assist";
+      const switchTo = opts.parameters.find((p) => p.name === key)?.switches_mode?.[currentMode];
+      if (switchTo) change.mode = switchTo;
       const parameters = change.mode ? { mode: change.mode, [key]: value } : change;
       s.state.textContent = "sending…";
       try {
@@ -418,11 +434,12 @@ export async function renderLive(main, id, page) {
 
   function updateSliderAvailability() {
     const resist = sliders.resistance;
-    resist.input.disabled = ended || currentMode !== "active-resist";
-    if (currentMode !== "active-resist") resist.state.textContent = "used in active-resist mode";
+    const resists = resistance.modes.includes(currentMode);
+    resist.input.disabled = ended || !resists;
+    if (!resists) resist.state.textContent = resistanceHint;
     const speed = sliders.speed;
-    speed.input.disabled = ended || snap.trajectory !== "gait";
-    if (snap.trajectory !== "gait") speed.state.textContent = "used by gait trajectories";
+    speed.input.disabled = ended || !walks;
+    if (!walks) speed.state.textContent = walkingHint;
   }
   updateSliderAvailability();
 

@@ -12,6 +12,7 @@ from backend.api.deps import CurrentUser
 from backend.api.errors import error_responses
 from backend.schemas.therapy import (
     Choice,
+    ModeChoice,
     ParameterRange,
     TherapyOptionsOut,
     TrajectoryChoice,
@@ -60,6 +61,8 @@ PARAMETER_LABELS: dict[str, str] = {
 PARAMETER_DEFAULTS: dict[str, float] = {"guidance_pct": 100.0}
 #: A live change of guidance in a passive session makes it assist-as-needed.
 PARAMETER_SWITCHES: dict[str, dict[str, str]] = {"guidance_pct": {"passive": "active-assist"}}
+#: The modes that follow the healthy leg (``therapy.modes.mirror_pairs``: a side is needed).
+SIDED_MODES = frozenset({"mirror"})
 #: The trajectories that walk (take a gait speed).
 WALKING_TRAJECTORIES = frozenset({"gait"})
 
@@ -78,7 +81,10 @@ def therapy_options() -> TherapyOptionsOut:
     default_speed = str(inspect.signature(build_trajectory).parameters["speed"].default)
 
     return TherapyOptionsOut(
-        modes=[Choice(name=m, label=MODE_LABELS.get(m, m)) for m in _ordered(MODES, MODE_ORDER)],
+        modes=[
+            ModeChoice(name=m, label=MODE_LABELS.get(m, m), needs_affected_side=m in SIDED_MODES)
+            for m in _ordered(MODES, MODE_ORDER)
+        ],
         trajectories=[
             TrajectoryChoice(
                 name=t, label=TRAJECTORY_LABELS.get(t, t), uses_speed=t in WALKING_TRAJECTORIES
