@@ -6,10 +6,12 @@ the patient's legs and the exoskeleton posed from telemetry, a translucent ghost
 reference pose, a pressure heat map on each sole from the plantar taxels, ground-reaction
 arrows at the centre of pressure and its trace, the harness force, and camera presets.
 
-Posing uses the contract's clinical joint coordinates (hip flexion, knee flexion, ankle
-dorsiflexion positive, 0 = standing; world x forward, y left, z up), so any device profile
-renders: joints a profile lacks stay at 0. Segment lengths follow Winter's anthropometric ratios
-of the patient's height.
+The legs are posed by the device profile's own D-H chain (``profile.chain(patient, side)``,
+see :class:`LegChain`) from the telemetry's clinical joint coordinates (hip flexion, knee
+flexion, ankle dorsiflexion positive, 0 = standing; world x forward, y left, z up): the same
+geometry as the dynamics and the simulation. A recording without a profile is drawn with
+``DEFAULT_VIEW_PROFILE``, whose leg has every joint of the contract; joints the telemetry lacks
+stay at 0.
 """
 
 from __future__ import annotations
@@ -27,7 +29,9 @@ import viser
 import viser.transforms as vtf
 from numpy.typing import NDArray
 
+from therapy.anthropometrics import ANKLE_FROM_HEEL_FRAC
 from therapy.device import FOOT_NAMES, TAXEL_NAMES
+from therapy.devices import DeviceProfile, load_device
 
 FloatArray = NDArray[np.float64]
 SIDES: tuple[str, str] = FOOT_NAMES  # ("left", "right")
@@ -41,9 +45,16 @@ COP_TRACE_LEN = 120
 MIN_CONTACT_N = 20.0  # below this the CoP is noise: not traced
 
 
+#: The profile that draws a recording without one (``exo replay`` of a folder): its leg has
+#: every joint of the telemetry contract.
+DEFAULT_VIEW_PROFILE = "full-7dof"
+
+
 @dataclass(frozen=True)
 class BodyDims:
-    """Segment sizes of the displayed leg (the device's link lengths where it has a profile)."""
+    """Sizes of the drawn segments: the device's link lengths for this patient (the lengths
+    its chain is built from) and, for what a chain does not hold, Winter's ratios of body
+    height (hip and foot width)."""
 
     thigh_m: float
     shank_m: float
@@ -54,78 +65,19 @@ class BodyDims:
     foot_width_m: float
 
     @classmethod
-    def from_height(cls, height_m: float) -> BodyDims:
-        """Winter's (2009) ratios of body height."""
-        if not (0.5 <= height_m <= 2.5):
-            raise ValueError(f"height_m must be within 0.5..2.5 m, got {height_m}")
-        return cls(
-            thigh_m=0.245 * height_m,
-            shank_m=0.246 * height_m,
-            foot_m=0.152 * height_m,
-            heel_m=0.04 * height_m,
-            ankle_height_m=0.039 * height_m,
-            hip_width_m=0.191 * height_m,
-            foot_width_m=0.055 * height_m,
-        )
-
-    @classmethod
-    def from_profile(cls, profile: Any, height_m: float, mass_kg: float) -> BodyDims:
-        """The device's link lengths for this patient (``DeviceProfile.segment_lengths_m``),
-        so the drawn legs are the profile's chain."""
-        base = cls.from_height(height_m)
-        seg = profile.segment_lengths_m({"height_m": height_m, "mass_kg": mass_kg})
-        foot = float(seg.get("foot", base.foot_m))
+    def from_profile(cls, profile: DeviceProfile, patient: Mapping[str, Any]) -> BodyDims:
+        """``profile.segment_lengths_m(patient)``; ValueError for an implausible patient."""
+        seg = profile.segment_lengths_m(patient)
+        height_m = float(patient["height_m"])
         return cls(
             thigh_m=float(seg["thigh"]),
             shank_m=float(seg["shank"]),
-            foot_m=foot,
-            heel_m=0.26 * foot,
-            ankle_height_m=float(seg.get("ankle_height", base.ankle_height_m)),
-            hip_width_m=base.hip_width_m,
-            foot_width_m=base.foot_width_m,
+            foot_m=float(seg["foot"]),
+            heel_m=ANKLE_FROM_HEEL_FRAC * float(seg["foot"]),
+            ankle_height_m=float(seg["ankle_height"]),
+            hip_width_m=0.191 * height_m,
+            foot_width_m=0.055 * height_m,
         )
-
-    @property
-    def hip_height_m(self) -> float:
-        return self.thigh_m + self.shank_m + self.ankle_height_m
-
-
-def _rx(a: float) -> FloatArray:
-    c, s = np.cos(a), np.sin(a)
-    return np.array([[1.0, 0.0, 0.0], [0.0, c, -s], [0.0, s, c]])
-
-
-def _ry(a: float) -> FloatArray:
-    c, s = np.cos(a), np.sin(a)
-    return np.array([[c, 0.0, s], [0.0, 1.0, 0.0], [-s, 0.0, c]])
-
-
-def _rz(a: float) -> FloatArray:
-    c, s = np.cos(a), np.sin(a)
-    return np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
-
-
-#: One leg's joints in the contract's chain order (a profile uses a subset, maybe reordered).
-LEG_JOINTS: tuple[str, ...] = (
-    "hip_abduction",
-    "hip_flexion",
-    "hip_rotation",
-    "knee_flexion",
-    "knee_displacement",
-    "shank_rotation",
-    "ankle_dorsiflexion",
-    "ankle_pronation",
-)
-_SEGMENT_OF = {
-    "hip_abduction": 0,
-    "hip_flexion": 0,
-    "hip_rotation": 0,
-    "knee_flexion": 1,
-    "knee_displacement": 1,
-    "shank_rotation": 1,
-    "ankle_dorsiflexion": 2,
-    "ankle_pronation": 2,
-}
 
 
 @dataclass(frozen=True)
@@ -145,61 +97,91 @@ class LegPose:
         return self.sole_m + self.foot_R @ np.array([dims.foot_m - dims.heel_m, 0.0, 0.0])
 
 
-def _joint_rotation(name: str, q: float, m: float) -> FloatArray | None:
-    """Rotation of one revolute joint in clinical coordinates (None: not a rotation)."""
-    if name == "hip_abduction":
-        return _rx(m * q)  # the foot moves away from the midline
-    if name in ("hip_flexion", "ankle_dorsiflexion"):
-        return _ry(-q)  # knee forward / toes up
-    if name == "knee_flexion":
-        return _ry(q)  # the shank swings back
-    if name in ("hip_rotation", "shank_rotation"):
-        return _rz(-m * q)  # internal rotation: toes toward the midline
-    if name == "ankle_pronation":
-        return _rx(m * q)  # the lateral edge of the sole rises
-    return None
+class LegChain:
+    """One leg of the view, posed by its device profile's D-H chain
+    (``profile.chain(patient, side).fk_all(q)``): the one geometry of the legs, shared with the
+    dynamics and the simulation.
 
+    Each body segment rides on the link that carries it (``JointSpec.segments``): its rotation
+    is that link frame's rotation relative to the standing pose, so standing, every segment
+    frame has the world axes. The knee (ankle) is the origin of the first joint's frame after
+    the thigh's (shank's) link: a modified-D-H frame sits on its joint's axis. A foot carried
+    by the shank's link (no ankle joint) has its ankle ``ankle_height`` above the sole. The
+    sole is the chain's tool frame. The hip stands ``hip_width_m / 2`` to the side and as high
+    as the standing leg is long, so that the standing sole touches the floor (z = 0).
+    """
 
-def leg_pose(
-    q_rad: Mapping[str, float],
-    side: str,
-    dims: BodyDims,
-    order: Sequence[str] = LEG_JOINTS,
-    hip_m: FloatArray | None = None,
-) -> LegPose:
-    """Forward kinematics of one leg in clinical coordinates: ``q_rad`` keyed by one-leg joint
-    names (missing = 0), rotations composed in the profile's chain ``order`` within each
-    segment. Left and right mirror about the sagittal plane. Matches the profile's D-H chain
-    when ``dims`` are its link lengths (tests/backend/test_stream_viewer.py checks it)."""
-    if side not in SIDES:
-        raise ValueError(f"side must be 'left' or 'right', got {side!r}")
-    unknown = [n for n in order if n not in _SEGMENT_OF]
-    if unknown:
-        raise ValueError(f"unknown leg joint(s) {unknown}; known: {', '.join(LEG_JOINTS)}")
-    m = 1.0 if side == "left" else -1.0
-    Rs = [np.eye(3), np.eye(3), np.eye(3)]  # rotation inside thigh, shank, foot groups
-    disp_m = 0.0
-    for name in order:
-        q = float(q_rad.get(name, 0.0))
-        if name == "knee_displacement":
-            disp_m += q
-            continue
-        R = _joint_rotation(name, q, m)
-        assert R is not None
-        k = _SEGMENT_OF[name]
-        Rs[k] = Rs[k] @ R
-    hip = (
-        np.array([0.0, m * dims.hip_width_m / 2.0, dims.hip_height_m])
-        if hip_m is None
-        else np.asarray(hip_m, dtype=np.float64)
-    )
-    thigh_R = Rs[0]
-    knee = hip + thigh_R @ np.array([0.0, 0.0, -dims.thigh_m])
-    shank_R = thigh_R @ Rs[1]
-    ankle = knee + shank_R @ np.array([0.0, 0.0, -dims.shank_m - disp_m])
-    foot_R = shank_R @ Rs[2]
-    sole = ankle + foot_R @ np.array([0.0, 0.0, -dims.ankle_height_m])
-    return LegPose(hip, knee, ankle, sole, thigh_R, shank_R, foot_R)
+    def __init__(
+        self,
+        profile: DeviceProfile,
+        patient: Mapping[str, Any],
+        side: str,
+        *,
+        hip_width_m: float,
+    ) -> None:
+        if side not in SIDES:
+            raise ValueError(f"side must be 'left' or 'right', got {side!r}")
+        chain = profile.chain(patient, side=side)
+        if chain.convention != "modified":
+            raise ValueError(
+                f"device {profile.name!r}: the view reads joint positions off modified-D-H "
+                f"frames, the chain is {chain.convention!r}"
+            )
+        carrier: dict[str, int] = {}  # segment -> fk_all index of the link frame carrying it
+        for segment in ("thigh", "shank", "foot"):
+            links = [i for i, j in enumerate(profile.joints) if segment in j.segments]
+            if not links:
+                raise ValueError(f"device {profile.name!r} has no link carrying the {segment}")
+            carrier[segment] = links[0] + 1
+        if carrier["shank"] >= chain.n + 1 or carrier["thigh"] >= carrier["shank"]:
+            raise ValueError(f"device {profile.name!r}: the shank must ride after the thigh")
+        self.chain = chain
+        self.joint_names: tuple[str, ...] = chain.joint_names
+        self._knee_frame = carrier["thigh"] + 1
+        self._ankle_frame = carrier["shank"] + 1 if carrier["foot"] > carrier["shank"] else None
+        self._thigh_frame, self._shank_frame = carrier["thigh"], carrier["shank"]
+        self.ankle_height_m = float(profile.segment_lengths_m(patient)["ankle_height"])
+        stand = chain.fk_all(chain.qz)
+        self._thigh_rest_T = stand[self._thigh_frame][:3, :3].T.copy()
+        self._shank_rest_T = stand[self._shank_frame][:3, :3].T.copy()
+        sole_stand = (stand[-1] @ chain.tool)[:3, 3]
+        base = stand[0][:3, 3]
+        m = 1.0 if side == "left" else -1.0
+        hip = np.array([0.0, m * hip_width_m / 2.0, base[2] - sole_stand[2]])
+        self._offset_m = hip - base
+
+    def q_vector(self, q_rad: Mapping[str, float]) -> FloatArray:
+        """Joint values in chain order from a mapping by leg joint name (missing = 0)."""
+        q = np.zeros(self.chain.n)
+        for name, value in q_rad.items():
+            if name not in self.joint_names:
+                raise ValueError(
+                    f"unknown leg joint {name!r}; the chain has {', '.join(self.joint_names)}"
+                )
+            q[self.joint_names.index(name)] = value
+        return q
+
+    def pose(self, q: FloatArray | Mapping[str, float]) -> LegPose:
+        """World poses of the segments at ``q`` (chain order, rad / m; or a mapping by name)."""
+        qv = self.q_vector(q) if isinstance(q, Mapping) else np.asarray(q, dtype=np.float64)
+        frames = self.chain.fk_all(qv)
+        tool = frames[-1] @ self.chain.tool
+        off = self._offset_m
+        foot_R = tool[:3, :3]
+        sole = tool[:3, 3] + off
+        if self._ankle_frame is None:
+            ankle = sole + foot_R[:, 2] * self.ankle_height_m
+        else:
+            ankle = frames[self._ankle_frame][:3, 3] + off
+        return LegPose(
+            hip_m=frames[0][:3, 3] + off,
+            knee_m=frames[self._knee_frame][:3, 3] + off,
+            ankle_m=ankle,
+            sole_m=sole,
+            thigh_R=frames[self._thigh_frame][:3, :3] @ self._thigh_rest_T,
+            shank_R=frames[self._shank_frame][:3, :3] @ self._shank_rest_T,
+            foot_R=foot_R,
+        )
 
 
 def taxel_positions_m(side: str, dims: BodyDims) -> FloatArray:
@@ -276,6 +258,11 @@ def _wxyz(R: FloatArray) -> tuple[float, float, float, float]:
     return (sign * q[0] / n, sign * q[1] / n, sign * q[2] / n, sign * q[3] / n)
 
 
+def _rounded(v: FloatArray) -> tuple[float, float, float]:
+    """A position to µm: a joint that does not move leaves its frame unsent."""
+    return (round(float(v[0]), 6), round(float(v[1]), 6), round(float(v[2]), 6))
+
+
 class _SegmentSet:
     """One leg (actual pose or ghost) as a kinematic tree: thigh at the hip, shank at the knee,
     foot at the ankle, the sole below it. Only the joints' rotations change per frame (and the
@@ -287,7 +274,7 @@ class _SegmentSet:
         root: str,
         dims: BodyDims,
         *,
-        hip_m: FloatArray,
+        rest: LegPose,
         color: tuple[int, int, int],
         opacity: float | None,
         with_exo: bool,
@@ -298,12 +285,16 @@ class _SegmentSet:
         thigh, shank, foot = f"{root}/thigh", f"{root}/thigh/shank", f"{root}/thigh/shank/foot"
         self.sole_path = f"{foot}/sole"
         self.frames = {
-            "thigh": scene.add_frame(thigh, show_axes=False, position=tuple(hip_m)),
-            "shank": scene.add_frame(shank, show_axes=False, position=(0.0, 0.0, -dims.thigh_m)),
-            "foot": scene.add_frame(foot, show_axes=False, position=(0.0, 0.0, -dims.shank_m)),
+            key: scene.add_frame(path, show_axes=False)
+            for key, path in (
+                ("thigh", thigh),
+                ("shank", shank),
+                ("foot", foot),
+                ("sole", self.sole_path),
+            )
         }
-        scene.add_frame(self.sole_path, show_axes=False, position=(0.0, 0.0, -dims.ankle_height_m))
         self._last: dict[str, tuple[float, ...]] = {}
+        self.set_pose(rest)
         r_thigh, r_shank = 0.075 * dims.thigh_m / 0.42, 0.05 * dims.shank_m / 0.42
         scene.add_cylinder(
             f"{thigh}/limb",
@@ -376,11 +367,14 @@ class _SegmentSet:
             setattr(self.frames[key], attr, value)
 
     def set_pose(self, pose: LegPose) -> None:
+        """Each frame relative to its parent: hip → knee → ankle → sole, from the chain's pose."""
+        self._set("thigh", "position", _rounded(pose.hip_m))
         self._set("thigh", "wxyz", _wxyz(pose.thigh_R))
+        self._set("shank", "position", _rounded(pose.thigh_R.T @ (pose.knee_m - pose.hip_m)))
         self._set("shank", "wxyz", _wxyz(pose.thigh_R.T @ pose.shank_R))
+        self._set("foot", "position", _rounded(pose.shank_R.T @ (pose.ankle_m - pose.knee_m)))
         self._set("foot", "wxyz", _wxyz(pose.shank_R.T @ pose.foot_R))
-        shank_len = float(pose.shank_R[:, 2] @ (pose.knee_m - pose.ankle_m))
-        self._set("foot", "position", (0.0, 0.0, -round(shank_len, 6)))
+        self._set("sole", "position", _rounded(pose.foot_R.T @ (pose.sole_m - pose.ankle_m)))
 
     def set_actuator_color(self, joint: str, rgb: tuple[int, int, int]) -> None:
         if self._actuator_color.get(joint) != rgb:
@@ -443,21 +437,35 @@ class SessionViewer:
             raise ValueError("channels has no q_rad.<side>_<joint> column: nothing to pose")
         actuated_joints: Sequence[str] | None = None
         self._rated: dict[str, float] = {}
+        # ValueError for an unknown profile or an implausible patient.
+        profile = load_device(DEFAULT_VIEW_PROFILE if device is None else device)
+        patient = {"height_m": height_m, "mass_kg": mass_kg}
+        self.dims = BodyDims.from_profile(profile, patient)
+        self.leg_chains = {
+            side: LegChain(profile, patient, side, hip_width_m=self.dims.hip_width_m)
+            for side in SIDES
+        }
+        self.hip_height_m = float(self.leg_chains["left"].pose({}).hip_m[2])
+        # Telemetry column of each chain joint (-1: not recorded, drawn at 0).
+        self._q_cols: dict[str, dict[str, list[int]]] = {"q": {}, "q_ref": {}}
+        for side in SIDES:
+            names = self.leg_chains[side].joint_names
+            unknown = [j for j in self.ch.joints[side] if j not in names]
+            if unknown:
+                raise ValueError(
+                    f"channels name {side} joint(s) {unknown} that device {profile.name!r} "
+                    f"lacks; it has {', '.join(names)}"
+                )
+            for key, cols in (("q", self.ch.q), ("q_ref", self.ch.q_ref)):
+                by_joint = dict(zip(self.ch.joints[side], cols[side], strict=True))
+                self._q_cols[key][side] = [by_joint.get(j, -1) for j in names]
         if device is not None:
-            from therapy.devices import load_device  # ValueError for an unknown profile
-
-            profile = load_device(device)
-            self.dims = BodyDims.from_profile(profile, height_m, mass_kg)
-            self.order: tuple[str, ...] = tuple(profile.leg_joint_names)
             side = affected_side if affected_side in SIDES else "right"
             actuated_joints = profile.actuated_joint_names(side)
             for j in profile.joints:
                 if j.actuator is not None:
                     for s in SIDES:
                         self._rated[f"{s}_{j.name}"] = float(j.actuator.rated_torque_nm)
-        else:
-            self.dims = BodyDims.from_height(height_m)
-            self.order = LEG_JOINTS
         self.fps_hz = fps_hz
         self._latest: FloatArray | None = None
         self._latest_seq = 0
@@ -494,7 +502,7 @@ class SessionViewer:
             "/pelvis",
             dimensions=(0.16, d.hip_width_m + 0.1, 0.12),
             color=(120, 130, 150),
-            position=(0.0, 0.0, d.hip_height_m + 0.05),
+            position=(0.0, 0.0, self.hip_height_m + 0.05),
         )
         self.legs: dict[str, _SegmentSet] = {}
         self.ghosts: dict[str, _SegmentSet] = {}
@@ -507,12 +515,12 @@ class SessionViewer:
         for side in SIDES:
             joints = self.ch.joints[side]
             act = [j for j in joints if actuated_joints is None or f"{side}_{j}" in actuated_joints]
-            hip = leg_pose({}, side, d).hip_m
+            rest = self.leg_chains[side].pose({})
             self.legs[side] = _SegmentSet(
                 scene,
                 f"/{side}",
                 d,
-                hip_m=hip,
+                rest=rest,
                 color=(225, 185, 150),
                 opacity=0.7,  # see-through so the ground-reaction arrows inside stay visible
                 with_exo=True,
@@ -523,7 +531,7 @@ class SessionViewer:
                 scene,
                 f"/ghost_{side}",
                 d,
-                hip_m=hip,
+                rest=rest,
                 color=(80, 200, 255),
                 opacity=0.28,
                 with_exo=False,
@@ -555,7 +563,7 @@ class SessionViewer:
                 point_size=0.008,
                 point_shape="circle",
             )
-        top = np.array([0.0, 0.0, d.hip_height_m + 0.12])
+        top = np.array([0.0, 0.0, self.hip_height_m + 0.12])
         self._harness_base = top
         self.harness_arrow = scene.add_arrows(
             "/harness",
@@ -595,7 +603,7 @@ class SessionViewer:
 
     def camera_preset(self, name: str) -> tuple[FloatArray, FloatArray]:
         """(camera position, look-at) of a named preset: ``side``, ``front`` or ``feet``."""
-        h = self.dims.hip_height_m
+        h = self.hip_height_m
         centre = np.array([0.1, 0.0, h * 0.55])
         presets = {
             "side": (np.array([0.1, 1.45, h * 0.6]), centre),  # from the patient's left
@@ -658,13 +666,11 @@ class SessionViewer:
 
     def pose_of(self, row: FloatArray, *, reference: bool = False) -> dict[str, LegPose]:
         """The leg poses a telemetry row gives (measured, or the reference with ``reference``)."""
-        cols = self.ch.q_ref if reference else self.ch.q
-        out = {}
-        for side in SIDES:
-            q = {j: _pick(row, i) for j, i in zip(self.ch.joints[side], cols[side], strict=True)}
-            order = [j for j in self.order if j in q] + [j for j in q if j not in self.order]
-            out[side] = leg_pose(q, side, self.dims, order=order)
-        return out
+        cols = self._q_cols["q_ref" if reference else "q"]
+        return {
+            side: self.leg_chains[side].pose(np.array([_pick(row, i) for i in cols[side]]))
+            for side in SIDES
+        }
 
     def _pose(self, row: FloatArray) -> None:
         if row.shape[0] < self._ncols():

@@ -1,5 +1,4 @@
-"""The 3D view's kinematics and scene: the posed legs are the device profile's D-H chain (two
-methods agree), the clinical sign conventions hold, the sole heat map follows the taxels, the
+"""The 3D view's kinematics and scene: the posed legs are the device profile's D-H chain, the clinical sign conventions hold, the sole heat map follows the taxels, the
 ground-reaction arrow sits at the centre of pressure, and every device profile renders."""
 
 from __future__ import annotations
@@ -14,9 +13,9 @@ import viser.transforms as vtf
 from backend.services.viewer import (
     GRF_ARROW_M_PER_N,
     BodyDims,
+    LegChain,
     SessionViewer,
     heat_weights,
-    leg_pose,
     pressure_colors,
     sole_grid_m,
     taxel_positions_m,
@@ -27,62 +26,90 @@ from therapy.devices import list_devices, load_device
 PATIENT = {"height_m": 1.75, "mass_kg": 72.0}
 
 
+def _leg(name: str, side: str) -> tuple[LegChain, BodyDims]:
+    profile = load_device(name)
+    dims = BodyDims.from_profile(profile, PATIENT)
+    return LegChain(profile, PATIENT, side, hip_width_m=dims.hip_width_m), dims
+
+
 @pytest.mark.parametrize("name", list_devices())
 @pytest.mark.parametrize("side", ["left", "right"])
-def test_pose_equals_the_profile_chain_fk(name: str, side: str) -> None:
-    """Knee, ankle and sole positions and the foot's orientation from ``leg_pose`` (clinical
-    rotations composed per segment) equal the profile's D-H ``fk_all``/``fk``."""
+def test_segment_endpoints_are_the_profile_chain_fk(name: str, side: str) -> None:
+    """On random configurations, hip, knee, ankle and sole of the drawn leg are the profile's
+    D-H frames (``fk_all``: the frame of the joint named knee_flexion / ankle_dorsiflexion;
+    ``fk``: the sole), shifted by one constant hip offset; each segment frame's -z runs from
+    its proximal to its distal end, and the segments keep their lengths."""
     profile = load_device(name)
     names = list(profile.leg_joint_names)
-    dims = BodyDims.from_profile(profile, PATIENT["height_m"], PATIENT["mass_kg"])
+    leg, dims = _leg(name, side)
     chain = profile.chain(PATIENT, side=side)
+    stand = leg.pose({})
+    offset = stand.hip_m - np.asarray(chain.fk_all(chain.qz))[0][:3, 3]
+    assert stand.sole_m[2] == pytest.approx(0.0, abs=1e-12)  # standing on the floor
+    assert (stand.hip_m[1] > 0) == (side == "left")  # world y points to the patient's left
     rng = np.random.default_rng(zlib.crc32(f"{name}-{side}".encode()))
     for _ in range(20):
         q = np.array([rng.uniform(*j.rom_rad) for j in profile.joints])
         frames = np.asarray(chain.fk_all(q))
         tool = np.asarray(chain.fk(q))
-        pose = leg_pose(dict(zip(names, q, strict=True)), side, dims, names, frames[0][:3, 3])
-        if "knee_flexion" in names:
-            knee = frames[names.index("knee_flexion") + 1][:3, 3]  # modified D-H: frame at joint
-            np.testing.assert_allclose(pose.knee_m, knee, atol=1e-9)
+        pose = leg.pose(dict(zip(names, q, strict=True)))
+        np.testing.assert_allclose(pose.hip_m, frames[0][:3, 3] + offset, atol=1e-12)
+        knee = frames[names.index("knee_flexion") + 1][:3, 3]  # modified D-H: frame at joint
+        np.testing.assert_allclose(pose.knee_m, knee + offset, atol=1e-12)
         if "ankle_dorsiflexion" in names:
             ankle = frames[names.index("ankle_dorsiflexion") + 1][:3, 3]
-            np.testing.assert_allclose(pose.ankle_m, ankle, atol=1e-9)
-        np.testing.assert_allclose(pose.sole_m, tool[:3, 3], atol=1e-9)
-        np.testing.assert_allclose(pose.foot_R, tool[:3, :3], atol=1e-9)
+            np.testing.assert_allclose(pose.ankle_m, ankle + offset, atol=1e-12)
+        np.testing.assert_allclose(pose.sole_m, tool[:3, 3] + offset, atol=1e-12)
+        np.testing.assert_allclose(pose.foot_R, tool[:3, :3], atol=1e-12)
+        np.testing.assert_allclose(leg.pose(q).knee_m, pose.knee_m)  # vector = mapping
+        # The drawn segments: -z of each frame down the segment, lengths kept.
+        np.testing.assert_allclose(
+            pose.hip_m - pose.knee_m, pose.thigh_R @ [0.0, 0.0, dims.thigh_m], atol=1e-9
+        )
+        shank = pose.knee_m - pose.ankle_m
+        np.testing.assert_allclose(np.cross(shank, pose.shank_R[:, 2]), 0.0, atol=1e-9)
+        disp = float(q[names.index("knee_displacement")]) if "knee_displacement" in names else 0
+        assert float(shank @ pose.shank_R[:, 2]) == pytest.approx(dims.shank_m + disp, abs=1e-9)
+        np.testing.assert_allclose(
+            pose.ankle_m - pose.sole_m, pose.foot_R @ [0.0, 0.0, dims.ankle_height_m], atol=1e-9
+        )
+        for R in (pose.thigh_R, pose.shank_R, pose.foot_R):
+            np.testing.assert_allclose(R @ R.T, np.eye(3), atol=1e-12)
+            assert np.linalg.det(R) == pytest.approx(1.0)
 
 
 def test_clinical_sign_conventions_and_mirror_symmetry() -> None:
-    d = BodyDims.from_height(1.75)
-    stand = {s: leg_pose({}, s, d) for s in ("left", "right")}
-    for s, p in stand.items():
-        assert p.sole_m[2] == pytest.approx(0.0, abs=1e-12)  # standing on the floor
-        assert np.allclose(p.foot_R, np.eye(3))
-        assert (p.hip_m[1] > 0) == (s == "left")  # world y points to the patient's left
-    flexed = leg_pose({"hip_flexion": 0.5}, "left", d)
-    assert flexed.knee_m[0] > 0.1  # hip flexion: knee forward (+x)
-    knee = leg_pose({"knee_flexion": 0.8}, "left", d)
-    assert knee.ankle_m[0] < -0.1  # knee flexion: ankle back
-    dorsi = leg_pose({"ankle_dorsiflexion": 0.3}, "left", d)
-    assert dorsi.toe_m(d)[2] > 0.05  # dorsiflexion: toes up
-    for joint in ("hip_abduction", "hip_rotation", "ankle_pronation"):
+    """The chain's poses read as the clinical convention says (the profile's D-H table and
+    the contract agree), and the left leg is the right's mirror image."""
+    legs = {s: _leg("full-7dof", s)[0] for s in ("left", "right")}
+    d = _leg("full-7dof", "left")[1]
+    stand = {s: leg.pose({}) for s, leg in legs.items()}
+    for p in stand.values():
+        assert np.allclose(p.foot_R, np.eye(3)) and np.allclose(p.thigh_R, np.eye(3))
+    left = legs["left"]
+    assert left.pose({"hip_flexion": 0.5}).knee_m[0] > 0.1  # hip flexion: knee forward (+x)
+    assert left.pose({"knee_flexion": 0.8}).ankle_m[0] < -0.1  # knee flexion: ankle back
+    assert left.pose({"ankle_dorsiflexion": 0.3}).toe_m(d)[2] > 0.05  # dorsiflexion: toes up
+    mirror = np.diag([1.0, -1.0, 1.0])
+    for joint in ("hip_abduction", "hip_rotation", "shank_rotation", "ankle_pronation"):
         q = {joint: 0.3, "knee_flexion": 0.4, "hip_flexion": 0.2}
-        left, right = leg_pose(q, "left", d), leg_pose(q, "right", d)
-        mirror = np.diag([1.0, -1.0, 1.0])
-        np.testing.assert_allclose(right.toe_m(d), mirror @ left.toe_m(d), atol=1e-12)
-        np.testing.assert_allclose(right.foot_R, mirror @ left.foot_R @ mirror, atol=1e-12)
-    abd = leg_pose({"hip_abduction": 0.3}, "left", d)
+        lp, rp = legs["left"].pose(q), legs["right"].pose(q)
+        np.testing.assert_allclose(rp.toe_m(d), mirror @ lp.toe_m(d), atol=1e-12)
+        np.testing.assert_allclose(rp.foot_R, mirror @ lp.foot_R @ mirror, atol=1e-12)
+    abd = left.pose({"hip_abduction": 0.3})
     assert abd.ankle_m[1] > stand["left"].ankle_m[1] + 0.1  # abduction: away from the midline
+    internal = left.pose({"hip_rotation": 0.3, "knee_flexion": 0.5})
+    assert internal.ankle_m[1] > left.pose({"knee_flexion": 0.5}).ankle_m[1]  # heel out
     with pytest.raises(ValueError, match="side"):
-        leg_pose({}, "middle", d)
+        LegChain(load_device("full-7dof"), PATIENT, "middle", hip_width_m=0.3)
     with pytest.raises(ValueError, match="unknown leg joint"):
-        leg_pose({}, "left", d, order=("elbow",))
+        left.pose({"elbow": 0.1})
     with pytest.raises(ValueError, match="height_m"):
-        BodyDims.from_height(3.2)
+        BodyDims.from_profile(load_device("full-7dof"), {"height_m": 3.2, "mass_kg": 70.0})
 
 
 def test_sole_heat_map_follows_the_taxels() -> None:
-    d = BodyDims.from_height(1.75)
+    d = BodyDims.from_profile(load_device("full-7dof"), PATIENT)
     for side in ("left", "right"):
         grid = sole_grid_m(side, d)
         taxels = taxel_positions_m(side, d)
@@ -151,6 +178,17 @@ def test_every_device_profile_renders_posed_from_telemetry(name: str) -> None:
         np.testing.assert_allclose(knee, poses["left"].knee_m, atol=1e-6)
         R_shank = R_thigh @ vtf.SO3(np.asarray(frames["shank"].wxyz)).as_matrix()
         np.testing.assert_allclose(R_shank, poses["left"].shank_R, atol=1e-6)
+        ankle = knee + R_shank @ np.asarray(frames["foot"].position)
+        np.testing.assert_allclose(ankle, poses["left"].ankle_m, atol=1e-5)
+        R_foot = R_shank @ vtf.SO3(np.asarray(frames["foot"].wxyz)).as_matrix()
+        np.testing.assert_allclose(R_foot, poses["left"].foot_R, atol=1e-6)
+        sole = ankle + R_foot @ np.asarray(frames["sole"].position)
+        np.testing.assert_allclose(sole, poses["left"].sole_m, atol=1e-5)
+        # ...and that pose is the chain's: the same telemetry through the profile's FK.
+        chain = load_device(name).chain({"height_m": 1.75, "mass_kg": 72.0}, side="left")
+        q_left = [row[ch.index(f"q_rad.left_{j}")] for j in chain.joint_names]
+        hip_to_sole = np.asarray(chain.fk(q_left))[:3, 3] - np.asarray(chain.base)[:3, 3]
+        np.testing.assert_allclose(sole - poses["left"].hip_m, hip_to_sole, atol=1e-5)
         # The right foot's arrow starts at its centre of pressure and scales with the force.
         r = poses["right"]
         cop = r.sole_m + r.foot_R @ np.array([0.08, -0.01, 0.0])
