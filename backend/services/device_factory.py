@@ -2,10 +2,13 @@
 
 - ``sim`` (default): ``sim.SimulatedExo`` — MuJoCo patient + exoskeleton on a treadmill.
 - ``canopen-emulated``: the CANopen driver against emulated drives on a virtual CAN bus.
-- ``canopen``: the CANopen driver on a real bus.
+- ``canopen``: the CANopen driver on a real bus (settings ``EXO_CAN_*``).
+- ``nodh-serial-emulated``: paper 003's NOD-H serial driver against an emulated board on a
+  pseudo-terminal whose motors are the simulation (profile ``hemiplegic-2dof`` only).
+- ``nodh-serial``: the NOD-H serial driver on the real board (settings ``EXO_NODH_*``).
 
-The two CANopen branches call ``hardware.canopen.build_exo(...)`` (hardware engineer's
-function). Nothing else in ``backend`` builds a device.
+The hardware branches call the driver package's own ``build_exo(...)``
+(``hardware.canopen``, ``hardware.nodh_serial``). Nothing else in ``backend`` builds a device.
 """
 
 from __future__ import annotations
@@ -15,14 +18,22 @@ from typing import Any
 
 from therapy.device import ExoDevice
 
-DEVICE_BACKENDS: tuple[str, ...] = ("sim", "canopen-emulated", "canopen")
+DEVICE_BACKENDS: tuple[str, ...] = (
+    "sim",
+    "canopen-emulated",
+    "canopen",
+    "nodh-serial-emulated",
+    "nodh-serial",
+)
 CONTROL_DT_S = 0.001
 
 
 def check_backend(backend: str) -> str:
     """``backend`` if known, else ValueError naming EXO_DEVICE."""
     if backend not in DEVICE_BACKENDS:
-        raise ValueError(f"EXO_DEVICE must be one of {', '.join(DEVICE_BACKENDS)}; got {backend!r}")
+        raise ValueError(
+            f"unknown EXO_DEVICE {backend!r}: it must be one of {', '.join(DEVICE_BACKENDS)}"
+        )
     return backend
 
 
@@ -109,8 +120,21 @@ def make_device(
             device=profile, patient=dict(patient), scenario=scenario, seed=seed, dt_s=dt_s, **opts
         )
         return device
-    # EXO_DEVICE=canopen | canopen-emulated: the hardware engineer's factory (bus settings
-    # from EXO_CAN_*; emulated = the simulation behind emulated CiA 402 drives).
+    if backend in ("nodh-serial", "nodh-serial-emulated"):
+        # Serial settings from EXO_NODH_*; emulated = the simulation behind an emulated board.
+        from hardware.nodh_serial import build_exo as build_nodh_exo
+
+        nodh_device: ExoDevice = build_nodh_exo(
+            profile,
+            patient=dict(patient),
+            dt_s=dt_s,
+            emulated=backend == "nodh-serial-emulated",
+            seed=seed,
+            **opts,
+        )
+        return nodh_device
+    # EXO_DEVICE=canopen | canopen-emulated: bus settings from EXO_CAN_*; emulated = the
+    # simulation behind emulated CiA 402 drives.
     from hardware.canopen import build_exo
 
     hw_device: ExoDevice = build_exo(

@@ -55,8 +55,12 @@ class EmulatedBoard:
         self._thread.start()
 
     def close(self) -> None:
+        """Stop the board and close the pty; a second call does nothing."""
+        if self._stop.is_set():
+            return
         self._stop.set()
-        self._thread.join(timeout=1.0)
+        if self._thread.is_alive():
+            self._thread.join(timeout=1.0)
         os.close(self.master_fd)
         os.close(self._slave_fd)
 

@@ -3,7 +3,8 @@
 Torque commands become motor-current set-points (the board's current loop tracks them); the four potentiometers give
 both legs' hip and knee angles (the healthy leg is the mirror-therapy source), speeds are their
 filtered derivative. A missing or corrupt answer, a board flag (watchdog, over-current) or a
-non-finite command safe-stops (``E``) and latches a fault until ``reset()``.
+non-finite command safe-stops (``E``) and latches a fault until ``reset()``. The first period
+after ``start()`` re-arms the board (``R``) when the host took longer than the watchdog to begin.
 """
 
 from __future__ import annotations
@@ -58,6 +59,7 @@ class NodhSerialExo(SafeContext):
         self._tau = np.zeros(4)
         self._cmd = np.zeros(2)
         self._t0 = time.monotonic()
+        self._last_io_s = self._t0  # when the last line went to the board
         self._latched: FaultEvent | None = None
         self._new_faults: list[FaultEvent] = []
         self.fault_log: list[FaultEvent] = []
@@ -118,6 +120,7 @@ class NodhSerialExo(SafeContext):
         """Send ``line``; the board's answer (the one for ``seq``; late answers are dropped)."""
         assert self._serial is not None
         deadline = time.monotonic() + (timeout_s or self.reply_timeout_s)
+        self._last_io_s = time.monotonic()
         try:
             self._serial.write(line)
             while True:
@@ -157,6 +160,10 @@ class NodhSerialExo(SafeContext):
         self._cmd = torque
 
     def advance(self) -> None:
+        if self._seq == 0 and time.monotonic() - self._last_io_s > p.WATCHDOG_S / 2:
+            # The session may plan for longer than the board's watchdog between start() and
+            # its first period (no current was ever set): re-arm the board as start() did.
+            self._transact(p.frame("R"), timeout_s=1.0)
         self._seq += 1
         act = [self._names.index(j) for j in self.actuated_joint_names]
         current_ma = [0, 0]

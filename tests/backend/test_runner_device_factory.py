@@ -14,9 +14,16 @@ from therapy.device import ExoDevice
 PATIENT = {"height_m": 1.72, "mass_kg": 70.0, "affected_side": "right"}
 
 
-@pytest.mark.parametrize("backend", ["sim", "canopen-emulated"])
-def test_each_backend_builds_a_working_exo_device(backend: str) -> None:
-    device = make_device(backend, profile="treadmill-3dof", patient=PATIENT, seed=3)
+@pytest.mark.parametrize(
+    ("backend", "profile"),
+    [
+        ("sim", "treadmill-3dof"),
+        ("canopen-emulated", "treadmill-3dof"),
+        ("nodh-serial-emulated", "hemiplegic-2dof"),
+    ],
+)
+def test_each_backend_builds_a_working_exo_device(backend: str, profile: str) -> None:
+    device = make_device(backend, profile=profile, patient=PATIENT, seed=3)
     assert isinstance(device, ExoDevice)
     with device:  # __enter__ starts it
         state = device.read()
@@ -30,9 +37,39 @@ def test_each_backend_builds_a_working_exo_device(backend: str) -> None:
 
 
 def test_unknown_backends_are_refused_with_the_setting_named() -> None:
-    assert DEVICE_BACKENDS == ("sim", "canopen-emulated", "canopen")
-    with pytest.raises(ValueError, match="EXO_DEVICE"):
+    assert DEVICE_BACKENDS == (
+        "sim",
+        "canopen-emulated",
+        "canopen",
+        "nodh-serial-emulated",
+        "nodh-serial",
+    )
+    with pytest.raises(ValueError, match="EXO_DEVICE") as err:
         make_device("warp-drive", profile="treadmill-3dof", patient=PATIENT)
+    assert "warp-drive" in str(err.value)
+    assert all(name in str(err.value) for name in DEVICE_BACKENDS)  # the valid ones listed
     settings = Settings(secret_key=SecretStr("k" * 40), device="warp-drive")
     with pytest.raises(ValueError, match="EXO_DEVICE"):
         make_runner(settings)
+
+
+@pytest.mark.parametrize("backend", ["nodh-serial", "nodh-serial-emulated"])
+def test_nodh_serial_refuses_a_profile_the_board_cannot_drive(backend: str) -> None:
+    with pytest.raises(ValueError, match="hemiplegic-2dof"):
+        make_device(backend, profile="treadmill-3dof", patient=PATIENT)
+
+
+def test_nodh_serial_settings_come_from_the_environment(monkeypatch: pytest.MonkeyPatch) -> None:
+    """EXO_NODH_PORT names the board's serial device; nothing is opened until start()."""
+    from hardware.nodh_serial import NodhSerialExo
+
+    monkeypatch.setenv("EXO_NODH_PORT", "/dev/ttyUSB7")
+    monkeypatch.setenv("EXO_NODH_REPLY_TIMEOUT_MS", "15")
+    device = make_device("nodh-serial", profile="hemiplegic-2dof", patient=PATIENT)
+    assert isinstance(device, NodhSerialExo) and isinstance(device, ExoDevice)
+    assert device.port == "/dev/ttyUSB7" and device.reply_timeout_s == pytest.approx(0.015)
+    assert device.actuated_joint_names == ("right_hip_flexion", "right_knee_flexion")
+    assert device.patient_mass_kg == pytest.approx(70.0)
+    monkeypatch.setenv("EXO_NODH_REPLY_TIMEOUT_MS", "0")
+    with pytest.raises(ValueError, match="reply_timeout_ms"):
+        make_device("nodh-serial", profile="hemiplegic-2dof", patient=PATIENT)

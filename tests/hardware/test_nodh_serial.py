@@ -176,3 +176,47 @@ def test_over_current_is_reported_and_stops() -> None:
         exo.close()
         board.close()
         sim.close()
+
+
+def test_a_session_runs_on_the_emulated_board_from_the_device_factory() -> None:
+    """EXO_DEVICE=nodh-serial-emulated: a mirror-therapy session through the serial line
+    completes, drives only the affected leg, and reads the healthy leg over the line."""
+    from backend.cli.simulate import normalise_plan, run_plan
+    from backend.services.device_factory import make_session_device
+
+    spec = normalise_plan(
+        {
+            "device": "hemiplegic-2dof", "scenario": "hemiplegic", "mode": "mirror",
+            "trajectory": "gait", "speed": "VerySlow", "duration_s": 1.5, "seed": 0,
+            "patient": PATIENT,
+        }
+    )  # fmt: skip
+    device = make_session_device(spec, "nodh-serial-emulated")
+    assert device.actuated_joint_names == ("right_hip_flexion", "right_knee_flexion")
+    cols, _report, res = run_plan(spec, device=device)
+    assert res.status == "completed", (res.status, res.events[:3])
+    for joint in ("left_hip_flexion", "left_knee_flexion"):
+        assert np.all(cols[f"tau_device_nm.{joint}"] == 0.0)  # the healthy leg: measured only
+    driven = np.abs(cols["tau_device_nm.right_hip_flexion"])
+    assert driven.max() > 0.5
+    # Angles arrive as 10-bit potentiometer counts: every sample is on the ADC grid.
+    q = cols["q_rad.left_knee_flexion"]
+    counts = (q / p.POT_SPAN_RAD + 0.5) * p.ADC_FULL_SCALE
+    np.testing.assert_allclose(counts, np.round(counts), atol=1e-6)
+    assert np.ptp(q) > 5 * LSB_RAD  # the healthy knee moves and is seen moving
+
+
+def test_a_slow_first_period_after_start_re_arms_the_board(
+    rig: tuple[NodhSerialExo, EmulatedBoard],
+) -> None:
+    """A session plans between start() and its first period; the board's watchdog trips
+    meanwhile (no current was set). The first period re-arms it instead of faulting."""
+    exo, board = rig
+    time.sleep(p.WATCHDOG_S * 2)
+    assert board.flags & p.FLAG_WATCHDOG
+    _ticks(exo, 20, np.array([3.0, 0.0]))
+    assert exo.faulted is None, exo.faulted
+    assert not board.flags & p.FLAG_WATCHDOG
+    direct = board.device.read()
+    idx = [direct.joint_names.index(j) for j in exo.actuated_joint_names]
+    assert direct.tau_nm[idx][0] == pytest.approx(3.0, abs=0.01)
