@@ -24,7 +24,6 @@ positive when the left value is larger.
 
 from __future__ import annotations
 
-from collections.abc import Sequence
 from dataclasses import dataclass
 from typing import Any
 
@@ -493,11 +492,3 @@ def gait_metrics(
     rows.sort(key=lambda r: (r["start_sample"], r["side"]))
     out["strides"] = rows
     return out
-
-
-def stride_bounds(gait: dict[str, Any], side: str) -> tuple[IntArray, IntArray]:
-    """(start, end) sample indices of one side's strides from a ``gait_metrics`` result."""
-    rows: Sequence[dict[str, Any]] = [r for r in gait["strides"] if r["side"] == side]
-    start = np.array([r["start_sample"] for r in rows], dtype=np.intp)
-    end = np.array([r["end_sample"] for r in rows], dtype=np.intp)
-    return start, end

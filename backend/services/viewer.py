@@ -93,9 +93,6 @@ class LegPose:
     shank_R: FloatArray
     foot_R: FloatArray
 
-    def toe_m(self, dims: BodyDims) -> FloatArray:
-        return self.sole_m + self.foot_R @ np.array([dims.foot_m - dims.heel_m, 0.0, 0.0])
-
 
 class LegChain:
     """One leg of the view, posed by its device profile's D-H chain
@@ -624,14 +621,6 @@ class SessionViewer:
                     client.camera.look_at = look
 
         return cb
-
-    def set_camera(self, name: str) -> None:
-        """Move every connected client's camera to a preset."""
-        pos, look = self.camera_preset(name)
-        for client in self.server.get_clients().values():
-            with client.atomic():
-                client.camera.position = pos
-                client.camera.look_at = look
 
     # -- updates ----------------------------------------------------------------------------
     def update(self, row: FloatArray) -> None:

@@ -461,9 +461,6 @@ class CanopenExo(SafeContext):
                     0x200 + node.spec.node_id, _RPDO1_STRUCT.pack(cia402.CW_QUICK_STOP, 0)
                 )
 
-    def drive_states(self) -> dict[str, State402]:
-        return {n.spec.joint: cia402.decode_statusword(n.statusword) for n in self._nodes}
-
     def estop(self) -> None:
         """Quick stop (0x605A) on every drive; latched until ``reset()``."""
         if self._latched is None:

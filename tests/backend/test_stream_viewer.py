@@ -14,6 +14,7 @@ from backend.services.viewer import (
     GRF_ARROW_M_PER_N,
     BodyDims,
     LegChain,
+    LegPose,
     SessionViewer,
     heat_weights,
     pressure_colors,
@@ -83,18 +84,23 @@ def test_clinical_sign_conventions_and_mirror_symmetry() -> None:
     the contract agree), and the left leg is the right's mirror image."""
     legs = {s: _leg("full-7dof", s)[0] for s in ("left", "right")}
     d = _leg("full-7dof", "left")[1]
+
+    def toe_m(p: LegPose) -> np.ndarray:
+        return p.sole_m + p.foot_R @ np.array([d.foot_m - d.heel_m, 0.0, 0.0])
+
     stand = {s: leg.pose({}) for s, leg in legs.items()}
     for p in stand.values():
         assert np.allclose(p.foot_R, np.eye(3)) and np.allclose(p.thigh_R, np.eye(3))
     left = legs["left"]
     assert left.pose({"hip_flexion": 0.5}).knee_m[0] > 0.1  # hip flexion: knee forward (+x)
     assert left.pose({"knee_flexion": 0.8}).ankle_m[0] < -0.1  # knee flexion: ankle back
-    assert left.pose({"ankle_dorsiflexion": 0.3}).toe_m(d)[2] > 0.05  # dorsiflexion: toes up
+    assert toe_m(left.pose({"ankle_dorsiflexion": 0.3}))[2] > 0.05  # dorsiflexion: toes up
     mirror = np.diag([1.0, -1.0, 1.0])
+
     for joint in ("hip_abduction", "hip_rotation", "shank_rotation", "ankle_pronation"):
         q = {joint: 0.3, "knee_flexion": 0.4, "hip_flexion": 0.2}
         lp, rp = legs["left"].pose(q), legs["right"].pose(q)
-        np.testing.assert_allclose(rp.toe_m(d), mirror @ lp.toe_m(d), atol=1e-12)
+        np.testing.assert_allclose(toe_m(rp), mirror @ toe_m(lp), atol=1e-12)
         np.testing.assert_allclose(rp.foot_R, mirror @ lp.foot_R @ mirror, atol=1e-12)
     abd = left.pose({"hip_abduction": 0.3})
     assert abd.ankle_m[1] > stand["left"].ankle_m[1] + 0.1  # abduction: away from the midline
