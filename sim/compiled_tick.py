@@ -474,10 +474,7 @@ class CompiledTicks:
             or not ctrl.wants_block
             or type(kernel.mode).on_stride is not Mode.on_stride
             or kernel._set_model_state is not None
-            or (
-                isinstance(device, InteractionTorqueSensor)
-                and device.measures_interaction_torque
-            )
+            or (isinstance(device, InteractionTorqueSensor) and device.measures_interaction_torque)
         ):
             raise ValueError("not a set-up the compiled tick covers")
         self._ctrl = ctrl

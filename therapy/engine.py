@@ -98,6 +98,9 @@ class SessionEngine:
     between two steps; `pop_events` hands out what happened since the last call.
     """
 
+    #: every telemetry column is numeric (``mode`` / ``fault`` as codes: `label` names them)
+    string_columns: tuple[str, ...] = ()
+
     def __init__(self, kernel: ControlKernel, device: ExoDevice, *, compiled: bool = True):
         self.kernel = kernel
         self.device = device

@@ -173,5 +173,3 @@ def write_parquet(path: Path, columns: Mapping[str, np.ndarray]) -> None:
             arrays[name] = pa.array(values.astype(np.float32))
     dictionary = [n for n in DICTIONARY_COLUMNS if n in arrays]
     pq.write_table(pa.table(arrays), path, use_dictionary=dictionary)
-
-

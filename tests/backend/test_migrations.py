@@ -58,7 +58,6 @@ def test_sessions_recorded_with_a_retired_spelling_are_rewritten(tmp_path: objec
     import json
     import math
     from pathlib import Path
-
     from typing import Any
 
     from sqlalchemy import text
