@@ -204,6 +204,8 @@ class SessionEngine:
         on the joints' ramp and holds; category 0 takes torque off at once."""
         cat = int(self.plan.parameters.get("estop_category", 1)) if category is None else category
         self._command("estop", category=cat)
+        if cat == 0:  # torque off in this call, not at the next tick
+            self.device.estop()
 
     def set_parameters(self, parameters: Mapping[str, Any]) -> None:
         """Live parameter change, all valid or none applied (ValueError naming the field); a

@@ -49,7 +49,7 @@ def test_serve_refuses_a_missing_or_default_secret(tmp_path: Path) -> None:
 def test_users_create_and_db_upgrade(tmp_path: Path) -> None:
     env = _env(tmp_path)
     r = CliRunner().invoke(cli, ["db", "upgrade"], env=env)
-    assert r.exit_code == 0 and "0002" in r.output, r.output
+    assert r.exit_code == 0 and "0003" in r.output, r.output
     args = ["users", "create", "--username", "kim", "--role", "researcher"]
     ok = CliRunner().invoke(cli, [*args, "--password", "long-enough-1"], env=env)
     assert ok.exit_code == 0, ok.output

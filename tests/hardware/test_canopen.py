@@ -257,10 +257,10 @@ def test_emulated_backend_exposes_all_measured_joints() -> None:
 
 def test_passive_gait_through_emulated_drives_tracks_as_the_direct_simulation() -> None:
     """The same plan on MuJoCo directly and through the CANopen driver + emulated drives."""
-    from backend.cli.simulate import make_device, run_plan
-    from therapy.loop import SessionSpec
+    from backend.services.headless import make_device, run_plan
+    from therapy.plan import SessionPlan
 
-    spec = SessionSpec(
+    spec = SessionPlan(
         device="treadmill-3dof",
         mode="passive",
         trajectory="gait",

@@ -8,7 +8,7 @@ from typing import Any
 
 from backend.services import telemetry_store as store
 from backend.services.runner import ProcessSessionRunner
-from therapy.loop import telemetry_columns
+from therapy.telemetry import telemetry_columns
 
 
 class _Sink:

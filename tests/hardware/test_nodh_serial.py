@@ -181,8 +181,8 @@ def test_over_current_is_reported_and_stops() -> None:
 def test_a_session_runs_on_the_emulated_board_from_the_device_factory() -> None:
     """EXO_DEVICE=nodh-serial-emulated: a mirror-therapy session through the serial line
     completes, drives only the affected leg, and reads the healthy leg over the line."""
-    from backend.cli.simulate import normalise_plan, run_plan
     from backend.services.device_factory import make_session_device
+    from backend.services.headless import normalise_plan, run_plan
 
     spec = normalise_plan(
         {

@@ -12,9 +12,12 @@ from typing import Any
 import numpy as np
 import pytest
 
-from backend.services.runner import TherapyLoop, loop_spec, make_session_device
+from backend.services.device_factory import make_session_device
+from therapy.device import CompiledTickProvider
 from therapy.devices import load_device
-from therapy.loop import LoopRunner, RunResult, build_kernel, compiled_ticks_for
+from therapy.engine import HeadlessRun, SessionEngine, compile_session, run_headless
+from therapy.loop import build_kernel
+from therapy.plan import SessionPlan
 from therapy.safety import FAULT_CODES
 
 pytest.importorskip("numba")
@@ -32,7 +35,7 @@ SETUPS = [
 
 
 def _plan(device: str, params: dict[str, Any], duration_s: float = 6.0) -> Any:
-    return loop_spec(
+    return SessionPlan.from_record(
         {
             "device": device,
             "mode": "passive",
@@ -57,11 +60,11 @@ def _kernel_and_device(spec: Any) -> tuple[Any, Any]:
 
 def _run(
     device: str, params: dict[str, Any], *, compiled: bool, duration_s: float = 6.0
-) -> tuple[RunResult, Any, Any]:
+) -> tuple[HeadlessRun, SessionEngine, Any]:
     k, dev = _kernel_and_device(_plan(device, params, duration_s))
-    runner = LoopRunner(k, dev, paced=False, handle_signals=False, compiled=compiled)
-    res = runner.run()
-    return res, runner, k
+    engine = SessionEngine(k, dev, compiled=compiled)
+    res = run_headless(engine)
+    return res, engine, k
 
 
 def _stepped(
@@ -72,7 +75,7 @@ def _stepped(
     compiled: bool,
     between: Any,
     duration_s: float = 6.0,
-) -> tuple[TherapyLoop, np.ndarray]:
+) -> tuple[SessionEngine, np.ndarray]:
     """The session stepped one tick a call (the backend worker's way), ``between(loop)``
     after each tick."""
     with monkeypatch.context() as m:
@@ -85,7 +88,7 @@ def _stepped(
     return loop, np.array(rows)
 
 
-def _columns(res: RunResult) -> dict[str, np.ndarray]:
+def _columns(res: HeadlessRun) -> dict[str, np.ndarray]:
     return res.telemetry.as_columns()
 
 
@@ -100,7 +103,7 @@ def test_compiled_session_equals_the_python_tick_to_rounding(
     device: str, params: dict[str, Any]
 ) -> None:
     py, _, _ = _run(device, params, compiled=False)
-    fast, runner, _ = _run(device, params, compiled=True)
+    fast, engine, _ = _run(device, params, compiled=True)
     assert fast.status == py.status == "completed"
     assert fast.ticks == py.ticks
     assert fast.events == py.events == []
@@ -119,15 +122,19 @@ def test_compiled_session_equals_the_python_tick_to_rounding(
     assert np.max(np.abs(_group(a, "grf_n.") - _group(b, "grf_n."))) < 1e-6
     # and most ticks ran compiled: all but the first of each 200-tick reference block, the
     # blend-in's first ticks and the finishing tick
-    fast_ticks = runner.fast_path.ticks_compiled
-    assert fast_ticks > 0.9 * fast.ticks, (fast_ticks, fast.ticks)
+    assert fast.ticks_compiled == engine.ticks_compiled
+    assert fast.ticks_compiled > 0.9 * fast.ticks, (fast.ticks_compiled, fast.ticks)
 
 
-def test_compiled_off_by_environment(monkeypatch: pytest.MonkeyPatch) -> None:
+def test_compiled_off_by_environment_or_by_the_engine(monkeypatch: pytest.MonkeyPatch) -> None:
     k, dev = _kernel_and_device(_plan("full-7dof", {"scenario": "suspended"}))
-    assert compiled_ticks_for(k, dev) is not None
+    assert isinstance(dev, CompiledTickProvider)
+    assert dev.compiled_ticks(k) is not None
+    assert SessionEngine(k, dev).fast is not None
+    assert SessionEngine(k, dev, compiled=False).fast is None
     monkeypatch.setenv("EXO_COMPILED_TICK", "0")
-    assert compiled_ticks_for(k, dev) is None
+    assert dev.compiled_ticks(k) is None
+    assert SessionEngine(k, dev).fast is None
 
 
 def test_uncovered_set_ups_run_in_python() -> None:
@@ -136,7 +143,7 @@ def test_uncovered_set_ups_run_in_python() -> None:
         ("full-7dof", {"scenario": "suspended", "sim": {"noise_q_rad": 1e-4}}, "passive"),
         ("full-7dof", {"scenario": "suspended"}, "active-assist"),
     ):
-        spec = loop_spec(
+        spec = SessionPlan.from_record(
             {
                 "device": device,
                 "mode": mode,
@@ -147,15 +154,15 @@ def test_uncovered_set_ups_run_in_python() -> None:
             }
         )
         k, dev = _kernel_and_device(spec)
-        assert compiled_ticks_for(k, dev) is None, (device, params, mode)
+        assert dev.compiled_ticks(k) is None, (device, params, mode)
 
 
-def _therapy_loop(device: str, params: dict[str, Any], duration_s: float) -> TherapyLoop:
+def _therapy_loop(device: str, params: dict[str, Any], duration_s: float) -> SessionEngine:
+    """The engine as the backend worker drives it: started, planned from the measured pose."""
     spec = _plan(device, params, duration_s)
-    loop = TherapyLoop(spec, make_session_device(spec, "sim"))
-    loop.device.start()
-    loop.prepare()
-    return loop
+    engine = compile_session(spec, make_session_device(spec, "sim"))
+    engine.start()
+    return engine
 
 
 @pytest.mark.parametrize(("device", "params"), SETUPS[:2], ids=["full-7dof", "treadmill-3dof"])
@@ -179,10 +186,10 @@ def test_one_tick_calls_and_stretches_give_identical_bytes(
     assert a.shape == b.shape
     assert a.tobytes() == b.tobytes()
     assert one.outcome == many.outcome == "completed"
-    assert many._fast is not None and many._fast.ticks_compiled > 0.9 * len(a)
+    assert many.fast is not None and many.ticks_compiled > 0.9 * len(a)
 
 
-def _faults(loop: TherapyLoop) -> list[tuple[str, Any, float]]:
+def _faults(loop: SessionEngine) -> list[tuple[str, Any, float]]:
     k = loop.kernel
     return [(e.code, e.joint, round(e.t_s, 6)) for e in [*k.events, *k.supervisor.events]]
 
@@ -193,7 +200,7 @@ def test_a_joint_pushed_past_its_hard_limit_stops_the_same_way(
     """A jolt between two compiled ticks (the knee placed past its hard limit): the next
     tick is the Python tick's, which stops with the same fault at the same time."""
 
-    def jolt(loop: TherapyLoop) -> None:
+    def jolt(loop: SessionEngine) -> None:
         dev = loop.device
         if abs(dev._t - 3.0) < 5e-4:
             j = list(dev.joint_names).index("right_knee_flexion")
@@ -202,8 +209,8 @@ def test_a_joint_pushed_past_its_hard_limit_stops_the_same_way(
     setup = ("full-7dof", {"scenario": "suspended"})
     py, _ = _stepped(*setup, monkeypatch, compiled=False, between=jolt)
     fast, rows = _stepped(*setup, monkeypatch, compiled=True, between=jolt)
-    assert fast._fast is not None and fast._fast.ticks_compiled > 2500  # before the jolt
-    assert py._fast is None
+    assert fast.fast is not None and fast.ticks_compiled > 2500  # before the jolt
+    assert py.fast is None
     for loop in (py, fast):
         assert loop.outcome == "estopped"
     assert _faults(py) == _faults(fast)
@@ -212,7 +219,7 @@ def test_a_joint_pushed_past_its_hard_limit_stops_the_same_way(
 
 
 def test_a_nan_state_turns_the_torque_off_in_both_paths(monkeypatch: pytest.MonkeyPatch) -> None:
-    def poison(loop: TherapyLoop) -> None:
+    def poison(loop: SessionEngine) -> None:
         dev = loop.device
         if abs(dev._t - 2.5) < 5e-4:
             dev.data.qvel[dev._dadr[0]] = np.nan
@@ -220,7 +227,7 @@ def test_a_nan_state_turns_the_torque_off_in_both_paths(monkeypatch: pytest.Monk
     setup = ("full-7dof", {"scenario": "suspended"})
     runs = [_stepped(*setup, monkeypatch, compiled=c, between=poison) for c in (False, True)]
     (py, py_rows), (fast, fast_rows) = runs
-    assert fast._fast is not None and fast._fast.ticks_compiled > 2000
+    assert fast.fast is not None and fast.ticks_compiled > 2000
     assert _faults(py) == _faults(fast)
     assert "nan_state" in {code for code, _, _ in _faults(fast)}
     for loop, rows in runs:
@@ -235,7 +242,7 @@ def test_a_nan_state_turns_the_torque_off_in_both_paths(monkeypatch: pytest.Monk
 def test_a_scheduled_estop_stops_every_joint_within_the_stop_time_in_both_paths() -> None:
     params = {"scenario": "suspended", "estop_at_s": 3.0}
     for compiled in (False, True):
-        res, runner, k = _run("full-7dof", params, compiled=compiled, duration_s=8.0)
+        res, engine, k = _run("full-7dof", params, compiled=compiled, duration_s=8.0)
         assert res.status == "estopped"
         cols = _columns(res)
         t = cols["t_s"]
@@ -245,4 +252,4 @@ def test_a_scheduled_estop_stops_every_joint_within_the_stop_time_in_both_paths(
         assert after.any()
         assert np.max(np.abs(qd[after])) < 0.01, compiled
         if compiled:
-            assert runner.fast_path.ticks_compiled > 2000
+            assert engine.ticks_compiled > 2000

@@ -127,10 +127,11 @@ def test_category_1_hold_is_stiff_on_a_loaded_small_joint() -> None:
     it is at rest (< 0.01 rad/s) again within 0.3 s."""
     import mujoco
 
-    from backend.cli.simulate import normalise_plan
     from backend.services.device_factory import make_session_device
+    from backend.services.headless import normalise_plan
     from therapy.devices import load_device
-    from therapy.loop import LoopRunner, build_kernel
+    from therapy.engine import SessionEngine, run_headless
+    from therapy.loop import build_kernel
 
     spec = normalise_plan(
         {
@@ -156,17 +157,15 @@ def test_category_1_hold_is_stiff_on_a_loaded_small_joint() -> None:
     j = exo.joint_names.index("left_ankle_pronation")
     jid = mujoco.mj_name2id(exo.model, mujoco.mjtObj.mjOBJ_JOINT, "left_ankle_pronation")
     foot = int(exo.model.jnt_bodyid[jid])
-    runner = LoopRunner(kernel, exo, paced=False, block_rows=10, handle_signals=False)
     seen: list[tuple[float, float, float]] = []
 
-    def on_block(_cols: tuple[str, ...], _rows: np.ndarray, _wall: np.ndarray) -> None:
+    def on_rows(_rows: np.ndarray) -> None:  # after each stretch of ≤ 10 ticks
         if exo.t_s >= 2.0:  # the load: a pure torque about the joint's axis, on the foot
             exo.data.xfrc_applied[foot, 3:] = PRONATION_LOAD_NM * exo.data.xaxis[jid]
         s = exo.read()
         seen.append((exo.t_s, float(s.q_rad[j]), float(np.abs(s.qd_rad_s).max())))
 
-    runner.on_block = on_block
-    res = runner.run()
+    res = run_headless(SessionEngine(kernel, exo), on_rows=on_rows, chunk_rows=10)
     assert res.status == "estopped"
     t, q, speed = (np.array(c) for c in zip(*seen, strict=True))
     held = q[(t > 1.8) & (t < 2.0)]

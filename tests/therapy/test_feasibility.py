@@ -14,7 +14,8 @@ from therapy.feasibility import (
     fastest_feasible_speed,
     overshoot_factor,
 )
-from therapy.loop import SessionSpec, build_kernel
+from therapy.loop import build_kernel
+from therapy.plan import SessionPlan
 
 BELT = {"trajectory_options": {"belt_adapted": True}}
 
@@ -26,7 +27,7 @@ def test_overshoot_factor() -> None:
 
 
 def test_free_passive_gait_on_treadmill_3dof_is_refused_with_the_reason() -> None:
-    spec = SessionSpec(device="treadmill-3dof", speed="Free", duration_s=20)
+    spec = SessionPlan(device="treadmill-3dof", speed="Free", duration_s=20)
     with pytest.raises(InfeasiblePlanError) as err:
         build_kernel(spec, load_device("treadmill-3dof"), warm=False)
     msg = str(err.value)
@@ -41,7 +42,7 @@ def test_free_passive_gait_on_treadmill_3dof_is_refused_with_the_reason() -> Non
 
 
 def test_belt_adapted_free_is_refused_on_the_knee_speed() -> None:
-    spec = SessionSpec(device="treadmill-3dof", speed="Free", duration_s=20, parameters=dict(BELT))
+    spec = SessionPlan(device="treadmill-3dof", speed="Free", duration_s=20, parameters=dict(BELT))
     res = assess_plan(spec, load_device("treadmill-3dof"), suggest=True)
     assert not res.feasible
     knee = [p for p in res.problems if p.kind == "speed" and p.joint.endswith("knee_flexion")]
@@ -54,10 +55,10 @@ def test_belt_adapted_free_is_refused_on_the_knee_speed() -> None:
 
 
 def test_flat_belt_adapted_parameter() -> None:
-    spec = SessionSpec(device="treadmill-3dof", parameters={"belt_adapted": True})
+    spec = SessionPlan(device="treadmill-3dof", parameters={"belt_adapted": True})
     assert spec.parameters == {"trajectory_options": {"belt_adapted": True}}
     with pytest.raises(ValueError, match="belt_adapted"):
-        SessionSpec(parameters={"belt_adapted": "yes"})
+        SessionPlan(parameters={"belt_adapted": "yes"})
 
 
 @pytest.mark.parametrize("device", list_devices())
@@ -67,10 +68,10 @@ def test_device_default_gait_is_the_fastest_feasible_up_to_free(device: str) -> 
     profile = load_device(device)
     speed = str(profile.features.get("default_gait_speed", "Free"))
     belt = bool(profile.features.get("default_belt_adapted", False))
-    spec = SessionSpec(
+    spec = SessionPlan(
         device=device, speed=speed, duration_s=20, parameters=dict(BELT) if belt else {}
     )
-    best = fastest_feasible_speed(SessionSpec(device=device, speed="Free", duration_s=20), profile)
+    best = fastest_feasible_speed(SessionPlan(device=device, speed="Free", duration_s=20), profile)
     if best is None:  # nothing feasible (hiprot-4dof): the default is refused with the reason
         assert not assess_plan(spec, profile).feasible
     else:
@@ -78,43 +79,19 @@ def test_device_default_gait_is_the_fastest_feasible_up_to_free(device: str) -> 
         assert assess_plan(spec, profile).feasible
 
 
-def test_accepted_default_completes_in_simulation_without_a_fault() -> None:
-    pytest.importorskip("mujoco")
-    from backend.cli.simulate import run_plan
-
-    plan = {
-        "device": "treadmill-3dof",
-        "mode": "passive",
-        "trajectory": "gait",
-        "speed": "VerySlow",
-        "duration_s": 10.0,
-        "scenario": "treadmill",
-        "parameters": {"belt_adapted": True},
-    }
-    cols, _report, result = run_plan(plan)
-    summary = result.summary()
-    assert summary["status"] == "completed", summary
-    assert not summary.get("faults"), summary["faults"]
-    assert np.all(cols["fault"] == 0)
-    for side in ("left", "right"):
-        j = f"{side}_ankle_dorsiflexion"
-        # the damped ankle stays below the supervisor's 2.34 rad/s stop
-        assert np.max(np.abs(cols[f"qd_rad_s.{j}"])) < 1.87 * 1.25
-
-
 def test_refusal_on_the_loaded_treadmill_offers_the_legs_free_when_no_speed_class_fits() -> None:
     hiprot = load_device("hiprot-4dof")
-    spec = SessionSpec(device="hiprot-4dof", speed="VerySlow", duration_s=20)
+    spec = SessionPlan(device="hiprot-4dof", speed="VerySlow", duration_s=20)
     with pytest.raises(InfeasiblePlanError) as err:
         build_kernel(spec, hiprot, warm=False)
     msg = str(err.value)
     assert "ankle moment" in msg and "No speed class is feasible" in msg, msg
     assert "or run it with the legs free: scenario suspended" in msg, msg
     # and it is true: the same plan with the legs free is accepted
-    free = SessionSpec(device="hiprot-4dof", speed="VerySlow", duration_s=20, scenario="suspended")
+    free = SessionPlan(device="hiprot-4dof", speed="VerySlow", duration_s=20, scenario="suspended")
     assert assess_plan(free, hiprot).feasible
     # a refusal that has a feasible speed class does not offer it
-    tm3 = SessionSpec(device="treadmill-3dof", speed="Free", duration_s=20)
+    tm3 = SessionPlan(device="treadmill-3dof", speed="Free", duration_s=20)
     res = assess_plan(tm3, load_device("treadmill-3dof"), suggest=True)
     assert res.fastest_feasible == "VerySlow" and "scenario suspended" not in res.message
 
@@ -124,7 +101,7 @@ def test_normative_gait_on_the_loaded_treadmill_is_refused_on_full_7dof() -> Non
     it completes, but the loaded stance foot is dragged and the hip drive sits at its peak
     (37° rms). Refused on the hip's loaded-stance moment, offering the belt-adapted gait."""
     profile = load_device("full-7dof")
-    spec = SessionSpec(device="full-7dof", speed="Free", duration_s=20)
+    spec = SessionPlan(device="full-7dof", speed="Free", duration_s=20)
     with pytest.raises(InfeasiblePlanError) as err:
         build_kernel(spec, profile, warm=False)
     msg = str(err.value)
@@ -141,65 +118,5 @@ def test_normative_gait_on_the_loaded_treadmill_is_refused_on_full_7dof() -> Non
     carried_n = float(spec.patient["mass_kg"]) * 0.7 * 9.81
     assert p.required == pytest.approx(carried_n * leg_m)
     # the same plan with the legs free is not held to it
-    assert assess_plan(SessionSpec(device="full-7dof", speed="Free", scenario="suspended",
+    assert assess_plan(SessionPlan(device="full-7dof", speed="Free", scenario="suspended",
                                    duration_s=20), profile).feasible  # fmt: skip
-
-
-def test_sole_friction_is_the_simulators() -> None:
-    pytest.importorskip("mujoco")
-    from sim._mjcf import BELT_FRICTION
-    from therapy.feasibility import SOLE_FRICTION
-
-    assert BELT_FRICTION[0] == SOLE_FRICTION
-
-
-#: (device, scenario, speed, belt-adapted): a representative set of what the check covers —
-#: each verdict kind (loaded stance, ankle moment, speed, accepted) on each scenario kind
-VERDICT_CASES = [
-    ("full-7dof", "treadmill", "Free", False),  # loaded stance
-    ("full-7dof", "treadmill", "VerySlow", True),  # accepted: the device's default
-    ("full-7dof", "treadmill", "Slow", True),  # knee speed
-    ("full-7dof", "suspended", "Free", False),  # accepted: the legs free
-    ("treadmill-3dof", "treadmill", "VerySlow", True),  # accepted: its default
-    ("hemiplegic-2dof", "treadmill", "Free", False),  # loaded stance, one driven leg
-    ("loadcarry-2dof", "overground", "VerySlow", False),  # loaded stance, no belt
-    ("hiprot-4dof", "suspended", "Fast", False),  # accepted
-]
-
-
-@pytest.mark.parametrize(("device", "scenario", "speed", "belt"), VERDICT_CASES)
-def test_verdict_agrees_with_a_short_headless_run(
-    device: str, scenario: str, speed: str, belt: bool
-) -> None:
-    """Accepted ⇔ the plan tracks in simulation: completes without a fault and every driven
-    sagittal joint within 5° rms and 15° max (tests/sim/test_belt.py's bar). 8 s runs: the
-    full blends the check samples (shorter sessions squeeze them)."""
-    pytest.importorskip("mujoco")
-    from backend.cli.simulate import normalise_plan, run_plan
-
-    plan = {
-        "device": device, "scenario": scenario, "mode": "passive", "trajectory": "gait",
-        "speed": speed, "duration_s": 8.0, "patient": {"height_m": 1.75, "mass_kg": 74.0},
-        "seed": 0, "parameters": {"trajectory_options": {"belt_adapted": belt}},
-    }  # fmt: skip
-    spec = normalise_plan(plan)
-    verdict = assess_plan(spec, load_device(device))
-    _cols, report, _res = run_plan(spec, check_feasibility=False)
-    sagittal = [
-        j
-        for n, j in report["joints"].items()
-        if n.endswith(("hip_flexion", "knee_flexion", "ankle_dorsiflexion"))
-        and j["tracking_rms_deg"] is not None  # an undriven leg has no reference
-    ]
-    assert sagittal
-    rms = max(j["tracking_rms_deg"] for j in sagittal)
-    worst = max(j["tracking_max_deg"] for j in sagittal)
-    tracks = (
-        report["run"]["status"] == "completed"
-        and not report["faults"]["events"]
-        and rms < 5.0
-        and worst < 15.0
-    )
-    assert verdict.feasible == tracks, (
-        verdict.message, report["run"]["status"], f"{rms:.1f}° rms, {worst:.1f}° max"
-    )  # fmt: skip

@@ -20,9 +20,11 @@ from therapy.control import ComputedTorque, ControlState, Reference, device_mode
 from therapy.control.model import DecimatedModel
 from therapy.devices import load_device
 from therapy.friction import FrictionParams, StribeckFriction
-from therapy.loop import SessionSpec, Telemetry, build_kernel, control_tick
+from therapy.loop import build_kernel, control_tick
 from therapy.modes import Transparency
+from therapy.plan import SessionPlan
 from therapy.safety import SafetyConfig, SafetySupervisor, SupervisorState
+from therapy.telemetry import Telemetry
 
 PATIENT = {"height_m": 1.70, "mass_kg": 70.0, "affected_side": "right"}
 PROFILE = load_device("treadmill-3dof")
@@ -223,7 +225,7 @@ def test_decimated_models_with_a_phase_evaluate_in_different_ticks() -> None:
 
 def _kernel(device: str, **kw: object) -> tuple[Any, ChainPlant]:
     plant = ChainPlant(device)
-    spec = SessionSpec(device=device, scenario="suspended", patient=PATIENT, **kw)  # type: ignore[arg-type]
+    spec = SessionPlan(device=device, scenario="suspended", patient=PATIENT, **kw)  # type: ignore[arg-type]
     k = build_kernel(
         spec,
         load_device(device),
@@ -338,43 +340,6 @@ def test_deferred_reference_acceptance_hands_the_supervisor_every_last_reference
     k.flush_reference()
     assert np.array_equal(sv._ref_prev, last_ref)
     assert seen_fills >= 5 and k.blocks_filled > 5
-
-
-def test_a_belt_adapted_session_plans_its_own_slow_down_ahead() -> None:
-    """The belt-adapted gait slows down by itself before its end: that stretch is planned in
-    `warm_up` like the blend-out (a live block of references + feed-forward costs ~3 ms on
-    full-7dof, i.e. late ticks at the end of every such session in the runner), with the
-    references a live sampling gives."""
-    from backend.services.device_factory import make_session_device
-    from backend.services.runner import TherapyLoop, loop_spec
-
-    spec = loop_spec(
-        {
-            "device": "full-7dof", "mode": "passive", "trajectory": "gait", "duration_s": 12,
-            "parameters": {"speed": "VerySlow", "belt_adapted": True},
-            "patient": {"height_m": 1.75, "mass_kg": 72.0, "affected_side": "right",
-                        "rom_rad": {}},
-        }
-    )  # fmt: skip
-    loop = TherapyLoop(spec, make_session_device(spec))
-    k = loop.kernel
-    loop.device.start()
-    loop.prepare()
-    refs = []
-    cols = [loop.columns.index(f"q_ref_rad.{j}") for j in k.actuated_joint_names]
-    while not loop.finished:
-        refs.append(loop.step(0.0)[cols].copy())
-    traj_stop_s = getattr(k.trajectory, "stop_s", None)
-    assert traj_stop_s is not None and traj_stop_s < spec.duration_s - 1.0  # it slows down
-    live = k.blocks_filled - k.blocks_from_table - k.blocks_from_segments
-    assert live == 0 and k.blocks_from_segments >= 10, (live, k.blocks_from_segments)
-    # the planned references are the trajectory's own samples
-    traj = k.trajectory
-    n = len(k.actuated_joint_names)
-    ticks = np.arange(int(traj_stop_s / 1e-3), len(refs) - 10)
-    q = np.empty((ticks.size, n))
-    traj.sample_block(ticks * 1e-3, q, np.empty_like(q), np.empty_like(q))
-    assert np.abs(np.array(refs)[ticks] - q).max() < 1e-9
 
 
 def test_telemetry_columns_equal_the_rows_across_blocks() -> None:

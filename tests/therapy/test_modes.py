@@ -9,9 +9,11 @@ import pytest
 
 from tests.therapy.test_loop_plant import ChainPlant
 from therapy.devices import load_device
-from therapy.loop import LoopRunner, SessionSpec, build_kernel
+from therapy.engine import SessionEngine, run_headless
+from therapy.loop import build_kernel
 from therapy.metrics import session_report
 from therapy.modes import ActiveAssistMode
+from therapy.plan import SessionPlan
 from therapy.trajectories import build_trajectory
 
 DEV = "hemiplegic-2dof"  # one driven leg: the cheapest plant
@@ -50,7 +52,7 @@ def _patient(plant: ChainPlant, strength: float, duration_s: float) -> Callable[
 def _run(mode: str, strength: float, duration_s: float, **params: object) -> tuple[dict, object]:
     plant = ChainPlant(DEV)
     plant.patient_torque = _patient(plant, strength, duration_s)
-    spec = SessionSpec(
+    spec = SessionPlan(
         device=DEV, mode=mode, duration_s=duration_s, speed="Slow", parameters=dict(params)
     )
     kernel = build_kernel(
@@ -59,7 +61,7 @@ def _run(mode: str, strength: float, duration_s: float, **params: object) -> tup
         joint_names=plant.joint_names,
         actuated_joint_names=plant.actuated_joint_names,
     )
-    result = LoopRunner(kernel, plant, paced=False).run()
+    result = run_headless(SessionEngine(kernel, plant))
     assert result.status == "completed", result.events
     return session_report(result.telemetry.as_columns())["summary"], kernel
 
@@ -101,7 +103,7 @@ def test_mirror_affected_leg_follows_the_healthy_leg_within_2_deg() -> None:
         return q, qd
 
     plant = ChainPlant(DEV, passive_motion=healthy_motion)
-    spec = SessionSpec(
+    spec = SessionPlan(
         device=DEV,
         mode="mirror",
         duration_s=5.0,
@@ -114,7 +116,7 @@ def test_mirror_affected_leg_follows_the_healthy_leg_within_2_deg() -> None:
         joint_names=plant.joint_names,
         actuated_joint_names=plant.actuated_joint_names,
     )
-    res = LoopRunner(k, plant, paced=False).run()
+    res = run_headless(SessionEngine(k, plant))
     c = res.telemetry.as_columns()
     t = c["t_s"]
     lag = int(round(0.5 * period / 1e-3))
@@ -155,9 +157,9 @@ def test_mirror_measures_the_healthy_legs_cadence() -> None:
 
 def test_mode_parameters_are_validated_and_ramp() -> None:
     with pytest.raises(ValueError, match="guidance_pct"):
-        SessionSpec(mode="active-assist", parameters={"guidance_pct": 150})
+        SessionPlan(mode="active-assist", parameters={"guidance_pct": 150})
     with pytest.raises(ValueError, match="resistance"):
-        SessionSpec(mode="active-resist", parameters={"resistance": float("nan")})
+        SessionPlan(mode="active-resist", parameters={"resistance": float("nan")})
 
 
 class _SineGravity:

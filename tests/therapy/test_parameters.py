@@ -50,7 +50,14 @@ def _reads(paths: list[str], pattern: str) -> set[str]:
 def test_every_name_the_code_reads_is_registered() -> None:
     # prm.get("x") / prm["x"] / spec.parameters.get("x") / self.parameters.get("x")
     read = _reads(
-        ["therapy/loop.py", "therapy/feasibility.py", "backend/services/runner.py"],
+        [
+            "therapy/loop.py",
+            "therapy/plan.py",
+            "therapy/reference.py",
+            "therapy/engine.py",
+            "therapy/feasibility.py",
+            "backend/services/runner.py",
+        ],
         r"""(?:\bprm|parameters)(?:\.get\(|\[)"([a-z_]+)\"""",
     )
     assert {"guidance_pct", "estop_at_s", "estop_category", "gains", "period_s"} <= read
@@ -64,7 +71,12 @@ def test_every_name_the_code_reads_is_registered() -> None:
     assert opts <= reg.TRAJECTORY_OPTIONS
     # simulator options read from a spec's sim dict
     sim = _reads(
-        ["therapy/loop.py", "therapy/feasibility.py", "therapy/treadmill_gait.py"],
+        [
+            "therapy/loop.py",
+            "therapy/reference.py",
+            "therapy/feasibility.py",
+            "therapy/treadmill_gait.py",
+        ],
         r"""(?:\(spec\.sim or \{\}\)|\bo)\.get\("([a-z_]+)\"""",
     )
     assert {"treadmill_speed_m_s", "body_weight_support_pct", "belt_start_s"} <= sim
@@ -171,4 +183,4 @@ def test_api_names_and_nested_sim_are_checked() -> None:
         reg.check_parameter_names({"sim": {"spastic": 0.1}})
     with pytest.raises(reg.UnknownParameterError, match="'mode'"):
         reg.check_parameter_names({"mode": "active"})
-    reg.check_parameter_names({"mode": "active", "band_rad": 0.1}, accepted=reg.LIVE_PARAMETERS)
+    reg.check_parameter_names({"mode": "active", "band_deg": 4.0}, accepted=reg.LIVE_PARAMETERS)

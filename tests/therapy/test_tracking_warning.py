@@ -7,7 +7,7 @@ from typing import Any
 import numpy as np
 import pytest
 
-from therapy.loop import MODE_CODES
+from therapy.codes import MODE_CODES
 from therapy.metrics import recompute_report, session_report
 from therapy.modes import mode_parameters
 from therapy.safety import FAULT_CODES

@@ -1,6 +1,6 @@
 """The modes' claims on the MuJoCo patient (``sim.SimulatedExo``), not a rigid test plant:
-the simulated patient walks (``intent="gait"``) in the suspended frame, ``therapy.loop`` runs
-the plan as ``exo simulate`` does (``backend.cli.simulate.run_plan``), and
+the simulated patient walks (``intent="gait"``) in the suspended frame, the session engine
+runs the plan as ``exo simulate`` does (``backend.services.headless.run_plan``), and
 ``therapy.metrics.session_report`` gives the figures."""
 
 from __future__ import annotations
@@ -12,7 +12,7 @@ import numpy as np
 import pytest
 
 sim = pytest.importorskip("sim")
-simulate = pytest.importorskip("backend.cli.simulate")
+simulate = pytest.importorskip("backend.services.headless")
 
 #: The walker's gait (sim ``gait_reference``): thigh angle to the vertical (hip − 12° pelvic
 #: tilt) and +8° dorsiflexion; the plan's trajectory gets the same offsets, so the device's

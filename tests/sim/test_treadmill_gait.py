@@ -126,7 +126,8 @@ def test_belt_speed_is_one_number_for_the_loop_and_the_session() -> None:
 
 
 def test_a_treadmill_plan_selects_it_only_when_asked() -> None:
-    from therapy.loop import SessionSpec, build_kernel
+    from therapy.loop import build_kernel
+    from therapy.plan import SessionPlan
 
     assert not uses_treadmill_gait("gait", "treadmill", None)
     assert uses_treadmill_gait("gait", "treadmill", {"belt_adapted": True})
@@ -135,7 +136,7 @@ def test_a_treadmill_plan_selects_it_only_when_asked() -> None:
     prof = load_device("treadmill-3dof")
     n = len(prof.actuated_joint_names("right"))
     for adapted, kind in ((True, TreadmillGait), (False, PeriodicGait)):
-        spec = SessionSpec.from_dict(
+        spec = SessionPlan.from_dict(
             {
                 "device": "treadmill-3dof",
                 "scenario": "treadmill",
@@ -151,8 +152,8 @@ def test_a_treadmill_plan_selects_it_only_when_asked() -> None:
 
 def _session(device: str, duration_s: float = 10.0, speed: str = "VerySlow") -> tuple[Any, Any]:
     """The belt-adapted session trajectory as the loop plans it, and the session's device."""
-    from backend.cli.simulate import normalise_plan
     from backend.services.device_factory import make_session_device
+    from backend.services.headless import normalise_plan
     from therapy.loop import build_kernel
 
     spec = normalise_plan(
@@ -266,8 +267,8 @@ def test_a_stop_request_blends_out_from_where_the_plan_is() -> None:
 
 
 def test_the_session_device_gets_the_same_belt_timing() -> None:
-    from backend.cli.simulate import normalise_plan
     from backend.services.device_factory import session_device_args
+    from backend.services.headless import normalise_plan
     from therapy.treadmill_gait import belt_schedule, belt_timing
 
     plan = {
@@ -289,6 +290,8 @@ def test_the_session_device_gets_the_same_belt_timing() -> None:
         stance_speed_m_s("full-7dof", PATIENT, speed="Slow")
     )
     assert belt_schedule(5.0, 1.3) is None  # too short: the belt runs until stopped
-    spec.parameters["trajectory_options"] = {"belt_adapted": False}
-    _patient, plain = session_device_args(spec)
+    plain_spec = spec.with_changes(
+        parameters={**spec.parameters, "trajectory_options": {"belt_adapted": False}}
+    )
+    _patient, plain = session_device_args(plain_spec)
     assert "belt_start_s" not in plain and "treadmill_speed_m_s" not in plain

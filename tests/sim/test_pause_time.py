@@ -9,8 +9,8 @@ import numpy as np
 import pytest
 
 import therapy.loop
-from therapy.devices import load_device
 from therapy.commands import Command
+from therapy.devices import load_device
 from therapy.engine import SessionEngine, run_headless
 from therapy.loop import build_kernel
 from therapy.plan import SessionPlan

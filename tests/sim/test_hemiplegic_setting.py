@@ -13,7 +13,7 @@ sim = pytest.importorskip("sim")
 
 @pytest.mark.parametrize("device", list_devices())
 def test_mirror_runs_on_every_device_in_the_hemiplegic_setting(device: str) -> None:
-    from backend.cli.simulate import normalise_plan, run_plan
+    from backend.services.headless import normalise_plan, run_plan
 
     spec = normalise_plan(
         {
