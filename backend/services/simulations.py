@@ -406,6 +406,7 @@ WORKER_PRELOAD: tuple[str, ...] = (
     "mujoco",
     "therapy.loop",
     "therapy.engine",
+    "therapy.report",
     "therapy.metrics",
     "therapy.dynamics",
     "therapy.feasibility",
