@@ -18,6 +18,12 @@ steps, headless runs, re-simulation) makes the same choice tick by tick and give
 telemetry; against the Python tick the torques differ by rounding (the
 feedback product's summation order), tested to stay at that level.
 
+It works in the arrays the Python tick uses, through their owners' public views — the
+kernel's `ControlKernel.fast_path_arrays` / `in_steady_block` / `after_fast_ticks`, the
+supervisor's `SafetySupervisor.fast_path_arrays` / `after_fast_ticks`, the controller's
+`ComputedTorque.block_arrays` / `feedforward` / `block_row`, the playback clock's
+`ramp_elapsed_s` — and the simulator's through `SimulatedExo.compiled_io`.
+
 ``EXO_COMPILED_TICK=0`` turns it off (every tick in Python).
 """
 
@@ -473,7 +479,7 @@ class CompiledTicks:
             or type(ctrl) is not ComputedTorque
             or not ctrl.wants_block
             or type(kernel.mode).on_stride is not Mode.on_stride
-            or kernel._set_model_state is not None
+            or kernel.sets_model_state
             or (isinstance(device, InteractionTorqueSensor) and device.measures_interaction_torque)
         ):
             raise ValueError("not a set-up the compiled tick covers")
@@ -482,9 +488,9 @@ class CompiledTicks:
         n_dev, n_act = io["n_dev"], io["n_act"]
         if len(kernel.joint_names) != n_dev or len(kernel.actuated_joint_names) != n_act:
             raise ValueError("kernel and device joints differ")
-        w = kernel._w_flat
-        if w.size != sv._fast_size or not sv._fast_extra_last:
-            sv._fast_bounds(w.size, True)
+        ka = kernel.fast_path_arrays()
+        w = ka.w_flat
+        sa = sv.fast_path_arrays(w.size)
         step, get_state = _mujoco_c()
         self._step = int(ctypes.cast(step, ctypes.c_void_p).value or 0)
         self._get_state = int(ctypes.cast(get_state, ctypes.c_void_p).value or 0)
@@ -515,9 +521,9 @@ class CompiledTicks:
         )
         self._dev_f = dev_f
         self._k_f = np.zeros(11)
-        self._k_i = np.array([kernel.block_ticks, 0, kernel._i_harness, kernel._i_guidance])
-        c_cop = kernel._c_cop.reshape(-1)
-        c_plantar = kernel._c_plantar.reshape(-1)
+        self._k_i = np.array([ka.block_ticks, 0, ka.i_harness, ka.i_guidance])
+        c_cop = ka.c_cop
+        c_plantar = ka.c_plantar
         if c_cop.size != 4 or c_plantar.size != io["touch"].size:
             raise ValueError("plantar layout differs")
         self._device_args: tuple[Any, ...] = (
@@ -546,37 +552,34 @@ class CompiledTicks:
             dev_f,
         )
         self._sv = sv
-        limits = np.ascontiguousarray(
-            np.stack([sv._lo, sv._hi, sv._hard_lo, sv._hard_hi, sv._v_fault, sv._k_soft]),
-            dtype=np.float64,
-        )
+        mk, ctrl_tau, ctrl_err = ctrl.block_arrays()
         # the kernel's buffers (written in place, never rebound) around the block's feed-forward
         self._kernel_before_ff: tuple[Any, ...] = (
             w,
-            kernel._slot_q,
-            kernel._slot_qd,
-            sv._fast_lo,
-            sv._fast_hi,
-            limits,
-            kernel._block,
+            ka.slot_q,
+            ka.slot_qd,
+            sa.fast_lo,
+            sa.fast_hi,
+            sa.limits,
+            ka.block,
         )
         self._kernel_after_ff: tuple[Any, ...] = (
-            ctrl._mk,
+            mk,
             ctrl.tau_limit_nm,
-            ctrl._tau,
-            ctrl._err,
-            sv._tau_min,
-            sv._tau_max,
-            sv.config.tau_rate_nm_s,
-            sv._tau_prev,
-            sv._tau,
-            kernel._c_w,
-            kernel._c_ref,
-            kernel._c_tau,
-            kernel._c_tau_undriven,
-            kernel._c_tau_pi,
+            ctrl_tau,
+            ctrl_err,
+            sa.tau_min_nm,
+            sa.tau_max_nm,
+            sa.tau_rate_nm_s,
+            sa.tau_prev_nm,
+            sa.tau_nm,
+            ka.c_w,
+            ka.c_ref,
+            ka.c_tau,
+            ka.c_tau_undriven,
+            ka.c_tau_pi,
             c_plantar,
-            kernel._c_grf,
+            ka.c_grf,
             c_cop,
             self._k_f,
             self._k_i,
@@ -619,15 +622,11 @@ class CompiledTicks:
         sv = self._sv
         return (
             k.mode is self._mode
-            and k._crossfade is None
-            and k.trajectory is not None
-            and k._bclean
-            and k._bi < k.block_ticks
-            and not k.paused
+            and k.in_steady_block()
             and sv.state is SupervisorState.RUNNING
-            and self._ctrl._ff is not None
+            and self._ctrl.feedforward is not None
             and k.clock.steady
-            and k.clock._from == 1.0
+            and k.clock.ramp_from_rate == 1.0
             and self.device.compiled_ready()
         )
 
@@ -649,12 +648,12 @@ class CompiledTicks:
         t_dev, belt_v, belt_until = dev.compiled_dynamic()
         clock = k.clock
         s[0] = t_dev
-        s[1] = sv._last_t
+        s[1] = sv.last_state_t_s
         s[2] = k.tick_index
-        s[3] = k._bi
-        s[4] = ctrl._row
+        s[3] = k.block_index
+        s[4] = ctrl.block_row
         s[5] = clock.tau_s
-        s[6] = clock._t_ramp
+        s[6] = clock.ramp_elapsed_s
         s[7] = belt_v
         s[8] = belt_until
         kf = self._k_f
@@ -663,16 +662,18 @@ class CompiledTicks:
             math.inf if k.estop_at_s is None or k.estop_requested_at_s is not None else k.estop_at_s
         )
         kf[4] = traj.duration_s if traj is not None else math.inf
-        kf[7] = k._mode_code
+        kf[7] = k.running_mode_code
         kf[8] = sv.fault_code
         kf[9] = k.mode.guidance_pct
         kf[10] = 1.0 if k.stop_requested else 0.0
-        n_sched = min(n, k.block_ticks - k._bi)
+        n_sched = min(n, k.block_ticks - k.block_index)
         belt_sched, pat_sched = dev.compiled_schedule(n_sched) if n_sched > 0 else self._no_sched
         if n_sched <= 0 and n > 0:
             return 0
-        ff = ctrl._ff if ctrl._ff is not None else self._no_ff
-        self._k_i[1] = ctrl._ff_rows
+        ff = ctrl.feedforward
+        if ff is None:
+            ff = self._no_ff
+        self._k_i[1] = ctrl.feedforward_rows
         done, reason = self._run(
             self._step,
             self._get_state,
@@ -692,23 +693,18 @@ class CompiledTicks:
         )
         if done:
             self.ticks_compiled += done
-            k.tick_index = int(s[2])
-            sv._last_t = float(s[1])
-            sv._stale = 0
-            sv._outside = bool(s[10] != 0.0)
-            bi = int(s[3])
-            k._bi = bi
-            ctrl._row = int(s[4])
+            sv.after_fast_ticks(float(s[1]), bool(s[10] != 0.0))
+            ctrl.block_row = int(s[4])
             clock.tau_s = float(s[5])
-            clock._t_ramp = float(s[6])
+            clock.ramp_elapsed_s = float(s[6])
             clock.rate_dot = 0.0
-            last = k._refs[bi - 1]
-            k.ref = last
-            k._ref_pending = last.q_rad
-            k.state.t_s = float(s[1])
             # the stride the last tick was in (passive: nothing happens on a new stride)
-            assert traj is not None
-            k._stride = traj.stride_index(float(s[9]))
+            k.after_fast_ticks(
+                tick_index=int(s[2]),
+                block_index=int(s[3]),
+                state_t_s=float(s[1]),
+                stride_t_s=float(s[9]),
+            )
         if done or reason == 8:
             dev.compiled_done(float(s[0]), reason == 8, float(s[1]))
         return int(done)

@@ -51,6 +51,32 @@ FloatArray = NDArray[np.float64]
 # --------------------------------------------------------------------------------------------
 
 
+@dataclass(frozen=True)
+class KernelArrays:
+    """The kernel's telemetry layout and buffers, as a compiled tick reads and writes them:
+    the same objects `control_tick` uses (written in place, never rebound)."""
+
+    #: the measured state laid out [q_act, q̇_act, q_undriven, q̇_undriven], and where device
+    #: joint i's q and q̇ go in it
+    w_flat: FloatArray
+    slot_q: NDArray[np.intp]
+    slot_qd: NDArray[np.intp]
+    #: the current block of references: (block_ticks, 3 [q, q̇, q̈], n_act)
+    block: FloatArray
+    block_ticks: int
+    #: telemetry column indices
+    c_w: NDArray[np.intp]  # q and q̇ of every device joint, in the order of w_flat
+    c_ref: NDArray[np.intp]  # (2, n_act): q_ref, q̇_ref
+    c_tau: NDArray[np.intp]  # device torque of the actuated joints
+    c_tau_undriven: NDArray[np.intp]  # device torque of the undriven joints (0)
+    c_tau_pi: NDArray[np.intp]  # (2, n_dev): patient torque, interaction torque
+    c_plantar: NDArray[np.intp]  # (feet · taxels,)
+    c_grf: NDArray[np.intp]
+    c_cop: NDArray[np.intp]  # (feet · [x, y],)
+    i_harness: int
+    i_guidance: int
+
+
 @dataclass
 class TickInfo:
     """What the runner needs to know after a tick."""
@@ -451,6 +477,68 @@ class ControlKernel:
                     return seg
                 return None
         return None
+
+    # -------------------------------------------------------------- the compiled tick's view
+
+    def fast_path_arrays(self) -> KernelArrays:
+        """The layout and buffers a compiled tick works in (`KernelArrays`)."""
+        return KernelArrays(
+            w_flat=self._w_flat,
+            slot_q=self._slot_q,
+            slot_qd=self._slot_qd,
+            block=self._block,
+            block_ticks=self.block_ticks,
+            c_w=self._c_w,
+            c_ref=self._c_ref,
+            c_tau=self._c_tau,
+            c_tau_undriven=self._c_tau_undriven,
+            c_tau_pi=self._c_tau_pi,
+            c_plantar=self._c_plantar.reshape(-1),
+            c_grf=self._c_grf,
+            c_cop=self._c_cop.reshape(-1),
+            i_harness=self._i_harness,
+            i_guidance=self._i_guidance,
+        )
+
+    @property
+    def sets_model_state(self) -> bool:
+        """The models read the measured state each tick (joints neither actuated nor coupled)."""
+        return self._set_model_state is not None
+
+    @property
+    def block_index(self) -> int:
+        """The next row of the current reference block (`block_ticks`: none left)."""
+        return self._bi
+
+    @property
+    def running_mode_code(self) -> int:
+        """The telemetry code of the mode while the supervisor runs."""
+        return self._mode_code
+
+    def in_steady_block(self) -> bool:
+        """The next tick takes a row of a clean, precomputed reference block of the current
+        mode (no crossfade, no pause): what a compiled stretch requires of the kernel."""
+        return (
+            self._crossfade is None
+            and self.trajectory is not None
+            and self._bclean
+            and self._bi < self.block_ticks
+            and not self.paused
+        )
+
+    def after_fast_ticks(
+        self, *, tick_index: int, block_index: int, state_t_s: float, stride_t_s: float
+    ) -> None:
+        """Take back what a compiled stretch did: the tick count, the block row it reached,
+        the last state's time, the trajectory time of its last tick (for the stride)."""
+        self.tick_index = tick_index
+        self._bi = block_index
+        last = self._refs[block_index - 1]
+        self.ref = last
+        self._ref_pending = last.q_rad
+        self.state.t_s = state_t_s
+        assert self.trajectory is not None
+        self._stride = self.trajectory.stride_index(stride_t_s)
 
     # -------------------------------------------------------------- commands (runner thread)
 

@@ -203,6 +203,23 @@ class SafetyConfig:
         )
 
 
+@dataclass(frozen=True)
+class SupervisorArrays:
+    """The supervisor's arrays a compiled tick checks and limits with, the same objects the
+    Python tick uses (written in place, never rebound while a session runs)."""
+
+    #: bounds of the usual tick's state check on [q, q̇, q_extra, q̇_extra]
+    fast_lo: FloatArray
+    fast_hi: FloatArray
+    #: rows: soft lo, soft hi, hard lo, hard hi, speed fault, soft-limit stiffness (per joint)
+    limits: FloatArray
+    tau_min_nm: FloatArray
+    tau_max_nm: FloatArray
+    tau_rate_nm_s: FloatArray
+    tau_prev_nm: FloatArray
+    tau_nm: FloatArray
+
+
 @dataclass
 class _Stop:
     t0_s: float
@@ -377,6 +394,42 @@ class SafetySupervisor:
         self._ref_prev.fill(np.nan)
         self._stale = 0
         self._late = 0
+
+    # ---------------------------------------------------------------- the compiled tick's view
+
+    def fast_path_arrays(self, size: int) -> SupervisorArrays:
+        """The arrays a compiled tick uses for a stacked state of ``size`` entries laid out
+        ``[q, q̇, q_extra, q̇_extra]`` (the kernel's layout)."""
+        if size != self._fast_size or not self._fast_extra_last:
+            self._fast_bounds(size, True)
+        limits = np.ascontiguousarray(
+            np.stack(
+                [self._lo, self._hi, self._hard_lo, self._hard_hi, self._v_fault, self._k_soft]
+            ),
+            dtype=np.float64,
+        )
+        return SupervisorArrays(
+            fast_lo=self._fast_lo,
+            fast_hi=self._fast_hi,
+            limits=limits,
+            tau_min_nm=self._tau_min,
+            tau_max_nm=self._tau_max,
+            tau_rate_nm_s=self.config.tau_rate_nm_s,
+            tau_prev_nm=self._tau_prev,
+            tau_nm=self._tau,
+        )
+
+    @property
+    def last_state_t_s(self) -> float:
+        """Time stamp of the last state checked (the watchdog's staleness check)."""
+        return self._last_t
+
+    def after_fast_ticks(self, last_state_t_s: float, outside_soft_range: bool) -> None:
+        """Take back what a compiled stretch of ticks did: the last state's time stamp (fresh,
+        so not stale) and whether it was outside the soft range."""
+        self._last_t = last_state_t_s
+        self._stale = 0
+        self._outside = outside_soft_range
 
     # ---------------------------------------------------------------- per tick
 

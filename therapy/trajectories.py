@@ -855,6 +855,20 @@ class PlaybackClock:
     def set_rate(self, target: float) -> None:
         self._from, self._to, self._t_ramp = self.rate, min(max(target, 0.0), 1.0), 0.0
 
+    @property
+    def ramp_elapsed_s(self) -> float:
+        """Time into the current rate ramp (a compiled tick advances it too)."""
+        return self._t_ramp
+
+    @ramp_elapsed_s.setter
+    def ramp_elapsed_s(self, value: float) -> None:
+        self._t_ramp = value
+
+    @property
+    def ramp_from_rate(self) -> float:
+        """The rate the current ramp started from (1.0: never paused, or fully resumed)."""
+        return self._from
+
     def advance(self, dt_s: float) -> None:
         if self.rate != self._to or self._t_ramp < self.ramp_s:
             self._t_ramp += dt_s

@@ -221,6 +221,30 @@ class ComputedTorque(Controller):
         self._ff = None
         self._ff_rows = 0
 
+    # the compiled tick's view (`sim.compiled_tick`): the block's arrays, used in place
+    @property
+    def feedforward(self) -> FloatArray | None:
+        """The prepared block's feed-forward torques, (rows, n), or None."""
+        return self._ff
+
+    @property
+    def feedforward_rows(self) -> int:
+        return self._ff_rows
+
+    @property
+    def block_row(self) -> int:
+        """The next row of the prepared block."""
+        return self._row
+
+    @block_row.setter
+    def block_row(self, row: int) -> None:
+        self._row = row
+
+    def block_arrays(self) -> tuple[FloatArray, FloatArray, FloatArray]:
+        """(``[M·Kp | M·Kd]`` of the block, the torque output, the error buffer ``[e; ė]``):
+        the arrays `compute` reads and writes, written in place by a compiled tick too."""
+        return self._mk, self._tau, self._err
+
     def compute(self, state: ControlState, ref: Reference, dt_s: float) -> FloatArray:
         self._errors(state, ref)
         tau = self._tau
