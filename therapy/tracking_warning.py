@@ -38,7 +38,7 @@ EVENT_KIND = "tracking_warning"
 DEFAULT_THRESHOLD_DEG = 15.0
 DEFAULT_HOLD_S = 1.0
 DEFAULT_REARM_S = 0.5
-#: Session parameters (``SessionSpec.parameters``) and their accepted ranges.
+#: Session parameters (``SessionPlan.parameters``) and their accepted ranges.
 PARAMETER_RANGES: dict[str, tuple[float, float]] = {
     "tracking_warning_deg": (0.0, 180.0),
     "tracking_warning_hold_s": (0.05, 600.0),

@@ -34,8 +34,8 @@ from typing import Any, Literal, Protocol, TypedDict, runtime_checkable
 FinishStatus = Literal["completed", "stopped", "estopped", "interrupted"]
 
 
-class PatientSpec(TypedDict):
-    """The patient as the therapy loop needs it (no identifying data)."""
+class PatientRecord(TypedDict):
+    """The patient as a session needs it (no identifying data)."""
 
     height_m: float
     mass_kg: float
@@ -43,8 +43,10 @@ class PatientSpec(TypedDict):
     rom_rad: dict[str, list[float]]  # joint name → [lo, hi]; empty = the device defaults
 
 
-class SessionSpec(TypedDict):
-    """Everything needed to run one session; built by the API from the session row."""
+class SessionRecord(TypedDict):
+    """One session as the records hand it to the runner (built by the API from the session
+    row): its ids and where its telemetry goes, around the fields the runner turns into the
+    session's plan (`therapy.plan.SessionPlan.from_record`, the one plan type)."""
 
     session_id: int
     device: str  # device profile name (therapy.devices.list_devices())
@@ -53,7 +55,7 @@ class SessionSpec(TypedDict):
     parameters: dict[str, Any]
     duration_s: float | None
     strides: int | None
-    patient: PatientSpec
+    patient: PatientRecord
     telemetry_dir: str  # directory this session's telemetry files go to (created by the API)
 
 
@@ -96,7 +98,7 @@ class SessionRunner(Protocol):
     know and ``ValueError`` (with a message naming the field) for bad parameters.
     """
 
-    def start(self, spec: SessionSpec, sink: SessionSink) -> None: ...
+    def start(self, spec: SessionRecord, sink: SessionSink) -> None: ...
 
     def pause(self, session_id: int) -> None: ...
 

@@ -14,7 +14,10 @@ The hardware branches call the driver package's own ``build_exo(...)``
 from __future__ import annotations
 
 from collections.abc import Mapping
-from typing import Any
+from typing import TYPE_CHECKING, Any
+
+if TYPE_CHECKING:
+    from therapy.plan import SessionPlan
 
 from therapy.device import ExoDevice
 
@@ -37,8 +40,8 @@ def check_backend(backend: str) -> str:
     return backend
 
 
-def session_device_args(spec: Any) -> tuple[dict[str, Any], dict[str, Any]]:
-    """(patient, device options) of a ``therapy.loop.SessionSpec``, the same for every entry
+def session_device_args(spec: SessionPlan) -> tuple[dict[str, Any], dict[str, Any]]:
+    """(patient, device options) of a ``therapy.plan.SessionPlan``, the same for every entry
     point (server sessions, ``exo simulate``, replays): scenario, friction, the simulated
     patient's strength (relaxed in passive therapy unless given) and walking pace."""
     patient = {
@@ -63,7 +66,9 @@ def session_device_args(spec: Any) -> tuple[dict[str, Any], dict[str, Any]]:
     return patient, options
 
 
-def _belt_adapted_options(spec: Any, patient: Mapping[str, Any], options: dict[str, Any]) -> None:
+def _belt_adapted_options(
+    spec: SessionPlan, patient: Mapping[str, Any], options: dict[str, Any]
+) -> None:
     """A belt-adapted treadmill gait (``trajectory_options`` ``belt_adapted``): the belt runs at
     the speed its stance is solved for, stays at rest while the patient is moved into the
     gait's start pose and stops with the gait before the patient is moved back to standing
@@ -82,8 +87,8 @@ def _belt_adapted_options(spec: Any, patient: Mapping[str, Any], options: dict[s
     )
 
 
-def make_session_device(spec: Any, backend: str = "sim") -> ExoDevice:
-    """The device of a ``therapy.loop.SessionSpec`` on ``backend``."""
+def make_session_device(spec: SessionPlan, backend: str = "sim") -> ExoDevice:
+    """The device of a ``therapy.plan.SessionPlan`` on ``backend``."""
     patient, options = session_device_args(spec)
     return make_device(
         backend,
@@ -107,7 +112,7 @@ def make_device(
     """Build (not start) the device of one session.
 
     ``profile`` is a device profile name (``therapy.devices.list_devices()``), ``patient`` the
-    session's ``PatientSpec``, ``options`` backend-specific (e.g. ``sim`` scenario options from
+    session's ``PatientRecord``, ``options`` backend-specific (e.g. ``sim`` scenario options from
     the plan's parameters: ``body_weight_support_pct``, ``treadmill_speed_m_s``...).
     """
     check_backend(backend)

@@ -42,7 +42,7 @@ from typing import Any, Protocol
 import numpy as np
 from numpy.typing import NDArray
 
-from backend.services import FinishStatus, SessionHalted, SessionSink, SessionSpec
+from backend.services import FinishStatus, SessionHalted, SessionRecord, SessionSink
 from backend.services import telemetry_store as store
 from backend.services.device_factory import CONTROL_DT_S, check_backend, make_session_device
 from backend.services.host_witness import HostWitness, WitnessView, describe
@@ -832,7 +832,7 @@ class TelemetrySubscription:
 
 
 class _Session:
-    def __init__(self, spec: SessionSpec, sink: SessionSink) -> None:
+    def __init__(self, spec: SessionRecord, sink: SessionSink) -> None:
         self.spec = spec
         self.sink = sink
         self.id = int(spec["session_id"])
@@ -865,7 +865,7 @@ class ProcessSessionRunner:
         self._witness = HostWitness(self._ctx)  # started with the first session
 
     # -- lifecycle -------------------------------------------------------------------------
-    def start(self, spec: SessionSpec, sink: SessionSink) -> None:
+    def start(self, spec: SessionRecord, sink: SessionSink) -> None:
         for key in ("session_id", "device", "mode", "telemetry_dir"):
             if key not in spec:
                 raise ValueError(f"session spec is missing {key!r}")

@@ -32,7 +32,7 @@ from backend.config import Settings
 from backend.db import crud
 from backend.db.engine import Database
 from backend.db.models import Patient, SessionEvent, TherapyPlan, TherapySession, User
-from backend.services import PatientSpec, SessionHalted, SessionRunner, SessionSink, SessionSpec
+from backend.services import PatientRecord, SessionHalted, SessionRecord, SessionRunner, SessionSink
 from therapy.parameters import check_parameter_names
 
 log = logging.getLogger(__name__)
@@ -104,9 +104,9 @@ def check_scenario(parameters: Mapping[str, Any] | None) -> None:
         )
 
 
-def patient_spec(patient: Patient) -> PatientSpec:
+def patient_spec(patient: Patient) -> PatientRecord:
     """The patient as the therapy loop needs it (the body, no identity)."""
-    return PatientSpec(
+    return PatientRecord(
         height_m=patient.height_m,
         mass_kg=patient.mass_kg,
         affected_side=patient.affected_side,
@@ -198,10 +198,10 @@ def telemetry_dir(settings: Settings, session_id: int) -> Path:
     return (settings.data_dir / "sessions" / str(session_id)).resolve()
 
 
-def build_spec(row: TherapySession, patient: Patient, settings: Settings) -> SessionSpec:
+def build_spec(row: TherapySession, patient: Patient, settings: Settings) -> SessionRecord:
     """The runner's view of a session: the prescription plus the patient's body, no identity."""
     snap = row.plan_snapshot
-    return SessionSpec(
+    return SessionRecord(
         session_id=row.id,
         device=row.device,
         mode=str(snap["mode"]),

@@ -14,7 +14,7 @@ from fastapi.testclient import TestClient
 from starlette.websockets import WebSocketDisconnect
 
 from backend.api.deps import get_optional_runner
-from backend.services import SessionSink, SessionSpec
+from backend.services import SessionRecord, SessionSink
 from backend.services.simulations import JobManager
 from backend.services.streaming import StreamHub
 from backend.services.viewer import ViewerManager
@@ -33,7 +33,7 @@ class RecordingRunner:
         self.calls: list[tuple[str, int]] = []
         self.live: set[int] = set()
 
-    def start(self, spec: SessionSpec, sink: SessionSink) -> None:
+    def start(self, spec: SessionRecord, sink: SessionSink) -> None:
         self.calls.append(("start", spec["session_id"]))
         self.live.add(spec["session_id"])
 
