@@ -45,21 +45,14 @@ from sim._options import (
 )
 from sim._patient import patient_gains
 from therapy import anthropometrics
-from therapy.device import TAXEL_NAMES
+from therapy.device import TAXEL_LAYOUT_FRAC, TAXEL_NAMES
 
 Float = NDArray[np.float64]
 GRAVITY_M_S2 = 9.81
 
 #: Taxel centres in the foot frame as fractions of foot length (x toward the toes) and of foot
 #: width (y, + = medial); the ankle sits 23 % of the foot length in front of the heel.
-_TAXEL_LAYOUT: dict[str, tuple[float, float]] = {
-    "heel": (-0.14, 0.0),
-    "midfoot_medial": (0.22, 0.22),
-    "midfoot_lateral": (0.22, -0.30),
-    "met1": (0.50, 0.30),
-    "met5": (0.44, -0.34),
-    "hallux": (0.68, 0.22),
-}
+_TAXEL_LAYOUT = TAXEL_LAYOUT_FRAC
 TAXEL_RADIUS_M = 0.012
 HARNESS_WALK_DROP_M = 0.03  # the support spring's preload point, below standing height
 HARNESS_TRAVEL_CENTRE_M = -0.02  # the ±50 mm travel is centred here (relative to standing)

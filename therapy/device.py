@@ -27,6 +27,17 @@ TAXEL_NAMES: tuple[str, ...] = (
     "hallux",
 )
 FOOT_NAMES: tuple[str, str] = ("left", "right")
+#: Where each taxel sits on the sole: (forward of the ankle, as a fraction of the foot's length;
+#: toward the medial edge, as a fraction of its width). The simulator places its touch sensors
+#: here and the 3D view draws the pressure map from the same points.
+TAXEL_LAYOUT_FRAC: dict[str, tuple[float, float]] = {
+    "heel": (-0.14, 0.0),
+    "midfoot_medial": (0.22, 0.22),
+    "midfoot_lateral": (0.22, -0.30),
+    "met1": (0.50, 0.30),
+    "met5": (0.44, -0.34),
+    "hallux": (0.68, 0.22),
+}
 
 
 @dataclass(frozen=True)

@@ -30,7 +30,7 @@ import viser.transforms as vtf
 from numpy.typing import NDArray
 
 from therapy.anthropometrics import ANKLE_FROM_HEEL_FRAC
-from therapy.device import FOOT_NAMES, TAXEL_NAMES
+from therapy.device import FOOT_NAMES, TAXEL_LAYOUT_FRAC, TAXEL_NAMES
 from therapy.devices import DeviceProfile, load_device
 
 FloatArray = NDArray[np.float64]
@@ -182,20 +182,16 @@ class LegChain:
 
 
 def taxel_positions_m(side: str, dims: BodyDims) -> FloatArray:
-    """Taxel centres in the foot frame (x toward the toes, y left), order of TAXEL_NAMES."""
-    m = 1.0 if side == "left" else -1.0
-    medial, lateral = -m, m  # the left foot's medial edge is on its right (-y)
+    """Taxel centres in the foot frame (origin at the ankle, x toward the toes, y left), order
+    of TAXEL_NAMES: the simulator's sensor layout (`therapy.device.TAXEL_LAYOUT_FRAC`)."""
+    medial = -1.0 if side == "left" else 1.0  # the left foot's medial edge is on its right (-y)
     L, w = dims.foot_m, dims.foot_width_m
-    x0 = -dims.heel_m
-    table = {
-        "heel": (x0 + 0.12 * L, 0.0),
-        "midfoot_medial": (x0 + 0.45 * L, medial * 0.22 * w),
-        "midfoot_lateral": (x0 + 0.45 * L, lateral * 0.30 * w),
-        "met1": (x0 + 0.72 * L, medial * 0.28 * w),
-        "met5": (x0 + 0.68 * L, lateral * 0.36 * w),
-        "hallux": (x0 + 0.92 * L, medial * 0.22 * w),
-    }
-    return np.array([[*table[name], 0.0] for name in TAXEL_NAMES])
+    return np.array(
+        [
+            [TAXEL_LAYOUT_FRAC[name][0] * L, medial * TAXEL_LAYOUT_FRAC[name][1] * w, 0.0]
+            for name in TAXEL_NAMES
+        ]
+    )
 
 
 def sole_grid_m(side: str, dims: BodyDims, nx: int = 22, ny: int = 9) -> FloatArray:

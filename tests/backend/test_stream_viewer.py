@@ -134,6 +134,24 @@ def test_sole_heat_map_follows_the_taxels() -> None:
     np.testing.assert_array_equal(colors[-1], colors[-2])  # clipped at full scale
 
 
+def test_the_view_draws_the_taxels_where_the_simulator_senses() -> None:
+    """One layout for physics and picture: the simulated foot's touch sensors, as fractions of
+    its length (from the ankle) and width, are where the 3D view puts its heat-map points (each
+    body scales them by its own foot)."""
+    import sim
+
+    spec = sim.build_spec("full-7dof", PATIENT, "suspended")
+    d = BodyDims.from_profile(load_device("full-7dof"), PATIENT)
+    for side in ("left", "right"):
+        sensed = np.asarray(spec.legs[side].taxel_foot_m)
+        sensed_frac = sensed / np.array([spec.foot_length_m, spec.foot_width_m])
+        view = taxel_positions_m(side, d)[:, :2]
+        view_frac = view / np.array([d.foot_m, d.foot_width_m])
+        np.testing.assert_allclose(view_frac, sensed_frac, atol=1e-12)
+        heel, hallux = TAXEL_NAMES.index("heel"), TAXEL_NAMES.index("hallux")
+        assert sensed[heel, 0] < 0 < sensed[hallux, 0]  # the heel behind the ankle, toes ahead
+
+
 def _row(channels: tuple[str, ...], values: dict[str, float]) -> np.ndarray:
     row = np.zeros(len(channels))
     for k, v in values.items():
