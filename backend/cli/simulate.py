@@ -177,7 +177,8 @@ def register(app: typer.Typer) -> None:
             "sim",
             "--backend",
             help="sim (MuJoCo directly) | canopen-emulated (the CANopen driver against "
-            "emulated CiA 402 drives whose motors are the simulation)",
+            "emulated CiA 402 drives whose motors are the simulation) | nodh-serial-emulated "
+            "(paper 003's serial driver against an emulated board; hemiplegic-2dof)",
         ),
     ) -> None:
         """Run a therapy plan headless on the simulated exoskeleton."""
@@ -220,8 +221,10 @@ def register(app: typer.Typer) -> None:
 
             if spec.device not in list_devices():
                 _fail(f"--device must be one of {', '.join(list_devices())}, got {spec.device!r}")
-            if backend not in ("sim", "canopen-emulated"):
-                _fail(f"--backend must be sim or canopen-emulated, got {backend!r}")
+            from backend.services.device_factory import HEADLESS_BACKENDS
+
+            if backend not in HEADLESS_BACKENDS:
+                _fail(f"--backend must be one of {', '.join(HEADLESS_BACKENDS)}, got {backend!r}")
             from therapy.devices import load_device
             from therapy.feasibility import require_feasible
 

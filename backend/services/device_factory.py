@@ -28,6 +28,9 @@ DEVICE_BACKENDS: tuple[str, ...] = (
     "nodh-serial-emulated",
     "nodh-serial",
 )
+#: The backends a headless run can use: the simulator itself, or a driver against emulated
+#: hardware whose motors are the simulation (no real device is driven headless).
+HEADLESS_BACKENDS: tuple[str, ...] = ("sim", "canopen-emulated", "nodh-serial-emulated")
 CONTROL_DT_S = 0.001
 
 

@@ -235,3 +235,30 @@ def test_mode_and_fault_names_are_written_as_the_row_by_row_names_would_be(
     encodings = {meta.column(i).path_in_schema: meta.column(i).encodings for i in range(5)}
     assert any("DICTIONARY" in e for e in encodings["mode"])
     assert not any("DICTIONARY" in e for e in encodings["q_rad.knee"])
+
+
+def test_the_serial_board_backend_runs_mirror_therapy_headless(tmp_path: Path) -> None:
+    """``--backend nodh-serial-emulated``: paper 003's serial driver against its emulated
+    board, the same session engine; only the affected leg's motor is driven."""
+    out = tmp_path / "nodh"
+    r = runner.invoke(
+        app,
+        ["simulate", "--device", "hemiplegic-2dof", "--scenario", "hemiplegic", "--mode",
+         "mirror", "--affected-side", "right", "--duration", "1.5", "--backend",
+         "nodh-serial-emulated", "--no-plots", "--out", str(out)],
+    )  # fmt: skip
+    assert r.exit_code == 0, r.output
+    report = json.loads((out / "report.json").read_text())
+    assert report["run"]["status"] == "completed" and not report["run"]["faults"]
+    table = pq.read_table(out / "telemetry.parquet").to_pydict()
+    left = [c for c in table if c.startswith("tau_device_nm.left_")]
+    right = [c for c in table if c.startswith("tau_device_nm.right_")]
+    assert left and right
+    assert all(np.allclose(table[c], 0.0) for c in left)  # the healthy leg drives, undriven
+    assert any(np.abs(np.asarray(table[c])).max() > 0.1 for c in right)
+
+
+def test_an_unknown_backend_is_refused_naming_the_headless_ones(tmp_path: Path) -> None:
+    r = runner.invoke(app, ["simulate", "--backend", "canopen", "--out", str(tmp_path / "x")])
+    assert r.exit_code == 2
+    assert "sim, canopen-emulated, nodh-serial-emulated" in r.output
