@@ -1,6 +1,6 @@
 """The authenticated principal of a bearer token, cached for a few seconds.
 
-Every authenticated request used to decode the JWT and load the user row. For the hot reads
+Decoding the JWT and loading the user row on every request is what a hot read cannot afford: for the hot reads
 (``GET /patients``) the route needs only who the caller is (id, username, role) and that the
 account is active; :class:`PrincipalCache` keeps that per token for at most ``ttl_s`` seconds
 and never past the token's own expiry.

@@ -460,7 +460,7 @@ class Pacer:
     safety supervisor judges (its ``missed_ticks`` limit, 20 ms): the time the device went
     without a fresh command beyond one period, i.e. the gap since the previous tick started
     minus ``dt``. After a stall the loop catches up on its slots back to back: those ticks are
-    late on the schedule but not stalled, so a busy host's two 12 ms hiccups in a row no longer
+    late on the schedule but not stalled, so a busy host's two 12 ms hiccups in a row do not
     add up to a fault, while one 25 ms stall still is one. Drift is bounded too: once the
     schedule is more than ``max_drift_s`` behind, the watchdog sees the schedule lateness (a
     loop that cannot keep 1 kHz at all is stopped)."""

@@ -36,7 +36,7 @@ from therapy.devices import DeviceProfile, load_device
 FloatArray = NDArray[np.float64]
 SIDES: tuple[str, str] = FOOT_NAMES  # ("left", "right")
 
-#: Pose updates per second of the 3D view (the issue asks for >= 30 Hz); each update makes
+#: Pose updates per second of the 3D view (a smooth view needs >= 30 Hz); each update makes
 #: every connected browser render a frame, so no faster than needed.
 DEFAULT_FPS_HZ = 36.0  # a margin over 30 Hz on a busy host
 GRF_ARROW_M_PER_N = 0.6 / 1000.0  # 1000 N draws a 0.6 m arrow
