@@ -1,7 +1,7 @@
 """The authenticated principal of a bearer token, cached for a few seconds.
 
-Decoding the JWT and loading the user row on every request is what a hot read cannot afford: for the hot reads
-(``GET /patients``) the route needs only who the caller is (id, username, role) and that the
+Decoding the JWT and loading the user row on every request costs a hot read more than its
+work: for the hot reads (``GET /patients``) the route needs only who the caller is (id, username, role) and that the
 account is active; :class:`PrincipalCache` keeps that per token for at most ``ttl_s`` seconds
 and never past the token's own expiry.
 
