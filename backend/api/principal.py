@@ -1,8 +1,8 @@
 """The authenticated principal of a bearer token, cached for a few seconds.
 
 Decoding the JWT and loading the user row on every request costs a hot read more than its
-work: for the hot reads (``GET /patients``) the route needs only who the caller is (id, username, role) and that the
-account is active; :class:`PrincipalCache` keeps that per token for at most ``ttl_s`` seconds
+work: for the hot reads (``GET /patients``) the route needs only who the caller is (id,
+username, role) and that the account is active; :class:`PrincipalCache` keeps that per token for at most ``ttl_s`` seconds
 and never past the token's own expiry.
 
 Invalidation: any change to a ``users`` row in this process (role, ``is_active``, password:
