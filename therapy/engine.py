@@ -140,6 +140,9 @@ class SessionEngine:
         if fast is not None and fast.run_one(self._row_2d, lateness_s):
             self._t_s = float(self.row[0])
             return self.row
+        return self._python_tick(lateness_s)
+
+    def _python_tick(self, lateness_s: float) -> FloatArray:
         device = self.device
         state = device.read()
         self._t_s = state.t_s
@@ -155,18 +158,19 @@ class SessionEngine:
 
     def step_many(self, rows: FloatArray, lateness_s: FloatArray) -> int:
         """Up to ``len(rows)`` ticks, each writing its row (``lateness_s`` per tick): the same
-        ticks as as many `step` calls. Returns how many ran (≥ 1 unless finished)."""
+        ticks as as many `step` calls. A column no tick writes (the reference of an undriven
+        joint) keeps what ``rows`` held: give NaN rows, as a fresh `Telemetry` block is.
+        Returns how many ran (≥ 1 unless finished)."""
         if self.finished or not len(rows):
             return 0
         fast = self.fast
         if fast is not None:
-            rows[:] = self.row  # what `step` leaves in the columns a tick does not write
             done = fast.run(rows, lateness_s)
             if done:
                 self._t_s = float(rows[done - 1, 0])
                 self.row[:] = rows[done - 1]
                 return done
-        rows[0] = self.step(float(lateness_s[0]))
+        rows[0] = self._python_tick(float(lateness_s[0]))
         return 1
 
     @property
