@@ -140,13 +140,13 @@ class SessionEngine:
         if fast is not None and fast.run_one(self._row_2d, lateness_s):
             self._t_s = float(self.row[0])
             return self.row
-        return self._python_tick(lateness_s)
+        return self._python_tick(lateness_s, self.row)
 
-    def _python_tick(self, lateness_s: float) -> FloatArray:
+    def _python_tick(self, lateness_s: float, row: FloatArray) -> FloatArray:
         device = self.device
         state = device.read()
         self._t_s = state.t_s
-        cmd, info = control_tick(self.kernel, state, lateness_s, self.row)
+        cmd, info = control_tick(self.kernel, state, lateness_s, row)
         device.command(cmd)
         device.advance()
         if info.finished:
@@ -154,7 +154,7 @@ class SessionEngine:
             self.outcome = info.status
             if info.status == "estopped":
                 device.estop()
-        return self.row
+        return row
 
     def step_many(self, rows: FloatArray, lateness_s: FloatArray) -> int:
         """Up to ``len(rows)`` ticks, each writing its row (``lateness_s`` per tick): the same
@@ -170,8 +170,17 @@ class SessionEngine:
                 self._t_s = float(rows[done - 1, 0])
                 self.row[:] = rows[done - 1]
                 return done
-        rows[0] = self._python_tick(float(lateness_s[0]))
-        return 1
+            self.row[:] = self._python_tick(float(lateness_s[0]), rows[0])
+            return 1
+        # no compiled ticks: the Python tick row after row, into the caller's rows
+        tick = self._python_tick
+        for i in range(len(rows)):
+            tick(float(lateness_s[i]), rows[i])
+            if self.finished:
+                self.row[:] = rows[i]
+                return i + 1
+        self.row[:] = rows[-1]
+        return len(rows)
 
     @property
     def t_s(self) -> float:
