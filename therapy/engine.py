@@ -28,6 +28,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from therapy.commands import COMMANDS
+from therapy.control import device_model
 from therapy.device import (
     BeltDevice,
     CompiledTickProvider,
@@ -35,7 +36,7 @@ from therapy.device import (
     FastTicks,
     FaultEvent,
 )
-from therapy.loop import ControlKernel, build_kernel, control_tick
+from therapy.loop import ControlKernel, SessionModel, compile_model, control_tick, kernel_from_model
 from therapy.modes import mode_parameters
 from therapy.plan import SessionPlan
 from therapy.safety import SupervisorState
@@ -54,21 +55,28 @@ def compile_session(
     check_feasibility: bool = True,
     compiled: bool = True,
 ) -> SessionEngine:
-    """The engine of ``plan`` on ``device`` (its joint names, its profile unless given).
-    ``check_feasibility``: refuse (`therapy.feasibility.InfeasiblePlanError`, a ValueError) a
-    plan whose reference the device cannot follow without a fault; off only in tests of the
-    faults themselves. ``compiled``: use the device's compiled ticks where it has them."""
+    """The engine of ``plan`` on ``device`` (its joint names, its profile unless given):
+    `compile_model`, then `SessionEngine.from_model`. ``check_feasibility``: refuse
+    (`therapy.feasibility.InfeasiblePlanError`, a ValueError) a plan whose reference the
+    device cannot follow without a fault; off only in tests of the faults themselves.
+    ``compiled``: use the device's compiled ticks where it has them."""
     if profile is None:
         from therapy.devices import load_device
 
         profile = load_device(plan.device)
-    kernel = build_kernel(
+    act = tuple(device.actuated_joint_names)
+    model = device_model(
+        profile, dict(plan.patient), friction=plan.friction, actuated_joint_names=act
+    )
+    session_model = compile_model(
         plan,
         profile,
         joint_names=device.joint_names,
-        actuated_joint_names=device.actuated_joint_names,
+        actuated_joint_names=act,
         check_feasibility=check_feasibility,
+        model=model,
     )
+    kernel = kernel_from_model(session_model, model=model)
     return SessionEngine(kernel, device, compiled=compiled)
 
 
@@ -103,6 +111,8 @@ class SessionEngine:
 
     def __init__(self, kernel: ControlKernel, device: ExoDevice, *, compiled: bool = True):
         self.kernel = kernel
+        #: what the plan compiled to (None for a kernel built by hand)
+        self.model: SessionModel | None = kernel.session_model
         self.device = device
         self.plan: SessionPlan = kernel.spec
         self.columns: tuple[str, ...] = tuple(kernel.columns)
@@ -122,6 +132,22 @@ class SessionEngine:
         self._n_dev_events = 0
         self._n_modes = len(kernel.mode_changes)
         self._n_auto_stops = 0
+
+    @classmethod
+    def from_model(
+        cls, model: SessionModel, device: ExoDevice, *, compiled: bool = True
+    ) -> SessionEngine:
+        """A new engine of a compiled `SessionModel` on ``device`` (whose joints must be the
+        model's): its own kernel, the model's checks and tables of settings shared."""
+        if (
+            tuple(device.joint_names) != model.joint_names
+            or tuple(device.actuated_joint_names) != model.actuated_joint_names
+        ):
+            raise ValueError(
+                f"device joints {tuple(device.joint_names)} differ from the model's"
+                f" {model.joint_names}"
+            )
+        return cls(kernel_from_model(model), device, compiled=compiled)
 
     # ---------------------------------------------------------------- stepping
 

@@ -22,7 +22,14 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
-from therapy.control import ControlState, DynamicsModel, Reference, device_model, make_controller
+from therapy.control import (
+    CONTROLLERS,
+    ControlState,
+    DynamicsModel,
+    Reference,
+    device_model,
+    make_controller,
+)
 from therapy.control.model import DecimatedModel, DeviceModel
 from therapy.device import FOOT_NAMES, TAXEL_NAMES, DeviceState, FaultEvent
 from therapy.modes import (
@@ -107,6 +114,8 @@ class ControlKernel:
         through its blend-in (a periodic gait), so the one planned by `warm_up` from a nominal
         pose is restarted from the measured pose at the first tick instead of rebuilt."""
         self.spec = spec
+        #: what the plan compiled to (set by `kernel_from_model`)
+        self.session_model: SessionModel | None = None
         self.dt_s = spec.dt_s
         self.joint_names = tuple(joint_names)
         self.actuated_joint_names = tuple(actuated_joint_names)
@@ -824,6 +833,94 @@ _TICK_ESTOPPED = TickInfo(True, "estopped")
 # --------------------------------------------------------------------------------------------
 
 
+@dataclass(frozen=True)
+class SessionModel:
+    """What a plan compiles to on a device's joints, fixed for the whole session: the plan, the
+    device profile, the joint layout and telemetry columns, the safety configuration (ranges,
+    speed and torque limits, stop times) and each controller's gains. Checked once (the plan's
+    feasibility on this device); every kernel built from it (`kernel_from_model`) starts from
+    the same model. The state that changes tick by tick is the kernel's."""
+
+    plan: SessionPlan
+    profile: Any
+    joint_names: tuple[str, ...]
+    actuated_joint_names: tuple[str, ...]
+    columns: tuple[str, ...]
+    safety_config: SafetyConfig
+    #: controller name → the gains it runs with (profile's table, plan's overrides, filtered)
+    gains: Mapping[str, Mapping[str, Any]]
+    #: the per-tick compensation models evaluate every this many ticks
+    model_every_ticks: int
+
+    @property
+    def dt_s(self) -> float:
+        return self.plan.dt_s
+
+    @property
+    def affected_side(self) -> str:
+        return self.plan.affected_side
+
+
+def _controller_gains(plan: SessionPlan, profile: Any) -> dict[str, dict[str, Any]]:
+    gains_all = getattr(profile, "gains", {}) or {}
+    out: dict[str, dict[str, Any]] = {}
+    for name in CONTROLLERS:
+        gains: dict[str, Any] = {}
+        for alias in GAIN_ALIASES.get(name, (name,)):
+            if alias in gains_all:
+                gains = dict(gains_all[alias])
+                break
+        if name == "computed_torque":  # compensate the friction the device has (002: < 1°)
+            gains.setdefault("friction_compensation", plan.friction)
+        gains.update(plan.parameters.get("gains", {}) or {})
+        out[name] = _filter_gains(name, gains)
+    return out
+
+
+def compile_model(
+    plan: SessionPlan,
+    profile: Any,
+    *,
+    joint_names: Sequence[str] | None = None,
+    actuated_joint_names: Sequence[str] | None = None,
+    check_feasibility: bool = True,
+    model: Any = None,
+) -> SessionModel:
+    """The `SessionModel` of ``plan`` on a `therapy.devices` profile (joint names default to
+    the profile's). ``check_feasibility``: refuse (`therapy.feasibility.InfeasiblePlanError`,
+    a ValueError) a plan whose reference the device cannot follow without a fault (tests of
+    the faults themselves turn it off); ``model``: the dynamics model to check it with."""
+    names = tuple(joint_names) if joint_names is not None else tuple(profile.device_joint_names())
+    act = (
+        tuple(actuated_joint_names)
+        if actuated_joint_names is not None
+        else tuple(profile.actuated_joint_names(plan.affected_side))
+    )
+    prm = plan.parameters
+    overrides: dict[str, Any] = {}
+    if prm.get("stop_time_s") is not None:
+        overrides["stop_time_s"] = prm["stop_time_s"]
+    patient = dict(plan.patient)
+    rom_patient = {k: tuple(v) for k, v in profile.rom_rad(patient).items()}
+    cfg = SafetyConfig.from_profile(profile, act, rom_patient, **overrides)
+    if check_feasibility:
+        from therapy.feasibility import require_feasible
+
+        if model is None:
+            model = device_model(profile, patient, friction=plan.friction, actuated_joint_names=act)
+        require_feasible(plan, profile, actuated_joint_names=act, model=model)
+    return SessionModel(
+        plan=plan,
+        profile=profile,
+        joint_names=names,
+        actuated_joint_names=act,
+        columns=telemetry_columns(names),
+        safety_config=cfg,
+        gains=_controller_gains(plan, profile),
+        model_every_ticks=int(prm.get("model_every_ticks", 10)),
+    )
+
+
 def build_kernel(
     spec: SessionPlan,
     profile: Any,
@@ -835,23 +932,48 @@ def build_kernel(
     warm: bool = True,
     check_feasibility: bool = True,
 ) -> ControlKernel:
-    """A kernel for ``spec`` on a `therapy.devices` profile (names default to the profile's).
-    ``warm``: `ControlKernel.warm_up` now, so that the first tick finds everything built.
-    ``check_feasibility``: refuse (`therapy.feasibility.InfeasiblePlanError`, a ValueError) a
-    plan whose reference the device cannot follow without a fault (tests of the faults
-    themselves turn it off).
-
-    ``model`` (full dynamics: exo + patient limbs) and ``exo_model`` (exo alone, for
-    transparency) default to `therapy.control.device_model` of the profile.
-    """
+    """A kernel for ``spec`` on a `therapy.devices` profile: `compile_model`, then
+    `kernel_from_model` (names default to the profile's)."""
     patient = dict(spec.patient)
-    side = patient.get("affected_side", "right")
-    names = tuple(joint_names) if joint_names is not None else tuple(profile.device_joint_names())
     act = (
         tuple(actuated_joint_names)
         if actuated_joint_names is not None
-        else tuple(profile.actuated_joint_names(side if side != "none" else "right"))
+        else tuple(profile.actuated_joint_names(spec.affected_side))
     )
+    if model is None:
+        model = device_model(profile, patient, friction=spec.friction, actuated_joint_names=act)
+    session_model = compile_model(
+        spec,
+        profile,
+        joint_names=joint_names,
+        actuated_joint_names=act,
+        check_feasibility=check_feasibility,
+        model=model,
+    )
+    return kernel_from_model(session_model, model=model, exo_model=exo_model, warm=warm)
+
+
+def kernel_from_model(
+    session_model: SessionModel,
+    *,
+    model: Any = None,
+    exo_model: Any = None,
+    warm: bool = True,
+) -> ControlKernel:
+    """A fresh kernel (the session's tick-by-tick state: mode, controllers, supervisor,
+    playback clock, reference tables) of a `SessionModel`. ``warm``: `ControlKernel.warm_up`
+    now, so that the first tick finds everything built.
+
+    ``model`` (full dynamics: exo + patient limbs) and ``exo_model`` (exo alone, for
+    transparency) default to `therapy.control.device_model` of the profile; both may hold the
+    measured state of undriven joints, so each kernel has its own.
+    """
+    spec = session_model.plan
+    profile = session_model.profile
+    patient = dict(spec.patient)
+    side = patient.get("affected_side", "right")
+    names = session_model.joint_names
+    act = session_model.actuated_joint_names
     if model is None:
         model = device_model(profile, patient, friction=spec.friction, actuated_joint_names=act)
     if exo_model is None:
@@ -859,7 +981,7 @@ def build_kernel(
             profile, patient, with_patient=False, friction=spec.friction, actuated_joint_names=act
         )
     prm = spec.parameters
-    hold = int(prm.get("model_every_ticks", 10))
+    hold = session_model.model_every_ticks
     # per-tick compensation at the measured pose: the gravity model every `hold` ticks
     fast_model = DecimatedModel(model, hold) if isinstance(model, DeviceModel) else model
     # (half a period apart: the two never evaluate in the same tick)
@@ -868,35 +990,18 @@ def build_kernel(
         if isinstance(exo_model, DeviceModel)
         else exo_model
     )
-    overrides: dict[str, Any] = {}
-    if prm.get("stop_time_s") is not None:
-        overrides["stop_time_s"] = prm["stop_time_s"]
-    rom_patient = {k: tuple(v) for k, v in profile.rom_rad(patient).items()}
-    cfg = SafetyConfig.from_profile(profile, act, rom_patient, **overrides)
-    if check_feasibility:
-        from therapy.feasibility import require_feasible
-
-        require_feasible(spec, profile, actuated_joint_names=act, model=model)
+    cfg = session_model.safety_config
     supervisor = SafetySupervisor(
         cfg, DecimatedModel(model, hold) if isinstance(model, DeviceModel) else model
     )
     tau_lim = cfg.tau_limit_nm
-    gains_all = getattr(profile, "gains", {}) or {}
 
     def controller_for(name: str) -> Any:
-        gains: dict[str, Any] = {}
-        for alias in GAIN_ALIASES.get(name, (name,)):
-            if alias in gains_all:
-                gains = dict(gains_all[alias])
-                break
-        if name == "computed_torque":  # compensate the friction the device has (002: < 1°)
-            gains.setdefault("friction_compensation", spec.friction)
-        gains.update(prm.get("gains", {}) or {})
         return make_controller(
             name,
             tau_lim,
             model=model if name == "computed_torque" else fast_model,
-            gains=_filter_gains(name, gains),
+            gains=dict(session_model.gains.get(name, {})),
         )
 
     def transparency() -> Transparency:
@@ -973,6 +1078,7 @@ def build_kernel(
         # a gait's cycle does not depend on the start pose (only its blend-in does)
         trajectory_restartable=spec.trajectory == "gait",
     )
+    kernel.session_model = session_model
     if warm:
         kernel.warm_up()
     return kernel

@@ -220,3 +220,58 @@ def test_a_belt_adapted_session_plans_its_own_slow_down_ahead() -> None:
     q = np.empty((ticks.size, n))
     traj.sample_block(ticks * 1e-3, q, np.empty_like(q), np.empty_like(q))
     assert np.abs(np.array(refs)[ticks] - q).max() < 1e-9
+
+
+def test_one_compiled_model_gives_independent_engines_with_the_same_session() -> None:
+    """The Model / Data split: a `SessionModel` (checked and compiled once, frozen) makes any
+    number of engines, each with its own state; two of them on two devices run the same
+    session bit for bit, and stepping one does not move the other."""
+    import dataclasses
+
+    from therapy.devices import load_device
+    from therapy.engine import SessionEngine, run_headless
+    from therapy.loop import compile_model
+
+    plan = SessionPlan(
+        device="treadmill-3dof", duration_s=1.0, patient=PATIENT, scenario="suspended", seed=2
+    )
+
+    def exo() -> sim.SimulatedExo:
+        return sim.SimulatedExo(
+            "treadmill-3dof", patient=PATIENT, scenario="suspended", seed=2, intent="none"
+        )
+
+    first = exo()
+    model = compile_model(
+        plan,
+        load_device(plan.device),
+        joint_names=first.joint_names,
+        actuated_joint_names=first.actuated_joint_names,
+    )
+    with pytest.raises(dataclasses.FrozenInstanceError):
+        model.plan = plan  # type: ignore[misc]
+    a = SessionEngine.from_model(model, first)
+    b = SessionEngine.from_model(model, exo())
+    assert a.kernel is not b.kernel and a.model is b.model is model
+    a.start()
+    for _ in range(300):
+        a.step()
+    assert b.kernel.tick_index == 0  # b's state did not move with a's
+    run_a = run_headless(SessionEngine.from_model(model, exo()))
+    run_b = run_headless(b)
+    np.testing.assert_array_equal(run_a.telemetry.array(), run_b.telemetry.array())
+    assert run_a.ticks == run_b.ticks > 900
+
+
+def test_an_engine_refuses_a_device_whose_joints_are_not_the_models() -> None:
+    from therapy.devices import load_device
+    from therapy.engine import SessionEngine
+    from therapy.loop import compile_model
+
+    plan = SessionPlan(
+        device="treadmill-3dof", duration_s=0.5, patient=PATIENT, scenario="suspended"
+    )
+    model = compile_model(plan, load_device(plan.device))
+    other = sim.SimulatedExo("full-7dof", patient=PATIENT, scenario="suspended")
+    with pytest.raises(ValueError, match="differ from the model"):
+        SessionEngine.from_model(model, other)
