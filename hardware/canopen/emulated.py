@@ -17,6 +17,7 @@ from typing import Any
 
 import numpy as np
 
+from hardware._emulated import merge_states
 from hardware.canopen.driver import CanopenConfig, CanopenExo
 from hardware.canopen.emulator import DriveEmulator, DriveSpec, FaultInjectingBus
 from therapy.device import DeviceState, ExoDevice, FloatArray, SafeContext
@@ -119,27 +120,7 @@ class EmulatedCanopenExo(SafeContext):
             raise
 
     def read(self) -> DeviceState:
-        over_can = self.driver.read()
-        direct = self.sim.read()
-        q = direct.q_rad.copy()
-        qd = direct.qd_rad_s.copy()
-        tau = np.zeros_like(q)
-        q[self._drive_index] = over_can.q_rad
-        qd[self._drive_index] = over_can.qd_rad_s
-        tau[self._drive_index] = over_can.tau_nm
-        return DeviceState(
-            t_s=over_can.t_s,
-            joint_names=direct.joint_names,
-            q_rad=q,
-            qd_rad_s=qd,
-            tau_nm=tau,
-            plantar_n=direct.plantar_n,
-            grf_n=direct.grf_n,
-            cop_m=direct.cop_m,
-            harness_n=direct.harness_n,
-            tau_patient_nm=direct.tau_patient_nm,
-            faults=over_can.faults + tuple(direct.faults),
-        )
+        return merge_states(self.driver.read(), self.sim.read(), self._drive_index)
 
     def command(self, torque_nm: FloatArray) -> None:
         self.driver.command(torque_nm)

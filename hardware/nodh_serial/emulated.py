@@ -15,6 +15,7 @@ from typing import Any
 
 import numpy as np
 
+from hardware._emulated import merge_states
 from hardware.nodh_serial.board import EmulatedBoard
 from hardware.nodh_serial.driver import NodhSerialExo
 from hardware.nodh_serial.protocol import DcMotor
@@ -86,27 +87,7 @@ class EmulatedNodhExo(SafeContext):
         self.driver.start()
 
     def read(self) -> DeviceState:
-        over_line = self.driver.read()
-        direct = self.sim.read()
-        q = direct.q_rad.copy()
-        qd = direct.qd_rad_s.copy()
-        tau = np.zeros_like(q)
-        q[self._line_index] = over_line.q_rad
-        qd[self._line_index] = over_line.qd_rad_s
-        tau[self._line_index] = over_line.tau_nm
-        return DeviceState(
-            t_s=over_line.t_s,
-            joint_names=direct.joint_names,
-            q_rad=q,
-            qd_rad_s=qd,
-            tau_nm=tau,
-            plantar_n=direct.plantar_n,
-            grf_n=direct.grf_n,
-            cop_m=direct.cop_m,
-            harness_n=direct.harness_n,
-            tau_patient_nm=direct.tau_patient_nm,
-            faults=over_line.faults + tuple(direct.faults),
-        )
+        return merge_states(self.driver.read(), self.sim.read(), self._line_index)
 
     def command(self, torque_nm: FloatArray) -> None:
         self.driver.command(torque_nm)
