@@ -483,7 +483,7 @@ class SimulatedExo(SafeContext):
         start ramp, its planned stop) runs on a clock whose rate moves to ``rate`` along a
         quintic ramp of ``ramp_s`` — the control loop's pause clock (`PlaybackClock`) — and the
         belt speed is the schedule's speed × that rate, so a stance foot planned at belt speed
-        on the paused gait clock stays on the belt (`therapy.loop.connect_device_stop`)."""
+        on the paused gait clock stays on the belt (`therapy.engine.connect_device`)."""
         if self._belt_d < 0:
             return
         dur = float(ramp_s)

@@ -218,10 +218,10 @@ class ControlKernel:
         self._table: _CycleTable | None = None
         self._trajectory_restartable = trajectory_restartable
         # called once with the stop time when a stop or e-stop begins (e.g. the treadmill
-        # belt's brake, `connect_device_stop`)
+        # belt's brake, `therapy.engine.connect_device`)
         self.stop_listeners: list[Callable[[float], None]] = []
         # called with (rate, ramp_s) when pause / resume / stop move the playback clock's rate
-        # (e.g. the treadmill belt's pause, `connect_device_stop`)
+        # (e.g. the treadmill belt's pause, `therapy.engine.connect_device`)
         self.rate_listeners: list[Callable[[float, float], None]] = []
         self._stop_notified = False
         self._warm_trajectory: Blended | None = None

@@ -276,7 +276,7 @@ def resimulate(
         if rec.recorded_by_runner and not ideal_timing
         else "runner (ideal timing)"
         if rec.recorded_by_runner
-        else "exo simulate (LoopRunner, unpaced)",
+        else "exo simulate (headless, unpaced)",
         "commands": {
             "reapplied": outcomes,
             "dropped": dropped,
