@@ -218,6 +218,24 @@ class SessionEngine:
         """How many ticks ran compiled so far."""
         return self.fast.ticks_compiled if self.fast is not None else 0
 
+    def stop_cause(self) -> dict[str, Any] | None:
+        """Why the supervisor left RUNNING (None while it runs): ``cause`` ``fault`` (a limit,
+        the watchdog, a device fault), ``estop`` (an emergency stop, asked for or planned) or
+        ``stop`` (the therapist's ordinary stop), with the fault's ``code``, ``message``,
+        ``joint``, ``value``, ``limit`` and ``t_s``."""
+        sv = self.kernel.supervisor
+        if sv.state == SupervisorState.RUNNING:
+            return None
+        if sv.fault_code == 0:
+            return {"cause": "stop"}
+        code = FAULT_NAMES.get(sv.fault_code, "fault")
+        ev = next((e for e in reversed(sv.events) if e.code == code), None)
+        out: dict[str, Any] = {"cause": "estop" if code == "estop" else "fault", "code": code}
+        if ev is not None:
+            out.update(fault_data(ev))
+            out["t_s"] = ev.t_s
+        return out
+
     @property
     def safety_stopped(self) -> bool:
         """The supervisor has left RUNNING (a fault, an e-stop, a stop): nothing resumes it."""

@@ -737,6 +737,16 @@ def delete_session(db: Session, *, session: TherapySession) -> None:
     db.flush()
 
 
+def settle_safety_stop(db: Session, *, session_id: int) -> str | None:
+    """The device made itself safe: a running or paused session becomes ``estopped`` now (the
+    therapist's own stop or e-stop, already recorded, stays); returns the new status, or None
+    when the row had already left running/paused."""
+    try:
+        return transition(db, session_id=session_id, action="estop")
+    except ConflictError:
+        return None
+
+
 def finish_session(
     db: Session,
     *,

@@ -14,6 +14,9 @@ log = logging.getLogger(__name__)
 
 #: Event kinds that are e-stops (recorded in the audit log as well as the session).
 ESTOP_KINDS: frozenset[str] = frozenset({"estop", "estop_applied"})
+#: The runner's word that the device made itself safe (a fault, the watchdog, a planned or
+#: commanded e-stop): the session is ``estopped`` from that moment, not when its hold ends.
+SAFETY_STOP_KIND = "safety_stop"
 
 
 def _jsonable(value: Any) -> Any:
@@ -47,6 +50,8 @@ class DbSessionSink:
                 crud.add_event(
                     db, session_id=session_id, kind=kind, t_s=t_s, data=_jsonable(dict(data))
                 )
+                if kind == SAFETY_STOP_KIND:
+                    crud.settle_safety_stop(db, session_id=session_id)
                 if kind in ESTOP_KINDS or (kind == "fault"):
                     crud.add_audit(
                         db,

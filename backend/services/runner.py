@@ -533,6 +533,7 @@ def _run_loop(
     faults: list[str] = []  # codes of the faults the loop reported, for the live status
     estop_at_s: float | None = None
     status_name = "running"
+    safety_stop_sent = False  # the device's safe stop reported (once)
     # (the device was started by ``with device:`` — ExoDevice.__enter__ starts it)
     # Tick k is due at t0 + k·dt on CLOCK_MONOTONIC (time.monotonic, the same clock in every
     # process, so the server's command timestamps compare with the ticks').
@@ -708,6 +709,22 @@ def _run_loop(
                 event(kind_ev, t_ev, data)
                 if kind_ev in ("fault", "device_fault"):
                     faults.append(str(data.get("code")))
+            if not safety_stop_sent and getattr(loop, "safety_stopped", False):
+                # the device made itself safe: the session is over from this tick on, whatever
+                # the hold that follows; the records and the live page say so at once
+                cause_of = getattr(loop, "stop_cause", None)
+                stop: dict[str, Any] | None = (
+                    cause_of() if callable(cause_of) else {"cause": "fault"}
+                )
+                safety_stop_sent = True
+                kind_of = None if stop is None else stop.get("cause")
+                # (an e-stop the API asked for, or the server's own interrupt, it records itself)
+                commanded = estop_at_s is not None or forced_outcome is not None
+                if kind_of == "fault" or (kind_of == "estop" and not commanded):
+                    status_name = "estopped"
+                    event("safety_stop", k * dt_s, {"tick": k, **(stop or {})})
+                elif kind_of == "estop":
+                    status_name = "estopped"
             if k % STREAM_DECIMATION == 0:
                 batch_wall[in_batch] = time.time()
                 if isinstance(record, np.ndarray):

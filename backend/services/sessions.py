@@ -31,7 +31,14 @@ from sqlalchemy.orm import Session
 from backend.config import Settings
 from backend.db import crud
 from backend.db.engine import Database
-from backend.db.models import Patient, SessionEvent, TherapyPlan, TherapySession, User
+from backend.db.models import (
+    TERMINAL_STATUSES,
+    Patient,
+    SessionEvent,
+    TherapyPlan,
+    TherapySession,
+    User,
+)
 from backend.services import PatientRecord, SessionHalted, SessionRecord, SessionRunner, SessionSink
 from therapy.parameters import check_parameter_names
 
@@ -297,6 +304,12 @@ def control(
     return _reload(db, row)
 
 
+def _status_now(db: Session, session_id: int) -> str | None:
+    db.expire_all()
+    current = db.get(TherapySession, session_id)
+    return None if current is None else current.status
+
+
 def estop(
     db: Session, *, row: TherapySession, user: User, ip: str, runner: SessionRunner | None
 ) -> TherapySession:
@@ -314,6 +327,19 @@ def estop(
         crud.transition(db, session_id=row.id, action="estop")
     except crud.ConflictError:
         db.rollback()
+        if _status_now(db, row.id) == "estopped" and reached:
+            # the device had already made itself safe (a fault): the therapist's e-stop still
+            # reached the loop and is recorded after the fault, in order
+            crud.add_event(
+                db,
+                session_id=row.id,
+                kind="estop",
+                user=user,
+                data={"source": "api", "reached_runner": True, "after_safety_stop": True},
+            )
+            _audit(db, user, ip, "estop", row.id, detail={"reached_runner": True})
+            db.commit()
+            return _reload(db, row)
         _audit(
             db,
             user,
@@ -397,6 +423,10 @@ def set_parameters(
                 f" (now {parameters_etag(current.parameters)}); re-read and retry"
             )
         live = current.status in ("running", "paused")
+        if current.status in TERMINAL_STATUSES:  # over: nothing to change, whatever the names
+            raise crud.ConflictError(
+                f"cannot change parameters of a session that is {current.status}"
+            )
         if not live:  # stored for the start, where a live-only name would be refused
             check_parameter_names(parameters)
         if live:

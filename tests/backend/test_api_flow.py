@@ -68,11 +68,12 @@ def test_whole_flow_with_the_product_runner(product_api: Api) -> None:
         90,
     )
     faulted = False
-    if row["status"] == "running":
+    if row["status"] == "running" and row["live"]["mode"] != "estop":
         assert row["live"]["tick"] >= 300 and "mode" in row["live"]
-        faulted = row["live"]["mode"] == "estop"
         r = api.client.post(f"{V1}/sessions/{sid}/stop", headers=h)
-        assert r.status_code == 200 and r.json()["status"] == "stopped", r.text
+        # (a fault between the read and the stop makes the session estopped first: 409)
+        faulted = r.status_code == 409 and "estopped" in r.text
+        assert faulted or (r.status_code == 200 and r.json()["status"] == "stopped"), r.text
     else:
         faulted = True
     assert api.client.post(f"{V1}/sessions/{sid}/resume", headers=h).status_code == 409

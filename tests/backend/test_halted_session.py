@@ -1,6 +1,7 @@
-"""A session whose loop stopped for safety (here its plan's own e-stop, as a fault would) takes
-no more pause, resume or parameter change: 409 with the reason, and nothing is recorded as
-applied; the worker refuses them too when the API's check is bypassed."""
+"""A session whose loop stopped for safety (here its plan's own e-stop, as a fault would) is
+``estopped`` from that moment, paused or not, and takes no more pause, resume or parameter
+change: 409 with the reason, and nothing is recorded as applied; the worker refuses them too
+when the API's check is bypassed."""
 
 from __future__ import annotations
 
@@ -32,14 +33,13 @@ def test_a_safety_stopped_session_cannot_be_resumed_or_changed(product_api: Api)
     _wait(api, h, sid, lambda s: (s["live"] or {}).get("t_s", 0) >= 0.2, 60)
     r = api.client.post(f"{V1}/sessions/{sid}/pause", headers=h)
     assert r.status_code == 200, r.text
-    # the plan's e-stop at 1 s of device time comes while paused
-    row = _wait(
-        api, h, sid, lambda s: (s["live"] or {}).get("mode") == "estop" or s["live"] is None, 60
-    )
-    assert row["status"] == "paused" and row["live"]["mode"] == "estop", row
+    # the plan's e-stop at 1 s of device time comes while paused: the records say so at once
+    row = _wait(api, h, sid, lambda s: s["status"] != "paused", 60)
+    assert row["status"] == "estopped", row
+    assert [e["data"]["cause"] for e in row["events"] if e["kind"] == "safety_stop"] == ["estop"]
     r = api.client.post(f"{V1}/sessions/{sid}/resume", headers=h)
     assert r.status_code == 409, r.text
-    assert "stopped for safety" in r.json()["detail"], r.text
+    assert "estopped" in r.json()["detail"], r.text
     r = api.client.patch(
         f"{V1}/sessions/{sid}/parameters",
         headers=h,
@@ -53,7 +53,7 @@ def test_a_safety_stopped_session_cannot_be_resumed_or_changed(product_api: Api)
     with pytest.raises(SessionHalted, match="cannot resume"):
         runner.resume(sid)
     row = api.client.get(f"{V1}/sessions/{sid}", headers=h).json()
-    assert row["status"] == "paused"
+    assert row["status"] == "estopped"
     kinds = [e["kind"] for e in row["events"]]
     assert "resume" not in kinds and "parameter_change" not in kinds and "mode_change" not in kinds
     assert row["parameters"].get("mode", "passive") == "passive"
