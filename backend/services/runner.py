@@ -723,6 +723,7 @@ def _run_loop(
                 if kind_of == "fault" or (kind_of == "estop" and not commanded):
                     status_name = "estopped"
                     event("safety_stop", k * dt_s, {"tick": k, **(stop or {})})
+                    estop_at_s = k * dt_s  # the report times the stop from here
                 elif kind_of == "estop":
                     status_name = "estopped"
             if k % STREAM_DECIMATION == 0:

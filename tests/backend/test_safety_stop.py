@@ -73,3 +73,32 @@ def test_a_safety_stop_ends_the_session_in_the_records_at_once(product_api: Api)
     assert api_estops and kinds.index("safety_stop") < api_estops[0]
     assert row["status"] == "estopped"
     assert row["summary"]["duration_s"] < 10.0  # the hold after the stop, not the 30 s planned
+
+
+def test_the_report_times_the_devices_own_stop(product_api: Api) -> None:
+    """The report of a session that stopped itself measures that stop (from the safety stop to
+    rest), as it does for a therapist's e-stop."""
+    api = product_api
+    h = _token(api)
+    pid = api.client.post(f"{V1}/patients", headers=h, json=patient_body("MRN-STOP2")).json()["id"]
+    r = api.client.post(
+        f"{V1}/sessions",
+        headers=h,
+        json={
+            "patient_id": pid, "device": "treadmill-3dof", "mode": "passive",
+            "trajectory": "gait", "duration_s": 30,
+            "parameters": {"scenario": "suspended", "speed": "Slow", "estop_at_s": 0.8},
+        },
+    )  # fmt: skip
+    sid = r.json()["id"]
+    assert api.client.post(f"{V1}/sessions/{sid}/start", headers=h).status_code == 200
+    deadline = time.monotonic() + 60.0
+    while time.monotonic() < deadline:
+        row = api.client.get(f"{V1}/sessions/{sid}", headers=h).json()
+        if any(e["kind"] == "finished" for e in row["events"]):
+            break
+        time.sleep(0.1)
+    report = api.client.get(f"{V1}/sessions/{sid}/report", headers=h).json()["report"]
+    assert report["meta"]["report_args"]["estop_at_s"] == 0.8
+    stop_s = report["estop_stop_time_s"]
+    assert stop_s is not None and 0.0 < stop_s <= 1.0  # at rest within the 1 s stop time

@@ -786,3 +786,40 @@ def test_the_session_clock_stops_while_paused(
     finally:
         client.post(f"/sessions/{session_id}/stop")
         context.close()
+
+
+def test_a_session_that_stops_itself_is_shown_stopped_at_once(
+    server: LiveServer, browser: object, client: httpx.Client
+) -> None:
+    """A real session whose device makes itself safe (its plan's own e-stop at 4 s, as a fault
+    would): the page's badge, controls and end note say so within a status period, while the
+    loop still holds the legs (before the runner's ``finished``), and the clock stops."""
+    pid = _patient(client, "BRW-SELFSTOP")
+    r = client.post(
+        "/sessions",
+        json={
+            "patient_id": pid, "device": DEVICE, "mode": "passive", "trajectory": "gait",
+            "duration_s": 30,
+            "parameters": {"scenario": "suspended", "speed": "Slow", "estop_at_s": 4.0},
+        },
+    )  # fmt: skip
+    r.raise_for_status()
+    sid = int(r.json()["id"])
+    context, page, errors = _logged_in_page(server, browser)
+    try:
+        client.post(f"/sessions/{sid}/start").raise_for_status()
+        page.goto(f"{server.url}/#/sessions/{sid}/live")  # type: ignore[attr-defined]
+        page.locator("#session-status").get_by_text("estopped").wait_for(timeout=60_000)  # type: ignore[attr-defined]
+        events = [e["kind"] for e in client.get(f"/sessions/{sid}").json()["events"]]
+        assert "safety_stop" in events and "finished" not in events, events
+        assert page.locator("#pause").is_disabled()  # type: ignore[attr-defined]
+        assert page.locator("#stop").is_disabled()  # type: ignore[attr-defined]
+        assert page.locator("#end-note").is_visible()  # type: ignore[attr-defined]
+        assert "Emergency stop" in page.locator("#fault-banner").inner_text()  # type: ignore[attr-defined]
+        clock = page.locator("#session-clock").inner_text()  # type: ignore[attr-defined]
+        time.sleep(1.0)  # the loop still holds the legs: the clock does not count on
+        assert page.locator("#session-clock").inner_text() == clock  # type: ignore[attr-defined]
+        shot(page, "12-stopped-itself", full_page=False)
+        assert not errors, errors
+    finally:
+        context.close()
