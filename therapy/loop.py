@@ -799,6 +799,13 @@ def control_tick(
     else:
         if sv.at_rest_at_s is not None and t - sv.at_rest_at_s >= k.hold_after_stop_s:
             info = _TICK_STOPPED if sv.fault_code == 0 else _TICK_ESTOPPED
+        elif (
+            sv.stop_requested_at_s is not None
+            and t - sv.stop_requested_at_s >= sv.config.stop_time_s + k.hold_after_stop_s
+        ):
+            # never quite at rest (a tremor, a belt dragging a held stance leg): the stop's
+            # time and the hold are all a stopped session runs, not its planned duration
+            info = _TICK_STOPPED if sv.fault_code == 0 else _TICK_ESTOPPED
     # the playback clock's lag behind device time is the time spent paused (and slowing)
     paused_s = t - tau_s
     if paused_s > 1e-6 and not info.finished:

@@ -179,3 +179,35 @@ def test_session_plan_from_dict_json_and_the_backend_seam() -> None:
     ):
         with pytest.raises(ValueError, match=field):
             SessionPlan.from_dict(bad)
+
+
+class _Tremor(ChainPlant):
+    """A limb that never quite settles: its knee's measured speed carries a 0.05 rad/s,
+    2 Hz tremor on top of the physics."""
+
+    def read(self) -> DeviceState:
+        s = super().read()
+        i = self.joint_names.index("right_knee_flexion")
+        s.qd_rad_s[i] += 0.05 * np.sin(2 * np.pi * 2.0 * s.t_s)
+        return s
+
+
+def test_a_stopped_session_that_never_settles_ends_after_its_stop_and_hold() -> None:
+    """After an e-stop the session holds until the joints rest plus the hold; a limb that
+    never rests (a tremor) does not keep it running to its planned end: it ends the stop time
+    plus the hold after the stop, e-stopped, the tremor still in its last second."""
+    plant = _Tremor("treadmill-3dof")
+    plan = SessionPlan(
+        device="treadmill-3dof",
+        scenario="suspended",
+        speed="Slow",
+        duration_s=30.0,
+        parameters={"estop_at_s": 1.0},
+    )
+    run = run_headless(compile_session(plan, plant, check_feasibility=False))
+    cols = run.telemetry.as_columns()
+    assert run.status == "estopped"
+    assert run.duration_s == pytest.approx(1.0 + 1.0 + 3.0, abs=0.01)  # stop + 1 s + 3 s hold
+    t = cols["t_s"]
+    knee = np.abs(cols["qd_rad_s.right_knee_flexion"][t > t[-1] - 1.0])
+    assert knee.max() > 0.01  # it never came to rest: the bound, not the rest, ended it
