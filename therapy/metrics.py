@@ -269,6 +269,15 @@ def _cop(columns: Mapping[str, ArrayLike], foot: str, n: int) -> FloatArray | No
     return np.stack([x, y], axis=1)
 
 
+#: Values of the ``mode`` column while the device stops or holds after a stop (no therapy).
+STOPPED_MODES: frozenset[str] = ESTOP_MODES | {"stopping"}
+
+
+def _therapy_mode(modes: NDArray[Any]) -> NDArray[np.bool_]:
+    """Samples in a therapy mode (not stopping, e-stopped or holding after a stop)."""
+    return ~np.isin(modes.astype(str), sorted(STOPPED_MODES))
+
+
 def _stats(x: FloatArray | None) -> dict[str, float | None] | None:
     if x is None:
         return None
@@ -748,7 +757,12 @@ def session_report(
         "modes": mode_time,
         "faults": faults,
         "timing": timing,
-        "guidance_pct": _stats(guidance),
+        # over the time guidance was applied: not the stop and hold after a fault or e-stop
+        "guidance_pct": _stats(
+            guidance
+            if guidance is None or modes is None
+            else np.where(_therapy_mode(modes), guidance, np.nan)
+        ),
         "harness_n": harness_stats,
         "estop": estop,
         "estop_stop_time_s": None if estop is None else estop["stop_time_s"],

@@ -363,3 +363,20 @@ def test_a_sliding_joint_is_reported_in_mm_and_left_out_of_the_pooled_angles() -
     old = session_report(cols, linear_joints=())
     assert "tracking_rms_deg" in old["joints"]["left_knee_displacement"]
     assert recompute_report(cols, old) == old
+
+
+def test_guidance_is_averaged_over_the_time_it_was_applied() -> None:
+    """50 % guidance for 2 s, then an e-stop and its hold (guidance 0 while the device stops):
+    the report gives 50 %, not the mean over the stop."""
+    from therapy.codes import MODE_CODES
+    from therapy.metrics import session_report
+
+    fs = 1000.0
+    t = np.arange(6000) / fs
+    mode = np.where(t < 2.0, MODE_CODES["active-assist"], MODE_CODES["estop"]).astype(float)
+    guidance = np.where(t < 2.0, 50.0, 0.0)
+    cols = {"t_s": t, "mode": mode, "fault": np.zeros_like(t), "guidance_pct": guidance,
+            "q_rad.right_knee_flexion": np.zeros_like(t)}  # fmt: skip
+    g = session_report(cols)["guidance_pct"]
+    assert g["mean"] == pytest.approx(50.0) and g["final"] == pytest.approx(50.0)
+    assert g["min"] == pytest.approx(50.0)
