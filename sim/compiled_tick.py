@@ -161,7 +161,7 @@ def _run_ticks(  # noqa: PLR0913 - one flat signature: numba unboxes each array 
     slot_qd: NDArray[np.intp],
     fast_lo: FloatArray,
     fast_hi: FloatArray,
-    limits: FloatArray,  # (6, n_act): range lo, hi, hard lo, hi, speed fault, soft stiffness
+    limits: FloatArray,  # (6, n_act): range lo, hi, hard lo, hi, governor speed, soft stiffness
     block: FloatArray,  # (B, 3, n_act)
     ff: FloatArray,  # (rows, n_act)
     mk: FloatArray,  # (n_act, 2 n_act)
@@ -278,7 +278,8 @@ def _run_ticks(  # noqa: PLR0913 - one flat signature: numba unboxes each array 
         if not ok:
             # the supervisor's full check where it does not stop: all finite, outside
             # the patient's range (soft limits push back) but inside the hard limits,
-            # below the speed fault; anything else is for the Python tick (a fault)
+            # below the governor's speed; anything else is for the Python tick (a fault, or the
+            # speed governor)
             bad = False
             for j in range(n_w):
                 if not math.isfinite(w[j]):

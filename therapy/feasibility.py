@@ -6,6 +6,10 @@ figures behind them, the fastest feasible speed class); `require_feasible` raise
 `InfeasiblePlanError` (a ValueError) with one message naming the joint, what is needed and
 what is allowed, and what would work.
 
+Checks where the patient walks and the device follows (active, active-assist, active-resist,
+mirror on loaded feet): **patient speed**: the patient's own gait (the normative curves of the
+speed class) against the speed at which the supervisor's governor starts slowing the drive.
+
 Checks (tracking modes: passive, active-assist):
 
 - **speed**: the reference the loop will play (the same trajectory `build_kernel` plans, from
@@ -58,6 +62,8 @@ __all__ = [
 
 #: Modes in which a position controller tracks the planned reference.
 TRACKING_MODES: tuple[str, ...] = ("passive", "active-assist")
+#: Modes in which the patient walks and the device follows, assists, resists or mirrors.
+PATIENT_LED_MODES: tuple[str, ...] = ("active", "active-assist", "active-resist", "mirror")
 #: Scenarios in which the feet carry the body (mirrors sim's defaults for body-weight support).
 LOADED_FEET_BWS_PCT: dict[str, float] = {"treadmill": 30.0, "hemiplegic": 30.0, "overground": 0.0}
 #: Sole-to-ground sliding friction of the simulator's contacts (sim._mjcf.BELT_FRICTION[0]).
@@ -84,7 +90,7 @@ class InfeasiblePlanError(ValueError):
 
 @dataclass(frozen=True)
 class JointProblem:
-    kind: str  # "speed" | "range_of_motion" | "ankle_moment" | "loaded_stance"
+    kind: str  # "speed" | "patient_speed" | "range_of_motion" | "ankle_moment" | "loaded_stance"
     joint: str
     required: float
     allowed: float
@@ -124,6 +130,15 @@ class Feasibility:
 
     @property
     def message(self) -> str:
+        """The problems and what would work (`require_feasible` fills the latter in)."""
+        return self._text(with_suggestions=True)
+
+    @property
+    def problem_text(self) -> str:
+        """The problems alone: joint, needed vs allowed, and why (no suggestions)."""
+        return self._text(with_suggestions=False)
+
+    def _text(self, *, with_suggestions: bool) -> str:
         if self.feasible:
             return f"plan feasible on {self.device}"
         gait = "belt-adapted gait" if self.belt_adapted else "gait"
@@ -132,7 +147,9 @@ class Feasibility:
             f"plan not feasible on {self.device} ({gait}, speed {self.speed}, "
             f"cycle {self.period_s:.2f} s): {worst.describe()}"
         )
-        if self.fastest_feasible is not None:
+        if not with_suggestions:
+            pass
+        elif self.fastest_feasible is not None:
             extra = ' with trajectory_options {"belt_adapted": true}'
             text += f". Fastest feasible speed class: {self.fastest_feasible}" + (
                 extra if self.fastest_feasible_belt_adapted and not self.belt_adapted else ""
@@ -141,7 +158,7 @@ class Feasibility:
             text += ". No speed class is feasible for this plan on this device"
             if self.suspended_feasible:
                 text += " in this scenario, or run it with the legs free: scenario suspended"
-        if self.min_period_s is not None:
+        if with_suggestions and self.min_period_s is not None:
             text += f"; or a cycle period of at least {self.min_period_s:.2f} s (period_s)"
         # one line per kind of problem and joint: the other leg's twin is not repeated
         seen = {(worst.kind, worst.joint.partition("_")[2])}
@@ -286,11 +303,12 @@ def assess_plan(
     prm = spec.parameters
     belt = uses_treadmill_gait(spec.trajectory, spec.scenario, prm.get("trajectory_options"))
     base = Feasibility(profile.name, spec.speed, spec.period_s, belt)
+    led = _patient_led_speed_problems(spec, profile, act, patient)
     if spec.mode not in TRACKING_MODES:
-        return base
+        return replace(base, problems=tuple(led))
     rom_patient = {k: tuple(v) for k, v in profile.rom_rad(patient).items()}
     cfg = SafetyConfig.from_profile(profile, act, rom_patient)
-    problems: list[JointProblem] = []
+    problems: list[JointProblem] = list(led)
 
     # speed and range of motion of the reference the loop will play, from standing
     q0 = np.clip(np.zeros(len(act)), cfg.rom_lo_rad, cfg.rom_hi_rad)
@@ -399,6 +417,44 @@ def assess_plan(
     if suggest and problems:
         result = _with_suggestions(result, spec, profile, act)
     return result
+
+
+def _patient_led_speed_problems(
+    spec: Any, profile: Any, act: Sequence[str], patient: dict[str, Any]
+) -> list[JointProblem]:
+    """Where the patient walks and the device follows (`PATIENT_LED_MODES` on loaded feet), the
+    joints move at the patient's own gait: the normative curves of the speed class in the
+    patient's range, which the drives must follow below the speed at which the supervisor's
+    governor starts slowing them (``speed_governor_factor`` × rated). A faster gait fights
+    the governor at every stride and ends at the speed fault (measured: treadmill-3dof's
+    ankle at Free, 2.9 × its rated speed, faulted at 1.8 s)."""
+    if (
+        spec.mode not in PATIENT_LED_MODES
+        or spec.trajectory != "gait"
+        or spec.scenario not in LOADED_FEET_BWS_PCT
+    ):
+        return []
+    from therapy.trajectories import PeriodicGait
+
+    rom = {k: tuple(v) for k, v in profile.rom_rad(patient).items()}
+    cfg = SafetyConfig.from_profile(profile, act, rom)
+    gait = PeriodicGait(act, speed=spec.speed, period_s=spec.parameters.get("period_s"),
+                        rom_rad=cfg.rom_mapping())  # fmt: skip
+    t = np.arange(0.0, gait.period_s, _STEP_S)
+    q = np.empty((t.size, len(act)))
+    qd, qdd = np.empty_like(q), np.empty_like(q)
+    gait.sample_block(t, q, qd, qdd)
+    peak = np.max(np.abs(qd), axis=0)
+    allowed = cfg.max_speed_rad_s * cfg.speed_governor_factor
+    return [
+        JointProblem(
+            "patient_speed", name, float(peak[j]), float(allowed[j]), "rad/s",
+            f"the patient's own gait at {spec.speed} against the drive's "
+            f"{cfg.max_speed_rad_s[j]:.2f} rad/s × governor factor {cfg.speed_governor_factor:g}",
+        )
+        for j, name in enumerate(act)
+        if peak[j] > allowed[j]
+    ]  # fmt: skip
 
 
 def _stance_drag_problems(

@@ -4,12 +4,14 @@ Every tick the loop calls, in order:
 
 1. `SafetySupervisor.check_state` — watchdog (NaN/inf state → category-0 stop; a state whose
    time stamp stops advancing; late ticks) and hard limits (joint beyond the patient's range by
-   more than ``hard_margin_rad``, joint faster than its limit) → category-1 stop;
+   more than ``hard_margin_rad``, joint faster than its fault speed for ``speed_fault_ticks``
+   ticks in a row or faster than its hard fault speed once) → category-1 stop;
 2. `SafetySupervisor.limit_reference` — the reference the controller sees is finite, inside the
    patient's range of motion (which is never wider than the mechanical limit), moves no faster
    than the joint speed limit; a non-finite reference is a fault (stop);
-3. `SafetySupervisor.filter_torque` — adds the soft-limit push-back, replaces the torque by the
-   stopping controller's while stopping, zeroes it after a category-0 stop, saturates at the
+3. `SafetySupervisor.filter_torque` — adds the soft-limit push-back (a spring beyond the range
+   of motion, a speed governor above ``speed_governor_factor`` × the drive's rated speed: a
+   joint is slowed smoothly before its speed fault), replaces the torque by the stopping controller's while stopping, zeroes it after a category-0 stop, saturates at the
    actuator limit and bounds the torque rate (also what makes mode changes smooth).
 
 A stop is latched: nothing but `SafetySupervisor.reset` (explicit, only once the joints are at
@@ -40,6 +42,10 @@ STOP_DECEL_FRACTION = 0.4
 #: The hold's stiffness floor never raises its bandwidth (on the joint's own inertia) above this
 #: multiple of ``stop_bandwidth_rad_s`` (40 → 160 rad/s: 0.16 rad a 1 kHz tick, well damped).
 HOLD_MAX_BANDWIDTH_FACTOR = 4.0
+#: The speed governor brings a joint back to its rated speed with this time constant on the
+#: joint's own inertia (4 ticks at 1 kHz: stiff, yet well inside a discrete damper's stability
+#: bound of half a tick); never more damping than the full torque at the speed fault.
+GOVERNOR_TIME_S = 0.001
 
 
 _lor = np.logical_or.reduce
@@ -100,6 +106,12 @@ class SafetyConfig:
     soft_push_fraction: float = 0.5  # of the torque limit, at the hard limit
     hard_margin_rad: float = math.radians(4.0)
     speed_fault_factor: float = 1.25  # measured speed above factor × limit → stop
+    speed_governor_factor: float = 1.1  # above factor × limit the speed governor slows it
+    # a speed above the fault speed for this many ticks in a row stops (an impact, e.g. a foot
+    # meeting the belt, kicks a joint past it for a tick or two: measured 2.3 → 5.0 rad/s in
+    # 20 ms on a swinging knee); above ``speed_fault_hard_factor`` × limit at once
+    speed_fault_ticks: int = 5
+    speed_fault_hard_factor: float = 1.5
     stop_time_s: float = 1.0  # category 1: at rest (< 0.01 rad/s) within this
     stop_bandwidth_rad_s: float = 40.0  # stiffness of the stop/hold controller
     # the hold's stiffness floor: a held joint yields at most this under its drive's peak torque
@@ -137,6 +149,10 @@ class SafetyConfig:
                 raise ValueError(f"safety config {name} must be positive")
         if not 0.05 <= self.stop_time_s <= 10.0:
             raise ValueError(f"stop_time_s must be within 0.05..10 s, got {self.stop_time_s}")
+        if not 1 <= self.speed_fault_ticks <= 50:
+            raise ValueError(
+                f"speed_fault_ticks must be within 1..50, got {self.speed_fault_ticks}"
+            )
         if not 1e-4 <= self.hold_yield_rad <= 0.5:
             raise ValueError(
                 f"hold_yield_rad must be within 1e-4..0.5 rad, got {self.hold_yield_rad}"
@@ -211,7 +227,7 @@ class SupervisorArrays:
     #: bounds of the usual tick's state check on [q, q̇, q_extra, q̇_extra]
     fast_lo: FloatArray
     fast_hi: FloatArray
-    #: rows: soft lo, soft hi, hard lo, hard hi, speed fault, soft-limit stiffness (per joint)
+    #: rows: soft lo, soft hi, hard lo, hard hi, governor speed, soft-limit stiffness (per joint)
     limits: FloatArray
     tau_min_nm: FloatArray
     tau_max_nm: FloatArray
@@ -254,6 +270,11 @@ class SafetySupervisor:
         self._k_soft = c.soft_push_fraction * c.tau_limit_nm / max(c.hard_margin_rad, 1e-3)
         self._vmax = c.max_speed_rad_s
         self._v_fault = c.max_speed_rad_s * c.speed_fault_factor
+        # speed governor: damping above this speed (`_governor_gain`, set on first use)
+        self._v_gov = c.max_speed_rad_s * min(c.speed_governor_factor, c.speed_fault_factor)
+        self._v_fault_now = c.max_speed_rad_s * max(c.speed_fault_hard_factor, c.speed_fault_factor)
+        self._overspeed_ticks = 0  # ticks in a row above the fault speed
+        self._b_gov: FloatArray | None = None
         self._tau_max = c.tau_limit_nm
         self._tau_min = -c.tau_limit_nm
         self._ref_prev = np.full(n, np.nan)
@@ -281,7 +302,9 @@ class SafetySupervisor:
         self._fast_mask = np.zeros(0, dtype=bool)
         self._own_stack = np.zeros(2 * n)
         self._last_t = -math.inf
-        self._outside = True  # until a state was checked: apply the soft limits
+        # outside the range of motion or above the rated speed: the soft limits act (until a
+        # state was checked: apply them)
+        self._outside = True
         self._rate_dt = np.zeros(n)
         self._neg_rate_dt = np.zeros(n)
         self._rate_dt_for = -1.0
@@ -394,6 +417,7 @@ class SafetySupervisor:
         self._ref_prev.fill(np.nan)
         self._stale = 0
         self._late = 0
+        self._overspeed_ticks = 0
 
     # ---------------------------------------------------------------- the compiled tick's view
 
@@ -402,10 +426,9 @@ class SafetySupervisor:
         ``[q, q̇, q_extra, q̇_extra]`` (the kernel's layout)."""
         if size != self._fast_size or not self._fast_extra_last:
             self._fast_bounds(size, True)
+        # row 4: the governor's speed; a joint above it is governed by the Python tick
         limits = np.ascontiguousarray(
-            np.stack(
-                [self._lo, self._hi, self._hard_lo, self._hard_hi, self._v_fault, self._k_soft]
-            ),
+            np.stack([self._lo, self._hi, self._hard_lo, self._hard_hi, self._v_gov, self._k_soft]),
             dtype=np.float64,
         )
         return SupervisorArrays(
@@ -430,6 +453,7 @@ class SafetySupervisor:
         self._last_t = last_state_t_s
         self._stale = 0
         self._outside = outside_soft_range
+        self._overspeed_ticks = 0  # a compiled stretch ran only below the governor's speed
 
     # ---------------------------------------------------------------- per tick
 
@@ -440,11 +464,11 @@ class SafetySupervisor:
             raise ValueError(f"stacked state must have 2·({n} + extra) entries, got {size}")
         big = np.full(extra, np.finfo(np.float64).max)
         if extra_last:  # [q, q̇, q_extra, q̇_extra]
-            self._fast_lo = np.concatenate([self._lo_q, -self._v_fault, -big, -big])
-            self._fast_hi = np.concatenate([self._hi_q, self._v_fault, big, big])
+            self._fast_lo = np.concatenate([self._lo_q, -self._v_gov, -big, -big])
+            self._fast_hi = np.concatenate([self._hi_q, self._v_gov, big, big])
         else:  # [q, q_extra, q̇, q̇_extra]
-            self._fast_lo = np.concatenate([self._lo_q, -big, -self._v_fault, -big])
-            self._fast_hi = np.concatenate([self._hi_q, big, self._v_fault, big])
+            self._fast_lo = np.concatenate([self._lo_q, -big, -self._v_gov, -big])
+            self._fast_hi = np.concatenate([self._hi_q, big, self._v_gov, big])
         self._fast_tmp = np.zeros(size)
         self._fast_mask = np.zeros(size, dtype=bool)
         self._fast_size = size
@@ -502,6 +526,7 @@ class SafetySupervisor:
                 self._stale = 0
                 self._last_t = t_s
                 self._outside = False
+                self._overspeed_ticks = 0
                 return
         qa = q_rad if q_all_rad is None else q_all_rad
         qda = qd_rad_s if qd_all_rad_s is None else qd_all_rad_s
@@ -567,10 +592,21 @@ class SafetySupervisor:
         np.abs(qd_rad_s, out=self._tmp)
         np.greater(self._tmp, self._v_fault, out=m)
         if _any(m):
-            j = int(np.argmax(m))
-            self._limit_fault(
-                "joint_speed", t_s, j, qd_rad_s, qd_rad_s, float(self._v_fault[j]), q=q_rad
-            )
+            self._overspeed_ticks += 1
+            over_now = self._mask2
+            np.greater(self._tmp, self._v_fault_now, out=over_now)
+            if _any(over_now) or self._overspeed_ticks >= self.config.speed_fault_ticks:
+                j = int(np.argmax(over_now if _any(over_now) else m))
+                self._limit_fault(
+                    "joint_speed", t_s, j, qd_rad_s, qd_rad_s, float(self._v_fault[j]), q=q_rad
+                )
+                return
+            self._outside = True  # the governor acts meanwhile
+            return
+        self._overspeed_ticks = 0
+        if not self._outside:  # above the governor's speed: it acts
+            np.greater(self._tmp, self._v_gov, out=m)
+            self._outside = bool(_any(m))
 
     def _limit_fault(
         self,
@@ -753,6 +789,27 @@ class SafetySupervisor:
         pen -= tmp
         if pen.any():
             tau += self._k_soft * pen
+        # speed governor: damping on the speed above the governor's speed
+        np.abs(qd_rad_s, out=tmp)
+        np.subtract(tmp, self._v_gov, out=tmp)
+        if float(tmp.max()) > 0.0:
+            np.maximum(tmp, 0.0, out=tmp)
+            tmp *= np.sign(qd_rad_s)
+            tau -= self._governor_gain() * tmp
+
+    def _governor_gain(self) -> FloatArray:
+        """Damping of the speed governor per joint (N·m·s/rad): the joint's inertia at standing
+        over `GOVERNOR_TIME_S`, at most the torque limit over the governor's margin to the
+        speed fault."""
+        if self._b_gov is None:
+            c = self.config
+            cap = c.tau_limit_nm / np.maximum(self._v_fault - self._v_gov, 1e-6)
+            if self.model is not None:
+                m_diag = np.clip(np.diag(self.model.mass_matrix(np.zeros(self.n))), 1e-4, None)
+                self._b_gov = np.minimum(m_diag / GOVERNOR_TIME_S, cap)
+            else:
+                self._b_gov = np.minimum(np.full(self.n, 0.05 / GOVERNOR_TIME_S), cap)
+        return self._b_gov
 
     def _stop_torque(
         self, t_s: float, q_rad: FloatArray, qd_rad_s: FloatArray, tau: FloatArray

@@ -13,6 +13,7 @@ from sqlalchemy.orm.exc import StaleDataError
 
 from backend.db.crud import ConflictError, PreconditionFailed
 from backend.schemas.common import ErrorOut
+from therapy.catalogue import PlanRefusedError
 
 log = logging.getLogger("backend.api")
 
@@ -88,6 +89,17 @@ def install_error_handlers(app: FastAPI) -> None:
     @app.exception_handler(DataError)
     async def _data(_: Request, exc: DataError) -> JSONResponse:
         return validation_error("value out of range for storage")
+
+    @app.exception_handler(PlanRefusedError)
+    async def _refused(_: Request, exc: PlanRefusedError) -> JSONResponse:
+        # the plain message where a form shows it, with the plan change that runs and the
+        # engineering detail (the dashboard's "details" toggle)
+        a = exc.advice
+        item = {"loc": ["body"], "msg": a.message[:500], "type": "plan_refused"}
+        return JSONResponse(
+            status_code=422,
+            content={"detail": [item | {"suggestion": a.suggestion, "details": a.details[:2000]}]},
+        )
 
     @app.exception_handler(ValueError)
     async def _value(_: Request, exc: ValueError) -> JSONResponse:

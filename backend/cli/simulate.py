@@ -225,10 +225,14 @@ def register(app: typer.Typer) -> None:
 
             if backend not in HEADLESS_BACKENDS:
                 _fail(f"--backend must be one of {', '.join(HEADLESS_BACKENDS)}, got {backend!r}")
+            from therapy.catalogue import PlanRefusedError, require_runnable
             from therapy.devices import load_device
-            from therapy.feasibility import require_feasible
 
-            require_feasible(spec, load_device(spec.device))  # a plan known to fault: exit 2
+            try:
+                require_runnable(spec, load_device(spec.device))  # a plan known to fault: exit 2
+            except PlanRefusedError as refused:
+                _fail(f"{refused.advice.message}\n  details: {refused.advice.details}")
+                return
             exo = make_device(spec, backend)
         except ValueError as exc:
             _fail(str(exc).splitlines()[0] if str(exc) else "invalid arguments")

@@ -47,3 +47,34 @@ class TherapyOptionsOut(BaseModel):
     #: the sagittal joints of the gait (reports' range-of-motion charts)
     gait_joints: list[str]
     parameters: list[ParameterRange]
+
+
+class SessionChoiceOut(BaseModel):
+    """A session the device offers the patient (``speed`` null: the trajectory does not walk;
+    ``belt_adapted``: send it, the treadmill's own walking pattern)."""
+
+    scenario: str
+    trajectory: str
+    mode: str
+    speed: str | None = None
+    belt_adapted: bool = False
+
+
+class WithheldChoiceOut(BaseModel):
+    """A session the device does not offer the patient: why, in a therapist's words, with the
+    engineering detail behind it."""
+
+    scenario: str
+    trajectory: str
+    mode: str
+    speed: str | None = None
+    reason: str
+    details: str = ""
+
+
+class SessionChoicesOut(BaseModel):
+    device: str
+    offered: list[SessionChoiceOut]
+    withheld: list[WithheldChoiceOut]
+    #: labels of the walking speeds, as the dashboard shows them
+    speed_labels: dict[str, str]

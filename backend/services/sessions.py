@@ -132,10 +132,10 @@ def validate_plan(
 ) -> None:
     """ValueError (→ 422) when the plan cannot run on the device for this patient: a bad field
     (as the session runner would refuse it) or a reference the device cannot follow without a
-    fault (`therapy.feasibility`: the message names the joint, needed vs allowed, and the
-    fastest feasible speed class)."""
+    fault (`therapy.catalogue.PlanRefusedError`: the reason in a therapist's words, the
+    nearest plan that runs, and the engineering detail: joint, needed vs allowed)."""
+    from therapy.catalogue import require_runnable
     from therapy.devices import load_device
-    from therapy.feasibility import require_feasible
     from therapy.plan import SessionPlan
 
     check_scenario(parameters)
@@ -149,7 +149,7 @@ def validate_plan(
             "patient": dict(patient_spec(patient)),
         }
     )
-    require_feasible(spec, load_device(device))
+    require_runnable(spec, load_device(device))
 
 
 # -- schedule and start ----------------------------------------------------------------------

@@ -358,35 +358,95 @@ async function newSessionForm(patient) {
   const resistance = paramOf(opts, "resistance");
   const number = (p) => ({ type: "number", min: String(p.min), max: String(p.max), step: "1", value: String(p.default) });
   const inModes = (p) => p.modes.map((m) => opts.modes.find((x) => x.name === m)?.label.split(" (")[0] || m).join(", ");
-  const scenarioWords = (names) => names.map((n) => opts.scenarios.find((x) => x.name === n)?.label.split(" (")[0].toLowerCase() || n);
   const f = {
     device: field("Device", { name: "device", required: true }, { options: devices.map((d) => ({ value: d.name, label: `${d.title || d.name}` })) }),
-    mode: field("Mode", { name: "mode" }, { options: choices(opts.modes) }),
+    scenario: field("Setting", { name: "scenario" }, { options: choices(opts.scenarios, opts.default_scenario) }),
     trajectory: field("Trajectory", { name: "trajectory" }, { options: choices(opts.trajectories) }),
-    scenario: field("Setting", { name: "scenario" }, { options: choices(opts.scenarios, opts.default_scenario), hint: `One of: ${scenarioWords(opts.scenarios.map((x) => x.name)).join(", ")}` }),
+    mode: field("Mode", { name: "mode" }, { options: choices(opts.modes) }),
     speed: field("Walking speed", { name: "speed" }, { options: opts.gait_speeds.map((s) => ({ value: s, label: s, selected: s === opts.default_gait_speed })) }),
     guidance_pct: field(`${guidance.label} (${guidance.unit})`, { name: "guidance_pct", ...number(guidance) }, { hint: `${inModes(guidance)} mode: ${guidance.min} = transparent, ${guidance.max} = position control` }),
     resistance: field(`${resistance.label} (${resistance.unit})`, { name: "resistance", ...number(resistance) }, { hint: `${inModes(resistance)} mode: ${resistance.min}–${resistance.max}` }),
     duration_s: field("Duration (s)", { name: "duration_s", type: "number", min: "5", max: "7200", step: "1", value: "120", required: true }),
   };
-  // Each device's default gait: its fastest feasible speed class (and the belt-adapted gait
-  // where the device needs it); the server refuses (422) a plan the device cannot follow.
-  const deviceDefaults = (name) => devices.find((d) => d.name === name) || {};
-  const applyDeviceDefaults = () => {
-    const d = deviceDefaults(f.device.control.value);
-    if (d.default_gait_speed) f.speed.control.value = d.default_gait_speed;
+  // What the chosen device offers this patient (GET /patients/{id}/session-choices: each
+  // setting, trajectory, mode and walking speed checked as a start is), and what it withholds
+  // and why: the selects offer only what runs; the reasons are shown in plain words.
+  const withheldBox = h("details", { class: "withheld", hidden: true }, h("summary", {}, "Not offered"), h("ul", {}));
+  const catalogue = new Map();
+  let offer = { offered: [], withheld: [], speed_labels: {} };
+  let speedWanted = null; // a new device starts at its default walking speed
+  const labelOf = (list, name) => list.find((x) => x.name === name)?.label.split(" (")[0] || name;
+  const fill = (f_, values, labels, keep) => {
+    const was = keep ?? f_.control.value;
+    clear(f_.control);
+    for (const v of values) f_.control.append(h("option", { value: v, selected: v === was }, labels(v)));
+    if (!values.includes(was) && values.length) f_.control.value = values[0];
+    f_.control.disabled = values.length === 0;
   };
-  f.device.control.addEventListener("change", applyDeviceDefaults);
+  const uniq = (xs) => [...new Set(xs)];
+  const matching = (keys) => offer.offered.filter((c) => Object.entries(keys).every(([k, v]) => c[k] === v));
+  const refresh = (keepScenario) => {
+    const scenarios = uniq(offer.offered.map((c) => c.scenario));
+    const order = opts.scenarios.map((x) => x.name);
+    scenarios.sort((a, b) => order.indexOf(a) - order.indexOf(b));
+    fill(f.scenario, scenarios, (n) => opts.scenarios.find((x) => x.name === n)?.label || n, keepScenario);
+    const scenario = f.scenario.control.value;
+    const trajectories = uniq(matching({ scenario }).map((c) => c.trajectory));
+    fill(f.trajectory, trajectories, (n) => opts.trajectories.find((x) => x.name === n)?.label || n);
+    const trajectory = f.trajectory.control.value;
+    const modes = opts.modes.map((m) => m.name).filter((m) => matching({ scenario, trajectory, mode: m }).length);
+    fill(f.mode, modes, (n) => opts.modes.find((x) => x.name === n)?.label || n);
+    const mode = f.mode.control.value;
+    const speeds = opts.gait_speeds.filter((sp) => matching({ scenario, trajectory, mode, speed: sp }).length);
+    const walks = opts.trajectories.find((t) => t.name === trajectory)?.uses_speed;
+    fill(f.speed, walks ? speeds : [], (sp) => offer.speed_labels[sp] || sp, speedWanted || f.speed.control.value);
+    speedWanted = null;
+    f.speed.wrap.hidden = !walks;
+    // why the speeds or modes missing here are not offered (plain words, then the detail)
+    const here = offer.withheld.filter((w) => w.scenario === scenario && w.trajectory === trajectory && (w.mode === mode || !modes.includes(w.mode)));
+    const list = withheldBox.querySelector("ul");
+    clear(list);
+    const byReason = new Map();
+    for (const w of here) {
+      const what = [labelOf(opts.modes, w.mode), w.speed ? offer.speed_labels[w.speed] || w.speed : null].filter(Boolean).join(" · ");
+      byReason.set(w.reason, [...(byReason.get(w.reason) || []), what]);
+    }
+    for (const [reason, whats] of byReason) list.append(h("li", {}, h("strong", {}, uniq(whats).join(", ")), ": ", reason));
+    withheldBox.hidden = byReason.size === 0;
+    withheldBox.querySelector("summary").textContent = `Not offered here (${here.length}): why`;
+  };
+  const deviceDefaults = (name) => devices.find((d) => d.name === name) || {};
+  const loadChoices = async () => {
+    const name = f.device.control.value;
+    if (!name) return;
+    if (!catalogue.has(name)) catalogue.set(name, api.get(`patients/${patient.id}/session-choices`, { device: name }));
+    try {
+      offer = await catalogue.get(name);
+    } catch (err) {
+      catalogue.delete(name);
+      status.textContent = err.message;
+      return;
+    }
+    if (f.device.control.value !== name) return;
+    speedWanted = deviceDefaults(name).default_gait_speed || opts.default_gait_speed;
+    refresh();
+  };
+  f.device.control.addEventListener("change", loadChoices);
+  for (const k of ["scenario", "trajectory", "mode"]) f[k].control.addEventListener("change", () => refresh(f.scenario.control.value));
   f.device.wrap.classList.add("span2"); // device titles are long: two columns
-  applyDeviceDefaults();
   const status = h("p", { class: "form-status", role: "alert" });
+  // a refused plan: the reason in plain words (status), the engineering detail behind a toggle
+  const refusal = h("details", { class: "refusal", hidden: true }, h("summary", {}, "Details"), h("pre", {}));
   const form = h(
     "form",
     { id: "new-session", novalidate: true, "aria-labelledby": "new-session-title" },
     h("div", { class: "grid4" }, Object.values(f).map((x) => x.wrap)),
+    withheldBox,
     h("button", { class: "btn btn-primary", type: "submit" }, "Start session"),
     status,
+    refusal,
   );
+  loadChoices();
   form.addEventListener("submit", async (ev) => {
     ev.preventDefault();
     const v = Object.fromEntries(Object.entries(f).map(([k, x]) => [k, x.control.value]));
@@ -412,10 +472,12 @@ async function newSessionForm(patient) {
     if (guidance.modes.includes(v.mode)) parameters.guidance_pct = g;
     const walks = opts.trajectories.find((t) => t.name === v.trajectory)?.uses_speed;
     if (walks) parameters.speed = v.speed;
-    if (walks && v.scenario === opts.default_scenario && deviceDefaults(v.device).default_belt_adapted) parameters.belt_adapted = true;
+    const chosenOffer = matching({ scenario: v.scenario, trajectory: v.trajectory, mode: v.mode, speed: walks ? v.speed : null })[0];
+    if (chosenOffer?.belt_adapted) parameters.belt_adapted = true;
     parameters.scenario = v.scenario;
     if (resistance.modes.includes(v.mode)) parameters.resistance = r;
     status.textContent = "Starting…";
+    refusal.hidden = true;
     try {
       const s = await api.post("sessions", {
         patient_id: patient.id,
@@ -428,7 +490,12 @@ async function newSessionForm(patient) {
       await api.post(`sessions/${s.id}/start`);
       location.hash = `#/sessions/${s.id}/live`;
     } catch (err) {
-      status.textContent = err.message;
+      const refused = Array.isArray(err.detail) ? err.detail.find((e) => e.type === "plan_refused") : null;
+      status.textContent = refused ? refused.msg : err.message;
+      if (refused?.details) {
+        refusal.querySelector("pre").textContent = refused.details;
+        refusal.hidden = false;
+      }
     }
   });
   return h("section", { class: "card", "aria-labelledby": "new-session-title" }, h("h2", { id: "new-session-title" }, "New session"), form);

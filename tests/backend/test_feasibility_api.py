@@ -31,15 +31,30 @@ def test_infeasible_plan_and_session_are_refused_with_the_reason(api: Api) -> No
     for path, body in (("plans", plan | {"name": "too fast"}), ("sessions", plan)):
         r = api.client.post(f"{V1}/{path}", headers=h, json=body)
         assert r.status_code == 422, r.text
-        msg = r.json()["detail"][0]["msg"]
-        # the worst problem first (the hip dragging the loaded foot), then the ankle's
-        assert "hip_flexion loaded stance: needs" in msg and "N·m, allowed" in msg, msg
-        assert "ankle_dorsiflexion ankle moment: needs" in msg, msg
-        assert "Fastest feasible speed class: VerySlow" in msg, msg
-    # the belt-adapted gait at Free: refused on the knee's speed, in rad/s
+        item = r.json()["detail"][0]
+        # plain words and what to choose instead (checked to run) ...
+        assert item["type"] == "plan_refused", item
+        assert item["msg"].startswith("This session cannot run on the treadmill: "), item
+        assert "hip drives cannot move the legs while the feet carry" in item["msg"], item
+        assert "Instead, choose walking speed Very slow" in item["msg"], item
+        assert item["suggestion"] == {"speed": "VerySlow", "belt_adapted": True}, item
+        # ... and the engineering detail: the worst problem first (the hip dragging the loaded
+        # foot), then the ankle's
+        details = item["details"]
+        assert "hip_flexion loaded stance: needs" in details and "N·m, allowed" in details
+        assert "ankle_dorsiflexion ankle moment: needs" in details, details
+        # the suggestion runs: the same plan with it is accepted
+        if path == "plans":
+            fixed = body | {"parameters": body["parameters"] | item["suggestion"]}
+            ok = api.client.post(f"{V1}/plans", headers=h, json=fixed | {"name": "suggested"})
+            assert ok.status_code == 201, ok.text
+    # the belt-adapted gait at Free: refused on the knee's speed (plain words; rad/s in detail)
     body = plan | {"parameters": {"speed": "Free", "belt_adapted": True}}
     r = api.client.post(f"{V1}/sessions", headers=h, json=body)
-    assert r.status_code == 422 and "knee_flexion speed" in r.text and "rad/s" in r.text, r.text
+    assert r.status_code == 422, r.text
+    item = r.json()["detail"][0]
+    assert "knee drive cannot move fast enough for self-selected walking" in item["msg"], item
+    assert "knee_flexion speed" in item["details"] and "rad/s" in item["details"], item
     # a feasible plan is accepted; editing it into an infeasible one is refused
     ok = plan | {"name": "ok", "parameters": {"speed": "VerySlow", "belt_adapted": True}}
     r = api.client.post(f"{V1}/plans", headers=h, json=ok)
@@ -125,7 +140,9 @@ def test_scenario_is_validated_and_the_legs_free_are_offered(api: Api) -> None:
     # loaded stance and ankle push-off, the belt-adapted gait's knee speed)
     r = api.client.post(f"{V1}/sessions", headers=h, json=body)
     assert r.status_code == 422, r.text
-    assert "or run it with the legs free: scenario suspended" in r.text, r.text
+    item = r.json()["detail"][0]
+    assert "Instead, check the device with the legs free (setting Suspended)" in item["msg"]
+    assert item["suggestion"] == {"scenario": "suspended"}, item
     # the same plan with the legs free is accepted, as a session and as a plan
     free = body | {"parameters": {"speed": "VerySlow", "scenario": "suspended"}}
     r = api.client.post(f"{V1}/sessions", headers=h, json=free)

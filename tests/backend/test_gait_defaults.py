@@ -22,7 +22,8 @@ def test_a_gait_without_a_speed_gets_the_devices_treadmill_defaults(api: Api) ->
         assert prm["belt_adapted"] is True, prm
     # what is named is kept: the generic speed on the loaded treadmill is refused, with why
     r = api.post(f"{V1}/sessions", "ther1", json=body | {"parameters": {"speed": "Free"}})
-    assert r.status_code == 422 and "Fastest feasible speed class" in r.text, r.text
+    assert r.status_code == 422, r.text
+    assert "Instead, choose walking speed Very slow" in r.json()["detail"][0]["msg"], r.text
     # another setting or an exercise: no treadmill defaults
     r = api.post(f"{V1}/sessions", "ther1", json=body | {"parameters": {"scenario": "suspended"}})
     assert r.status_code == 201, r.text

@@ -340,11 +340,10 @@ def test_guidance_slider_reaches_the_running_loop(
 def test_setting_suspended_runs_hiprot_passive_gait(
     server: LiveServer, browser: object, client: httpx.Client
 ) -> None:
-    """The new-session form's Setting (the simulator's scenario): hiprot-4dof's passive gait is
-    refused on the loaded treadmill (the message offers the legs free); with Setting =
-    suspended it is created, starts and runs without an e-stop."""
-    import sim
-
+    """The new-session form offers what the device runs for this patient: hiprot-4dof's passive
+    gait is not offered on the loaded treadmill, and the form says why in plain words with
+    what to choose instead (the legs free); with Setting = suspended it is offered, starts and
+    runs without an e-stop."""
     pid = client.post(
         "/patients",
         json={
@@ -353,6 +352,9 @@ def test_setting_suspended_runs_hiprot_passive_gait(
             "affected_side": "right",
         },
     ).json()["id"]  # fmt: skip
+    choices = client.get(f"/patients/{pid}/session-choices", params={"device": "hiprot-4dof"})
+    assert choices.status_code == 200, choices.text
+    offered = choices.json()["offered"]
     context = browser.new_context(viewport={"width": 1400, "height": 1000})  # type: ignore[attr-defined]
     page = context.new_page()
     errors: list[str] = []
@@ -367,18 +369,29 @@ def test_setting_suspended_runs_hiprot_passive_gait(
         )
         page.goto(f"{server.url}/#/patients/{pid}")
         page.get_by_role("heading", name="New session").wait_for()
-        setting = page.get_by_label("Setting")
-        options = setting.locator("option").evaluate_all("os => os.map(o => o.value)")
-        assert sorted(options) == sorted(sim.SCENARIOS), options
-        assert setting.input_value() == "treadmill"  # the default
         page.get_by_label("Device").select_option("hiprot-4dof")
-        page.get_by_label("Mode").select_option("passive")
+        setting = page.get_by_label("Setting")
+        values = "os => os.map(o => o.value)"
+        page.wait_for_function(
+            "() => [...document.querySelectorAll('#f-mode option')].length < 5"
+            " || document.querySelector('details.withheld:not([hidden])')"
+        )
+        assert setting.input_value() == "treadmill"  # the default
+        assert sorted(setting.locator("option").evaluate_all(values)) == sorted(
+            {c["scenario"] for c in offered}
+        )
         page.get_by_label("Trajectory").select_option("gait")
-        page.get_by_label("Duration (s)").fill("6")
-        page.get_by_role("button", name="Start session").click()
-        page.get_by_text("or run it with the legs free: scenario suspended").wait_for()
-        assert client.get("/sessions", params={"patient_id": pid}).json()["total"] == 0
+        modes = page.get_by_label("Mode").locator("option").evaluate_all(values)
+        assert "passive" not in modes and "active" in modes, modes
+        withheld = page.locator("details.withheld")
+        withheld.locator("summary").click()
+        withheld.get_by_text(
+            "check the device with the legs free (setting Suspended)"
+        ).first.wait_for()
         setting.select_option("suspended")
+        page.get_by_label("Trajectory").select_option("gait")
+        page.get_by_label("Mode").select_option("passive")
+        page.get_by_label("Duration (s)").fill("6")
         page.get_by_role("button", name="Start session").click()
         page.wait_for_url("**/#/sessions/*/live")
         session_id = int(page.url.split("/sessions/")[1].split("/")[0])

@@ -147,6 +147,7 @@ def _options() -> list[dict[str, Any]]:
                 "mirror",
                 True,
                 scenario="hemiplegic",
+                speed="Slow",  # the fastest the mirrored knee's drive follows
                 duration_s=3.0,
                 seed=3,
                 patient={"height_m": 1.75, "mass_kg": 75.0, "affected_side": "right"},
@@ -175,6 +176,7 @@ def _options() -> list[dict[str, Any]]:
                 900,
                 seed=5,
                 scenario="treadmill",
+                speed="VerySlow",  # the patient's own gait within the ankle drive's speed
                 guidance_pct=80.0,
             ),
             _commands("active-assist"),
@@ -182,7 +184,9 @@ def _options() -> list[dict[str, Any]]:
         _server_case(
             "server-opt-hemiplegic-mirror",
             {
-                **_seam("hemiplegic-2dof", "mirror", 901, scenario="hemiplegic", seed=3),
+                **_seam(
+                    "hemiplegic-2dof", "mirror", 901, scenario="hemiplegic", seed=3, speed="Slow"
+                ),
                 "patient": {
                     "height_m": 1.75,
                     "mass_kg": 75.0,

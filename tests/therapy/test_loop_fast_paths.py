@@ -32,15 +32,16 @@ ACT = PROFILE.actuated_joint_names()
 
 
 def _exact_state_ok(sv: SafetySupervisor, q: np.ndarray, qd: np.ndarray) -> bool:
-    """The plain test the fast path must agree with: inside the range, below the speed fault."""
+    """The plain test the fast path must agree with: inside the range, at most the speed at
+    which the governor acts (above it the full path slows the joint or faults)."""
     c = sv.config
-    v_fault = c.max_speed_rad_s * c.speed_fault_factor
+    v_gov = c.max_speed_rad_s * c.speed_governor_factor
     return bool(
         np.all(np.isfinite(q))
         and np.all(np.isfinite(qd))
         and np.all(q >= c.rom_lo_rad)
         and np.all(q <= c.rom_hi_rad)
-        and np.all(np.abs(qd) <= v_fault)
+        and np.all(np.abs(qd) <= v_gov)
     )
 
 
@@ -63,16 +64,16 @@ def test_fused_state_check_never_accepts_what_the_exact_test_refuses(
 ) -> None:
     sv = SafetySupervisor(SafetyConfig.from_profile(PROFILE, ACT))
     c = sv.config
-    v_fault = c.max_speed_rad_s * c.speed_fault_factor
+    v_gov = c.max_speed_rad_s * c.speed_governor_factor
     f = np.array(frac)
     q = c.rom_lo_rad + f[:6] * (c.rom_hi_rad - c.rom_lo_rad)  # inside the range ...
-    qd = (2.0 * f[6:] - 1.0) * v_fault  # ... and below the speed fault
+    qd = (2.0 * f[6:] - 1.0) * v_gov  # ... and below the governor's speed
     # one value at (ulps or a hair around) its limit: the fused test's rounding must not admit it
     x, lim = {
         "q_lo": (q, c.rom_lo_rad[edge]),
         "q_hi": (q, c.rom_hi_rad[edge]),
-        "qd_lo": (qd, -v_fault[edge]),
-        "qd_hi": (qd, v_fault[edge]),
+        "qd_lo": (qd, -v_gov[edge]),
+        "qd_hi": (qd, v_gov[edge]),
     }[side]
     x[edge] = lim
     if isinstance(offset, int):
@@ -86,7 +87,8 @@ def test_fused_state_check_never_accepts_what_the_exact_test_refuses(
     sv.check_state(0.001, q, qd)
     if exact:  # accepted as inside: no fault, no soft limit
         assert sv.state == SupervisorState.RUNNING and not sv.events and not sv._outside
-    else:  # refused: a fault, or the full path saw it outside the range (soft limits act)
+    else:  # refused: a fault, or the full path saw it outside the range or above the
+        # governor's speed (the soft limits act)
         assert sv.events or sv._outside or sv.state != SupervisorState.RUNNING
 
 

@@ -73,10 +73,81 @@ def test_speed_limit_fault_and_torque_saturation_and_rate_limit() -> None:
     for _ in range(200):
         tau = sv.filter_torque(0.0, np.full(n, 1e6), np.zeros(n), np.zeros(n), DT)
     assert np.allclose(tau, cfg.tau_limit_nm)
+    # above the fault speed: a stop once it lasts speed_fault_ticks ticks (an impact's spike of
+    # a tick or two is the governor's), at once above the hard fault speed
     qd = np.zeros(n)
-    qd[2] = cfg.max_speed_rad_s[2] * 1.5
-    sv.check_state(0.5, np.zeros(n), qd)
+    qd[2] = cfg.max_speed_rad_s[2] * 0.5 * (cfg.speed_fault_factor + cfg.speed_fault_hard_factor)
+    for k in range(cfg.speed_fault_ticks):
+        assert not sv.events, k
+        sv.check_state(0.5 + k * DT, np.zeros(n), qd)
     assert sv.events[-1].code == "joint_speed" and sv.events[-1].joint == ACT[2]
+    assert sv.events[-1].t_s == pytest.approx(0.5 + (cfg.speed_fault_ticks - 1) * DT)
+    spike = SafetySupervisor(cfg)  # a spike below the hard fault speed, then back: no stop
+    for k in range(3 * cfg.speed_fault_ticks):
+        spike.check_state(k * DT, np.zeros(n), qd if k % cfg.speed_fault_ticks else np.zeros(n))
+    assert not spike.events and spike.active
+    at_once = SafetySupervisor(cfg)
+    qd[2] = cfg.max_speed_rad_s[2] * cfg.speed_fault_hard_factor * 1.01
+    at_once.check_state(0.5, np.zeros(n), qd)
+    assert at_once.events[-1].code == "joint_speed" and at_once.events[-1].t_s == 0.5
+
+
+def test_speed_governor_slows_a_joint_above_its_rated_speed_before_it_faults() -> None:
+    """Above the governor's speed (a fraction over the drive's rated speed) a damping torque
+    opposes the motion, in proportion to the excess (none at or below it); a steady push that would run a free joint past the speed
+    fault is held below it, with no fault and a torque that changes within its rate bound."""
+    cfg = _config()
+    n = len(ACT)
+    i = ACT.index("right_ankle_dorsiflexion")
+    v_gov = float(cfg.max_speed_rad_s[i]) * cfg.speed_governor_factor
+    v_fault = float(cfg.max_speed_rad_s[i]) * cfg.speed_fault_factor
+    q = np.zeros(n)
+    sv = SafetySupervisor(cfg)
+    for v, expect_push in ((0.9 * v_gov, False), (v_gov, False), (1.05 * v_gov, True)):
+        qd = np.zeros(n)
+        qd[i] = v
+        sv.check_state(0.0 + v, q, qd)
+        tau = sv.filter_torque(0.0, np.zeros(n), q, qd, 1.0).copy()
+        assert bool(tau[i] < 0.0) is expect_push, (v, tau[i])
+        assert np.all(np.delete(tau, i) == 0.0)
+    for sign in (1.0, -1.0):  # proportional to the excess, against the motion
+        taus = []
+        for excess in (0.05, 0.10):
+            sv = SafetySupervisor(cfg)
+            qd = np.zeros(n)
+            qd[i] = sign * (v_gov + excess)
+            sv.check_state(0.0, q, qd)
+            taus.append(sv.filter_torque(0.0, np.zeros(n), q, qd, 1.0)[i])
+        assert np.sign(taus[0]) == -sign and taus[1] == pytest.approx(2.0 * taus[0])
+
+    # closed loop: a joint of 0.05 kg·m² pushed by a steady 1 N·m from rest
+    inertia, push_nm = 0.05, 1.0
+
+    def run(governed: bool) -> tuple[float, list[str], float]:
+        sv = SafetySupervisor(cfg)
+        q, qd = np.zeros(n), np.zeros(n)
+        peak, prev, worst_step = 0.0, np.zeros(n), 0.0
+        for k in range(3000):
+            t = k * DT
+            sv.check_state(t, q, qd)
+            if not sv.active:
+                break
+            tau = sv.filter_torque(t, np.zeros(n), q, qd, DT).copy()
+            if not governed:
+                tau[:] = 0.0
+            worst_step = max(worst_step, float(np.max(np.abs(tau - prev))))
+            prev = tau
+            qd[i] += (push_nm + tau[i]) / inertia * DT
+            q[i] = 0.0  # speed only: the range of motion is not what this test is about
+            peak = max(peak, abs(qd[i]))
+        return peak, [e.code for e in sv.events], worst_step
+
+    free_peak, free_faults, _ = run(False)
+    assert free_faults == ["joint_speed"] and free_peak > v_fault
+    peak, faults, worst_step = run(True)
+    assert faults == [], faults
+    assert v_gov < peak < v_fault, (v_gov, peak, v_fault)
+    assert worst_step <= float(cfg.tau_rate_nm_s[i]) * DT + 1e-9
 
 
 def test_watchdog_nan_and_frozen_state_turn_torque_off() -> None:

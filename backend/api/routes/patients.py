@@ -52,6 +52,7 @@ from backend.schemas.patients import (
     ProgressOut,
     ProgressPoint,
 )
+from backend.schemas.therapy import SessionChoiceOut, SessionChoicesOut, WithheldChoiceOut
 
 router = APIRouter(prefix="/patients", tags=["patients"], responses=error_responses(401, 403))
 
@@ -493,6 +494,36 @@ def delete_patient(
     crud.delete_patient(db, patient=patient)
     audit(db, request, user, "delete", "patient", patient_id)
     return Response(status_code=status.HTTP_204_NO_CONTENT)
+
+
+@router.get(
+    "/{patient_id}/session-choices",
+    response_model=SessionChoicesOut,
+    responses=error_responses(401, 404),
+    summary="The sessions a device offers this patient, and the ones it withholds and why",
+)
+def patient_session_choices(
+    patient_id: PatientIdPath,
+    request: Request,
+    db: SessionDep,
+    user: CurrentUser,
+    device: Annotated[str, Query(max_length=64, description="a device profile's name")],
+) -> SessionChoicesOut:
+    """Every (setting, trajectory, mode, walking speed) the device runs for this patient's
+    body, checked as a session's start is; the rest with the reason in plain words. The
+    dashboard's new-session form offers only these."""
+    from backend.services.sessions import check_device, patient_spec
+    from therapy.catalogue import SPEED_LABELS, cached_session_choices
+
+    patient = get_patient_for_user(db, user, patient_id, request)
+    check_device(device)
+    offered, withheld = cached_session_choices(device, dict(patient_spec(patient)))
+    return SessionChoicesOut(
+        device=device,
+        offered=[SessionChoiceOut(**vars(c)) for c in offered],
+        withheld=[WithheldChoiceOut(**vars(w)) for w in withheld],
+        speed_labels=SPEED_LABELS,
+    )
 
 
 @router.get(
