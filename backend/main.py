@@ -151,6 +151,7 @@ def create_app(
             await asyncio.to_thread(hub.close)
             await asyncio.to_thread(viewers.close)
             jobs.close()
+            sessions.shutdown_choices_worker()
             if runner is not None:
                 runner.shutdown()
             app.state.runner = None

@@ -29,6 +29,7 @@ __all__ = [
     "advise",
     "plan_for",
     "session_choices",
+    "walking_speed_for",
 ]
 
 #: The trajectories each setting offers (a walk needs something to walk on; exercises a seat,
@@ -344,6 +345,23 @@ def cached_session_choices(
         )
     )
     return _cached_choices(device, body, rom)
+
+
+def walking_speed_for(profile: Any, mode: str, scenario: str, patient: Mapping[str, Any]) -> str:
+    """The fastest walking speed, up to the self-selected one, at which the patient's own gait
+    stays within the drives (the default of a patient-led walk that names no speed)."""
+    from therapy.feasibility import patient_led_speed_problems
+    from therapy.plan import SessionPlan
+
+    act = tuple(profile.actuated_joint_names(patient.get("affected_side", "right")
+                                             if patient.get("affected_side") != "none" else "right"))  # fmt: skip
+    classes = GAIT_SPEEDS[: GAIT_SPEEDS.index("Free") + 1]
+    for speed in reversed(classes):
+        spec = SessionPlan(device=profile.name, mode=mode, speed=speed, scenario=scenario,
+                           patient=dict(patient))  # fmt: skip
+        if not patient_led_speed_problems(spec, profile, act, dict(spec.patient)):
+            return speed
+    return classes[0]
 
 
 class PlanRefusedError(ValueError):

@@ -290,7 +290,6 @@ def assess_plan(
 ) -> Feasibility:
     """Check a `therapy.plan.SessionPlan` on a `therapy.devices` profile (pure: no device)."""
     from therapy.control import device_model
-    from therapy.reference import session_trajectory
     from therapy.treadmill_gait import uses_treadmill_gait
 
     patient = dict(spec.patient)
@@ -303,7 +302,7 @@ def assess_plan(
     prm = spec.parameters
     belt = uses_treadmill_gait(spec.trajectory, spec.scenario, prm.get("trajectory_options"))
     base = Feasibility(profile.name, spec.speed, spec.period_s, belt)
-    led = _patient_led_speed_problems(spec, profile, act, patient)
+    led = patient_led_speed_problems(spec, profile, act, patient)
     if spec.mode not in TRACKING_MODES:
         return replace(base, problems=tuple(led))
     rom_patient = {k: tuple(v) for k, v in profile.rom_rad(patient).items()}
@@ -312,7 +311,7 @@ def assess_plan(
 
     # speed and range of motion of the reference the loop will play, from standing
     q0 = np.clip(np.zeros(len(act)), cfg.rom_lo_rad, cfg.rom_hi_rad)
-    traj = session_trajectory(spec, profile, act, cfg, q0, np.zeros(len(act)))
+    traj = _reference(spec, profile, act, cfg, q0)
     if spec.duration_s >= _FULL_CHECK_S or spec.trajectory != "gait":
         q, qd = _sample(traj, len(act))
     else:  # a short session squeezes its blends (duration / 4): the gait's own cycle only
@@ -419,7 +418,34 @@ def assess_plan(
     return result
 
 
-def _patient_led_speed_problems(
+#: References already planned, by what they depend on (a plan checked in passive and in
+#: active-assist plays the same one; the treadmill pattern's synthesis takes ~0.5 s).
+_REFERENCES: dict[str, Any] = {}
+_REFERENCES_KEPT = 32
+
+
+def _reference(
+    spec: Any, profile: Any, act: Sequence[str], cfg: SafetyConfig, q0: FloatArray
+) -> Any:
+    """`therapy.reference.session_trajectory` from rest at ``q0``, kept for the same inputs
+    (the mode's own live parameters do not shape the reference)."""
+    from therapy.modes import PARAMETER_RANGES
+    from therapy.reference import session_trajectory
+
+    prm = {k: v for k, v in spec.parameters.items() if k not in PARAMETER_RANGES}
+    key = repr((profile.name, tuple(act), spec.trajectory, spec.speed, spec.scenario,
+                spec.duration_s, spec.dt_s, spec.patient, prm, spec.sim, q0.tobytes(),
+                cfg.rom_lo_rad.tobytes(), cfg.rom_hi_rad.tobytes()))  # fmt: skip
+    traj = _REFERENCES.get(key)
+    if traj is None:
+        traj = session_trajectory(spec, profile, act, cfg, q0, np.zeros(len(act)))
+        if len(_REFERENCES) >= _REFERENCES_KEPT:
+            _REFERENCES.pop(next(iter(_REFERENCES)))
+        _REFERENCES[key] = traj
+    return traj
+
+
+def patient_led_speed_problems(
     spec: Any, profile: Any, act: Sequence[str], patient: dict[str, Any]
 ) -> list[JointProblem]:
     """Where the patient walks and the device follows (`PATIENT_LED_MODES` on loaded feet), the

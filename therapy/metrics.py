@@ -278,6 +278,17 @@ def _therapy_mode(modes: NDArray[Any]) -> NDArray[np.bool_]:
     return ~np.isin(modes.astype(str), sorted(STOPPED_MODES))
 
 
+def _therapy_time_s(modes: NDArray[Any], fs_hz: float) -> float:
+    """Seconds of samples in a therapy mode (`_therapy_mode`)."""
+    return float(np.count_nonzero(_therapy_mode(modes)) / fs_hz)
+
+
+def _stopped_at_s(t: FloatArray, modes: NDArray[Any]) -> float | None:
+    """Time of the first sample in an e-stop mode (a fault or an e-stop), None without one."""
+    hit = np.flatnonzero(np.isin(modes.astype(str), sorted(ESTOP_MODES)))
+    return float(t[hit[0]]) if hit.size else None
+
+
 def _stats(x: FloatArray | None) -> dict[str, float | None] | None:
     if x is None:
         return None
@@ -749,6 +760,9 @@ def session_report(
         "fs_hz": float(fs_hz),
         "t_start_s": float(t[0]) if n else None,
         "duration_s": float(t[-1] - t[0] + 1.0 / fs_hz) if n else 0.0,
+        # the time the therapy ran: until a stop, without the stop's ramp and hold after it
+        "therapy_s": _therapy_time_s(modes, fs_hz) if modes is not None and n else None,
+        "stopped_at_s": _stopped_at_s(t, modes) if modes is not None and n else None,
         "summary": summary,
         "joints": joint_out,
         "gait": gait,

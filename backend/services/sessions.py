@@ -77,17 +77,27 @@ def check_device(name: str) -> None:
 def with_gait_defaults(
     device: str, mode: str, trajectory: str, parameters: Mapping[str, Any] | None
 ) -> dict[str, Any]:
-    """A passive gait on the treadmill (the default setting) that names no speed gets the
-    device profile's own treadmill defaults (``default_gait_speed``, ``default_belt_adapted``:
+    """A walk in a patient-led mode that names no speed gets the fastest the device's drives
+    follow (`therapy.catalogue.walking_speed_for`). A passive gait on the treadmill (the
+    default setting) that names no speed gets the device profile's own treadmill defaults (``default_gait_speed``, ``default_belt_adapted``:
     what the dashboard's form fills in), so an API client's plan walks as the form's does
     instead of being refused at the generic ``Free``. Explicit values are kept."""
+    from therapy.catalogue import walking_speed_for
     from therapy.devices import load_device
+    from therapy.feasibility import LOADED_FEET_BWS_PCT, PATIENT_LED_MODES
+    from therapy.plan import SessionPlan
 
     prm = dict(parameters or {})
+    scenario = prm.get("scenario", DEFAULT_SCENARIO)
+    if trajectory == "gait" and "speed" not in prm and mode in PATIENT_LED_MODES:
+        if scenario in LOADED_FEET_BWS_PCT:  # the patient walks: at a pace the drives follow
+            body = SessionPlan().patient  # the plan's reference patient
+            prm["speed"] = walking_speed_for(load_device(device), mode, scenario, body)
+        return prm
     if (
         trajectory != "gait"
         or mode != "passive"  # the defaults are the passive gait's (feasibility-checked)
-        or prm.get("scenario", DEFAULT_SCENARIO) != DEFAULT_SCENARIO
+        or scenario != DEFAULT_SCENARIO
         or "speed" in prm
     ):
         return prm
@@ -109,6 +119,63 @@ def check_scenario(parameters: Mapping[str, Any] | None) -> None:
         raise ValueError(
             f"parameters.scenario must be one of {', '.join(SIM_SCENARIOS)}, got {scenario!r}"
         )
+
+
+#: The sessions a device offers a body are computed in a helper process (seconds of numpy and
+#: Python: in the server's own process they would hold its GIL and slow every request,
+#: an e-stop's included), at low priority, two at a time (the device a form opens with and the
+#: one the therapist picks next); each body's answers are kept.
+_CHOICES_WORKER_NICE = 10
+_CHOICES_KEPT = 256
+_choices_lock = threading.Lock()
+_choices_pool: Any = None
+_choices: dict[str, Any] = {}  # key → Future of (offered, withheld)
+
+
+def _lower_priority() -> None:
+    import os
+
+    os.nice(_CHOICES_WORKER_NICE)
+
+
+def _choices_future(device: str, body: Mapping[str, Any]) -> Any:
+    from concurrent.futures import ProcessPoolExecutor
+    from multiprocessing import get_context
+
+    from therapy.catalogue import cached_session_choices
+
+    global _choices_pool
+    key = json.dumps([device, dict(body)], sort_keys=True, default=str)
+    with _choices_lock:
+        fut = _choices.get(key)
+        if fut is not None and not (fut.done() and fut.exception() is not None):
+            return fut
+        if _choices_pool is None:
+            _choices_pool = ProcessPoolExecutor(
+                max_workers=2, mp_context=get_context("spawn"), initializer=_lower_priority
+            )
+        fut = _choices_pool.submit(cached_session_choices, device, dict(body))
+        if len(_choices) >= _CHOICES_KEPT:
+            _choices.pop(next(iter(_choices)))
+        _choices[key] = fut
+        return fut
+
+
+def session_choices_for(device: str, patient: Mapping[str, Any]) -> tuple[Any, Any]:
+    """(offered, withheld) of `therapy.catalogue.session_choices` for ``device`` and the
+    patient's body, from the helper processes (one computation a device and body)."""
+    offered, withheld = _choices_future(device, patient).result(timeout=300)
+    return offered, withheld
+
+
+def shutdown_choices_worker() -> None:
+    """Stop the helper process (the server's shutdown)."""
+    global _choices_pool
+    with _choices_lock:
+        pool, _choices_pool = _choices_pool, None
+        _choices.clear()
+    if pool is not None:
+        pool.shutdown(wait=False, cancel_futures=True)
 
 
 def patient_spec(patient: Patient) -> PatientRecord:

@@ -373,7 +373,7 @@ async function newSessionForm(patient) {
   // and why: the selects offer only what runs; the reasons are shown in plain words.
   const withheldBox = h("details", { class: "withheld", hidden: true }, h("summary", {}, "Not offered"), h("ul", {}));
   const catalogue = new Map();
-  let offer = { offered: [], withheld: [], speed_labels: {} };
+  let offer = null; // the chosen device's, once it came
   let speedWanted = null; // a new device starts at its default walking speed
   const labelOf = (list, name) => list.find((x) => x.name === name)?.label.split(" (")[0] || name;
   const fill = (f_, values, labels, keep) => {
@@ -384,8 +384,9 @@ async function newSessionForm(patient) {
     f_.control.disabled = values.length === 0;
   };
   const uniq = (xs) => [...new Set(xs)];
-  const matching = (keys) => offer.offered.filter((c) => Object.entries(keys).every(([k, v]) => c[k] === v));
+  const matching = (keys) => (offer?.offered || []).filter((c) => Object.entries(keys).every(([k, v]) => c[k] === v));
   const refresh = (keepScenario) => {
+    if (!offer) return; // still loading: the selects stay as they are
     const scenarios = uniq(offer.offered.map((c) => c.scenario));
     const order = opts.scenarios.map((x) => x.name);
     scenarios.sort((a, b) => order.indexOf(a) - order.indexOf(b));
@@ -419,15 +420,22 @@ async function newSessionForm(patient) {
   const loadChoices = async () => {
     const name = f.device.control.value;
     if (!name) return;
+    offer = null;
+    startBtn.disabled = true;
+    status.textContent = "Checking what this device offers the patient…";
     if (!catalogue.has(name)) catalogue.set(name, api.get(`patients/${patient.id}/session-choices`, { device: name }));
+    let got;
     try {
-      offer = await catalogue.get(name);
+      got = await catalogue.get(name);
     } catch (err) {
       catalogue.delete(name);
-      status.textContent = err.message;
+      if (f.device.control.value === name) status.textContent = err.message;
       return;
     }
     if (f.device.control.value !== name) return;
+    offer = got;
+    startBtn.disabled = false;
+    status.textContent = "";
     speedWanted = deviceDefaults(name).default_gait_speed || opts.default_gait_speed;
     refresh();
   };
@@ -435,6 +443,8 @@ async function newSessionForm(patient) {
   for (const k of ["scenario", "trajectory", "mode"]) f[k].control.addEventListener("change", () => refresh(f.scenario.control.value));
   f.device.wrap.classList.add("span2"); // device titles are long: two columns
   const status = h("p", { class: "form-status", role: "alert" });
+  // not before the device's choices came (the selects would still offer what it withholds)
+  const startBtn = h("button", { class: "btn btn-primary", type: "submit", disabled: true }, "Start session");
   // a refused plan: the reason in plain words (status), the engineering detail behind a toggle
   const refusal = h("details", { class: "refusal", hidden: true }, h("summary", {}, "Details"), h("pre", {}));
   const form = h(
@@ -442,7 +452,7 @@ async function newSessionForm(patient) {
     { id: "new-session", novalidate: true, "aria-labelledby": "new-session-title" },
     h("div", { class: "grid4" }, Object.values(f).map((x) => x.wrap)),
     withheldBox,
-    h("button", { class: "btn btn-primary", type: "submit" }, "Start session"),
+    startBtn,
     status,
     refusal,
   );
@@ -465,6 +475,10 @@ async function newSessionForm(patient) {
     if (Object.keys(errors).length) {
       status.textContent = "Please correct the marked fields.";
       f[Object.keys(errors)[0]].control.focus();
+      return;
+    }
+    if (!offer) {
+      status.textContent = "Still checking what this device offers the patient…";
       return;
     }
     // Only the parameters the chosen mode has (passive is 100 % guidance by definition).
@@ -566,7 +580,10 @@ async function renderReport(id) {
     ["Trajectory", [snap.trajectory, snap.parameters?.speed, snap.parameters?.scenario].filter(Boolean).join(" · ") || "–"],
     ["Status", s.status],
     ...(stoppedBy ? [["Stopped by", stoppedBy]] : []),
-    ["Duration", `${fmt(r.duration_s ?? s.summary?.duration_s, 1)} s`],
+    // the time the therapy ran; after a stop, the stop's ramp and hold are named apart
+    ["Duration", Number.isFinite(r.stopped_at_s) && Number.isFinite(r.therapy_s)
+      ? `${fmt(r.therapy_s, 1)} s (stopped at ${fmt(r.stopped_at_s, 1)} s, then ${fmt(r.duration_s - r.therapy_s, 1)} s stopping and holding)`
+      : `${fmt(r.duration_s ?? s.summary?.duration_s, 1)} s`],
     ["Strides", sm.strides ?? "–"],
     ["Tracking error (RMS)", `${fmt(sm.tracking_rms_deg, 2)}°`],
     ["Tracking error (max)", `${fmt(sm.tracking_max_deg, 2)}°`],

@@ -326,6 +326,12 @@ export async function renderLive(main, id, page) {
     stream?.close();
     liveStats.state = "ended";
     connState.textContent = "session over";
+    if (status === "estopped" && !chartsEl.querySelector(".device-off-note")) {
+      // the charts end where the device made itself safe: say so on them
+      const at = Number.isFinite(statusT) && statusT > 0 ? ` at t = ${statusT.toFixed(1)} s` : "";
+      chartsEl.classList.add("device-off");
+      chartsEl.prepend(h("p", { class: "device-off-note", role: "status" }, `Device off${at}: the charts end where it stopped.`));
+    }
     // An ended session has no live 3D view (its viser server is closed): say so instead of
     // "Starting the 3D view…"; the clock shows the recorded duration when the stream never ran.
     viewerNote.textContent = "The session is over: the live 3D view is closed (exo replay shows it again).";

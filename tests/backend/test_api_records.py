@@ -181,7 +181,7 @@ def test_plan_progression_changes_parameters_session_by_session(api: Api) -> Non
             "device": device,
             "mode": "active-assist",
             "trajectory": "gait",
-            "parameters": {"guidance_pct": 100, "speed": "Free"},
+            "parameters": {"guidance_pct": 100, "speed": "Slow"},
             "duration_s": 60,
             "progression": [
                 {"parameter": "guidance_pct", "step_per_session": -30, "min": 40, "max": 100}

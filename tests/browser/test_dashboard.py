@@ -75,6 +75,16 @@ def client(server: LiveServer) -> Iterator[httpx.Client]:
         yield c
 
 
+def _choices_loaded(page: object) -> None:
+    """The new-session form has what the chosen device offers the patient (its Start button
+    is enabled then; the first answer for a body is computed, seconds on a loaded machine)."""
+    page.wait_for_function(  # type: ignore[attr-defined]
+        "() => { const b = document.querySelector('#new-session button[type=submit]');"
+        " return b && !b.disabled; }",
+        timeout=180_000,
+    )
+
+
 def wait_for(predicate: object, timeout_s: float, what: str) -> object:
     deadline = time.monotonic() + timeout_s
     last: object = None
@@ -135,6 +145,7 @@ def test_clinician_flow(
 
     # -- new session: validated, then a passive gait session -----------------------------
     page.get_by_label("Device").select_option(DEVICE)
+    _choices_loaded(page)
     page.get_by_label("Mode").select_option("passive")
     page.get_by_label("Trajectory").select_option("gait")
     page.get_by_label("Duration (s)").fill("2")
@@ -352,7 +363,9 @@ def test_setting_suspended_runs_hiprot_passive_gait(
             "affected_side": "right",
         },
     ).json()["id"]  # fmt: skip
-    choices = client.get(f"/patients/{pid}/session-choices", params={"device": "hiprot-4dof"})
+    choices = client.get(
+        f"/patients/{pid}/session-choices", params={"device": "hiprot-4dof"}, timeout=120
+    )
     assert choices.status_code == 200, choices.text
     offered = choices.json()["offered"]
     context = browser.new_context(viewport={"width": 1400, "height": 1000})  # type: ignore[attr-defined]
@@ -370,6 +383,7 @@ def test_setting_suspended_runs_hiprot_passive_gait(
         page.goto(f"{server.url}/#/patients/{pid}")
         page.get_by_role("heading", name="New session").wait_for()
         page.get_by_label("Device").select_option("hiprot-4dof")
+        _choices_loaded(page)
         setting = page.get_by_label("Setting")
         values = "os => os.map(o => o.value)"
         page.wait_for_function(
@@ -805,8 +819,8 @@ def test_a_session_that_stops_itself_is_shown_stopped_at_once(
     server: LiveServer, browser: object, client: httpx.Client
 ) -> None:
     """A real session whose device makes itself safe (its plan's own e-stop at 4 s, as a fault
-    would): the page's badge, controls and end note say so within a status period, while the
-    loop still holds the legs (before the runner's ``finished``), and the clock stops."""
+    would): the page's badge, controls, end note and charts ("device off") say so within a
+    status period, while the loop still holds the legs (before the runner's ``finished``), and the clock stops."""
     pid = _patient(client, "BRW-SELFSTOP")
     r = client.post(
         "/sessions",
@@ -829,6 +843,8 @@ def test_a_session_that_stops_itself_is_shown_stopped_at_once(
         assert page.locator("#stop").is_disabled()  # type: ignore[attr-defined]
         assert page.locator("#end-note").is_visible()  # type: ignore[attr-defined]
         assert "Emergency stop" in page.locator("#fault-banner").inner_text()  # type: ignore[attr-defined]
+        note = page.locator("#live-charts .device-off-note")  # type: ignore[attr-defined]
+        assert note.is_visible() and note.inner_text().startswith("Device off at t = "), note
         clock = page.locator("#session-clock").inner_text()  # type: ignore[attr-defined]
         time.sleep(1.0)  # the loop still holds the legs: the clock does not count on
         assert page.locator("#session-clock").inner_text() == clock  # type: ignore[attr-defined]

@@ -380,3 +380,22 @@ def test_guidance_is_averaged_over_the_time_it_was_applied() -> None:
     g = session_report(cols)["guidance_pct"]
     assert g["mean"] == pytest.approx(50.0) and g["final"] == pytest.approx(50.0)
     assert g["min"] == pytest.approx(50.0)
+
+
+def test_the_report_gives_the_time_the_therapy_ran_and_when_it_stopped() -> None:
+    """2.5 s of therapy, then an e-stop and 3.5 s of its ramp and hold: the recording is 6 s,
+    the therapy 2.5 s, stopped at 2.5 s; a session without a stop ran all of it."""
+    from therapy.codes import MODE_CODES
+    from therapy.metrics import session_report
+
+    fs = 1000.0
+    t = np.arange(6000) / fs
+    mode = np.where(t < 2.5, MODE_CODES["passive"], MODE_CODES["estop"]).astype(float)
+    cols = {"t_s": t, "mode": mode, "fault": np.zeros_like(t),
+            "q_rad.right_knee_flexion": np.zeros_like(t)}  # fmt: skip
+    r = session_report(cols)
+    assert r["duration_s"] == pytest.approx(6.0)
+    assert r["therapy_s"] == pytest.approx(2.5) and r["stopped_at_s"] == pytest.approx(2.5)
+    assert r["therapy_s"] == pytest.approx(r["modes"]["passive"])
+    whole = session_report(cols | {"mode": np.full_like(t, MODE_CODES["passive"])})
+    assert whole["therapy_s"] == pytest.approx(6.0) and whole["stopped_at_s"] is None

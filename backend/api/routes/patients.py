@@ -512,12 +512,14 @@ def patient_session_choices(
     """Every (setting, trajectory, mode, walking speed) the device runs for this patient's
     body, checked as a session's start is; the rest with the reason in plain words. The
     dashboard's new-session form offers only these."""
-    from backend.services.sessions import check_device, patient_spec
-    from therapy.catalogue import SPEED_LABELS, cached_session_choices
+    from backend.services.sessions import check_device, patient_spec, session_choices_for
+    from therapy.catalogue import SPEED_LABELS
 
     patient = get_patient_for_user(db, user, patient_id, request)
     check_device(device)
-    offered, withheld = cached_session_choices(device, dict(patient_spec(patient)))
+    body = dict(patient_spec(patient))
+    db.close()  # the answer may take seconds: no connection is held meanwhile
+    offered, withheld = session_choices_for(device, body)
     return SessionChoicesOut(
         device=device,
         offered=[SessionChoiceOut(**vars(c)) for c in offered],

@@ -22,6 +22,7 @@ name = "assist-sweep"
 [base]
 device = "treadmill-3dof"
 mode = "active-assist"
+speed = "VerySlow"
 duration_s = 0.25
 seed = 3
 

@@ -18,6 +18,7 @@ from backend.cli.resimulate import apply_overrides, parse_assignment, telemetry_
 from backend.services import telemetry_store as store
 
 SIM_ARGS = ["--device", "treadmill-3dof", "--mode", "active-assist", "--guidance", "70",
+            "--speed", "VerySlow",
             "--strength", "30", "--duration", "0.6", "--seed", "4", "--no-plots"]  # fmt: skip
 
 
