@@ -52,10 +52,20 @@ def run_one(device: str, choice: Any, body: dict[str, Any], seconds: float) -> d
 
     plan = plan_for(load_device(device), body, choice, duration_s=seconds)
     t0 = time.perf_counter()
-    _, _, run = run_plan(plan)
+    try:
+        _, report, run = run_plan(plan)
+    except ValueError as exc:  # refused at its start: the form offered what the start refuses
+        return {"status": "refused", "fault": str(exc)[:300], "wall_s": 0.0, "sim_s": 0.0}
     wall = time.perf_counter() - t0
     fault = next((f"{e.t_s:.2f} s {e.message}" for e in run.events), "")
-    return {"status": run.status, "fault": fault, "wall_s": wall, "sim_s": run.duration_s}
+    summary = report.get("summary") or {}
+    return {
+        "status": run.status,
+        "fault": fault,
+        "wall_s": wall,
+        "sim_s": run.duration_s,
+        "tracking_max_deg": summary.get("tracking_max_deg"),
+    }
 
 
 def _job(args: tuple[str, Any, dict[str, Any], float]) -> tuple[str, Any, dict[str, Any]]:
@@ -80,19 +90,30 @@ def main() -> int:
     jobs: list[tuple[str, Any, dict[str, Any], float]] = []
     k = 0
     for device in a.device or list_devices():
-        offered, withheld = session_choices(load_device(device), patient(0))
-        print(f"{device}: {len(offered)} offered, {len(withheld)} withheld")
-        for choice in offered[: a.limit or None]:
-            jobs.append((device, choice, patient(k), a.seconds))
+        profile = load_device(device)
+        # what the form offers each body of the rotation (its choices depend on the body)
+        offers = [session_choices(profile, patient(i))[0] for i in range(len(PATIENTS))]
+        union = list(dict.fromkeys(c for offered in offers for c in offered))
+        print(f"{device}: {len(union)} offered to some body of the range")
+        for choice in union[: a.limit or None]:
+            body = next(
+                i for i in range(k, k + len(PATIENTS)) if choice in offers[i % len(PATIENTS)]
+            )
+            jobs.append((device, choice, patient(body), a.seconds))
             k += 1
     t0 = time.perf_counter()
     done: Counter[tuple[str, str, str]] = Counter()
     per_sim_s: dict[str, list[float]] = {}
+    worst_tracking: dict[str, tuple[float, str]] = {}
     failed = 0
     with ProcessPoolExecutor(max_workers=a.workers) as pool:
         for device, choice, r in pool.map(_job, jobs):
             done[(device, choice.mode, r["status"])] += 1
             per_sim_s.setdefault(choice.mode, []).append(r["wall_s"] / max(r["sim_s"], 1e-9))
+            err = r.get("tracking_max_deg")
+            if err is not None and err > worst_tracking.get(choice.mode, (-1.0, ""))[0]:
+                where = f"{device} {choice.scenario} {choice.trajectory} {choice.speed or ''}"
+                worst_tracking[choice.mode] = (float(err), f"{where} {r['body']}")
             if r["status"] != "completed":
                 failed += 1
                 print(
@@ -109,6 +130,8 @@ def main() -> int:
             f"  wall per simulated s, {mode:14s}: median {xs[len(xs) // 2] * 1e3:6.1f} ms, "
             f"max {xs[-1] * 1e3:6.1f} ms (floor {floor_s * 1e3:.1f} ms)"
         )
+    for mode, (err, where) in sorted(worst_tracking.items()):
+        print(f"  worst tracking error, {mode:14s}: {err:5.1f}° ({where})")
     print(f"not completed: {failed} of {len(jobs)}")
     return 1 if failed else 0
 

@@ -371,6 +371,9 @@ class PlanRefusedError(ValueError):
         super().__init__(advice.message)
         self.advice = advice
 
+    def __reduce__(self) -> tuple[Any, ...]:  # picklable: it crosses process pools
+        return (type(self), (self.advice,))
+
 
 def require_runnable(spec: Any, profile: Any) -> None:
     """`PlanRefusedError` (a ValueError) with `Advice` when ``spec`` cannot run on ``profile``."""

@@ -87,6 +87,9 @@ class InfeasiblePlanError(ValueError):
         super().__init__(result.message)
         self.result = result
 
+    def __reduce__(self) -> tuple[Any, ...]:  # picklable: it crosses process pools
+        return (type(self), (self.result,))
+
 
 @dataclass(frozen=True)
 class JointProblem:
