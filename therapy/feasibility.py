@@ -474,12 +474,16 @@ def patient_led_speed_problems(
     qd, qdd = np.empty_like(q), np.empty_like(q)
     gait.sample_block(t, q, qd, qdd)
     peak = np.max(np.abs(qd), axis=0)
-    allowed = cfg.max_speed_rad_s * cfg.speed_governor_factor
+    # mirror: the device drives the affected leg along the healthy leg's path and its tracking
+    # overshoots, so the path itself stays within the rated speed (measured: hemiplegic-2dof's
+    # knee at Slow, 1.07 × rated, stopped 3-8 s into 60 s sessions; at Very slow none did)
+    factor = 1.0 if spec.mode == "mirror" else cfg.speed_governor_factor
+    allowed = cfg.max_speed_rad_s * factor
     return [
         JointProblem(
             "patient_speed", name, float(peak[j]), float(allowed[j]), "rad/s",
             f"the patient's own gait at {spec.speed} against the drive's "
-            f"{cfg.max_speed_rad_s[j]:.2f} rad/s × governor factor {cfg.speed_governor_factor:g}",
+            f"{cfg.max_speed_rad_s[j]:.2f} rad/s × {factor:g}",
         )
         for j, name in enumerate(act)
         if peak[j] > allowed[j]

@@ -147,7 +147,7 @@ def _options() -> list[dict[str, Any]]:
                 "mirror",
                 True,
                 scenario="hemiplegic",
-                speed="Slow",  # the fastest the mirrored knee's drive follows
+                speed="VerySlow",  # the fastest the mirrored knee's drive follows
                 duration_s=3.0,
                 seed=3,
                 patient={"height_m": 1.75, "mass_kg": 75.0, "affected_side": "right"},
@@ -185,7 +185,12 @@ def _options() -> list[dict[str, Any]]:
             "server-opt-hemiplegic-mirror",
             {
                 **_seam(
-                    "hemiplegic-2dof", "mirror", 901, scenario="hemiplegic", seed=3, speed="Slow"
+                    "hemiplegic-2dof",
+                    "mirror",
+                    901,
+                    scenario="hemiplegic",
+                    seed=3,
+                    speed="VerySlow",
                 ),
                 "patient": {
                     "height_m": 1.75,

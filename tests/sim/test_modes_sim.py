@@ -88,14 +88,16 @@ def test_active_resist_patient_work_rises_with_resistance() -> None:
 
 def test_mirror_affected_leg_follows_the_phase_shifted_healthy_leg_within_2_deg() -> None:
     """hemiplegic-2dof: only the affected (left) leg is driven; the healthy right leg is moved
-    by the simulated patient (100 % strength; the affected leg 10 %). Slow cadence (1.3 s), a
-    stroke patient's pace: at Free the mirrored knee outruns the 4 rad/s knee drive. Checked on
-    the measured angles themselves: q_left(t) against q_right(t − T/2), after the 2 s blend-in."""
-    cols, report = _run("hemiplegic-2dof", "mirror", None, (), speed="Slow", affected="left")
+    by the simulated patient (100 % strength; the affected leg 10 %). Very slow cadence (1.6 s),
+    a stroke patient's pace (the fastest mirror is offered at on this device: from Slow the
+    mirrored knee outruns the 4 rad/s knee drive). Checked on the measured angles themselves:
+    q_left(t) against q_right(t − T/2), both after the 2 s blend-in."""
+    cols, report = _run("hemiplegic-2dof", "mirror", None, (), speed="VerySlow", affected="left")
     t = cols["t_s"]
     dt = float(np.median(np.diff(t)))
-    half = int(round(1.3 / 2.0 / dt))
-    after = np.flatnonzero(t >= 2.0)
+    half = int(round(1.6 / 2.0 / dt))
+    # both samples compared past the 2 s blend-in: the healthy leg's is half a cycle earlier
+    after = np.flatnonzero(t >= 2.0 + 1.6 / 2.0)
     for joint in ("hip_flexion", "knee_flexion"):
         affected = cols[f"q_rad.left_{joint}"][after]
         healthy_shifted = cols[f"q_rad.right_{joint}"][after - half]

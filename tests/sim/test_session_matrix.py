@@ -22,7 +22,7 @@ TALL_STRONG = {"height_m": 1.95, "mass_kg": 110.0, "affected_side": "right", "st
 #: the treadmill, the mirrored knee on the hemiplegic setting), then one per device and mode.
 SAMPLE: tuple[tuple[str, Choice, dict[str, object]], ...] = (
     ("treadmill-3dof", Choice("treadmill", "gait", "active-assist", "VerySlow", True), TALL_STRONG),
-    ("hemiplegic-2dof", Choice("hemiplegic", "gait", "mirror", "Slow"), MIDDLE),
+    ("hemiplegic-2dof", Choice("hemiplegic", "gait", "mirror", "VerySlow"), MIDDLE),
     ("full-7dof", Choice("treadmill", "gait", "active-assist", "VerySlow", True), SMALL_WEAK),
     ("full-7dof", Choice("treadmill", "gait", "passive", "VerySlow", True), TALL_STRONG),
     ("hiprot-4dof", Choice("treadmill", "gait", "active-resist", "VerySlow"), TALL_STRONG),

@@ -244,7 +244,7 @@ def test_the_serial_board_backend_runs_mirror_therapy_headless(tmp_path: Path) -
     r = runner.invoke(
         app,
         ["simulate", "--device", "hemiplegic-2dof", "--scenario", "hemiplegic", "--mode",
-         "mirror", "--speed", "Slow", "--affected-side", "right", "--duration", "1.5", "--backend",
+         "mirror", "--speed", "VerySlow", "--affected-side", "right", "--duration", "1.5", "--backend",
          "nodh-serial-emulated", "--no-plots", "--out", str(out)],
     )  # fmt: skip
     assert r.exit_code == 0, r.output
