@@ -92,6 +92,11 @@ def _why(result: Feasibility, mass_kg: float) -> str:
     where = joint_words(worst.joint)
     if worst.kind == "speed":
         return f"the device's {where} drive cannot move fast enough for {speed} walking"
+    if worst.kind == "balance":
+        return (
+            "in this mode the device does not hold the patient up, and overground nothing else "
+            "does: the patient would have to balance alone"
+        )
     if worst.kind == "patient_speed":
         return (
             f"the device's {where} drive cannot follow the patient's own {speed} walking "
@@ -193,6 +198,13 @@ def advise(
             change["belt_adapted"] = True
             text += " with the treadmill's walking pattern"
         options.append((text, change))
+    if any(p.kind == "balance" for p in result.problems):
+        from therapy.modes import PARAMETER_RANGES
+
+        keep = {k: v for k, v in spec.parameters.items() if k not in PARAMETER_RANGES}
+        for mode, text in (("active-assist", "choose Active-assist (the device guides the legs)"),):
+            if check(replace(spec, mode=mode, parameters=keep)).feasible:
+                options.append((text, {"mode": mode}))
     bws = _bws_that_runs(spec, check, result)
     if bws is not None:
         options.append(

@@ -64,6 +64,10 @@ __all__ = [
 TRACKING_MODES: tuple[str, ...] = ("passive", "active-assist")
 #: Modes in which the patient walks and the device follows, assists, resists or mirrors.
 PATIENT_LED_MODES: tuple[str, ...] = ("active", "active-assist", "active-resist", "mirror")
+#: Modes in which the device never guides the limbs (it follows or resists), and the settings
+#: in which nothing else holds the patient up: together, the patient must balance alone.
+UNGUIDED_MODES: tuple[str, ...] = ("active", "active-resist")
+UNSUPPORTED_SCENARIOS: tuple[str, ...] = ("overground",)
 #: Scenarios in which the feet carry the body (mirrors sim's defaults for body-weight support).
 LOADED_FEET_BWS_PCT: dict[str, float] = {"treadmill": 30.0, "hemiplegic": 30.0, "overground": 0.0}
 #: Sole-to-ground sliding friction of the simulator's contacts (sim._mjcf.BELT_FRICTION[0]).
@@ -93,7 +97,7 @@ class InfeasiblePlanError(ValueError):
 
 @dataclass(frozen=True)
 class JointProblem:
-    kind: str  # "speed" | "patient_speed" | "range_of_motion" | "ankle_moment" | "loaded_stance"
+    kind: str  # speed | patient_speed | balance | range_of_motion | ankle_moment | loaded_stance
     joint: str
     required: float
     allowed: float
@@ -101,6 +105,8 @@ class JointProblem:
     detail: str = ""
 
     def describe(self) -> str:
+        if self.kind == "balance":
+            return f"{self.kind}: {self.detail}"
         return (
             f"{self.joint} {self.kind.replace('_', ' ')}: needs {self.required:.2f} {self.unit}, "
             f"allowed {self.allowed:.2f} {self.unit}" + (f" ({self.detail})" if self.detail else "")
@@ -457,6 +463,15 @@ def patient_led_speed_problems(
     governor starts slowing them (``speed_governor_factor`` × rated). A faster gait fights
     the governor at every stride and ends at the speed fault (measured: treadmill-3dof's
     ankle at Free, 2.9 × its rated speed, faulted at 1.8 s)."""
+    if spec.mode in UNGUIDED_MODES and spec.scenario in UNSUPPORTED_SCENARIOS:
+        # the device follows or resists but never holds the patient up, and nothing else does
+        return [
+            JointProblem(
+                "balance", act[0], 1.0, 0.0, "",
+                f"{spec.mode} on {spec.scenario}: no body-weight support and no guidance; the "
+                "simulated patient fell (hip abduction / ankle speed stops 7-11 s into 60 s)",
+            )
+        ]  # fmt: skip
     if (
         spec.mode not in PATIENT_LED_MODES
         or spec.trajectory != "gait"

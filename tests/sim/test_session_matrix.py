@@ -26,7 +26,7 @@ SAMPLE: tuple[tuple[str, Choice, dict[str, object]], ...] = (
     ("full-7dof", Choice("treadmill", "gait", "active-assist", "VerySlow", True), SMALL_WEAK),
     ("full-7dof", Choice("treadmill", "gait", "passive", "VerySlow", True), TALL_STRONG),
     ("hiprot-4dof", Choice("treadmill", "gait", "active-resist", "VerySlow"), TALL_STRONG),
-    ("loadcarry-2dof", Choice("overground", "gait", "active", "Free"), TALL_STRONG),
+    ("loadcarry-2dof", Choice("overground", "gait", "active-assist", "Free"), TALL_STRONG),
     ("loadcarry-2dof", Choice("seated", "exercise", "active-assist"), SMALL_WEAK),
     ("hiprot-4dof", Choice("suspended", "gait", "passive", "Free"), SMALL_WEAK),
 )

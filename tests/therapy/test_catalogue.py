@@ -29,7 +29,7 @@ def _apply(spec, suggestion):  # type: ignore[no-untyped-def]
     prm = dict(spec.parameters)
     changes = dict(suggestion)
     fields = {}
-    for k in ("speed", "scenario"):
+    for k in ("speed", "scenario", "mode"):
         if k in changes:
             fields[k] = changes.pop(k)
     if changes.pop("belt_adapted", False):
@@ -41,10 +41,15 @@ def _apply(spec, suggestion):  # type: ignore[no-untyped-def]
     return replace(spec, parameters=prm, sim=sim, **fields)
 
 
-@pytest.mark.parametrize("device", ["treadmill-3dof", "loadcarry-2dof"])
-def test_offered_choices_run_and_withheld_ones_say_what_would(device: str) -> None:
+@pytest.mark.parametrize(
+    ("device", "modes"),
+    [("treadmill-3dof", ("passive", "active-assist")), ("loadcarry-2dof", ("passive", "active"))],
+)
+def test_offered_choices_run_and_withheld_ones_say_what_would(
+    device: str, modes: tuple[str, ...]
+) -> None:
     profile = load_device(device)
-    offered, withheld = session_choices(profile, PATIENT, modes=("passive", "active-assist"))
+    offered, withheld = session_choices(profile, PATIENT, modes=modes)
     assert offered and withheld
     for c in offered:
         assert c.trajectory in SCENARIO_TRAJECTORIES[c.scenario]
@@ -52,7 +57,7 @@ def test_offered_choices_run_and_withheld_ones_say_what_would(device: str) -> No
     for w in withheld:
         assert w.reason.startswith("This session cannot run on "), w
         assert " Instead, " in w.reason, w  # every refusal offers an alternative
-        assert "needs" in w.details and "allowed" in w.details, w  # the engineering detail
+        assert w.details.startswith("plan not feasible on "), w  # the engineering detail
         belt = w.scenario == "treadmill" and bool(profile.features.get("default_belt_adapted"))
         choice = Choice(w.scenario, w.trajectory, w.mode, w.speed, belt_adapted=belt)
         spec = plan_for(profile, PATIENT, choice)
