@@ -581,7 +581,7 @@ def fastest_feasible_speed(
 
 
 def _with_suggestions(
-    result: Feasibility, spec: Any, profile: Any, act: Sequence[str]
+    result: Feasibility, spec: Any, profile: Any, act: Sequence[str] | None
 ) -> Feasibility:
     best = fastest_feasible_speed(spec, profile, actuated_joint_names=act)
     min_period: float | None = None
@@ -607,7 +607,7 @@ def _with_suggestions(
     )
 
 
-def _feasible_suspended(spec: Any, profile: Any, act: Sequence[str]) -> bool:
+def _feasible_suspended(spec: Any, profile: Any, act: Sequence[str] | None) -> bool:
     """The plan (on loaded feet) is feasible as it is with the legs free (scenario suspended):
     how a device is checked before a patient stands."""
     if spec.scenario not in LOADED_FEET_BWS_PCT or spec.trajectory != "gait":
@@ -632,6 +632,6 @@ def require_feasible(
     result = assess_plan(spec, profile, actuated_joint_names=actuated_joint_names, model=model)
     if result.feasible:
         return result
-    raise InfeasiblePlanError(
-        _with_suggestions(result, spec, profile, tuple(result.peak_speed_rad_s))
-    )
+    # the joints the check used (a mode that plays no reference has no peak speeds: all joints)
+    act = tuple(result.peak_speed_rad_s) or tuple(actuated_joint_names or ()) or None
+    raise InfeasiblePlanError(_with_suggestions(result, spec, profile, act))

@@ -88,13 +88,13 @@ def test_patient_work_rises_with_resistance() -> None:
 
 def test_mirror_affected_leg_follows_the_healthy_leg_within_2_deg() -> None:
     """Walking: the affected leg half a cycle behind the healthy one."""
-    period = 1.3
+    period = 1.6  # Very slow: the fastest mirror walks at on this device
     healthy = build_trajectory(
         "gait",
         ("left_hip_flexion", "left_knee_flexion"),
         np.zeros(2),
         duration_s=5.0,
-        speed="Slow",
+        speed="VerySlow",
         period_s=period,
     )
 
@@ -107,7 +107,7 @@ def test_mirror_affected_leg_follows_the_healthy_leg_within_2_deg() -> None:
         device=DEV,
         mode="mirror",
         duration_s=5.0,
-        speed="Slow",
+        speed="VerySlow",
         parameters={"phase_offset": 0.5, "period_s": period},
     )
     k = build_kernel(
