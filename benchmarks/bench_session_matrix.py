@@ -107,8 +107,10 @@ def main() -> int:
     worst_tracking: dict[str, tuple[float, str]] = {}
     failed = 0
     with ProcessPoolExecutor(max_workers=a.workers) as pool:
-        for device, choice, r in pool.map(_job, jobs):
+        for n_done, (device, choice, r) in enumerate(pool.map(_job, jobs), start=1):
             done[(device, choice.mode, r["status"])] += 1
+            if n_done % 25 == 0:
+                print(f"  {n_done} of {len(jobs)} run", flush=True)
             per_sim_s.setdefault(choice.mode, []).append(r["wall_s"] / max(r["sim_s"], 1e-9))
             err = r.get("tracking_max_deg")
             if err is not None and err > worst_tracking.get(choice.mode, (-1.0, ""))[0]:

@@ -71,15 +71,23 @@ def _session(client: httpx.Client, pid: int, seconds: float) -> int:
     return int(r.json()["id"])
 
 
-def _first_data_s(pages: list[Any], started: float, timeout_s: float = 60.0) -> list[float]:
-    """Seconds from the start request until each page drew live data (nan: never)."""
+def _first_data_s(
+    pages: list[Any], sid: int, started: float, timeout_s: float = 60.0
+) -> list[float]:
+    """Seconds from the start request until each page drew this session's live data (nan:
+    never). The page's counters are its current session's (`window.exoLive.sessionId`)."""
     out = [float("nan")] * len(pages)
     deadline = time.monotonic() + timeout_s
     while time.monotonic() < deadline and any(x != x for x in out):
         for i, page in enumerate(pages):
             if out[i] != out[i]:
                 with contextlib.suppress(Exception):
-                    if page.evaluate("() => (window.exoLive?.draws || 0) > 0"):
+                    drew = page.evaluate(
+                        "(sid) => String(window.exoLive?.sessionId) === String(sid)"
+                        " && (window.exoLive?.draws || 0) > 0",
+                        sid,
+                    )
+                    if drew:
                         out[i] = time.monotonic() - started
         time.sleep(0.02)
     return out
@@ -93,7 +101,7 @@ def _run_one(
         page.goto(f"{server.url}/#/sessions/{sid}/live")
     started = time.monotonic()
     client.post(f"/sessions/{sid}/start").raise_for_status()
-    first = _first_data_s(pages, started)
+    first = _first_data_s(pages, sid, started)
     deadline = time.monotonic() + seconds + 120.0
     row: dict[str, Any] = {}
     while time.monotonic() < deadline:

@@ -100,6 +100,8 @@ def test_kill_9_mid_session_then_restart(db_url: str, tmp_path: Path) -> None:
         session = httpx.post(
             f"{base}{V1}/sessions",
             headers=h,
+            # the plan check synthesises the treadmill pattern (~1 s idle, more on a busy host)
+            timeout=60,
             json={
                 "patient_id": patient["id"],
                 "device": device_names()[0],
