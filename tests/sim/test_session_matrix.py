@@ -18,7 +18,7 @@ SMALL_WEAK = {"height_m": 1.50, "mass_kg": 45.0, "affected_side": "left", "stren
 MIDDLE = {"height_m": 1.70, "mass_kg": 70.0, "affected_side": "left", "strength_pct": 50.0}
 TALL_STRONG = {"height_m": 1.95, "mass_kg": 110.0, "affected_side": "right", "strength_pct": 100.0}
 
-#: (device, choice, patient): the issue's faults first (the ankle's speed in active-assist on
+#: (device, choice, patient): the faults users met first (the ankle's speed in active-assist on
 #: the treadmill, the mirrored knee on the hemiplegic setting), then one per device and mode.
 SAMPLE: tuple[tuple[str, Choice, dict[str, object]], ...] = (
     ("treadmill-3dof", Choice("treadmill", "gait", "active-assist", "VerySlow", True), TALL_STRONG),
