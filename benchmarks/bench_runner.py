@@ -32,7 +32,7 @@ def _floor(seconds: float, out: Any) -> None:
     import os
 
     from backend.services.host_witness import pace_idle
-    from backend.services.runner import WORKER_NICE
+    from backend.services.session_loop import WORKER_NICE
     from therapy.realtime import enter_realtime
 
     with contextlib.suppress(OSError):  # the same priority the session workers get

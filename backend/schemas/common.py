@@ -111,6 +111,11 @@ class ErrorOut(BaseModel):
     model_config = ConfigDict(json_schema_extra={"examples": [{"detail": "patient not found"}]})
 
 
+class HostPauseOut(BaseModel):
+    ended_unix_s: float = Field(description="when the pause ended (Unix time, s)")
+    pause_ms: float
+
+
 class HostHealthOut(BaseModel):
     """The machine's own pauses, from the session runner's host witness (a tiny real-time
     process started with the first session; absent without SCHED_FIFO)."""
@@ -122,6 +127,11 @@ class HostHealthOut(BaseModel):
         " (each would e-stop a running session)"
     )
     longest_pause_ms: float | None
+    recent_pauses: list[HostPauseOut] = Field(
+        default_factory=list,
+        description="the latest of those pauses (up to 20), when each ended: a session stopped"
+        " for missed ticks at that moment names the same pause in its fault",
+    )
 
 
 class HealthOut(BaseModel):

@@ -168,20 +168,17 @@ class HostWitness:
 
     def status(self, window_s: float = 3600.0) -> dict[str, Any]:
         """For GET /health: whether the witness runs, and the machine's pauses past the
-        watchdog's limit it saw in the last ``window_s`` (of its last SLOTS recorded gaps)."""
+        watchdog's limit it saw in the last ``window_s`` (of its last SLOTS recorded gaps),
+        the latest with their end times: the same record a stalled session's verdict reads
+        (`WitnessView.host_pause_s`), so a pause counted here is named there."""
         running = self._process is not None and self._process.is_alive()
         if not running or self._buf is None or self._started_s is None:
             return {"witness": False, "window_s": 0.0, "pauses_over_watchdog": 0,
-                    "longest_pause_ms": None}  # fmt: skip
+                    "longest_pause_ms": None, "recent_pauses": []}  # fmt: skip
         now = time.monotonic()
         since = max(self._started_s, now - window_s)
-        long = [g for g in _read_gaps(self._buf, since, now) if g > WATCHDOG_LIMIT_S]
-        return {
-            "witness": True,
-            "window_s": round(now - since, 1),
-            "pauses_over_watchdog": len(long),
-            "longest_pause_ms": round(max(long) * 1e3, 1) if long else None,
-        }
+        return {"witness": True, "window_s": round(now - since, 1),
+                **pauses_over_watchdog(self._buf, since, now)}  # fmt: skip
 
     def close(self) -> None:
         if self._buf is not None:
@@ -221,14 +218,46 @@ def _fifo_allowed() -> bool:
         return False
 
 
+#: The latest pauses GET /health lists with their times.
+RECENT_PAUSES = 20
+
+
+def pauses_over_watchdog(buf: Any, since_s: float, now_s: float) -> dict[str, Any]:
+    """The recorded pauses past the watchdog's limit in [since_s, now_s]: their count, the
+    longest, and the latest :data:`RECENT_PAUSES` with the wall-clock time each ended."""
+    count = int(struct.unpack_from("d", buf, 8)[0])
+    long: list[tuple[float, float]] = []  # (end monotonic s, pause s)
+    for i in range(max(0, count - SLOTS), count):
+        gap_start, gap_end = struct.unpack_from("dd", buf, 8 * (_HEAD + 2 * (i % SLOTS)))
+        pause = min(gap_end, now_s) - max(gap_start, since_s)
+        if pause > WATCHDOG_LIMIT_S:
+            long.append((gap_end, pause))
+    to_unix = time.time() - time.monotonic()
+    return {
+        "pauses_over_watchdog": len(long),
+        "longest_pause_ms": round(max(p for _, p in long) * 1e3, 1) if long else None,
+        "recent_pauses": [
+            {"ended_unix_s": round(end + to_unix, 3), "pause_ms": round(p * 1e3, 1)}
+            for end, p in long[-RECENT_PAUSES:]
+        ],
+    }
+
+
 def describe(pause_s: float | None, stall_s: float) -> str | None:
-    """A sentence for the fault message: whether the host paused over the loop's stall."""
+    """A sentence for the fault message: whether the host paused over the loop's stall. Any
+    pause the witness recorded inside the stall is named, so the session's verdict and
+    GET /health's count never contradict each other."""
     if pause_s is None:
         return None
     if pause_s >= 0.5 * stall_s:
         return (
             f"the computer itself stalled for {pause_s * 1e3:.0f} ms (the host witness was held up"
             " too): not this session's doing"
+        )
+    if pause_s > GAP_THRESHOLD_S:
+        return (
+            f"the computer itself paused for {pause_s * 1e3:.0f} ms of this"
+            f" {stall_s * 1e3:.0f} ms stall (host witness); the rest was this session's"
         )
     return "the host was running meanwhile (host witness): the stall was this session's"
 

@@ -1,68 +1,84 @@
-"""Session runner: each session's therapy loop runs in its own worker process at 1 kHz.
+"""Session runner: each session runs in two processes of its own, a loop and a recorder.
 
-Why a process: the loop must keep its timing while the web server parses requests, so it may
-share neither the server's event loop nor its GIL. One ``multiprocessing`` (spawn) process per
-session, one duplex pipe:
+Why processes: the loop must keep its 1 kHz timing while the web server parses requests, so it
+may share neither the server's event loop nor its GIL; and the work that follows each tick
+(compressing telemetry, fsyncing events, pickling batches for the live page) must not share
+the loop's GIL either (`backend.services.session_loop` says why). Per session, both spawned by
+the server at once:
 
-    server → worker   ("cmd", seq, kind, payload, sent_monotonic_s)
-                      kind: pause | resume | stop | estop | set_parameters | interrupt
-    worker → server   ("ready", info) ("reply", seq, error | None) ("status", live)
-                      ("batch", wall_s (k,), values (k, channels)) ("event", kind, t_s, data)
-                      ("finished", status, report, summary)
+    loop process      (`session_loop.loop_main`) its only thread runs the loop; owns the device
+    recorder process  (`recorder_main`, here) writes telemetry and events, feeds the live
+                      stream, computes the report, talks to the server
 
-The worker drains its pipe at the start of every tick, so a command reaches the loop at the
+    server → loop        ("cmd", seq, kind, payload, sent_monotonic_s) on a one-way pipe
+                         kind: pause | resume | stop | estop | set_parameters | interrupt
+    loop → recorder      each tick's row in a shared-memory ring; frames ("ready", info)
+                         ("event", …) ("reply", seq, error) ("status", live) ("meta", clocks)
+                         ("string", column, code, text) ("loop_done", result) on a pipe
+                         (`backend.services.telemetry_ring`: neither ever makes the loop wait)
+    recorder → server    ("ready", info) ("reply", seq, error | None) ("status", live)
+                         ("batch", wall_s (k,), values (k, channels)) ("event", kind, t_s, data)
+                         ("finished", status, report, summary)
+
+The loop drains its command pipe at the start of every tick, so a command reaches it at the
 next tick (≤ 1 ms); the e-stop is applied before the tick's control step and recorded as an
-``estop_applied`` event with the tick and both clocks. Telemetry is written by the worker
-(``telemetry_store.TelemetryWriter``), so it survives the server. If the server dies (pipe EOF
-or parent pid changes) the worker e-stops the device, flushes its telemetry, writes the event
-to ``events.jsonl`` and exits; the restarted server's ``recover()`` makes the files whole.
-
-Sending never blocks the loop: a sender thread in the worker ships messages; telemetry
-batches go through a bounded drop-oldest queue, events and replies are never dropped.
+``estop_applied`` event with the tick and both clocks. Telemetry is written by the recorder
+(``telemetry_store.TelemetryWriter``), so it survives the server. If the server dies, the loop
+reads EOF on its command pipe, e-stops the device and records the stop for a few seconds; the
+recorder flushes, writes the event to ``events.jsonl`` and both exit; the restarted server's
+``recover()`` makes the files whole. If the loop process dies, the recorder keeps every row it
+published and records the death; if the recorder dies, the loop e-stops and leaves.
 """
 
 from __future__ import annotations
 
 import collections
 import contextlib
-import importlib
 import json
 import logging
 import multiprocessing as mp
 import os
 import signal
-import sys
 import threading
 import time
 from collections.abc import Callable, Mapping, Sequence
 from multiprocessing.connection import Connection
 from pathlib import Path
-from typing import Any, Protocol
+from typing import Any
 
 import numpy as np
 from numpy.typing import NDArray
 
 from backend.services import FinishStatus, SessionHalted, SessionRecord, SessionSink
 from backend.services import telemetry_store as store
-from backend.services.device_factory import CONTROL_DT_S, check_backend, make_session_device
+from backend.services.device_factory import check_backend
 from backend.services.host_witness import HostWitness, WitnessView, describe
-from therapy.engine import compile_session
-from therapy.plan import SessionPlan
-from therapy.realtime import QuietGC, enter_realtime, leave_realtime, realtime_policy
+from backend.services.session_loop import (
+    PARENT_LOST_STOP_S,
+    SAFETY_STOPPED,
+    WORKER_NICE,
+    loop_main,
+    session_plan,
+    therapy_loop_factory,
+)
+from backend.services.telemetry_ring import FrameReader, TelemetryRing
+from therapy.realtime import enter_realtime, leave_realtime
 from therapy.report import has_enough_rows, session_report_for
 
 log = logging.getLogger(__name__)
 
 STREAM_DECIMATION = 10  # every 10th tick → 100 Hz to subscribers
 BATCH_PERIOD_TICKS = 20  # one batch per 20 ms
-STATUS_PERIOD_TICKS = 100  # live status at 10 Hz
-PARENT_CHECK_TICKS = 50
-WORKER_NICE = -5
 EVENTS_NAME = "events.jsonl"
 PID_NAME = "worker.pid"
-DEFAULT_LOOP_FACTORY = "backend.services.runner:therapy_loop_factory"
+DEFAULT_LOOP_FACTORY = "backend.services.session_loop:therapy_loop_factory"
 READY_TIMEOUT_S = 30.0
 REPLY_TIMEOUT_S = 5.0
+#: The recorder runs just below the loop (SCHED_FIFO where allowed): it must keep up with the
+#: ring and feed the live page on a busy host, and must never delay a tick.
+RECORDER_PRIORITY_BELOW_LOOP = 10
+#: How long the recorder sleeps waiting for frames between two looks at the ring.
+RECORDER_POLL_S = 0.005
 #: What meta.json keeps of the session record (the plan a recovered session's report names).
 RECORD_KEYS: tuple[str, ...] = (
     "session_id",
@@ -75,51 +91,8 @@ RECORD_KEYS: tuple[str, ...] = (
 )
 
 
-class LoopLike(Protocol):
-    """What the worker drives: one control tick per :meth:`step` (the worker paces it).
-
-    ``step`` returns the tick's telemetry record: a float row in ``columns`` order (fast path,
-    when ``string_columns`` is empty) or a mapping column → value.
-    """
-
-    columns: tuple[str, ...]
-    string_columns: tuple[str, ...]
-    finished: bool
-    outcome: str
-
-    def step(self, lateness_s: float) -> NDArray[np.float64] | Mapping[str, Any]: ...
-    def pause(self) -> None: ...
-    def resume(self) -> None: ...
-    def stop(self) -> None: ...
-    def estop(self) -> None: ...
-    def set_parameters(self, parameters: Mapping[str, Any]) -> None: ...
-    def pop_events(self) -> list[tuple[str, float | None, dict[str, Any]]]: ...
-    def label(self, column: str, value: Any) -> str: ...
-
-
-LoopFactory = Callable[[Mapping[str, Any], str], tuple[LoopLike, Any]]
-
-
-def session_plan(spec: Mapping[str, Any]) -> SessionPlan:
-    """The plan of a session record (ValueError naming the field): `SessionPlan.from_record`."""
-    return SessionPlan.from_record(spec)
-
-
-def therapy_loop_factory(spec: Mapping[str, Any], backend: str) -> tuple[LoopLike, Any]:
-    """The product's loop: the one session engine on the configured device (device_factory)."""
-    plan = session_plan(spec)
-    device = make_session_device(plan, backend)
-    return compile_session(plan, device), device
-
-
-def _resolve(path: str) -> LoopFactory:
-    module, _, name = path.partition(":")
-    factory: LoopFactory = getattr(importlib.import_module(module), name)
-    return factory
-
-
 # =============================================================================================
-# Worker process
+# Recorder process
 # =============================================================================================
 class _Sender:
     """Ships worker → server messages from a thread; the loop only appends to queues.
@@ -286,37 +259,6 @@ def live_tracking_warnings(
     return on_segment, finish
 
 
-def _live(
-    loop: LoopLike,
-    record: Mapping[str, Any],
-    lateness: NDArray[np.float64],
-    status: str,
-) -> dict[str, Any]:
-    """The live figures the API shows for a running session (JSON-able)."""
-    errors = {}
-    for key, value in record.items():
-        if key.startswith("q_ref_rad."):
-            joint = key[len("q_ref_rad.") :]
-            q = record.get(f"q_rad.{joint}")
-            if q is not None and np.isfinite(value) and np.isfinite(q):
-                errors[joint] = float(value) - float(q)
-    worst = max((abs(e) for e in errors.values()), default=0.0)
-    guidance = float(record.get("guidance_pct", 0.0))
-    return {
-        "status": status,
-        "t_s": float(record.get("t_s", 0.0)),
-        "tick": int(record.get("tick", 0)),
-        "mode": loop.label("mode", record.get("mode", "")),
-        "fault": loop.label("fault", record.get("fault", "")),
-        "guidance_pct": guidance if np.isfinite(guidance) else None,
-        "tracking_error_rad": errors,
-        "tracking_error_max_deg": float(np.degrees(worst)),
-        "lateness_p99_ms": float(np.percentile(lateness, 99) * 1e3) if lateness.size else 0.0,
-        "lateness_max_ms": float(lateness.max() * 1e3) if lateness.size else 0.0,
-        "wall_s": time.time(),
-    }
-
-
 def host_verdict(view: WitnessView) -> Callable[[str, dict[str, Any]], dict[str, Any]]:
     """Adds the host witness's verdict to a stalled-loop fault (one that carries the stall's
     ``stall_monotonic_s`` interval): ``host_pause_ms`` and a sentence in its message."""
@@ -340,18 +282,147 @@ def host_verdict(view: WitnessView) -> Callable[[str, dict[str, Any]], dict[str,
     return annotate
 
 
-def worker_main(
+class _Recorder:
+    """The recorder's state: the frames and ring rows of one loop, into telemetry, events and
+    the server's messages (all on this process's main thread, the sender's thread aside)."""
+
+    def __init__(
+        self,
+        spec: Mapping[str, Any],
+        directory: Path,
+        sender: _Sender,
+        ring: TelemetryRing,
+        posted: Any,
+    ) -> None:
+        self.spec = spec
+        self.directory = directory
+        self.sender = sender
+        self.ring = ring
+        self.posted = posted
+        self.writer: store.TelemetryWriter | None = None
+        self.finish_warnings: Callable[[], None] = lambda: None
+        self.result: dict[str, Any] | None = None
+        self.strings: dict[str, dict[int, str]] = {}
+        self.batch_wall: list[float] = []
+        self.batch_rows: list[NDArray[np.float32]] = []
+        self.failed = False  # telemetry could not be kept: the loop was asked to stop
+
+    def event(self, kind: str, t_s: float | None, data: Mapping[str, Any]) -> None:
+        # appended to events.jsonl (fsync) and sent by the sender thread, in order
+        self.sender.send(("event", kind, t_s, dict(data), time.time()))
+
+    # -- frames ----------------------------------------------------------------------------
+    def handle(self, frames: list[Any]) -> None:
+        for frame in frames:
+            kind = frame[0]
+            if kind == "event":
+                self.sender.send(frame)
+            elif kind == "status":
+                self.sender.send(frame, droppable=True)
+            elif kind == "reply":
+                self.sender.send(frame)
+            elif kind == "string":
+                self.strings.setdefault(frame[1], {})[int(frame[2])] = str(frame[3])
+            elif kind == "meta":
+                if self.writer is not None:
+                    self.writer.update_meta(**frame[1])
+            elif kind == "ready":
+                self._ready(dict(frame[1]))
+            elif kind == "loop_done":
+                self.result = dict(frame[1])
+
+    def _ready(self, info: dict[str, Any]) -> None:
+        columns = tuple(info["columns"])
+        strings = tuple(info.get("string_columns", ()))
+        self.columns = columns
+        self.index = {c: i for i, c in enumerate(columns)}
+        self.string_idx = [(self.index[c], c) for c in strings]
+        self.numeric_idx = np.array(
+            [i for i, c in enumerate(columns) if c not in strings], dtype=np.intp
+        )
+        self.channel_idx = np.array([self.index[c] for c in info["channels"]], dtype=np.intp)
+        # tracking warnings from the telemetry as it is written (the writer's thread)
+        on_segment, self.finish_warnings = live_tracking_warnings(
+            self.spec, tuple(info["channels"]), self.event
+        )
+        self.writer = store.TelemetryWriter(
+            self.directory,
+            columns,
+            string_columns=strings,
+            dt_s=float(info["dt_s"]),
+            metadata={
+                **{k: self.spec.get(k) for k in ("session_id", "device", "mode", "trajectory")},
+                # the session record, so that a recovered session's report has its plan
+                "record": {k: self.spec.get(k) for k in RECORD_KEYS if k in self.spec},
+            },
+            on_segment=on_segment,
+        )
+        self.ring.view()
+        self.sender.send(("ready", {**info, "recorder_pid": os.getpid()}))
+
+    # -- rows ------------------------------------------------------------------------------
+    def drain(self, reader: FrameReader) -> None:
+        """Everything the loop has published: first the frames sent before it (the strings a
+        row names, the clocks the writer stores), then the rows."""
+        while self.posted.acquire(False):  # the barrier before the count (module doc)
+            pass
+        upto = self.ring.published()
+        self.handle(reader.read())
+        if self.writer is None or self.failed:
+            return
+        start = self.ring.read_count
+        try:
+            rows = self.ring.take(upto)
+        except RuntimeError as exc:
+            self._fail(str(exc))
+            return
+        writer = self.writer
+        try:
+            if not self.string_idx:
+                for row in rows[:, self.numeric_idx]:
+                    writer.append_row(row)
+            else:
+                for row in rows:
+                    texts = [
+                        self.strings.get(c, {}).get(int(row[i]), "") for i, c in self.string_idx
+                    ]
+                    writer.append_row(row[self.numeric_idx], texts)
+        except store.TelemetryError as exc:
+            self._fail(str(exc))
+            return
+        # the live stream: every STREAM_DECIMATION-th tick, in batches of BATCH_PERIOD_TICKS
+        first = -start % STREAM_DECIMATION
+        for row in rows[first::STREAM_DECIMATION]:
+            self.batch_wall.append(float(row[-1]))
+            self.batch_rows.append(row[self.channel_idx].astype(np.float32))
+            if len(self.batch_wall) == BATCH_PERIOD_TICKS // STREAM_DECIMATION:
+                batch = ("batch", np.array(self.batch_wall), np.stack(self.batch_rows))
+                self.sender.send(batch, droppable=True)
+                self.batch_wall, self.batch_rows = [], []
+
+    def _fail(self, message: str) -> None:
+        self.failed = True
+        self.ring.request_stop(-1)  # the loop stops safely (session_loop)
+        t_s = self.ring.read_count * 0.001
+        self.event("fault", t_s, {"code": "telemetry_failed", "message": message})
+
+
+def recorder_main(
     spec: Mapping[str, Any],
-    backend: str,
     conn: Connection,
-    parent_pid: int,
-    loop_factory_path: str,
+    frames_conn: Connection,
+    ring_name: str,
+    posted: Any,
+    loop_pid: int,
     witness_path: str | None = None,
 ) -> None:
-    """Entry point of the worker process (spawned; everything it gets is picklable)."""
+    """Entry point of the recorder process (spawned; everything it gets is picklable)."""
     directory = Path(spec["telemetry_dir"])
     directory.mkdir(parents=True, exist_ok=True)
     (directory / PID_NAME).write_text(str(os.getpid()))
+    reader = FrameReader(os.dup(frames_conn.fileno()))
+    frames_conn.close()
+    ring = TelemetryRing.attach(ring_name)
     view = None
     if witness_path:
         try:
@@ -364,431 +435,89 @@ def worker_main(
         conn, events_dir=directory, annotate=None if view is None else host_verdict(view)
     )
 
-    def event(kind: str, t_s: float | None, data: Mapping[str, Any]) -> None:
-        # appended to events.jsonl (fsync) and sent by the sender thread, in order
-        sender.send(("event", kind, t_s, dict(data), time.time()))
+    # SIGTERM (the server's shutdown, a service manager) is passed on to the loop as a stop
+    # request: the loop makes the device safe; this process goes on recording until it ends.
+    # SIGINT is ignored here: Ctrl-C reaches the whole process group, the loop has its own.
+    def on_term(signum: int, frame: Any) -> None:
+        ring.request_stop(signum)
 
-    try:
-        if realtime_policy() == "required":  # refused before any device is built or started
-            enter_realtime()
-            leave_realtime()
-        loop, device = _resolve(loop_factory_path)(spec, backend)
-    except Exception as exc:  # bad spec / device / EXO_REALTIME: report, never hang the server
-        message = f"{type(exc).__name__}: {exc}"
-        event("fault", None, {"code": "start_failed", "message": message})
-        failed = {"duration_s": 0.0, "ticks": 0, "telemetry_files": [], "error": message}
-        sender.send(("finished", "stopped", None, failed))
-        sender.close()
-        return
-    # Best effort: favour the control loop over request handling on a busy host (CFS weight,
-    # not a real-time class, so the server is never starved and an e-stop request gets in).
+    signal.signal(signal.SIGTERM, on_term)
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
     with contextlib.suppress(OSError, AttributeError):
         os.setpriority(os.PRIO_PROCESS, 0, WORKER_NICE)
-    signals: list[int] = []
-
-    def on_signal(signum: int, frame: Any) -> None:
-        signals.append(signum)
-
-    for signum in (signal.SIGTERM, signal.SIGINT):
-        signal.signal(signum, on_signal)
-    with device:  # __enter__ starts it; __exit__ makes it safe and closes it, whatever happens
-        result = _run_loop(spec, loop, device, conn, parent_pid, sender, event, directory, signals)
-    # The device is safe and closed before the slow part: merge files, compute the report.
-    summary: dict[str, Any] = dict(result["summary"])
+    rec = _Recorder(spec, directory, sender, ring, posted)
+    rt_on = False
     try:
-        final = result["writer"].close()
-        summary["telemetry_files"] = [final.name] if final is not None else []
-    except store.TelemetryError as exc:
-        event("fault", None, {"code": "telemetry_failed", "message": str(exc)})
-        summary["telemetry_files"] = []
-    try:  # the writer thread has stopped: the episodes still open at the end
-        result["finish_warnings"]()
-    except Exception:
-        log.exception("tracking warnings at the end of the session")
-    if not result["parent_lost"]:
-        report = None
-        try:
-            columns = store.read_columns(directory)
-            report = compute_report(columns, spec, estop_at_s=result["estop_at_s"])
-        except Exception as exc:
-            event("report_failed", None, {"message": f"{type(exc).__name__}: {exc}"})
-        sender.send(("finished", result["outcome"], report, summary))
+        while rec.result is None and not reader.eof:
+            reader.wait(RECORDER_POLL_S)
+            rec.handle(reader.read())
+            if rec.writer is not None and not rt_on:
+                rt = enter_realtime(_recorder_priority())  # once the loop is ready, below it
+                rt_on = rt.policy == "fifo"
+            rec.drain(reader)
+        rec.drain(reader)  # the rows published before the loop's last word
+    finally:
+        leave_realtime()  # merging, the report: not real-time work
+    _finish(rec, reader, loop_pid)
     sender.close()
+    reader.close()
+    ring.close(unlink=True)  # the server made it; the last one to read it frees it
     with contextlib.suppress(OSError):
         (directory / PID_NAME).unlink()
 
 
-#: After the server is lost the loop keeps running its controlled stop for at most this long.
-PARENT_LOST_STOP_S = 5.0
-#: Commands a session that stopped for safety refuses (an e-stop or a stop still go through).
-REFUSED_AFTER_SAFETY_STOP: frozenset[str] = frozenset({"pause", "resume", "set_parameters"})
-#: The prefix of the worker's reply that refuses a command after a safety stop.
-SAFETY_STOPPED = "safety_stopped"
+def _recorder_priority() -> int:
+    from therapy.realtime import DEFAULT_FIFO_PRIORITY
+
+    return max(1, DEFAULT_FIFO_PRIORITY - RECORDER_PRIORITY_BELOW_LOOP)
 
 
-#: How far the whole schedule may fall behind the wall clock before the watchdog counts the
-#: drift itself as lateness (see :class:`Pacer`).
-MAX_DRIFT_S = 0.25
-#: A young-generation collection runs in a tick's slack only when at least this much is left
-#: before the next deadline, and at most every GC_EVERY_TICKS ticks.
-GC_SLACK_S = 0.0004
-GC_EVERY_TICKS = 50
-#: SCHED_FIFO priority of the worker's helper threads (sender, telemetry writer) below the
-#: loop's, so that a helper holding the GIL is never left waiting behind the web server.
-HELPER_PRIORITY_BELOW_LOOP = 10
-
-
-LATENESS_HIST_BINS = 10_000  # of 10 µs: 0 … 100 ms
-
-
-def _hist_quantile_ms(hist: NDArray[np.int64], q: float, max_s: float) -> float:
-    """The ``q`` quantile (upper bin edge, ms) of a lateness histogram of 10 µs bins; in the
-    overflow bin (≥ 100 ms) the session's maximum (an upper bound)."""
-    n = int(hist.sum())
-    if n == 0:
-        return 0.0
-    i = int(np.searchsorted(np.cumsum(hist), q * n, side="left"))
-    return max_s * 1e3 if i >= LATENESS_HIST_BINS else min((i + 1) * 0.01, max_s * 1e3)
-
-
-class Pacer:
-    """The 1 kHz schedule (tick k due at ``t0 + k·dt`` on CLOCK_MONOTONIC) and two lateness
-    figures per tick.
-
-    ``schedule`` is how late tick k starts against its slot: it goes to telemetry
-    (``lateness_s``; meta.json's formula holds) and to the summary. ``watchdog`` is what the
-    safety supervisor judges (its ``missed_ticks`` limit, 20 ms): the time the device went
-    without a fresh command beyond one period, i.e. the gap since the previous tick started
-    minus ``dt``. After a stall the loop catches up on its slots back to back: those ticks are
-    late on the schedule but not stalled, so a busy host's two 12 ms hiccups in a row do not
-    add up to a fault, while one 25 ms stall still is one. Drift is bounded too: once the
-    schedule is more than ``max_drift_s`` behind, the watchdog sees the schedule lateness (a
-    loop that cannot keep 1 kHz at all is stopped)."""
-
-    def __init__(self, dt_s: float, t0_s: float, *, max_drift_s: float = MAX_DRIFT_S) -> None:
-        self.dt_s = dt_s
-        self.t0_s = t0_s
-        self.max_drift_s = max_drift_s
-        self._prev_start_s: float | None = None
-
-    def due_s(self, k: int) -> float:
-        return self.t0_s + k * self.dt_s
-
-    def reanchor(self, t0_s: float) -> None:
-        """A new clock origin (after tick 0): the next tick is judged against it alone."""
-        self.t0_s = t0_s
-        self._prev_start_s = None
-
-    def start_tick(self, k: int, now_s: float) -> tuple[float, float]:
-        """Tick k starts at ``now_s``: (schedule lateness, watchdog lateness), seconds ≥ 0."""
-        schedule = max(0.0, now_s - self.due_s(k))
-        prev, self._prev_start_s = self._prev_start_s, now_s
-        if prev is None or schedule > self.max_drift_s:
-            return schedule, schedule
-        return schedule, min(schedule, max(0.0, now_s - prev - self.dt_s))
-
-
-def _helpers_realtime(threads: list[threading.Thread], priority: int) -> list[str]:
-    """Put the worker's helper threads under SCHED_FIFO at ``priority`` (Linux thread ids)."""
-    done = []
-    for thread in threads:
-        tid = getattr(thread, "native_id", None)
-        if tid is None or not thread.is_alive():
-            continue
-        try:
-            os.sched_setscheduler(tid, os.SCHED_FIFO, os.sched_param(max(1, priority)))
-            done.append(thread.name)
-        except (AttributeError, OSError):
-            pass
-    return done
-
-
-def _run_loop(
-    spec: Mapping[str, Any],
-    loop: LoopLike,
-    device: Any,
-    conn: Connection,
-    parent_pid: int,
-    sender: _Sender,
-    event: Callable[[str, float | None, Mapping[str, Any]], None],
-    directory: Path,
-    signals: list[int],
-) -> dict[str, Any]:
-    dt_s = CONTROL_DT_S
-    columns = tuple(loop.columns)
-    index = {c: i for i, c in enumerate(columns)}
-    strings = [c for c in getattr(loop, "string_columns", ()) if c in index]
-    channels = tuple(c for c in columns if c not in strings)
-    channel_idx = np.array([index[c] for c in channels], dtype=np.intp)
-    lateness = np.zeros(STATUS_PERIOD_TICKS * 10)  # the last second, for the live status
-    # the whole session's lateness for the summary: 10 µs bins up to 100 ms, then overflow
-    late_hist = np.zeros(LATENESS_HIST_BINS + 1, np.int64)
-    late_max_s = 0.0
-    batch_wall = np.zeros(BATCH_PERIOD_TICKS // STREAM_DECIMATION)
-    batch_rows = np.zeros((batch_wall.size, len(channels)), np.float32)
-    in_batch = 0
-    forced_outcome: str | None = None
-    parent_lost_at: int | None = None
-    signal_at: int | None = None
-    faults: list[str] = []  # codes of the faults the loop reported, for the live status
-    estop_at_s: float | None = None
-    status_name = "running"
-    safety_stop_sent = False  # the device's safe stop reported (once)
-    # (the device was started by ``with device:`` — ExoDevice.__enter__ starts it)
-    # Tick k is due at t0 + k·dt on CLOCK_MONOTONIC (time.monotonic, the same clock in every
-    # process, so the server's command timestamps compare with the ticks').
-    # tracking warnings from the telemetry as it is written (the writer thread, not this one)
-    on_segment, finish_warnings = live_tracking_warnings(spec, channels, event)
-    writer = store.TelemetryWriter(
-        directory,
-        columns,
-        string_columns=strings,
-        dt_s=dt_s,
-        metadata={
-            **{k: spec.get(k) for k in ("session_id", "device", "mode", "trajectory")},
-            # the session record, so that a recovered session's report has its plan
-            "record": {k: spec.get(k) for k in RECORD_KEYS if k in spec},
-        },
-        on_segment=on_segment,
-    )
-    np.percentile(lateness[:4], 99)  # first-call costs outside the schedule
-    prepare = getattr(loop, "prepare", None)
-    if prepare is not None:
-        prepare()
-    lat_idx = index.get("lateness_s")
-    # Real time for this thread (EXO_REALTIME: auto → SCHED_FIFO if allowed, else nice),
-    # the helper threads just below it, no automatic GC while the loop runs.
-    rt = enter_realtime()
-    helpers = [sender.thread, getattr(writer, "_thread", None)]
-    helpers_rt = (
-        _helpers_realtime(
-            [t for t in helpers if isinstance(t, threading.Thread)],
-            rt.priority - HELPER_PRIORITY_BELOW_LOOP,
-        )
-        if rt.policy == "fifo"
-        else []
-    )
-    # The loop thread must get the GIL back within a fraction of a tick when the writer or
-    # sender thread holds it (default switch interval: 5 ms).
-    sys.setswitchinterval(1e-4)
-    quiet_gc = QuietGC()
-    quiet_gc.__enter__()
-    last_gc = 0
-    t0 = time.monotonic()  # tick 0 is due now; the clock is re-anchored after it (below)
-    pacer = Pacer(dt_s, t0)
-    sender.send(
-        (
-            "ready",
-            {
-                "columns": columns,
-                "channels": channels,
-                "dt_s": dt_s,
-                "pid": os.getpid(),
-                "realtime": {"policy": rt.policy, "priority": rt.priority,
-                             "memory_locked": rt.memory_locked, "detail": rt.detail,
-                             "helpers": helpers_rt},
-            },
-        )
-    )  # fmt: skip
-    k = 0
+def _finish(rec: _Recorder, reader: FrameReader, loop_pid: int) -> None:
+    """The session's end: the loop's result (or its death), the telemetry file, the report."""
+    result = rec.result
+    if result is None:  # the loop process died without its last word (crash, kill)
+        rec.event(
+            "fault",
+            rec.ring.read_count * 0.001,
+            {"code": "worker_died", "process": "loop", "pid": loop_pid,
+             "message": "the session's loop process ended without a word; the recording "
+                        "is kept up to its last published tick"},
+        )  # fmt: skip
+        ticks = rec.ring.read_count
+        result = {
+            "outcome": "stopped",
+            "parent_lost": False,
+            "estop_at_s": None,
+            "summary": {"duration_s": ticks * 0.001, "ticks": ticks},
+        }
+    if "start_failed" in result:
+        failed = {"duration_s": 0.0, "ticks": 0, "telemetry_files": [],
+                  "error": result["start_failed"]}  # fmt: skip
+        rec.sender.send(("finished", "stopped", None, failed))
+        return
+    summary: dict[str, Any] = dict(result["summary"])
+    outcome = "stopped" if rec.failed else str(result["outcome"])
+    if rec.writer is None:
+        rec.sender.send(("finished", outcome, None, {**summary, "telemetry_files": []}))
+        return
     try:
-        while not loop.finished:
-            target = pacer.due_s(k)
-            now = time.monotonic()
-            if target > now:
-                time.sleep(target - now)
-                now = time.monotonic()
-            late_s, watchdog_s = pacer.start_tick(k, now)
-            # -- commands: everything that arrived since the last tick, before this tick's step
-            try:
-                while parent_lost_at is None and conn.poll():
-                    _, seq, kind, payload, sent_mono = conn.recv()
-                    error: str | None = None
-                    try:
-                        if kind in REFUSED_AFTER_SAFETY_STOP and getattr(
-                            loop, "safety_stopped", False
-                        ):
-                            cause = faults[-1] if faults else "stop"
-                            verb = "change parameters" if kind == "set_parameters" else kind
-                            error = (
-                                f"{SAFETY_STOPPED}: the session has stopped for safety"
-                                f" ({cause}); it cannot {verb}"
-                            )
-                        elif kind == "estop":
-                            loop.estop()
-                            applied = time.monotonic()
-                            if estop_at_s is None:
-                                estop_at_s = k * dt_s
-                            event(
-                                "estop_applied",
-                                k * dt_s,
-                                {
-                                    "tick": k,
-                                    "command_sent_monotonic_s": sent_mono,
-                                    "applied_monotonic_s": applied,
-                                    "latency_s": applied - sent_mono,
-                                },
-                            )
-                        elif kind == "pause":
-                            loop.pause()
-                            status_name = "paused"
-                            # the tick it took effect: re-simulation re-applies it there
-                            event("pause", k * dt_s, {"tick": k})
-                        elif kind == "resume":
-                            loop.resume()
-                            status_name = "running"
-                            event("resume", k * dt_s, {"tick": k})
-                        elif kind == "stop":
-                            loop.stop()
-                            event("stop", k * dt_s, {"tick": k})
-                        elif kind == "interrupt":
-                            loop.stop()
-                            forced_outcome = "interrupted"
-                            event("stop", k * dt_s, {"tick": k, "reason": "interrupt"})
-                        elif kind == "set_parameters":
-                            loop.set_parameters(payload)
-                            event("parameter_change", k * dt_s, {"parameters": payload})
-                        else:
-                            error = f"unknown command {kind!r}"
-                    except ValueError as exc:
-                        error = str(exc)
-                    sender.send(("reply", seq, error))
-            except (EOFError, OSError):
-                parent_lost_at = k
-            if parent_lost_at is None and (
-                sender.broken or (k % PARENT_CHECK_TICKS == 0 and os.getppid() != parent_pid)
-            ):
-                parent_lost_at = k
-            if parent_lost_at == k:
-                # The server is gone: nobody supervises this session any more. Safe stop now,
-                # keep recording it, then leave.
-                loop.estop()
-                forced_outcome = "interrupted"
-                event("parent_lost", k * dt_s, {"tick": k, "action": "estop"})
-            if signals and signal_at is None:
-                # SIGTERM / SIGINT (Ctrl-C reaches the whole process group): safe stop, recorded.
-                signal_at = k
-                loop.estop()
-                forced_outcome = "interrupted"
-                event("signal", k * dt_s, {"tick": k, "signal": signals[0], "action": "estop"})
-            # -- one control tick; a fault in the loop → device safe, recorded, session stopped
-            try:
-                record = loop.step(watchdog_s)  # the supervisor judges stalls (Pacer)
-            except Exception as exc:
-                with contextlib.suppress(Exception):
-                    device.estop()
-                forced_outcome = "stopped"
-                event(
-                    "fault",
-                    k * dt_s,
-                    {"code": "loop_error", "message": f"{type(exc).__name__}: {exc}", "tick": k},
-                )
-                break
-            try:
-                if isinstance(record, np.ndarray):
-                    if lat_idx is not None:
-                        record[lat_idx] = late_s  # telemetry: lateness against the schedule
-                    writer.append_row(record)
-                else:
-                    if "lateness_s" in index:
-                        record = {**record, "lateness_s": late_s}
-                    writer.append(record)
-            except store.TelemetryError as exc:
-                with contextlib.suppress(Exception):
-                    loop.estop()
-                forced_outcome = "stopped"
-                event("fault", k * dt_s, {"code": "telemetry_failed", "message": str(exc)})
-            lateness[k % lateness.size] = late_s
-            late_hist[min(int(late_s * 1e5), LATENESS_HIST_BINS)] += 1
-            if late_s > late_max_s:
-                late_max_s = late_s
-            for kind_ev, t_ev, data in loop.pop_events():
-                if kind_ev == "fault" and data.get("code") == "missed_ticks":
-                    # the stall's interval, for the host witness's verdict (sender thread)
-                    data = {**data, "stall_monotonic_s": [now - watchdog_s - dt_s, now]}
-                event(kind_ev, t_ev, data)
-                if kind_ev in ("fault", "device_fault"):
-                    faults.append(str(data.get("code")))
-            if not safety_stop_sent and getattr(loop, "safety_stopped", False):
-                # the device made itself safe: the session is over from this tick on, whatever
-                # the hold that follows; the records and the live page say so at once
-                cause_of = getattr(loop, "stop_cause", None)
-                stop: dict[str, Any] | None = (
-                    cause_of() if callable(cause_of) else {"cause": "fault"}
-                )
-                safety_stop_sent = True
-                kind_of = None if stop is None else stop.get("cause")
-                # (an e-stop the API asked for, or the server's own interrupt, it records itself)
-                commanded = estop_at_s is not None or forced_outcome is not None
-                if kind_of == "fault" or (kind_of == "estop" and not commanded):
-                    status_name = "estopped"
-                    event("safety_stop", k * dt_s, {"tick": k, **(stop or {})})
-                    estop_at_s = k * dt_s  # the report times the stop from here
-                elif kind_of == "estop":
-                    status_name = "estopped"
-            if k % STREAM_DECIMATION == 0:
-                batch_wall[in_batch] = time.time()
-                if isinstance(record, np.ndarray):
-                    batch_rows[in_batch] = record[channel_idx]
-                else:
-                    batch_rows[in_batch] = [float(record.get(c, np.nan)) for c in channels]
-                in_batch += 1
-                if in_batch == batch_wall.size:
-                    sender.send(("batch", batch_wall.copy(), batch_rows.copy()), droppable=True)
-                    in_batch = 0
-            if k % STATUS_PERIOD_TICKS == 0:
-                mapping = (
-                    dict(zip(columns, record.tolist(), strict=True))
-                    if isinstance(record, np.ndarray)
-                    else record
-                )
-                window = lateness[: min(k + 1, lateness.size)]
-                live = _live(loop, mapping, window, status_name)
-                live["faults"] = faults[-10:]
-                sender.send(("status", live), droppable=True)
-            k += 1
-            if k == 1:
-                # The first tick carries one-off costs (planning from the current pose, first
-                # simulator step): start the 1 kHz clock after it, not before, so that it does
-                # not count as lateness. Tick k ≥ 1 is due at the new t0 + k·dt.
-                tick0 = t0 + late_s
-                t0 = time.monotonic() + 0.003 - dt_s
-                pacer.reanchor(t0)
-                writer.update_meta(
-                    t0_monotonic_s=t0,
-                    t0_unix_s=time.time() + (t0 - time.monotonic()),
-                    tick0_monotonic_s=tick0,
-                )
-            abort_at = parent_lost_at if parent_lost_at is not None else signal_at
-            if abort_at is not None and (k - abort_at) * dt_s >= PARENT_LOST_STOP_S:
-                break
-            # Garbage collection only in slack time: the young generation when the next
-            # deadline is far enough away (automatic collection is off: QuietGC).
-            if k - last_gc >= GC_EVERY_TICKS and pacer.due_s(k) - time.monotonic() > GC_SLACK_S:
-                quiet_gc.collect_young()
-                last_gc = k
-    finally:
-        quiet_gc.__exit__(None, None, None)
-        leave_realtime()  # the slow part (flush, merge, report) is not real-time work
-    if parent_lost_at is not None or signal_at is not None:
-        with contextlib.suppress(Exception):
-            device.estop()
-    outcome = forced_outcome or str(loop.outcome)
-    with contextlib.suppress(store.TelemetryError):
-        writer.flush()
-    return {
-        "writer": writer,
-        "finish_warnings": finish_warnings,
-        "outcome": outcome,
-        "parent_lost": parent_lost_at is not None,
-        "estop_at_s": estop_at_s,
-        "summary": {
-            "duration_s": k * dt_s,
-            "ticks": k,
-            "lateness_p99_ms": _hist_quantile_ms(late_hist, 0.99, late_max_s),
-            "lateness_max_ms": late_max_s * 1e3,
-        },
-    }
+        final = rec.writer.close()
+        summary["telemetry_files"] = [final.name] if final is not None else []
+    except store.TelemetryError as exc:
+        rec.event("fault", None, {"code": "telemetry_failed", "message": str(exc)})
+        summary["telemetry_files"] = []
+    try:  # the writer thread has stopped: the episodes still open at the end
+        rec.finish_warnings()
+    except Exception:
+        log.exception("tracking warnings at the end of the session")
+    if not result.get("parent_lost"):
+        report = None
+        try:
+            columns = store.read_columns(rec.directory)
+            report = compute_report(columns, rec.spec, estop_at_s=result.get("estop_at_s"))
+        except Exception as exc:
+            rec.event("report_failed", None, {"message": f"{type(exc).__name__}: {exc}"})
+        rec.sender.send(("finished", outcome, report, summary))
 
 
 # =============================================================================================
@@ -854,8 +583,12 @@ class _Session:
         self.spec = spec
         self.sink = sink
         self.id = int(spec["session_id"])
-        self.process: Any = None
-        self.conn: Connection | None = None
+        self.process: Any = None  # the recorder
+        self.loop_process: Any = None
+        self.conn: Connection | None = None  # recorder ↔ server
+        self.commands_out: Connection | None = None  # server → loop
+        self.ring_name: str | None = None
+        self.posted: Any = None  # the ring's semaphore: named, it lives while this holds it
         self.send_lock = threading.Lock()
         self.ready = threading.Event()
         self.done = threading.Event()
@@ -870,7 +603,7 @@ class _Session:
 
 
 class ProcessSessionRunner:
-    """:class:`backend.services.SessionRunner` with one worker process per session."""
+    """:class:`backend.services.SessionRunner` with a loop and a recorder process per session."""
 
     def __init__(
         self, *, device_backend: str = "sim", loop_factory: str = DEFAULT_LOOP_FACTORY
@@ -901,24 +634,43 @@ class ProcessSessionRunner:
             except OSError:
                 log.warning("the host witness could not start", exc_info=True)
                 witness_path = None
-        parent_conn, child_conn = self._ctx.Pipe(duplex=True)
-        session.conn = parent_conn
-        process = self._ctx.Process(
-            target=worker_main,
+        ctx = self._ctx
+        parent_conn, child_conn = ctx.Pipe(duplex=True)  # recorder ↔ server
+        commands_in, commands_out = ctx.Pipe(duplex=False)  # server → loop
+        frames_in, frames_out = ctx.Pipe(duplex=False)  # loop → recorder
+        ring = TelemetryRing.create()
+        posted = ctx.Semaphore(0)
+        session.conn, session.commands_out, session.ring_name = parent_conn, commands_out, ring.name
+        session.posted = posted
+        loop_process = ctx.Process(
+            target=loop_main,
             args=(
                 dict(spec),
                 self.device_backend,
-                child_conn,
+                commands_in,
+                frames_out,
+                ring.name,
+                posted,
                 os.getpid(),
                 self.loop_factory,
-                witness_path,
             ),
-            name=f"exo-session-{sid}",
+            name=f"exo-loop-{sid}",
             daemon=True,
         )
+        loop_process.start()
+        process = ctx.Process(
+            target=recorder_main,
+            args=(dict(spec), child_conn, frames_in, ring.name, posted, loop_process.pid,
+                  witness_path),
+            name=f"exo-recorder-{sid}",
+            daemon=True,
+        )  # fmt: skip
         process.start()
-        child_conn.close()  # so that the worker's death reads as EOF here
-        session.process = process
+        # only the peers hold these ends now: a death reads as EOF (or a broken pipe) there
+        for end in (child_conn, commands_in, frames_in, frames_out):
+            end.close()
+        ring.close_mapping()
+        session.process, session.loop_process = process, loop_process
         threading.Thread(
             target=self._reader, args=(session,), name=f"runner-reader-{sid}", daemon=True
         ).start()
@@ -960,8 +712,15 @@ class ProcessSessionRunner:
                 log.exception("session %s: handling %s failed", s.id, kind)
         if s.process is not None:
             s.process.join(5.0)
+        if s.loop_process is not None:  # (it leaves by itself once it has lost its recorder)
+            s.loop_process.join(PARENT_LOST_STOP_S + 2.0)
+        if s.commands_out is not None:
+            s.commands_out.close()
         if not s.finished:
-            # Worker died without saying goodbye (crash, kill): keep what is on disk.
+            # The recorder died without saying goodbye (crash, kill): keep what is on disk.
+            if s.ring_name is not None:
+                with contextlib.suppress(Exception):
+                    TelemetryRing.attach(s.ring_name).close(unlink=True)
             directory = Path(s.spec["telemetry_dir"])
             try:
                 result = store.recover(directory).as_dict()
@@ -993,7 +752,7 @@ class ProcessSessionRunner:
         self, session_id: int, kind: str, payload: Any = None, *, wait: bool = False
     ) -> str | None:
         s = self._session(session_id)
-        assert s.conn is not None
+        assert s.commands_out is not None
         with s.send_lock:
             s.seq += 1
             seq = s.seq
@@ -1002,11 +761,11 @@ class ProcessSessionRunner:
                 s.replies[seq] = waiter
             stamped = time.monotonic()
             try:
-                s.conn.send(("cmd", seq, kind, payload, stamped))
+                s.commands_out.send(("cmd", seq, kind, payload, stamped))
             except (OSError, ValueError) as exc:
                 s.replies.pop(seq, None)
                 raise KeyError(session_id) from exc
-            # [stamped, written]: when the command was in the worker's pipe, at the latest
+            # [stamped, written]: when the command was in the loop's pipe, at the latest
             s.commands.append({"kind": kind, "stamped_s": stamped, "written_s": time.monotonic()})
         if not wait:
             return None
@@ -1108,9 +867,16 @@ class ProcessSessionRunner:
         deadline = time.monotonic() + timeout_s
         for s in sessions:
             if not s.done.wait(max(0.0, deadline - time.monotonic())) and s.process is not None:
-                s.process.terminate()  # SIGTERM: the worker e-stops and flushes
+                # SIGTERM: the loop e-stops; the recorder records it, then both leave
+                for process in (s.loop_process, s.process):
+                    if process is not None:
+                        with contextlib.suppress(Exception):
+                            process.terminate()
                 if not s.done.wait(PARENT_LOST_STOP_S + 2.0):
-                    s.process.kill()
+                    for process in (s.loop_process, s.process):
+                        if process is not None:
+                            with contextlib.suppress(Exception):
+                                process.kill()
                     s.done.wait(2.0)
         self._witness.close()
 
@@ -1148,5 +914,5 @@ __all__ = [
     "read_events",
     "session_plan",
     "therapy_loop_factory",
-    "worker_main",
+    "recorder_main",
 ]

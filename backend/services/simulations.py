@@ -190,7 +190,7 @@ def watchdog_lateness(lateness_s: Any, dt_s: float) -> Any:
     late = np.zeros(0) if lateness_s is None else np.asarray(lateness_s, dtype=np.float64)
     late = np.where(np.isfinite(late), late, 0.0)
     try:
-        from backend.services.runner import Pacer
+        from backend.services.session_loop import Pacer
     except ImportError:
         return late
     pacer = Pacer(dt_s, 0.0)

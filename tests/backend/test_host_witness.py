@@ -76,6 +76,44 @@ def test_the_verdict_reads_the_overlap_of_the_recorded_gaps(tmp_path: Path) -> N
     assert describe(None, 0.085) is None
 
 
+def test_every_pause_health_counts_is_named_by_a_stall_over_it(tmp_path: Path) -> None:
+    """GET /health and a session's verdict read one record: for each pause /health counts, a
+    loop stall over the same moment names that pause in its fault (wholly the computer's, or
+    partly); a stall elsewhere is the session's own."""
+    from backend.services import host_witness as hw
+    from backend.services.runner import host_verdict
+
+    path = tmp_path / "witness"
+    buf = bytearray(hw._SIZE)
+    gaps = [(10.0, 10.050), (20.0, 20.025), (30.0, 30.004), (40.0, 40.021)]
+    for i, (a, b) in enumerate(gaps):
+        struct.pack_into("dd", buf, 8 * (hw._HEAD + 2 * i), a, b)
+    struct.pack_into("d", buf, 8, float(len(gaps)))
+    struct.pack_into("d", buf, 0, 100.0)  # heartbeat
+    path.write_bytes(bytes(buf))
+    health = hw.pauses_over_watchdog(bytes(buf), 0.0, 100.0)
+    assert health["pauses_over_watchdog"] == 3 and health["longest_pause_ms"] == 50.0
+    view = WitnessView(str(path))
+    try:
+        annotate = host_verdict(view)
+        for (a, b), listed in zip([g for g in gaps if g[1] - g[0] > 0.02],
+                                  health["recent_pauses"], strict=True):  # fmt: skip
+            assert listed["pause_ms"] == pytest.approx((b - a) * 1e3, abs=0.1)
+            for stall in ((a - 0.002, b + 0.002), (a - 0.100, b + 0.040)):  # short, long
+                data = annotate("fault", {"code": "missed_ticks", "message": "missed ticks",
+                                          "stall_monotonic_s": list(stall)})  # fmt: skip
+                assert data["host_pause_ms"] == pytest.approx(listed["pause_ms"], abs=0.1)
+                assert (
+                    f"computer itself {'stalled' if stall[1] - stall[0] < 0.1 else 'paused'}"
+                    f" for {listed['pause_ms']:.0f} ms" in data["message"]
+                ), data
+        own = annotate("fault", {"code": "missed_ticks", "message": "m",
+                                 "stall_monotonic_s": [50.0, 50.06]})  # fmt: skip
+        assert "the stall was this session's" in own["message"] and own["host_pause_ms"] == 0.0
+    finally:
+        view.close()
+
+
 @needs_fifo
 def test_the_witness_records_its_own_suspension_and_nothing_else() -> None:
     witness = HostWitness()
@@ -160,7 +198,7 @@ def test_health_reports_the_machines_own_pauses(make_api: Any) -> None:
     api = make_api(start_runner=True)
     host = api.client.get("/api/v1/health").json()["host"]
     assert host == {"witness": False, "window_s": 0.0, "pauses_over_watchdog": 0,
-                    "longest_pause_ms": None}  # fmt: skip
+                    "longest_pause_ms": None, "recent_pauses": []}  # fmt: skip
     witness = api.app.state.runner._witness
     view = WitnessView(witness.start())  # what the first session does
     try:
@@ -175,4 +213,7 @@ def test_health_reports_the_machines_own_pauses(make_api: Any) -> None:
     finally:
         view.close()
     assert host["pauses_over_watchdog"] == 1 and 60.0 <= host["longest_pause_ms"] <= 100.0, host
+    (pause,) = host["recent_pauses"]
+    assert pause["pause_ms"] == host["longest_pause_ms"]
+    assert abs(pause["ended_unix_s"] - time.time()) < 60.0
     assert 0.0 < host["window_s"] <= 3600.0

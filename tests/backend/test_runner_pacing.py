@@ -14,7 +14,8 @@ import pytest
 
 from backend.services import telemetry_store as store
 from backend.services.host_witness import _fifo_allowed
-from backend.services.runner import MAX_DRIFT_S, Pacer, ProcessSessionRunner
+from backend.services.runner import ProcessSessionRunner
+from backend.services.session_loop import MAX_DRIFT_S, Pacer
 from tests.backend.test_runner import Sink, spec
 from tests.backend.test_runner_support import STALL_ENV
 
@@ -133,7 +134,7 @@ def test_a_stalled_product_loop_is_still_stopped_missed_ticks(
 
 
 def test_the_session_lateness_quantile_comes_from_the_whole_session() -> None:
-    from backend.services.runner import LATENESS_HIST_BINS, _hist_quantile_ms
+    from backend.services.session_loop import LATENESS_HIST_BINS, _hist_quantile_ms
 
     hist = np.zeros(LATENESS_HIST_BINS + 1, np.int64)
     late = np.r_[np.full(980, 0.00005), np.full(20, 0.0031)]  # 2 % of ticks 3.1 ms late

@@ -488,7 +488,7 @@ def test_watchdog_lateness_is_the_runners_pacer_tick_by_tick() -> None:
     """The re-simulation's watchdog figures, computed for all ticks at once, are the bits the
     runner's own Pacer gives when fed each recorded tick's start: on time, jittered, late
     and caught up, a stall past the drift limit, NaN (no figure: on time)."""
-    from backend.services.runner import MAX_DRIFT_S, Pacer
+    from backend.services.session_loop import MAX_DRIFT_S, Pacer
     from backend.services.simulations import watchdog_lateness
 
     def pacer_loop(late: np.ndarray, dt_s: float) -> np.ndarray:
