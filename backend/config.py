@@ -48,6 +48,11 @@ class Settings(BaseSettings):
     login_rate_limit_per_minute: int = Field(default=10, ge=1, le=10_000)
     run_migrations: bool = Field(default=True, description="alembic upgrade head on start")
     start_runner: bool = Field(default=True, description="start the session runner on start")
+    session_spare: bool = Field(
+        default=True,
+        description="keep one session's processes started and warmed ahead of the next start"
+        " (EXO_SESSION_SPARE): its first live data comes 1–3 s sooner on a busy PC",
+    )
     max_body_bytes: int = Field(default=1_048_576, ge=1024)
     db_read_concurrency: int = Field(
         default=4,

@@ -5,6 +5,7 @@
 folder: ``exo.xml`` + ``scene.xml``), and steps it one control period per ``advance()``.
 """
 
+import therapy  # noqa: F401, I001  (first: its BLAS thread default must precede numpy)
 from sim._exo import SimulatedExo, build_spec, write_mjcf
 from sim._mjcf import ModelSpec
 from sim._options import (

@@ -408,7 +408,7 @@ class _Recorder:
 
 
 def recorder_main(
-    spec: Mapping[str, Any],
+    spec: Mapping[str, Any] | None,
     conn: Connection,
     frames_conn: Connection,
     ring_name: str,
@@ -416,7 +416,15 @@ def recorder_main(
     loop_pid: int,
     witness_path: str | None = None,
 ) -> None:
-    """Entry point of the recorder process (spawned; everything it gets is picklable)."""
+    """Entry point of the recorder process (spawned; everything it gets is picklable).
+    ``spec`` None: a spare, whose session record (and host witness) come as its first
+    message; EOF instead: nobody wants it, it leaves."""
+    if spec is None:
+        try:
+            _, spec, witness_path = conn.recv()
+        except (EOFError, OSError):
+            return
+    assert spec is not None
     directory = Path(spec["telemetry_dir"])
     directory.mkdir(parents=True, exist_ok=True)
     (directory / PID_NAME).write_text(str(os.getpid()))
@@ -602,11 +610,58 @@ class _Session:
         self.commands: collections.deque[dict[str, Any]] = collections.deque(maxlen=100)
 
 
-class ProcessSessionRunner:
-    """:class:`backend.services.SessionRunner` with a loop and a recorder process per session."""
+class _Processes:
+    """One session's loop and recorder processes with their channels: spawned for a session,
+    or ahead of one (a spare, warmed and waiting for its session record)."""
 
     def __init__(
-        self, *, device_backend: str = "sim", loop_factory: str = DEFAULT_LOOP_FACTORY
+        self,
+        conn: Connection,
+        commands_out: Connection,
+        ring_name: str,
+        posted: Any,
+        process: Any,
+        loop_process: Any,
+    ) -> None:
+        self.conn, self.commands_out, self.ring_name = conn, commands_out, ring_name
+        self.posted = posted  # the ring's semaphore: named, it lives while this holds it
+        self.process, self.loop_process = process, loop_process
+
+    def alive(self) -> bool:
+        return bool(self.process.is_alive() and self.loop_process.is_alive())
+
+    def assign(self, spec: Mapping[str, Any], witness_path: str | None) -> None:
+        """A spare's session: its record to both processes (the loop's first command)."""
+        self.commands_out.send(("assign", dict(spec)))
+        self.conn.send(("assign", dict(spec), witness_path))
+
+    def discard(self) -> None:
+        """A spare no session will use: EOF on both pipes, and both leave."""
+        for end in (self.commands_out, self.conn):
+            with contextlib.suppress(OSError):
+                end.close()
+        for process in (self.loop_process, self.process):
+            process.join(5.0)
+            if process.is_alive():
+                process.kill()
+        with contextlib.suppress(Exception):
+            TelemetryRing.attach(self.ring_name).close(unlink=True)
+
+
+class ProcessSessionRunner:
+    """:class:`backend.services.SessionRunner` with a loop and a recorder process per session.
+
+    With ``spare`` the runner keeps one pair of processes started ahead of the next session,
+    their imports done and the compiled tick loaded (1–3 s of a busy PC's CPU), so that the
+    first live data of a session comes that much sooner; a new spare is started once the
+    session that took the last one is running."""
+
+    def __init__(
+        self,
+        *,
+        device_backend: str = "sim",
+        loop_factory: str = DEFAULT_LOOP_FACTORY,
+        spare: bool = False,
     ) -> None:
         self.device_backend = check_backend(device_backend)
         self.loop_factory = loop_factory
@@ -614,8 +669,68 @@ class ProcessSessionRunner:
         self._sessions: dict[int, _Session] = {}
         self._lock = threading.Lock()
         self._witness = HostWitness(self._ctx)  # started with the first session
+        self._spare_wanted = spare
+        self._spare: _Processes | None = None
+        self._spare_lock = threading.Lock()
+        self._closed = False
+        if spare:
+            self._refill_spare()
 
     # -- lifecycle -------------------------------------------------------------------------
+    def _spawn(self, spec: Mapping[str, Any] | None, witness_path: str | None) -> _Processes:
+        """A loop and a recorder process for ``spec`` (None: a spare, told its spec later)."""
+        ctx = self._ctx
+        parent_conn, child_conn = ctx.Pipe(duplex=True)  # recorder ↔ server
+        commands_in, commands_out = ctx.Pipe(duplex=False)  # server → loop
+        frames_in, frames_out = ctx.Pipe(duplex=False)  # loop → recorder
+        ring = TelemetryRing.create()
+        posted = ctx.Semaphore(0)
+        tag = "spare" if spec is None else str(spec["session_id"])
+        record = None if spec is None else dict(spec)
+        loop_process = ctx.Process(
+            target=loop_main,
+            args=(record, self.device_backend, commands_in, frames_out, ring.name, posted,
+                  os.getpid(), self.loop_factory),
+            name=f"exo-loop-{tag}",
+            daemon=True,
+        )  # fmt: skip
+        loop_process.start()
+        process = ctx.Process(
+            target=recorder_main,
+            args=(record, child_conn, frames_in, ring.name, posted, loop_process.pid,
+                  witness_path),
+            name=f"exo-recorder-{tag}",
+            daemon=True,
+        )  # fmt: skip
+        process.start()
+        # only the peers hold these ends now: a death reads as EOF (or a broken pipe) there
+        for end in (child_conn, commands_in, frames_in, frames_out):
+            end.close()
+        ring.close_mapping()
+        return _Processes(parent_conn, commands_out, ring.name, posted, process, loop_process)
+
+    def _take_spare(self) -> _Processes | None:
+        with self._spare_lock:
+            spare, self._spare = self._spare, None
+        if spare is not None and not spare.alive():
+            spare.discard()
+            return None
+        return spare
+
+    def _refill_spare(self) -> None:
+        """Start a new spare (on a thread of its own: spawning takes a moment)."""
+
+        def refill() -> None:
+            with self._spare_lock:
+                if self._spare is not None or self._closed:
+                    return
+                try:
+                    self._spare = self._spawn(None, None)
+                except Exception:
+                    log.warning("a spare session process could not start", exc_info=True)
+
+        threading.Thread(target=refill, name="runner-spare", daemon=True).start()
+
     def start(self, spec: SessionRecord, sink: SessionSink) -> None:
         for key in ("session_id", "device", "mode", "telemetry_dir"):
             if key not in spec:
@@ -634,43 +749,18 @@ class ProcessSessionRunner:
             except OSError:
                 log.warning("the host witness could not start", exc_info=True)
                 witness_path = None
-        ctx = self._ctx
-        parent_conn, child_conn = ctx.Pipe(duplex=True)  # recorder ↔ server
-        commands_in, commands_out = ctx.Pipe(duplex=False)  # server → loop
-        frames_in, frames_out = ctx.Pipe(duplex=False)  # loop → recorder
-        ring = TelemetryRing.create()
-        posted = ctx.Semaphore(0)
-        session.conn, session.commands_out, session.ring_name = parent_conn, commands_out, ring.name
-        session.posted = posted
-        loop_process = ctx.Process(
-            target=loop_main,
-            args=(
-                dict(spec),
-                self.device_backend,
-                commands_in,
-                frames_out,
-                ring.name,
-                posted,
-                os.getpid(),
-                self.loop_factory,
-            ),
-            name=f"exo-loop-{sid}",
-            daemon=True,
-        )
-        loop_process.start()
-        process = ctx.Process(
-            target=recorder_main,
-            args=(dict(spec), child_conn, frames_in, ring.name, posted, loop_process.pid,
-                  witness_path),
-            name=f"exo-recorder-{sid}",
-            daemon=True,
-        )  # fmt: skip
-        process.start()
-        # only the peers hold these ends now: a death reads as EOF (or a broken pipe) there
-        for end in (child_conn, commands_in, frames_in, frames_out):
-            end.close()
-        ring.close_mapping()
-        session.process, session.loop_process = process, loop_process
+        procs = self._take_spare() if self._spare_wanted else None
+        if procs is not None:
+            try:
+                procs.assign(spec, witness_path)
+            except (OSError, ValueError):
+                procs.discard()
+                procs = None
+        if procs is None:
+            procs = self._spawn(spec, witness_path)
+        session.conn, session.commands_out = procs.conn, procs.commands_out
+        session.ring_name, session.posted = procs.ring_name, procs.posted
+        session.process, session.loop_process = procs.process, procs.loop_process
         threading.Thread(
             target=self._reader, args=(session,), name=f"runner-reader-{sid}", daemon=True
         ).start()
@@ -698,6 +788,8 @@ class ProcessSessionRunner:
                 elif kind == "ready":
                     s.info = msg[1]
                     s.ready.set()
+                    if self._spare_wanted:  # the next session's, now that this one runs
+                        self._refill_spare()
                 elif kind == "reply":
                     waiter = s.replies.pop(msg[1], None)
                     if waiter is not None:
@@ -878,6 +970,11 @@ class ProcessSessionRunner:
                             with contextlib.suppress(Exception):
                                 process.kill()
                     s.done.wait(2.0)
+        with self._spare_lock:
+            self._closed = True
+            spare, self._spare = self._spare, None
+        if spare is not None:
+            spare.discard()
         self._witness.close()
 
 
@@ -900,6 +997,7 @@ def make_runner(settings: Any) -> ProcessSessionRunner:
     """The runner ``create_app`` puts on ``app.state.runner`` (device from ``EXO_DEVICE``)."""
     return ProcessSessionRunner(
         device_backend=str(getattr(settings, "device", "sim")),
+        spare=bool(getattr(settings, "session_spare", False)),
         # EXO_RUNNER_LOOP swaps the loop (module:function) for tests and benchmarks only.
         loop_factory=os.environ.get("EXO_RUNNER_LOOP") or DEFAULT_LOOP_FACTORY,
     )

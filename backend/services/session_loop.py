@@ -226,8 +226,26 @@ class RowEncoder:
         slot[-1] = wall_s
 
 
+def warm_up(loop_factory_path: str) -> None:
+    """What a session's first moments would otherwise spend: the loop's imports and, for the
+    product's loop, the compiled tick loaded from numba's cache (a one-second legs-free run).
+    A warm-up that fails leaves it to the session, as without a spare."""
+    try:
+        resolve_factory(loop_factory_path)
+        if loop_factory_path.endswith(":therapy_loop_factory"):
+            import io
+
+            from sim import compiled_tick
+
+            if compiled_tick.enabled():
+                with contextlib.redirect_stdout(io.StringIO()):
+                    compiled_tick.precompile()
+    except Exception:  # noqa: BLE001 - a spare must never fail for its warm-up
+        pass
+
+
 def loop_main(
-    spec: Mapping[str, Any],
+    spec: Mapping[str, Any] | None,
     backend: str,
     commands: Connection,
     frames_conn: Connection,
@@ -237,9 +255,19 @@ def loop_main(
     loop_factory_path: str,
 ) -> None:
     """Entry point of the loop process (spawned; everything it gets is picklable).
-    ``posted``: the ring's semaphore (`multiprocessing.Semaphore`), posted at each publish."""
+    ``posted``: the ring's semaphore (`multiprocessing.Semaphore`), posted at each publish.
+    ``spec`` None: a spare; it warms up, then takes its session record as its first command
+    (EOF instead: nobody wants it, it leaves)."""
     frames = FrameWriter(os.dup(frames_conn.fileno()))
     frames_conn.close()
+    if spec is None:
+        warm_up(loop_factory_path)
+        try:
+            _, spec = commands.recv()
+        except (EOFError, OSError):
+            frames.close(timeout_s=0.0)
+            return
+    assert spec is not None
 
     def event(kind: str, t_s: float | None, data: Mapping[str, Any]) -> None:
         # the recorder appends it to events.jsonl (fsync) and forwards it, in order

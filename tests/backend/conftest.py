@@ -161,6 +161,7 @@ def make_settings(db_url: str, tmp_path: Path) -> SettingsFactory:
             "secret_key": TEST_SECRET,
             "data_dir": tmp_path / "data",
             "start_runner": False,
+            "session_spare": False,  # (its own tests ask for it: a spare costs a core-second)
         }
         values.update(overrides)
         return Settings(**values)

@@ -195,3 +195,49 @@ def test_frames_never_block_the_writer_and_arrive_whole_and_in_order() -> None:
     reader.wait(0.5)
     assert reader.read() == [] and reader.eof
     reader.close()
+
+
+def _gone(pid: int, timeout_s: float = 10.0) -> bool:
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline:
+        try:
+            os.kill(pid, 0)
+        except ProcessLookupError:
+            return True
+        time.sleep(0.05)
+    return False
+
+
+def _spare_pids(runner: Any, timeout_s: float = 60.0) -> tuple[int, int]:
+    deadline = time.monotonic() + timeout_s
+    while (spare := runner._spare) is None:
+        assert time.monotonic() < deadline, "no spare was started"
+        time.sleep(0.05)
+    return spare.loop_process.pid, spare.process.pid
+
+
+def test_a_spare_pair_of_processes_takes_the_next_session_and_is_replaced(
+    tmp_path: Path,
+) -> None:
+    """The runner keeps a loop and a recorder started ahead of the next session; a session
+    runs in them as in a pair spawned for it, the next session gets a new spare, and an
+    unused spare leaves with the runner."""
+    runner = ProcessSessionRunner(loop_factory=FACTORY, spare=True)
+    try:
+        sink = Sink()
+        first_loop, first_recorder = _spare_pids(runner)
+        runner.start(spec(tmp_path, sid=1, duration_s=0.5), sink)
+        info = runner.session_info(1)
+        assert (info["pid"], info["recorder_pid"]) == (first_loop, first_recorder)
+        assert runner.wait(1, 30) and sink.finished[1][0] == "completed"
+        cols = store.read_columns(tmp_path / "s1")
+        assert np.array_equal(cols["tick"], np.arange(cols["tick"].size))
+        second_loop, _ = _spare_pids(runner)
+        assert second_loop != first_loop
+        runner.start(spec(tmp_path, sid=2, duration_s=0.3), sink)
+        assert runner.session_info(2)["pid"] == second_loop
+        assert runner.wait(2, 30) and sink.finished[2][0] == "completed"
+        third = _spare_pids(runner)
+    finally:
+        runner.shutdown(timeout_s=5)
+    assert all(_gone(pid) for pid in third)  # the unused spare left with the runner
