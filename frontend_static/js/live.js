@@ -282,6 +282,8 @@ export async function renderLive(main, id, page) {
   let lastDraw = 0;
   let stream = null;
   let pollTimer = null;
+  let retryTimer = null; // a stream refused as "not live yet" is tried again (below)
+  let left = false; // the page was left: nothing more is started
   let viewerTimer = null;
 
   // What stopped the device: a fault that ends in an e-stop is shown as that fault, not as if
@@ -665,7 +667,17 @@ export async function renderLive(main, id, page) {
           refused: `stream refused (${ev?.reason || ev?.code})`,
         }[state];
         connState.textContent = text || state;
-        if (state === "refused") refresh();
+        if (state === "refused") {
+          // 4410: the session is not live (yet): a page opened before Start, or before its
+          // processes are up. Try again while the session may still run; other refusals
+          // (login, role, no such session) are final.
+          refresh().then(() => {
+            if (ev?.code === 4410 && !ended && !left && !TERMINAL.has(session.status)) {
+              clearTimeout(retryTimer);
+              retryTimer = setTimeout(startStream, 500);
+            }
+          });
+        }
       },
     });
     window.exoStream = stream;
@@ -711,7 +723,9 @@ export async function renderLive(main, id, page) {
 
   return () => {
     main.classList.remove("live-page");
+    left = true;
     stream?.close();
+    clearTimeout(retryTimer);
     clearInterval(pollTimer);
     clearInterval(viewerTimer);
     cancelAnimationFrame(raf);

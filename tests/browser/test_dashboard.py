@@ -852,3 +852,40 @@ def test_a_session_that_stops_itself_is_shown_stopped_at_once(
         assert not errors, errors
     finally:
         context.close()
+
+
+def test_a_live_page_opened_before_start_shows_the_session_once_it_runs(
+    server: LiveServer, browser: object, client: httpx.Client
+) -> None:
+    """The live page of a scheduled session (opened before Start: its stream is refused as
+    not live) keeps trying, and draws the session's data once it runs."""
+    pid = _patient(client, "BRW-EARLY")
+    r = client.post(
+        "/sessions",
+        json={"patient_id": pid, "device": DEVICE, "mode": "passive", "trajectory": "gait",
+              "duration_s": 8, "parameters": {"scenario": "suspended", "speed": "Slow"}},
+    )  # fmt: skip
+    r.raise_for_status()
+    sid = int(r.json()["id"])
+    context, page, errors = _logged_in_page(server, browser)
+    try:
+        page.goto(f"{server.url}/#/sessions/{sid}/live")  # type: ignore[attr-defined]
+        wait_for(
+            lambda: page.evaluate("() => window.exoLive?.state") == "refused",  # type: ignore[attr-defined]
+            30.0,
+            "the stream of a scheduled session refused",
+        )
+        time.sleep(1.0)  # a retry or two while nothing runs
+        client.post(f"/sessions/{sid}/start").raise_for_status()
+        wait_for(
+            lambda: page.evaluate(  # type: ignore[attr-defined]
+                "(sid) => String(window.exoLive?.sessionId) === String(sid)"
+                " && (window.exoLive?.draws || 0) > 0",
+                sid,
+            ),
+            60.0,
+            "the page drew the session's live data",
+        )
+        assert not errors, errors
+    finally:
+        context.close()
