@@ -23,7 +23,9 @@ from __future__ import annotations
 
 import argparse
 import contextlib
+import os
 import shutil
+import signal
 import subprocess
 import sys
 import tempfile
@@ -100,26 +102,38 @@ def _run_one(
     for page in pages:  # the therapist opens the live page as the session starts
         page.goto(f"{server.url}/#/sessions/{sid}/live")
     started = time.monotonic()
+    started_unix = time.time()
     client.post(f"/sessions/{sid}/start").raise_for_status()
+    start_request_s = time.monotonic() - started
     first = _first_data_s(pages, sid, started)
+    legs = []  # per page: start → first tick (the loop's start-up), → arrived, → drawn (s)
+    for page in pages:
+        with contextlib.suppress(Exception):
+            f = page.evaluate("() => window.exoLive?.first")
+            if f and f.get("tickS"):
+                legs.append((f["tickS"] - started_unix, f["arriveS"] - f["tickS"],
+                             f["drawnS"] - f["arriveS"] if f.get("drawnS") else float("nan")))  # fmt: skip
     deadline = time.monotonic() + seconds + 120.0
     row: dict[str, Any] = {}
     while time.monotonic() < deadline:
-        row = client.get(f"/sessions/{sid}").json()
+        got = client.get(f"/sessions/{sid}")
+        got.raise_for_status()
+        row = got.json()
         if row["status"] not in ("scheduled", "running", "paused"):
             break
         time.sleep(1.0)
+    # (a safety_stop repeats its fault's code and message: the fault carries the verdict)
     faults = [
-        e.get("data") or {}
-        for e in row.get("events", [])
-        if e["kind"] in ("fault", "device_fault", "safety_stop")
+        e.get("data") or {} for e in row.get("events", []) if e["kind"] in ("fault", "device_fault")
     ]
     verdicts = []
     for f in faults:
         msg = str(f.get("message", ""))
         who = "session" if SESSION_STALL in msg else "host" if HOST_STALL in msg else "physics"
         verdicts.append((f.get("code"), who, msg[:160]))
-    return {"id": sid, "status": row.get("status"), "first_data_s": first, "faults": verdicts}
+    start_up = (row.get("summary") or {}).get("start_up") or {}
+    return {"id": sid, "status": row.get("status"), "first_data_s": first, "faults": verdicts,
+            "legs": legs, "start_request_s": start_request_s, "start_up": start_up}  # fmt: skip
 
 
 def _launch(pw: Any, nice: int) -> Any:
@@ -148,7 +162,9 @@ def main() -> int:
 
     load: list[subprocess.Popen[bytes]] = []
     results: list[dict[str, Any]] = []
-    with LiveServer(Path(tempfile.mkdtemp(prefix="load-acceptance-"))) as server:
+    # tokens that outlast the run (20 sessions take ~30 min; the default expiry is 15 min)
+    env = {"EXO_ACCESS_TOKEN_EXPIRE_MINUTES": "240"}
+    with LiveServer(Path(tempfile.mkdtemp(prefix="load-acceptance-")), env_extra=env) as server:
         token = server.token()
         client = httpx.Client(
             base_url=f"{server.url}/api/v1",
@@ -161,7 +177,9 @@ def main() -> int:
             browser = _launch(pw, 0)
             floor = _run_one(client, server, [_page(browser, server, token)], pid, 15.0)
             browser.close()
-            print(f"floor (idle, 1 browser): first live data {floor['first_data_s'][0]:.2f} s")
+            legs = "; ".join("/".join(f"{x:.2f}" for x in leg) for leg in floor["legs"])
+            print(f"floor (idle, 1 browser): first live data {floor['first_data_s'][0]:.2f} s "
+                  f"(first tick/arrived/drawn {legs})")  # fmt: skip
             try:
                 if not a.no_stress and shutil.which("stress-ng"):
                     load.append(
@@ -190,18 +208,27 @@ def main() -> int:
                         f"while true; do {sys.executable} -m pytest -q -p no:cacheprovider "
                         "tests/therapy tests/sim >/dev/null 2>&1; done"
                     )
-                    load.append(subprocess.Popen(["sh", "-c", suite], cwd=ROOT))
+                    # a process group of its own: the loop and the pytest it runs end together
+                    load.append(
+                        subprocess.Popen(["sh", "-c", suite], cwd=ROOT, start_new_session=True)
+                    )
                 browsers = [_launch(pw, 0) for _ in range(a.browsers)]
                 pages = [_page(b, server, token) for b in browsers]
                 for k in range(a.sessions):
                     r = _run_one(client, server, pages, pid, a.seconds)
                     results.append(r)
                     first = ", ".join(f"{x:.2f}" for x in r["first_data_s"])
+                    legs = "; ".join("/".join(f"{x:.2f}" for x in leg) for leg in r["legs"])
                     print(f"session {k + 1:2d}: {r['status']:10s} first data {first} s "
-                          f"{r['faults'] or ''}", flush=True)  # fmt: skip
+                          f"(start request {r['start_request_s']:.2f} s; loop {r['start_up']};"
+                          f" first tick/arrived/drawn {legs}) {r['faults'] or ''}",
+                          flush=True)  # fmt: skip
                 health = client.get("/health").json().get("host")
             finally:
                 for p in load:
+                    with contextlib.suppress(Exception):
+                        if os.getpgid(p.pid) == p.pid:  # the suite loop's group: its pytest too
+                            os.killpg(p.pid, signal.SIGTERM)
                     with contextlib.suppress(Exception):
                         p.terminate()
                         p.wait(10)

@@ -104,6 +104,24 @@ _SAMPLES = 480
 
 #: `TreadmillGait`'s whole plans, per set of inputs (its ``__init__``).
 _GAIT_CACHE: dict[Any, Any] = {}
+_GAIT_CACHE_SIZE = 32
+
+
+def gait_cache_entries() -> list[tuple[Any, Any]]:
+    """The belt-adapted gaits this process has made, as (inputs, gait) pairs: for a process
+    that is about to need the same ones — a session's loop process, handed them by the server
+    that checked the session's plan (0.2 s to build the session instead of 1–3 s)."""
+    return list(_GAIT_CACHE.items())
+
+
+def add_gait_cache_entries(entries: Sequence[tuple[Any, Any]]) -> None:
+    """Take gaits another process made (`gait_cache_entries`): each is the pure function of its
+    inputs, so a gait made there is the one this process would make."""
+    for key, gait in entries:
+        if len(_GAIT_CACHE) >= _GAIT_CACHE_SIZE:
+            break
+        if isinstance(gait, TreadmillGait):
+            _GAIT_CACHE.setdefault(key, gait)
 
 
 @dataclass(frozen=True)
@@ -270,7 +288,7 @@ class TreadmillGait(Trajectory):
             harmonics=harmonics,
         )
         if whole_key is not None:
-            if len(_GAIT_CACHE) >= 32:
+            if len(_GAIT_CACHE) >= _GAIT_CACHE_SIZE:
                 _GAIT_CACHE.clear()
             _GAIT_CACHE[whole_key] = copy.copy(self)
 

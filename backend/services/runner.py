@@ -64,6 +64,7 @@ from backend.services.session_loop import (
 from backend.services.telemetry_ring import FrameReader, TelemetryRing
 from therapy.realtime import enter_realtime, leave_realtime
 from therapy.report import has_enough_rows, session_report_for
+from therapy.treadmill_gait import gait_cache_entries
 
 log = logging.getLogger(__name__)
 
@@ -302,6 +303,7 @@ class _Recorder:
         self.writer: store.TelemetryWriter | None = None
         self.finish_warnings: Callable[[], None] = lambda: None
         self.result: dict[str, Any] | None = None
+        self.start_up: dict[str, float] = {}  # the loop's start-up clocks (Unix s)
         self.strings: dict[str, dict[int, str]] = {}
         self.batch_wall: list[float] = []
         self.batch_rows: list[NDArray[np.float32]] = []
@@ -332,6 +334,7 @@ class _Recorder:
                 self.result = dict(frame[1])
 
     def _ready(self, info: dict[str, Any]) -> None:
+        self.start_up = dict(info.get("start_up") or {})
         columns = tuple(info["columns"])
         strings = tuple(info.get("string_columns", ()))
         self.columns = columns
@@ -504,6 +507,8 @@ def _finish(rec: _Recorder, reader: FrameReader, loop_pid: int) -> None:
         rec.sender.send(("finished", "stopped", None, failed))
         return
     summary: dict[str, Any] = dict(result["summary"])
+    if rec.start_up:  # when the loop got its session, had it built, was ready (Unix s)
+        summary["start_up"] = rec.start_up
     outcome = "stopped" if rec.failed else str(result["outcome"])
     if rec.writer is None:
         rec.sender.send(("finished", outcome, None, {**summary, "telemetry_files": []}))
@@ -608,6 +613,7 @@ class _Session:
         self.seq = 0
         self.finished = False
         self.commands: collections.deque[dict[str, Any]] = collections.deque(maxlen=100)
+        self.start_called_unix_s = time.time()
 
 
 class _Processes:
@@ -630,9 +636,9 @@ class _Processes:
     def alive(self) -> bool:
         return bool(self.process.is_alive() and self.loop_process.is_alive())
 
-    def assign(self, spec: Mapping[str, Any], witness_path: str | None) -> None:
+    def assign(self, spec: Mapping[str, Any], witness_path: str | None, prepared: Any) -> None:
         """A spare's session: its record to both processes (the loop's first command)."""
-        self.commands_out.send(("assign", dict(spec)))
+        self.commands_out.send(("assign", dict(spec), prepared))
         self.conn.send(("assign", dict(spec), witness_path))
 
     def discard(self) -> None:
@@ -677,7 +683,9 @@ class ProcessSessionRunner:
             self._refill_spare()
 
     # -- lifecycle -------------------------------------------------------------------------
-    def _spawn(self, spec: Mapping[str, Any] | None, witness_path: str | None) -> _Processes:
+    def _spawn(
+        self, spec: Mapping[str, Any] | None, witness_path: str | None, prepared: Any = ()
+    ) -> _Processes:
         """A loop and a recorder process for ``spec`` (None: a spare, told its spec later)."""
         ctx = self._ctx
         parent_conn, child_conn = ctx.Pipe(duplex=True)  # recorder ↔ server
@@ -690,7 +698,7 @@ class ProcessSessionRunner:
         loop_process = ctx.Process(
             target=loop_main,
             args=(record, self.device_backend, commands_in, frames_out, ring.name, posted,
-                  os.getpid(), self.loop_factory),
+                  os.getpid(), self.loop_factory, prepared),
             name=f"exo-loop-{tag}",
             daemon=True,
         )  # fmt: skip
@@ -743,21 +751,24 @@ class ProcessSessionRunner:
             if old is not None and not old.done.is_set():
                 raise ValueError(f"session {sid} is already running")
             session = _Session(spec, sink)
+            session.start_called_unix_s = time.time()
             self._sessions[sid] = session
             try:
                 witness_path = self._witness.start()
             except OSError:
                 log.warning("the host witness could not start", exc_info=True)
                 witness_path = None
+        # the gaits this server made checking the plan: the loop need not make them again
+        prepared = gait_cache_entries() if self.loop_factory == DEFAULT_LOOP_FACTORY else []
         procs = self._take_spare() if self._spare_wanted else None
         if procs is not None:
             try:
-                procs.assign(spec, witness_path)
+                procs.assign(spec, witness_path, prepared)
             except (OSError, ValueError):
                 procs.discard()
                 procs = None
         if procs is None:
-            procs = self._spawn(spec, witness_path)
+            procs = self._spawn(spec, witness_path, prepared)
         session.conn, session.commands_out = procs.conn, procs.commands_out
         session.ring_name, session.posted = procs.ring_name, procs.posted
         session.process, session.loop_process = procs.process, procs.loop_process
@@ -799,7 +810,13 @@ class ProcessSessionRunner:
                     s.sink.on_event(s.id, msg[1], msg[2], msg[3])
                 elif kind == "finished":
                     s.finished = True
-                    s.sink.on_finished(s.id, msg[1], msg[2], msg[3])
+                    summary = dict(msg[3])
+                    if "start_up" in summary:  # the start-up, from the runner's start call
+                        summary["start_up"] = {
+                            k.removesuffix("_unix_s") + "_s": round(v - s.start_called_unix_s, 3)
+                            for k, v in summary["start_up"].items()
+                        }
+                    s.sink.on_finished(s.id, msg[1], msg[2], summary)
             except Exception:  # the sink (DB) failed: log, never stop reading the worker
                 log.exception("session %s: handling %s failed", s.id, kind)
         if s.process is not None:

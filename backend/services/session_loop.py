@@ -25,7 +25,7 @@ import signal
 import sys
 import threading
 import time
-from collections.abc import Callable, Mapping
+from collections.abc import Callable, Mapping, Sequence
 from multiprocessing.connection import Connection
 from typing import Any, Protocol
 
@@ -37,8 +37,11 @@ from backend.services.telemetry_ring import PUBLISH_EVERY_TICKS, FrameWriter, Te
 from therapy.engine import compile_session
 from therapy.plan import SessionPlan
 from therapy.realtime import QuietGC, enter_realtime, leave_realtime, realtime_policy
+from therapy.treadmill_gait import add_gait_cache_entries
 
 STATUS_PERIOD_TICKS = 100  # live status at 10 Hz
+#: SCHED_FIFO priority of a session's build (below the loops' 40 and the recorders' 30).
+PREPARE_PRIORITY = 20
 PARENT_CHECK_TICKS = 50
 WORKER_NICE = -5
 #: Status frames are left out while this much is waiting for the recorder (it is behind):
@@ -226,13 +229,14 @@ class RowEncoder:
         slot[-1] = wall_s
 
 
-def warm_up(loop_factory_path: str) -> None:
+def warm_up(loop_factory_path: str, pending: Callable[[], bool] = lambda: False) -> None:
     """What a session's first moments would otherwise spend: the loop's imports and, for the
-    product's loop, the compiled tick loaded from numba's cache (a one-second legs-free run).
-    A warm-up that fails leaves it to the session, as without a spare."""
+    product's loop, the compiled tick loaded from numba's cache (a one-second legs-free run),
+    unless a session is already ``pending`` (its build loads the compiled tick anyway). A
+    warm-up that fails leaves it to the session, as without a spare."""
     try:
         resolve_factory(loop_factory_path)
-        if loop_factory_path.endswith(":therapy_loop_factory"):
+        if loop_factory_path.endswith(":therapy_loop_factory") and not pending():
             import io
 
             from sim import compiled_tick
@@ -253,21 +257,30 @@ def loop_main(
     posted: Any,
     server_pid: int,
     loop_factory_path: str,
+    prepared: Sequence[tuple[Any, Any]] = (),
 ) -> None:
     """Entry point of the loop process (spawned; everything it gets is picklable).
     ``posted``: the ring's semaphore (`multiprocessing.Semaphore`), posted at each publish.
     ``spec`` None: a spare; it warms up, then takes its session record as its first command
-    (EOF instead: nobody wants it, it leaves)."""
+    (EOF instead: nobody wants it, it leaves). ``prepared``: the gaits the server made when it
+    checked the plan (`therapy.treadmill_gait.gait_cache_entries`), so as not to make them
+    again while the therapist waits."""
     frames = FrameWriter(os.dup(frames_conn.fileno()))
     frames_conn.close()
     if spec is None:
-        warm_up(loop_factory_path)
+        # a spare is the next session's start-up done ahead: at the loop's weight on a busy PC
+        with contextlib.suppress(OSError, AttributeError):
+            os.setpriority(os.PRIO_PROCESS, 0, WORKER_NICE)
+        warm_up(loop_factory_path, pending=commands.poll)
         try:
-            _, spec = commands.recv()
+            _, spec, prepared = commands.recv()
         except (EOFError, OSError):
             frames.close(timeout_s=0.0)
             return
     assert spec is not None
+    clocks = {"assigned_unix_s": time.time()}  # the session's start-up, for its ready info
+    with contextlib.suppress(Exception):  # a nicety: without it the build makes them itself
+        add_gait_cache_entries(prepared)
 
     def event(kind: str, t_s: float | None, data: Mapping[str, Any]) -> None:
         # the recorder appends it to events.jsonl (fsync) and forwards it, in order
@@ -285,7 +298,16 @@ def loop_main(
         if realtime_policy() == "required":  # refused before any device is built or started
             enter_realtime()
             leave_realtime()
-        loop, device = resolve_factory(loop_factory_path)(spec, backend)
+        # The session's build (device, plan check, trajectory, compiled tick) is what the
+        # therapist waits for after Start: under SCHED_FIFO just below the running loops and
+        # the recorders, so that a busy PC's ordinary work does not make it 5 × longer (5–6 s
+        # instead of ~1 s); the loops of other sessions still preempt it.
+        enter_realtime(PREPARE_PRIORITY)
+        try:
+            loop, device = resolve_factory(loop_factory_path)(spec, backend)
+        finally:
+            leave_realtime()
+        clocks["built_unix_s"] = time.time()
         ring = TelemetryRing.attach(ring_name)
     except Exception as exc:  # bad spec / device / EXO_REALTIME: report, never hang the server
         message = f"{type(exc).__name__}: {exc}"
@@ -302,7 +324,7 @@ def loop_main(
     try:
         with device:  # __enter__ starts it; __exit__ makes it safe and closes it, whatever
             result = _run_loop(
-                loop, device, commands, frames, ring, posted, server_pid, event, signals
+                loop, device, commands, frames, ring, posted, server_pid, event, signals, clocks
             )
         frames.send(("loop_done", result))
     finally:
@@ -320,6 +342,7 @@ def _run_loop(
     server_pid: int,
     event: Callable[[str, float | None, Mapping[str, Any]], None],
     signals: list[int],
+    clocks: Mapping[str, float] | None = None,
 ) -> dict[str, Any]:
     dt_s = CONTROL_DT_S
     columns = tuple(loop.columns)
@@ -369,6 +392,8 @@ def _run_loop(
                 "pid": os.getpid(),
                 "ring_capacity": capacity,
                 "threads": [t.name for t in threading.enumerate()],
+                # when the loop got its session, had it built, was ready (Unix s)
+                "start_up": {**(clocks or {}), "ready_unix_s": time.time()},
                 "realtime": {"policy": rt.policy, "priority": rt.priority,
                              "memory_locked": rt.memory_locked, "detail": rt.detail},
             },

@@ -16,6 +16,7 @@ const DRAW_PERIOD_MAX_MS = 100;
 const DRAW_BUSY_FRACTION = 0.25;
 const CHART_EVERY = 2;
 const VIEWER_REFRESH_MS = 4 * 60 * 1000; // the viewer cookie lives 10 min
+const VIEWER_DEFER_MS = 3000; // the 3D view loads after the first live data, or after this
 // A foot carrying less than this has no meaningful centre of pressure (the stream sends 0 m
 // then): its CoP is left out of the chart instead of drawn as a jump to the foot's origin.
 const COP_MIN_LOAD_N = 20;
@@ -33,6 +34,8 @@ export const liveStats = {
   drawCostMs: [], // the redraw itself (all charts + sole map), per redraw
   drawPeriodMs: 0, // the current redraw pacing (adapts to the redraw's cost)
   lastWallS: 0,
+  // the first sample's way to the screen (Unix s): stream header, the tick, its arrival, drawn
+  first: { headerS: 0, tickS: 0, arriveS: 0, drawnS: 0 },
   sessionId: null,
   state: "idle",
 };
@@ -138,7 +141,7 @@ async function deviceJoints(name) {
 export async function renderLive(main, id, page) {
   let session = await api.get(`sessions/${id}`);
   const jointInfo = await deviceJoints(session.device);
-  Object.assign(liveStats, { frames: 0, rows: 0, draws: 0, reconnects: 0, latencyMs: [], arriveMs: [], waitMs: [], drawCostMs: [], sessionId: id, state: "idle" });
+  Object.assign(liveStats, { frames: 0, rows: 0, draws: 0, reconnects: 0, latencyMs: [], arriveMs: [], waitMs: [], drawCostMs: [], sessionId: id, state: "idle", first: { headerS: 0, tickS: 0, arriveS: 0, drawnS: 0 } });
   const snap = session.plan_snapshot || {};
   const mode = snap.mode || "";
   let currentMode = session.parameters?.mode || mode;
@@ -284,6 +287,15 @@ export async function renderLive(main, id, page) {
   let pollTimer = null;
   let retryTimer = null; // a stream refused as "not live yet" is tried again (below)
   let left = false; // the page was left: nothing more is started
+  let viewerDefer = null;
+  let viewerAllowed = false;
+  function allowViewer() {
+    if (viewerAllowed || left) return;
+    viewerAllowed = true;
+    clearTimeout(viewerDefer);
+    openViewer();
+    viewerTimer = setInterval(openViewer, VIEWER_REFRESH_MS);
+  }
   let viewerTimer = null;
 
   // What stopped the device: a fault that ends in an e-stop is shown as that fault, not as if
@@ -562,6 +574,10 @@ export async function renderLive(main, id, page) {
         for (const c of charts) c.push(t, values, cols, r);
       }
     }
+    if (rows && !liveStats.first.tickS) {
+      liveStats.first.tickS = wall[0];
+      liveStats.first.arriveS = Date.now() / 1000;
+    }
     if (rows) {
       lastRow = values.subarray((rows - 1) * cols, rows * cols);
       pendingWall = wall[rows - 1];
@@ -623,6 +639,10 @@ export async function renderLive(main, id, page) {
         drawPeriod = Math.min(DRAW_PERIOD_MAX_MS, Math.max(DRAW_PERIOD_MIN_MS, drawCostAvg / DRAW_BUSY_FRACTION));
         liveStats.drawPeriodMs = drawPeriod;
         liveStats.lastWallS = wallDrawn;
+        if (!liveStats.draws) {
+          liveStats.first.drawnS = Date.now() / 1000;
+          setTimeout(allowViewer, 0); // the first data is on screen: now the 3D view
+        }
         liveStats.draws += 1;
       });
     }
@@ -650,7 +670,10 @@ export async function renderLive(main, id, page) {
   // ---- stream ----
   function startStream() {
     stream = new TelemetryStream(id, {
-      onHeader: (msg) => buildCharts(msg.channels),
+      onHeader: (msg) => {
+        if (!liveStats.first.headerS) liveStats.first.headerS = Date.now() / 1000;
+        buildCharts(msg.channels);
+      },
       onFrame,
       onStatus: (msg) => {
         if (msg.status) setStatus(msg.status, msg);
@@ -671,12 +694,13 @@ export async function renderLive(main, id, page) {
           // 4410: the session is not live (yet): a page opened before Start, or before its
           // processes are up. Try again while the session may still run; other refusals
           // (login, role, no such session) are final.
-          refresh().then(() => {
-            if (ev?.code === 4410 && !ended && !left && !TERMINAL.has(session.status)) {
-              clearTimeout(retryTimer);
-              retryTimer = setTimeout(startStream, 500);
-            }
-          });
+          refresh();
+          if (ev?.code === 4410) {
+            clearTimeout(retryTimer);
+            retryTimer = setTimeout(() => {
+              if (!ended && !left && !TERMINAL.has(session.status)) startStream();
+            }, 250);
+          }
         }
       },
     });
@@ -711,8 +735,9 @@ export async function renderLive(main, id, page) {
     setStatus(session.status, session.live);
   } else {
     startStream();
-    openViewer();
-    viewerTimer = setInterval(openViewer, VIEWER_REFRESH_MS);
+    // The 3D view waits for the first live data (or VIEWER_DEFER_MS): loading viser's client
+    // holds the page's main thread, and on a busy PC it held up the first chart by seconds.
+    viewerDefer = setTimeout(allowViewer, VIEWER_DEFER_MS);
   }
   let polls = 0;
   pollTimer = setInterval(() => {
@@ -726,6 +751,7 @@ export async function renderLive(main, id, page) {
     left = true;
     stream?.close();
     clearTimeout(retryTimer);
+    clearTimeout(viewerDefer);
     clearInterval(pollTimer);
     clearInterval(viewerTimer);
     cancelAnimationFrame(raf);

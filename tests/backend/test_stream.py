@@ -204,6 +204,35 @@ def test_stream_refuses_a_session_that_is_not_live(live: tuple[Api, FakeRunner, 
     assert _refused_code(api.client, url) == 4410
 
 
+def test_a_stream_opened_before_start_waits_and_carries_the_session_once_it_runs(
+    make_api: ApiFactory,
+) -> None:
+    """The live page is often open before Start: its stream stays open while the session is
+    scheduled and gets the header and the first frame as soon as the session runs (no
+    reconnect); a session that is over is refused (4410)."""
+    runner = FakeRunner()
+    api = make_api(start_runner=True, runner_factory=lambda _: runner)
+    pid = api.post("/api/v1/patients", "ther1", json=patient_body()).json()["id"]
+    body = {"patient_id": pid, "device": "treadmill-3dof", "mode": "passive",
+            "trajectory": "gait", "duration_s": 60,
+            "parameters": {"speed": "VerySlow", "belt_adapted": True}}  # fmt: skip
+    sid = api.post("/api/v1/sessions", "ther1", json=body).json()["id"]
+    with api.client.websocket_connect(f"/api/v1/sessions/{sid}/stream") as ws:
+        ws.send_text(json.dumps({"token": api.tokens["ther1"]}))
+        time.sleep(1.5)  # scheduled: it waits (a refusal would close it here)
+        assert api.post(f"/api/v1/sessions/{sid}/start", "ther1").status_code == 200
+        header = json.loads(ws.receive_text())
+        assert header["type"] == "header"
+        sent = runner.publish(rows=2)
+        while (msg := ws.receive()).get("bytes") is None:
+            pass
+        np.testing.assert_array_equal(decode_frame(msg["bytes"])[2], sent.values)
+    runner.end_all()  # the session ends as the runner reports it
+    api.app.state.session_sink.on_finished(sid, "completed", None, {"ticks": 0})
+    url = f"/api/v1/sessions/{sid}/stream?token={api.tokens['ther1']}"
+    assert _refused_code(api.client, url) == 4410
+
+
 def test_stream_header_then_frames_equal_to_what_the_runner_published(
     live: tuple[Api, FakeRunner, int],
 ) -> None:

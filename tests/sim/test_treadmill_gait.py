@@ -295,3 +295,34 @@ def test_the_session_device_gets_the_same_belt_timing() -> None:
     )
     _patient, plain = session_device_args(plain_spec)
     assert "belt_start_s" not in plain and "treadmill_speed_m_s" not in plain
+
+
+def test_a_gait_handed_over_from_another_process_is_the_one_this_process_would_make(
+    monkeypatch: pytest.MonkeyPatch,
+) -> None:
+    """The server hands a session's loop process the gaits it made checking the plan
+    (`gait_cache_entries`, pickled across the pipe): taken in, the same inputs give that gait
+    without making it again, sample for sample what a fresh build gives."""
+    import pickle
+
+    from therapy import treadmill_gait as tg
+
+    monkeypatch.setattr(tg, "_GAIT_CACHE", {})
+    made, _ = _gait("treadmill-3dof", "Slow")
+    handed = pickle.loads(pickle.dumps(tg.gait_cache_entries()))
+    assert handed
+    t = np.linspace(0.0, 3.0, 301)
+    q_made = np.array([made.sample(x)[0] for x in t])
+    monkeypatch.setattr(tg, "_GAIT_CACHE", {})
+    tg.add_gait_cache_entries(handed)
+
+    def no_build(*args: Any, **kwargs: Any) -> None:
+        raise AssertionError("made again")
+
+    monkeypatch.setattr(tg.TreadmillGait, "_make", no_build)
+    taken, _ = _gait("treadmill-3dof", "Slow")
+    q_taken = np.array([taken.sample(x)[0] for x in t])
+    assert np.array_equal(q_taken, q_made)
+    assert taken.belt_speed_m_s == made.belt_speed_m_s
+    tg.add_gait_cache_entries([("not a gait", object())])  # anything else is left out
+    assert "not a gait" not in tg._GAIT_CACHE

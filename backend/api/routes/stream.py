@@ -2,8 +2,9 @@
 
 Browsers cannot set headers on a WebSocket, so the bearer token comes as ``?token=`` or as the
 first text message ``{"token": "..."}``. The socket is accepted, then closed with 4401 (not
-authenticated), 4403 (role), 4404 (no such session / not yours) or 4410 (not live) before any
-telemetry is sent.
+authenticated), 4403 (role), 4404 (no such session / not yours) or 4410 (not live: over, or not
+started within 30 min) before any telemetry is sent. A stream opened before the session starts
+stays open and carries its data from the first moment it runs.
 """
 
 from __future__ import annotations
@@ -11,6 +12,7 @@ from __future__ import annotations
 import asyncio
 import contextlib
 import json
+from typing import Any
 
 from fastapi import APIRouter, HTTPException, WebSocket, WebSocketDisconnect
 from starlette.concurrency import run_in_threadpool
@@ -94,15 +96,17 @@ async def stream(
         }[code]
         await websocket.close(code, reason)
         return
-    try:
-        client, header = await hub.connect(session_id)
-    except KeyError:
-        await websocket.close(CLOSE_NOT_LIVE, "session is not live")
+    # Incoming messages are not used; read them so a close from the browser is noticed.
+    reader = asyncio.create_task(_drain(websocket))
+    connected = await _connect_when_live(hub, database, session_id, reader)
+    if connected is None:
+        reader.cancel()
+        with contextlib.suppress(Exception):
+            await websocket.close(CLOSE_NOT_LIVE, "session is not live")
         return
+    client, header = connected
     try:
         await websocket.send_text(header)
-        # Incoming messages are not used; read them so a close from the browser is noticed.
-        reader = asyncio.create_task(_drain(websocket))
         sender = asyncio.create_task(pump(client, websocket.send_bytes, websocket.send_text))
         done, pending = await asyncio.wait({reader, sender}, return_when=asyncio.FIRST_COMPLETED)
         for task in pending:
@@ -118,6 +122,55 @@ async def stream(
         pass
     finally:
         hub.disconnect(session_id, client)
+
+
+#: A page opened before Start keeps its stream open this long, waiting for the session to run:
+#: its first data then comes the moment the session's loop has it, with no reconnect.
+WAIT_FOR_START_S = 1800.0
+LIVE_POLL_S = 0.05  # how often a waiting stream looks for the session in the runner
+STATUS_POLL_S = 1.0  # how often it reads the session's status (scheduled, or over)
+#: A session the records call running or paused but the runner does not know yet: the moment
+#: between the start's commit and the runner's start (longer means it is not running).
+START_GRACE_S = 2.0
+
+
+def _session_status(database: Database, session_id: int) -> str | None:
+    from backend.db.models import TherapySession
+
+    with database.session() as db:
+        row = db.get(TherapySession, session_id)
+        return None if row is None else str(row.status)
+
+
+async def _connect_when_live(
+    hub: Any, database: Database, session_id: int, reader: asyncio.Task[None]
+) -> tuple[Any, str] | None:
+    """The hub's client for the session as soon as it is live; None when it is over (or was
+    never started within WAIT_FOR_START_S, or the browser left while waiting)."""
+    loop = asyncio.get_running_loop()
+    deadline = loop.time() + WAIT_FOR_START_S
+    grace_until: float | None = None
+    next_status = 0.0
+    while not reader.done():
+        try:
+            connected: tuple[Any, str] = await hub.connect(session_id)
+            return connected
+        except KeyError:
+            pass
+        now = loop.time()
+        if now >= deadline:
+            return None
+        if now >= next_status:
+            status = await run_in_threadpool(_session_status, database, session_id)
+            if status in ("running", "paused"):
+                grace_until = grace_until or now + START_GRACE_S
+            elif status != "scheduled":
+                return None
+            next_status = loop.time() + STATUS_POLL_S
+        if grace_until is not None and now >= grace_until:
+            return None
+        await asyncio.sleep(LIVE_POLL_S)
+    return None
 
 
 async def _drain(websocket: WebSocket) -> None:
