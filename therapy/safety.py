@@ -46,6 +46,11 @@ HOLD_MAX_BANDWIDTH_FACTOR = 4.0
 #: joint's own inertia (4 ticks at 1 kHz: stiff, yet well inside a discrete damper's stability
 #: bound of half a tick); never more damping than the full torque at the speed fault.
 GOVERNOR_TIME_S = 0.001
+#: A governed joint (above the governor's speed) may change its torque this many times faster
+#: than the torque-rate bound: at the bound (full torque in 20 ms) the governor's push-back
+#: arrives after the speed fault's 5 ticks (measured: mirror on loadcarry-2dof overground and
+#: hiprot-4dof on the treadmill stopped at 1.06 and 1.11 × the fault speed; with 4× they ran).
+GOVERNOR_RATE_FACTOR = 4.0
 
 
 _lor = np.logical_or.reduce
@@ -774,7 +779,15 @@ class SafetySupervisor:
         d = self._dtau
         prev = self._tau_prev
         np.subtract(tau, prev, out=d)
-        _clip(d, self._neg_rate_dt, self._rate_dt, out=d)
+        if state == SupervisorState.RUNNING and self._outside:
+            # the governed joints change torque faster (`GOVERNOR_RATE_FACTOR`)
+            lim = self._tmp2
+            np.abs(qd_rad_s, out=lim)
+            np.greater(lim, self._v_gov, out=self._mask2)
+            np.multiply(self._rate_dt, 1.0 + (GOVERNOR_RATE_FACTOR - 1.0) * self._mask2, out=lim)
+            np.clip(d, -lim, lim, out=d)
+        else:
+            _clip(d, self._neg_rate_dt, self._rate_dt, out=d)
         np.add(prev, d, out=tau)
         prev[...] = tau
         return tau

@@ -150,6 +150,53 @@ def test_speed_governor_slows_a_joint_above_its_rated_speed_before_it_faults() -
     assert worst_step <= float(cfg.tau_rate_nm_s[i]) * DT + 1e-9
 
 
+def test_the_governor_changes_torque_faster_than_the_rate_bound_to_act_within_the_fault_ticks(
+    monkeypatch: pytest.MonkeyPatch,
+) -> None:
+    """A patient's strong push (near the drive's peak torque) takes a joint through the
+    governor's band within a few ticks; at the torque-rate bound (full torque in 20 ms) the
+    push-back would come after the speed fault. A governed joint changes its torque at
+    `GOVERNOR_RATE_FACTOR` × the bound (the others at the bound), and the joint is held."""
+    import therapy.safety as safety
+
+    cfg = _config()
+    n = len(ACT)
+    i = ACT.index("right_ankle_dorsiflexion")
+    push_nm = 0.3 * float(cfg.tau_limit_nm[i])
+    v_gov = float(cfg.max_speed_rad_s[i]) * cfg.speed_governor_factor
+    v_fault = float(cfg.max_speed_rad_s[i]) * cfg.speed_fault_factor
+    inertia = push_nm * 0.002 / (v_fault - v_gov)  # through the band in 2 ticks at full push
+
+    def run() -> tuple[float, list[str], float]:
+        sv = SafetySupervisor(cfg)
+        q, qd = np.zeros(n), np.zeros(n)
+        peak, prev, worst_step = 0.0, np.zeros(n), 0.0
+        for k in range(2000):
+            t = k * DT
+            sv.check_state(t, q, qd)
+            if not sv.active:
+                break
+            tau = sv.filter_torque(t, np.zeros(n), q, qd, DT).copy()
+            worst_step = max(worst_step, float(np.max(np.abs(tau - prev))))
+            prev = tau
+            qd[i] += (push_nm + tau[i]) / inertia * DT
+            peak = max(peak, abs(qd[i]))
+        return peak, [e.code for e in sv.events], worst_step
+
+    peak, faults, worst_step = run()
+    assert faults == [] and v_gov < peak < v_fault, (faults, peak)
+    rate_step = float(cfg.tau_rate_nm_s[i]) * DT
+    assert rate_step < worst_step <= safety.GOVERNOR_RATE_FACTOR * rate_step + 1e-9
+    # below the governor's speed the bound holds as before
+    sv = SafetySupervisor(cfg)
+    sv.check_state(0.0, np.zeros(n), np.zeros(n))
+    step = sv.filter_torque(0.0, np.full(n, 1e3), np.zeros(n), np.zeros(n), DT)
+    assert np.allclose(step, cfg.tau_rate_nm_s * DT)
+    monkeypatch.setattr(safety, "GOVERNOR_RATE_FACTOR", 1.0)  # without it: the speed fault
+    _, faults, _ = run()
+    assert faults == ["joint_speed"]
+
+
 def test_watchdog_nan_and_frozen_state_turn_torque_off() -> None:
     n = len(ACT)
     sv = SafetySupervisor(_config())
