@@ -32,7 +32,7 @@ import numpy as np
 from therapy.codes import MODES
 from therapy.control import Controller, ControlState, DynamicsModel, Reference
 from therapy.control._base import FloatArray, clip_into
-from therapy.control.laws import PDGravity
+from therapy.control.laws import PID, PDGravity
 from therapy.friction import StribeckFriction
 from therapy.parameters import retired_spelling_error
 from therapy.tracking_warning import PARAMETER_RANGES as TRACKING_WARNING_RANGES
@@ -40,6 +40,11 @@ from therapy.tracking_warning import WATCHED_MODES
 from therapy.trajectories import min_jerk
 
 _SQRT_2E = math.sqrt(2.0 * math.e)
+#: Active-assist: the error beyond the band at which the controller's pull reaches the drive's
+#: peak torque. The PD's own spring (Kp = I·ω², ω = 10 rad/s) is soft against a loaded limb:
+#: a 10 %-strength patient's knee buckled to 53° off its reference at 100 % guidance
+#: (hemiplegic-2dof, treadmill); the pull beyond the band stiffens so that it does not.
+ASSIST_FULL_PULL_RAD = math.radians(15.0)
 
 
 #: The numeric parameters of the modes and their accepted ranges (``mode_parameters``), with
@@ -74,6 +79,7 @@ PARAMETER_MODES: dict[str, tuple[str, ...]] = {
 }
 
 # the ufuncs of the fused assist tick, looked up once
+_absolute = np.absolute
 _add, _subtract, _multiply, _exp, _tanh, _dot = (
     np.add,
     np.subtract,
@@ -343,6 +349,7 @@ class ActiveAssistMode(Mode):
         step_pct: float = 5.0,
         target_error_rad: float | None = None,
         guidance_rate_pct_s: float = 20.0,
+        full_pull_rad: float = ASSIST_FULL_PULL_RAD,
     ) -> None:
         super().__init__(controller.n)
         self.controller = controller
@@ -368,7 +375,26 @@ class ActiveAssistMode(Mode):
         # refreshed only when the band moves
         self._band_hi, self._band_lo = np.zeros(self.n), np.zeros(self.n)
         self._band_for = math.nan
+        # assist-as-needed: beyond the band the pull grows faster than the PD's spring, as
+        # Kp·e + K2·e·|e| (e the error beyond the band), K2 such that the pull reaches the
+        # drive's peak torque at `full_pull_rad`; the controller sees it as its reference pulled
+        # a further (K2/Kp)·e·|e| (controllers with a torque-per-radian Kp: PD, PID)
+        self.full_pull_rad = float(full_pull_rad)
+        self._k2_nm = np.zeros(self.n)
+        kp = getattr(controller, "kp", None)
+        if self.full_pull_rad > 0.0 and kp is not None and isinstance(controller, (PDGravity, PID)):
+            kp_arr = np.broadcast_to(np.asarray(kp, float), (self.n,))
+            ef = self.full_pull_rad
+            self._k2_nm = np.maximum(controller.tau_limit_nm - kp_arr * ef, 0.0) / (ef * ef)
+        self._shift_per_e2 = np.divide(
+            self._k2_nm, np.broadcast_to(np.asarray(kp if kp is not None else 1.0, float), (self.n,)),
+            out=np.zeros(self.n), where=self._k2_nm > 0.0,
+        )
+        self._stiffen = bool(np.any(self._k2_nm > 0.0))
+        self._e2 = np.zeros(self.n)
         self._fused = _FusedAssist.for_pair(controller, transparency)
+        if self._fused is not None:
+            self._fused.k2_nm = self._k2_nm if self._stiffen else None
 
     def reset(self) -> None:
         super().reset()
@@ -443,6 +469,12 @@ class ActiveAssistMode(Mode):
             mine.qd_rad_s[...] = ref.qd_rad_s
             mine.qdd_rad_s2[...] = ref.qdd_rad_s2
         np.subtract(e, inside, out=excess)  # error outside the band
+        if self._stiffen:  # the pull grows beyond the band (see __init__)
+            e2 = self._e2
+            np.abs(excess, out=e2)
+            e2 *= excess
+            e2 *= self._shift_per_e2
+            mine.q_rad += e2
         self._stride_err2 += float(excess.dot(excess)) / self.n
         self._stride_ticks += 1
         tau_c = self.controller.compute(state, mine, dt_s)
@@ -512,6 +544,8 @@ class _FusedAssist:
         self._dt_for = -1.0
         self._dt_changed = False  # `_set_dt` made this tick's h already
         self.used = False  # the last tick took this path
+        self.k2_nm: FloatArray | None = None  # the growing pull beyond the band (the mode's)
+        self._e2 = np.zeros(n)
         # views made once (unpacked per tick: one lookup instead of ~20)
         self._views = (
             z[12:14],  # [e; ė] ← r − x
@@ -609,6 +643,13 @@ class _FusedAssist:
         mul(xs, expo, xe)
         _tanh(ys, tanh_y)
         mul(b, self._gain, gained)
+        k2 = self.k2_nm
+        if k2 is not None:  # + K2·e·|e| beyond the band (ActiveAssistMode)
+            e2 = self._e2
+            _absolute(e, e2)
+            e2 *= e
+            e2 *= k2
+            kp_e += e2
         q = state.q_rad
         ctrl = self.ctrl
         add(kp_e, tc, kp_e)  # Kp·e_out + Kd·ė (row 1: the torque before the clip)

@@ -241,3 +241,44 @@ def test_fused_active_assist_equals_the_plain_formulation() -> None:
     assert len(fast.stride_errors_rad) > 20
     np.testing.assert_allclose(fast.stride_errors_rad, plain.stride_errors_rad, rtol=1e-12)
     assert fast.guidance_pct == plain.guidance_pct
+
+
+@pytest.mark.parametrize("fused", [True, False])
+def test_assist_pull_grows_beyond_the_band_to_the_drives_peak(fused: bool) -> None:
+    """Assist-as-needed: inside the band no pull; beyond it Kp·e plus a stiffening K2·e·|e|
+    that reaches the drive's peak torque at ``full_pull_rad`` (the PD's spring alone, Kp·e,
+    is far below it there); ``full_pull_rad=0`` keeps the plain spring."""
+    from therapy.control import ControlState, Reference
+    from therapy.modes import ASSIST_FULL_PULL_RAD
+
+    mode = _assist_pair(fused)
+    mode.set_parameter("guidance_pct", 100.0)
+    mode.adaptive = False
+    mode._g.value = 100.0
+    n, band = mode.n, 0.05
+    kp, lim = mode.controller.kp, mode.controller.tau_limit_nm
+
+    def pull(m: ActiveAssistMode, beyond_rad: float) -> np.ndarray:
+        s, r = ControlState.zeros(n), Reference.zeros(n)
+        r.q_rad[...] = band + beyond_rad  # at rest, gravity 0 at q = 0: only the pull
+        return m.torque(s, r, 1e-3).copy()
+
+    assert np.allclose(pull(mode, -0.5 * band), 0.0, atol=1e-9)  # inside the band
+    soft = kp * ASSIST_FULL_PULL_RAD < lim  # joints whose spring alone falls short
+    assert soft.sum() >= 2
+    full = pull(mode, ASSIST_FULL_PULL_RAD)
+    np.testing.assert_allclose(full[soft], lim[soft], rtol=1e-9)
+    small = pull(mode, 0.3 * ASSIST_FULL_PULL_RAD)
+    spring = kp * 0.3 * ASSIST_FULL_PULL_RAD
+    grow = (lim - kp * ASSIST_FULL_PULL_RAD) * 0.09
+    np.testing.assert_allclose(small[soft], np.minimum(spring + grow, lim)[soft], rtol=1e-9)
+    plain_spring = _assist_pair(fused)
+    plain_spring.__init__(  # type: ignore[misc]
+        plain_spring.controller, plain_spring.transparency, guidance_pct=100.0,
+        band_rad=band, adaptive=False, full_pull_rad=0.0,
+    )  # fmt: skip
+    if not fused:
+        plain_spring._fused = None
+    np.testing.assert_allclose(
+        pull(plain_spring, ASSIST_FULL_PULL_RAD), np.minimum(kp * ASSIST_FULL_PULL_RAD, lim)
+    )
