@@ -29,6 +29,10 @@ SAMPLE: tuple[tuple[str, Choice, dict[str, object]], ...] = (
     ("loadcarry-2dof", Choice("overground", "gait", "active-assist", "Free"), TALL_STRONG),
     ("loadcarry-2dof", Choice("seated", "exercise", "active-assist"), SMALL_WEAK),
     ("hiprot-4dof", Choice("suspended", "gait", "passive", "Free"), SMALL_WEAK),
+    # the matrix's mirror stops, on the speed governor's torque rate (therapy.safety
+    # GOVERNOR_RATE_FACTOR): the ankle 6.8 s in, the knee 22 s in
+    ("hiprot-4dof", Choice("treadmill", "gait", "mirror", "VerySlow"), MIDDLE),
+    ("loadcarry-2dof", Choice("overground", "gait", "mirror", "Free"), SMALL_WEAK),
 )
 
 
