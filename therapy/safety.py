@@ -11,7 +11,8 @@ Every tick the loop calls, in order:
    than the joint speed limit; a non-finite reference is a fault (stop);
 3. `SafetySupervisor.filter_torque` — adds the soft-limit push-back (a spring beyond the range
    of motion, a speed governor above ``speed_governor_factor`` × the drive's rated speed: a
-   joint is slowed smoothly before its speed fault), replaces the torque by the stopping controller's while stopping, zeroes it after a category-0 stop, saturates at the
+   joint is slowed smoothly before its speed fault; a governed joint's torque may change at
+   `GOVERNOR_RATE_FACTOR` × the rate bound), replaces the torque by the stopping controller's while stopping, zeroes it after a category-0 stop, saturates at the
    actuator limit and bounds the torque rate (also what makes mode changes smooth).
 
 A stop is latched: nothing but `SafetySupervisor.reset` (explicit, only once the joints are at
