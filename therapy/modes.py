@@ -387,8 +387,10 @@ class ActiveAssistMode(Mode):
             ef = self.full_pull_rad
             self._k2_nm = np.maximum(controller.tau_limit_nm - kp_arr * ef, 0.0) / (ef * ef)
         self._shift_per_e2 = np.divide(
-            self._k2_nm, np.broadcast_to(np.asarray(kp if kp is not None else 1.0, float), (self.n,)),
-            out=np.zeros(self.n), where=self._k2_nm > 0.0,
+            self._k2_nm,
+            np.broadcast_to(np.asarray(kp if kp is not None else 1.0, float), (self.n,)),
+            out=np.zeros(self.n),
+            where=self._k2_nm > 0.0,
         )
         self._stiffen = bool(np.any(self._k2_nm > 0.0))
         self._e2 = np.zeros(self.n)
