@@ -11,8 +11,8 @@ Every tick the loop calls, in order:
    than the joint speed limit; a non-finite reference is a fault (stop);
 3. `SafetySupervisor.filter_torque` — adds the soft-limit push-back (a spring beyond the range
    of motion, a speed governor above ``speed_governor_factor`` × the drive's rated speed: a
-   joint is slowed smoothly before its speed fault; a governed joint's torque may change at
-   `GOVERNOR_RATE_FACTOR` × the rate bound), replaces the torque by the stopping controller's while stopping, zeroes it after a category-0 stop, saturates at the
+   joint is slowed smoothly before its speed fault; a governed joint's torque may change
+   against its motion at `GOVERNOR_RATE_FACTOR` × the rate bound), replaces the torque by the stopping controller's while stopping, zeroes it after a category-0 stop, saturates at the
    actuator limit and bounds the torque rate (also what makes mode changes smooth).
 
 A stop is latched: nothing but `SafetySupervisor.reset` (explicit, only once the joints are at
@@ -47,8 +47,8 @@ HOLD_MAX_BANDWIDTH_FACTOR = 4.0
 #: joint's own inertia (4 ticks at 1 kHz: stiff, yet well inside a discrete damper's stability
 #: bound of half a tick); never more damping than the full torque at the speed fault.
 GOVERNOR_TIME_S = 0.001
-#: A governed joint (above the governor's speed) may change its torque this many times faster
-#: than the torque-rate bound: at the bound (full torque in 20 ms) the governor's push-back
+#: A governed joint (above the governor's speed) may change its torque against its motion this
+#: many times faster than the torque-rate bound: at the bound (full torque in 20 ms) the governor's push-back
 #: arrives after the speed fault's 5 ticks (measured: mirror on loadcarry-2dof overground and
 #: hiprot-4dof on the treadmill stopped at 1.06 and 1.11 × the fault speed; with 4× they ran).
 GOVERNOR_RATE_FACTOR = 4.0
@@ -781,12 +781,15 @@ class SafetySupervisor:
         prev = self._tau_prev
         np.subtract(tau, prev, out=d)
         if state == SupervisorState.RUNNING and self._outside:
-            # the governed joints change torque faster (`GOVERNOR_RATE_FACTOR`)
-            lim = self._tmp2
-            np.abs(qd_rad_s, out=lim)
-            np.greater(lim, self._v_gov, out=self._mask2)
-            np.multiply(self._rate_dt, 1.0 + (GOVERNOR_RATE_FACTOR - 1.0) * self._mask2, out=lim)
-            np.clip(d, -lim, lim, out=d)
+            # a governed joint's torque may change faster against its motion only (the
+            # governor's push-back, `GOVERNOR_RATE_FACTOR`); along it, at the bound
+            extra = GOVERNOR_RATE_FACTOR - 1.0
+            lo, hi = self._tmp, self._tmp2
+            np.greater(qd_rad_s, self._v_gov, out=self._mask2)  # moving up: τ may fall fast
+            np.multiply(self._neg_rate_dt, 1.0 + extra * self._mask2, out=lo)
+            np.less(qd_rad_s, -self._v_gov, out=self._mask2)  # moving down: τ may rise fast
+            np.multiply(self._rate_dt, 1.0 + extra * self._mask2, out=hi)
+            np.clip(d, lo, hi, out=d)
         else:
             _clip(d, self._neg_rate_dt, self._rate_dt, out=d)
         np.add(prev, d, out=tau)

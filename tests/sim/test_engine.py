@@ -15,7 +15,7 @@ from therapy.engine import SessionEngine, compile_session, run_headless
 from therapy.loop import build_kernel
 from therapy.metrics import session_report
 from therapy.plan import SessionPlan
-from therapy.safety import FAULT_CODES
+from therapy.safety import FAULT_CODES, GOVERNOR_RATE_FACTOR
 
 sim = pytest.importorskip("sim")
 PATIENT = {"height_m": 1.70, "mass_kg": 70.0, "affected_side": "right"}
@@ -125,7 +125,8 @@ def test_mode_change_mid_session_is_smooth() -> None:
     engine.start()
     cols = engine.columns
     act = [cols.index(f"tau_device_nm.{j}") for j in exo.actuated_joint_names]
-    taus, modes = [], []
+    vel = [cols.index(f"qd_rad_s.{j}") for j in exo.actuated_joint_names]
+    taus, modes, speeds = [], [], []
     for i in range(5000):
         if i == 2500:
             engine.set_parameters({"mode": "active-resist"})
@@ -133,10 +134,19 @@ def test_mode_change_mid_session_is_smooth() -> None:
             engine.set_parameters({"mode": "passive"})
         row = engine.step()
         taus.append(row[act].copy())
+        speeds.append(row[vel].copy())
         modes.append(row[3])
     tau = np.array(taus)
-    rate = engine.kernel.supervisor.config.tau_rate_nm_s * 1e-3
-    assert np.all(np.abs(np.diff(tau, axis=0)) <= rate + 1e-9)
+    cfg = engine.kernel.supervisor.config
+    rate = cfg.tau_rate_nm_s * 1e-3
+    # at the bound, except the speed governor's push-back on a joint above its speed (against
+    # the motion, `GOVERNOR_RATE_FACTOR` × the bound: the governor must act within 5 ticks)
+    qd = np.array(speeds)[1:]
+    governed = np.abs(qd) > cfg.max_speed_rad_s * cfg.speed_governor_factor
+    step = np.diff(tau, axis=0)
+    against = np.sign(step) == -np.sign(qd)
+    bound = np.where(governed & against, GOVERNOR_RATE_FACTOR * rate, rate)
+    assert np.all(np.abs(step) <= bound + 1e-9)
     assert modes[2400] == MODE_CODES["passive"] and modes[3000] == MODE_CODES["active-resist"]
     assert modes[4500] == MODE_CODES["passive"] and engine.kernel.supervisor.active
 
