@@ -47,13 +47,15 @@ def test_sole_friction_is_the_simulators() -> None:
 VERDICT_CASES = [
     ("full-7dof", "treadmill", "Free", False),  # loaded stance
     ("full-7dof", "treadmill", "VerySlow", True),  # accepted: the device's default
-    ("full-7dof", "treadmill", "Slow", True),  # knee speed
+    ("full-7dof", "treadmill", "Slow", True),  # knee speed: refused, yet it tracks (below)
     ("full-7dof", "suspended", "Free", False),  # accepted: the legs free
     ("treadmill-3dof", "treadmill", "VerySlow", True),  # accepted: its default
     ("hemiplegic-2dof", "treadmill", "Free", False),  # loaded stance, one driven leg
     ("loadcarry-2dof", "overground", "VerySlow", False),  # loaded stance, no belt
     ("hiprot-4dof", "suspended", "Fast", False),  # accepted
 ]
+#: Refused by the check, yet tracking in the short run (the check's known conservatism).
+CONSERVATIVE_REFUSALS = {("full-7dof", "treadmill", "Slow", True)}
 
 
 @pytest.mark.parametrize(("device", "scenario", "speed", "belt"), VERDICT_CASES)
@@ -88,6 +90,12 @@ def test_verdict_agrees_with_a_short_headless_run(
         and rms < 5.0
         and worst < 15.0
     )
+    if (device, scenario, speed, belt) in CONSERVATIVE_REFUSALS:
+        # refused on the step-response speed bound, yet it tracks since the speed governor
+        # acts within the fault's ticks (therapy.safety GOVERNOR_RATE_FACTOR): the estimate is
+        # conservative here (docs/LIMITATIONS.md); either side changing is a finding
+        assert not verdict.feasible and tracks, (verdict.message, f"{rms:.1f}° rms")
+        return
     assert verdict.feasible == tracks, (
         verdict.message, report["run"]["status"], f"{rms:.1f}° rms, {worst:.1f}° max"
     )  # fmt: skip
