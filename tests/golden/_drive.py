@@ -72,7 +72,8 @@ def server_session(
     lateness. Returns (columns, the server's report or None, what the worker reports besides:
     status, ticks, the kernel's e-stop time, each command's outcome). The report's
     ``estop_at_s`` is the tick of the first applied e-stop × dt, as the worker records it."""
-    from backend.services.runner import CONTROL_DT_S, compute_report
+    from backend.services.device_factory import CONTROL_DT_S
+    from backend.services.runner import compute_report
     from backend.services.simulations import Command, run_as_the_runner_did
 
     cmds = [
