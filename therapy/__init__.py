@@ -11,4 +11,3 @@ import os as _os
 # made one least-squares fit 145 × slower (61 ms instead of 0.42 ms).
 for _name in ("OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS"):
     _os.environ.setdefault(_name, "1")
-

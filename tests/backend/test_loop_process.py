@@ -119,14 +119,8 @@ def test_a_killed_recorder_makes_the_loop_stop_safely_and_leave(
     _wait_t(runner, 1, 0.5)
     os.kill(info["recorder_pid"], signal.SIGKILL)
     assert runner.wait(1, 30)
-    deadline = time.monotonic() + 10
-    while True:  # the loop leaves by itself (after its few seconds of controlled stop)
-        try:
-            os.kill(info["pid"], 0)
-        except ProcessLookupError:
-            break
-        assert time.monotonic() < deadline, "the loop process outlived its recorder"
-        time.sleep(0.05)
+    # the loop leaves by itself (after its few seconds of controlled stop)
+    assert _gone(info["pid"]), "the loop process outlived its recorder"
     status, _, summary = sink.finished[1]
     assert status == "stopped"
     assert any(d.get("code") == "worker_died" for _, k, _, d in sink.events if k == "fault")
