@@ -19,6 +19,7 @@ from starlette.concurrency import run_in_threadpool
 
 from backend.api.deps import (
     DatabaseDep,
+    OptionalRunnerDep,
     SettingsDep,
     StreamHubDep,
     authenticate_token,
@@ -79,6 +80,7 @@ async def stream(
     database: DatabaseDep,
     settings: SettingsDep,
     hub: StreamHubDep,
+    runner: OptionalRunnerDep,
     token: str | None = None,
 ) -> None:
     await websocket.accept()
@@ -98,7 +100,9 @@ async def stream(
         return
     # Incoming messages are not used; read them so a close from the browser is noticed.
     reader = asyncio.create_task(_drain(websocket))
-    connected = await _connect_when_live(hub, database, session_id, reader)
+    # (a server without a session runner never runs a session: nothing to wait for)
+    wait_s = WAIT_FOR_START_S if runner is not None else 0.0
+    connected = await _connect_when_live(hub, database, session_id, reader, wait_s)
     if connected is None:
         reader.cancel()
         with contextlib.suppress(Exception):
@@ -143,12 +147,12 @@ def _session_status(database: Database, session_id: int) -> str | None:
 
 
 async def _connect_when_live(
-    hub: Any, database: Database, session_id: int, reader: asyncio.Task[None]
+    hub: Any, database: Database, session_id: int, reader: asyncio.Task[None], wait_s: float
 ) -> tuple[Any, str] | None:
     """The hub's client for the session as soon as it is live; None when it is over (or was
-    never started within WAIT_FOR_START_S, or the browser left while waiting)."""
+    not started within ``wait_s``, or the browser left while waiting)."""
     loop = asyncio.get_running_loop()
-    deadline = loop.time() + WAIT_FOR_START_S
+    deadline = loop.time() + wait_s
     grace_until: float | None = None
     next_status = 0.0
     while not reader.done():
