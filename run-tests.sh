@@ -7,6 +7,9 @@ bash scripts/bootstrap.sh || exit 1
 .venv/bin/ruff format --check . || exit 1
 .venv/bin/mypy || exit 1
 .venv/bin/lint-imports --no-cache || exit 1  # the layering contracts (pyproject.toml)
+# One BLAS thread, as every product process has (therapy/__init__.py): set here too, since a
+# test plugin may load numpy before the product's packages (golden records are bit-exact).
+export OPENBLAS_NUM_THREADS="${OPENBLAS_NUM_THREADS:-1}" MKL_NUM_THREADS="${MKL_NUM_THREADS:-1}"
 .venv/bin/python -m pytest "$@"
 rc=$?
 if [ "$rc" -eq 5 ]; then

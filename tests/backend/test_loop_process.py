@@ -105,8 +105,8 @@ def test_a_loop_process_killed_mid_session_keeps_what_it_published(
     cols = store.read_columns(Path(s["telemetry_dir"]))
     # ≥ 1 s ran; at most the last unpublished ticks (< PUBLISH_EVERY_TICKS) are lost
     assert cols["t_s"].size >= 1000 and cols["t_s"].size == summary["ticks"]
-    # the rows end at the kill: the loop's last status was at most 0.1 s before it
-    assert cols["t_s"][-1] >= 1.0
+    # the rows end at the kill: the status that said 1.0 s was sent once they were published
+    assert cols["t_s"][-1] >= 1.0 - PUBLISH_EVERY_TICKS * 0.001
 
 
 def test_a_killed_recorder_makes_the_loop_stop_safely_and_leave(

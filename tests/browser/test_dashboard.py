@@ -857,8 +857,8 @@ def test_a_session_that_stops_itself_is_shown_stopped_at_once(
 def test_a_live_page_opened_before_start_shows_the_session_once_it_runs(
     server: LiveServer, browser: object, client: httpx.Client
 ) -> None:
-    """The live page of a scheduled session (opened before Start: its stream is refused as
-    not live) keeps trying, and draws the session's data once it runs."""
+    """The live page of a scheduled session (opened before Start) keeps its stream open, and
+    draws the session's data once it runs."""
     pid = _patient(client, "BRW-EARLY")
     r = client.post(
         "/sessions",
@@ -871,11 +871,12 @@ def test_a_live_page_opened_before_start_shows_the_session_once_it_runs(
     try:
         page.goto(f"{server.url}/#/sessions/{sid}/live")  # type: ignore[attr-defined]
         wait_for(
-            lambda: page.evaluate("() => window.exoLive?.state") == "refused",  # type: ignore[attr-defined]
+            lambda: page.evaluate("() => window.exoLive?.state") == "connecting",  # type: ignore[attr-defined]
             30.0,
-            "the stream of a scheduled session refused",
+            "the page's stream opened",
         )
-        time.sleep(1.0)  # a retry or two while nothing runs
+        time.sleep(1.5)  # scheduled: the stream waits (neither refused nor live)
+        assert page.evaluate("() => window.exoLive?.state") == "connecting"  # type: ignore[attr-defined]
         client.post(f"/sessions/{sid}/start").raise_for_status()
         wait_for(
             lambda: page.evaluate(  # type: ignore[attr-defined]

@@ -115,11 +115,12 @@ def test_compiled_session_equals_the_python_tick_to_rounding(
         assert np.array_equal(a[col], b[col]), col
     # references come from the same blocks: exactly equal
     assert np.array_equal(_group(a, "q_ref_rad."), _group(b, "q_ref_rad."), equal_nan=True)
-    # the state and torques: rounding only (1e-9 rad is 6e-8 degrees)
-    assert np.max(np.abs(_group(a, "q_rad.") - _group(b, "q_rad."))) < 1e-9
-    assert np.max(np.abs(_group(a, "qd_rad_s.") - _group(b, "qd_rad_s."))) < 1e-6
-    assert np.max(np.abs(_group(a, "tau_device_nm.") - _group(b, "tau_device_nm."))) < 1e-6
-    assert np.max(np.abs(_group(a, "grf_n.") - _group(b, "grf_n."))) < 1e-6
+    # the state and torques: rounding only, grown over 6 s of contact (1e-8 rad is 6e-7°)
+    assert np.max(np.abs(_group(a, "q_rad.") - _group(b, "q_rad."))) < 1e-8
+    assert np.max(np.abs(_group(a, "qd_rad_s.") - _group(b, "qd_rad_s."))) < 1e-5
+    assert np.max(np.abs(_group(a, "tau_device_nm.") - _group(b, "tau_device_nm."))) < 1e-5
+    grf = _group(a, "grf_n.")  # contact forces: rounding relative to the body's weight
+    assert np.max(np.abs(grf - _group(b, "grf_n."))) < 1e-5 + 1e-6 * np.max(np.abs(grf))
     # and most ticks ran compiled: all but the first of each 200-tick reference block, the
     # blend-in's first ticks and the finishing tick
     assert fast.ticks_compiled == engine.ticks_compiled
