@@ -457,14 +457,20 @@ def recorder_main(
     with contextlib.suppress(OSError, AttributeError):
         os.setpriority(os.PRIO_PROCESS, 0, WORKER_NICE)
     rec = _Recorder(spec, directory, sender, ring, posted)
-    rt_on = False
+    rt_tried = False
     try:
         while rec.result is None and not reader.eof:
             reader.wait(RECORDER_POLL_S)
             rec.handle(reader.read())
-            if rec.writer is not None and not rt_on:
+            if rec.writer is not None and not rt_tried:
+                rt_tried = True
                 rt = enter_realtime(_recorder_priority())  # once the loop is ready, below it
-                rt_on = rt.policy == "fifo"
+                if rt.policy == "fifo":
+                    # its threads too: replies, events and the live stream go out through the
+                    # sender, telemetry through the writer; at normal priority a busy PC kept
+                    # them waiting for seconds (a reply past its 5 s)
+                    threads = [sender.thread, getattr(rec.writer, "_thread", None)]
+                    _threads_fifo([t for t in threads if t is not None], rt.priority)
             rec.drain(reader)
         rec.drain(reader)  # the rows published before the loop's last word
     finally:
@@ -475,6 +481,15 @@ def recorder_main(
     ring.close(unlink=True)  # the server made it; the last one to read it frees it
     with contextlib.suppress(OSError):
         (directory / PID_NAME).unlink()
+
+
+def _threads_fifo(threads: Sequence[threading.Thread], priority: int) -> None:
+    """SCHED_FIFO at ``priority`` for these threads of this process (Linux thread ids)."""
+    for thread in threads:
+        tid = getattr(thread, "native_id", None)
+        if tid is not None and thread.is_alive():
+            with contextlib.suppress(AttributeError, OSError):
+                os.sched_setscheduler(tid, os.SCHED_FIFO, os.sched_param(priority))
 
 
 def _recorder_priority() -> int:

@@ -116,7 +116,7 @@ def test_a_killed_recorder_makes_the_loop_stop_safely_and_leave(
     s = spec(tmp_path, duration_s=60.0)
     runner.start(s, sink)
     info = runner.session_info(1)
-    _wait_t(runner, 1, 0.5)
+    _wait_t(runner, 1, 1.0)
     os.kill(info["recorder_pid"], signal.SIGKILL)
     assert runner.wait(1, 30)
     # the loop leaves by itself (after its few seconds of controlled stop)
@@ -124,7 +124,9 @@ def test_a_killed_recorder_makes_the_loop_stop_safely_and_leave(
     status, _, summary = sink.finished[1]
     assert status == "stopped"
     assert any(d.get("code") == "worker_died" for _, k, _, d in sink.events if k == "fault")
-    assert summary["ticks"] >= 400  # recovered from the segments on disk
+    # recovered from the segments on disk: all but the last ≤ 0.5 s (the 0.25 s segment being
+    # filled and the one being written when the recorder died)
+    assert summary["ticks"] >= 500
 
 
 # -- the channels alone ---------------------------------------------------------------------
