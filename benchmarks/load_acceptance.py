@@ -13,8 +13,11 @@ treadmill gait), while the machine carries the load a clinic PC may have:
 - the test suite's therapy and simulator tests, run over and over.
 
 For each session it prints the outcome, each fault with the host witness's verdict (the
-computer itself stalled, or the stall was the session's) and the time from the start request
-to the first live data drawn on each page. The floor, measured in the same run before the load
+computer itself stalled, or the stall was the session's), the time from the start request
+to the first live data drawn on each page, and where that time went: the start request, the
+loop's start-up (``summary.start_up``: session assigned, built, ready) and, per page, the first
+sample's tick, its arrival and its drawing. ``--no-suite`` when the suite runs beside it anyway
+(a CI run). The floor, measured in the same run before the load
 starts: the first-data time of one session with one browser on the idle machine.
 Pass: no stop that the witness attributes to the session; first live data ≤ 2 s.
 """
