@@ -51,7 +51,7 @@ from numpy.typing import NDArray
 
 from backend.services import FinishStatus, SessionHalted, SessionRecord, SessionSink
 from backend.services import telemetry_store as store
-from backend.services.device_factory import check_backend
+from backend.services.device_factory import CONTROL_DT_S, check_backend
 from backend.services.host_witness import HostWitness, WitnessView, describe
 from backend.services.session_loop import (
     PARENT_LOST_STOP_S,
@@ -406,7 +406,7 @@ class _Recorder:
     def _fail(self, message: str) -> None:
         self.failed = True
         self.ring.request_stop(-1)  # the loop stops safely (session_loop)
-        t_s = self.ring.read_count * 0.001
+        t_s = self.ring.read_count * CONTROL_DT_S
         self.event("fault", t_s, {"code": "telemetry_failed", "message": message})
 
 
@@ -504,7 +504,7 @@ def _finish(rec: _Recorder, reader: FrameReader, loop_pid: int) -> None:
     if result is None:  # the loop process died without its last word (crash, kill)
         rec.event(
             "fault",
-            rec.ring.read_count * 0.001,
+            rec.ring.read_count * CONTROL_DT_S,
             {"code": "worker_died", "process": "loop", "pid": loop_pid,
              "message": "the session's loop process ended without a word; the recording "
                         "is kept up to its last published tick"},
@@ -514,7 +514,7 @@ def _finish(rec: _Recorder, reader: FrameReader, loop_pid: int) -> None:
             "outcome": "stopped",
             "parent_lost": False,
             "estop_at_s": None,
-            "summary": {"duration_s": ticks * 0.001, "ticks": ticks},
+            "summary": {"duration_s": ticks * CONTROL_DT_S, "ticks": ticks},
         }
     if "start_failed" in result:
         failed = {"duration_s": 0.0, "ticks": 0, "telemetry_files": [],
@@ -766,7 +766,6 @@ class ProcessSessionRunner:
             if old is not None and not old.done.is_set():
                 raise ValueError(f"session {sid} is already running")
             session = _Session(spec, sink)
-            session.start_called_unix_s = time.time()
             self._sessions[sid] = session
             try:
                 witness_path = self._witness.start()

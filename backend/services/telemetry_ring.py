@@ -20,7 +20,9 @@ import contextlib
 import fcntl
 import os
 import pickle
+import select
 import struct
+import time
 from multiprocessing import shared_memory
 from typing import Any
 
@@ -190,9 +192,6 @@ class FrameWriter:
 
     def close(self, timeout_s: float = 5.0) -> None:
         """Write everything (waiting now: the loop is over), then close the pipe."""
-        import select
-        import time
-
         deadline = time.monotonic() + timeout_s
         while self._pending and not self.broken and time.monotonic() < deadline:
             self.flush()
@@ -215,8 +214,6 @@ class FrameReader:
 
     def wait(self, timeout_s: float) -> None:
         """Until something can be read (or ``timeout_s``)."""
-        import select
-
         if not self.eof:
             with contextlib.suppress(OSError, ValueError):
                 select.select([self.fd], [], [], timeout_s)

@@ -285,7 +285,6 @@ export async function renderLive(main, id, page) {
   let lastDraw = 0;
   let stream = null;
   let pollTimer = null;
-  let retryTimer = null; // a stream refused as "not live yet" is tried again (below)
   let left = false; // the page was left: nothing more is started
   let viewerDefer = null;
   let viewerAllowed = false;
@@ -690,18 +689,9 @@ export async function renderLive(main, id, page) {
           refused: `stream refused (${ev?.reason || ev?.code})`,
         }[state];
         connState.textContent = text || state;
-        if (state === "refused") {
-          // 4410: the session is not live (yet): a page opened before Start, or before its
-          // processes are up. Try again while the session may still run; other refusals
-          // (login, role, no such session) are final.
-          refresh();
-          if (ev?.code === 4410) {
-            clearTimeout(retryTimer);
-            retryTimer = setTimeout(() => {
-              if (!ended && !left && !TERMINAL.has(session.status)) startStream();
-            }, 250);
-          }
-        }
+        // (a scheduled session's stream is held open by the server until it runs: a refusal
+        // means the session is over, or the login or role does not allow it)
+        if (state === "refused") refresh();
       },
     });
     window.exoStream = stream;
@@ -750,7 +740,6 @@ export async function renderLive(main, id, page) {
     main.classList.remove("live-page");
     left = true;
     stream?.close();
-    clearTimeout(retryTimer);
     clearTimeout(viewerDefer);
     clearInterval(pollTimer);
     clearInterval(viewerTimer);
